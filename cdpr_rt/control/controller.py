@@ -1,0 +1,88 @@
+"""The full controller step shared by the offline simulation, the real-time loop and the benchmark:
+
+    trajectory q_d(t) -> outer loop (eqs. 17, 26-29) -> tau0 -> tension distribution (eq. 25 or QP) -> tau_d
+    -> inner loop (RISE eqs. 60-63, 81, or PID) -> tau_m, clamped to the drive limit.
+
+Pure: no I/O, no clock; time and measurements come in as arguments. Arrays returned are internal and are
+overwritten by the next step.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from cdpr_rt.control.inner import make_inner_loop
+from cdpr_rt.control.outer import OuterLoop
+from cdpr_rt.control.tension import make_solver
+from cdpr_rt.control.trajectory import make_trajectory
+
+
+class Controller:
+    def __init__(self, rig, *, solver: str | None = None, inner: str | None = None, adapt: bool | None = None,
+                 theta_hat0=None, trajectory=None):
+        self.rig = rig
+        self.dof, self.n = rig.dof, rig.n
+        gains = dict(rig.control["outer"])
+        if adapt is not None:
+            gains["adapt"] = adapt
+        if theta_hat0 is not None:
+            gains["theta_hat0"] = np.asarray(theta_hat0, float)
+            gains["theta_min"] = np.minimum(gains["theta_min"], gains["theta_hat0"])
+            gains["theta_max"] = np.maximum(gains["theta_max"], gains["theta_hat0"])
+        self.outer = OuterLoop(rig.dof, gains, rig.body.gravity)
+        ts = rig.tension
+        kind = solver or ts["solver"]
+        opts = {"fallback": ts["fallback"]}
+        if kind == "qp" and ts["max_step"] > 0:
+            opts["max_step"] = ts["max_step"]
+        self.solver_kind = kind
+        self.solver = make_solver(kind, rig.dof, rig.n, ts["t_min"], ts["t_max"], **opts)
+        if inner is not None and inner != rig.control["inner"]:
+            ctrl = dict(rig.control, inner=inner)
+            rig_like = _RigView(rig, ctrl)
+            self.inner = make_inner_loop(rig_like)
+        else:
+            self.inner = make_inner_loop(rig)
+        self.inner_kind = inner or rig.control["inner"]
+        self.trajectory = trajectory if trajectory is not None else make_trajectory(rig)
+        self.max_torque = rig.actuator["max_torque"]
+        self.qd = np.zeros(rig.dof)
+        self.qd_dot = np.zeros(rig.dof)
+        self.qd_ddot = np.zeros(rig.dof)
+        self.J = np.zeros((rig.dof, rig.n))
+        self.tau_d = np.zeros(rig.n)
+        self.tau_m = np.zeros(rig.n)
+        self.tension = None  # last TensionResult
+        self.saturated = np.zeros(rig.n, dtype=bool)
+
+    def reset(self):
+        self.outer.reset()
+        self.solver.reset()
+        self.inner.reset()
+
+    def desired(self, t: float):
+        self.trajectory.sample(t, self.qd, self.qd_dot, self.qd_ddot)
+        return self.qd, self.qd_dot, self.qd_ddot
+
+    def step(self, t: float, q, qdot, tau_meas, omega, dt: float) -> np.ndarray:
+        self.trajectory.sample(t, self.qd, self.qd_dot, self.qd_ddot)
+        tau0 = self.outer.step(q, qdot, self.qd, self.qd_dot, self.qd_ddot, dt)
+        self.rig.geometry.structure_matrix(q, out=self.J)
+        res = self.solver.solve(self.J, tau0)
+        self.tension = res
+        self.tau_d[:] = res.tau
+        tm = self.inner.step(tau_meas, self.tau_d, omega, dt)
+        lim = self.max_torque
+        np.greater(np.abs(tm), lim, out=self.saturated)
+        np.clip(tm, -lim, lim, out=self.tau_m)
+        return self.tau_m
+
+
+class _RigView:
+    """The rig with another control table (for scenario overrides)."""
+
+    def __init__(self, rig, control):
+        self._rig = rig
+        self.control = control
+
+    def __getattr__(self, name):
+        return getattr(self._rig, name)

@@ -1,0 +1,133 @@
+"""Bounded adaptive robust outer loop: paper eqs. 17 and 26-29.
+
+    e   = q - q_d                                                                  (14)
+    r   = edot + alpha1 Tanh(e)                                                    (17)
+    tau0 = Y_d theta_hat - Kp Tanh(e) - Kd Tanh(r) + u                             (26)
+    theta_hat_dot = Proj(-Gamma Y_d^T r - sigma1 Gamma theta_hat)                  (27)
+    u   = -r delta_hat^2 / (||r|| delta_hat + epsilon)                             (28)
+    delta_hat_dot = Proj(gamma ||r|| - sigma2 gamma delta_hat)                     (29)
+
+Signs re-derived from the Lyapunov function (35): with M rdot = -C r - Y_d theta + Ytilde - Td + J tau (20) and
+J tau = tau0, the term -r^T Y_d theta_tilde (theta_tilde = theta - theta_hat) is cancelled by
+-theta_tilde^T Gamma^-1 theta_hat_dot only for theta_hat_dot = -Gamma Y_d^T r; u must point against r (the PDF
+lost the minus sign of (28)). The closed-loop simulation confirms both (tests/test_closed_loop.py).
+
+Every term of tau0 is bounded: |Kp Tanh(e)| <= Kp, |Kd Tanh(r)| <= Kd, |u| <= delta_hat <= delta_max, and
+Y_d theta_hat is bounded because theta_hat stays in its projection box and q_d, qd_dot, qd_ddot are bounded:
+the bounded-input property of the paper, whatever the size of the error.
+
+Projection (continuous, as in the paper's [22]): inside a band of width `projection_band` times the box size at
+each bound, the component of the update that points outward is scaled down linearly to zero at the bound; the
+update is continuous in theta_hat and in the raw update. A discrete Euler step can still overshoot by one step,
+so the estimate is finally clipped to the box (never active in the tests' runs unless the step is huge).
+
+Discrete time: explicit Euler of (27), (29) with the controller period; e, r use the measured q, qdot.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cdpr_rt.model.dynamics import planar_regressor, spatial_regressor
+
+
+def projection(x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray, band: float,
+               out: np.ndarray | None = None) -> np.ndarray:
+    """Continuous box projection of the update y at x (element-wise)."""
+    if out is None:
+        out = np.empty_like(y)
+    width = band * (hi - lo)
+    up = np.clip((x - (hi - width)) / width, 0.0, 1.0)      # 0 inside, 1 at the upper bound
+    down = np.clip(((lo + width) - x) / width, 0.0, 1.0)    # 0 inside, 1 at the lower bound
+    scale = np.where(y > 0, 1.0 - up, 1.0 - down)
+    np.multiply(y, scale, out=out)
+    return out
+
+
+class OuterLoop:
+    """The paper's outer loop as a small stateful class: reset(), step()."""
+
+    def __init__(self, dof: int, gains: dict, gravity: float = 9.81):
+        self.dof = dof
+        self.g = float(gravity)
+        self.kp = np.asarray(gains["kp"], float)
+        self.kd = np.asarray(gains["kd"], float)
+        self.alpha1 = float(gains["alpha1"])
+        self.gamma_theta = np.asarray(gains["gamma_theta"], float)
+        self.gamma_delta = float(gains["gamma_delta"])
+        self.sigma1 = float(gains["sigma1"])
+        self.sigma2 = float(gains["sigma2"])
+        self.epsilon = float(gains["epsilon"])
+        self.theta_min = np.asarray(gains["theta_min"], float)
+        self.theta_max = np.asarray(gains["theta_max"], float)
+        self.delta_max = float(gains["delta_max"])
+        self.band = float(gains.get("projection_band", 0.05))
+        self.adapt = bool(gains.get("adapt", True))
+        self.theta_hat0 = np.asarray(gains["theta_hat0"], float).copy()
+        self.delta_hat0 = float(gains["delta_hat0"])
+        self.n_params = self.theta_hat0.size
+        # work arrays
+        self.e = np.zeros(dof)
+        self.r = np.zeros(dof)
+        self.tau0 = np.zeros(dof)
+        self.u = np.zeros(dof)
+        self._tanh_e = np.zeros(dof)
+        self._Y = np.zeros((dof, self.n_params))
+        self._upd = np.zeros(self.n_params)
+        self._lo1 = np.array([0.0])
+        self._hi1 = np.array([self.delta_max])
+        self.reset()
+
+    def reset(self):
+        self.theta_hat = self.theta_hat0.copy()
+        self.delta_hat = self.delta_hat0
+        self.e[:] = 0.0
+        self.r[:] = 0.0
+
+    def regressor(self, qd, qd_dot, qd_ddot) -> np.ndarray:
+        if self.dof == 3:
+            return planar_regressor(qd_ddot, self.g, self._Y)
+        self._Y[:] = spatial_regressor(qd, qd_dot, qd_ddot, self.g)
+        return self._Y
+
+    def step(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
+        """Wrench tau0 (eq. 26) for this cycle; updates the estimates (eqs. 27, 29) by one Euler step.
+
+        Returns an internal array, overwritten by the next call.
+        """
+        e, r = self.e, self.r
+        np.subtract(q, qd, out=e)
+        th = self._tanh_e
+        np.tanh(e, out=th)
+        # r = edot + alpha1 Tanh(e)
+        np.multiply(th, self.alpha1, out=r)
+        r += qdot
+        r -= qd_dot
+        Y = self.regressor(qd, qd_dot, qd_ddot)
+        rn = math.sqrt(float(r @ r))
+        dh = self.delta_hat
+        # u (28)
+        np.multiply(r, -(dh * dh) / (rn * dh + self.epsilon), out=self.u)
+        # tau0 (26)
+        tau0 = self.tau0
+        np.dot(Y, self.theta_hat, out=tau0)
+        tau0 -= self.kp * th
+        tau0 -= self.kd * np.tanh(r)
+        tau0 += self.u
+        if self.adapt:
+            upd = self._upd
+            np.dot(r, Y, out=upd)                    # Y^T r
+            upd += self.sigma1 * self.theta_hat
+            upd *= -self.gamma_theta                 # -Gamma (Y^T r + sigma1 theta_hat)
+            projection(self.theta_hat, upd, self.theta_min, self.theta_max, self.band, out=upd)
+            self.theta_hat += dt * upd
+            np.clip(self.theta_hat, self.theta_min, self.theta_max, out=self.theta_hat)
+            dd = self.gamma_delta * (rn - self.sigma2 * dh)
+            width = self.band * self.delta_max
+            if dd > 0:
+                dd *= 1.0 - min(max((dh - (self.delta_max - width)) / width, 0.0), 1.0)
+            else:
+                dd *= 1.0 - min(max((width - dh) / width, 0.0), 1.0)
+            self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
+        return tau0

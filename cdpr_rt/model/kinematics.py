@@ -1,0 +1,182 @@
+"""Kinematics of an n-cable robot: rotation (eq. 1), Euler-rate matrix (eq. 4), cable vectors, lengths,
+the Jacobian J-bar (eqs. 2-3) and the structure matrix J (eq. 6).
+
+Conventions (docs/architecture.md):
+- spatial: q = [x, y, z, phi, theta, psi], R = Rz(psi) Ry(theta) Rx(phi) (eq. 1);
+- planar:  q = [x, y, phi], rotation about z;
+- s_i = B_i - A_i points from the base anchor to the end-effector attachment, u_i = s_i / l_i;
+- J-bar rows are [u_i^T, (b_i x u_i)^T] with b_i = B_i - q_p (eq. 3), so ldot = J-bar [qdot_p; omega];
+- the paper's Omega (eq. 4) maps Euler rates to the angular velocity in the *body* frame; J-bar uses vectors in
+  the base frame, so the angular velocity must be in the base frame too: omega_A = R Omega eta_dot =: E eta_dot.
+  (The extracted text writes omega = Omega eta_dot; the finite-difference test of the cable lengths decides.)
+- J = -(J-bar Upsilon)^T with Upsilon = blkdiag(I3, E): the wrench of the cable tensions in generalized
+  coordinates is J tau, and ldot = -J^T qdot.
+
+All functions are pure. The `Geometry` methods with an ``out=`` argument fill preallocated arrays, for the
+real-time path.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
+    """Eq. 1: R = Rz(psi) Ry(theta) Rx(phi), body -> base."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    return np.array([
+        [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+        [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+        [-st, ct * sf, ct * cf],
+    ])
+
+
+def omega_body(phi: float, theta: float) -> np.ndarray:
+    """Eq. 4: Euler rates -> angular velocity in the body frame."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    return np.array([
+        [1.0, 0.0, -st],
+        [0.0, cf, ct * sf],
+        [0.0, -sf, ct * cf],
+    ])
+
+
+def euler_rate_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
+    """E(eta) with omega (base frame) = E eta_dot; E = R Omega."""
+    cp, sp = math.cos(psi), math.sin(psi)
+    ct, st = math.cos(theta), math.sin(theta)
+    # columns: phi axis R_z R_y x, theta axis R_z y, psi axis z (closed form of R @ omega_body)
+    return np.array([
+        [cp * ct, -sp, 0.0],
+        [sp * ct, cp, 0.0],
+        [-st, 0.0, 1.0],
+    ])
+
+
+def euler_rate_matrix_dot(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
+    """Time derivative of E(eta) along eta_dot."""
+    _, theta, psi = eta
+    _, theta_d, psi_d = eta_dot
+    cp, sp = math.cos(psi), math.sin(psi)
+    ct, st = math.cos(theta), math.sin(theta)
+    # columns of E: [cp ct, sp ct, -st], [-sp, cp, 0], [0, 0, 1]
+    return np.array([
+        [-sp * ct * psi_d - cp * st * theta_d, -cp * psi_d, 0.0],
+        [cp * ct * psi_d - sp * st * theta_d, -sp * psi_d, 0.0],
+        [-ct * theta_d, 0.0, 0.0],
+    ])
+
+
+class Geometry:
+    """Anchor points A_i (base frame) and attachment points B_i (body frame) of an n-cable robot.
+
+    ``dof`` is 3 (planar: points are 2-D) or 6 (spatial: points are 3-D).
+    """
+
+    def __init__(self, anchors, attachments):
+        A = np.asarray(anchors, dtype=float)
+        B = np.asarray(attachments, dtype=float)
+        if A.ndim != 2 or A.shape != B.shape or A.shape[1] not in (2, 3):
+            raise ValueError(f"anchors {A.shape} and attachments {B.shape} must both be (n, 2) or (n, 3)")
+        self.A = A
+        self.B = B
+        self.n = A.shape[0]
+        self.planar = A.shape[1] == 2
+        self.dof = 3 if self.planar else 6
+        if self.n <= self.dof:
+            raise ValueError(f"a fully constrained robot needs more cables than DOF: {self.n} cables, {self.dof} DOF")
+        # work arrays for the real-time path
+        d = A.shape[1]
+        self._Bw = np.empty((self.n, d))
+        self._s = np.empty((self.n, d))
+        self._l = np.empty(self.n)
+
+    # ---- poses --------------------------------------------------------------------------------------------
+    def rot(self, q) -> np.ndarray:
+        if self.planar:
+            c, s = math.cos(q[2]), math.sin(q[2])
+            return np.array([[c, -s], [s, c]])
+        return rotation(q[3], q[4], q[5])
+
+    def attachments_world(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """(B_i in the base frame, b_i = R B_i^body) as (n, d) arrays."""
+        R = self.rot(q)
+        b = self.B @ R.T
+        p = np.asarray(q[:2] if self.planar else q[:3], dtype=float)
+        return b + p, b
+
+    def cable_vectors(self, q) -> np.ndarray:
+        """s_i = B_i - A_i, shape (n, d)."""
+        Bw, _ = self.attachments_world(q)
+        return Bw - self.A
+
+    def lengths(self, q) -> np.ndarray:
+        return np.linalg.norm(self.cable_vectors(q), axis=1)
+
+    # ---- Jacobians ----------------------------------------------------------------------------------------
+    def jacobian_bar(self, q) -> np.ndarray:
+        """J-bar (n x 6 spatial, n x 3 planar): ldot = J-bar [pdot; omega], omega in the base frame."""
+        Bw, b = self.attachments_world(q)
+        s = Bw - self.A
+        u = s / np.linalg.norm(s, axis=1)[:, None]
+        if self.planar:
+            m = b[:, 0] * u[:, 1] - b[:, 1] * u[:, 0]
+            return np.column_stack([u, m])
+        return np.hstack([u, np.cross(b, u)])
+
+    def upsilon(self, q) -> np.ndarray:
+        if self.planar:
+            return np.eye(3)
+        U = np.eye(6)
+        U[3:, 3:] = euler_rate_matrix(q[3], q[4], q[5])
+        return U
+
+    def structure_matrix(self, q, out: np.ndarray | None = None) -> np.ndarray:
+        """J (dof x n) of eq. 6: J tau is the generalized wrench of the cable tensions."""
+        if self.planar:
+            return self._structure_planar(q, out)
+        return self._structure_spatial(q, out)
+
+    def _structure_spatial(self, q, out):
+        # J = -[u; E^T (b x u)] with few numpy calls (the plant calls this 8-16 times per millisecond)
+        R = rotation(q[3], q[4], q[5])
+        b = self.B @ R.T
+        s = b + (np.asarray(q[:3], dtype=float) - self.A)
+        ln = np.sqrt(np.einsum("ij,ij->i", s, s))
+        u = s / ln[:, None]
+        m = np.empty_like(u)
+        m[:, 0] = b[:, 1] * u[:, 2] - b[:, 2] * u[:, 1]
+        m[:, 1] = b[:, 2] * u[:, 0] - b[:, 0] * u[:, 2]
+        m[:, 2] = b[:, 0] * u[:, 1] - b[:, 1] * u[:, 0]
+        if out is None:
+            out = np.empty((6, self.n))
+        np.negative(u.T, out=out[:3])
+        np.matmul(euler_rate_matrix(q[3], q[4], q[5]).T, m.T, out=out[3:])
+        np.negative(out[3:], out=out[3:])
+        return out
+
+    def _structure_planar(self, q, out):
+        # hot path for the planar robot: few numpy calls, no temporaries beyond the work arrays
+        c, s_ = math.cos(q[2]), math.sin(q[2])
+        B = self.B
+        Bw, sv, ln = self._Bw, self._s, self._l
+        bx = B[:, 0] * c - B[:, 1] * s_
+        by = B[:, 0] * s_ + B[:, 1] * c
+        sv[:, 0] = bx + (q[0] - self.A[:, 0])
+        sv[:, 1] = by + (q[1] - self.A[:, 1])
+        np.hypot(sv[:, 0], sv[:, 1], out=ln)
+        if out is None:
+            out = np.empty((3, self.n))
+        np.divide(sv[:, 0], ln, out=out[0])
+        np.divide(sv[:, 1], ln, out=out[1])
+        np.subtract(bx * out[1], by * out[0], out=out[2])
+        np.negative(out, out=out)
+        return out
+
+    def length_rates(self, q, qdot) -> np.ndarray:
+        """ldot = -J^T qdot."""
+        return -self.structure_matrix(q).T @ np.asarray(qdot, dtype=float)
