@@ -1,0 +1,154 @@
+"""Open the rig's CAN buses from its ``[can.buses.NAME]`` tables, and route received frames.
+
+Every bus is opened through python-can's own configuration, ``can.Bus(**cfg)``, so the same code runs on
+``socketcan`` (can0 on the rig, vcan0 in the VM), on sim_bus's hub and on python-can's in-process ``virtual``
+interface used by the unit tests.  Keys that are ours (``budget_limit``) are stripped; ``fd`` and
+``data_bitrate`` are passed only when ``fd = true`` (a classic bus refuses ``data_bitrate`` on some interfaces).
+Every other key goes to python-can unchanged.
+
+:class:`FrameRouter` is the loop's receive step (design section 2, step 2): it drains each bus with
+``recv(0)`` until empty, offers every frame to the consumers in turn (drives, load cells), counts the frames no
+one claimed, and watches error frames for bus-off (``BusABC.state`` is not reliable on socketcan).
+"""
+from __future__ import annotations
+
+from typing import Callable, Iterable, Mapping
+
+import can
+
+#: keys of ``[can.buses.NAME]`` that are ours and never reach python-can
+OWN_KEYS = ("budget_limit",)
+#: keys passed only when ``fd = true``
+FD_KEYS = ("data_bitrate",)
+
+# SocketCAN error-frame classes (linux/can/error.h), carried in the arbitration id of an error frame
+CAN_ERR_CRTL = 0x00000004
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+
+
+class BusConfigError(ValueError):
+    """A ``[can.buses.*]`` table is wrong; the message names the key."""
+
+
+def bus_kwargs(name: str, cfg: Mapping) -> dict:
+    """The keyword arguments ``can.Bus`` gets for bus ``name`` (validated, our own keys stripped)."""
+    where = f"[can.buses.{name}]"
+    if not isinstance(cfg, Mapping):
+        raise BusConfigError(f"{where} must be a table, got {type(cfg).__name__}")
+    if "interface" not in cfg:
+        raise BusConfigError(f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')")
+    if not isinstance(cfg["interface"], str):
+        raise BusConfigError(f"{where}.interface must be a string, got {cfg['interface']!r}")
+    if "bustype" in cfg:
+        raise BusConfigError(f"{where}.bustype is deprecated in python-can; use 'interface'")
+    fd = cfg.get("fd", False)
+    if not isinstance(fd, bool):
+        raise BusConfigError(f"{where}.fd must be true or false, got {fd!r}")
+    for key in ("bitrate", "data_bitrate"):
+        if key in cfg and (not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] <= 0):
+            raise BusConfigError(f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}")
+    limit = cfg.get("budget_limit", 0.7)
+    if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
+        raise BusConfigError(f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}")
+    kw = {k: v for k, v in cfg.items() if k not in OWN_KEYS and k not in FD_KEYS and k != "fd"}
+    if fd:
+        kw["fd"] = True
+        for k in FD_KEYS:
+            if k in cfg:
+                kw[k] = cfg[k]
+    return kw
+
+
+def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
+    """Open every ``[can.buses.NAME]`` of the rig's ``[can]`` table; returns ``{NAME: bus}``.
+
+    On a failure the buses already opened are shut down and a :class:`BusConfigError` names the bus.
+    """
+    if not isinstance(can_cfg, Mapping) or not isinstance(can_cfg.get("buses"), Mapping) or not can_cfg["buses"]:
+        raise BusConfigError("[can.buses] is missing or empty: define at least one [can.buses.NAME] table")
+    kwargs = {name: bus_kwargs(name, cfg) for name, cfg in can_cfg["buses"].items()}
+    buses: dict[str, can.BusABC] = {}
+    try:
+        for name, kw in kwargs.items():
+            try:
+                buses[name] = can.Bus(**kw)
+            except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
+                raise BusConfigError(f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}") from exc
+    except BaseException:
+        close_buses(buses)
+        raise
+    return buses
+
+
+def close_buses(buses: Mapping[str, can.BusABC]) -> None:
+    for bus in buses.values():
+        try:
+            bus.shutdown()
+        except Exception:  # noqa: BLE001 - closing is best effort
+            pass
+
+
+class FrameRouter:
+    """Drain buses without blocking and hand each frame to the device group that owns its identifier.
+
+    ``consumers`` are objects with ``rx_ids() -> {bus_name: iterable of arbitration ids}`` and
+    ``handle(bus_name, msg, t) -> bool`` (:class:`drivers.drive.DriveGroup`, :class:`drivers.loadcell.LoadCells`).
+    Dispatch is one dict lookup per frame.  ``counters[bus]`` holds ``rx``, ``unclaimed`` (an identifier no
+    consumer owns), ``error_frames``, ``recv_fail``; ``bus_off[bus]`` is set by a bus-off error frame and cleared
+    by a "restarted" one; ``error_passive[bus]`` follows the controller-status byte of error frames.
+    """
+
+    def __init__(self, buses: Mapping[str, can.BusABC], consumers: Iterable, max_per_bus: int = 256):
+        self.buses = dict(buses)
+        self.max_per_bus = max_per_bus
+        self.counters = {name: {"rx": 0, "unclaimed": 0, "error_frames": 0, "recv_fail": 0} for name in self.buses}
+        self.bus_off = {name: False for name in self.buses}
+        self.error_passive = {name: False for name in self.buses}
+        self._routes: dict[str, dict[int, Callable]] = {name: {} for name in self.buses}
+        for consumer in consumers:
+            for bus_name, ids in consumer.rx_ids().items():
+                if bus_name not in self._routes:
+                    raise BusConfigError(f"{type(consumer).__name__} listens on bus {bus_name!r}, "
+                                         f"which is not in [can.buses] ({sorted(self.buses)})")
+                table = self._routes[bus_name]
+                for i in ids:
+                    if i in table and table[i] != consumer.handle:
+                        raise BusConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
+                                             f"({type(consumer).__name__} and another consumer)")
+                    table[i] = consumer.handle
+        self._items = [(name, bus, self._routes[name], self.counters[name]) for name, bus in self.buses.items()]
+
+    def drain(self, t: float) -> int:
+        """Receive everything waiting on every bus (at most ``max_per_bus`` each); returns frames received."""
+        total = 0
+        for name, bus, routes, c in self._items:
+            for _ in range(self.max_per_bus):
+                try:
+                    msg = bus.recv(0)
+                except (can.CanError, OSError):
+                    c["recv_fail"] += 1
+                    break
+                if msg is None:
+                    break
+                total += 1
+                c["rx"] += 1
+                if msg.is_error_frame:
+                    self._error_frame(name, msg)
+                    continue
+                handle = routes.get(msg.arbitration_id)
+                if handle is None or not handle(name, msg, t):
+                    c["unclaimed"] += 1
+        return total
+    def _error_frame(self, name: str, msg: can.Message) -> None:
+        self.counters[name]["error_frames"] += 1
+        cls = msg.arbitration_id
+        if cls & CAN_ERR_BUSOFF:
+            self.bus_off[name] = True
+        if cls & CAN_ERR_RESTARTED:
+            self.bus_off[name] = False
+            self.error_passive[name] = False
+        if cls & CAN_ERR_CRTL and len(msg.data) > 1:
+            self.error_passive[name] = bool(msg.data[1] & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE))

@@ -1,0 +1,357 @@
+"""CiA 402 drives in cyclic synchronous torque mode (mode 10), controller side.
+
+Frames per axis (node N, pre-defined connection set; full table in docs/protocols.md):
+
+=========  ==========  ===  ==========================================================  ======================
+frame      COB-ID      DLC  layout (little endian)                                      rate
+=========  ==========  ===  ==========================================================  ======================
+RPDO1      0x200+N     4    controlword 0x6040 u16, target torque 0x6071 i16 (0.1 %)    every cycle, before SYNC
+SYNC       0x080       0    -                                                           every cycle, per bus
+TPDO1      0x180+N     6    statusword 0x6041 u16, velocity actual 0x606C i32           every SYNC (type 1)
+TPDO2      0x280+N     6    position actual 0x6064 i32, torque actual 0x6077 i16        every ``position_divider``-th SYNC
+EMCY       0x080+N     8    error code u16, error register u8, 5 bytes vendor           on event
+heartbeat  0x700+N     1    NMT state u8                                                ``heartbeat_ms``
+=========  ==========  ===  ==========================================================  ======================
+
+Units: target/actual torque in 0.1 % of the motor rated torque 0x6076 (mN m, written from
+``[actuator].rated_torque``); velocity actual in ``1/vel_counts_per_rev_s`` motor revolutions per second
+(``[can.drives].vel_counts_per_rev_s``, default 1000, i.e. 0.001 rev/s; set it to the drive's velocity
+factor, e.g. the encoder counts per revolution when the drive reports inc/s); position actual in
+``1/pos_counts_per_rev`` motor revolutions (default 65536).
+
+Set-up (blocking, before the loop) uses the ``canopen`` package's SDO client and NMT; the 402 state tables
+(statusword masks, transitions) are canopen's ``State402``.  The cyclic path is our own precompiled frames:
+canopen's SYNC producer thread has been measured at 1.2 ms jitter.
+"""
+from __future__ import annotations
+
+import math
+import struct
+import time
+from typing import Mapping, Sequence
+
+import can
+import canopen
+import numpy as np
+from canopen.profiles.p402 import State402
+from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
+
+from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate
+
+SYNC_ID = 0x080
+MODE_CST = 10
+
+# object dictionary entries we map or write
+OD_CONTROLWORD = 0x6040
+OD_STATUSWORD = 0x6041
+OD_MODES = 0x6060
+OD_MODES_DISPLAY = 0x6061
+OD_POSITION_ACTUAL = 0x6064
+OD_VELOCITY_ACTUAL = 0x606C
+OD_TARGET_TORQUE = 0x6071
+OD_MAX_TORQUE = 0x6072
+OD_RATED_TORQUE = 0x6076
+OD_TORQUE_ACTUAL = 0x6077
+OD_HEARTBEAT_TIME = 0x1017
+
+RPDO1 = struct.Struct("<Hh")     # controlword, target torque (0.1 % rated)
+TPDO1 = struct.Struct("<Hi")     # statusword, velocity actual
+TPDO2 = struct.Struct("<ih")     # position actual, torque actual (0.1 % rated)
+EMCY = struct.Struct("<HB5s")    # error code, error register, vendor bytes
+
+# PDO mapping entries: (index << 16) | (subindex << 8) | bit length
+RPDO1_MAP = (0x60400010, 0x60710010)
+TPDO1_MAP = (0x60410010, 0x606C0020)
+TPDO2_MAP = (0x60640020, 0x60770010)
+
+NMT_STATES = {0x00: "BOOTUP", 0x04: "STOPPED", 0x05: "OPERATIONAL", 0x7F: "PRE-OPERATIONAL"}
+
+_SW_STATES = list(State402.SW_MASK.items())
+
+
+def state_name(statusword: int) -> str:
+    """CiA 402 state of a statusword (canopen's masks)."""
+    for name, (mask, value) in _SW_STATES:
+        if statusword & mask == value:
+            return name
+    return "UNKNOWN"
+
+
+def _opt_int(cfg: Mapping, key: str, default: int, lo: int, hi: int) -> int:
+    v = cfg.get(key, default)
+    if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+        raise DriveConfigError(f"[can.drives].{key} must be an integer in {lo}..{hi}, got {v!r}")
+    return v
+
+
+def _opt_pos(cfg: Mapping, key: str, default: float) -> float:
+    v = cfg.get(key, default)
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v > 0 and math.isfinite(v)):
+        raise DriveConfigError(f"[can.drives].{key} must be a positive number, got {v!r}")
+    return float(v)
+
+
+def cia402_options(drives_cfg: Mapping) -> dict:
+    return {
+        "position_divider": _opt_int(drives_cfg, "position_divider", 10, 0, 240),
+        "heartbeat_ms": _opt_int(drives_cfg, "heartbeat_ms", 100, 0, 65535),
+        "vel_counts_per_rev_s": _opt_pos(drives_cfg, "vel_counts_per_rev_s", 1000.0),
+        "pos_counts_per_rev": _opt_pos(drives_cfg, "pos_counts_per_rev", 65536.0),
+    }
+
+
+def _check_nodes(axes) -> None:
+    for a in axes:
+        if not 1 <= a.node <= 127:
+            raise DriveConfigError(f"[can.drives].nodes: CANopen node ids are 1..127, got {a.node}")
+
+
+def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
+    """Cyclic frames of a CiA 402 rig for the bus budget: ``[(bus, name, can_id, dlc, rate_hz)]``.
+
+    SDO and EMCY traffic is sporadic and left out."""
+    axes = axis_configs(rig_cfg)
+    _check_nodes(axes)
+    f = control_rate(rig_cfg)
+    opt = cia402_options(rig_cfg["can"]["drives"])
+    plan = []
+    for bus in sorted({a.bus for a in axes}):
+        plan.append((bus, "SYNC", SYNC_ID, 0, f))
+    for a in axes:
+        n = a.node
+        plan.append((a.bus, f"RPDO1 axis{a.index}", 0x200 + n, RPDO1.size, f))
+        plan.append((a.bus, f"TPDO1 axis{a.index}", 0x180 + n, TPDO1.size, f))
+        if opt["position_divider"]:
+            plan.append((a.bus, f"TPDO2 axis{a.index}", 0x280 + n, TPDO2.size, f / opt["position_divider"]))
+        if opt["heartbeat_ms"]:
+            plan.append((a.bus, f"heartbeat axis{a.index}", 0x700 + n, 1, 1000.0 / opt["heartbeat_ms"]))
+    return plan
+
+
+class _SetupListener(can.Listener):
+    """During the blocking set-up: feed canopen (SDO responses) and our own decoders from one notifier."""
+
+    def __init__(self, drives: "Cia402Drives", bus_name: str, network: canopen.Network):
+        self.drives, self.bus_name, self.network = drives, bus_name, network
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            return
+        self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
+        self.drives._handle_setup(self.bus_name, msg, time.monotonic())
+
+
+class Cia402Drives(DriveGroup):
+    """CiA 402 cyclic synchronous torque over RPDO1/TPDO1/TPDO2 + SYNC (see module docstring)."""
+
+    protocol = "cia402"
+
+    def __init__(self, rig_cfg: Mapping):
+        super().__init__(rig_cfg)
+        _check_nodes(self.axes)
+        self.opt = cia402_options(self.drives_cfg)
+        vel_scale = 2 * math.pi / self.opt["vel_counts_per_rev_s"]
+        pos_scale = 2 * math.pi / self.opt["pos_counts_per_rev"]
+        self.nmt_state = ["UNKNOWN"] * self.n
+        self.last_emcy: list[tuple[int, int, bytes, float] | None] = [None] * self.n
+        self._cw = [0] * self.n
+        self._tx = []     # per axis: (bus_name, Message, k = raw units per pulley N m)
+        self._k_vel = []  # pulley rad/s per velocity count
+        self._k_pos = []
+        self._k_tq = []   # pulley N m per 0.1 % unit
+        for a in self.axes:
+            k = a.sign * 1000.0 / (a.gear_ratio * a.rated_torque)
+            msg = can.Message(arbitration_id=0x200 + a.node, is_extended_id=False, data=bytearray(RPDO1.size))
+            self._tx.append((a.bus, msg, k))
+            self._k_vel.append(a.sign * vel_scale / a.gear_ratio)
+            self._k_pos.append(a.sign * pos_scale / a.gear_ratio)
+            self._k_tq.append(1.0 / k)
+            r = self._rx[a.bus]
+            r[0x180 + a.node] = (self._on_tpdo1, a.index)
+            r[0x280 + a.node] = (self._on_tpdo2, a.index)
+            r[0x080 + a.node] = (self._on_emcy, a.index)
+            r[0x700 + a.node] = (self._on_heartbeat, a.index)
+        # clamp raw to the int16 range as well as to max_torque
+        for a in self.axes:
+            raw_max = abs(a.max_torque * self._tx[a.index][2])
+            if raw_max > 32767:
+                self._limit[a.index] = 32767 / abs(self._tx[a.index][2])
+        self._sync = {b: can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"") for b in self.bus_names}
+        self._frames = [(b, m) for b, m, _ in self._tx] + [(b, self._sync[b]) for b in self.bus_names]
+        self._pack = RPDO1.pack_into
+        self._networks: dict[str, canopen.Network] = {}
+
+    # ---- receive -------------------------------------------------------------------------------------------
+    def _on_tpdo1(self, i: int, data, t: float) -> None:
+        if len(data) != 6:
+            self.counters["bad_dlc"] += 1
+            return
+        sw, vel = TPDO1.unpack_from(data)
+        self.status[i] = sw
+        self.omega[i] = vel * self._k_vel[i]
+        self.enabled[i] = (sw & 0x6F) == 0x27
+        self.fault[i] = bool(sw & 0x08)
+        self.last_rx[i] = t
+
+    def _on_tpdo2(self, i: int, data, t: float) -> None:
+        if len(data) != 6:
+            self.counters["bad_dlc"] += 1
+            return
+        pos, tq = TPDO2.unpack_from(data)
+        self.position[i] = pos * self._k_pos[i]
+        self.torque_actual[i] = tq * self._k_tq[i]
+
+    def _on_emcy(self, i: int, data, t: float) -> None:
+        if len(data) != 8:
+            self.counters["bad_dlc"] += 1
+            return
+        code, reg, vendor = EMCY.unpack_from(data)
+        self.counters["emcy"] += 1
+        self.error[i] = code
+        self.last_emcy[i] = (code, reg, bytes(vendor), t)
+
+    def _on_heartbeat(self, i: int, data, t: float) -> None:
+        if len(data) != 1:
+            self.counters["bad_dlc"] += 1
+            return
+        self.nmt_state[i] = NMT_STATES.get(data[0] & 0x7F, f"0x{data[0]:02X}")
+
+    # ---- transmit (hot path) -------------------------------------------------------------------------------
+    def command_frames(self, tau_m: Sequence[float]) -> list[tuple[str, can.Message]]:
+        vals = tau_m.tolist() if hasattr(tau_m, "tolist") else list(tau_m)
+        pack, cw, enabled, clamp, sent = self._pack, self._cw, self.enabled, self._clamp, self.tau_sent
+        for i, (_, msg, k) in enumerate(self._tx):
+            if enabled[i]:
+                raw = round(clamp(vals[i], i) * k)
+            else:
+                raw = 0
+            pack(msg.data, 0, cw[i], raw)
+            sent[i] = raw / k
+        return self._frames
+
+    # ---- arming --------------------------------------------------------------------------------------------
+    def axis_state_names(self) -> list[str]:
+        return [state_name(int(sw)) if math.isfinite(self.last_rx[i]) else "NO FEEDBACK"
+                for i, sw in enumerate(self.status)]
+
+    def _handle_setup(self, bus_name, msg, t):
+        if msg.arbitration_id in self._rx.get(bus_name, ()):
+            self.handle(bus_name, msg, t)
+
+    def _sdo_plan(self, a) -> list[tuple[int, int, str, int, str]]:
+        """(index, subindex, struct format, value, what) written to each drive, in order."""
+        n, opt = a.node, self.opt
+        max_pm = min(65535, max(1, round(a.max_torque / (a.gear_ratio * a.rated_torque) * 1000)))
+        plan = [
+            (OD_MODES, 0, "<b", MODE_CST, "modes of operation = 10 (cyclic synchronous torque)"),
+            (OD_RATED_TORQUE, 0, "<I", round(a.rated_torque * 1000), "motor rated torque (mN m)"),
+            (OD_MAX_TORQUE, 0, "<H", max_pm, "max torque (0.1 % of rated)"),
+            (OD_HEARTBEAT_TIME, 0, "<H", opt["heartbeat_ms"], "producer heartbeat time (ms)"),
+        ]
+
+        def pdo(comm, mapidx, cob, ttype, entries, enabled=True):
+            out = [(comm, 1, "<I", 0x80000000 | cob, f"0x{comm:04X} disable"),
+                   (comm, 2, "<B", ttype, f"0x{comm:04X} transmission type"),
+                   (mapidx, 0, "<B", 0, f"0x{mapidx:04X} clear mapping")]
+            out += [(mapidx, k + 1, "<I", e, f"0x{mapidx:04X} entry {k + 1}") for k, e in enumerate(entries)]
+            out.append((mapidx, 0, "<B", len(entries), f"0x{mapidx:04X} number of entries"))
+            if enabled:
+                out.append((comm, 1, "<I", cob, f"0x{comm:04X} enable COB-ID"))
+            return out
+
+        plan += pdo(0x1400, 0x1600, 0x200 + n, 1, RPDO1_MAP)
+        plan += pdo(0x1800, 0x1A00, 0x180 + n, 1, TPDO1_MAP)
+        div = opt["position_divider"]
+        plan += pdo(0x1801, 0x1A01, 0x280 + n, max(div, 1), TPDO2_MAP, enabled=div > 0)
+        return plan
+
+    def setup(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0) -> None:
+        """Blocking: NMT pre-operational, SDO configuration (mode 10, rated/max torque, heartbeat, PDO
+        mapping), read-back of the mode, NMT start, then SYNC until every axis has sent TPDO1.
+
+        Raises :class:`DriveError` naming the axis and object on an SDO abort or a silent drive."""
+        notifiers = []
+        try:
+            for b in self.bus_names:
+                net = canopen.Network(buses[b])
+                self._networks[b] = net
+                notifiers.append(can.Notifier(buses[b], [_SetupListener(self, b, net)], timeout=0.01))
+            nodes = {}
+            for a in self.axes:
+                node = canopen.RemoteNode(a.node, canopen.ObjectDictionary())
+                self._networks[a.bus].add_node(node)
+                nodes[a.index] = node
+                node.nmt.send_command(0x80)  # enter pre-operational: PDO mapping may be changed
+            time.sleep(0.005)
+            for a in self.axes:
+                node = nodes[a.index]
+                where = f"axis {a.index} (node {a.node} on {a.bus})"
+                for index, sub, fmt, value, what in self._sdo_plan(a):
+                    try:
+                        node.sdo.download(index, sub, struct.pack(fmt, value))
+                    except SdoAbortedError as exc:
+                        raise DriveError(f"cia402: {where} refused 0x{index:04X}:{sub} ({what}): {exc}") from exc
+                    except SdoCommunicationError as exc:
+                        raise DriveError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): "
+                                         f"{exc}") from exc
+                try:
+                    mode = struct.unpack("<b", node.sdo.upload(OD_MODES_DISPLAY, 0)[:1])[0]
+                except (SdoAbortedError, SdoCommunicationError) as exc:
+                    raise DriveError(f"cia402: {where}: reading modes of operation display 0x6061 failed: "
+                                     f"{exc}") from exc
+                if mode != MODE_CST:
+                    raise DriveError(f"cia402: {where} reports mode {mode} in 0x6061, expected {MODE_CST}")
+            for a in self.axes:
+                nodes[a.index].nmt.send_command(0x01)  # start: operational, PDOs active
+            self.last_rx[:] = -math.inf
+
+            def poke():
+                for b in self.bus_names:
+                    self._send(buses[b], self._sync[b])
+            self._wait_for(buses, timeout, "TPDO1 (statusword + velocity) after NMT start",
+                           lambda: np.isfinite(self.last_rx), poke=poke, period=1.0 / self.rate_hz, drain=False)
+        finally:
+            for nt in notifiers:
+                nt.stop(0.5)
+            for b, net in self._networks.items():
+                for node_id in list(net.keys()):
+                    del net[node_id]
+            self._networks.clear()
+
+    def poll_enable(self, buses: Mapping[str, can.BusABC], t: float) -> bool:
+        """One non-blocking step of the 402 state machine towards OPERATION ENABLED for every axis.
+
+        Only chooses the controlword; it goes out in the next :meth:`send` (RPDO1, applied at SYNC).
+        A FAULT is reset with a rising edge of bit 7 (alternating 0x00/0x80).  Returns True when all axes
+        report OPERATION ENABLED."""
+        ok = True
+        for i in range(self.n):
+            if not math.isfinite(self.last_rx[i]):
+                self._cw[i] = State402.CW_DISABLE_VOLTAGE
+                ok = False
+                continue
+            st = state_name(int(self.status[i]))
+            if st == "OPERATION ENABLED":
+                self._cw[i] = State402.CW_OPERATION_ENABLED
+                continue
+            ok = False
+            if st == "FAULT":
+                self._cw[i] = 0x00 if self._cw[i] & 0x80 else State402.CW_SWITCH_ON_DISABLED
+                continue
+            nxt = State402.next_state_indirect(st)
+            self._cw[i] = State402.TRANSITIONTABLE.get((st, nxt), 0x00)
+        return ok
+
+    def _send_cw(self, buses, cw: int) -> None:
+        for i in range(self.n):
+            self._cw[i] = cw
+        self.enabled[:] = False  # torque 0 from now on, whatever the statusword said
+        self.send(buses, np.zeros(self.n))
+
+    def disable(self, buses: Mapping[str, can.BusABC]) -> None:
+        """Controlword "shutdown" (0x06): power stage off, drive goes to READY TO SWITCH ON."""
+        self._send_cw(buses, State402.CW_SHUTDOWN)
+
+    def quick_stop(self, buses: Mapping[str, can.BusABC]) -> None:
+        """Controlword "quick stop" (0x02): the drive runs its quick-stop reaction (0x605A)."""
+        self._send_cw(buses, State402.CW_QUICK_STOP)

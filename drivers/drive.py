@@ -1,0 +1,291 @@
+"""One drive interface over two wire protocols (CiA 402 and ODrive CANSimple), chosen per rig.
+
+Conventions (docs/architecture.md):
+
+* ``tau_m`` is the motor torque at the pulley shaft (after the gearbox), N m, positive pulls the cable.
+  The drive sees ``winding_sign * tau_m / gear_ratio`` (motor side, the drive's own sign convention).
+* ``omega`` is the pulley shaft speed, rad/s, positive when winding in: ``winding_sign * motor_speed / gear``.
+  ``position`` is the pulley angle in rad with the same sign; the zero is wherever the drive's encoder is.
+
+A :class:`DriveGroup` holds the n winches spread over one or more buses.  The hot path per cycle is
+
+* receive: :meth:`DriveGroup.handle` for every frame (one dict lookup + one precompiled ``struct`` unpack);
+  malformed input is counted in :attr:`DriveGroup.counters`, never raised;
+* transmit: :meth:`DriveGroup.send` encodes with precompiled ``struct.Struct.pack_into`` into ``can.Message``
+  objects built once, clamps to the drive limit and counts ``can.CanError`` on send as a fault.
+
+Arming: :meth:`setup` then :meth:`enable` (blocking, before the loop), or :meth:`poll_enable` once per cycle
+(non-blocking, inside the loop); :meth:`disable` and :meth:`quick_stop` to stop.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import can
+import numpy as np
+
+
+class DriveConfigError(ValueError):
+    """The rig's ``[can.drives]``/``[actuator]`` tables are wrong; the message names the key."""
+
+
+class DriveError(RuntimeError):
+    """Arming failed (a drive did not answer, refused a setting, or did not enable in time)."""
+
+
+@dataclass(frozen=True)
+class AxisConfig:
+    index: int             # winch index 0..n-1
+    bus: str               # [can.buses.NAME]
+    node: int              # CANopen node id / ODrive node id
+    sign: int              # winding_sign: +1 or -1
+    gear_ratio: float      # motor turns per pulley turn
+    pulley_radius: float   # m
+    rated_torque: float    # motor side, N m (CiA 402 0x6076 in mN m)
+    max_torque: float      # pulley side, N m (clamp)
+
+
+def _per_winch(value, n: int, key: str, positive: bool = True) -> list[float]:
+    vals = list(value) if isinstance(value, (list, tuple)) else [value] * n
+    if len(vals) != n:
+        raise DriveConfigError(f"{key} has {len(vals)} entries, the rig has {n} winches")
+    out = []
+    for v in vals:
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise DriveConfigError(f"{key} must be a number (or one per winch), got {v!r}")
+        if positive and v <= 0:
+            raise DriveConfigError(f"{key} must be > 0, got {v!r}")
+        out.append(float(v))
+    return out
+
+
+def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
+    """Per-winch drive settings from ``[can.drives]`` and ``[actuator]`` (scalars or one value per winch)."""
+    drives = rig_cfg.get("can", {}).get("drives")
+    if not isinstance(drives, Mapping):
+        raise DriveConfigError("[can.drives] is missing")
+    act = rig_cfg.get("actuator")
+    if not isinstance(act, Mapping):
+        raise DriveConfigError("[actuator] is missing")
+    for key in ("buses", "nodes"):
+        if not isinstance(drives.get(key), (list, tuple)) or not drives[key]:
+            raise DriveConfigError(f"[can.drives].{key} must be a non-empty list, one entry per winch")
+    n = len(drives["nodes"])
+    anchors = rig_cfg.get("geometry", {}).get("anchors")
+    if anchors is not None and len(anchors) != n:
+        raise DriveConfigError(f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}")
+    buses = list(drives["buses"])
+    if len(buses) != n:
+        raise DriveConfigError(f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}")
+    known = rig_cfg.get("can", {}).get("buses", {})
+    for b in buses:
+        if not isinstance(b, str) or (known and b not in known):
+            raise DriveConfigError(f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table")
+    nodes = list(drives["nodes"])
+    for nd in nodes:
+        if not isinstance(nd, int) or isinstance(nd, bool) or not 0 <= nd <= 127:
+            raise DriveConfigError(f"[can.drives].nodes entries must be integers 0..127, got {nd!r}")
+    seen = set()
+    for b, nd in zip(buses, nodes):
+        if (b, nd) in seen:
+            raise DriveConfigError(f"[can.drives].nodes: node {nd} appears twice on bus {b!r}")
+        seen.add((b, nd))
+    signs = drives.get("winding_sign", [1] * n)
+    if not isinstance(signs, (list, tuple)) or len(signs) != n or any(s not in (1, -1) for s in signs):
+        raise DriveConfigError(f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}")
+    for key in ("gear_ratio", "pulley_radius", "rated_torque", "max_torque"):
+        if key not in act:
+            raise DriveConfigError(f"[actuator].{key} is missing")
+    gear = _per_winch(act["gear_ratio"], n, "[actuator].gear_ratio")
+    rp = _per_winch(act["pulley_radius"], n, "[actuator].pulley_radius")
+    rated = _per_winch(act["rated_torque"], n, "[actuator].rated_torque")
+    tmax = _per_winch(act["max_torque"], n, "[actuator].max_torque")
+    return [AxisConfig(i, buses[i], nodes[i], int(signs[i]), gear[i], rp[i], rated[i], tmax[i]) for i in range(n)]
+
+
+def control_rate(rig_cfg: Mapping) -> float:
+    period = rig_cfg.get("control", {}).get("period", 0.001)
+    if not isinstance(period, (int, float)) or isinstance(period, bool) or not period > 0:
+        raise DriveConfigError(f"[control].period must be > 0 s, got {period!r}")
+    return 1.0 / float(period)
+
+
+class DriveGroup:
+    """Base class: per-axis state arrays, counters, receive/transmit plumbing, blocking arming helpers.
+
+    Public state (length n numpy arrays, index = winch): ``omega`` (rad/s, pulley), ``position`` (rad,
+    pulley), ``torque_actual`` (N m, pulley, where the protocol reports it), ``status`` (raw statusword /
+    ODrive axis_state), ``error`` (raw error code: last EMCY code / ODrive axis_error), ``enabled``, ``fault``,
+    ``last_rx`` (time ``t`` passed to :meth:`handle` with the last feedback frame, -inf before any),
+    ``tau_sent`` (the pulley torque actually encoded last cycle, after clamp and quantisation).
+    """
+
+    protocol = "base"
+
+    def __init__(self, rig_cfg: Mapping):
+        self.axes = axis_configs(rig_cfg)
+        self.n = n = len(self.axes)
+        self.rate_hz = control_rate(rig_cfg)
+        self.drives_cfg = dict(rig_cfg["can"]["drives"])
+        self.bus_names = sorted({a.bus for a in self.axes})
+        self.omega = np.zeros(n)
+        self.position = np.zeros(n)
+        self.torque_actual = np.full(n, np.nan)
+        self.status = np.zeros(n, dtype=np.int64)
+        self.error = np.zeros(n, dtype=np.int64)
+        self.enabled = np.zeros(n, dtype=bool)
+        self.fault = np.zeros(n, dtype=bool)
+        self.last_rx = np.full(n, -np.inf)
+        self.tau_sent = np.zeros(n)
+        self.counters = {"rx": 0, "unknown_id": 0, "bad_dlc": 0, "garbage": 0, "emcy": 0,
+                         "sent": 0, "send_fail": 0, "clamped": 0, "nan_cmd": 0}
+        # pulley-side clamp and motor-side scale per axis, as plain floats (fast in the per-axis loop)
+        self._limit = [a.max_torque for a in self.axes]
+        self._rx: dict[str, dict[int, tuple]] = {b: {} for b in self.bus_names}
+        self.send_timeout = self.drives_cfg.get("send_timeout")  # None: fail at once if the TX queue is full
+
+    # ---- receive -------------------------------------------------------------------------------------------
+    def rx_ids(self) -> dict[str, list[int]]:
+        """Arbitration ids this group consumes, per bus (for :class:`drivers.bus.FrameRouter`)."""
+        return {b: sorted(t) for b, t in self._rx.items()}
+
+    def handle(self, bus_name: str, msg: can.Message, t: float) -> bool:
+        """Consume ``msg`` if it is ours (True), else count it as ``unknown_id`` (False). Never raises."""
+        table = self._rx.get(bus_name)
+        entry = table.get(msg.arbitration_id) if table is not None else None
+        if entry is None or msg.is_error_frame or msg.is_extended_id:
+            self.counters["unknown_id"] += 1
+            return False
+        if msg.is_remote_frame:  # a request for this id (e.g. someone polling); not feedback
+            return True
+        self.counters["rx"] += 1
+        try:
+            entry[0](entry[1], msg.data, t)
+        except Exception:  # noqa: BLE001 - a decoder bug must not kill the loop; count it
+            self.counters["garbage"] += 1
+        return True
+
+    def drain(self, buses: Mapping[str, can.BusABC], t: float | None = None, max_per_bus: int = 256) -> int:
+        """Receive without blocking on this group's buses and handle every frame (set-up helper)."""
+        t = time.monotonic() if t is None else t
+        k = 0
+        for b in self.bus_names:
+            bus = buses[b]
+            for _ in range(max_per_bus):
+                msg = bus.recv(0)
+                if msg is None:
+                    break
+                k += 1
+                if not msg.is_error_frame:
+                    self._handle_setup(b, msg, t)
+        return k
+
+    def _handle_setup(self, bus_name, msg, t):
+        self.handle(bus_name, msg, t)
+
+    # ---- transmit ------------------------------------------------------------------------------------------
+    def _send(self, bus: can.BusABC, msg: can.Message) -> bool:
+        try:
+            bus.send(msg, self.send_timeout)
+        except (can.CanError, OSError):
+            self.counters["send_fail"] += 1
+            return False
+        self.counters["sent"] += 1
+        return True
+
+    def _clamp(self, v: float, i: int) -> float:
+        lim = self._limit[i]
+        if v != v:  # NaN: never forward it to a drive
+            self.counters["nan_cmd"] += 1
+            return 0.0
+        if v > lim:
+            self.counters["clamped"] += 1
+            return lim
+        if v < -lim:
+            self.counters["clamped"] += 1
+            return -lim
+        return v
+
+    def command_frames(self, tau_m: Sequence[float]) -> list[tuple[str, can.Message]]:
+        """Encode one cycle's frames for ``tau_m`` (pulley side, N m) without sending them.
+
+        Returns the group's reused Message objects: send or copy them before the next call."""
+        raise NotImplementedError
+
+    def send(self, buses: Mapping[str, can.BusABC], tau_m: Sequence[float]) -> int:
+        """Encode and send one cycle's command frames; returns the number of frames that failed to send."""
+        fails = 0
+        for bus_name, msg in self.command_frames(tau_m):
+            if not self._send(buses[bus_name], msg):
+                fails += 1
+        return fails
+
+    # ---- arming --------------------------------------------------------------------------------------------
+    def setup(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0) -> None:
+        raise NotImplementedError
+
+    def poll_enable(self, buses: Mapping[str, can.BusABC], t: float) -> bool:
+        raise NotImplementedError
+
+    def disable(self, buses: Mapping[str, can.BusABC]) -> None:
+        raise NotImplementedError
+
+    def quick_stop(self, buses: Mapping[str, can.BusABC]) -> None:
+        raise NotImplementedError
+
+    def axis_state_names(self) -> list[str]:
+        raise NotImplementedError
+
+    def enable(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0, period: float | None = None) -> None:
+        """Blocking: run the enable state machine (zero torque commanded) until every axis is enabled.
+
+        Raises :class:`DriveError` listing each axis' state on timeout."""
+        period = 1.0 / self.rate_hz if period is None else period
+        zeros = np.zeros(self.n)
+        deadline = time.monotonic() + timeout
+        while True:
+            now = time.monotonic()
+            self.drain(buses, now)
+            if self.poll_enable(buses, now):
+                return
+            if now > deadline:
+                states = ", ".join(f"axis {a.index} (node {a.node} on {a.bus}): {s}"
+                                   for a, s in zip(self.axes, self.axis_state_names()))
+                raise DriveError(f"{self.protocol}: drives not enabled after {timeout:.3g} s: {states}")
+            self.send(buses, zeros)
+            time.sleep(period)
+
+    def _wait_for(self, buses, timeout: float, what: str, ready, poke=None, period: float = 0.001,
+                  drain: bool = True) -> None:
+        """Blocking: until ``ready()`` (bool per axis) is all true; drains the buses unless a notifier does.
+
+        Raises :class:`DriveError` naming the axes still not ready."""
+        deadline = time.monotonic() + timeout
+        while True:
+            now = time.monotonic()
+            if drain:
+                self.drain(buses, now)
+            ok = ready()
+            if np.all(ok):
+                return
+            if now > deadline:
+                missing = [f"axis {a.index} (node {a.node} on {a.bus})" for a in self.axes if not ok[a.index]]
+                raise DriveError(f"{self.protocol}: no {what} within {timeout:.3g} s from " + ", ".join(missing))
+            if poke is not None:
+                poke()
+            time.sleep(period)
+
+
+def make_drives(rig_cfg: Mapping) -> DriveGroup:
+    """The rig's drive group, by ``[can.drives].protocol``."""
+    proto = rig_cfg.get("can", {}).get("drives", {}).get("protocol")
+    if proto == "cia402":
+        from drivers.cia402 import Cia402Drives
+        return Cia402Drives(rig_cfg)
+    if proto == "odrive":
+        from drivers.odrive import ODriveDrives
+        return ODriveDrives(rig_cfg)
+    raise DriveConfigError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {proto!r}")
