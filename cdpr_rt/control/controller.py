@@ -52,7 +52,7 @@ class Controller:
         self.tau_d = np.zeros(rig.n)
         self.tau_m = np.zeros(rig.n)
         self.tension = None  # last TensionResult
-        self.saturated = np.zeros(rig.n, dtype=bool)
+        self.n_saturated = 0  # motors clamped to max_torque in the last step
 
     def reset(self):
         self.outer.reset()
@@ -69,11 +69,13 @@ class Controller:
         self.rig.geometry.structure_matrix(q, out=self.J)
         res = self.solver.solve(self.J, tau0)
         self.tension = res
-        self.tau_d[:] = res.tau
-        tm = self.inner.step(tau_meas, self.tau_d, omega, dt)
+        tau_d = self.tau_d
+        tau_d[:] = res.tau
+        tm = self.inner.step(tau_meas, tau_d, omega, dt)
         lim = self.max_torque
-        np.greater(np.abs(tm), lim, out=self.saturated)
-        np.clip(tm, -lim, lim, out=self.tau_m)
+        np.minimum(tm, lim, out=self.tau_m)
+        np.maximum(self.tau_m, -lim, out=self.tau_m)
+        self.n_saturated = int(np.count_nonzero(self.tau_m != tm))
         return self.tau_m
 
 

@@ -30,6 +30,8 @@ one-sample delay and that does not amplify load-cell noise the way a large Kp do
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -60,14 +62,49 @@ class RiseInnerLoop:
         self.chi = np.zeros(n)
         self._tg = np.zeros(n)
         self._sg = np.zeros(n)
+        self._cv_l = self.cv.tolist()
+        self._cc_l = self.cc.tolist()
+        self._out_l = [0.0] * n
         self.reset()
 
     def reset(self):
         self.nu = np.zeros(self.n)
         self.X = np.zeros(self.n)
         self.e0 = None
+        self._nu_l = [0.0] * self.n
+        self._X_l = [0.0] * self.n
+        self._e0_l = None
 
     def step(self, tau_meas, tau_d, omega, dt: float) -> np.ndarray:
+        """One period of eq. 81. Scalar loop for small n (numpy call overhead dominates 4-vectors);
+        `step_reference` is the vectorised form and the tests check both agree."""
+        if self.n > 8:
+            return self.step_reference(tau_meas, tau_d, omega, dt)
+        tm = tau_meas.tolist() if isinstance(tau_meas, np.ndarray) else list(tau_meas)
+        td = tau_d.tolist() if isinstance(tau_d, np.ndarray) else list(tau_d)
+        om = omega.tolist() if isinstance(omega, np.ndarray) else list(omega)
+        if self._e0_l is None:
+            self._e0_l = [a - b for a, b in zip(tm, td)]
+            self.e0 = np.array(self._e0_l)
+        ks1, kr, a2, rp, k = self.ks1, self.kr, self.alpha2, self.rp, self.k
+        nu, X, e0 = self._nu_l, self._X_l, self._e0_l
+        cv, cc = self._cv_l, self._cc_l
+        out = self._out_l
+        tanh = math.tanh
+        for i in range(self.n):
+            e = tm[i] - td[i]
+            sg = 1.0 if e > 0 else (-1.0 if e < 0 else 0.0)
+            nu[i] += dt * (ks1 * a2 * e + kr * sg)
+            chi = ks1 * (e - e0[i]) + nu[i]
+            X[i] += dt * chi
+            w = om[i]
+            out[i] = rp * td[i] + cv[i] * w + cc[i] * tanh(k * w) - X[i]
+        self.tau_m[:] = out
+        self.nu[:] = nu
+        self.X[:] = X
+        return self.tau_m
+
+    def step_reference(self, tau_meas, tau_d, omega, dt: float) -> np.ndarray:
         e = self.e
         np.subtract(tau_meas, tau_d, out=e)
         if self.e0 is None:

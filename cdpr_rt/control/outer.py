@@ -75,8 +75,11 @@ class OuterLoop:
         self._tanh_e = np.zeros(dof)
         self._Y = np.zeros((dof, self.n_params))
         self._upd = np.zeros(self.n_params)
-        self._lo1 = np.array([0.0])
-        self._hi1 = np.array([self.delta_max])
+        self._kp_l = self.kp.tolist()
+        self._kd_l = self.kd.tolist()
+        self._gamma_l = self.gamma_theta.tolist()
+        self._lo_l = self.theta_min.tolist()
+        self._hi_l = self.theta_max.tolist()
         self.reset()
 
     def reset(self):
@@ -94,8 +97,60 @@ class OuterLoop:
     def step(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
         """Wrench tau0 (eq. 26) for this cycle; updates the estimates (eqs. 27, 29) by one Euler step.
 
-        Returns an internal array, overwritten by the next call.
+        Returns an internal array, overwritten by the next call. The planar robot takes a scalar fast path
+        (numpy call overhead dominates 3-vectors); `step_reference` is the vectorised law, and the tests check
+        that both give the same numbers.
         """
+        if self.dof == 3:
+            return self._step_planar(q, qdot, qd, qd_dot, qd_ddot, dt)
+        return self.step_reference(q, qdot, qd, qd_dot, qd_ddot, dt)
+
+    def _step_planar(self, q, qdot, qd, qd_dot, qd_ddot, dt):
+        tanh = math.tanh
+        q0, q1, q2 = q.tolist() if isinstance(q, np.ndarray) else q
+        v0, v1, v2 = qdot.tolist() if isinstance(qdot, np.ndarray) else qdot
+        d0, d1, d2 = qd.tolist()
+        dv0, dv1, dv2 = qd_dot.tolist()
+        a0, a1, a2 = qd_ddot.tolist()
+        e0, e1, e2 = q0 - d0, q1 - d1, q2 - d2
+        t0, t1, t2 = tanh(e0), tanh(e1), tanh(e2)
+        al = self.alpha1
+        r0, r1, r2 = v0 - dv0 + al * t0, v1 - dv1 + al * t1, v2 - dv2 + al * t2
+        y00, y10, y21 = a0, self.g + a1, a2              # eq. 91
+        m_hat, i_hat = self.theta_hat.tolist()
+        rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+        dh = self.delta_hat
+        c = -(dh * dh) / (rn * dh + self.epsilon)
+        u0, u1, u2 = c * r0, c * r1, c * r2
+        kp0, kp1, kp2 = self._kp_l
+        kd0, kd1, kd2 = self._kd_l
+        w0 = y00 * m_hat - kp0 * t0 - kd0 * tanh(r0) + u0
+        w1 = y10 * m_hat - kp1 * t1 - kd1 * tanh(r1) + u1
+        w2 = y21 * i_hat - kp2 * t2 - kd2 * tanh(r2) + u2
+        self.e[0], self.e[1], self.e[2] = e0, e1, e2
+        self.r[0], self.r[1], self.r[2] = r0, r1, r2
+        self.u[0], self.u[1], self.u[2] = u0, u1, u2
+        tau0 = self.tau0
+        tau0[0], tau0[1], tau0[2] = w0, w1, w2
+        if self.adapt:
+            g0, g1 = self._gamma_l
+            s1 = self.sigma1
+            lo0, lo1 = self._lo_l
+            hi0, hi1 = self._hi_l
+            up0 = -g0 * (y00 * r0 + y10 * r1 + s1 * m_hat)
+            up1 = -g1 * (y21 * r2 + s1 * i_hat)
+            m_new = m_hat + dt * _proj1(m_hat, up0, lo0, hi0, self.band * (hi0 - lo0))
+            i_new = i_hat + dt * _proj1(i_hat, up1, lo1, hi1, self.band * (hi1 - lo1))
+            th = self.theta_hat
+            th[0] = min(max(m_new, lo0), hi0)
+            th[1] = min(max(i_new, lo1), hi1)
+            dd = self.gamma_delta * (rn - self.sigma2 * dh)
+            dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
+            self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
+        return tau0
+
+    def step_reference(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
+        """The vectorised law for any DOF (used for the spatial robot)."""
         e, r = self.e, self.r
         np.subtract(q, qd, out=e)
         th = self._tanh_e
@@ -124,10 +179,13 @@ class OuterLoop:
             self.theta_hat += dt * upd
             np.clip(self.theta_hat, self.theta_min, self.theta_max, out=self.theta_hat)
             dd = self.gamma_delta * (rn - self.sigma2 * dh)
-            width = self.band * self.delta_max
-            if dd > 0:
-                dd *= 1.0 - min(max((dh - (self.delta_max - width)) / width, 0.0), 1.0)
-            else:
-                dd *= 1.0 - min(max((width - dh) / width, 0.0), 1.0)
+            dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
             self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
         return tau0
+
+
+def _proj1(x: float, y: float, lo: float, hi: float, width: float) -> float:
+    """Scalar form of `projection`."""
+    if y > 0:
+        return y * (1.0 - min(max((x - (hi - width)) / width, 0.0), 1.0))
+    return y * (1.0 - min(max(((lo + width) - x) / width, 0.0), 1.0))

@@ -89,11 +89,10 @@ class Geometry:
         self.dof = 3 if self.planar else 6
         if self.n <= self.dof:
             raise ValueError(f"a fully constrained robot needs more cables than DOF: {self.n} cables, {self.dof} DOF")
-        # work arrays for the real-time path
-        d = A.shape[1]
-        self._Bw = np.empty((self.n, d))
-        self._s = np.empty((self.n, d))
-        self._l = np.empty(self.n)
+        # scalar copies for the planar real-time path
+        if self.planar:
+            self._pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1])) for a, b in zip(A, B)]
+            self._rows = ([0.0] * self.n, [0.0] * self.n, [0.0] * self.n)
 
     # ---- poses --------------------------------------------------------------------------------------------
     def rot(self, q) -> np.ndarray:
@@ -160,21 +159,25 @@ class Geometry:
         return out
 
     def _structure_planar(self, q, out):
-        # hot path for the planar robot: few numpy calls, no temporaries beyond the work arrays
-        c, s_ = math.cos(q[2]), math.sin(q[2])
-        B = self.B
-        Bw, sv, ln = self._Bw, self._s, self._l
-        bx = B[:, 0] * c - B[:, 1] * s_
-        by = B[:, 0] * s_ + B[:, 1] * c
-        sv[:, 0] = bx + (q[0] - self.A[:, 0])
-        sv[:, 1] = by + (q[1] - self.A[:, 1])
-        np.hypot(sv[:, 0], sv[:, 1], out=ln)
+        # hot path for the planar robot: scalar math (numpy call overhead dominates 3 x n arrays)
+        x, y, phi = q.tolist() if isinstance(q, np.ndarray) else q
+        c, s_ = math.cos(phi), math.sin(phi)
+        r0, r1, r2 = self._rows
+        for i, (ax, ay, bx0, by0) in enumerate(self._pts):
+            bx = bx0 * c - by0 * s_
+            by = bx0 * s_ + by0 * c
+            sx = bx + x - ax
+            sy = by + y - ay
+            inv = 1.0 / math.sqrt(sx * sx + sy * sy)
+            ux, uy = sx * inv, sy * inv
+            r0[i] = -ux
+            r1[i] = -uy
+            r2[i] = by * ux - bx * uy
         if out is None:
             out = np.empty((3, self.n))
-        np.divide(sv[:, 0], ln, out=out[0])
-        np.divide(sv[:, 1], ln, out=out[1])
-        np.subtract(bx * out[1], by * out[0], out=out[2])
-        np.negative(out, out=out)
+        out[0] = r0
+        out[1] = r1
+        out[2] = r2
         return out
 
     def length_rates(self, q, qdot) -> np.ndarray:
