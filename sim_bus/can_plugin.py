@@ -1,0 +1,257 @@
+"""python-can interface ``sim_bus``: a client of the sim_bus hub (entry point ``can.interface`` -> SimBus).
+
+    bus = can.Bus(interface="sim_bus", channel="drives", socket_path="/tmp/hub.sock")
+
+``socket_path`` defaults to the environment variable CDPR_SIM_BUS_SOCKET. ``bitrate`` / ``fd`` / ``data_bitrate``
+are checked against the hub's channel (a mismatch is refused, as nodes at a different bitrate cannot talk) or used
+to create it when the hub auto-creates channels.
+"""
+from __future__ import annotations
+
+import select
+import socket
+import time
+
+import can
+from can import BusState, CanInitializationError, CanOperationError, CanProtocol, Message
+
+from .control import HubControl, default_socket_path
+from .wire import (
+    CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR, HDR, HDR_SIZE, MAX_DATAGRAM, T_FRAME,
+    T_HELLO, T_HELLO_REPLY, pack_json, unpack_json,
+)
+
+__all__ = ["SimBus"]
+
+_DONTWAIT = socket.MSG_DONTWAIT
+_SEND_FLAGS = socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0)
+_pack = HDR.pack
+_unpack = HDR.unpack_from
+
+
+class SimBus(can.BusABC):
+    """A node on one channel of a sim_bus hub.
+
+    :param channel: the hub channel (bus) name.
+    :param socket_path: hub socket; default ``$CDPR_SIM_BUS_SOCKET``.
+    :param receive_own_messages: also receive the frames this node sent (``is_rx=False``), after their bus time.
+    :param bitrate, fd, data_bitrate: checked against the hub channel (or used to create it).
+    :param connect_timeout: seconds to wait for the hub's HELLO reply.
+    :param send_timeout: how long ``send(msg, timeout=None)`` waits for room in the TX queue before raising
+        CanOperationError (a None timeout never blocks forever).
+    Other keyword arguments (from rig/config files) are accepted and ignored.
+    """
+
+    def __init__(self, channel=None, can_filters=None, socket_path=None, receive_own_messages: bool = False,
+                 bitrate: int | None = None, fd: bool | None = None, data_bitrate: int | None = None,
+                 connect_timeout: float = 2.0, send_timeout: float = 1.0, **kwargs):
+        if channel is None or channel == "":
+            raise CanInitializationError("sim_bus: a channel name is required")
+        self.channel = str(channel)
+        try:
+            self.socket_path = default_socket_path(socket_path)
+        except ValueError as exc:
+            raise CanInitializationError(f"sim_bus: {exc}") from None
+        self.receive_own_messages = bool(receive_own_messages)
+        self._send_timeout = float(send_timeout)
+        self._ctl = None
+        self._closed = False
+        self._state = BusState.ACTIVE
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            sock.settimeout(connect_timeout)
+            sock.connect(self.socket_path)
+            sock.send(pack_json(T_HELLO, {
+                "role": "bus", "channel": self.channel, "receive_own_messages": self.receive_own_messages,
+                "bitrate": int(bitrate) if bitrate else None, "fd": bool(fd) if fd is not None else None,
+                "data_bitrate": int(data_bitrate) if data_bitrate else None}))
+            deadline = time.monotonic() + connect_timeout
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError("no HELLO reply from the hub")
+                sock.settimeout(left)
+                d = sock.recv(MAX_DATAGRAM)
+                if not d:
+                    raise ConnectionResetError("hub closed the connection")
+                if d[0] == T_HELLO_REPLY:
+                    break
+            reply = unpack_json(d)
+            if not reply.get("ok"):
+                raise CanInitializationError(f"sim_bus hub refused channel {self.channel!r}: {reply.get('error')}")
+            sock.settimeout(None)  # blocking socket; every call below passes MSG_DONTWAIT or waits in select
+        except CanInitializationError:
+            sock.close()
+            raise
+        except OSError as exc:
+            sock.close()
+            raise CanInitializationError(f"sim_bus: cannot reach the hub at {self.socket_path}: {exc}") from exc
+        self._sock = sock
+        self._fd = sock.fileno()
+        self._cid = reply["channel_id"]
+        self.bitrate = reply["bitrate"]
+        self.data_bitrate = reply.get("data_bitrate")
+        self.fd = bool(reply.get("fd"))
+        self.hub_mode = reply.get("mode")
+        if reply.get("state") == "bus_off":
+            self._state = BusState.ERROR
+        self._can_protocol = CanProtocol.CAN_FD if self.fd else CanProtocol.CAN_20
+        self.channel_info = f"sim_bus channel {self.channel!r} at {self.socket_path}"
+        super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
+
+    # ----------------------------------------------------------------- send
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        if self._closed:
+            raise CanOperationError("sim_bus: bus is shut down")
+        if self._state is BusState.ERROR and self.state is BusState.ERROR:  # re-asks the hub: recovered yet?
+            raise CanOperationError(f"sim_bus: channel {self.channel!r} is bus-off")
+        flags = 0
+        if msg.is_extended_id:
+            flags |= F_EXT
+        if msg.is_error_frame:
+            flags |= F_ERR
+        data = bytes(msg.data) if msg.data else b""
+        if msg.is_fd:
+            if not self.fd:
+                raise CanOperationError(f"sim_bus: channel {self.channel!r} is not CAN FD")
+            flags |= F_FD
+            if msg.bitrate_switch:
+                flags |= F_BRS
+            if msg.error_state_indicator:
+                flags |= F_ESI
+            dlc = len(data)
+        elif msg.is_remote_frame:
+            flags |= F_RTR
+            dlc = msg.dlc
+            data = b""
+        else:
+            dlc = len(data)
+        pkt = _pack(T_FRAME, flags, self._cid, msg.arbitration_id, msg.timestamp or 0.0, dlc) + data
+        sock = self._sock
+        try:
+            sock.send(pkt, _SEND_FLAGS)
+            return
+        except BlockingIOError:
+            pass
+        except OSError as exc:
+            raise CanOperationError(f"sim_bus: hub connection lost: {exc}") from exc
+        wait = self._send_timeout if timeout is None else max(0.0, timeout)
+        deadline = time.monotonic() + wait
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise CanOperationError(f"sim_bus: TX queue full on channel {self.channel!r}")
+            try:
+                select.select([], [sock], [], left)
+                sock.send(pkt, _SEND_FLAGS)
+                return
+            except BlockingIOError:
+                continue
+            except InterruptedError:
+                continue
+            except (OSError, ValueError) as exc:
+                raise CanOperationError(f"sim_bus: hub connection lost: {exc}") from exc
+
+    # ----------------------------------------------------------------- receive
+    def _recv_internal(self, timeout):
+        sock = self._sock
+        deadline = None
+        while True:
+            try:
+                d = sock.recv(1024, _DONTWAIT)
+            except BlockingIOError:
+                if timeout is not None:
+                    if deadline is None:
+                        deadline = time.monotonic() + timeout
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        return None, False
+                else:
+                    left = None
+                try:
+                    select.select([sock], [], [], left)
+                except InterruptedError:
+                    pass
+                except (OSError, ValueError) as exc:
+                    raise CanOperationError(f"sim_bus: {exc}") from exc
+                continue
+            except InterruptedError:
+                continue
+            except OSError as exc:
+                raise CanOperationError(f"sim_bus: hub connection lost: {exc}") from exc
+            if not d:
+                raise CanOperationError("sim_bus: the hub closed the connection")
+            if d[0] != T_FRAME or len(d) < HDR_SIZE:
+                continue
+            _, flags, _, aid, ts, dlc = _unpack(d)
+            data = d[HDR_SIZE:]
+            if flags & F_ERR:
+                self._track_error(aid, data)
+            msg = Message(timestamp=ts, arbitration_id=aid, is_extended_id=bool(flags & F_EXT),
+                          is_remote_frame=bool(flags & F_RTR), is_error_frame=bool(flags & F_ERR),
+                          channel=self.channel, dlc=dlc, data=data, is_fd=bool(flags & F_FD),
+                          is_rx=not (flags & F_ECHO), bitrate_switch=bool(flags & F_BRS),
+                          error_state_indicator=bool(flags & F_ESI))
+            return msg, False
+
+    def _track_error(self, eclass: int, data: bytes):
+        if eclass & CAN_ERR_BUSOFF:
+            self._state = BusState.ERROR
+        elif eclass & CAN_ERR_RESTARTED:
+            self._state = BusState.ACTIVE
+        elif eclass & CAN_ERR_CRTL and len(data) > 1:
+            if data[1] & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+                self._state = BusState.PASSIVE
+            elif data[1] & CAN_ERR_CRTL_ACTIVE:
+                self._state = BusState.ACTIVE
+
+    # ----------------------------------------------------------------- state, fd, shutdown
+    @property
+    def state(self) -> BusState:
+        """ERROR while the channel is bus-off. Asks the hub (a control round trip); if the hub cannot be asked,
+        the state learned from received error frames (bus-off 0x40, restarted 0x100, controller passive)."""
+        if not self._closed:
+            try:
+                if self._ctl is None:
+                    self._ctl = HubControl(self.socket_path, timeout=0.5)
+                hub_state = self._ctl.channel_state(self.channel)
+            except Exception:
+                if self._ctl is not None:
+                    try:
+                        self._ctl.close()
+                    except OSError:
+                        pass
+                    self._ctl = None
+            else:
+                if hub_state == "bus_off":
+                    self._state = BusState.ERROR
+                elif self._state is BusState.ERROR:
+                    self._state = BusState.ACTIVE
+        return self._state
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        raise NotImplementedError("sim_bus: the bus state is set by the hub (HubControl.bus_off/recover)")
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def flush_tx_buffer(self) -> None:
+        pass  # frames handed to the hub are on their way; nothing is buffered in this process
+
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        super().shutdown()
+        try:
+            self._sock.close()
+        except OSError:
+            pass
+        if self._ctl is not None:
+            try:
+                self._ctl.close()
+            except OSError:
+                pass
+            self._ctl = None

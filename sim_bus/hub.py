@@ -1,0 +1,883 @@
+"""The sim_bus hub: several named virtual CAN buses (channels) behind one Unix SOCK_SEQPACKET socket.
+
+Run it as ``python -m sim_bus.hub --socket PATH [--bus NAME:BITRATE[:DATA_BITRATE] ...] [--mode realtime|instant]``,
+in-process with ``Hub(...).start()`` / ``.stop()`` (a thread, for tests), or as a child process with
+``start_hub_process()`` / ``stop_hub_process()``. See docs/sim_bus.md for the timing model and the faults.
+
+One select() loop, no threads: every client connection is a socket; a bus client is bound to one channel by its
+HELLO. Frames of each client wait in a FIFO (its TX queue); when the bus is idle the heads of the FIFOs arbitrate
+(lowest identifier wins), the winner occupies the bus for its exact bit time and is then delivered to every other
+client of the channel (and echoed to the sender if it asked for receive_own_messages).
+"""
+from __future__ import annotations
+
+import argparse
+import errno
+import heapq
+import json
+import os
+import random
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+
+from . import timing
+from .wire import (
+    CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD,
+    F_KNOWN, F_RTR, HDR, HDR_SIZE, MAX_DATAGRAM, MAX_FRAME_SIZE, T_CMD, T_FRAME, T_HELLO, T_HELLO_REPLY, T_REPLY,
+    pack_json, unpack_json,
+)
+
+__all__ = ["Hub", "start_hub_process", "stop_hub_process", "parse_bus_spec", "main"]
+
+PROTOCOL_VERSION = 1
+_FD_LENGTHS = frozenset(timing.FD_LENGTHS)
+_MSG_DONTWAIT = socket.MSG_DONTWAIT
+_NOSIG = getattr(socket, "MSG_NOSIGNAL", 0)
+_SEND_FLAGS = _MSG_DONTWAIT | _NOSIG
+_READ_BATCH = 256  # datagrams read from one client per loop turn (fairness)
+
+
+def parse_bus_spec(spec) -> tuple[str, int, int | None]:
+    """'NAME:BITRATE[:DATA_BITRATE]' or (name, bitrate[, data_bitrate]) -> (name, bitrate, data_bitrate|None)."""
+    if isinstance(spec, str):
+        parts = spec.split(":")
+        if len(parts) not in (2, 3) or not parts[0]:
+            raise ValueError(f"bus spec {spec!r}: expected NAME:BITRATE[:DATA_BITRATE]")
+        name, rate = parts[0], int(float(parts[1]))
+        drate = int(float(parts[2])) if len(parts) == 3 else None
+    else:
+        name, rate, *rest = spec
+        rate = int(rate)
+        drate = int(rest[0]) if rest and rest[0] else None
+    if rate <= 0 or (drate is not None and drate <= 0):
+        raise ValueError(f"bus {name!r}: bitrates must be positive")
+    return str(name), rate, drate
+
+
+class _Client:
+    __slots__ = ("sock", "fd", "role", "channel", "own", "txq", "outq", "malformed", "throttled", "dead", "name")
+
+    def __init__(self, sock: socket.socket):
+        self.sock = sock
+        self.fd = sock.fileno()
+        self.role = None          # None until HELLO, then "bus" or "control"
+        self.channel = None
+        self.own = False
+        self.txq = deque()        # frames waiting for the bus: (t_submit, key, flags, arb_id, dlc, data)
+        self.outq = deque()       # datagrams the kernel could not take yet
+        self.malformed = 0
+        self.throttled = False
+        self.dead = False
+        self.name = ""
+
+
+class _Channel:
+    def __init__(self, hub: "Hub", cid: int, name: str, bitrate: int, data_bitrate: int | None):
+        self.hub = hub
+        self.cid = cid
+        self.name = name
+        self.bitrate = bitrate
+        self.data_bitrate = data_bitrate
+        self.fd = data_bitrate is not None
+        self.clients: list[_Client] = []
+        self.pending: list[_Client] = []   # clients with a non-empty txq
+        self.in_flight = None              # (end, kind, payload, sender, dur, bits)
+        self.busy_until = 0.0
+        self.err_q: deque = deque()        # (t_submit, error_class, data, sender|None)
+        self.delayed: list = []            # heap of (due, seq, flags, arb_id, dlc, data, sender)
+        self.held = False
+        self.bus_off = False
+        self.recover_at = None
+        self.clear_faults()
+        self.reset_stats(time.monotonic())
+
+    # ----------------------------------------------------------------- faults / stats
+    def clear_faults(self):
+        self.drop_next = 0
+        self.drop_next_id = None
+        self.drop_p = 0.0
+        self.drop_p_id = None
+        self.rng = random.Random(0)
+        self.delay_s = 0.0
+        self.delay_left = None   # None = every matching frame until cleared
+        self.delay_id = None
+
+    def reset_stats(self, now: float):
+        self.t_reset = now
+        self.frames = 0
+        self.bits = 0
+        self.busy = 0.0
+        self.dropped = 0
+        self.delayed_n = 0
+        self.error_frames = 0
+        self.rejected = 0
+        self.rx_overflow = 0
+        self.nbuckets = 10
+        self.bucket_w = self.hub.window / self.nbuckets
+        self.bucket_busy = [0.0] * self.nbuckets
+        self.bucket_idx = [-1] * self.nbuckets
+
+    def _account(self, end: float, dur: float, bits: int):
+        self.busy += dur
+        self.bits += bits
+        idx = int(end / self.bucket_w)
+        slot = idx % self.nbuckets
+        if self.bucket_idx[slot] != idx:
+            self.bucket_idx[slot] = idx
+            self.bucket_busy[slot] = 0.0
+        self.bucket_busy[slot] += dur
+
+    def stats(self, now: float) -> dict:
+        elapsed = now - self.t_reset
+        cur = int(now / self.bucket_w)
+        first = cur - self.nbuckets + 1
+        wbusy = sum(b for b, i in zip(self.bucket_busy, self.bucket_idx) if first <= i <= cur)
+        wspan = min(now - first * self.bucket_w, elapsed)
+        return {
+            "bitrate": self.bitrate, "data_bitrate": self.data_bitrate, "fd": self.fd,
+            "frames": self.frames, "bits": self.bits, "busy_s": self.busy, "elapsed_s": elapsed,
+            "load": self.busy / elapsed if elapsed > 0 else 0.0,
+            "load_window": wbusy / wspan if wspan > 0 else 0.0, "window_s": self.hub.window,
+            "dropped": self.dropped, "delayed": self.delayed_n, "error_frames": self.error_frames,
+            "rejected": self.rejected, "rx_overflow": self.rx_overflow,
+            "pending": sum(len(c.txq) for c in self.pending) + len(self.err_q),
+            "in_flight": self.in_flight is not None, "waiting_delayed": len(self.delayed),
+            "clients": len(self.clients), "held": self.held, "bus_off": self.bus_off,
+            "state": "bus_off" if self.bus_off else "active",
+        }
+
+    # ----------------------------------------------------------------- the bus
+    def advance(self, now: float, instant: bool):
+        """Run the bus up to ``now``. Returns the monotonic time of the next event, or None."""
+        while True:
+            inf = self.in_flight
+            if inf is not None:
+                if inf[0] > now and not instant:
+                    break
+                self.in_flight = None
+                self._complete(inf)
+                continue
+            if self.bus_off:
+                if self.recover_at is not None and now >= self.recover_at:
+                    self.recover(now)
+                    continue
+                break
+            if self.held:
+                break
+            if self.err_q:
+                t_sub, eclass, edata, sender = self.err_q.popleft()
+                start = self.busy_until if self.busy_until > t_sub else t_sub
+                dur = timing.ERROR_FRAME_BITS / self.bitrate
+                end = start + dur
+                self.busy_until = end
+                self._account(end, dur, timing.ERROR_FRAME_BITS)
+                self.in_flight = (end, 1, (eclass, edata), sender)
+                continue
+            pend = self.pending
+            if not pend:
+                break
+            busy = self.busy_until
+            if len(pend) == 1:
+                c = pend[0]
+                head = c.txq[0]
+                start = busy if busy > head[0] else head[0]
+            else:
+                earliest = min(cl.txq[0][0] for cl in pend)
+                start = busy if busy > earliest else earliest
+                c = None
+                bkey = None
+                for cl in pend:
+                    h = cl.txq[0]
+                    if h[0] <= start and (bkey is None or h[1] < bkey):
+                        c, bkey = cl, h[1]
+            fr = c.txq.popleft()
+            if not c.txq:
+                pend.remove(c)
+            if c.throttled and len(c.txq) < self.hub.tx_queue_len:
+                c.throttled = False
+                self.hub._rlist_dirty = True
+            _, _, flags, aid, dlc, data = fr
+            if flags & F_FD:
+                nom, fast = timing.fd_frame_bits(aid, bool(flags & F_EXT), data, bool(flags & F_BRS),
+                                                 bool(flags & F_ESI), self.hub.stuffing)
+                dur = nom / self.bitrate + (fast / self.data_bitrate if fast else 0.0)
+                bits = nom + fast
+            else:
+                bits = timing.frame_bits(aid, bool(flags & F_EXT), dlc, data, bool(flags & F_RTR),
+                                         self.hub.stuffing)
+                dur = bits / self.bitrate
+            end = start + dur
+            self.busy_until = end
+            self.frames += 1
+            self._account(end, dur, bits)
+            self.in_flight = (end, 0, fr, c)
+        nxt = None
+        if self.in_flight is not None:
+            nxt = self.in_flight[0]
+        if self.delayed:
+            d = self.delayed[0][0]
+            while d <= now:
+                _, _, flags, aid, dlc, data, sender = heapq.heappop(self.delayed)
+                self._deliver(flags, aid, dlc, data, d, sender)
+                if not self.delayed:
+                    break
+                d = self.delayed[0][0]
+            if self.delayed and (nxt is None or d < nxt):
+                nxt = d
+        if self.bus_off and self.recover_at is not None and (nxt is None or self.recover_at < nxt):
+            nxt = self.recover_at
+        return nxt
+
+    def _complete(self, inf):
+        end, kind, payload, sender = inf
+        if kind == 1:
+            eclass, edata = payload
+            self.error_frames += 1
+            self._deliver(F_ERR, eclass, len(edata), edata, end, sender)
+            return
+        _, _, flags, aid, dlc, data = payload
+        # drop faults
+        if self.drop_next and (self.drop_next_id is None or self.drop_next_id == aid):
+            self.drop_next -= 1
+            self.dropped += 1
+            return
+        if self.drop_p and (self.drop_p_id is None or self.drop_p_id == aid) and self.rng.random() < self.drop_p:
+            self.dropped += 1
+            return
+        if self.delay_s and (self.delay_id is None or self.delay_id == aid):
+            delay = self.delay_s
+            if self.delay_left is not None:
+                self.delay_left -= 1
+                if self.delay_left <= 0:
+                    self.delay_s = 0.0
+            self.delayed_n += 1
+            self.hub._seq += 1
+            heapq.heappush(self.delayed, (end + delay, self.hub._seq, flags, aid, dlc, data, sender))
+            return
+        self._deliver(flags, aid, dlc, data, end, sender)
+
+    def _deliver(self, flags, aid, dlc, data, t_mono, sender):
+        ts = t_mono + self.hub._epoch
+        pkt = HDR.pack(T_FRAME, flags, self.cid, aid, ts, dlc) + data
+        send = self.hub._send
+        for cl in self.clients:
+            if cl is sender:
+                if cl.own:
+                    send(cl, HDR.pack(T_FRAME, flags | F_ECHO, self.cid, aid, ts, dlc) + data, self)
+            else:
+                send(cl, pkt, self)
+
+    def broadcast_error(self, eclass: int, data: bytes, now: float):
+        """Error frame delivered at once to every client (bus-off / restart notifications)."""
+        self.error_frames += 1
+        self._deliver(F_ERR, eclass, len(data), data, now, None)
+
+    def go_bus_off(self, now: float, recover_after: float | None):
+        if self.bus_off:
+            self.recover_at = now + recover_after if recover_after is not None else None
+            return
+        self.bus_off = True
+        self.recover_at = now + recover_after if recover_after is not None else None
+        # frames on the wire and in the TX queues are lost
+        lost = sum(len(c.txq) for c in self.pending) + (1 if self.in_flight is not None else 0)
+        self.rejected += lost
+        for c in self.pending:
+            c.txq.clear()
+            if c.throttled:
+                c.throttled = False
+                self.hub._rlist_dirty = True
+        self.pending.clear()
+        self.in_flight = None
+        self.err_q.clear()
+        self.busy_until = max(self.busy_until, now)
+        self.broadcast_error(CAN_ERR_BUSOFF, bytes(8), now)
+
+    def recover(self, now: float):
+        if not self.bus_off:
+            return
+        self.bus_off = False
+        self.recover_at = None
+        self.busy_until = max(self.busy_until, now)
+        self.broadcast_error(CAN_ERR_RESTARTED, bytes(8), now)
+
+
+class Hub:
+    """The hub. ``buses``: iterable of 'NAME:BITRATE[:DATA_BITRATE]' strings or (name, bitrate[, data_bitrate]).
+
+    mode: "realtime" (a frame is delivered when its transmission ends on a bus clock paced by the wall clock) or
+    "instant" (delivered at once; bus time is still accounted, so loads > 1 mean "a real bus could not carry this").
+    stuffing: "exact" | "worst" | "none". auto_create: a HELLO for an unknown channel creates it at the client's
+    bitrate (or default_bitrate). tx_queue_len: frames a client may have waiting for the bus before the hub stops
+    reading its socket (its send() then fails with "TX queue full" once the socket buffer is full too).
+    rx_queue_len: datagrams kept for a client that does not read, beyond the kernel buffer, before frames are
+    dropped for it (counted as rx_overflow).
+    """
+
+    def __init__(self, socket_path: str, buses=(), mode: str = "realtime", stuffing: str = "exact",
+                 default_bitrate: int = 500_000, auto_create: bool = True, tx_queue_len: int = 1024,
+                 rx_queue_len: int = 100_000, window: float = 1.0):
+        if mode not in ("realtime", "instant"):
+            raise ValueError(f"mode must be 'realtime' or 'instant', not {mode!r}")
+        if stuffing not in ("exact", "worst", "none"):
+            raise ValueError(f"stuffing must be 'exact', 'worst' or 'none', not {stuffing!r}")
+        self.socket_path = os.fspath(socket_path)
+        self.mode = mode
+        self.instant = mode == "instant"
+        self.stuffing = stuffing
+        self.default_bitrate = int(default_bitrate)
+        self.auto_create = auto_create
+        self.tx_queue_len = max(1, int(tx_queue_len))
+        self.rx_queue_len = int(rx_queue_len)
+        self.window = float(window)
+        self.channels: dict[str, _Channel] = {}
+        self._by_id: list[_Channel] = []
+        self.clients: dict[int, _Client] = {}
+        self.malformed = 0
+        self._seq = 0
+        self._epoch = time.time() - time.monotonic()
+        self._rlist_dirty = True
+        self._wset: set = set()
+        self._stopping = False
+        self._thread = None
+        self._listener = None
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._closed = False
+        self._dead: list = []
+        self._touched: set = set()
+        for spec in buses:
+            name, rate, drate = parse_bus_spec(spec)
+            self.add_channel(name, rate, drate)
+
+    # ----------------------------------------------------------------- public
+    def add_channel(self, name: str, bitrate: int, data_bitrate: int | None = None) -> _Channel:
+        ch = self.channels.get(name)
+        if ch is not None:
+            if ch.bitrate != bitrate or ch.data_bitrate != data_bitrate:
+                raise ValueError(f"channel {name!r} exists with bitrate {ch.bitrate}/{ch.data_bitrate}")
+            return ch
+        if len(self._by_id) >= 0xFFFF:
+            raise ValueError("too many channels")
+        ch = _Channel(self, len(self._by_id), name, int(bitrate), int(data_bitrate) if data_bitrate else None)
+        self.channels[name] = ch
+        self._by_id.append(ch)
+        return ch
+
+    def bind(self):
+        """Create and listen on the socket (done by serve_forever/start if not called before)."""
+        if self._listener is not None:
+            return
+        path = self.socket_path
+        if len(path.encode()) > 107:
+            raise ValueError(f"socket path too long for AF_UNIX ({len(path)} > 107): {path}")
+        if os.path.exists(path):
+            probe = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            try:
+                probe.connect(path)
+            except OSError:
+                os.unlink(path)  # stale socket file of a dead hub
+            else:
+                raise RuntimeError(f"another hub is listening on {path}")
+            finally:
+                probe.close()
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        s.bind(path)
+        s.listen(64)
+        s.setblocking(False)
+        self._listener = s
+
+    def start(self) -> "Hub":
+        """Serve in a daemon thread of this process (for tests); returns self once the socket listens."""
+        self.bind()
+        self._thread = threading.Thread(target=self.serve_forever, name="sim_bus-hub", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0):
+        """Ask the loop to end (thread-safe, signal-safe); joins the thread when started with start()."""
+        self._stopping = True
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # ----------------------------------------------------------------- loop
+    def serve_forever(self):
+        self.bind()
+        listener = self._listener
+        lfd = listener.fileno()
+        wake = self._wake_r
+        clients = self.clients
+        instant = self.instant
+        rlist: list = []
+        monotonic = time.monotonic
+        active: set = set()   # channels with something to do
+        try:
+            while not self._stopping:
+                if self._rlist_dirty:
+                    rlist = [lfd, wake] + [fd for fd, c in clients.items() if not c.throttled]
+                    self._rlist_dirty = False
+                # next event
+                timeout = None
+                now = monotonic()
+                nxt_all = None
+                for ch in list(active):
+                    nxt = ch.advance(now, instant)
+                    if nxt is None and ch.in_flight is None and not ch.pending and not ch.err_q and \
+                            not ch.delayed and not (ch.bus_off and ch.recover_at is not None):
+                        active.discard(ch)
+                    elif nxt is not None and (nxt_all is None or nxt < nxt_all):
+                        nxt_all = nxt
+                if self._rlist_dirty:
+                    continue
+                if nxt_all is not None:
+                    timeout = nxt_all - monotonic()
+                    if timeout < 0:
+                        timeout = 0
+                wl = list(self._wset) if self._wset else []
+                try:
+                    r, w, _ = select.select(rlist, wl, [], timeout)
+                except InterruptedError:
+                    continue
+                now = monotonic()
+                for fd in r:
+                    if fd == lfd:
+                        self._accept()
+                    elif fd == wake:
+                        try:
+                            os.read(wake, 4096)
+                        except OSError:
+                            pass
+                    else:
+                        c = clients.get(fd)
+                        if c is not None:
+                            ch = self._read_client(c, now)
+                            if ch is not None:
+                                active.add(ch)
+                for fd in w:
+                    c = clients.get(fd)
+                    if c is not None:
+                        self._flush(c)
+                if self._dead:
+                    for c in self._dead:
+                        self._drop_client(c)
+                    self._dead.clear()
+                for ch in self._touched:
+                    active.add(ch)
+                self._touched.clear()
+        finally:
+            self._close_all()
+
+    def _close_all(self):
+        if self._closed:
+            return
+        self._closed = True
+        for c in list(self.clients.values()):
+            try:
+                c.sock.close()
+            except OSError:
+                pass
+        self.clients.clear()
+        if self._listener is not None:
+            try:
+                self._listener.close()
+            except OSError:
+                pass
+            try:
+                os.unlink(self.socket_path)
+            except OSError:
+                pass
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def _accept(self):
+        for _ in range(64):
+            try:
+                s, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            s.setblocking(False)
+            c = _Client(s)
+            self.clients[c.fd] = c
+            self._rlist_dirty = True
+
+    def _drop_client(self, c: _Client):
+        if c.fd in self.clients and self.clients[c.fd] is c:
+            del self.clients[c.fd]
+        self._wset.discard(c.fd)
+        ch = c.channel
+        if ch is not None:
+            if c in ch.clients:
+                ch.clients.remove(c)
+            # frames it already handed over stay in its TX queue and are still transmitted (as socketcan does
+            # with frames in the qdisc of a closed socket)
+        try:
+            c.sock.close()
+        except OSError:
+            pass
+        self._rlist_dirty = True
+
+    def _kill(self, c: _Client):
+        if not c.dead:
+            c.dead = True
+            self._dead.append(c)
+
+    def _send(self, c: _Client, pkt: bytes, ch=None):
+        if c.dead:
+            return
+        if c.outq:
+            if len(c.outq) >= self.rx_queue_len:
+                if ch is not None:
+                    ch.rx_overflow += 1
+                return
+            c.outq.append(pkt)
+            return
+        try:
+            c.sock.send(pkt, _SEND_FLAGS)
+        except BlockingIOError:
+            c.outq.append(pkt)
+            self._wset.add(c.fd)
+        except OSError:
+            self._kill(c)
+
+    def _flush(self, c: _Client):
+        q = c.outq
+        sock = c.sock
+        try:
+            while q:
+                sock.send(q[0], _SEND_FLAGS)
+                q.popleft()
+        except BlockingIOError:
+            return
+        except OSError:
+            self._kill(c)
+        self._wset.discard(c.fd)
+
+    def _bad(self, c: _Client):
+        self.malformed += 1
+        c.malformed += 1
+
+    def _read_client(self, c: _Client, now: float):
+        sock = c.sock
+        ch = c.channel
+        touched = None
+        for _ in range(_READ_BATCH):
+            try:
+                d = sock.recv(MAX_DATAGRAM if c.role != "bus" else 1024)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self._kill(c)
+                break
+            if not d:  # peer closed
+                self._kill(c)
+                break
+            kind = d[0]
+            if kind == T_FRAME and ch is not None:
+                n = len(d)
+                if n < HDR_SIZE or n > MAX_FRAME_SIZE:
+                    self._bad(c)
+                    continue
+                _, flags, cid, aid, _ts, dlc = HDR.unpack_from(d)
+                data = d[HDR_SIZE:]
+                ln = n - HDR_SIZE
+                ok = cid == ch.cid and not (flags & ~F_KNOWN) and not (flags & F_ECHO)
+                if ok:
+                    if flags & F_ERR:
+                        ok = aid <= 0x1FFFFFFF and ln <= 8 and dlc == ln
+                    elif flags & F_FD:
+                        ok = not (flags & F_RTR) and ln == dlc and ln in _FD_LENGTHS
+                        if ok and not ch.fd:
+                            ch.rejected += 1  # FD frame on a classic bus: a real bus would see errors
+                            continue
+                    elif flags & F_RTR:
+                        ok = ln == 0 and dlc <= 8 and not (flags & (F_BRS | F_ESI))
+                    else:
+                        ok = ln == dlc and dlc <= 8 and not (flags & (F_BRS | F_ESI))
+                    if ok:
+                        ok = aid <= (0x1FFFFFFF if flags & F_EXT else 0x7FF)
+                if not ok:
+                    self._bad(c)
+                    continue
+                if ch.bus_off:
+                    ch.rejected += 1
+                    continue
+                if flags & F_ERR:
+                    ch.err_q.append((now, aid, data, c))
+                else:
+                    if not c.txq:
+                        ch.pending.append(c)
+                    c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
+                                  flags, aid, dlc, data))
+                    if len(c.txq) >= self.tx_queue_len:
+                        c.throttled = True
+                        self._rlist_dirty = True
+                        touched = ch
+                        break
+                touched = ch
+            elif kind == T_HELLO and c.role is None:
+                self._hello(c, d, now)
+                ch = c.channel
+            elif kind == T_CMD and c.role == "control":
+                try:
+                    req = unpack_json(d)
+                    reply = self._command(req, now)
+                except Exception as exc:  # a bad command must never bring the hub down
+                    if isinstance(exc, (ValueError, KeyError, TypeError)):
+                        self._bad(c)
+                    reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                self._send(c, pack_json(T_REPLY, reply))
+                if self._stopping:
+                    break
+            else:
+                self._bad(c)
+        return touched
+
+    def _hello(self, c: _Client, d: bytes, now: float):
+        try:
+            req = unpack_json(d)
+            role = req.get("role", "bus")
+            if role == "control":
+                c.role = "control"
+                self._send(c, pack_json(T_HELLO_REPLY, {"ok": True, "version": PROTOCOL_VERSION,
+                                                        "mode": self.mode}))
+                return
+            if role != "bus":
+                raise ValueError(f"unknown role {role!r}")
+            name = req["channel"]
+            if not isinstance(name, str) or not name:
+                raise ValueError("channel must be a non-empty string")
+            bitrate = req.get("bitrate")
+            data_bitrate = req.get("data_bitrate")
+            fd = req.get("fd")
+            ch = self.channels.get(name)
+            if ch is None:
+                if not self.auto_create:
+                    raise KeyError(f"no channel {name!r} on this hub (known: {sorted(self.channels)})")
+                if fd and not data_bitrate:
+                    data_bitrate = bitrate or self.default_bitrate
+                ch = self.add_channel(name, int(bitrate or self.default_bitrate),
+                                      int(data_bitrate) if fd else None)
+            else:
+                if bitrate and int(bitrate) != ch.bitrate:
+                    raise ValueError(f"channel {name!r} runs at {ch.bitrate} bit/s, client asked for {bitrate}")
+                if fd and not ch.fd:
+                    raise ValueError(f"channel {name!r} is not a CAN FD bus")
+                if fd and data_bitrate and int(data_bitrate) != ch.data_bitrate:
+                    raise ValueError(f"channel {name!r} data phase runs at {ch.data_bitrate} bit/s, "
+                                     f"client asked for {data_bitrate}")
+        except Exception as exc:
+            self._bad(c)
+            self._send(c, pack_json(T_HELLO_REPLY, {"ok": False, "error": f"{type(exc).__name__}: {exc}"}))
+            return
+        c.role = "bus"
+        c.channel = ch
+        c.own = bool(req.get("receive_own_messages", False))
+        c.name = str(req.get("name", ""))
+        ch.clients.append(c)
+        self._send(c, pack_json(T_HELLO_REPLY, {
+            "ok": True, "version": PROTOCOL_VERSION, "mode": self.mode, "channel": name, "channel_id": ch.cid,
+            "bitrate": ch.bitrate, "data_bitrate": ch.data_bitrate, "fd": ch.fd,
+            "state": "bus_off" if ch.bus_off else "active"}))
+
+    # ----------------------------------------------------------------- control commands
+    def _chan(self, req: dict) -> _Channel:
+        name = req.get("channel")
+        ch = self.channels.get(name)
+        if ch is None:
+            raise KeyError(f"no channel {name!r}")
+        return ch
+
+    def _command(self, req: dict, now: float) -> dict:
+        cmd = req.get("cmd")
+        if cmd == "ping":
+            return {"ok": True, "version": PROTOCOL_VERSION, "mode": self.mode, "stuffing": self.stuffing,
+                    "channels": sorted(self.channels), "pid": os.getpid()}
+        if cmd == "stats":
+            name = req.get("channel")
+            chans = [self._chan(req)] if name is not None else list(self.channels.values())
+            return {"ok": True, "malformed": self.malformed, "clients": len(self.clients), "mode": self.mode,
+                    "channels": {ch.name: ch.stats(now) for ch in chans}}
+        if cmd == "reset_stats":
+            name = req.get("channel")
+            chans = [self._chan(req)] if name is not None else list(self.channels.values())
+            for ch in chans:
+                ch.reset_stats(now)
+            if name is None and req.get("malformed", True):
+                self.malformed = 0
+            return {"ok": True}
+        if cmd == "add_bus":
+            self.add_channel(str(req["name"]), int(req["bitrate"]),
+                             int(req["data_bitrate"]) if req.get("data_bitrate") else None)
+            return {"ok": True}
+        if cmd == "shutdown":
+            self._stopping = True
+            return {"ok": True}
+        ch = self._chan(req)
+        self._touched.add(ch)
+        if cmd == "channel_state":
+            return {"ok": True, "state": "bus_off" if ch.bus_off else "active"}
+        if cmd == "drop":
+            aid = req.get("arbitration_id")
+            count, p = req.get("count"), req.get("probability")
+            if count is None and p is None:
+                raise ValueError("drop needs count or probability")
+            if count is not None:
+                ch.drop_next = int(count)
+                ch.drop_next_id = None if aid is None else int(aid)
+            if p is not None:
+                if not 0.0 <= float(p) <= 1.0:
+                    raise ValueError("probability must be in [0, 1]")
+                ch.drop_p = float(p)
+                ch.drop_p_id = None if aid is None else int(aid)
+                ch.rng = random.Random(req.get("seed", 0))
+            return {"ok": True}
+        if cmd == "delay":
+            ms = float(req["ms"])
+            if ms < 0:
+                raise ValueError("delay must be >= 0 ms")
+            ch.delay_s = ms / 1000.0
+            count = req.get("count")
+            ch.delay_left = None if count is None else int(count)
+            aid = req.get("arbitration_id")
+            ch.delay_id = None if aid is None else int(aid)
+            return {"ok": True}
+        if cmd == "error":
+            count = int(req.get("count", 1))
+            eclass = int(req.get("error_class", CAN_ERR_PROT))
+            data = bytes(req.get("data", [0, 0, CAN_ERR_PROT_STUFF, 0, 0, 0, 0, 0]))
+            if not 0 <= eclass <= 0x1FFFFFFF or len(data) > 8:
+                raise ValueError("error_class must fit 29 bits and data at most 8 bytes")
+            if ch.bus_off:
+                raise ValueError(f"channel {ch.name!r} is bus-off")
+            for _ in range(count):
+                ch.err_q.append((now, eclass, data, None))
+            return {"ok": True}
+        if cmd == "bus_off":
+            rec = req.get("recover_after_ms")
+            ch.go_bus_off(now, None if rec is None else float(rec) / 1000.0)
+            return {"ok": True}
+        if cmd == "recover":
+            ch.recover(now)
+            return {"ok": True}
+        if cmd == "hold":
+            ch.held = True
+            return {"ok": True}
+        if cmd == "release":
+            if ch.held:
+                ch.held = False
+                # the bus was blocked until now: everything queued meanwhile contends at this instant
+                ch.busy_until = max(ch.busy_until, now)
+            return {"ok": True}
+        if cmd == "clear_faults":
+            ch.clear_faults()
+            return {"ok": True}
+        raise ValueError(f"unknown command {cmd!r}")
+
+
+# --------------------------------------------------------------------- process helpers
+def start_hub_process(socket_path, buses=(), mode: str = "realtime", timeout: float = 10.0,
+                      extra_args=(), python: str | None = None, **popen_kwargs) -> subprocess.Popen:
+    """Start ``python -m sim_bus.hub`` as a child process and return once its socket answers a ping.
+
+    On failure the child is stopped and RuntimeError raised (with its stderr). Stop it with stop_hub_process()."""
+    args = [python or sys.executable, "-m", "sim_bus.hub", "--socket", os.fspath(socket_path), "--mode", mode]
+    for spec in buses:
+        name, rate, drate = parse_bus_spec(spec)
+        args += ["--bus", f"{name}:{rate}" + (f":{drate}" if drate else "")]
+    args += list(extra_args)
+    popen_kwargs.setdefault("stdout", subprocess.DEVNULL)
+    popen_kwargs.setdefault("stderr", subprocess.PIPE)
+    proc = subprocess.Popen(args, **popen_kwargs)
+    deadline = time.monotonic() + timeout
+    try:
+        from .control import HubControl
+        while True:
+            if proc.poll() is not None:
+                err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+                raise RuntimeError(f"sim_bus hub exited with {proc.returncode}: {err.strip()}")
+            if os.path.exists(socket_path):
+                try:
+                    with HubControl(socket_path, timeout=1.0) as ctl:
+                        if ctl.ping().get("pid") == proc.pid:
+                            return proc
+                except OSError:
+                    pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"sim_bus hub did not answer on {socket_path} within {timeout} s")
+            time.sleep(0.01)
+    except BaseException:
+        stop_hub_process(proc)
+        raise
+
+
+def stop_hub_process(proc: subprocess.Popen, timeout: float = 5.0) -> int:
+    """SIGTERM the hub started by start_hub_process, SIGKILL it if it does not exit; returns its exit code."""
+    if proc.poll() is None:
+        try:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+    for f in (proc.stdout, proc.stderr, proc.stdin):
+        if f is not None:
+            try:
+                f.close()
+            except OSError:
+                pass
+    return proc.returncode
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sim_bus.hub", description="sim_bus virtual CAN hub")
+    p.add_argument("--socket", required=True, help="Unix socket path")
+    p.add_argument("--bus", action="append", default=[], metavar="NAME:BITRATE[:DATA_BITRATE]",
+                   help="declare a channel (repeatable); a data bitrate makes it a CAN FD bus")
+    p.add_argument("--mode", choices=("realtime", "instant"), default="realtime")
+    p.add_argument("--stuffing", choices=("exact", "worst", "none"), default="exact")
+    p.add_argument("--default-bitrate", type=int, default=500_000)
+    p.add_argument("--no-auto-create", action="store_true", help="refuse clients of undeclared channels")
+    p.add_argument("--tx-queue-len", type=int, default=1024)
+    p.add_argument("--window", type=float, default=1.0, help="bus-load window in seconds")
+    a = p.parse_args(argv)
+    try:
+        hub = Hub(a.socket, a.bus, mode=a.mode, stuffing=a.stuffing, default_bitrate=a.default_bitrate,
+                  auto_create=not a.no_auto_create, tx_queue_len=a.tx_queue_len, window=a.window)
+        hub.bind()
+    except (ValueError, RuntimeError, OSError) as exc:
+        print(f"sim_bus.hub: {exc}", file=sys.stderr)
+        return 2
+
+    def _term(signum, frame):
+        hub.stop()
+
+    signal.signal(signal.SIGTERM, _term)
+    signal.signal(signal.SIGINT, _term)
+    hub.serve_forever()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
