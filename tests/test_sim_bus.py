@@ -1,0 +1,587 @@
+"""sim_bus: the virtual CAN hub, its python-can plugin and its control client.
+
+Every hub, bus and child process is created through a fixture or try/finally that stops it also on failure.
+Socket files live under tmp_path. Assertions are on numbers (counts, orders, bit totals, clock arithmetic of the
+hub), never on how fast something happened.
+"""
+from __future__ import annotations
+
+import importlib.metadata
+import os
+import random
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from sim_bus import timing
+from sim_bus.can_plugin import SimBus
+from sim_bus.control import HubControl, HubError
+from sim_bus.hub import Hub, start_hub_process, stop_hub_process
+from sim_bus.wire import (
+    CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_ECHO, F_FD, HDR, T_CMD, T_FRAME, T_HELLO,
+    T_HELLO_REPLY, pack_json,
+)
+
+
+# --------------------------------------------------------------------------- fixtures
+@pytest.fixture
+def hub_proc(tmp_path):
+    """Factory: start a hub process; every one started is stopped at teardown."""
+    procs = []
+
+    def start(*buses, mode="realtime", name="hub.sock", extra=()):
+        path = str(tmp_path / name)
+        procs.append(start_hub_process(path, buses, mode=mode, extra_args=extra))
+        return path, procs[-1]
+
+    yield start
+    for p in procs:
+        stop_hub_process(p)
+
+
+@pytest.fixture
+def hub(tmp_path):
+    """Factory: an in-process hub (thread); stopped at teardown."""
+    hubs = []
+
+    def start(*buses, **kw):
+        h = Hub(str(tmp_path / f"h{len(hubs)}.sock"), buses, **kw).start()
+        hubs.append(h)
+        return h.socket_path
+
+    yield start
+    for h in hubs:
+        h.stop()
+
+
+@pytest.fixture
+def mkbus():
+    made = []
+
+    def make(path, channel, **kw):
+        b = can.Bus(interface="sim_bus", channel=channel, socket_path=path, **kw)
+        made.append(b)
+        return b
+
+    yield make
+    for b in made:
+        b.shutdown()
+
+
+@pytest.fixture
+def ctl_for():
+    made = []
+
+    def make(path):
+        c = HubControl(path)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        c.close()
+
+
+def msg(aid, data=b"", ext=False, **kw):
+    return can.Message(arbitration_id=aid, is_extended_id=ext, data=data, **kw)
+
+
+def recv_n(bus, n, timeout=10.0, skip_errors=False):
+    out = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        m = bus.recv(left)
+        if m is None:
+            break
+        if skip_errors and m.is_error_frame:
+            continue
+        out.append(m)
+    return out
+
+
+# --------------------------------------------------------------------------- independent bit-count reference
+def ref_bits(aid, ext, dlc, data, rtr=False):
+    """Frame length built bit by bit (slow, straight from ISO 11898-1), to check sim_bus.timing against."""
+    bits = [0]
+
+    def put(v, n):
+        bits.extend((v >> (n - 1 - i)) & 1 for i in range(n))
+
+    if ext:
+        put(aid >> 18, 11), put(1, 1), put(1, 1), put(aid & 0x3FFFF, 18), put(int(rtr), 1), put(0, 2)
+    else:
+        put(aid, 11), put(int(rtr), 1), put(0, 1), put(0, 1)
+    put(dlc, 4)
+    for b in (b"" if rtr else data):
+        put(b, 8)
+    crc = 0
+    for bit in bits:
+        nxt = bit ^ ((crc >> 14) & 1)
+        crc = (crc << 1) & 0x7FFF
+        if nxt:
+            crc ^= 0x4599
+    put(crc, 15)
+    stuffed, run, last = 0, 0, None
+    for bit in bits:
+        if bit == last:
+            run += 1
+        else:
+            last, run = bit, 1
+        if run == 5:
+            stuffed += 1
+            last, run = 1 - bit, 1
+    return len(bits) + stuffed + 13
+
+
+def test_crc15_check_value():
+    # CRC-15/CAN catalogue check value for "123456789"
+    assert timing.crc15(int.from_bytes(b"123456789", "big"), 72) == 0x059E
+
+
+def test_frame_bits_match_reference_and_formula():
+    assert timing.frame_bits(0, False, 0, b"") == 53  # 34 zero bits -> 6 stuff bits, + 13
+    assert [timing.worst_case_bits(n) for n in (0, 4, 8)] == [55, 95, 135]
+    assert timing.frame_bits(0x123, False, 8, bytes(8), stuffing="none") == 47 + 64
+    assert timing.frame_bits(0x123, True, 8, bytes(8), stuffing="none") == 67 + 64
+    rng = random.Random(7)
+    for _ in range(600):
+        ext = rng.random() < 0.4
+        aid = rng.getrandbits(29 if ext else 11)
+        rtr = rng.random() < 0.1
+        dlc = rng.randint(0, 8)
+        data = b"" if rtr else bytes(rng.choice((0, 0xFF, rng.getrandbits(8))) for _ in range(dlc))
+        got = timing.frame_bits(aid, ext, dlc, data, rtr)
+        assert got == ref_bits(aid, ext, dlc, data, rtr), (hex(aid), ext, dlc, data.hex(), rtr)
+        n = 0 if rtr else dlc
+        assert (67 if ext else 47) + 8 * n <= got <= timing.worst_case_bits(n, ext)
+
+
+def test_fd_frame_bits_structure():
+    nom, fast = timing.fd_frame_bits(0x123, False, bytes(range(64)), bitrate_switch=True)
+    # arbitration phase: 17 bits + stuffing + ACK/EOF/IFS 12; data phase: ESI+DLC+512 data+33 CRC field + stuffing
+    assert 29 <= nom <= 29 + 4
+    assert 5 + 512 + 33 <= fast <= 5 + 512 + 33 + (517 // 4)
+    total, zero = timing.fd_frame_bits(0x123, False, bytes(range(64)), bitrate_switch=False)
+    assert zero == 0 and total == nom + fast
+    n16, f16 = timing.fd_frame_bits(0x123, False, bytes(range(16)), bitrate_switch=True)
+    assert f16 - (5 + 128) - 28 >= 0  # CRC-17 field: 4 + 17 + 6 fixed stuff + delimiter
+
+
+def test_arbitration_key_order():
+    k = timing.arbitration_key
+    assert k(0x100, False) < k(0x100, False, True) < k(0x100 << 18, True) < k(0x101, False)
+    assert k(0x000, False) < k(0x7FF, False)
+    assert k((0x100 << 18) | 1, True) < k((0x100 << 18) | 1, True, True) < k((0x100 << 18) | 2, True)
+
+
+# --------------------------------------------------------------------------- plugin basics
+def test_entry_point_and_can_bus(hub, mkbus, monkeypatch):
+    eps = [e for e in importlib.metadata.entry_points(group="can.interface") if e.name == "sim_bus"]
+    assert len(eps) == 1 and eps[0].load() is SimBus
+    path = hub("drives:1000000")
+    a = mkbus(path, "drives")
+    assert isinstance(a, SimBus) and a.bitrate == 1_000_000 and a.protocol is can.CanProtocol.CAN_20
+    monkeypatch.setenv("CDPR_SIM_BUS_SOCKET", path)
+    b = can.Bus(interface="sim_bus", channel="drives")
+    try:
+        a.send(msg(0x42, b"\x01\x02"))
+        m = b.recv(5)
+        assert m is not None and m.arbitration_id == 0x42 and bytes(m.data) == b"\x01\x02"
+        assert m.channel == "drives" and m.is_rx and not m.is_extended_id
+    finally:
+        b.shutdown()
+
+
+def test_receive_own_nonblocking_fileno_notifier(hub, mkbus):
+    path = hub("b:500000")
+    a = mkbus(path, "b", receive_own_messages=True)
+    b = mkbus(path, "b")
+    assert b.recv(0) is None
+    assert select.select([b.fileno()], [], [], 0)[0] == []
+    b.send(msg(0x10, b"own?"))      # b did not ask for its own frames
+    a.send(msg(0x20, b"marker"))
+    got_b = recv_n(b, 1)
+    assert [m.arbitration_id for m in got_b] == [0x20] and got_b[0].is_rx
+    got_a = recv_n(a, 2)
+    assert [(m.arbitration_id, m.is_rx) for m in got_a] == [(0x10, True), (0x20, False)]
+    # fileno is selectable
+    a.send(msg(0x30, b"x"))
+    assert select.select([b.fileno()], [], [], 10)[0] == [b.fileno()]
+    assert b.recv(0).arbitration_id == 0x30
+    # works under can.Notifier
+    reader = can.BufferedReader()
+    notifier = can.Notifier(b, [reader], timeout=0.05)
+    try:
+        a.send(msg(0x31, b"n"))
+        m = reader.get_message(10)
+        assert m is not None and m.arbitration_id == 0x31
+    finally:
+        notifier.stop()
+
+
+def test_channel_checks(hub, mkbus):
+    path = hub("classic:1000000", auto_create=False)
+    with pytest.raises(can.CanInitializationError, match="1000000"):
+        mkbus(path, "classic", bitrate=500000)
+    with pytest.raises(can.CanInitializationError, match="no channel"):
+        mkbus(path, "nope")
+    with pytest.raises(can.CanInitializationError):
+        mkbus(path + ".missing", "classic")
+    a = mkbus(path, "classic", bitrate=1000000)
+    with pytest.raises(can.CanOperationError, match="not CAN FD"):
+        a.send(can.Message(arbitration_id=1, is_fd=True, is_extended_id=False, data=bytes(12)))
+
+
+def test_can_fd_round_trip_and_bits(hub, mkbus, ctl_for):
+    path = hub("fd:1000000:5000000")
+    a = mkbus(path, "fd", fd=True)
+    b = mkbus(path, "fd")
+    assert a.protocol is can.CanProtocol.CAN_FD
+    frames = [can.Message(arbitration_id=0x100 + i, is_extended_id=False, is_fd=True, bitrate_switch=bool(i % 2),
+                          data=bytes(range(n))) for i, n in enumerate((64, 12, 8, 0, 48))]
+    for f in frames:
+        a.send(f)
+    got = recv_n(b, len(frames))
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch) for m in got] == \
+           [(f.arbitration_id, bytes(f.data), True, f.bitrate_switch) for f in frames]
+    st = ctl_for(path).stats("fd")
+    assert st["bits"] == sum(sum(timing.fd_frame_bits(f.arbitration_id, False, bytes(f.data), f.bitrate_switch))
+                             for f in frames)
+    busy = sum(n / 1e6 + d / 5e6 for n, d in (timing.fd_frame_bits(f.arbitration_id, False, bytes(f.data),
+                                                                    f.bitrate_switch) for f in frames))
+    assert st["busy_s"] == pytest.approx(busy, rel=1e-9)
+
+
+# --------------------------------------------------------------------------- ordering, arbitration, load
+SENDER = r"""
+import struct, sys, can
+path, n = sys.argv[1], int(sys.argv[2])
+bus = can.Bus(interface="sim_bus", channel="order", socket_path=path)
+try:
+    for i in range(n):
+        bus.send(can.Message(arbitration_id=0x100 + i % 7, is_extended_id=False,
+                             data=struct.pack("<II", i, 0xA5A5A5A5)), timeout=10)
+finally:
+    bus.shutdown()
+"""
+
+
+def test_order_and_reliability_between_processes(hub_proc, mkbus, ctl_for):
+    path, _ = hub_proc("order:1000000")
+    r1 = mkbus(path, "order")
+    r2 = mkbus(path, "order")
+    n = 5000
+    sender = subprocess.Popen([sys.executable, "-c", SENDER, path, str(n)])
+    try:
+        got1 = recv_n(r1, n, timeout=60)
+        got2 = recv_n(r2, n, timeout=60)
+        assert sender.wait(60) == 0
+    finally:
+        if sender.poll() is None:
+            sender.kill()
+            sender.wait()
+    for got in (got1, got2):
+        seq = [struct.unpack_from("<I", m.data)[0] for m in got]
+        assert seq == list(range(n))
+        assert all(m.arbitration_id == 0x100 + i % 7 for i, m in enumerate(got))
+        ts = [m.timestamp for m in got]
+        assert all(t1 > t0 for t0, t1 in zip(ts, ts[1:]))  # one bus: transmissions never overlap
+    assert r1.recv(0) is None
+    st = ctl_for(path).stats("order")
+    assert st["frames"] == n and st["dropped"] == 0 and st["rx_overflow"] == 0
+
+
+def test_arbitration_lowest_id_wins_fifo_per_node(hub, mkbus, ctl_for):
+    path = hub("arb:1000000")
+    ctl = ctl_for(path)
+    rx = mkbus(path, "arb")
+    A, B, C, D = (mkbus(path, "arb") for _ in range(4))
+    ctl.hold("arb")
+    A.send(msg(0x300, b"A1"))
+    A.send(msg(0x050, b"A2"))             # queued behind A's 0x300: a node's own frames stay in order
+    B.send(msg(0x100, b"B1"))
+    C.send(msg((0x100 << 18) | 1, b"C1", ext=True))
+    C.send(msg(0x200, b"C2"))
+    D.send(can.Message(arbitration_id=0x100, is_extended_id=False, is_remote_frame=True, dlc=2))
+    assert ctl.wait_pending("arb", 6)
+    ctl.release("arb")
+    got = recv_n(rx, 6)
+    labels = [bytes(m.data) if not m.is_remote_frame else b"D-rtr" for m in got]
+    # 0x100 data beats 0x100 RTR beats extended with base 0x100; then 0x200, 0x300, and A's 0x050 last
+    assert labels == [b"B1", b"D-rtr", b"C1", b"C2", b"A1", b"A2"]
+    # back-to-back after release: each frame starts when the previous one ends
+    durs = [timing.frame_bits(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.is_remote_frame) / 1e6
+            for m in got]
+    for i in range(1, 6):
+        assert got[i].timestamp - got[i - 1].timestamp == pytest.approx(durs[i], abs=2e-6)
+
+
+def test_load_matches_bit_count(hub_proc, mkbus, ctl_for):
+    path, _ = hub_proc("load:1000000")
+    ctl = ctl_for(path)
+    tx = mkbus(path, "load")
+    rx = mkbus(path, "load")
+    rng = random.Random(3)
+    frames = [msg(rng.getrandbits(11), bytes(rng.getrandbits(8) for _ in range(8))) for _ in range(1000)]
+    t0a = time.monotonic()
+    ctl.reset_stats("load")
+    t0b = time.monotonic()
+    for i, f in enumerate(frames):  # about 2000 frames/s, roughly 25 % load
+        if i % 20 == 0:
+            time.sleep(0.01)
+        tx.send(f)
+    got = recv_n(rx, 1000, timeout=60)
+    t1a = time.monotonic()
+    st = ctl.stats("load")
+    t1b = time.monotonic()
+    assert len(got) == 1000
+    bits = sum(ref_bits(f.arbitration_id, False, 8, bytes(f.data)) for f in frames)
+    assert 1000 * 111 <= bits <= 1000 * 135
+    assert st["frames"] == 1000 and st["bits"] == bits
+    busy = bits / 1e6
+    assert st["busy_s"] == pytest.approx(busy, rel=1e-9)
+    # the hub's elapsed time lies between our inner and outer wall-clock measurement of the same interval
+    assert busy / (t1b - t0a) * 0.999 <= st["load"] <= busy / (t1a - t0b) * 1.001
+    assert st["load"] == pytest.approx(busy / st["elapsed_s"], rel=1e-9)
+    assert 0 < st["load_window"] <= 1.0
+
+
+def test_instant_mode_accounts_bus_time(hub, mkbus, ctl_for):
+    path = hub("lock:250000", mode="instant")
+    tx, rx = mkbus(path, "lock"), mkbus(path, "lock")
+    frames = [msg(0x200 + i, struct.pack("<Q", i * 0x0101)) for i in range(300)]
+    for f in frames:
+        tx.send(f)
+    got = recv_n(rx, 300)
+    assert [bytes(m.data) for m in got] == [bytes(f.data) for f in frames]
+    st = ctl_for(path).stats("lock")
+    assert st["bits"] == sum(ref_bits(f.arbitration_id, False, 8, bytes(f.data)) for f in frames)
+    assert st["busy_s"] == pytest.approx(st["bits"] / 250000, rel=1e-9)
+
+
+def test_worst_case_stuffing_mode(hub, mkbus, ctl_for):
+    path = hub("w:1000000", stuffing="worst")
+    tx, rx = mkbus(path, "w"), mkbus(path, "w")
+    for n in (0, 4, 8):
+        tx.send(msg(0x1, bytes(n)))
+    assert len(recv_n(rx, 3)) == 3
+    assert ctl_for(path).stats("w")["bits"] == 55 + 95 + 135
+
+
+# --------------------------------------------------------------------------- faults
+def seqs(frames):
+    return [struct.unpack_from("<H", m.data)[0] for m in frames]
+
+
+def test_drop_next_n_and_by_id(hub, mkbus, ctl_for):
+    path = hub("f:1000000")
+    ctl = ctl_for(path)
+    tx, rx = mkbus(path, "f"), mkbus(path, "f")
+    ctl.drop("f", count=3)
+    for i in range(10):
+        tx.send(msg(0x10, struct.pack("<H", i)))
+    assert seqs(recv_n(rx, 7)) == list(range(3, 10))
+    assert ctl.stats("f")["dropped"] == 3
+    ctl.drop("f", probability=1.0, arbitration_id=0x10)
+    for i in range(20):
+        tx.send(msg(0x10 if i % 2 == 0 else 0x20, struct.pack("<H", i)))
+    tx.send(msg(0x7FF, struct.pack("<H", 999)))
+    got = recv_n(rx, 11)
+    assert [m.arbitration_id for m in got] == [0x20] * 10 + [0x7FF]
+    assert seqs(got) == list(range(1, 20, 2)) + [999]
+    assert ctl.stats("f")["dropped"] == 13
+    ctl.clear_faults("f")
+    tx.send(msg(0x10, struct.pack("<H", 5)))
+    assert seqs(recv_n(rx, 1)) == [5]
+
+
+def test_drop_with_probability_is_seeded(hub, mkbus, ctl_for):
+    path = hub("p:1000000")
+    ctl = ctl_for(path)
+    tx, rx = mkbus(path, "p"), mkbus(path, "p")
+    kept = []
+    for _ in range(2):
+        ctl.drop("p", probability=0.5, seed=42, arbitration_id=0x10)
+        for i in range(400):
+            tx.send(msg(0x10, struct.pack("<H", i)))
+        tx.send(msg(0x7FF, struct.pack("<H", 9999)))   # marker, another id: never dropped
+        got = []
+        while not got or seqs(got[-1:]) != [9999]:
+            m = rx.recv(10)
+            assert m is not None
+            got.append(m)
+        ctl.clear_faults("p")
+        kept.append(seqs(got[:-1]))
+    assert 0 < len(kept[0]) < 400 and kept[0] == sorted(kept[0])
+    assert kept[0] == kept[1]                      # same seed -> same frames dropped
+    assert ctl.stats("p")["dropped"] == 2 * (400 - len(kept[0]))
+
+
+def test_delay_lets_later_frames_overtake(hub, mkbus, ctl_for):
+    path = hub("d:1000000")
+    ctl = ctl_for(path)
+    tx, rx = mkbus(path, "d"), mkbus(path, "d")
+    ctl.hold("d")
+    tx.send(msg(0x10, b"X"))
+    tx.send(msg(0x20, b"Y"))
+    assert ctl.wait_pending("d", 2)
+    ctl.delay("d", ms=50, arbitration_id=0x10)
+    ctl.release("d")
+    got = recv_n(rx, 2)
+    assert [bytes(m.data) for m in got] == [b"Y", b"X"]
+    dur_y = timing.frame_bits(0x20, False, 1, b"Y") / 1e6
+    # X ended at t, Y at t + dur_y, X delivered at t + 50 ms (hub clock arithmetic, not a wall-clock check)
+    assert got[1].timestamp - got[0].timestamp == pytest.approx(0.050 - dur_y, abs=2e-6)
+    assert ctl.stats("d")["delayed"] == 1
+    ctl.delay("d", ms=20, count=1)                 # only the next frame
+    for i in range(3):
+        tx.send(msg(0x30, struct.pack("<H", i)))
+    assert seqs(recv_n(rx, 3)) == [1, 2, 0]
+    assert ctl.stats("d")["delayed"] == 2
+
+
+def test_error_frame_injection(hub, mkbus, ctl_for):
+    path = hub("e:1000000")
+    ctl = ctl_for(path)
+    a, b = mkbus(path, "e"), mkbus(path, "e")
+    a.send(msg(0x10, b"1"))
+    ctl.inject_error("e", count=2)
+    a.send(msg(0x11, b"2"))   # sent after the injection: error frames win the bus first
+    got = recv_n(b, 4)
+    assert [m.is_error_frame for m in got] == [False, True, True, False]
+    for m in got[1:3]:
+        assert m.arbitration_id == CAN_ERR_PROT and m.data[2] == CAN_ERR_PROT_STUFF
+    assert [m.is_error_frame for m in recv_n(a, 2)] == [True, True]  # every node sees error frames
+    st = ctl.stats("e")
+    assert st["error_frames"] == 2 and st["bits"] == 2 * timing.ERROR_FRAME_BITS + \
+        timing.frame_bits(0x10, False, 1, b"1") + timing.frame_bits(0x11, False, 1, b"2")
+    assert b.state is can.BusState.ACTIVE
+
+
+def test_bus_off_and_recovery(hub, mkbus, ctl_for):
+    path = hub("bo:1000000")
+    ctl = ctl_for(path)
+    a, b, c = mkbus(path, "bo"), mkbus(path, "bo"), mkbus(path, "bo")
+    ctl.bus_off("bo")
+    for bus in (a, b):
+        m = bus.recv(10)
+        assert m is not None and m.is_error_frame and m.arbitration_id & CAN_ERR_BUSOFF
+    assert a.state is can.BusState.ERROR and ctl.channel_state("bo") == "bus_off"
+    with pytest.raises(can.CanOperationError, match="bus-off"):
+        a.send(msg(0x1, b"lost"))
+    c._state = can.BusState.ACTIVE  # a node that has not read the error frame yet: its frame is rejected
+    c.send(msg(0x2, b"lost"))
+    deadline = time.monotonic() + 10
+    while ctl.stats("bo")["rejected"] < 1 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert ctl.stats("bo")["rejected"] == 1
+    ctl.recover("bo")
+    m = b.recv(10)
+    assert m.is_error_frame and m.arbitration_id == CAN_ERR_RESTARTED   # bus-off frame was read above
+    assert b.state is can.BusState.ACTIVE
+    assert a.state is can.BusState.ACTIVE       # asks the hub
+    a.send(msg(0x3, b"back"))
+    assert bytes(recv_n(b, 1)[0].data) == b"back"
+    # automatic recovery (restart-ms)
+    ctl.bus_off("bo", recover_after_ms=30)
+    got = recv_n(b, 2)
+    assert [m.arbitration_id for m in got] == [CAN_ERR_BUSOFF, CAN_ERR_RESTARTED]
+    assert ctl.channel_state("bo") == "active"
+
+
+def test_tx_queue_full_raises_and_loses_nothing(hub, mkbus, ctl_for):
+    path = hub("q:1000000", tx_queue_len=8)
+    ctl = ctl_for(path)
+    tx, rx = mkbus(path, "q"), mkbus(path, "q")
+    ctl.hold("q")
+    sent = 0
+    with pytest.raises(can.CanOperationError, match="TX queue full"):
+        for i in range(200_000):
+            tx.send(msg(0x10, struct.pack("<I", i)), timeout=0.05)
+            sent += 1
+    assert sent >= 8
+    ctl.release("q")
+    got = recv_n(rx, sent, timeout=60)
+    assert [struct.unpack_from("<I", m.data)[0] for m in got] == list(range(sent))
+    assert rx.recv(0.2) is None
+
+
+# --------------------------------------------------------------------------- robustness
+def test_hub_killed_client_raises_instead_of_hanging(hub_proc, mkbus):
+    path, proc = hub_proc("k:1000000")
+    bus = mkbus(path, "k")
+    bus.send(msg(1, b"ok"))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    with pytest.raises(can.CanOperationError, match="hub connection lost"):
+        for _ in range(10):  # the first send after the peer died may still be accepted by the kernel
+            bus.send(msg(1, b"x"), timeout=0.5)
+    with pytest.raises(can.CanOperationError, match="hub"):
+        bus.recv(1.0)
+
+
+def test_hub_process_stops_cleanly(hub_proc, tmp_path):
+    path, proc = hub_proc("c:125000", name="clean.sock")
+    assert os.path.exists(path)
+    assert stop_hub_process(proc) == 0
+    assert not os.path.exists(path)
+    with pytest.raises(RuntimeError, match="NAME:BITRATE"):
+        start_hub_process(str(tmp_path / "bad.sock"), extra_args=["--bus", "bad"])
+
+
+def test_malformed_datagrams_are_counted_and_dropped(hub, mkbus, ctl_for):
+    path = hub("m:1000000")
+    ctl = ctl_for(path)
+    rx = mkbus(path, "m")
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    raw2 = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        raw.settimeout(5)
+        raw.connect(path)
+        raw.send(pack_json(T_HELLO, {"role": "bus", "channel": "m"}))
+        reply = raw.recv(4096)
+        assert reply[0] == T_HELLO_REPLY
+        cid = 0
+        bad = [
+            b"\x01",                                               # too short
+            b"\x99garbage",                                        # unknown type
+            HDR.pack(T_FRAME, 0, cid + 1, 0x10, 0.0, 1) + b"x",    # wrong channel id
+            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 9) + bytes(9),    # classic DLC 9
+            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 4) + bytes(3),    # DLC / length mismatch
+            HDR.pack(T_FRAME, 0, cid, 0x800, 0.0, 0),              # 12-bit standard id
+            HDR.pack(T_FRAME, 0x80, cid, 0x10, 0.0, 0),            # unknown flag
+            HDR.pack(T_FRAME, F_ECHO, cid, 0x10, 0.0, 0),          # echo flag from a client
+            HDR.pack(T_FRAME, F_FD, cid, 0x10, 0.0, 9) + bytes(9), # invalid FD length
+            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 8) + bytes(200),  # oversized
+            pack_json(T_CMD, {"cmd": "ping"}),                     # command on a bus connection
+            pack_json(T_HELLO, {"role": "bus", "channel": "m"}),   # second HELLO
+        ]
+        for d in bad:
+            raw.send(d)
+        raw.send(HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 2) + b"ok")  # a valid frame still gets through
+        raw2.settimeout(5)
+        raw2.connect(path)
+        raw2.send(b"\x10{not json")                               # bad HELLO
+        assert raw2.recv(4096)[0] == T_HELLO_REPLY
+        got = recv_n(rx, 1)
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x10, b"ok")]
+        assert ctl.malformed() == len(bad) + 1
+        with pytest.raises(HubError):
+            ctl.request("no_such_command")
+        # the hub still serves everyone
+        a = mkbus(path, "m")
+        a.send(msg(0x11, b"fine"))
+        assert bytes(recv_n(rx, 1)[0].data) == b"fine"
+    finally:
+        raw.close()
+        raw2.close()
