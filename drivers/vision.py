@@ -1,0 +1,309 @@
+"""Vision pose feed: one binary packet layout, two transports (UDP datagrams on loopback, Zenoh).
+
+Packet (little endian, 72 bytes, ``struct`` format ``<4sBBHId6dI``):
+
+======  ====  ======  =====================================================================================
+offset  size  type    field
+======  ====  ======  =====================================================================================
+0       4     bytes   magic ``b"CDPV"``
+4       1     u8      version (1)
+5       1     u8      dof: 3 (planar: pose = x, y, phi, 0, 0, 0) or 6 (x, y, z, phi, theta, psi; ZYX)
+6       2     u16     flags: bit 0 tracking valid, bit 1 pose from prediction/interpolation; others 0
+8       4     u32     seq: +1 per frame, wraps at 2**32
+12      8     f64     capture_time: seconds on the sender's CLOCK_MONOTONIC (same host, or PTP-disciplined)
+20      48    6 f64   pose: m and rad, base frame
+68      4     u32     crc32 (zlib) of bytes 0..67
+======  ====  ======  =====================================================================================
+
+Zenoh key: ``cdpr/<rig>/vision/pose`` (:func:`zenoh_key`), payload = the packet.  UDP: one packet per datagram
+to ``127.0.0.1:[vision].port``.
+
+:class:`PoseMailbox` is the receive side: :meth:`PoseMailbox.feed` validates a packet and puts the newest valid
+pose in a one-slot mailbox (a single reference assignment: the control loop reads it with
+:meth:`PoseMailbox.latest` / :meth:`PoseMailbox.take` without a lock and without blocking).  Dropped and counted
+in ``counters``: ``malformed`` (size, magic, version, dof, crc, non-finite), ``late`` (older than ``max_age`` at
+arrival), ``duplicate`` (same seq as the newest accepted), ``out_of_order`` (older seq than the newest
+accepted); plus ``accepted``, ``restarts`` (seq went back but capture time forward: the sender restarted;
+accepted) and ``not_tracking`` (flag bit 0 clear; accepted into ``last_invalid`` only, never the mailbox).
+Transports: :class:`UdpPoseReceiver` (a thread on a loopback socket) and :class:`ZenohPoseReceiver` (a Zenoh
+subscriber callback).
+"""
+from __future__ import annotations
+
+import json
+import math
+import socket
+import struct
+import threading
+import time
+import zlib
+from typing import Callable, NamedTuple, Sequence
+
+MAGIC = b"CDPV"
+VERSION = 1
+FLAG_VALID = 0x1
+FLAG_PREDICTED = 0x2
+PACKET = struct.Struct("<4sBBHId6dI")
+BODY = struct.Struct("<4sBBHId6d")
+SIZE = PACKET.size   # 72
+
+
+class PoseDecodeError(ValueError):
+    """A vision packet is malformed; the message says how."""
+
+
+class Pose(NamedTuple):
+    seq: int
+    capture_time: float
+    pose: tuple          # 6 floats (planar: x, y, phi, 0, 0, 0)
+    dof: int
+    flags: int
+    recv_time: float = math.nan
+
+
+def zenoh_key(rig_name: str) -> str:
+    return f"cdpr/{rig_name}/vision/pose"
+
+
+def encode_pose(seq: int, capture_time: float, pose: Sequence[float], dof: int | None = None,
+                flags: int = FLAG_VALID) -> bytes:
+    """Pack one pose packet; ``pose`` has 3 (planar) or 6 entries."""
+    p = [float(v) for v in pose]
+    if dof is None:
+        dof = len(p)
+    if dof not in (3, 6) or len(p) not in (3, 6) or (dof == 6 and len(p) != 6):
+        raise ValueError(f"pose must have 3 (planar) or 6 entries matching dof, got {len(p)} with dof={dof}")
+    p += [0.0] * (6 - len(p))
+    body = BODY.pack(MAGIC, VERSION, dof, flags & 0xFFFF, seq & 0xFFFFFFFF, float(capture_time), *p)
+    return body + struct.pack("<I", zlib.crc32(body))
+
+
+def decode_pose(buf: bytes | bytearray | memoryview, recv_time: float = math.nan) -> Pose:
+    """Unpack and validate one packet; raises :class:`PoseDecodeError` saying what is wrong."""
+    if len(buf) != SIZE:
+        raise PoseDecodeError(f"vision packet has {len(buf)} bytes, expected {SIZE}")
+    magic, version, dof, flags, seq, tcap, *rest = PACKET.unpack(buf)
+    if magic != MAGIC:
+        raise PoseDecodeError(f"vision packet magic {magic!r}, expected {MAGIC!r}")
+    if version != VERSION:
+        raise PoseDecodeError(f"vision packet version {version}, this receiver speaks {VERSION}")
+    crc = rest[6]
+    if zlib.crc32(bytes(buf[:BODY.size])) != crc:
+        raise PoseDecodeError("vision packet crc32 mismatch")
+    if dof not in (3, 6):
+        raise PoseDecodeError(f"vision packet dof {dof}, expected 3 or 6")
+    pose = tuple(rest[:6])
+    if not math.isfinite(tcap) or not all(math.isfinite(v) for v in pose):
+        raise PoseDecodeError("vision packet has a non-finite capture time or pose")
+    return Pose(seq, tcap, pose, dof, flags, recv_time)
+
+
+def _seq_newer(a: int, b: int) -> int:
+    """+1 if seq a is after b, -1 if before, 0 if equal (serial-number arithmetic mod 2**32)."""
+    d = (a - b) & 0xFFFFFFFF
+    if d == 0:
+        return 0
+    return 1 if d < 0x80000000 else -1
+
+
+class PoseMailbox:
+    """Validate incoming packets and keep the newest valid pose in a one-slot mailbox.
+
+    ``max_age`` (s): a packet whose ``now - capture_time`` exceeds it at arrival is dropped as late.
+    ``clock``: the receiver's monotonic clock (``time.monotonic``; injectable for tests).
+    ``clock_offset``: added to capture times (sender clock -> receiver clock) when the sender is another host.
+    ``dof``: if given, packets of another dof are malformed for this rig.
+    """
+
+    def __init__(self, max_age: float = 0.05, clock: Callable[[], float] = time.monotonic,
+                 clock_offset: float = 0.0, dof: int | None = None):
+        self.max_age = float(max_age)
+        self.clock = clock
+        self.clock_offset = float(clock_offset)
+        self.dof = dof
+        self.counters = {"accepted": 0, "malformed": 0, "late": 0, "duplicate": 0, "out_of_order": 0,
+                         "restarts": 0, "not_tracking": 0}
+        self.last_error = ""
+        self.last_invalid: Pose | None = None
+        self._slot: Pose | None = None     # written by the receiver thread, read by the loop: one reference
+        self._taken_seq: int | None = None
+
+    def feed(self, buf, now: float | None = None) -> bool:
+        """Offer one packet; True if it became the newest pose.  Never raises."""
+        now = self.clock() if now is None else now
+        try:
+            p = decode_pose(buf, now)
+        except PoseDecodeError as exc:
+            self.counters["malformed"] += 1
+            self.last_error = str(exc)
+            return False
+        except Exception as exc:  # noqa: BLE001 - e.g. a non-buffer payload
+            self.counters["malformed"] += 1
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            return False
+        if self.dof is not None and p.dof != self.dof:
+            self.counters["malformed"] += 1
+            self.last_error = f"vision packet dof {p.dof}, this rig has dof {self.dof}"
+            return False
+        tcap = p.capture_time + self.clock_offset
+        if tcap != p.capture_time:
+            p = p._replace(capture_time=tcap)
+        if now - tcap > self.max_age:
+            self.counters["late"] += 1
+            return False
+        cur = self._slot
+        if cur is not None:
+            order = _seq_newer(p.seq, cur.seq)
+            if order == 0:
+                self.counters["duplicate"] += 1
+                return False
+            if order < 0:
+                if tcap > cur.capture_time:
+                    self.counters["restarts"] += 1
+                else:
+                    self.counters["out_of_order"] += 1
+                    return False
+            elif tcap < cur.capture_time:   # seq forward but time backward: reordered or bogus, drop
+                self.counters["out_of_order"] += 1
+                return False
+        if not p.flags & FLAG_VALID:
+            self.counters["not_tracking"] += 1
+            self.last_invalid = p
+            return False
+        self.counters["accepted"] += 1
+        self._slot = p
+        return True
+
+    def latest(self) -> Pose | None:
+        """The newest accepted pose (or None), without blocking."""
+        return self._slot
+
+    def take(self) -> Pose | None:
+        """The newest accepted pose if the loop has not seen it yet, else None."""
+        p = self._slot
+        if p is None or p.seq == self._taken_seq:
+            return None
+        self._taken_seq = p.seq
+        return p
+
+
+class UdpPoseReceiver:
+    """A daemon thread receiving pose datagrams on ``host:port`` (loopback by default) into ``mailbox``.
+
+    ``port = 0`` picks a free port (see :attr:`port` after :meth:`start`)."""
+
+    def __init__(self, mailbox: PoseMailbox, port: int = 0, host: str = "127.0.0.1"):
+        self.mailbox = mailbox
+        self.host = host
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((host, port))
+        self._sock.settimeout(0.05)
+        self.port = self._sock.getsockname()[1]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="vision-udp", daemon=True)
+        self.errors = 0
+
+    def start(self) -> "UdpPoseReceiver":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        buf = bytearray(2048)
+        while not self._stop.is_set():
+            try:
+                n = self._sock.recv_into(buf)
+            except socket.timeout:
+                continue
+            except OSError:
+                if self._stop.is_set():
+                    break
+                self.errors += 1
+                continue
+            self.mailbox.feed(bytes(buf[:n]))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        self._sock.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+
+class UdpPoseSender:
+    """Send pose packets to ``127.0.0.1:port`` (the simulated vision feed, and tests)."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1"):
+        self.addr = (host, port)
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def send(self, packet: bytes) -> None:
+        self._sock.sendto(packet, self.addr)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def zenoh_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
+    """A Zenoh peer config with multicast and gossip scouting off and only the explicit endpoints given
+    (e.g. ``["tcp/127.0.0.1:7447"]``)."""
+    import zenoh
+    cfg = {
+        "mode": "peer",
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect)},
+    }
+    return zenoh.Config.from_json5(json.dumps(cfg))
+
+
+class ZenohPoseReceiver:
+    """Subscribe to ``cdpr/<rig>/vision/pose`` on an open Zenoh ``session``; the callback feeds ``mailbox``."""
+
+    def __init__(self, session, rig_name: str, mailbox: PoseMailbox):
+        self.mailbox = mailbox
+        self.key = zenoh_key(rig_name)
+        self._sub = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        try:
+            buf = sample.payload.to_bytes()
+        except Exception:  # noqa: BLE001
+            self.mailbox.counters["malformed"] += 1
+            return
+        self.mailbox.feed(buf)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class VisionConfigError(ValueError):
+    """``[vision]`` is wrong; the message names the key."""
+
+
+def open_vision(rig_cfg, session=None):
+    """Mailbox + started receiver from ``[vision]``: ``transport = "udp"`` (``port``, loopback) or ``"zenoh"``
+    (needs an open ``session``; key ``cdpr/<[rig].name>/vision/pose``); ``max_age`` (s, default 0.05).
+    Returns ``(mailbox, receiver)``; call ``receiver.stop()`` / ``receiver.close()`` at shutdown."""
+    vis = rig_cfg.get("vision")
+    if not isinstance(vis, dict):
+        raise VisionConfigError("[vision] is missing")
+    max_age = vis.get("max_age", 0.05)
+    if not isinstance(max_age, (int, float)) or isinstance(max_age, bool) or not max_age > 0:
+        raise VisionConfigError(f"[vision].max_age must be > 0 s, got {max_age!r}")
+    dof = rig_cfg.get("rig", {}).get("dof")
+    mailbox = PoseMailbox(max_age=max_age, dof=dof if dof in (3, 6) else None)
+    transport = vis.get("transport", "udp")
+    if transport == "udp":
+        port = vis.get("port")
+        if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
+            raise VisionConfigError(f"[vision].port must be a UDP port number, got {port!r}")
+        return mailbox, UdpPoseReceiver(mailbox, port=port).start()
+    if transport == "zenoh":
+        if session is None:
+            raise VisionConfigError("[vision].transport = 'zenoh' needs an open Zenoh session")
+        return mailbox, ZenohPoseReceiver(session, rig_cfg.get("rig", {}).get("name", "rig"), mailbox)
+    raise VisionConfigError(f"[vision].transport must be 'udp' or 'zenoh', got {transport!r}")
