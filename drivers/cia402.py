@@ -192,6 +192,7 @@ class Cia402Drives(DriveGroup):
         self.enabled[i] = (sw & 0x6F) == 0x27
         self.fault[i] = bool(sw & 0x08)
         self.last_rx[i] = t
+        self._stale[i] = False
 
     def _on_tpdo2(self, i: int, data, t: float) -> None:
         if len(data) != 6:
@@ -326,6 +327,9 @@ class Cia402Drives(DriveGroup):
         report OPERATION ENABLED."""
         ok = True
         for i in range(self.n):
+            if self._stale[i]:          # no statusword since the last state command: wait for one
+                ok = False
+                continue
             if not math.isfinite(self.last_rx[i]):
                 self._cw[i] = State402.CW_DISABLE_VOLTAGE
                 ok = False
@@ -346,6 +350,7 @@ class Cia402Drives(DriveGroup):
         for i in range(self.n):
             self._cw[i] = cw
         self.enabled[:] = False  # torque 0 from now on, whatever the statusword said
+        self._stale[:] = True
         self.send(buses, np.zeros(self.n))
 
     def disable(self, buses: Mapping[str, can.BusABC]) -> None:

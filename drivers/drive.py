@@ -140,6 +140,9 @@ class DriveGroup:
         self.fault = np.zeros(n, dtype=bool)
         self.last_rx = np.full(n, -np.inf)
         self.tau_sent = np.zeros(n)
+        # True until a status frame arrives after a state command (disable, quick stop, blocking enable):
+        # poll_enable() never reports success from a status that predates the command
+        self._stale = np.zeros(n, dtype=bool)
         self.counters = {"rx": 0, "unknown_id": 0, "bad_dlc": 0, "garbage": 0, "emcy": 0,
                          "sent": 0, "send_fail": 0, "clamped": 0, "nan_cmd": 0}
         # pulley-side clamp and motor-side scale per axis, as plain floats (fast in the per-axis loop)
@@ -245,6 +248,7 @@ class DriveGroup:
         Raises :class:`DriveError` listing each axis' state on timeout."""
         period = 1.0 / self.rate_hz if period is None else period
         zeros = np.zeros(self.n)
+        self._stale[:] = True
         deadline = time.monotonic() + timeout
         while True:
             now = time.monotonic()

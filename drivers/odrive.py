@@ -146,6 +146,7 @@ class ODriveDrives(DriveGroup):
         self.fault[i] = err != 0
         self.enabled[i] = state == AXIS_STATE_CLOSED_LOOP and err == 0
         self.last_heartbeat[i] = t
+        self._stale[i] = False
 
     def _on_encoder(self, i: int, data, t: float) -> None:
         if len(data) != 8:
@@ -214,7 +215,7 @@ class ODriveDrives(DriveGroup):
         retry = self.opt["retry_s"]
         for a in self.axes:
             i = a.index
-            if self.enabled[i]:
+            if self.enabled[i] and not self._stale[i]:
                 self._cleared[i] = False
                 continue
             ok = False
@@ -230,6 +231,7 @@ class ODriveDrives(DriveGroup):
     def disable(self, buses: Mapping[str, can.BusABC]) -> None:
         """Torque 0, then Set_Axis_State(IDLE) on every axis."""
         self.enabled[:] = False
+        self._stale[:] = True
         self.send(buses, np.zeros(self.n))
         for a in self.axes:
             self._cmd(buses, a, CMD_SET_AXIS_STATE, AXIS_STATE.pack(AXIS_STATE_IDLE))
@@ -238,6 +240,7 @@ class ODriveDrives(DriveGroup):
     def quick_stop(self, buses: Mapping[str, can.BusABC]) -> None:
         """Estop (0x02) on every axis: the ODrive disarms at once and latches an ESTOP error."""
         self.enabled[:] = False
+        self._stale[:] = True
         for a in self.axes:
             self._cmd(buses, a, CMD_ESTOP, b"")
         self._last_request = [-math.inf] * self.n

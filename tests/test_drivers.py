@@ -670,3 +670,20 @@ def test_frame_router_dispatch_unclaimed_and_bus_off():
     finally:
         peer.shutdown()
         close_buses(buses)
+
+
+def test_cia402_blocking_enable_and_timeout(cia_rig):
+    rig, buses, side, devs = cia_rig
+    drives = make_drives(rig)
+    side.start()
+    try:
+        drives.setup(buses, timeout=2.0)
+        drives.enable(buses, timeout=2.0)
+        assert drives.enabled.all() and drives.axis_state_names() == ["OPERATION ENABLED"] * 4
+        drives.disable(buses)
+        devs["drives_a"][0].state = "FAULT"          # a fault that cannot be reset: latched below
+        devs["drives_a"][0]._controlword = lambda cw: None
+        with pytest.raises(DriveError, match=r"axis 0 \(node 1 on drives_a\): FAULT"):
+            drives.enable(buses, timeout=0.2)
+    finally:
+        side.stop()
