@@ -14,7 +14,7 @@ Result object
 ``solve`` returns the solver's own preallocated :class:`TensionResult`; it is OVERWRITTEN by the next call to
 ``solve`` (the hot path allocates almost nothing). Keep a value with ``res.copy()``. Fields:
 
-* ``tau``       (n,) float array, always finite (never NaN), always within [t_min, t_max] (up to 1e-9 relative);
+* ``tau``       (n,) float array, always finite (never NaN) and within [t_min, t_max] (QP: within its box lo/hi);
 * ``feasible``  True iff tau satisfies J tau = w (residual within ``residual_tol`` * max(1, |w|)) and the bounds;
 * ``residual``  |J tau - w| (2-norm) of the *returned* tau (inf when J or w is not finite);
 * ``active_lower`` / ``active_upper``  (n,) bool arrays, cables within ``active_tol`` of t_min / t_max;
@@ -44,7 +44,8 @@ Solvers
 
 ``QPSolver`` -- OSQP, minimise |tau - tau_ref|^2 s.t. J tau = w, lo <= tau <= hi where lo/hi are [t_min, t_max]
 intersected, when ``max_step`` > 0, with [tau_prev - max_step, tau_prev + max_step] (tau_prev first clipped into
-[t_min, t_max] so the box is never empty; tau_prev=None uses the solver's previous output). tau_ref defaults to
+[t_min, t_max] so the box is never empty; tau_prev=None, or a non-finite one, uses the solver's previous
+output; on the first solve after construction/reset there is no step limit). tau_ref defaults to
 the mid tension (t_min + t_max) / 2. The problem is set up once with A = [J; I] (fixed CSC pattern: a dense
 dof x n block plus the identity rows); each cycle only updates A's values and l/u, warm-started from the
 previous solution, with eps 1e-7 and solution polishing. OSQP's status is checked and so are the residual
@@ -55,12 +56,13 @@ Infeasible wrenches (and non-finite inputs)
 Non-finite J, w (NaN/inf) are treated as infeasible; no NaN ever reaches ``tau``. What is returned when the
 wrench cannot be realised is the caller's choice, ``fallback=``:
 
-* ``"last_feasible"`` (default): the last feasible tau since ``reset()``, status "fallback_last". If there is
-  none yet, behaves as "clamp".
+* ``"last_feasible"`` (default): the last feasible tau since ``reset()``, status "fallback_last" (the residual
+  reported is that of this tau for the current J, w). If there is none yet, behaves as "clamp".
 * ``"clamp"``: the solver's unbounded candidate clipped into the bounds (for the QP, into lo/hi, so a clamped
   output still respects max_step), status "clamped", with the residual |J tau - w| reported. The candidate is
-  the r = 1 solution with min(tau) = t_min when nbar is positive, otherwise the minimum-norm (QP: closest to
-  tau_ref) solution of J tau = w ignoring the bounds.
+  the r = 1 solution with min(tau) = t_min when nbar is positive, otherwise the solution of J tau = w closest
+  to t_ref / tau_ref ignoring the bounds (the minimum-norm one when there is no reference); for the QP, OSQP's
+  own answer when it returned a finite one that failed our residual/bound checks.
 * when there is no finite candidate (non-finite J or w) a safe hold is returned instead, status "infeasible":
   tau_prev clipped into the bounds if it is finite, else t_min for every cable; residual inf if J or w is not
   finite.
@@ -278,9 +280,6 @@ class ClosedFormSolver(_TensionSolver):
         self.max_iter = int(max_iter) if max_iter is not None else 10 * (2 * n + r)
         self._fast34 = (self.dof == 3 and n == 4)
         self._nbar = np.zeros(n)
-        # r > 1 work arrays: constraints C lam >= b with C = [N; -N], b = [t_min - p; p - t_max]
-        self._C = np.zeros((2 * n, r))
-        self._b = np.zeros(2 * n)
         self._ones_tmin = np.full(n, self.t_min)
         self.last_iterations = 0           # active-set iterations of the last r > 1 solve (diagnostic)
 
@@ -469,43 +468,78 @@ class ClosedFormSolver(_TensionSolver):
         return self._finish_ok()
 
     def _project(self, N, p, lam0, tau_out) -> bool:
-        """Goldfarb-Idnani dual active set for min |lam - lam0|^2 s.t. C lam >= b, C = [N; -N],
-        b = [t_min - p; p - t_max]. Writes tau = p + N lam into tau_out. Returns False if infeasible."""
-        n, r = self.n_cables, self.redundancy
-        C, b = self._C, self._b
-        C[:n] = N
-        np.negative(N, out=C[n:])
-        np.subtract(self.t_min, p, out=b[:n])
-        np.subtract(p, self.t_max, out=b[n:])
-        lam = np.zeros(r) if lam0 is None else lam0.copy()
+        """Goldfarb-Idnani dual active set for  min |lam - lam0|^2  s.t.  t_min <= p + N lam <= t_max.
+
+        Constraint (i, +1): N_i lam >= t_min - p_i; (i, -1): -N_i lam >= p_i - t_max. Plain Python floats
+        (r-vectors, at most r active constraints): for r = 2 this beats numpy's per-call overhead several times.
+        Writes tau = p + N lam into tau_out; returns False if the box admits no solution (or max_iter)."""
+        r = self.redundancy
+        Nl = N.tolist()
+        pl = p.tolist()
+        tmin, tmax = self.t_min, self.t_max
         tol = self._bound_tol
-        active: list[int] = []
-        mult: list[float] = []
+        lam = [0.0] * r if lam0 is None else lam0.tolist()
+        rng_r = range(r)
+        act_a: list[list[float]] = []        # active constraint normals
+        act_b: list[float] = []              # their right-hand sides
+        act_key: list[int] = []              # i for lower, ~i (negative) for upper
+        mult: list[float] = []               # their multipliers (>= 0)
         it = 0
-        s = C @ lam - b
-        q = int(np.argmin(s))
-        while s[q] < -tol:
-            # add constraint q (possibly after dropping blocking ones)
-            a = C[q]
+        while True:
+            # most violated constraint at lam
+            worst, q_key = -tol, 0
+            for i, Ni in enumerate(Nl):
+                ti = pl[i]
+                for j in rng_r:
+                    ti += Ni[j] * lam[j]
+                v = ti - tmin
+                if v < worst:
+                    worst, q_key = v, i
+                v = tmax - ti
+                if v < worst:
+                    worst, q_key = v, ~i
+            if worst >= -tol:
+                break
+            if q_key >= 0:
+                a = Nl[q_key]
+                bq = tmin - pl[q_key]
+            else:
+                a = [-x for x in Nl[~q_key]]
+                bq = pl[~q_key] - tmax
+            aa = 0.0
+            for x in a:
+                aa += x * x
             uq = 0.0
             while True:
                 it += 1
                 if it > self.max_iter:
                     self.last_iterations = it
                     return False
-                if active:
-                    Aa = C[active]                              # (k, r)
-                    rr = np.linalg.solve(Aa @ Aa.T, Aa @ a)     # multiplier step
-                    z = a - Aa.T @ rr                           # primal step (a projected on null(Aa))
+                k = len(act_a)
+                if k:
+                    # rr = (Aa Aa^T)^-1 Aa a ; z = a - Aa^T rr
+                    G = [[_dot(act_a[i], act_a[j]) for j in range(k)] for i in range(k)]
+                    rr = _solve_small(G, [_dot(act_a[i], a) for i in range(k)])
+                    if rr is None:
+                        self.last_iterations = it
+                        return False
+                    z = list(a)
+                    for i in range(k):
+                        ri, ai = rr[i], act_a[i]
+                        for j in rng_r:
+                            z[j] -= ri * ai[j]
                 else:
                     rr = None
                     z = a
-                zz = float(z @ z)
-                t2 = -float(a @ lam - b[q]) / zz if zz > 1e-24 * float(a @ a) + 1e-300 else _INF
+                zz = _dot(z, z)
+                if zz > 1e-20 * aa and zz > 0.0:
+                    t2 = (bq - _dot(a, lam)) / zz
+                else:
+                    t2 = _INF
                 t1, jdrop = _INF, -1
                 if rr is not None:
-                    for j in range(len(active)):
-                        rj = float(rr[j])
+                    for j in range(k):
+                        rj = rr[j]
                         if rj > 1e-12:
                             tj = mult[j] / rj
                             if tj < t1:
@@ -515,23 +549,64 @@ class ClosedFormSolver(_TensionSolver):
                     return False                                # dual unbounded: primal infeasible
                 t = t1 if t1 < t2 else t2
                 if t2 != _INF:
-                    lam += t * z
+                    for j in rng_r:
+                        lam[j] += t * z[j]
                 if rr is not None:
-                    for j in range(len(active)):
-                        mult[j] -= t * float(rr[j])
+                    for j in range(k):
+                        mult[j] -= t * rr[j]
                 uq += t
                 if t2 <= t1:
-                    active.append(q)
+                    act_a.append(a)
+                    act_b.append(bq)
+                    act_key.append(q_key)
                     mult.append(uq)
                     break
-                del active[jdrop]
-                del mult[jdrop]
-            s = C @ lam - b
-            q = int(np.argmin(s))
+                del act_a[jdrop], act_b[jdrop], act_key[jdrop], mult[jdrop]
         self.last_iterations = it
-        np.matmul(N, lam, out=tau_out)
+        np.matmul(N, np.array(lam), out=tau_out)
         tau_out += p
         return True
+
+
+def _dot(x, y) -> float:
+    s = 0.0
+    for i in range(len(x)):
+        s += x[i] * y[i]
+    return s
+
+
+def _solve_small(G, rhs):
+    """Solve the small dense system G x = rhs (lists) by Gaussian elimination with partial pivoting;
+    None if singular."""
+    k = len(rhs)
+    if k == 1:
+        g = G[0][0]
+        return [rhs[0] / g] if g != 0.0 else None
+    if k == 2:
+        (g00, g01), (g10, g11) = G
+        det = g00 * g11 - g01 * g10
+        if det == 0.0:
+            return None
+        return [(rhs[0] * g11 - g01 * rhs[1]) / det, (g00 * rhs[1] - g10 * rhs[0]) / det]
+    M = [list(G[i]) + [rhs[i]] for i in range(k)]
+    for c in range(k):
+        piv = max(range(c, k), key=lambda i: abs(M[i][c]))
+        if M[piv][c] == 0.0:
+            return None
+        M[c], M[piv] = M[piv], M[c]
+        for i in range(c + 1, k):
+            f = M[i][c] / M[c][c]
+            if f != 0.0:
+                Mi, Mc = M[i], M[c]
+                for j in range(c, k + 1):
+                    Mi[j] -= f * Mc[j]
+    x = [0.0] * k
+    for i in range(k - 1, -1, -1):
+        s = M[i][k]
+        for j in range(i + 1, k):
+            s -= M[i][j] * x[j]
+        x[i] = s / M[i][i]
+    return x
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -593,7 +668,9 @@ class QPSolver(_TensionSolver):
         SS = osqp.SolverStatus
         self._ok_status = (int(SS.OSQP_SOLVED), int(SS.OSQP_SOLVED_INACCURATE))
         self._y0 = np.zeros(self._m)
-        self._warm_ok = True
+        self._box_default = True                # lo/hi currently hold [t_min, t_max]
+        self._tmin_list = [self.t_min] * n
+        self._tmax_list = [self.t_max] * n
         self.last_osqp_status = 0           # diagnostics of the last solve
         self.last_iterations = 0
 
@@ -625,8 +702,8 @@ class QPSolver(_TensionSolver):
                 if tp.shape != (self.n_cables,):
                     raise ValueError(f"tau_prev must have shape ({self.n_cables},), got {tp.shape}")
                 s = float(tp.sum())
-                if s - s != 0.0:
-                    tp = None
+                if s - s != 0.0:                 # non-finite tau_prev: ignored, as if None
+                    tp = self._last_out if self._have_out else None
             elif self._have_out:
                 tp = self._last_out
             if tp is not None:
@@ -637,9 +714,12 @@ class QPSolver(_TensionSolver):
                 np.add(tmp, self.max_step, out=hi)
                 np.minimum(hi, self.t_max, out=hi)
                 box_step = True
-        if not box_step:
+        if box_step:
+            self._box_default = False
+        elif not self._box_default:
             lo.fill(self.t_min)
             hi.fill(self.t_max)
+            self._box_default = True
         self._Ax_J[:] = J.T
         self._l[:dof] = w
         self._u[:dof] = w
@@ -661,20 +741,28 @@ class QPSolver(_TensionSolver):
             self.last_iterations = out.info.iter
             x = out.x
         self.last_osqp_status = int(status)
-        res = self.result
-        tau = res.tau
         if status not in self._ok_status:
             return self._qp_failed(J, w, tau_prev, box_step, None)
-        np.copyto(tau, x)
-        # own checks: bounds (tiny violations clipped) and the equality residual
+        # own checks, in plain floats (n is small): bounds (violations <= 1e-9 relative are clipped), residual
         bt = self._bound_tol
-        np.subtract(tau, lo, out=self._tmp)
-        ok = float(self._tmp.min()) >= -bt
-        np.subtract(hi, tau, out=self._tmp)
-        ok = ok and float(self._tmp.min()) >= -bt
-        if not ok:
-            return self._qp_failed(J, w, tau_prev, box_step, x)
-        np.clip(tau, lo, hi, out=tau)
+        xl = x.tolist()
+        if box_step:
+            lol, hil = lo.tolist(), hi.tolist()
+        else:
+            lol, hil = self._tmin_list, self._tmax_list
+        for i in range(self.n_cables):
+            xi, a, b = xl[i], lol[i], hil[i]
+            if xi < a:
+                if not xi >= a - bt:               # also catches NaN
+                    return self._qp_failed(J, w, tau_prev, box_step, x)
+                xl[i] = a
+            elif xi > b:
+                if not xi <= b + bt:
+                    return self._qp_failed(J, w, tau_prev, box_step, x)
+                xl[i] = b
+        res = self.result
+        tau = res.tau
+        tau[:] = xl
         e = self._tmp_w
         np.matmul(J, tau, out=e)
         e -= w
@@ -682,8 +770,17 @@ class QPSolver(_TensionSolver):
         if not r <= self._res_limit(math.sqrt(float(w @ w))):
             return self._qp_failed(J, w, tau_prev, box_step, x)
         res.residual = r
-        self._warm_ok = True
-        return self._finish_ok()
+        lf = self._last_feasible
+        lf[:] = xl
+        self._have_last = True
+        self._last_out[:] = xl
+        self._have_out = True
+        lo_a, hi_a = self._lo_act, self._hi_act
+        res.active_lower[:] = [v <= lo_a for v in xl]
+        res.active_upper[:] = [v >= hi_a for v in xl]
+        res.feasible = True
+        res.status = "ok"
+        return res
 
     # -- internals ---------------------------------------------------------------------------------------------
     def _set_ref_array(self, tau_ref):
@@ -700,7 +797,6 @@ class QPSolver(_TensionSolver):
             self._S.warm_start(x0, self._y0)
         else:
             self._prob.warm_start(x=x0, y=self._y0)
-        self._warm_ok = True
 
     def _qp_failed(self, J, w, tau_prev, box_step, x):
         res = self.result
