@@ -24,6 +24,15 @@ from .wire import (
 
 __all__ = ["SimBus"]
 
+
+def _boolish(v) -> bool | None:
+    """Config values may arrive as strings (can.rc / ini files): "false", "0", "no" are False."""
+    if v is None or isinstance(v, bool):
+        return v
+    if isinstance(v, str):
+        return v.strip().lower() not in ("", "0", "false", "no", "off")
+    return bool(v)
+
 _DONTWAIT = socket.MSG_DONTWAIT
 _SEND_FLAGS = socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0)
 _pack = HDR.pack
@@ -53,7 +62,8 @@ class SimBus(can.BusABC):
             self.socket_path = default_socket_path(socket_path)
         except ValueError as exc:
             raise CanInitializationError(f"sim_bus: {exc}") from None
-        self.receive_own_messages = bool(receive_own_messages)
+        self.receive_own_messages = bool(_boolish(receive_own_messages))
+        fd = _boolish(fd)
         self._send_timeout = float(send_timeout)
         self._ctl = None
         self._closed = False
@@ -64,7 +74,7 @@ class SimBus(can.BusABC):
             sock.connect(self.socket_path)
             sock.send(pack_json(T_HELLO, {
                 "role": "bus", "channel": self.channel, "receive_own_messages": self.receive_own_messages,
-                "bitrate": int(bitrate) if bitrate else None, "fd": bool(fd) if fd is not None else None,
+                "bitrate": int(bitrate) if bitrate else None, "fd": fd,
                 "data_bitrate": int(data_bitrate) if data_bitrate else None}))
             deadline = time.monotonic() + connect_timeout
             while True:

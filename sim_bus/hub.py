@@ -350,6 +350,7 @@ class Hub:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._closed = False
+        self._running = False
         self._dead: list = []
         self._touched: set = set()
         for spec in buses:
@@ -410,6 +411,8 @@ class Hub:
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
             self._thread = None
+        if not self._running:
+            self._close_all()  # bound but never served
 
     def __enter__(self):
         return self.start()
@@ -419,7 +422,9 @@ class Hub:
 
     # ----------------------------------------------------------------- loop
     def serve_forever(self):
+        self._running = True
         self.bind()
+        _reduce_timer_slack()  # per thread: affects only the thread running the loop
         listener = self._listener
         lfd = listener.fileno()
         wake = self._wake_r
@@ -467,7 +472,13 @@ class Hub:
                     else:
                         c = clients.get(fd)
                         if c is not None:
-                            ch = self._read_client(c, now)
+                            try:
+                                ch = self._read_client(c, now)
+                            except Exception as exc:  # never let one client's input bring the hub down
+                                self._bad(c)
+                                print(f"sim_bus.hub: dropping input of client {fd}: {type(exc).__name__}: {exc}",
+                                      file=sys.stderr)
+                                ch = c.channel
                             if ch is not None:
                                 active.add(ch)
                 for fd in w:
@@ -482,6 +493,7 @@ class Hub:
                     active.add(ch)
                 self._touched.clear()
         finally:
+            self._running = False
             self._close_all()
 
     def _close_all(self):
@@ -848,6 +860,16 @@ def stop_hub_process(proc: subprocess.Popen, timeout: float = 5.0) -> int:
             except OSError:
                 pass
     return proc.returncode
+
+
+def _reduce_timer_slack(ns: int = 1000) -> None:
+    """Linux wakes a sleeping select() up to 50 us late by default (timer slack); the hub sleeps until the end of
+    each frame's bit time, so ask for 1 us. Best effort: ignored where prctl is unavailable."""
+    try:
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(29, ns, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
 
 
 def main(argv=None) -> int:
