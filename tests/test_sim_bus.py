@@ -443,9 +443,12 @@ def test_delay_lets_later_frames_overtake(hub, mkbus, ctl_for):
     # X ended at t, Y at t + dur_y, X delivered at t + 50 ms (hub clock arithmetic, not a wall-clock check)
     assert got[1].timestamp - got[0].timestamp == pytest.approx(0.050 - dur_y, abs=2e-6)
     assert ctl.stats("d")["delayed"] == 1
-    ctl.delay("d", ms=20, count=1)                 # only the next frame
+    ctl.hold("d")
     for i in range(3):
         tx.send(msg(0x30, struct.pack("<H", i)))
+    assert ctl.wait_pending("d", 3)
+    ctl.delay("d", ms=20, count=1)                 # only the next frame
+    ctl.release("d")
     assert seqs(recv_n(rx, 3)) == [1, 2, 0]
     assert ctl.stats("d")["delayed"] == 2
 
@@ -455,9 +458,10 @@ def test_error_frame_injection(hub, mkbus, ctl_for):
     ctl = ctl_for(path)
     a, b = mkbus(path, "e"), mkbus(path, "e")
     a.send(msg(0x10, b"1"))
+    got = recv_n(b, 1)
     ctl.inject_error("e", count=2)
-    a.send(msg(0x11, b"2"))   # sent after the injection: error frames win the bus first
-    got = recv_n(b, 4)
+    a.send(msg(0x11, b"2"))   # sent after the injection was acknowledged: the error frames come first
+    got += recv_n(b, 3)
     assert [m.is_error_frame for m in got] == [False, True, True, False]
     for m in got[1:3]:
         assert m.arbitration_id == CAN_ERR_PROT and m.data[2] == CAN_ERR_PROT_STUFF
