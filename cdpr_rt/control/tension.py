@@ -195,6 +195,22 @@ class _TensionSolver:
         res.status = "ok"
         return res
 
+    def _finish_ok_list(self, xl: list) -> TensionResult:
+        """Like _finish_ok for a feasible tau given as a list (cheaper than numpy ufuncs for small n);
+        res.residual must be set."""
+        res = self.result
+        res.tau[:] = xl
+        self._last_feasible[:] = xl
+        self._have_last = True
+        self._last_out[:] = xl
+        self._have_out = True
+        lo_a, hi_a = self._lo_act, self._hi_act
+        res.active_lower[:] = [v <= lo_a for v in xl]
+        res.active_upper[:] = [v >= hi_a for v in xl]
+        res.feasible = True
+        res.status = "ok"
+        return res
+
     def _finish_infeasible(self, J, w, finite_inputs: bool, have_candidate: bool, tau_prev,
                            lo=None, hi=None) -> TensionResult:
         """Apply the fallback. If ``have_candidate``, res.tau holds a finite unclipped candidate."""
@@ -422,7 +438,8 @@ class ClosedFormSolver(_TensionSolver):
 
     # -- general shapes with numpy -----------------------------------------------------------------------------
     def _solve_numpy(self, J, w, tau_prev):
-        if not (np.isfinite(J).all() and np.isfinite(w).all()):
+        chk = float(J.sum()) + float(w.sum())
+        if chk - chk != 0.0:                       # NaN/inf somewhere
             return self._finish_infeasible(J, w, False, False, tau_prev)
         dof, n = self.dof, self.n_cables
         res = self.result
@@ -435,7 +452,7 @@ class ClosedFormSolver(_TensionSolver):
             return self._candidate_or_fail(J, w, tau_prev)
         p = Vt[:dof].T @ ((U.T @ w) / S)           # pinv(J) w, orthogonal to the null space
         N = Vt[dof:].T                              # (n, r) orthonormal null-space basis
-        wn = float(np.linalg.norm(w))
+        wn = math.sqrt(float(w @ w))
         if self.redundancy == 1:
             nbar = N[:, 0]
             if nbar[0] < 0.0:
@@ -452,27 +469,39 @@ class ClosedFormSolver(_TensionSolver):
             ok = float(tau.max()) <= self.t_max
         else:
             lam0 = None if self.t_ref is None else N.T @ self.t_ref
-            ok = self._project(N, p, lam0, tau)
-            if not ok:
+            xl = self._project(N, p, lam0)
+            if xl is None:
                 if lam0 is None:
                     np.copyto(tau, p)
                 else:
                     np.matmul(N, lam0, out=tau)
                     tau += p
-            else:
-                np.clip(tau, self.t_min, self.t_max, out=tau)    # remove <= 1e-9 relative violations
-        r = float(np.linalg.norm(J @ tau - w))
+                return self._finish_infeasible(J, w, True, True, tau_prev)
+            tmp = self._tmp
+            tmp[:] = xl
+            e = J @ tmp
+            e -= w
+            r = math.sqrt(float(e @ e))
+            if not r <= self._res_limit(wn):
+                np.copyto(tau, tmp)
+                return self._finish_infeasible(J, w, True, True, tau_prev)
+            res.residual = r
+            return self._finish_ok_list(xl)
+        e = J @ tau
+        e -= w
+        r = math.sqrt(float(e @ e))
         if not (ok and r <= self._res_limit(wn)):
             return self._finish_infeasible(J, w, True, True, tau_prev)
         res.residual = r
         return self._finish_ok()
 
-    def _project(self, N, p, lam0, tau_out) -> bool:
+    def _project(self, N, p, lam0):
         """Goldfarb-Idnani dual active set for  min |lam - lam0|^2  s.t.  t_min <= p + N lam <= t_max.
 
         Constraint (i, +1): N_i lam >= t_min - p_i; (i, -1): -N_i lam >= p_i - t_max. Plain Python floats
         (r-vectors, at most r active constraints): for r = 2 this beats numpy's per-call overhead several times.
-        Writes tau = p + N lam into tau_out; returns False if the box admits no solution (or max_iter)."""
+        Returns tau = p + N lam as a list, clipped into the bounds (removing violations <= the 1e-9 relative
+        tolerance), or None if the box admits no solution (or after max_iter iterations)."""
         r = self.redundancy
         Nl = N.tolist()
         pl = p.tolist()
@@ -486,18 +515,22 @@ class ClosedFormSolver(_TensionSolver):
         mult: list[float] = []               # their multipliers (>= 0)
         it = 0
         while True:
-            # most violated constraint at lam
+            # tensions at lam and the most violated bound
+            if r == 2:
+                l0, l1 = lam
+                tl = [pi + a0 * l0 + a1 * l1 for pi, (a0, a1) in zip(pl, Nl)]
+            else:
+                tl = [pi + _dot(Ni, lam) for pi, Ni in zip(pl, Nl)]
             worst, q_key = -tol, 0
-            for i, Ni in enumerate(Nl):
-                ti = pl[i]
-                for j in rng_r:
-                    ti += Ni[j] * lam[j]
+            i = 0
+            for ti in tl:
                 v = ti - tmin
                 if v < worst:
                     worst, q_key = v, i
                 v = tmax - ti
                 if v < worst:
                     worst, q_key = v, ~i
+                i += 1
             if worst >= -tol:
                 break
             if q_key >= 0:
@@ -514,7 +547,7 @@ class ClosedFormSolver(_TensionSolver):
                 it += 1
                 if it > self.max_iter:
                     self.last_iterations = it
-                    return False
+                    return None
                 k = len(act_a)
                 if k:
                     # rr = (Aa Aa^T)^-1 Aa a ; z = a - Aa^T rr
@@ -522,7 +555,7 @@ class ClosedFormSolver(_TensionSolver):
                     rr = _solve_small(G, [_dot(act_a[i], a) for i in range(k)])
                     if rr is None:
                         self.last_iterations = it
-                        return False
+                        return None
                     z = list(a)
                     for i in range(k):
                         ri, ai = rr[i], act_a[i]
@@ -546,7 +579,7 @@ class ClosedFormSolver(_TensionSolver):
                                 t1, jdrop = tj, j
                 if t1 == _INF and t2 == _INF:
                     self.last_iterations = it
-                    return False                                # dual unbounded: primal infeasible
+                    return None                                 # dual unbounded: primal infeasible
                 t = t1 if t1 < t2 else t2
                 if t2 != _INF:
                     for j in rng_r:
@@ -563,9 +596,7 @@ class ClosedFormSolver(_TensionSolver):
                     break
                 del act_a[jdrop], act_b[jdrop], act_key[jdrop], mult[jdrop]
         self.last_iterations = it
-        np.matmul(N, np.array(lam), out=tau_out)
-        tau_out += p
-        return True
+        return [tmin if ti < tmin else (tmax if ti > tmax else ti) for ti in tl]
 
 
 def _dot(x, y) -> float:
@@ -760,8 +791,7 @@ class QPSolver(_TensionSolver):
                 if not xi <= b + bt:
                     return self._qp_failed(J, w, tau_prev, box_step, x)
                 xl[i] = b
-        res = self.result
-        tau = res.tau
+        tau = self._tmp
         tau[:] = xl
         e = self._tmp_w
         np.matmul(J, tau, out=e)
@@ -769,18 +799,8 @@ class QPSolver(_TensionSolver):
         r = math.sqrt(float(e @ e))
         if not r <= self._res_limit(math.sqrt(float(w @ w))):
             return self._qp_failed(J, w, tau_prev, box_step, x)
-        res.residual = r
-        lf = self._last_feasible
-        lf[:] = xl
-        self._have_last = True
-        self._last_out[:] = xl
-        self._have_out = True
-        lo_a, hi_a = self._lo_act, self._hi_act
-        res.active_lower[:] = [v <= lo_a for v in xl]
-        res.active_upper[:] = [v >= hi_a for v in xl]
-        res.feasible = True
-        res.status = "ok"
-        return res
+        self.result.residual = r
+        return self._finish_ok_list(xl)
 
     # -- internals ---------------------------------------------------------------------------------------------
     def _set_ref_array(self, tau_ref):
