@@ -35,6 +35,8 @@ class Section:
         self._used: set[str] = set()
 
     def _err(self, key: str, msg: str) -> ConfigError:
+        if not self.path:
+            return ConfigError(f"{self.source}: [{key}]: {msg}")
         return ConfigError(f"{self.source}: [{self.path}] {key}: {msg}")
 
     def has(self, key: str) -> bool:
@@ -296,7 +298,15 @@ def parse_rig(data: dict, source: str = "<rig>", source_dir: Path | None = None)
     return Rig(source, data, name, dof, geometry, body, actuator, tension, control, trajectory, simulation, plant)
 
 
-def load_rig(path) -> Rig:
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def read_rig_dict(path, _seen=()) -> dict:
+    """The rig file as a dict, with `extends = "other.toml"` (relative to this file) merged underneath."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -306,7 +316,20 @@ def load_rig(path) -> Rig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return parse_rig(data, str(path), path.parent)
+    base = data.pop("extends", None)
+    if base is not None:
+        if not isinstance(base, str):
+            raise ConfigError(f"{path}: extends: expected a file name, got {base!r}")
+        bpath = (path.parent / base).resolve()
+        if bpath in _seen:
+            raise ConfigError(f"{path}: extends: {base} includes itself")
+        data = _merge(read_rig_dict(bpath, _seen + (path.resolve(),)), data)
+    return data
+
+
+def load_rig(path) -> Rig:
+    path = Path(path)
+    return parse_rig(read_rig_dict(path), str(path), path.parent)
 
 
 def config_get(data: dict, dotted: str, default: Any = None) -> Any:

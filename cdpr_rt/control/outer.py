@@ -63,7 +63,8 @@ class OuterLoop:
         self.theta_max = np.asarray(gains["theta_max"], float)
         self.delta_max = float(gains["delta_max"])
         self.band = float(gains.get("projection_band", 0.05))
-        self.adapt = bool(gains.get("adapt", True))
+        self.adapt = bool(gains.get("adapt", True))              # theta_hat adaptation (27)
+        self.adapt_delta = bool(gains.get("adapt_delta", True))  # delta_hat adaptation (29)
         self.theta_hat0 = np.asarray(gains["theta_hat0"], float).copy()
         self.delta_hat0 = float(gains["delta_hat0"])
         self.n_params = self.theta_hat0.size
@@ -144,6 +145,7 @@ class OuterLoop:
             th = self.theta_hat
             th[0] = min(max(m_new, lo0), hi0)
             th[1] = min(max(i_new, lo1), hi1)
+        if self.adapt_delta:
             dd = self.gamma_delta * (rn - self.sigma2 * dh)
             dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
             self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
@@ -178,6 +180,7 @@ class OuterLoop:
             projection(self.theta_hat, upd, self.theta_min, self.theta_max, self.band, out=upd)
             self.theta_hat += dt * upd
             np.clip(self.theta_hat, self.theta_min, self.theta_max, out=self.theta_hat)
+        if self.adapt_delta:
             dd = self.gamma_delta * (rn - self.sigma2 * dh)
             dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
             self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)

@@ -7,7 +7,8 @@ end-effector, cable tensions (load cells) and shaft speeds omega, each ideal or 
 Scenarios (paper Section 4):
   nominal      Sim 1: RISE inner loop, adaptive feedforward, ideal measurements.
   pid          Sim 2: as nominal, PID inner loop (tuning in cdpr_rt/control/inner.py).
-  nonadaptive  Sim 3: theta_hat fixed at (1 - nonadaptive_offset) x nominal (5 % low), no adaptation.
+  nonadaptive  Sim 3: theta_hat fixed at (1 - nonadaptive_offset) x nominal (5 % low), eq. 27 off;
+               the robust term keeps its adaptation (29), as the paper changes only the feedforward.
   noise        Sim 4: white noise on pose, velocity and load cells with the paper's covariances
                (2e-3, 2e-4, 20), taken as per-sample variances at noise_ref_rate (1 kHz) and scaled with the
                controller rate so that the noise power spectral density stays the same.
@@ -54,14 +55,13 @@ def scenario_spec(rig, name: str) -> ScenarioSpec:
 
 
 def initial_motor_torque(rig, plant: Plant, ctrl: Controller) -> np.ndarray:
-    """Pretension hold at q0 (what the arming sequence leaves): tensions balancing gravity at rest."""
-    from cdpr_rt.model.dynamics import gravity
-    J = plant.geometry.structure_matrix(plant.q)
-    res = ctrl.solver.solve(J, gravity(plant.body, plant.q))
-    tau = res.tau.copy()
-    ctrl.solver.reset()
-    return rig.actuator["pulley_radius"] * tau + gearbox_friction(
-        np.zeros(rig.n), plant.fv, plant.fc, plant.fk)
+    """The pretension the arming sequence leaves: the motors hold the controller's first desired tensions at q0
+    (so the inner loop starts converged, e_tau(0) ~ 0); the controller is reset afterwards."""
+    T = rig.control["period"]
+    ctrl.step(0.0, plant.q, plant.qd, np.zeros(rig.n), np.zeros(rig.n), T)
+    tau_d0 = ctrl.tau_d.copy()
+    ctrl.reset()
+    return rig.actuator["pulley_radius"] * tau_d0 + gearbox_friction(np.zeros(rig.n), plant.fv, plant.fc, plant.fk)
 
 
 def run_scenario(rig, name: str, duration: float | None = None, log_rate: float = 100.0,
@@ -133,7 +133,7 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
             break
         plant.advance(tau_m, T)
         energy += float(plant.tau @ plant.tau) * T
-        if progress is not None and time.monotonic() - last_print > 2.0:
+        if progress is not None and time.monotonic() - last_print > 5.0:
             last_print = time.monotonic()
             progress(name, t, duration, time.monotonic() - wall0)
     for key in list(log):

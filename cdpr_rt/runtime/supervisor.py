@@ -1,0 +1,160 @@
+"""Safety supervisor (design.md section 7): lifecycle states and the fault triggers.
+
+States: configured -> arming (drives enabled, ramp to pretension) -> running -> stopping -> stopped; any fault ->
+fault (motor torques to a safe hold or zero, per [safety] fault_action, then the drives are disabled).
+
+Triggers, each checked every cycle from plain numbers the loop hands in (pure: no clock, no I/O):
+  vision_timeout     no valid vision frame for this long (s)
+  loadcell_timeout   no load-cell frame for this long (s)
+  drive_timeout      no feedback from some drive for this long (s)
+  tension_low/high   a measured tension below tension_floor or above tension_ceiling for tension_cycles cycles
+  saturation         a motor clamped at the drive limit for saturation_time (s)
+  tracking_error     ||e|| above max_error (m/rad, SI norm)
+  workspace          the tension solver found the wrench infeasible (pose outside the wrench-closure workspace or
+                     tensions beyond bounds) for infeasible_cycles cycles in a row
+  bus_off            a CAN bus reported bus-off (error frame)
+  drive_fault        a drive reported a fault (statusword / heartbeat error)
+  overruns           overrun_limit deadline misses in a row
+  watchdog           the loop's heartbeat stopped (checked by the service)
+The fault is latched with its reason and the cycle it was detected on; detection happens on the first cycle at
+which the limit is exceeded, so the bound from the condition to the safe command is limit + one period.
+"""
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+
+class State(enum.IntEnum):
+    CONFIGURED = 0
+    ARMING = 1
+    RUNNING = 2
+    STOPPING = 3
+    STOPPED = 4
+    FAULT = 5
+
+
+@dataclass
+class SafetyConfig:
+    vision_timeout: float = 0.05
+    loadcell_timeout: float = 0.01
+    drive_timeout: float = 0.01
+    tension_floor: float = 0.5
+    tension_ceiling: float = 400.0
+    tension_cycles: int = 20
+    saturation_time: float = 0.2
+    max_error: float = 0.3
+    infeasible_cycles: int = 50
+    overrun_limit: int = 10
+    fault_action: str = "hold"      # "hold": keep the last pretension open loop, then disable; "zero": 0 torque
+    hold_time: float = 0.5          # s of hold before the drives are disabled after a fault
+    stop_hold_time: float = 0.3     # graceful stop: hold, then ramp down over ramp_time, then disable
+    ramp_time: float = 1.0
+    arm_ramp_time: float = 1.0      # ramp to pretension
+
+    @classmethod
+    def from_section(cls, sec, t_max: float) -> "SafetyConfig":
+        d = cls()
+        return cls(
+            vision_timeout=sec.number("vision_timeout", d.vision_timeout, positive=True),
+            loadcell_timeout=sec.number("loadcell_timeout", d.loadcell_timeout, positive=True),
+            drive_timeout=sec.number("drive_timeout", d.drive_timeout, positive=True),
+            tension_floor=sec.number("tension_floor", d.tension_floor, min=0.0),
+            tension_ceiling=sec.number("tension_ceiling", 1.3 * t_max, positive=True),
+            tension_cycles=sec.integer("tension_cycles", d.tension_cycles, min=1),
+            saturation_time=sec.number("saturation_time", d.saturation_time, positive=True),
+            max_error=sec.number("max_error", d.max_error, positive=True),
+            infeasible_cycles=sec.integer("infeasible_cycles", d.infeasible_cycles, min=1),
+            overrun_limit=sec.integer("overrun_limit", d.overrun_limit, min=1),
+            fault_action=sec.string("fault_action", d.fault_action, choices={"hold", "zero"}),
+            hold_time=sec.number("hold_time", d.hold_time, min=0.0),
+            stop_hold_time=sec.number("stop_hold_time", d.stop_hold_time, min=0.0),
+            ramp_time=sec.number("ramp_time", d.ramp_time, positive=True),
+            arm_ramp_time=sec.number("arm_ramp_time", d.arm_ramp_time, positive=True),
+        )
+
+
+@dataclass
+class Fault:
+    trigger: str
+    reason: str
+    cycle: int
+    t: float
+
+    def as_dict(self):
+        return {"trigger": self.trigger, "reason": self.reason, "cycle": self.cycle, "t": round(self.t, 6)}
+
+
+class Supervisor:
+    def __init__(self, cfg: SafetyConfig, period: float):
+        self.cfg = cfg
+        self.T = period
+        self.reset()
+
+    def reset(self):
+        self.state = State.CONFIGURED
+        self.fault: Fault | None = None
+        self.events: list[tuple[float, str, str]] = []  # (t, kind, text), for telemetry / logs
+        self._low = 0
+        self._high = 0
+        self._infeasible = 0
+        self._sat_cycles = 0
+        self._overruns_row = 0
+        self.counts: dict[str, int] = {}
+
+    def transition(self, state: State, t: float, why: str = ""):
+        if state != self.state:
+            self.events.append((t, "state", f"{self.state.name.lower()} -> {state.name.lower()}"
+                                            + (f": {why}" if why else "")))
+            self.state = state
+
+    def trip(self, trigger: str, reason: str, cycle: int, t: float) -> Fault:
+        if self.fault is None:
+            self.fault = Fault(trigger, reason, cycle, t)
+            self.events.append((t, "fault", f"{trigger}: {reason}"))
+            self.counts[trigger] = self.counts.get(trigger, 0) + 1
+            self.transition(State.FAULT, t, trigger)
+        return self.fault
+
+    def check(self, *, cycle: int, t: float, vision_age: float | None, loadcell_age: float, drive_age: float,
+              tension_min: float, tension_max: float, n_saturated: int, error_norm: float | None,
+              feasible: bool, bus_off: str | None, drive_fault: str | None, overrun: bool) -> Fault | None:
+        """Evaluate every trigger for this cycle; returns the (latched) fault or None."""
+        if self.fault is not None:
+            return self.fault
+        c = self.cfg
+        self._overruns_row = self._overruns_row + 1 if overrun else 0
+        if bus_off:
+            return self.trip("bus_off", f"bus {bus_off} is bus-off", cycle, t)
+        if drive_fault:
+            return self.trip("drive_fault", drive_fault, cycle, t)
+        if loadcell_age > c.loadcell_timeout:
+            return self.trip("loadcell_timeout", f"no load-cell frame for {loadcell_age * 1e3:.1f} ms "
+                                                 f"(limit {c.loadcell_timeout * 1e3:.1f} ms)", cycle, t)
+        if drive_age > c.drive_timeout:
+            return self.trip("drive_timeout", f"no drive feedback for {drive_age * 1e3:.1f} ms "
+                                              f"(limit {c.drive_timeout * 1e3:.1f} ms)", cycle, t)
+        if vision_age is not None and vision_age > c.vision_timeout:
+            return self.trip("vision_timeout", f"no vision frame for {vision_age * 1e3:.1f} ms "
+                                               f"(limit {c.vision_timeout * 1e3:.1f} ms)", cycle, t)
+        self._low = self._low + 1 if tension_min < c.tension_floor else 0
+        self._high = self._high + 1 if tension_max > c.tension_ceiling else 0
+        if self._low >= c.tension_cycles:
+            return self.trip("tension_low", f"a cable tension {tension_min:.1f} N below {c.tension_floor} N for "
+                                            f"{self._low} cycles (slack cable)", cycle, t)
+        if self._high >= c.tension_cycles:
+            return self.trip("tension_high", f"a cable tension {tension_max:.1f} N above {c.tension_ceiling} N "
+                                             f"for {self._high} cycles", cycle, t)
+        self._sat_cycles = self._sat_cycles + 1 if n_saturated else 0
+        if self._sat_cycles * self.T >= c.saturation_time:
+            return self.trip("saturation", f"{n_saturated} motor(s) at the torque limit for "
+                                           f"{self._sat_cycles * self.T:.3f} s", cycle, t)
+        if error_norm is not None and error_norm > c.max_error:
+            return self.trip("tracking_error", f"tracking error {error_norm:.3f} above {c.max_error}", cycle, t)
+        self._infeasible = 0 if feasible else self._infeasible + 1
+        if self._infeasible >= c.infeasible_cycles:
+            return self.trip("workspace", f"wrench infeasible for {self._infeasible} cycles: pose outside the "
+                                          f"wrench-closure workspace or tensions beyond bounds", cycle, t)
+        if self._overruns_row >= c.overrun_limit:
+            return self.trip("overruns", f"{self._overruns_row} deadline misses in a row", cycle, t)
+        return None
