@@ -1,0 +1,558 @@
+"""The timed control loop (design.md section 2) with the arming sequence and the safety supervisor.
+
+One cycle, period T:
+  1. wait: real time — sleep to the absolute deadline t0 + k T (monotonic); an overrun is counted and the
+     loop skips to the next deadline, never running two cycles back to back. Lockstep — block until the
+     simulated robot's load-cell frame of this cycle has arrived (sim_robot protocol, docs/sim_robot.md).
+  2. drain every bus without blocking (FrameRouter): load cells, drive feedback, error frames;
+  3. drain the vision socket (our own non-blocking UDP socket, or the Zenoh callback's mailbox) and fuse the
+     newest pose in the estimator, predict q, qdot to this cycle's time;
+  4.-6. controller step (trajectory, outer loop, tension distribution, inner loop, clamp) by lifecycle state;
+  7. send torque frames (+ SYNC);
+  8. supervisor checks; on a fault the safe command starts on the next cycle;
+  9. copy one telemetry sample into the preallocated ring (the telemetry thread publishes it).
+The loop never lets an exception out of a cycle: an unexpected exception is a fault ("exception") and the
+safe sequence runs; every command passes the drivers' clamp to the drive limit.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cdpr_rt.config import ConfigError, Rig
+from cdpr_rt.control.controller import Controller
+from cdpr_rt.control.inner import gearbox_friction
+from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
+from cdpr_rt.model.dynamics import gravity
+from cdpr_rt.runtime.estimator import PoseEstimator
+from cdpr_rt.runtime.ring import Ring, make_sample_dtype
+from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
+
+SYNC_ID = 0x080
+
+
+class RigError(RuntimeError):
+    """The rig cannot start (bad bus plan, trajectory refused, drives not answering); the message says why."""
+
+
+class HoldTrajectory:
+    """Constant pose (graceful stop and hold)."""
+
+    def __init__(self, q):
+        self.q = np.array(q, float)
+        self.duration = math.inf
+
+    def sample(self, t, q, qd, qdd):
+        q[:] = self.q
+        qd[:] = 0.0
+        qdd[:] = 0.0
+
+
+class _Stamped:
+    """Wraps the load-cell consumer to keep the receive timestamp of the newest frame and count frames."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.stamp = 0.0
+        self.frames = 0
+
+    def rx_ids(self):
+        return self.inner.rx_ids()
+
+    def handle(self, bus_name, msg, t):
+        ok = self.inner.handle(bus_name, msg, t)
+        if ok:
+            self.stamp = msg.timestamp
+            self.frames += 1
+        return ok
+
+
+class UdpVisionPoller:
+    """Our own non-blocking UDP socket on 127.0.0.1: drained by the loop each cycle into the mailbox."""
+
+    def __init__(self, mailbox, port: int = 0, host: str = "127.0.0.1"):
+        self.mailbox = mailbox
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self._buf = bytearray(2048)
+
+    def poll(self, now: float) -> int:
+        n = 0
+        while True:
+            try:
+                k = self.sock.recv_into(self._buf)
+            except (BlockingIOError, InterruptedError):
+                return n
+            except OSError:
+                return n
+            self.mailbox.feed(bytes(self._buf[:k]), now)
+            n += 1
+
+    def close(self):
+        self.sock.close()
+
+
+@dataclass
+class CycleStats:
+    capacity: int
+    compute_us: np.ndarray = field(init=False)
+    late_us: np.ndarray = field(init=False)
+    s2c_us: np.ndarray = field(init=False)
+    n: int = 0
+
+    def __post_init__(self):
+        self.compute_us = np.zeros(self.capacity, np.float32)
+        self.late_us = np.zeros(self.capacity, np.float32)
+        self.s2c_us = np.full(self.capacity, np.nan, np.float32)
+
+    def add(self, compute, late, s2c):
+        i = self.n % self.capacity
+        self.compute_us[i] = compute
+        self.late_us[i] = late
+        self.s2c_us[i] = s2c
+        self.n += 1
+
+    def summary(self) -> dict:
+        m = min(self.n, self.capacity)
+        if m == 0:
+            return {}
+        c, la, s = self.compute_us[:m], self.late_us[:m], self.s2c_us[:m]
+        s = s[np.isfinite(s)]
+
+        def pct(a, p):
+            return round(float(np.percentile(a, p)), 1) if a.size else None
+        return {"cycle_median_us": pct(c, 50), "cycle_p99_us": pct(c, 99), "cycle_max_us": pct(c, 100),
+                "wake_late_median_us": pct(la, 50), "wake_late_p99_us": pct(la, 99), "wake_late_max_us": pct(la, 100),
+                "sensor_to_cmd_median_us": pct(s, 50), "sensor_to_cmd_p99_us": pct(s, 99),
+                "sensor_to_cmd_max_us": pct(s, 100)}
+
+
+class Runtime:
+    """The rig program: configure(), arm+run via run(duration), request_stop(); `heartbeat` advances per cycle."""
+
+    def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
+                 vision_port: int | None = None, zenoh_session=None, log=None, status=None,
+                 record_every: int = 10, trajectory=None):
+        self.rig = rig
+        self.lockstep = lockstep
+        self.T = rig.control["period"]
+        self.bus_overrides = bus_overrides or {}
+        self.vision_port = vision_port
+        self.zenoh_session = zenoh_session
+        self.log = log or (lambda msg: print(f"cdpr-rt: {msg}", file=sys.stderr, flush=True))
+        self.status_cb = status
+        self.record_every = record_every
+        self._trajectory = trajectory
+        self.heartbeat = 0
+        self.state = State.CONFIGURED
+        self._stop_requested = False
+        self._stop_reason = ""
+        self.buses = {}
+        self.configured = False
+
+    # ---- configure -----------------------------------------------------------------------------------------
+    def configure(self):
+        from drivers.budget import BudgetError, check_budget, compute_budget
+        from drivers.bus import FrameRouter, open_buses
+        from drivers.drive import make_drives
+        from drivers.loadcell import LoadCells
+        from drivers.vision import PoseMailbox
+
+        rig = self.rig
+        raw = rig.raw
+        if "can" not in raw:
+            raise ConfigError(f"{rig.source}: [can]: missing required table (buses, drives, load cells)")
+        self.safety = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
+        try:
+            self.budget = compute_budget(raw)
+            check_budget(raw, self.budget)
+        except BudgetError as exc:
+            raise RigError(f"{rig.source}: CAN bus budget exceeded:\n{exc}") from None
+        self.trajectory = self._trajectory or make_trajectory(rig)
+        dur = self.trajectory.duration if math.isfinite(self.trajectory.duration) else rig.simulation["duration"]
+        rep = check_trajectory(rig, self.trajectory, duration=dur, dt=0.02)
+        if not rep.ok:
+            raise RigError(f"{rig.source}: {rep}")
+        self.controller = Controller(rig, trajectory=self.trajectory)
+        self.drives = make_drives(raw)
+        self.loadcells = LoadCells(raw)
+        self._lc = _Stamped(self.loadcells)
+        can_cfg = {"buses": {}}
+        for name, cfg in raw["can"]["buses"].items():
+            c = dict(cfg)
+            c.update(self.bus_overrides.get(name, self.bus_overrides.get("*", {})))
+            can_cfg["buses"][name] = c
+        self.buses = open_buses(can_cfg)
+        self.router = FrameRouter(self.buses, [self.drives, self._lc])
+        self.drive_bus_names = sorted(set(raw["can"]["drives"]["buses"]))
+        self.sensor_bus = raw["can"]["loadcells"]["bus"]
+        self._sync_msgs = []
+        if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
+            import can
+            self._sync_msgs = [(b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b""))
+                               for b in self.drive_bus_names]
+        vis = rig.section("vision")
+        self.vision_transport = vis.string("transport", "udp", choices={"udp", "zenoh"})
+        max_age = vis.number("max_age", 0.05, positive=True)
+        self.mailbox = PoseMailbox(max_age=max_age, clock=self.now, dof=rig.dof)
+        self.vision_poller = None
+        self.zenoh_vision = None
+        if self.vision_transport == "udp":
+            port = self.vision_port if self.vision_port is not None else vis.integer("port", 0, min=0, max=65535)
+            self.vision_poller = UdpVisionPoller(self.mailbox, port)
+            self.vision_port = self.vision_poller.port
+        else:
+            if self.zenoh_session is None:
+                raise RigError(f"{rig.source}: [vision] transport = 'zenoh' needs a Zenoh session (telemetry)")
+            from drivers.vision import ZenohPoseReceiver
+            self.zenoh_vision = ZenohPoseReceiver(self.zenoh_session, rig.name, self.mailbox)
+        self.estimator = PoseEstimator(rig.dof, pose_std=vis.number("pose_std", 5e-4, positive=True))
+        self.supervisor = Supervisor(self.safety, self.T)
+        n_params = self.controller.outer.n_params
+        self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
+        self.stats = CycleStats(200_000)
+        self.configured = True
+        self.state = State.CONFIGURED
+        return self
+
+    # ---- clocks --------------------------------------------------------------------------------------------
+    def now(self) -> float:
+        if self.lockstep:
+            return self._k * self.T
+        return time.monotonic()
+
+    def request_stop(self, reason: str = "stop requested"):
+        self._stop_requested = True
+        self._stop_reason = reason
+
+    # ---- main ------------------------------------------------------------------------------------------------
+    def run(self, duration: float | None = None) -> dict:
+        """Arm, run the trajectory for `duration` s (default: trajectory length or the rig's duration), stop."""
+        if not self.configured:
+            self.configure()
+        rig = self.rig
+        self._k = 0
+        dur = duration if duration is not None else (
+            self.trajectory.duration if math.isfinite(self.trajectory.duration) else rig.simulation["duration"])
+        self.duration = float(dur)
+        self.log(f"rig {rig.name}: {rig.dof}-DOF, {rig.n} cables, {'lockstep' if self.lockstep else 'real time'} "
+                 f"at {1 / self.T:.0f} Hz, buses {', '.join(self.buses)}")
+        self.supervisor.transition(State.ARMING, 0.0, "enable drives")
+        self.state = State.ARMING
+        try:
+            self.drives.setup(self.buses, timeout=self._setup_timeout())
+            self.drives.enable(self.buses, timeout=self._setup_timeout())
+        except Exception as exc:  # noqa: BLE001 - drives not answering is a clear start-up error
+            self._shutdown_io()
+            raise RigError(f"drives did not arm: {exc}") from None
+        self.log("drives enabled; ramping to pretension")
+        try:
+            return self._cycles()
+        finally:
+            self._shutdown_io()
+
+    def _setup_timeout(self):
+        return 30.0 if self.lockstep else 3.0
+
+    def _cycles(self) -> dict:
+        rig, T = self.rig, self.T
+        n, dof = rig.n, rig.dof
+        sup = self.supervisor
+        ctrl = self.controller
+        rp = rig.actuator["pulley_radius"]
+        cv, cc, ck = rig.actuator["comp_viscous"], rig.actuator["comp_coulomb"], rig.actuator["friction_tanh"]
+        lc, drives, router, est = self.loadcells, self.drives, self.router, self.estimator
+        tau_cmd = np.zeros(n)
+        tau_hold = np.zeros(n)
+        tau_pre = None
+        phase_t0 = 0.0
+        run_t0 = None
+        q = np.zeros(dof)
+        qdot = np.zeros(dof)
+        e = np.zeros(dof)
+        err_log = []           # (t_run, e_norm) decimated
+        series = {k: [] for k in ("t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", "delta_hat")}
+        tmin_seen, tmax_seen = math.inf, -math.inf
+        e2_sum, e2_n = 0.0, 0
+        misses = 0
+        overruns_total = 0
+        state = State.ARMING
+        t_start_wall = time.monotonic()
+        next_deadline = time.monotonic() + T
+        lc_frames_seen = self._lc.frames
+        last_status = time.monotonic()
+        stop_phase = None      # None | "hold" | "ramp"
+        fault_reported = False
+        ramp_from = np.zeros(n)
+        lockstep_timeout = 30.0
+        clock = time.perf_counter
+        while True:
+            # ---- 1. wait --------------------------------------------------------------------------------------
+            late_us = 0.0
+            overrun = False
+            if self.lockstep:
+                ok = self._wait_lockstep(lc_frames_seen, lockstep_timeout)
+                if not ok:
+                    sup.trip("loadcell_timeout", f"lockstep: no load-cell frame for {lockstep_timeout:.0f} s "
+                                                 "(simulated robot gone?)", self._k, self._k * T)
+                    break
+            else:
+                now = time.monotonic()
+                if now < next_deadline:
+                    time.sleep(max(0.0, next_deadline - now - 50e-6))
+                    while time.monotonic() < next_deadline:
+                        pass
+                now = time.monotonic()
+                late_us = (now - next_deadline) * 1e6
+                if now - next_deadline > T:
+                    skipped = int((now - next_deadline) // T)
+                    misses += skipped
+                    overrun = True
+                    next_deadline += skipped * T
+                    self._k += skipped
+                next_deadline += T
+            c0 = clock()
+            t = self.now()
+            try:
+                # ---- 2.-3. sensors -------------------------------------------------------------------------
+                router.drain(t)
+                lc_frames_seen = self._lc.frames
+                if self.vision_poller is not None:
+                    self.vision_poller.poll(t)
+                p = self.mailbox.take()
+                if p is not None:
+                    est.update(p.capture_time, p.pose)
+                if est.initialised:
+                    qe, qde = est.predict(t)
+                    q[:] = qe
+                    qdot[:] = qde
+                tau_meas = lc.tension
+                omega = drives.omega
+                # ---- 4.-6. command by state ----------------------------------------------------------------
+                state = sup.state
+                if state == State.ARMING:
+                    if tau_pre is None and est.initialised:
+                        J = rig.geometry.structure_matrix(q)
+                        res = ctrl.solver.solve(J, gravity(rig.body, q) * (ctrl.outer.theta_hat[0] / rig.body.mass))
+                        tau_pre = res.tau.copy()
+                        ctrl.solver.reset()
+                        phase_t0 = t
+                    if tau_pre is not None:
+                        s = min(1.0, (t - phase_t0) / self.safety.arm_ramp_time)
+                        tau_cmd[:] = rp * s * tau_pre + gearbox_friction(omega, cv, cc, ck)
+                        if s >= 1.0 and t - phase_t0 >= self.safety.arm_ramp_time + 0.1:
+                            ctrl.reset()
+                            run_t0 = t
+                            sup.transition(State.RUNNING, t, "pretension reached")
+                            self.log(f"pretension reached (tensions {np.array2string(tau_meas, precision=1)} N); "
+                                     f"running {self.duration:.0f} s")
+                    else:
+                        tau_cmd[:] = 0.0
+                        if t > 2.0:
+                            sup.trip("vision_timeout", "no vision pose while arming", self._k, t)
+                elif state == State.RUNNING:
+                    tr = t - run_t0
+                    tm = ctrl.step(tr, q, qdot, tau_meas, omega, T)
+                    tau_cmd[:] = tm
+                    tau_hold[:] = tm
+                    np.subtract(q, ctrl.qd, out=e)
+                    en = math.sqrt(float(e @ e))
+                    if 10.0 <= tr <= 30.0:
+                        e2_sum += en * en
+                        e2_n += 1
+                    tmin_seen = min(tmin_seen, float(tau_meas.min()))
+                    tmax_seen = max(tmax_seen, float(tau_meas.max()))
+                    if self._k % self.record_every == 0:
+                        series["t"].append(tr)
+                        series["q"].append(q.copy())
+                        series["q_des"].append(ctrl.qd.copy())
+                        series["e_norm"].append(en)
+                        series["tau_meas"].append(tau_meas.copy())
+                        series["tau_des"].append(ctrl.tau_d.copy())
+                        series["theta_hat"].append(ctrl.outer.theta_hat.copy())
+                        series["delta_hat"].append(ctrl.outer.delta_hat)
+                    if tr >= self.duration or self._stop_requested:
+                        why = self._stop_reason or f"trajectory done ({self.duration:.0f} s)"
+                        sup.transition(State.STOPPING, t, why)
+                        ctrl.trajectory = HoldTrajectory(ctrl.qd)
+                        stop_phase, phase_t0 = "hold", t
+                elif state == State.STOPPING:
+                    if stop_phase == "hold":
+                        tm = ctrl.step(t - run_t0, q, qdot, tau_meas, omega, T)
+                        tau_cmd[:] = tm
+                        if t - phase_t0 >= self.safety.stop_hold_time:
+                            ramp_from[:] = tm
+                            stop_phase, phase_t0 = "ramp", t
+                    else:
+                        s = max(0.0, 1.0 - (t - phase_t0) / self.safety.ramp_time)
+                        tau_cmd[:] = s * ramp_from
+                        if s <= 0.0:
+                            sup.transition(State.STOPPED, t, "ramped down")
+                elif state == State.FAULT:
+                    if not fault_reported:
+                        fault_reported = True
+                        f = sup.fault
+                        self.log(f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
+                                 f"safe action: {self.safety.fault_action}")
+                        phase_t0 = t
+                        ramp_from[:] = tau_hold
+                        if self.safety.fault_action == "zero":
+                            ramp_from[:] = 0.0
+                            try:
+                                drives.quick_stop(self.buses)
+                            except Exception:  # noqa: BLE001
+                                pass
+                    el = t - phase_t0
+                    if self.safety.fault_action == "hold" and el < self.safety.hold_time:
+                        tau_cmd[:] = ramp_from
+                    else:
+                        s = 0.0 if self.safety.fault_action == "zero" else max(
+                            0.0, 1.0 - (el - self.safety.hold_time) / self.safety.ramp_time)
+                        tau_cmd[:] = s * ramp_from
+                        if s <= 0.0:
+                            break
+                # ---- 7. send ---------------------------------------------------------------------------------
+                if not np.all(np.isfinite(tau_cmd)):
+                    tau_cmd[:] = 0.0
+                    sup.trip("exception", "non-finite torque command", self._k, t)
+                drives.send(self.buses, tau_cmd)
+                for b, m in self._sync_msgs:
+                    try:
+                        self.buses[b].send(m)
+                    except Exception:  # noqa: BLE001
+                        pass
+                sent_wall = time.time()
+                s2c = (sent_wall - self._lc.stamp) * 1e6 if self._lc.stamp else math.nan
+                # ---- 8. supervisor ---------------------------------------------------------------------------
+                if sup.state in (State.RUNNING, State.ARMING, State.STOPPING):
+                    bus_off = next((b for b, v in router.bus_off.items() if v), None)
+                    dfault = None
+                    if np.any(drives.fault):
+                        i = int(np.argmax(drives.fault))
+                        dfault = f"drive of cable {i + 1} reports a fault (status 0x{int(drives.status[i]):04X})"
+                    ctrl_ok = sup.state != State.RUNNING or ctrl.tension is None or ctrl.tension.feasible
+                    sup.check(cycle=self._k, t=t,
+                              vision_age=est.age(t) if est.initialised else None,
+                              loadcell_age=t - float(lc.last_rx.min()),
+                              drive_age=t - float(drives.last_rx.min()),
+                              tension_min=float(tau_meas.min()) if sup.state == State.RUNNING else 1e9,
+                              tension_max=float(tau_meas.max()),
+                              n_saturated=ctrl.n_saturated if sup.state == State.RUNNING else 0,
+                              error_norm=math.sqrt(float(e @ e)) if sup.state == State.RUNNING else None,
+                              feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=overrun)
+            except Exception as exc:  # noqa: BLE001 - the loop never lets an exception out
+                tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
+                sup.trip("exception", f"{type(exc).__name__}: {exc} ({tb})", self._k, t)
+                try:
+                    drives.send(self.buses, np.zeros(n) if self.safety.fault_action == "zero" else tau_hold)
+                except Exception:  # noqa: BLE001
+                    pass
+                s2c = math.nan
+            compute_us = (clock() - c0) * 1e6
+            if overrun:
+                overruns_total += 1
+            self.stats.add(compute_us, late_us, s2c)
+            # ---- 9. telemetry sample -----------------------------------------------------------------------
+            rec = self.ring.push()
+            rec["t"] = t
+            rec["cycle"] = self._k
+            rec["state"] = int(sup.state)
+            rec["q"] = q
+            rec["qdot"] = qdot
+            rec["q_des"] = ctrl.qd
+            rec["e"] = e
+            rec["tau_des"] = ctrl.tau_d
+            rec["tau_meas"] = lc.tension
+            rec["tau_m"] = tau_cmd
+            rec["omega"] = drives.omega
+            rec["theta_hat"] = ctrl.outer.theta_hat
+            rec["delta_hat"] = ctrl.outer.delta_hat
+            rec["cycle_us"] = compute_us
+            rec["wake_late_us"] = late_us
+            rec["overruns"] = overruns_total
+            rec["misses"] = misses
+            rec["faults"] = 1 if sup.fault else 0
+            self.ring.commit()
+            self.heartbeat += 1
+            self._k += 1
+            if sup.state == State.STOPPED:
+                break
+            if self.status_cb is not None and time.monotonic() - last_status > 1.0:
+                last_status = time.monotonic()
+                self.status_cb(self, t - (run_t0 or t), float(np.sqrt(e @ e)), tau_meas)
+        # drives off
+        try:
+            drives.send(self.buses, np.zeros(n))
+            drives.disable(self.buses)
+        except Exception:  # noqa: BLE001
+            pass
+        wall = time.monotonic() - t_start_wall
+        cycles = self.stats.n
+        summ = self.stats.summary()
+        result = {
+            "rms_e_10_30": math.sqrt(e2_sum / e2_n) if e2_n else None,
+            "tau_min": tmin_seen if math.isfinite(tmin_seen) else None,
+            "tau_max": tmax_seen if math.isfinite(tmax_seen) else None,
+            "cycles": cycles,
+            "deadline_miss_ratio": misses / max(1, cycles + misses),
+            "cycle_p99_us": summ.get("cycle_p99_us"),
+            "bus_load": {},
+            "faults": [sup.fault.as_dict()] if sup.fault else [],
+            "state": sup.state.name.lower(),
+            "wall_s": round(wall, 2),
+            "stats": summ,
+            "counters": {"router": self.router.counters, "drives": dict(drives.counters),
+                         "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
+                         "estimator": {"frames": est.frames, "rejected": est.rejected,
+                                       "out_of_order": est.out_of_order},
+                         "telemetry_ring": self.ring.stats()},
+            "events": [(round(a, 4), b, c) for a, b, c in sup.events],
+        }
+        self.series = {k: np.array(v) for k, v in series.items()}
+        return result
+
+    def _wait_lockstep(self, seen: int, timeout: float) -> bool:
+        """Block until a new load-cell frame arrives on the sensor bus (lockstep cycle start)."""
+        bus = self.buses[self.sensor_bus]
+        deadline = time.monotonic() + timeout
+        while self._lc.frames == seen:
+            rem = deadline - time.monotonic()
+            if rem <= 0:
+                return False
+            try:
+                msg = bus.recv(min(rem, 0.5))
+            except Exception:  # noqa: BLE001
+                return False
+            if msg is None:
+                continue
+            self.router.counters[self.sensor_bus]["rx"] += 1
+            if msg.is_error_frame:
+                self.router._error_frame(self.sensor_bus, msg)
+                continue
+            if not self._lc.handle(self.sensor_bus, msg, self.now()):
+                self.router.counters[self.sensor_bus]["unclaimed"] += 1
+        return True
+
+    def _shutdown_io(self):
+        from drivers.bus import close_buses
+        try:
+            close_buses(self.buses)
+        except Exception:  # noqa: BLE001
+            pass
+        if getattr(self, "vision_poller", None) is not None:
+            self.vision_poller.close()
+        if getattr(self, "zenoh_vision", None) is not None:
+            try:
+                self.zenoh_vision.close()
+            except Exception:  # noqa: BLE001
+                pass
