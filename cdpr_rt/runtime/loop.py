@@ -154,6 +154,7 @@ class Runtime:
         self.record_every = record_every
         self._trajectory = trajectory
         self.heartbeat = 0
+        self.events = None  # an EventQueue (telemetry) the loop pushes state changes and faults to
         self.state = State.CONFIGURED
         self._stop_requested = False
         self._stop_reason = ""
@@ -296,6 +297,7 @@ class Runtime:
         ramp_from = np.zeros(n)
         lockstep_timeout = 30.0
         clock = time.perf_counter
+        ev_seen = 0
         while True:
             # ---- 1. wait --------------------------------------------------------------------------------------
             late_us = 0.0
@@ -483,6 +485,10 @@ class Runtime:
             rec["misses"] = misses
             rec["faults"] = 1 if sup.fault else 0
             self.ring.commit()
+            if self.events is not None and len(sup.events) > ev_seen:
+                for ev in sup.events[ev_seen:]:
+                    self.events.push(ev[1], ev[2], t=ev[0])
+                ev_seen = len(sup.events)
             self.heartbeat += 1
             self._k += 1
             if sup.state == State.STOPPED:

@@ -1,0 +1,53 @@
+"""`cdpr-rt run` (the rig program, with the simulated rig when its buses are sim_bus) and `cdpr-rt sim-robot`."""
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub):
+    p = sub.add_parser("run", help="run the 1 kHz controller on a rig (starts the simulated rig for sim_bus rigs)",
+                       description="Arm the drives, ramp to pretension, track the rig's trajectory, stop; "
+                                   "prints a live status line and a summary.")
+    p.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (default config/sim_planar4.toml)")
+    p.add_argument("--duration", type=float, default=None, help="seconds of trajectory (default: the rig's, 30)")
+    p.add_argument("--json", action="store_true", help="end with one JSON line of results")
+    p.add_argument("--lockstep", action="store_true",
+                   help="the simulated robot advances one period per controller cycle (deterministic)")
+    p.add_argument("--ideal", action="store_true", help="simulated sensors without noise, latency or offsets")
+    sim = p.add_mutually_exclusive_group()
+    sim.add_argument("--sim", dest="sim", action="store_true", default=None,
+                     help="start the virtual bus and simulated robot (default when every bus is sim_bus)")
+    sim.add_argument("--no-sim", dest="sim", action="store_false", help="never start the simulated rig")
+    p.add_argument("--out", default=None, help="directory for result.json, series.npz and figures")
+    p.add_argument("--telemetry-port", type=_port, default=None,
+                   help="publish telemetry on tcp/127.0.0.1:PORT (default: the rig's [telemetry])")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.set_defaults(func=_run)
+
+    s = sub.add_parser("sim-robot", help="the simulated robot on the virtual CAN bus (normally started by run)")
+    try:
+        from sim_bus.sim_robot import add_arguments
+    except ImportError:  # not built yet
+        return
+    add_arguments(s)
+    s.set_defaults(func=_sim_robot)
+
+
+def _port(v: str) -> int:
+    try:
+        p = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {v!r}") from None
+    if not 1 <= p <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 1..65535, got {p}")
+    return p
+
+
+def _run(args) -> int:
+    from cdpr_rt.runtime.runner import run_main
+    return run_main(args)
+
+
+def _sim_robot(args) -> int:
+    from sim_bus.sim_robot import main_from_args
+    return main_from_args(args)

@@ -1,0 +1,242 @@
+"""`cdpr-rt run`: the main job. On a rig whose buses are all `sim_bus`, it starts the virtual CAN hub and the
+simulated robot first (the hardware stand-in), then the controller; on a real rig (socketcan) only the
+controller. Prints a live status line, a summary, writes figures, and with --json ends with one JSON line.
+
+Every process it starts is stopped by PID in a finally block, also on failure or Ctrl-C.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cdpr_rt.config import ConfigError, load_rig
+
+
+def _log(msg):
+    print(f"cdpr-rt: {msg}", file=sys.stderr, flush=True)
+
+
+def uses_sim_bus(rig) -> bool:
+    buses = rig.raw.get("can", {}).get("buses", {})
+    return bool(buses) and all(isinstance(b, dict) and b.get("interface") == "sim_bus" for b in buses.values())
+
+
+class SimRig:
+    """The hub and the simulated robot, as child processes."""
+
+    def __init__(self, rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None):
+        self.rig_path = str(rig_path)
+        self.rig = rig
+        self.lockstep = lockstep
+        self.ideal = ideal
+        self.dir = Path(workdir or tempfile.mkdtemp(prefix="cdpr-rt-"))
+        self.socket = str(self.dir / "hub.sock")
+        self.status_file = str(self.dir / "sim_robot.json")
+        self.hub = None
+        self.robot = None
+
+    def start_hub(self):
+        from sim_bus.hub import start_hub_process
+        specs = []
+        for name, b in self.rig.raw["can"]["buses"].items():
+            spec = f"{b.get('channel', name)}:{int(b.get('bitrate', 1_000_000))}"
+            if b.get("fd"):
+                spec += f":{int(b.get('data_bitrate', 5_000_000))}"
+            specs.append(spec)
+        self.hub = start_hub_process(self.socket, specs, mode="instant" if self.lockstep else "realtime")
+        return self
+
+    def bus_overrides(self) -> dict:
+        return {"*": {"socket_path": self.socket}}
+
+    def start_robot(self, vision_port: int, extra=()):
+        cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket", self.socket,
+               "--mode", "lockstep" if self.lockstep else "realtime", "--vision-port", str(vision_port),
+               "--status-file", self.status_file, *extra]
+        if self.ideal:
+            cmd.append("--ideal")
+        self.robot = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        return self
+
+    def wait_ready(self, timeout: float = 60.0) -> None:
+        """The simulated robot is up when its drives answer; we wait for its status file's ready flag."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.robot is not None and self.robot.poll() is not None:
+                raise RuntimeError(f"the simulated robot exited with code {self.robot.returncode} during start-up")
+            try:
+                st = json.loads(Path(self.status_file).read_text())
+                if st.get("ready"):
+                    return
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.05)
+        raise RuntimeError(f"the simulated robot was not ready within {timeout:.0f} s")
+
+    def robot_status(self) -> dict:
+        try:
+            return json.loads(Path(self.status_file).read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def bus_load(self) -> dict:
+        from sim_bus.control import HubControl
+        out = {}
+        try:
+            hc = HubControl(self.socket)
+            for name, b in self.rig.raw["can"]["buses"].items():
+                st = hc.stats(b.get("channel", name))
+                load = st.get("load", st.get("load_cumulative"))
+                out[name] = round(float(load), 4) if load is not None else None
+            hc.close()
+        except Exception as exc:  # noqa: BLE001 - a summary without loads is still a summary
+            _log(f"bus load unavailable: {exc}")
+        return out
+
+    def stop(self):
+        from sim_bus.hub import stop_hub_process
+        if self.robot is not None and self.robot.poll() is None:
+            self.robot.send_signal(signal.SIGTERM)
+            try:
+                self.robot.wait(10)
+            except subprocess.TimeoutExpired:
+                self.robot.kill()
+                self.robot.wait(5)
+        if self.hub is not None:
+            stop_hub_process(self.hub)
+            self.hub = None
+
+
+def status_line(rt, t_run, e_norm, tau):
+    st = rt.supervisor.state.name.lower()
+    s = rt.stats.summary()
+    print(f"\r[{st:8s}] t = {t_run:6.1f} s  |e| = {e_norm * 1000:7.2f} mm  tau = "
+          f"{' '.join(f'{x:6.1f}' for x in tau)} N  cycle p99 {s.get('cycle_p99_us') or 0:6.0f} us ",
+          end="", file=sys.stderr, flush=True)
+
+
+def run_main(args) -> int:
+    from cdpr_rt.runtime.loop import RigError, Runtime
+    try:
+        rig = load_rig(args.rig)
+    except ConfigError as exc:
+        print(f"cdpr-rt run: {exc}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not (0 < args.duration <= 24 * 3600):
+        print("cdpr-rt run: --duration must be in (0, 86400] seconds", file=sys.stderr)
+        return 2
+    sim = uses_sim_bus(rig) if args.sim is None else args.sim
+    simrig = None
+    tele = None
+    rt = None
+    try:
+        overrides = {}
+        if sim:
+            simrig = SimRig(args.rig, rig, lockstep=args.lockstep, ideal=args.ideal).start_hub()
+            overrides = simrig.bus_overrides()
+            _log(f"virtual CAN hub up ({simrig.socket}), {len(rig.raw['can']['buses'])} buses")
+        rt = Runtime(rig, lockstep=args.lockstep, bus_overrides=overrides,
+                     status=None if args.quiet else status_line)
+        try:
+            rt.configure()
+        except (ConfigError, RigError, ValueError) as exc:
+            print(f"cdpr-rt run: {exc}", file=sys.stderr)
+            return 2
+        if sim:
+            simrig.start_robot(rt.vision_port)
+            simrig.wait_ready()
+            _log("simulated robot up")
+        if args.telemetry_port is not None or rig.raw.get("telemetry"):
+            tele = _start_telemetry(rig, rt, args)
+        result = rt.run(args.duration)
+        if not args.quiet:
+            print("", file=sys.stderr)
+        if simrig is not None:
+            result["bus_load"] = simrig.bus_load()
+            result["sim_robot"] = simrig.robot_status()
+        else:
+            result["bus_load"] = {b: round(v.load, 4) for b, v in rt.budget.items()}
+        if tele is not None:
+            result["telemetry"] = tele.counters() if hasattr(tele, "counters") else {}
+    except RigError as exc:
+        print(f"\ncdpr-rt run: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        if rt is not None:
+            rt.request_stop("interrupted")
+        print("\ncdpr-rt run: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if tele is not None:
+            try:
+                tele.stop()
+            except Exception:  # noqa: BLE001
+                pass
+        if simrig is not None:
+            simrig.stop()
+    _summary(result)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "result.json").write_text(json.dumps(result, indent=2, default=_json_default))
+        if len(rt.series.get("t", [])):
+            from cdpr_rt.sim.plots import make_figures
+            files = make_figures(rt.series, out, prefix="run_", title=rig.name)
+            np.savez_compressed(out / "series.npz", **rt.series)
+            _log(f"wrote {out / 'result.json'} and {len(files)} figures in {out}")
+    if args.json:
+        keys = ("rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us", "bus_load",
+                "faults")
+        print(json.dumps({k: result.get(k) for k in keys}, default=_json_default))
+    return 0 if not result["faults"] else 3
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def _summary(r):
+    def f(x, fmt):
+        return "n/a" if x is None else fmt.format(x)
+    s = r.get("stats", {})
+    lines = [
+        f"state {r['state']}, {r['cycles']} cycles in {r['wall_s']} s, deadline misses "
+        f"{r['deadline_miss_ratio'] * 100:.3f} %",
+        f"tracking: rms |e| over 10-30 s {f(r['rms_e_10_30'], '{:.4f}')} m; tensions "
+        f"{f(r['tau_min'], '{:.1f}')} .. {f(r['tau_max'], '{:.1f}')} N",
+        f"cycle compute median {s.get('cycle_median_us')} us, p99 {s.get('cycle_p99_us')} us; wake-up late p99 "
+        f"{s.get('wake_late_p99_us')} us; sensor-to-command p99 {s.get('sensor_to_cmd_p99_us')} us",
+        "bus load: " + ", ".join(f"{k} {v * 100:.1f} %" for k, v in r.get("bus_load", {}).items() if v is not None),
+        "faults: " + ("none" if not r["faults"] else "; ".join(f"{x['trigger']}: {x['reason']}" for x in r["faults"])),
+    ]
+    print("summary:\n  " + "\n  ".join(lines), file=sys.stderr, flush=True)
+
+
+def _start_telemetry(rig, rt, args):
+    try:
+        from cdpr_rt.telemetry.publisher import TelemetryThread, settings_from_rig
+    except ImportError:
+        return None
+    st = settings_from_rig(rig.raw)
+    sess = dict(st["session"])
+    if args.telemetry_port is not None:
+        sess["listen"] = [f"tcp/127.0.0.1:{args.telemetry_port}"]
+    th = TelemetryThread(rt.ring, rig.name, sess, st["rates"] or None,
+                         config={"rig": rig.name, "source": rig.source})
+    th.start()
+    rt.events = th.events
+    _log(f"telemetry on {sess.get('listen')}")
+    return th
