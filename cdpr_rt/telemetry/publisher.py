@@ -63,6 +63,12 @@ class EventQueue:
         return max(0, self.pushed - self.popped - len(self._q))
 
 
+def _matching(pub) -> bool:
+    # zenoh-python 1.x returns a MatchingStatus object (always truthy) despite the stub saying bool
+    ms = pub.matching_status
+    return bool(getattr(ms, "matching", ms))
+
+
 def _f(x):
     x = float(x)
     return x if math.isfinite(x) else None
@@ -186,11 +192,12 @@ class TelemetryThread(threading.Thread):
         """Block (the caller, not the loop) until a subscriber matches ``cdpr/<rig>/<key>``."""
         pub = {"state": self._pub_state, "stats": self._pub_stats, "events": self._pub_events}[key]
         end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if pub.matching_status:
+        while True:
+            if _matching(pub):
                 return True
+            if time.monotonic() >= end:
+                return False
             time.sleep(0.01)
-        return bool(pub.matching_status)
 
     # ---- counters ------------------------------------------------------------------------------------------
     @property
