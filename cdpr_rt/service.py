@@ -273,8 +273,14 @@ def load_factory(spec: str):
 
 
 def load_rig(path) -> dict:
-    with open(path, "rb") as fh:
-        return tomllib.load(fh)
+    """The rig file as a dict (with `extends` merged, cdpr_rt.config.read_rig_dict); its path under __source__."""
+    from cdpr_rt.config import ConfigError, read_rig_dict
+    try:
+        d = read_rig_dict(path)
+    except ConfigError as exc:
+        raise OSError(str(exc)) from None
+    d["__source__"] = str(path)
+    return d
 
 
 def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, stop_event=None,

@@ -142,7 +142,7 @@ class Runtime:
 
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
                  vision_port: int | None = None, zenoh_session=None, log=None, status=None,
-                 record_every: int = 10, trajectory=None):
+                 record_every: int = 10, trajectory=None, commands=None):
         self.rig = rig
         self.lockstep = lockstep
         self.T = rig.control["period"]
@@ -153,6 +153,11 @@ class Runtime:
         self.status_cb = status
         self.record_every = record_every
         self._trajectory = trajectory
+        # command channel (telemetry.command.CommandChannel), off unless the rig enables it: with it on, the
+        # robot holds its pose after arming until a "start" command, and "trajectory" uploads replace the next run
+        self.commands = commands if commands is not None and getattr(commands, "enabled", False) else None
+        self.pending_trajectory = None
+        self.holding = False
         self.heartbeat = 0
         self.events = None  # an EventQueue (telemetry) the loop pushes state changes and faults to
         self.state = State.CONFIGURED
@@ -231,6 +236,36 @@ class Runtime:
         if self.lockstep:
             return self._k * self.T
         return time.monotonic()
+
+    def validate_trajectory(self, t, q):
+        """Command-channel validator: (ok, message) for time-stamped poses, checked like the rig's trajectory."""
+        from cdpr_rt.control.trajectory import SplineTrajectory, TrajectoryError
+        try:
+            tr = SplineTrajectory(t, q)
+        except TrajectoryError as exc:
+            return False, str(exc)
+        if tr.dof != self.rig.dof:
+            return False, f"poses have {tr.dof} coordinates, the rig has {self.rig.dof}"
+        rep = check_trajectory(self.rig, tr, duration=tr.duration, dt=0.01)
+        return rep.ok, str(rep)
+
+    def _handle_command(self, cmd, t, q):
+        from cdpr_rt.control.trajectory import SplineTrajectory
+        ctrl = self.controller
+        if cmd.kind == "stop":
+            self.request_stop(cmd.args.get("reason") or "stop command")
+        elif cmd.kind == "trajectory":
+            self.pending_trajectory = SplineTrajectory(cmd.t, cmd.q)
+            self.log(f"trajectory of {len(cmd.t)} poses, {cmd.t[-1]:.1f} s accepted (command {cmd.id})")
+        elif cmd.kind == "start" and self.holding and self.supervisor.state == State.RUNNING:
+            traj = self.pending_trajectory or self.trajectory
+            self.pending_trajectory = None
+            ctrl.trajectory = traj
+            self.duration = traj.duration if math.isfinite(traj.duration) else self.duration
+            self.holding = False
+            self.log(f"start command {cmd.id}: running {self.duration:.1f} s")
+            return True
+        return False
 
     def request_stop(self, reason: str = "stop requested"):
         self._stop_requested = True
@@ -355,6 +390,9 @@ class Runtime:
                         if s >= 1.0 and t - phase_t0 >= self.safety.arm_ramp_time + 0.1:
                             ctrl.reset()
                             run_t0 = t
+                            if self.commands is not None:
+                                self.holding = True
+                                ctrl.trajectory = HoldTrajectory(q)
                             sup.transition(State.RUNNING, t, "pretension reached")
                             self.log(f"pretension reached (tensions {np.array2string(tau_meas, precision=1)} N); "
                                      f"running {self.duration:.0f} s")
@@ -363,6 +401,11 @@ class Runtime:
                         if t > 2.0:
                             sup.trip("vision_timeout", "no vision pose while arming", self._k, t)
                 elif state == State.RUNNING:
+                    if self.commands is not None:
+                        cmd = self.commands.poll()
+                        if cmd is not None and self._handle_command(cmd, t, q):
+                            run_t0 = t
+                            ctrl.reset()
                     tr = t - run_t0
                     tm = ctrl.step(tr, q, qdot, tau_meas, omega, T)
                     tau_cmd[:] = tm
@@ -383,7 +426,7 @@ class Runtime:
                         series["tau_des"].append(ctrl.tau_d.copy())
                         series["theta_hat"].append(ctrl.outer.theta_hat.copy())
                         series["delta_hat"].append(ctrl.outer.delta_hat)
-                    if tr >= self.duration or self._stop_requested:
+                    if (tr >= self.duration and not self.holding) or self._stop_requested:
                         why = self._stop_reason or f"trajectory done ({self.duration:.0f} s)"
                         sup.transition(State.STOPPING, t, why)
                         ctrl.trajectory = HoldTrajectory(ctrl.qd)

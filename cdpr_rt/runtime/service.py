@@ -1,0 +1,80 @@
+"""The runtime as the systemd service runs it (`cdpr-rt service`): configure() in the foreground, the loop in a
+thread after start(), request_stop() for the graceful stop (hold, ramp down, disable), `heartbeat` advancing once
+per control cycle for the watchdog, `state` as a lower-case name.
+
+With `[telemetry] command_channel = true` the service arms, holds, and waits for start / stop / trajectory
+commands over Zenoh (validated before they are accepted); with it off it runs the configured trajectory once.
+"""
+from __future__ import annotations
+
+import threading
+
+from cdpr_rt.config import parse_rig
+
+
+class ServiceRuntime:
+    def __init__(self, rig_cfg: dict):
+        source = rig_cfg.pop("__source__", "<rig>") if isinstance(rig_cfg, dict) else "<rig>"
+        self.rig = parse_rig(rig_cfg, source)
+        self.rt = None
+        self.tele = None
+        self.result = None
+        self.error = None
+        self._thread = None
+
+    @property
+    def heartbeat(self) -> int:
+        return self.rt.heartbeat if self.rt is not None else 0
+
+    @property
+    def state(self) -> str:
+        if self.error is not None:
+            return "fault"
+        if self.rt is None or not getattr(self.rt, "configured", False):
+            return "configured"
+        return self.rt.supervisor.state.name.lower()
+
+    def configure(self):
+        from cdpr_rt.runtime.loop import Runtime
+        from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
+        raw = self.rig.raw
+        enabled = command_channel_enabled(raw)
+        commands = CommandChannel(enabled=enabled, dof=self.rig.dof)
+        self.rt = Runtime(self.rig, commands=commands)
+        self.rt.configure()
+        commands.validator = self.rt.validate_trajectory
+        if raw.get("telemetry") is not None:
+            from cdpr_rt.telemetry.publisher import TelemetryThread, settings_from_rig
+            st = settings_from_rig(raw)
+            self.tele = TelemetryThread(self.rt.ring, self.rig.name, st["session"], st["rates"] or None,
+                                        config={"rig": self.rig.name, "source": self.rig.source},
+                                        commands=commands)
+            self.tele.start()
+            self.rt.events = self.tele.events
+
+    def _main(self):
+        try:
+            self.result = self.rt.run()
+        except Exception as exc:  # noqa: BLE001 - reported through state and the log
+            self.error = exc
+        finally:
+            if self.tele is not None:
+                self.tele.stop()
+
+    def start(self):
+        self._thread = threading.Thread(target=self._main, name="cdpr-rt-loop", daemon=True)
+        self._thread.start()
+
+    def request_stop(self):
+        if self.rt is not None:
+            self.rt.request_stop("service stop (SIGTERM/SIGINT)")
+
+    def wait(self, timeout):
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
+
+def make_runtime(rig_cfg: dict) -> ServiceRuntime:
+    return ServiceRuntime(rig_cfg)
