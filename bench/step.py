@@ -23,9 +23,23 @@ from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.control.controller import Controller  # noqa: E402
 
 
-def bench_case(rig_file: str, solver: str, steps: int) -> dict:
+def _use_numpy_reference(ctrl):
+    """The straightforward vectorised laws (what the scalar fast paths replace), for the ratio."""
+    geo = ctrl.rig.geometry
+    ctrl.outer.step = ctrl.outer.step_reference
+    ctrl.inner.step = ctrl.inner.step_reference
+
+    def structure(q, out=None):
+        out[:] = -(geo.jacobian_bar(q) @ geo.upsilon(q)).T
+        return out
+    geo.structure_matrix = structure
+
+
+def bench_case(rig_file: str, solver: str, steps: int, reference: bool = False) -> dict:
     rig = load_rig(ROOT / "config" / rig_file)
     ctrl = Controller(rig, solver=solver)
+    if reference:
+        _use_numpy_reference(ctrl)
     T = rig.control["period"]
     rng = np.random.default_rng(0)
     # realistic inputs: poses near the trajectory, tensions near a feasible distribution
@@ -72,6 +86,11 @@ def main(argv=None) -> int:
         out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
         print(f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
               f"   ({args.steps} steps)", flush=True)
+    ref = bench_case("paper_planar4.toml", "closed_form", args.steps, reference=True)
+    out["planar4_cf_numpy_reference"] = {"median_us": ref["median_us"], "p99_us": ref["p99_us"]}
+    print(f"{'planar4_cf, vectorised numpy laws (reference)':12s}: median {ref['median_us']:.1f} us, p99 "
+          f"{ref['p99_us']:.1f} us; fast path is {ref['median_us'] / out['planar4_cf']['median_us']:.2f}x faster "
+          f"at the median, {ref['p99_us'] / out['planar4_cf']['p99_us']:.2f}x at p99 (same run)")
     print("targets (planar4): closed form p99 <= 50 us, QP p99 <= 150 us")
     if args.json:
         print(json.dumps(out))

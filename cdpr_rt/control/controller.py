@@ -43,6 +43,7 @@ class Controller:
         else:
             self.inner = make_inner_loop(rig)
         self.inner_kind = inner or rig.control["inner"]
+        self.inner.limit = rig.actuator["max_torque"]
         self.trajectory = trajectory if trajectory is not None else make_trajectory(rig)
         self.max_torque = rig.actuator["max_torque"]
         self.qd = np.zeros(rig.dof)
@@ -71,12 +72,10 @@ class Controller:
         self.tension = res
         tau_d = self.tau_d
         tau_d[:] = res.tau
-        tm = self.inner.step(tau_meas, tau_d, omega, dt)
-        lim = self.max_torque
-        np.minimum(tm, lim, out=self.tau_m)
-        np.maximum(self.tau_m, -lim, out=self.tau_m)
-        self.n_saturated = int(np.count_nonzero(self.tau_m != tm))
-        return self.tau_m
+        tm = self.inner.step(tau_meas, tau_d, omega, dt)  # clamped to the drive limit by the inner loop
+        self.n_saturated = self.inner.n_saturated
+        self.tau_m = tm
+        return tm
 
 
 class _RigView:

@@ -62,6 +62,8 @@ class RiseInnerLoop:
         self.chi = np.zeros(n)
         self._tg = np.zeros(n)
         self._sg = np.zeros(n)
+        self.limit = math.inf  # |tau_m| clamp (the drive limit), set by the controller
+        self.n_saturated = 0
         self._cv_l = self.cv.tolist()
         self._cc_l = self.cc.tolist()
         self._out_l = [0.0] * n
@@ -91,6 +93,8 @@ class RiseInnerLoop:
         cv, cc = self._cv_l, self._cc_l
         out = self._out_l
         tanh = math.tanh
+        lim = self.limit
+        sat = 0
         for i in range(self.n):
             e = tm[i] - td[i]
             sg = 1.0 if e > 0 else (-1.0 if e < 0 else 0.0)
@@ -98,10 +102,14 @@ class RiseInnerLoop:
             chi = ks1 * (e - e0[i]) + nu[i]
             X[i] += dt * chi
             w = om[i]
-            out[i] = rp * td[i] + cv[i] * w + cc[i] * tanh(k * w) - X[i]
+            v = rp * td[i] + cv[i] * w + cc[i] * tanh(k * w) - X[i]
+            if v > lim:
+                v, sat = lim, sat + 1
+            elif v < -lim:
+                v, sat = -lim, sat + 1
+            out[i] = v
+        self.n_saturated = sat
         self.tau_m[:] = out
-        self.nu[:] = nu
-        self.X[:] = X
         return self.tau_m
 
     def step_reference(self, tau_meas, tau_d, omega, dt: float) -> np.ndarray:
@@ -124,6 +132,13 @@ class RiseInnerLoop:
         np.multiply(tau_d, self.rp, out=out)
         out += self._tg
         out -= self.X
+        return self._clamp(out)
+
+    def _clamp(self, out):
+        lim = self.limit
+        self.n_saturated = int(np.count_nonzero(np.abs(out) > lim))
+        if self.n_saturated:
+            np.clip(out, -lim, lim, out=out)
         return out
 
 
@@ -141,6 +156,8 @@ class PidInnerLoop:
         self.tau_m = np.zeros(n)
         self.e = np.zeros(n)
         self._tg = np.zeros(n)
+        self.limit = math.inf
+        self.n_saturated = 0
         self.reset()
 
     def reset(self):
@@ -164,7 +181,7 @@ class PidInnerLoop:
         np.multiply(tau_d, self.rp, out=out)
         out += self._tg
         out -= self.rp * (self.kp * e + self.ki * self.i + self.kd * self.d)
-        return out
+        return RiseInnerLoop._clamp(self, out)
 
 
 def make_inner_loop(rig) -> RiseInnerLoop | PidInnerLoop:
