@@ -1,0 +1,975 @@
+"""The simulated robot: a process that stands in for the rig hardware on the sim_bus virtual CAN bus.
+
+It integrates the true plant (:class:`cdpr_rt.sim.plant.Plant`, the rig's ``[plant]`` parameters) and speaks
+the rig's own protocols: one emulated drive per winch (CiA 402 or ODrive CANSimple, ``[can.drives]`` nodes,
+buses and winding signs), one load-cell amplifier (``[can.loadcells]``), and a vision feed (UDP datagrams to
+127.0.0.1 or Zenoh).  Two modes:
+
+* ``lockstep``: driven by the controller's SYNC frames, one period ``[control].period`` per round,
+  deterministic;
+* ``realtime``: paced by its own 1 kHz monotonic clock.
+
+The exact handshake, the control channel (fault hooks) and the status file are described in
+docs/sim_robot.md.  Entry points: :func:`run_sim_robot`, :func:`main` / :func:`add_arguments` (the CLI
+``cdpr-rt sim-robot``), :class:`SimRobotControl` (control-channel client for tests).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import select
+import signal
+import socket
+import struct
+import sys
+import threading
+import time
+from collections import deque
+
+import can
+import numpy as np
+
+from drivers.vision import encode_pose
+from sim_bus.devices import _FMT, Cia402Device, LoadCellAmp, ODriveAxisDevice, _msg
+
+log = logging.getLogger("sim_robot")
+
+SYNC_ID = 0x080
+CTL_SUFFIX = ".simctl"
+ODRIVE_STATE_CMDS = (0x02, 0x07, 0x0B, 0x18)   # Estop, Set_Axis_State, Set_Controller_Mode, Clear_Errors
+DEFAULT_CIA_FAULT = 0x2310                      # CiA 402: continuous over-current
+DEFAULT_ODRIVE_FAULT = 0x00000800               # any non-zero axis_error is a fault for the controller
+EPS = 1e-9
+
+
+def ctl_path(socket_path: str) -> str:
+    """The control-channel socket of the sim robot serving hub ``socket_path``."""
+    return os.fspath(socket_path) + CTL_SUFFIX
+
+
+# =============================================================================================================
+# devices with the lockstep hooks
+# =============================================================================================================
+
+class SimCia402Device(Cia402Device):
+    """Cia402Device whose SYNC can be split in two (lockstep): :meth:`on_frame` of a SYNC applies the latched
+    RPDOs (the torque of this cycle) and the synchronous TPDOs are produced later by :meth:`sync_frames`,
+    after the plant has advanced, so they carry the state at the start of the controller's next cycle."""
+
+    defer_tpdo = False
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.sync_pending = False
+
+    def _on_sync(self):
+        if not self.defer_tpdo:
+            return super()._on_sync()
+        self.sync_count += 1
+        for k in list(self._latched):
+            if self._get(0x1400 + k, 2) <= 0xF0:
+                self._apply_rpdo(k)
+        self.sync_pending = True
+        return []
+
+    def sync_frames(self) -> list[can.Message]:
+        """The synchronous TPDOs of the last SYNC (deferred mode), from the present actual values."""
+        if not self.sync_pending:
+            return []
+        self.sync_pending = False
+        self._update_actuals()
+        out = []
+        for k in range(4):
+            cob = self._get(0x1800 + k, 1)
+            ttype = self._get(0x1800 + k, 2)
+            if cob & 0x80000000 or not 1 <= ttype <= 240 or self.sync_count % ttype:
+                continue
+            mapping = self._mapping(0x1A00 + k)
+            fmt = "<" + "".join(_FMT[t][1] for _, _, t in mapping)
+            out.append(_msg(cob & 0x7FF, struct.pack(fmt, *(self._get(i, s) for i, s, _ in mapping))))
+        return out
+
+    @property
+    def is_enabled(self) -> bool:
+        return self.state == "OPERATION ENABLED" and self._get(0x6061) == 10
+
+    def fault(self, code: int | None = None) -> list[can.Message]:
+        return self.inject_fault(DEFAULT_CIA_FAULT if code is None else int(code))
+
+    def describe(self) -> str:
+        return f"{self.state} nmt=0x{self.nmt:02X}"
+
+
+class SimODriveAxis(ODriveAxisDevice):
+    """ODriveAxisDevice plus :meth:`status_frames` (heartbeat + encoder estimate at once, lockstep set-up)."""
+
+    def status_frames(self) -> list[can.Message]:
+        return [self._heartbeat(), self._encoder()]
+
+    @property
+    def is_enabled(self) -> bool:
+        return self.axis_state == 8 and not self.axis_error and self.control_mode == 1
+
+    def fault(self, code: int | None = None) -> list[can.Message]:
+        return self.inject_error(DEFAULT_ODRIVE_FAULT if code is None else int(code))
+
+    def describe(self) -> str:
+        return f"axis_state={self.axis_state} axis_error=0x{self.axis_error:08X} control_mode={self.control_mode}"
+
+
+# =============================================================================================================
+# fast planar plant step (same equations as Plant.advance, scalar floats)
+# =============================================================================================================
+
+class _PlanarStepper:
+    """RK4 of :meth:`cdpr_rt.sim.plant.Plant.advance` for the planar plant in plain floats (numpy call overhead
+    dominates 3 x 4 arrays): identical equations, checked against Plant.advance by a test."""
+
+    def __init__(self, plant):
+        g = plant.geometry
+        self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1])) for a, b in zip(g.A, g.B)]
+        self.n = len(self.pts)
+        self.rp = float(plant.rp)
+        self.fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
+        self.fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
+        self.fk = float(plant.fk)
+        b = plant.body
+        self.inv_m = [1.0 / b.mass, 1.0 / b.mass, 1.0 / float(b.inertia[0])]
+        self.G = [0.0, b.mass * b.gravity, 0.0]
+        self.bv = [float(v) for v in b.viscous]
+        self.bc = [float(v) for v in b.coulomb]
+        self.beps = float(b.coulomb_eps)
+        self.dist = [float(v) for v in np.broadcast_to(plant.dist_amp, (3,))]
+        self.dist_w = float(plant.dist_w)
+
+    def deriv(self, t, q, v, tau_m):
+        x, y, phi = q
+        vx, vy, vphi = v
+        c, s_ = math.cos(phi), math.sin(phi)
+        fx = fy = mz = 0.0
+        rp, fv, fc, fk = self.rp, self.fv, self.fc, self.fk
+        for i, (ax, ay, bx0, by0) in enumerate(self.pts):
+            bx = bx0 * c - by0 * s_
+            by = bx0 * s_ + by0 * c
+            sx = bx + x - ax
+            sy = by + y - ay
+            inv = 1.0 / math.sqrt(sx * sx + sy * sy)
+            ux, uy = sx * inv, sy * inv
+            j0, j1, j2 = -ux, -uy, by * ux - bx * uy
+            omega = (j0 * vx + j1 * vy + j2 * vphi) / rp          # -ldot / rp, ldot = -J^T qd
+            tau = (tau_m[i] - (fv[i] * omega + fc[i] * math.tanh(fk * omega))) / rp
+            if tau > 0.0:
+                fx += j0 * tau
+                fy += j1 * tau
+                mz += j2 * tau
+        sd = math.sin(self.dist_w * t)
+        d, G, bv, bc, eps, im = self.dist, self.G, self.bv, self.bc, self.beps, self.inv_m
+        ax_ = (fx - sd * d[0] - G[0] - bv[0] * vx - bc[0] * math.tanh(vx / eps)) * im[0]
+        ay_ = (fy - sd * d[1] - G[1] - bv[1] * vy - bc[1] * math.tanh(vy / eps)) * im[1]
+        aphi = (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * math.tanh(vphi / eps)) * im[2]
+        return ax_, ay_, aphi
+
+    def advance(self, plant, tau_m, duration: float) -> None:
+        tm = [float(v) for v in tau_m]
+        plant.tau_m = np.array(tm)
+        steps = max(1, int(round(duration / plant.dt)))
+        h = duration / steps
+        q = plant.q.tolist()
+        v = plant.qd.tolist()
+        t = plant.t
+        f = self.deriv
+        for _ in range(steps):
+            a1 = f(t, q, v, tm)
+            q2 = [q[j] + h / 2 * v[j] for j in range(3)]
+            v2 = [v[j] + h / 2 * a1[j] for j in range(3)]
+            a2 = f(t + h / 2, q2, v2, tm)
+            q3 = [q[j] + h / 2 * v2[j] for j in range(3)]
+            v3 = [v[j] + h / 2 * a2[j] for j in range(3)]
+            a3 = f(t + h / 2, q3, v3, tm)
+            q4 = [q[j] + h * v3[j] for j in range(3)]
+            v4 = [v[j] + h * a3[j] for j in range(3)]
+            a4 = f(t + h, q4, v4, tm)
+            q = [q[j] + h / 6 * (v[j] + 2 * v2[j] + 2 * v3[j] + v4[j]) for j in range(3)]
+            v = [v[j] + h / 6 * (a1[j] + 2 * a2[j] + 2 * a3[j] + a4[j]) for j in range(3)]
+            t += h
+        plant.q, plant.qd, plant.t = np.array(q), np.array(v), t
+        plant.measure()
+
+
+# =============================================================================================================
+# the simulated robot
+# =============================================================================================================
+
+def _sim_cfg(rig) -> dict:
+    sr = rig.raw.get("sim_robot", {}) or {}
+    if not isinstance(sr, dict):
+        raise ValueError(f"{rig.source}: [sim_robot] must be a table")
+    return sr
+
+
+class SimRobot:
+    """One simulated robot on the hub at ``socket_path``; :meth:`run` serves it until stopped.
+
+    Construct, then ``open()``, ``run(...)``, ``close()`` (or use :func:`run_sim_robot`)."""
+
+    def __init__(self, rig, *, socket_path, mode: str = "lockstep", vision_port: int | None = None,
+                 zenoh_connect=None, ideal: bool | None = None, barrier_timeout: float = 0.05,
+                 fast_plant: bool = True):
+        from cdpr_rt.config import load_rig
+        from cdpr_rt.model.dynamics import gravity
+        from cdpr_rt.sim.plant import Plant
+        from drivers.drive import axis_configs
+
+        if not hasattr(rig, "raw"):
+            rig = load_rig(rig)
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', got {mode!r}")
+        self.rig = rig
+        self.raw = rig.raw
+        self.mode = mode
+        self.lockstep = mode == "lockstep"
+        self.socket_path = os.fspath(socket_path)
+        self.T = float(rig.control["period"])
+        self.barrier_timeout = float(barrier_timeout)
+        sr = _sim_cfg(rig)
+        self.ideal = bool(sr.get("ideal", False)) if ideal is None else bool(ideal)
+        self.vision_rate = float(sr.get("vision_rate", self.raw.get("vision", {}).get("rate_hz", 200.0)))
+        self.vision_latency = 0.0 if self.ideal else float(sr.get("vision_latency", 0.0))
+        self.vision_noise = 0.0 if self.ideal else float(sr.get("vision_noise", 0.0))
+        self.loadcell_noise = 0.0 if self.ideal else float(sr.get("loadcell_noise", 0.0))
+        off = sr.get("loadcell_offset", list(rig.plant.get("loadcell_offset", np.zeros(rig.n))))
+        off = np.broadcast_to(np.asarray(off, float), (rig.n,)).copy()
+        self.loadcell_offset = np.zeros(rig.n) if self.ideal else off
+        self.rng = np.random.default_rng(int(sr.get("seed", int(rig.plant.get("seed", 7)) + 1)))
+
+        # plant, frozen on the fixture at q0 until released
+        self.plant = Plant(rig)
+        self.q0 = self.plant.q.copy()
+        self.G = gravity(self.plant.body, self.plant.q)
+        self.stepper = _PlanarStepper(self.plant) if (fast_plant and rig.dof == 3) else None
+        self.frozen = True
+        self.released_at: float | None = None
+        self.l0 = self.plant.geometry.lengths(self.q0)
+
+        # drives
+        self.axes = axis_configs(self.raw)
+        dcfg = self.raw["can"]["drives"]
+        self.protocol = dcfg["protocol"]
+        signs = sr.get("winding_sign", [a.sign for a in self.axes])   # the true wiring (default: as configured)
+        self.drives = []
+        if self.protocol == "cia402":
+            from drivers.cia402 import cia402_options
+            opt = cia402_options(dcfg)
+            for a in self.axes:
+                d = SimCia402Device(a.node, gear_ratio=a.gear_ratio, winding_sign=int(signs[a.index]),
+                                    rated_torque=a.rated_torque, vel_counts_per_rev_s=opt["vel_counts_per_rev_s"],
+                                    pos_counts_per_rev=opt["pos_counts_per_rev"])
+                d.defer_tpdo = self.lockstep
+                self.drives.append(d)
+        elif self.protocol == "odrive":
+            from drivers.odrive import odrive_options
+            opt = odrive_options(dcfg)
+            for a in self.axes:
+                self.drives.append(SimODriveAxis(a.node, gear_ratio=a.gear_ratio, winding_sign=int(signs[a.index]),
+                                                 encoder_ms=opt["encoder_ms"], heartbeat_ms=opt["heartbeat_ms"],
+                                                 torque_limit=a.max_torque / a.gear_ratio))
+        else:
+            raise ValueError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {self.protocol!r}")
+        self.drive_bus = [a.bus for a in self.axes]
+        self.drive_buses = sorted(set(self.drive_bus))
+        self.devs_on: dict[str, list[int]] = {}
+        for a in self.axes:
+            self.devs_on.setdefault(a.bus, []).append(a.index)
+        # the per-cycle command frame of each drive (RPDO1 / Set_Input_Torque): a SYNC round with at least one of
+        # them is a controller cycle; a bare SYNC round (drivers' set-up pokes) gets drive feedback only
+        self.cmd_ids = {b: set() for b in self.drive_buses}
+        for a in self.axes:
+            self.cmd_ids[a.bus].add(0x200 + a.node if self.protocol == "cia402" else (a.node << 5) | 0x0E)
+        self._cmd_seen = False
+
+        # load cells
+        from drivers.loadcell import loadcell_options, resolve_path
+        lo = loadcell_options(self.raw)
+        self.lc_bus = lo["bus"]
+        rate = lo["rate_hz"] or 1000.0
+        self.amp = LoadCellAmp(str(resolve_path(str(lo["dbc"]))), lo["messages"], lo["offset"], lo["gain"],
+                               rate_hz=float(rate))
+
+        # vision
+        self.vision_port = vision_port
+        self.zenoh_connect = list(zenoh_connect) if zenoh_connect else None
+        vis = self.raw.get("vision", {}) or {}
+        if self.vision_port is None and not self.zenoh_connect and vis.get("transport", "udp") == "udp" \
+                and isinstance(vis.get("port"), int) and vis["port"] > 0:
+            self.vision_port = vis["port"]
+        self._zenoh_wanted = bool(self.zenoh_connect) and not self.vision_port
+        self._vis_j0 = math.floor(-self.vision_latency * self.vision_rate + EPS)
+        self._vis_next_j = self._vis_j0
+        self._vis_pending: deque = deque()
+
+        # fault hooks
+        self.silent_loadcells = False
+        self.silent_drive = [False] * len(self.drives)
+        self.vision_stopped = False
+        self._queued: dict[str, list[can.Message]] = {}
+
+        # run state
+        self.t = 0.0              # sim time (lockstep: k*T from the t=0 round; realtime: monotonic - t0)
+        self.t0_mono = 0.0        # realtime: monotonic time of t = 0
+        self.started = False      # lockstep: the t=0 round has happened
+        self.stop_flag = False
+        self.buses: dict[str, can.BusABC] = {}
+        self.counters = {"rounds": 0, "bare_rounds": 0, "setup_rounds": 0, "run_rounds": 0, "frames_rx": 0, "frames_tx": 0,
+                         "echo_rx": 0, "error_frames": 0, "send_fail": 0, "vision_sent": 0, "vision_fail": 0,
+                         "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0,
+                         "plant_steps": 0}
+        self.min_tension = math.inf
+        self.max_tension = -math.inf
+        self.cost = {"n": 0, "sum_us": 0.0, "max_us": 0.0}
+        self._outstanding = {b: 0 for b in self.drive_buses}
+        self._ctl = None
+        self._udp = None
+        self._zenoh = None
+        self._pub = None
+
+    # ---- set-up ----------------------------------------------------------------------------------------------
+    def open(self) -> "SimRobot":
+        from drivers.bus import bus_kwargs
+        try:
+            for name, cfg in self.raw["can"]["buses"].items():
+                kw = bus_kwargs(name, cfg)
+                kw["interface"] = "sim_bus"
+                kw["socket_path"] = self.socket_path
+                kw.setdefault("channel", name)
+                # lockstep: our own drive frames come back once delivered (the barrier before the load cells)
+                kw["receive_own_messages"] = self.lockstep and name in self.drive_buses
+                self.buses[name] = can.Bus(**kw)
+            for b in set(self.drive_buses) | {self.lc_bus}:
+                if b not in self.buses:
+                    raise ValueError(f"bus {b!r} used by a drive or the load cells is not a [can.buses] table")
+            cp = ctl_path(self.socket_path)
+            if os.path.exists(cp):
+                os.unlink(cp)
+            self._ctl = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self._ctl.bind(cp)
+            self._ctl.setblocking(False)
+            if self.vision_port:
+                from drivers.vision import UdpPoseSender
+                self._udp = UdpPoseSender(int(self.vision_port))
+            elif self._zenoh_wanted:
+                import zenoh
+
+                from drivers.vision import zenoh_config, zenoh_key
+                self._zenoh = zenoh.open(zenoh_config(connect=self.zenoh_connect or []))
+                self._pub = self._zenoh.declare_publisher(zenoh_key(self.rig.name))
+            else:
+                log.warning("no vision port or zenoh endpoint given: the vision feed is off")
+        except BaseException:
+            self.close()
+            raise
+        # power-on: CiA 402 drives boot into pre-operational and say so
+        for i, d in enumerate(self.drives):
+            if isinstance(d, SimCia402Device):
+                self._send(self.drive_bus[i], d.boot(), count_echo=False, axis=i)
+        log.info("sim robot %s: %s, %d %s drives on %s, load cells on %s, vision %s, ideal=%s",
+                 self.rig.name, self.mode, len(self.drives), self.protocol, self.drive_buses, self.lc_bus,
+                 f"udp:{self.vision_port}" if self._udp else ("zenoh" if self._pub else "off"), self.ideal)
+        return self
+
+    def close(self) -> None:
+        for bus in self.buses.values():
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001
+                pass
+        self.buses = {}
+        if self._ctl is not None:
+            self._ctl.close()
+            self._ctl = None
+            try:
+                os.unlink(ctl_path(self.socket_path))
+            except OSError:
+                pass
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
+        if self._pub is not None:
+            try:
+                self._pub.undeclare()
+            except Exception:  # noqa: BLE001
+                pass
+            self._pub = None
+        if self._zenoh is not None:
+            try:
+                self._zenoh.close()
+            except Exception:  # noqa: BLE001
+                pass
+            self._zenoh = None
+
+    # ---- sending ---------------------------------------------------------------------------------------------
+    def _send(self, bus_name: str, msgs, count_echo: bool = True, axis: int | None = None) -> None:
+        if not msgs:
+            return
+        if axis is not None and self.silent_drive[axis]:
+            return
+        bus = self.buses[bus_name]
+        for m in msgs:
+            try:
+                bus.send(m, 0.1)
+            except (can.CanError, OSError):
+                self.counters["send_fail"] += 1
+                continue
+            self.counters["frames_tx"] += 1
+            if count_echo and self.lockstep and bus_name in self._outstanding:
+                self._outstanding[bus_name] += 1
+
+    def _queue(self, bus_name: str, msgs) -> None:
+        if self.lockstep:
+            self._queued.setdefault(bus_name, []).extend(msgs)
+        else:
+            self._send(bus_name, msgs)
+
+    # ---- physics ---------------------------------------------------------------------------------------------
+    def all_enabled(self) -> bool:
+        return all(d.is_enabled for d in self.drives)
+
+    def applied_torque(self) -> np.ndarray:
+        return np.array([d.torque for d in self.drives])
+
+    def wrench_error(self, tau_m) -> tuple[float, float]:
+        """(||J tau - G||, ||G||) with the tensions tau_m gives at rest on the fixture."""
+        J, tau, _, _ = self.plant.cable_state(self.plant.q, np.zeros(self.plant.dof), tau_m)
+        return float(np.linalg.norm(J @ tau - self.G)), float(np.linalg.norm(self.G))
+
+    def _advance(self, duration: float) -> None:
+        """Apply the drives' present torques for ``duration`` (plant frozen on the fixture until released)."""
+        tau_m = self.applied_torque()
+        p = self.plant
+        t_end = self.t + duration
+        if self.frozen and self.all_enabled():
+            err, gn = self.wrench_error(tau_m)
+            if err <= 0.1 * gn:
+                self.frozen = False
+                self.released_at = self.t
+                log.info("released from the fixture at t=%.4f s (||J tau - G|| = %.3g N, ||G|| = %.3g N)",
+                         self.t, err, gn)
+        if self.frozen:
+            p.tau_m = tau_m
+            p.t = t_end
+            p.measure()
+        else:
+            p.t = self.t
+            if self.stepper is not None:
+                self.stepper.advance(p, tau_m, duration)
+            else:
+                p.advance(tau_m, duration)
+            self.counters["plant_steps"] += 1
+            tmin, tmax = float(p.tau.min()), float(p.tau.max())
+            if tmin < self.min_tension:
+                self.min_tension = tmin
+            if tmax > self.max_tension:
+                self.max_tension = tmax
+        self.t = t_end
+
+    def _update_feedback(self) -> None:
+        p = self.plant
+        angle = -(p.geometry.lengths(p.q) - self.l0) / p.rp      # winding in shortens the cable
+        om = p.omega
+        for i, d in enumerate(self.drives):
+            d.set_feedback(float(om[i]), float(angle[i]))
+
+    # ---- sensors ---------------------------------------------------------------------------------------------
+    def _vision_step(self, t: float, clock_offset: float) -> None:
+        """Take the captures due by sim time t, send those whose latency has passed (capture time on the
+        sender's clock = t_c + clock_offset)."""
+        rate = self.vision_rate
+        if rate <= 0:
+            return
+        while self._vis_next_j / rate <= t + EPS:
+            j = self._vis_next_j
+            self._vis_next_j += 1
+            pose = self.plant.q.copy()
+            if self.vision_noise > 0:
+                pose = pose + self.rng.normal(0.0, self.vision_noise, size=pose.shape)
+            self._vis_pending.append((j / rate, j - self._vis_j0, pose))
+        lat = self.vision_latency
+        while self._vis_pending and self._vis_pending[0][0] + lat <= t + EPS:
+            tc, seq, pose = self._vis_pending.popleft()
+            if self.vision_stopped or (self._udp is None and self._pub is None):
+                continue
+            pkt = encode_pose(seq, tc + clock_offset, pose, self.rig.dof)
+            try:
+                if self._udp is not None:
+                    self._udp.send(pkt)
+                else:
+                    self._pub.put(pkt)
+                self.counters["vision_sent"] += 1
+            except Exception:  # noqa: BLE001 - a closed receiver must not kill the robot
+                self.counters["vision_fail"] += 1
+
+    def _loadcell_frames(self) -> list[can.Message]:
+        meas = self.plant.tau + self.loadcell_offset
+        if self.loadcell_noise > 0:
+            meas = meas + self.rng.normal(0.0, self.loadcell_noise, size=meas.shape)
+        self.amp.set_tension(meas)
+        return self.amp.frames()
+
+    # ---- receiving -------------------------------------------------------------------------------------------
+    def _on_frame(self, bus_name: str, msg: can.Message) -> bool:
+        """Handle one received frame; True if it was a SYNC on a drive bus (lockstep: the bus' round is in)."""
+        if not msg.is_rx:
+            self.counters["echo_rx"] += 1
+            if bus_name in self._outstanding and self._outstanding[bus_name] > 0:
+                self._outstanding[bus_name] -= 1
+            return False
+        self.counters["frames_rx"] += 1
+        if msg.is_error_frame:
+            self.counters["error_frames"] += 1
+            return False
+        idx = self.devs_on.get(bus_name)
+        if not idx:
+            return False
+        is_sync = msg.arbitration_id == SYNC_ID and not msg.is_extended_id and not msg.is_remote_frame
+        if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
+            self._cmd_seen = True
+        for i in idx:
+            d = self.drives[i]
+            if is_sync and not isinstance(d, SimCia402Device):
+                continue   # the sim-only SYNC of ODrive rigs is not an ODrive frame
+            replies = d.on_frame(msg)
+            if (self.lockstep and isinstance(d, SimODriveAxis) and not msg.is_remote_frame
+                    and msg.arbitration_id >> 5 == d.node and msg.arbitration_id & 0x1F in ODRIVE_STATE_CMDS):
+                replies = list(replies) + d.status_frames()   # set-up/arming answered at once (no SYNC needed)
+            self._send(bus_name, replies, axis=i)
+        return is_sync
+
+    # ---- control channel -------------------------------------------------------------------------------------
+    def _on_ctl(self) -> None:
+        while True:
+            try:
+                data, addr = self._ctl.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            self.counters["ctl_commands"] += 1
+            try:
+                req = json.loads(data.decode())
+                reply = self.command(req)
+            except Exception as exc:  # noqa: BLE001
+                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            if addr:
+                try:
+                    self._ctl.sendto(json.dumps(reply).encode(), addr)
+                except OSError:
+                    pass
+
+    def _axis(self, req) -> int:
+        i = int(req["axis"])
+        if not 0 <= i < len(self.drives):
+            raise ValueError(f"axis must be 0..{len(self.drives) - 1}, got {i}")
+        return i
+
+    def command(self, req: dict) -> dict:
+        cmd = req.get("cmd")
+        on = bool(req.get("on", True))
+        if cmd == "status":
+            return {"ok": True, "status": self.status()}
+        if cmd == "silence_loadcells":
+            self.silent_loadcells = on
+        elif cmd == "silence_drive":
+            self.silent_drive[self._axis(req)] = on
+        elif cmd == "stop_vision":
+            self.vision_stopped = on
+        elif cmd == "drive_fault":
+            i = self._axis(req)
+            frames = self.drives[i].fault(req.get("code"))
+            if not self.silent_drive[i]:
+                self._queue(self.drive_bus[i], frames)
+        elif cmd == "clear":
+            self.silent_loadcells = False
+            self.vision_stopped = False
+            self.silent_drive = [False] * len(self.drives)
+        elif cmd == "stop":
+            self.stop_flag = True
+        else:
+            raise ValueError(f"unknown command {cmd!r}")
+        log.info("control: %s", req)
+        return {"ok": True, "t": self.t}
+
+    # ---- status ----------------------------------------------------------------------------------------------
+    def status(self) -> dict:
+        p = self.plant
+        c = self.cost
+        return {
+            "rig": self.rig.name, "mode": self.mode, "ideal": self.ideal, "protocol": self.protocol,
+            "counters": dict(self.counters),
+            "t": self.t, "plant_time": p.t, "started": self.started, "frozen": self.frozen,
+            "released_at": self.released_at,
+            "q": p.q.tolist(), "qd": p.qd.tolist(), "tension": p.tau.tolist(), "tau_m": p.tau_m.tolist(),
+            "omega": p.omega.tolist(),
+            "min_tension": None if math.isinf(self.min_tension) else self.min_tension,
+            "max_tension": None if math.isinf(self.max_tension) else self.max_tension,
+            "slack_events": int(p.slack_events),
+            "drives": [d.describe() for d in self.drives],
+            "faults": {"silent_loadcells": self.silent_loadcells, "silent_drive": list(self.silent_drive),
+                       "vision_stopped": self.vision_stopped},
+            "cycle_cost_us": {"mean": c["sum_us"] / c["n"] if c["n"] else None, "max": c["max_us"], "n": c["n"]},
+        }
+
+    def write_status(self, path) -> None:
+        tmp = f"{path}.tmp"
+        with open(tmp, "w") as f:
+            json.dump(self.status(), f, indent=1)
+        os.replace(tmp, path)
+
+    # ---- lockstep --------------------------------------------------------------------------------------------
+    def _reply(self) -> None:
+        """One reply round at sim time self.t: drive feedback, queued event frames, vision, barrier, load cells."""
+        self._update_feedback()
+        t = self.t
+        for b in self.drive_buses:
+            out = list(self._queued.pop(b, ()))
+            if out:
+                self._send(b, out)
+            for i in self.devs_on[b]:
+                d = self.drives[i]
+                frames = d.sync_frames() if isinstance(d, SimCia402Device) else []
+                frames += d.tick(t)
+                self._send(b, frames, axis=i)
+        for b, out in list(self._queued.items()):
+            self._send(b, out)
+        self._queued.clear()
+        self._vision_step(t, 0.0)
+        w1 = time.perf_counter()
+        self._barrier()
+        self._barrier_s += time.perf_counter() - w1
+        if not self.silent_loadcells:
+            frames = self._loadcell_frames()
+            self._send(self.lc_bus, frames, count_echo=False)
+            self.counters["loadcell_frames"] += len(frames)
+
+    def _barrier(self) -> None:
+        """Wait until the hub has delivered our drive frames of this round (their echoes are back)."""
+        if not any(self._outstanding.values()):
+            return
+        deadline = time.monotonic() + self.barrier_timeout
+        while any(self._outstanding.values()):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.counters["barrier_timeouts"] += 1
+                for b in self._outstanding:
+                    self._outstanding[b] = 0
+                return
+            fds = [self.buses[b] for b, n in self._outstanding.items() if n > 0]
+            try:
+                r, _, _ = select.select(fds, [], [], left)
+            except InterruptedError:
+                continue
+            for bus in r:
+                name = self._name_of[id(bus)]
+                while self._outstanding[name] > 0:
+                    msg = bus.recv(0)
+                    if msg is None:
+                        break
+                    if msg.is_rx:   # a controller frame during our reply (unusual): keep it for the round logic
+                        self._early.setdefault(name, deque()).append(msg)
+                    else:
+                        self._on_frame(name, msg)
+
+    def _round(self) -> None:
+        """Every drive bus has delivered its SYNC: one lockstep round."""
+        c0 = time.perf_counter()
+        self._barrier_s = 0.0
+        self.counters["rounds"] += 1
+        cycle, self._cmd_seen = self._cmd_seen, False
+        if not cycle:
+            # bare SYNC round (no command frame): drive feedback only, no time, no vision, no load cells
+            self.counters["bare_rounds"] += 1
+            self._update_feedback()
+            for b in self.drive_buses:
+                for i in self.devs_on[b]:
+                    d = self.drives[i]
+                    if isinstance(d, SimCia402Device):
+                        self._send(b, d.sync_frames(), axis=i)
+            return
+        if self.started:
+            self.counters["run_rounds"] += 1
+            self._advance(self.T)
+        else:
+            self.counters["setup_rounds"] += 1
+            if self.all_enabled():
+                self.started = True
+                log.info("all drives enabled: t = 0 round (setup rounds before it: %d)",
+                         self.counters["setup_rounds"] - 1)
+            # while not started: plant frozen, time stays 0; keep the tensions in step with the torques
+            p = self.plant
+            p.tau_m = self.applied_torque()
+            p.measure()
+        self._reply()
+        us = (time.perf_counter() - c0 - self._barrier_s) * 1e6   # our work, not the wait for the hub
+        c = self.cost
+        c["n"] += 1
+        c["sum_us"] += us
+        if us > c["max_us"]:
+            c["max_us"] = us
+
+    def _run_lockstep(self, duration, stop_event, status_file) -> None:
+        synced = {b: False for b in self.drive_buses}
+        self._name_of = {id(bus): name for name, bus in self.buses.items()}
+        self._early: dict[str, deque] = {}
+        all_buses = list(self.buses.items())
+        next_status = time.monotonic() + 1.0
+        while not self.stop_flag and not (stop_event is not None and stop_event.is_set()):
+            if duration is not None and self.t >= duration - EPS:
+                log.info("duration %.3f s of sim time reached", duration)
+                break
+            # frames kept from a barrier wait first
+            for name, q in list(self._early.items()):
+                while q and not synced.get(name, False):
+                    if self._on_frame(name, q.popleft()) and name in synced:
+                        synced[name] = True
+            if synced and all(synced.values()):
+                self._round()
+                for b in synced:
+                    synced[b] = False
+                continue
+            fds = [self._ctl] + [bus for name, bus in all_buses if not synced.get(name, False)]
+            try:
+                r, _, _ = select.select(fds, [], [], 0.05)
+            except InterruptedError:
+                continue
+            for obj in r:
+                if obj is self._ctl:
+                    self._on_ctl()
+                    continue
+                name = self._name_of[id(obj)]
+                for _ in range(256):
+                    if synced.get(name, False):
+                        break   # frames after this bus' SYNC belong to the next round: leave them queued
+                    msg = obj.recv(0)
+                    if msg is None:
+                        break
+                    if self._on_frame(name, msg) and name in synced:
+                        synced[name] = True
+            if status_file and time.monotonic() >= next_status:
+                self.write_status(status_file)
+                next_status = time.monotonic() + 1.0
+
+    # ---- realtime --------------------------------------------------------------------------------------------
+    def _run_realtime(self, duration, stop_event, status_file) -> None:
+        self._name_of = {id(bus): name for name, bus in self.buses.items()}
+        self.t0_mono = t0 = time.monotonic()
+        T = self.T
+        k = 0
+        nxt = t0
+        next_status = t0 + 1.0
+        lc_period = self.amp.period
+        next_lc = t0
+        while not self.stop_flag and not (stop_event is not None and stop_event.is_set()):
+            now = time.monotonic()
+            if now >= nxt:
+                c0 = time.perf_counter()
+                # plant step(s) to this deadline; missed deadlines are integrated in one go (plant time = wall)
+                m = int((now - nxt) // T)
+                if m:
+                    self.counters["overruns"] += 1
+                k += m
+                t_target = (k + 0) * T
+                if t_target > self.t + EPS:
+                    self._advance(t_target - self.t)
+                self._update_feedback()
+                t_wall = now - t0
+                for i, d in enumerate(self.drives):
+                    self._send(self.drive_bus[i], d.tick(t_wall), axis=i)
+                self._vision_step(self.t, t0)
+                if now >= next_lc:
+                    if not self.silent_loadcells:
+                        frames = self._loadcell_frames()
+                        self._send(self.lc_bus, frames)
+                        self.counters["loadcell_frames"] += len(frames)
+                    next_lc += lc_period
+                    if next_lc < now:
+                        next_lc = now + lc_period
+                self.counters["rounds"] += 1
+                us = (time.perf_counter() - c0) * 1e6
+                c = self.cost
+                c["n"] += 1
+                c["sum_us"] += us
+                c["max_us"] = max(c["max_us"], us)
+                k += 1
+                nxt = t0 + k * T
+                if duration is not None and self.t >= duration - EPS:
+                    log.info("duration %.3f s reached", duration)
+                    break
+                if status_file and now >= next_status:
+                    self.write_status(status_file)
+                    next_status = now + 1.0
+            timeout = max(0.0, nxt - time.monotonic())
+            try:
+                r, _, _ = select.select([self._ctl] + list(self.buses.values()), [], [], timeout)
+            except InterruptedError:
+                continue
+            for obj in r:
+                if obj is self._ctl:
+                    self._on_ctl()
+                    continue
+                name = self._name_of[id(obj)]
+                for _ in range(256):
+                    msg = obj.recv(0)
+                    if msg is None:
+                        break
+                    self._on_frame(name, msg)
+
+    def run(self, duration: float | None = None, stop_event: threading.Event | None = None,
+            status_file=None) -> dict:
+        try:
+            if self.lockstep:
+                self._run_lockstep(duration, stop_event, status_file)
+            else:
+                self._run_realtime(duration, stop_event, status_file)
+        finally:
+            st = self.status()
+            if status_file:
+                try:
+                    self.write_status(status_file)
+                except OSError as exc:
+                    log.error("cannot write the status file %s: %s", status_file, exc)
+            log.info("stopped: %d rounds (%d run), t=%.4f s, released_at=%s, q=%s, cycle cost mean %.0f us",
+                     st["counters"]["rounds"], st["counters"]["run_rounds"], st["t"], st["released_at"],
+                     np.round(st["q"], 5).tolist(), st["cycle_cost_us"]["mean"] or 0.0)
+        return st
+
+
+def run_sim_robot(rig_path_or_rig, *, socket_path, mode: str = "lockstep", vision_port: int | None = None,
+                  zenoh_connect=None, ideal: bool | None = None, duration: float | None = None,
+                  status_file=None, stop_event: threading.Event | None = None, ready_event=None,
+                  barrier_timeout: float = 0.05) -> dict:
+    """Run the simulated robot until ``stop_event`` is set, a ``stop`` control command, or ``duration`` seconds
+    of sim time; returns the final status dict (also written to ``status_file``).  ``ready_event`` (optional)
+    is set once the buses and the control channel are open."""
+    robot = SimRobot(rig_path_or_rig, socket_path=socket_path, mode=mode, vision_port=vision_port,
+                     zenoh_connect=zenoh_connect, ideal=ideal, barrier_timeout=barrier_timeout)
+    robot.open()
+    try:
+        if ready_event is not None:
+            ready_event.set()
+        return robot.run(duration, stop_event, status_file)
+    finally:
+        robot.close()
+
+
+# =============================================================================================================
+# control-channel client
+# =============================================================================================================
+
+class SimRobotControl:
+    """Client of the control channel (a Unix datagram socket at ``socket_path + ".simctl"``)."""
+
+    def __init__(self, socket_path, timeout: float = 2.0):
+        self.path = ctl_path(socket_path)
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind("")           # Linux autobind (abstract address) so the robot can reply
+        self.sock.settimeout(timeout)
+
+    def request(self, cmd: str, **args) -> dict:
+        self.sock.sendto(json.dumps({"cmd": cmd, **args}).encode(), self.path)
+        reply = json.loads(self.sock.recv(1 << 20).decode())
+        if not reply.get("ok"):
+            raise RuntimeError(f"sim robot refused {cmd}: {reply.get('error')}")
+        return reply
+
+    def status(self) -> dict:
+        return self.request("status")["status"]
+
+    def silence_loadcells(self, on: bool = True) -> dict:
+        return self.request("silence_loadcells", on=on)
+
+    def silence_drive(self, axis: int, on: bool = True) -> dict:
+        return self.request("silence_drive", axis=axis, on=on)
+
+    def stop_vision(self, on: bool = True) -> dict:
+        return self.request("stop_vision", on=on)
+
+    def drive_fault(self, axis: int, code: int | None = None) -> dict:
+        return self.request("drive_fault", axis=axis, **({} if code is None else {"code": code}))
+
+    def clear(self) -> dict:
+        return self.request("clear")
+
+    def stop(self) -> dict:
+        return self.request("stop")
+
+    def wait_ready(self, timeout: float = 10.0) -> dict:
+        """Poll ``status`` until the robot answers (after start-up)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return self.status()
+            except (OSError, ValueError):
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# =============================================================================================================
+# CLI
+# =============================================================================================================
+
+def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    parser.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (TOML)")
+    parser.add_argument("--socket", required=True, help="sim_bus hub socket path")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--vision-port", type=int, default=None, help="UDP port of the controller's vision receiver")
+    parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                        help="publish vision over Zenoh, connecting to ENDPOINT (e.g. tcp/127.0.0.1:7447)")
+    parser.add_argument("--ideal", action="store_true", default=None, help="no noise, no latency, no offsets")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this much sim time (s)")
+    parser.add_argument("--status-file", default=None, help="JSON status, written every second and on exit")
+    parser.add_argument("--barrier-timeout", type=float, default=0.05,
+                        help="lockstep: max wait for our drive frames' echoes before the load cells (s)")
+    parser.add_argument("--log-level", default="INFO")
+    return parser
+
+
+def run_from_args(args) -> int:
+    logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
+                        format="%(asctime)s sim_robot %(levelname)s: %(message)s")
+    stop = threading.Event()
+
+    def _term(signum, frame):
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _term)
+        signal.signal(signal.SIGINT, _term)
+    try:
+        run_sim_robot(args.rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
+                      zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
+                      status_file=args.status_file, stop_event=stop, barrier_timeout=args.barrier_timeout)
+    except (OSError, ValueError, can.CanError) as exc:
+        log.error("%s", exc)
+        return 2
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = add_arguments(argparse.ArgumentParser(prog="python -m sim_bus.sim_robot",
+                                                   description="simulated CDPR on the sim_bus virtual CAN bus"))
+    return run_from_args(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,412 @@
+"""sim_bus/sim_robot.py: the simulated robot, driven by a minimal controller made of the real drivers.
+
+A hub process (instant mode) serves the rig's buses; the sim robot runs in a thread of the test (so the test can
+read its true plant state) or, for the CLI test, as a subprocess.  The controller side is drivers.drive
+(setup + lockstep enable), drivers.loadcell.LoadCells, drivers.vision.PoseMailbox on a UDP socket, following the
+lockstep handshake of docs/sim_robot.md.  No timing assertions: every check is on numbers.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from cdpr_rt.config import load_rig
+from cdpr_rt.control.tension import make_solver
+from cdpr_rt.sim.plant import Plant
+from drivers.bus import FrameRouter, close_buses, open_buses
+from drivers.drive import make_drives
+from drivers.loadcell import LoadCells
+from drivers.vision import PoseMailbox
+from sim_bus.hub import start_hub_process, stop_hub_process
+from sim_bus.sim_robot import SimRobot, SimRobotControl, _PlanarStepper
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+RIG = os.path.join(ROOT, "config", "sim_planar4.toml")
+BUSES = ["drives_a:1000000", "drives_b:1000000", "sensors:1000000"]
+WAIT = 2.0   # s, wall-clock bound on any single wait (only reached when something is broken or silenced)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return load_rig(RIG)
+
+
+@pytest.fixture
+def hub():
+    d = tempfile.mkdtemp(prefix="simrob")
+    path = os.path.join(d, "hub.sock")
+    proc = start_hub_process(path, BUSES, mode="instant")
+    try:
+        yield path
+    finally:
+        stop_hub_process(proc)
+        for f in os.listdir(d):
+            try:
+                os.unlink(os.path.join(d, f))
+            except OSError:
+                pass
+        os.rmdir(d)
+
+
+class MiniController:
+    """The controller side of the lockstep handshake, built from the real drivers."""
+
+    def __init__(self, raw: dict, socket_path: str):
+        self.raw = copy.deepcopy(raw)
+        for cfg in self.raw["can"]["buses"].values():
+            cfg["interface"] = "sim_bus"
+            cfg["socket_path"] = socket_path
+        self.T = float(self.raw["control"]["period"])
+        self.buses = open_buses(self.raw["can"])
+        self.drives = make_drives(self.raw)
+        self.lc = LoadCells(self.raw)
+        self.router = FrameRouter(self.buses, [self.drives, self.lc])
+        self.t = 0.0
+        self.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.udp.bind(("127.0.0.1", 0))
+        self.udp.setblocking(False)
+        self.vision_port = self.udp.getsockname()[1]
+        self.mailbox = PoseMailbox(max_age=0.05, dof=3, clock=lambda: self.t)
+        self.poses = []
+        self.drive_buses = sorted({a.bus for a in self.drives.axes})
+        import can
+        self._sync = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+
+    def close(self):
+        close_buses(self.buses)
+        self.udp.close()
+
+    def drain_vision(self):
+        while True:
+            try:
+                buf = self.udp.recv(2048)
+            except BlockingIOError:
+                return
+            if self.mailbox.feed(buf, now=self.t):
+                self.poses.append(self.mailbox.latest())
+
+    def wait_loadcells(self, timeout=WAIT) -> bool:
+        """Wait for the round's load-cell frame (the last frame of a round), then drain everything."""
+        n0 = self.lc.counters["rx"]
+        deadline = time.monotonic() + timeout
+        while True:
+            self.router.drain(self.t)
+            if self.lc.counters["rx"] > n0:
+                self.router.drain(self.t)   # frames that were delivered before it, on other sockets
+                self.drain_vision()
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.router.drain(self.t)
+                self.drain_vision()
+                return False
+            select.select([self.buses[self.lc.bus]], [], [], left)
+
+    def send_round(self, tau):
+        self.drives.send(self.buses, tau)           # CiA 402: RPDO1s + SYNC per drive bus
+        if self.drives.protocol == "odrive":        # sim-only SYNC for ODrive rigs
+            for b in self.drive_buses:
+                self.buses[b].send(self._sync)
+
+    def setup_and_enable(self, max_rounds=50):
+        """drivers' set-up, then the lockstep enable: poll_enable / send zero torques + SYNC / wait for the
+        load cells, until every drive reports enabled.  Afterwards the controller is at t = 0."""
+        self.drives.setup(self.buses, timeout=WAIT)
+        zeros = np.zeros(self.drives.n)
+        for _ in range(max_rounds):
+            self.router.drain(self.t)
+            if self.drives.poll_enable(self.buses, self.t):
+                self.drain_vision()
+                return
+            self.send_round(zeros)
+            assert self.wait_loadcells(), "no load-cell frame during enable"
+        raise AssertionError(f"drives not enabled: {self.drives.axis_state_names()}")
+
+    def cycle(self, tau, timeout=WAIT) -> bool:
+        """One controller cycle at self.t: send torques + SYNC, wait for the next round, t += T."""
+        self.send_round(tau)
+        ok = self.wait_loadcells(timeout)
+        self.t += self.T
+        return ok
+
+
+class SimThread:
+    def __init__(self, rig, socket_path, **kw):
+        self.robot = SimRobot(rig, socket_path=socket_path, **kw)
+        self.stop = threading.Event()
+        self.result = None
+        self.error = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        try:
+            self.result = self.robot.run(stop_event=self.stop)
+        except BaseException as exc:  # noqa: BLE001
+            self.error = exc
+
+    def __enter__(self):
+        self.robot.open()
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(5.0)
+        self.robot.close()
+        if self.error is not None and exc[0] is None:
+            raise self.error
+
+
+def static_torques(rig, plant) -> np.ndarray:
+    """r_p * a tension distribution of the TRUE gravity wrench at q0 (so the robot should stay put)."""
+    J = plant.geometry.structure_matrix(plant.q)
+    G = np.array([0.0, plant.body.mass * plant.body.gravity, 0.0])
+    solver = make_solver("closed_form", 3, rig.n, rig.tension["t_min"], rig.tension["t_max"])
+    res = solver.solve(J, G)
+    assert res.feasible
+    return rig.actuator["pulley_radius"] * res.tau
+
+
+# -------------------------------------------------------------------------------------------------------------
+
+def test_planar_stepper_matches_plant_advance(rig):
+    a, b = Plant(rig), Plant(rig)
+    a.qd[:] = [0.05, -0.02, 0.1]
+    b.qd[:] = a.qd
+    st = _PlanarStepper(b)
+    rng = np.random.default_rng(3)
+    for k in range(30):
+        tau = 0.04 * (30 + 20 * rng.random(4))
+        tau[k % 4] = -0.1 if k % 7 == 0 else tau[k % 4]   # a slack cable now and then
+        a.advance(tau, 0.001)
+        st.advance(b, tau, 0.001)
+    assert np.allclose(a.q, b.q, atol=1e-12, rtol=0) and np.allclose(a.qd, b.qd, atol=1e-10, rtol=0)
+    assert np.allclose(a.tau, b.tau, atol=1e-9) and np.allclose(a.omega, b.omega, atol=1e-10)
+    assert a.t == pytest.approx(b.t)
+
+
+def test_lockstep_ideal_pretension_hold(rig, hub):
+    ctl = MiniController(rig.raw, hub)
+    try:
+        with SimThread(rig, hub, mode="lockstep", vision_port=ctl.vision_port, ideal=True) as sim:
+            robot = sim.robot
+            ctl.setup_and_enable()
+            assert robot.started and robot.t == 0.0 and robot.frozen
+            assert list(ctl.drives.enabled) == [True] * 4
+            q0 = robot.q0.copy()
+            tau_s = static_torques(rig, robot.plant)
+            # cycle 0's sensors (the t = 0 round): a pose at q0 captured at t = 0, tensions of zero torque
+            assert ctl.poses and ctl.poses[-1].capture_time == 0.0
+            assert np.allclose(ctl.poses[-1].pose[:3], q0, atol=1e-12)
+            # 1) under-tensioned: stays on the fixture, exactly at q0; load cells read tau_m / r_p
+            for _ in range(20):
+                assert ctl.cycle(0.3 * tau_s)
+            assert robot.frozen and np.array_equal(robot.plant.q, q0) and robot.t == pytest.approx(20 * ctl.T)
+            assert np.allclose(ctl.lc.tension, ctl.drives.tau_sent / robot.plant.rp, atol=0.006)
+            # 2) the static distribution: released at once, then it stays near q0
+            hist = {}
+            rel_k = None
+            for k in range(20, 220):
+                assert ctl.cycle(tau_s)
+                if rel_k is None and not robot.frozen:
+                    rel_k = k
+                kk = round(robot.t / ctl.T)
+                hist[kk] = (robot.plant.q.copy(), robot.plant.tau.copy(), robot.plant.omega.copy())
+                # feedback of the round = the plant state at the controller's new time
+                assert kk == round(ctl.t / ctl.T)
+                assert np.allclose(ctl.lc.tension, robot.plant.tau, atol=0.0051)   # gain/2 quantisation
+                assert np.allclose(ctl.drives.omega, robot.plant.omega, atol=2 * np.pi * 0.001 / 10 / 2 + 1e-12)
+            assert rel_k == 20 and robot.released_at == pytest.approx(20 * ctl.T)
+            q_end = robot.plant.q.copy()
+            assert np.max(np.abs(q_end[:2] - q0[:2])) < 1e-3 and abs(q_end[2] - q0[2]) < 1e-2
+            # consistent with physics: an independent Plant with the torques the drives applied
+            ref = Plant(rig)
+            ref.t = robot.released_at
+            for _ in range(200):
+                ref.advance(ctl.drives.tau_sent, ctl.T)
+            assert np.allclose(ref.q, q_end, atol=1e-10) and np.allclose(ref.qd, robot.plant.qd, atol=1e-8)
+            # tensions near the commanded ones (friction of the tiny shaft speeds aside)
+            assert np.allclose(ctl.lc.tension, tau_s / robot.plant.rp, atol=0.5)
+            # ideal vision: every 5 ms (200 Hz), no latency, pose == plant pose at capture time
+            caps = [p.capture_time for p in ctl.poses]
+            assert np.allclose(np.diff(caps), 0.005)
+            assert caps[-1] == pytest.approx(0.22)
+            for p in ctl.poses:
+                kk = round(p.capture_time / ctl.T)
+                if kk in hist:
+                    assert np.allclose(p.pose[:3], hist[kk][0], atol=1e-12)
+            st = SimRobotControl(hub).status()
+            assert st["counters"]["run_rounds"] == 220 and st["released_at"] == pytest.approx(0.02)
+            assert st["counters"]["barrier_timeouts"] == 0 and st["counters"]["send_fail"] == 0
+            assert st["min_tension"] > 5.0 - 0.25 and st["max_tension"] < 300.0
+            assert np.allclose(st["q"], q_end)
+    finally:
+        ctl.close()
+    assert sim.result is not None and sim.result["counters"]["run_rounds"] == 220
+
+
+def test_lockstep_noise_offset_latency(rig, hub):
+    sr = rig.raw["sim_robot"]
+    ctl = MiniController(rig.raw, hub)
+    try:
+        with SimThread(rig, hub, mode="lockstep", vision_port=ctl.vision_port) as sim:
+            robot = sim.robot
+            ctl.setup_and_enable()
+            tau_s = static_torques(rig, robot.plant)
+            err = []
+            for k in range(300):
+                assert ctl.cycle(tau_s)
+                err.append(ctl.lc.tension - robot.plant.tau)
+                if ctl.poses:   # latency: the newest pose was captured on the 5 ms grid at least 4 ms ago
+                    age = ctl.t - ctl.poses[-1].capture_time
+                    assert sr["vision_latency"] - 1e-9 <= age <= sr["vision_latency"] + 0.005 + 1e-9
+            err = np.array(err)
+            assert np.allclose(err.mean(axis=0), sr["loadcell_offset"], atol=0.15)          # 0.5 N / sqrt(300)
+            assert np.all(np.abs(err.std(axis=0) - sr["loadcell_noise"]) < 0.15)
+            caps = np.array([p.capture_time for p in ctl.poses])
+            assert np.allclose(np.diff(caps), 0.005) and caps[0] == pytest.approx(-0.005)
+            assert caps[-1] == pytest.approx(0.295)
+    finally:
+        ctl.close()
+
+
+def test_lockstep_fault_hooks(rig, hub):
+    ctl = MiniController(rig.raw, hub)
+    try:
+        with SimThread(rig, hub, mode="lockstep", vision_port=ctl.vision_port, ideal=True) as sim:
+            robot = sim.robot
+            simctl = SimRobotControl(hub)
+            ctl.setup_and_enable()
+            tau_s = static_torques(rig, robot.plant)
+            for _ in range(10):
+                assert ctl.cycle(tau_s)
+            # silence the load cells: the round's drive feedback arrives, the load-cell frame does not
+            simctl.silence_loadcells()
+            rx0 = ctl.lc.counters["rx"]
+            last = ctl.drives.last_rx.copy()
+            assert not ctl.cycle(tau_s, timeout=0.3)
+            assert ctl.lc.counters["rx"] == rx0 and np.all(ctl.drives.last_rx > last)
+            simctl.silence_loadcells(False)
+            assert ctl.cycle(tau_s)
+            # silence drive 1: its TPDO1 stops, the others go on
+            simctl.silence_drive(1)
+            last = ctl.drives.last_rx.copy()
+            for _ in range(3):
+                assert ctl.cycle(tau_s)
+            assert ctl.drives.last_rx[1] == last[1] and np.all(ctl.drives.last_rx[[0, 2, 3]] > last[[0, 2, 3]])
+            simctl.silence_drive(1, False)
+            assert ctl.cycle(tau_s) and ctl.drives.last_rx[1] > last[1]
+            # stop vision: no new poses
+            simctl.stop_vision()
+            n = len(ctl.poses)
+            for _ in range(12):
+                assert ctl.cycle(tau_s)
+            assert len(ctl.poses) == n
+            simctl.stop_vision(False)
+            for _ in range(6):
+                assert ctl.cycle(tau_s)
+            assert len(ctl.poses) > n
+            # drive fault on axis 2: EMCY + FAULT statusword in the next round; torque 0 at the drive
+            simctl.drive_fault(2)
+            emcy0 = ctl.drives.counters["emcy"]
+            assert ctl.cycle(tau_s)
+            assert ctl.drives.counters["emcy"] == emcy0 + 1 and ctl.drives.error[2] == 0x2310
+            assert ctl.drives.fault[2] and not ctl.drives.enabled[2]
+            assert robot.drives[2].torque == 0.0
+            assert list(ctl.drives.fault[[0, 1, 3]]) == [False] * 3
+            # the controller resets it through the protocol, lockstep
+            for _ in range(10):
+                if ctl.drives.poll_enable(ctl.buses, ctl.t):
+                    break
+                assert ctl.cycle(tau_s)
+            assert ctl.drives.enabled.all() and not ctl.drives.fault.any()
+            st = simctl.status()
+            assert st["counters"]["ctl_commands"] >= 8
+            simctl.close()
+    finally:
+        ctl.close()
+
+
+def test_lockstep_odrive(rig, hub):
+    raw = copy.deepcopy(rig.raw)
+    raw["can"]["drives"]["protocol"] = "odrive"
+    raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
+    from cdpr_rt.config import parse_rig
+    orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
+    ctl = MiniController(raw, hub)
+    try:
+        with SimThread(orig, hub, mode="lockstep", vision_port=ctl.vision_port, ideal=True) as sim:
+            robot = sim.robot
+            ctl.setup_and_enable()
+            assert robot.started and robot.t == 0.0
+            tau_s = static_torques(orig, robot.plant)
+            for _ in range(50):
+                assert ctl.cycle(tau_s)
+                assert np.allclose(ctl.drives.omega, robot.plant.omega, rtol=1e-6, atol=1e-7)   # float32
+            assert not robot.frozen and robot.released_at == 0.0
+            assert np.allclose([d.torque for d in robot.drives], tau_s, rtol=1e-6)
+            ctl_ = SimRobotControl(hub)
+            ctl_.drive_fault(0)
+            assert ctl.cycle(tau_s)
+            assert ctl.drives.fault[0] and ctl.drives.error[0] == 0x800 and not ctl.drives.enabled[0]
+            ctl_.close()
+    finally:
+        ctl.close()
+
+
+def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
+    """The CLI entry as a process, realtime mode: blocking set-up + enable, feedback, load cells at 1 kHz,
+    vision on the monotonic clock; SIGTERM writes the status file and exits 0."""
+    ctl = MiniController(rig.raw, hub)
+    status = tmp_path / "status.json"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bus.sim_robot", "--rig", RIG, "--socket", hub,
+                             "--mode", "realtime", "--vision-port", str(ctl.vision_port), "--ideal",
+                             "--status-file", str(status), "--duration", "30"],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        with SimRobotControl(hub) as simctl:
+            simctl.wait_ready(10.0)
+            ctl.drives.setup(ctl.buses, timeout=WAIT)
+            ctl.drives.enable(ctl.buses, timeout=WAIT)
+            assert ctl.drives.enabled.all()
+            ctl.t = time.monotonic()
+            n0 = ctl.lc.counters["rx"]
+            end = time.monotonic() + 0.3
+            while time.monotonic() < end:
+                ctl.drives.send(ctl.buses, np.full(4, 0.2))
+                time.sleep(0.002)
+                ctl.t = time.monotonic()
+                ctl.router.drain(ctl.t)
+                ctl.drain_vision()
+            assert ctl.lc.counters["rx"] - n0 > 50
+            assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
+            assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
+            st = simctl.status()
+            assert st["frozen"] and st["counters"]["rounds"] > 50
+    finally:
+        ctl.close()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        try:
+            rc = proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            rc = proc.wait(5)
+        err = proc.stderr.read().decode()
+        proc.stderr.close()
+    assert rc == 0, err
+    st = json.loads(status.read_text())
+    assert st["mode"] == "realtime" and st["frozen"] and st["counters"]["loadcell_frames"] > 50
+    assert "stopped" in err
