@@ -119,15 +119,31 @@ class FrameRouter:
                         raise BusConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
                                              f"({type(consumer).__name__} and another consumer)")
                     table[i] = consumer.handle
-        self._items = [(name, bus, self._routes[name], self.counters[name]) for name, bus in self.buses.items()]
+        self._items = [(name, self._fast_recv(bus), self._routes[name], self.counters[name])
+                       for name, bus in self.buses.items()]
+
+    @staticmethod
+    def _fast_recv(bus):
+        """A non-blocking receive for the drain: python-can's ``BusABC.recv(0)`` wraps ``_recv_internal`` with
+        software filtering and a debug log per frame, about a third of the cost of a frame in this loop. When
+        the bus has no software filters we call ``_recv_internal(0.0)`` directly (python-can 4.x interface API;
+        a bus without it keeps ``recv``)."""
+        internal = getattr(bus, "_recv_internal", None)
+        if internal is None or getattr(bus, "_filters", None):
+            return lambda: bus.recv(0)
+
+        def recv():
+            msg, _filtered = internal(0.0)
+            return msg
+        return recv
 
     def drain(self, t: float) -> int:
         """Receive everything waiting on every bus (at most ``max_per_bus`` each); returns frames received."""
         total = 0
-        for name, bus, routes, c in self._items:
+        for name, recv, routes, c in self._items:
             for _ in range(self.max_per_bus):
                 try:
-                    msg = bus.recv(0)
+                    msg = recv()
                 except (can.CanError, OSError):
                     c["recv_fail"] += 1
                     break

@@ -49,5 +49,5 @@ def _run(args) -> int:
 
 
 def _sim_robot(args) -> int:
-    from sim_bus.sim_robot import main_from_args
-    return main_from_args(args)
+    from sim_bus.sim_robot import run_from_args
+    return run_from_args(args)

@@ -31,7 +31,6 @@ from cdpr_rt.config import ConfigError, Rig
 from cdpr_rt.control.controller import Controller
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
-from cdpr_rt.model.dynamics import gravity
 from cdpr_rt.runtime.estimator import PoseEstimator
 from cdpr_rt.runtime.ring import Ring, make_sample_dtype
 from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
@@ -179,6 +178,11 @@ class Runtime:
         if "can" not in raw:
             raise ConfigError(f"{rig.source}: [can]: missing required table (buses, drives, load cells)")
         self.safety = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
+        vis = rig.section("vision")
+        self.vision_transport = vis.string("transport", "udp", choices={"udp", "zenoh"})
+        max_age = vis.number("max_age", 0.05, positive=True)
+        vis_port = vis.integer("port", 0, min=0, max=65535)
+        pose_std = vis.number("pose_std", 5e-4, positive=True)
         try:
             self.budget = compute_budget(raw)
             check_budget(raw, self.budget)
@@ -207,14 +211,11 @@ class Runtime:
             import can
             self._sync_msgs = [(b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b""))
                                for b in self.drive_bus_names]
-        vis = rig.section("vision")
-        self.vision_transport = vis.string("transport", "udp", choices={"udp", "zenoh"})
-        max_age = vis.number("max_age", 0.05, positive=True)
         self.mailbox = PoseMailbox(max_age=max_age, clock=self.now, dof=rig.dof)
         self.vision_poller = None
         self.zenoh_vision = None
         if self.vision_transport == "udp":
-            port = self.vision_port if self.vision_port is not None else vis.integer("port", 0, min=0, max=65535)
+            port = self.vision_port if self.vision_port is not None else vis_port
             self.vision_poller = UdpVisionPoller(self.mailbox, port)
             self.vision_port = self.vision_poller.port
         else:
@@ -222,11 +223,13 @@ class Runtime:
                 raise RigError(f"{rig.source}: [vision] transport = 'zenoh' needs a Zenoh session (telemetry)")
             from drivers.vision import ZenohPoseReceiver
             self.zenoh_vision = ZenohPoseReceiver(self.zenoh_session, rig.name, self.mailbox)
-        self.estimator = PoseEstimator(rig.dof, pose_std=vis.number("pose_std", 5e-4, positive=True))
+        self.estimator = PoseEstimator(rig.dof, pose_std=pose_std)
         self.supervisor = Supervisor(self.safety, self.T)
         n_params = self.controller.outer.n_params
         self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
         self.stats = CycleStats(200_000)
+        # accumulated seconds per phase: drain buses, sensors+control, send, supervisor+telemetry
+        self.phase_us = [0.0, 0.0, 0.0, 0.0]
         self.configured = True
         self.state = State.CONFIGURED
         return self
@@ -287,7 +290,10 @@ class Runtime:
         self.state = State.ARMING
         try:
             self.drives.setup(self.buses, timeout=self._setup_timeout())
-            self.drives.enable(self.buses, timeout=self._setup_timeout())
+            if self.lockstep:
+                self._enable_lockstep()
+            else:
+                self.drives.enable(self.buses, timeout=self._setup_timeout())
         except Exception as exc:  # noqa: BLE001 - drives not answering is a clear start-up error
             self._shutdown_io()
             raise RigError(f"drives did not arm: {exc}") from None
@@ -296,6 +302,34 @@ class Runtime:
             return self._cycles()
         finally:
             self._shutdown_io()
+
+    def _send_cycle(self, tau):
+        fails = self.drives.send(self.buses, tau)
+        for b, m in self._sync_msgs:
+            try:
+                self.buses[b].send(m)
+            except Exception:  # noqa: BLE001 - counted like a failed drive frame
+                fails += 1
+        return fails
+
+    def _enable_lockstep(self, max_rounds: int = 200):
+        """docs/sim_robot.md: zero torques + SYNC per pass, each answered by the simulated robot at t = 0; the
+        pass that enables the last drive is the t = 0 round, whose reply the first control cycle uses."""
+        zeros = np.zeros(self.rig.n)
+        for _ in range(max_rounds):
+            self.router.drain(0.0)
+            if self.drives.poll_enable(self.buses, 0.0):
+                if self.vision_poller is not None:
+                    self.vision_poller.poll(0.0)
+                return
+            seen = self._lc.frames
+            self._send_cycle(zeros)
+            if not self._wait_lockstep(seen, 30.0):
+                raise RigError("lockstep: no load-cell frame while enabling the drives")
+            self.router.drain(0.0)
+            if self.vision_poller is not None:
+                self.vision_poller.poll(0.0)
+        raise RigError(f"drives not enabled after {max_rounds} lockstep rounds: {self.drives.axis_state_names()}")
 
     def _setup_timeout(self):
         return 30.0 if self.lockstep else 3.0
@@ -338,7 +372,8 @@ class Runtime:
             late_us = 0.0
             overrun = False
             if self.lockstep:
-                ok = self._wait_lockstep(lc_frames_seen, lockstep_timeout)
+                # cycle 0 uses the t = 0 round's reply, received while enabling
+                ok = self._k == 0 or self._wait_lockstep(lc_frames_seen, lockstep_timeout)
                 if not ok:
                     sup.trip("loadcell_timeout", f"lockstep: no load-cell frame for {lockstep_timeout:.0f} s "
                                                  "(simulated robot gone?)", self._k, self._k * T)
@@ -359,10 +394,12 @@ class Runtime:
                     self._k += skipped
                 next_deadline += T
             c0 = clock()
+            c1 = c2 = c3 = c0
             t = self.now()
             try:
                 # ---- 2.-3. sensors -------------------------------------------------------------------------
                 router.drain(t)
+                c1 = clock()
                 lc_frames_seen = self._lc.frames
                 if self.vision_poller is not None:
                     self.vision_poller.poll(t)
@@ -379,15 +416,15 @@ class Runtime:
                 state = sup.state
                 if state == State.ARMING:
                     if tau_pre is None and est.initialised:
-                        J = rig.geometry.structure_matrix(q)
-                        res = ctrl.solver.solve(J, gravity(rig.body, q) * (ctrl.outer.theta_hat[0] / rig.body.mass))
-                        tau_pre = res.tau.copy()
-                        ctrl.solver.reset()
+                        # bumpless start: pretension = the tensions the controller will ask for at t = 0
+                        ctrl.step(0.0, q, qdot, tau_meas, omega, T)
+                        tau_pre = ctrl.tau_d.copy()
+                        ctrl.reset()
                         phase_t0 = t
                     if tau_pre is not None:
                         s = min(1.0, (t - phase_t0) / self.safety.arm_ramp_time)
                         tau_cmd[:] = rp * s * tau_pre + gearbox_friction(omega, cv, cc, ck)
-                        if s >= 1.0 and t - phase_t0 >= self.safety.arm_ramp_time + 0.1:
+                        if s >= 1.0:
                             ctrl.reset()
                             run_t0 = t
                             if self.commands is not None:
@@ -470,12 +507,9 @@ class Runtime:
                 if not np.all(np.isfinite(tau_cmd)):
                     tau_cmd[:] = 0.0
                     sup.trip("exception", "non-finite torque command", self._k, t)
-                drives.send(self.buses, tau_cmd)
-                for b, m in self._sync_msgs:
-                    try:
-                        self.buses[b].send(m)
-                    except Exception:  # noqa: BLE001
-                        pass
+                c2 = clock()
+                self._send_cycle(tau_cmd)
+                c3 = clock()
                 sent_wall = time.time()
                 s2c = (sent_wall - self._lc.stamp) * 1e6 if self._lc.stamp else math.nan
                 # ---- 8. supervisor ---------------------------------------------------------------------------
@@ -494,7 +528,8 @@ class Runtime:
                               tension_max=float(tau_meas.max()),
                               n_saturated=ctrl.n_saturated if sup.state == State.RUNNING else 0,
                               error_norm=math.sqrt(float(e @ e)) if sup.state == State.RUNNING else None,
-                              feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=overrun)
+                              feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=overrun,
+                              bad_frames=self.bad_frame_count())
             except Exception as exc:  # noqa: BLE001 - the loop never lets an exception out
                 tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
                 sup.trip("exception", f"{type(exc).__name__}: {exc} ({tb})", self._k, t)
@@ -503,7 +538,13 @@ class Runtime:
                 except Exception:  # noqa: BLE001
                     pass
                 s2c = math.nan
-            compute_us = (clock() - c0) * 1e6
+            c4 = clock()
+            compute_us = (c4 - c0) * 1e6
+            ph = self.phase_us
+            ph[0] += (c1 - c0)
+            ph[1] += (c2 - c1)
+            ph[2] += (c3 - c2)
+            ph[3] += (c4 - c3)
             if overrun:
                 overruns_total += 1
             self.stats.add(compute_us, late_us, s2c)
@@ -539,6 +580,8 @@ class Runtime:
             if self.status_cb is not None and time.monotonic() - last_status > 1.0:
                 last_status = time.monotonic()
                 self.status_cb(self, t - (run_t0 or t), float(np.sqrt(e @ e)), tau_meas)
+        self.last_command = tau_cmd.copy()   # what the loop last sent before disabling the drives
+        self.t_end = self.now()
         # drives off
         try:
             drives.send(self.buses, np.zeros(n))
@@ -558,8 +601,12 @@ class Runtime:
             "bus_load": {},
             "faults": [sup.fault.as_dict()] if sup.fault else [],
             "state": sup.state.name.lower(),
+            "run_t0": run_t0,
+            "t_end": self.t_end,
             "wall_s": round(wall, 2),
             "stats": summ,
+            "phase_mean_us": {k: round(v / max(1, cycles) * 1e6, 1) for k, v in
+                              zip(("drain", "sensors_control", "send", "supervise_telemetry"), self.phase_us)},
             "counters": {"router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
@@ -569,6 +616,15 @@ class Runtime:
         }
         self.series = {k: np.array(v) for k, v in series.items()}
         return result
+
+    def bad_frame_count(self) -> int:
+        """Frames dropped as malformed, wrong-DLC or unknown, on every bus, plus malformed vision packets."""
+        n = 0
+        for c in self.router.counters.values():
+            n += c["unclaimed"]
+        dc, lcc = self.drives.counters, self.loadcells.counters
+        return (n + dc.get("bad_dlc", 0) + dc.get("garbage", 0) + lcc.get("bad_dlc", 0)
+                + self.mailbox.counters["malformed"])
 
     def _wait_lockstep(self, seen: int, timeout: float) -> bool:
         """Block until a new load-cell frame arrives on the sensor bus (lockstep cycle start)."""

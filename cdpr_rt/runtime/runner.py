@@ -53,7 +53,36 @@ class SimRig:
                 spec += f":{int(b.get('data_bitrate', 5_000_000))}"
             specs.append(spec)
         self.hub = start_hub_process(self.socket, specs, mode="instant" if self.lockstep else "realtime")
+        self._pin(self.hub.pid)
         return self
+
+    @staticmethod
+    def cpu_plan():
+        """(controller cores, stand-in cores): with >= 2 cores the hub and the simulated robot get the first core
+        and the controller the others, so a frame sent to the hub does not preempt the control loop."""
+        try:
+            cores = sorted(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            return None, None
+        if len(cores) < 2:
+            return None, None
+        return set(cores[1:]), {cores[0]}
+
+    def _pin(self, pid):
+        _, standin = self.cpu_plan()
+        if standin:
+            try:
+                os.sched_setaffinity(pid, standin)
+            except OSError:
+                pass
+
+    def pin_controller(self):
+        ctrl, _ = self.cpu_plan()
+        if ctrl:
+            try:
+                os.sched_setaffinity(0, ctrl)
+            except OSError:
+                pass
 
     def bus_overrides(self) -> dict:
         return {"*": {"socket_path": self.socket}}
@@ -65,6 +94,7 @@ class SimRig:
         if self.ideal:
             cmd.append("--ideal")
         self.robot = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        self._pin(self.robot.pid)
         return self
 
     def wait_ready(self, timeout: float = 60.0) -> None:
@@ -75,7 +105,7 @@ class SimRig:
                 raise RuntimeError(f"the simulated robot exited with code {self.robot.returncode} during start-up")
             try:
                 st = json.loads(Path(self.status_file).read_text())
-                if st.get("ready"):
+                if st.get("rig"):  # the first status is written once its buses and sockets are open
                     return
             except (OSError, ValueError):
                 pass
@@ -154,6 +184,7 @@ def run_main(args) -> int:
         if sim:
             simrig.start_robot(rt.vision_port)
             simrig.wait_ready()
+            simrig.pin_controller()
             _log("simulated robot up")
         if args.telemetry_port is not None or rig.raw.get("telemetry"):
             tele = _start_telemetry(rig, rt, args)

@@ -15,6 +15,8 @@ Triggers, each checked every cycle from plain numbers the loop hands in (pure: n
   bus_off            a CAN bus reported bus-off (error frame)
   drive_fault        a drive reported a fault (statusword / heartbeat error)
   overruns           overrun_limit deadline misses in a row
+  bad_frames         more than bad_frame_limit malformed, wrong-DLC or unknown-identifier frames (and malformed
+                     vision packets) within bad_frame_window seconds; fewer are counted, dropped and tolerated
   watchdog           the loop's heartbeat stopped (checked by the service)
 The fault is latched with its reason and the cycle it was detected on; detection happens on the first cycle at
 which the limit is exceeded, so the bound from the condition to the safe command is limit + one period.
@@ -46,6 +48,8 @@ class SafetyConfig:
     max_error: float = 0.3
     infeasible_cycles: int = 50
     overrun_limit: int = 10
+    bad_frame_limit: int = 50
+    bad_frame_window: float = 1.0
     fault_action: str = "hold"      # "hold": keep the last pretension open loop, then disable; "zero": 0 torque
     hold_time: float = 0.5          # s of hold before the drives are disabled after a fault
     stop_hold_time: float = 0.3     # graceful stop: hold, then ramp down over ramp_time, then disable
@@ -66,6 +70,8 @@ class SafetyConfig:
             max_error=sec.number("max_error", d.max_error, positive=True),
             infeasible_cycles=sec.integer("infeasible_cycles", d.infeasible_cycles, min=1),
             overrun_limit=sec.integer("overrun_limit", d.overrun_limit, min=1),
+            bad_frame_limit=sec.integer("bad_frame_limit", d.bad_frame_limit, min=0),
+            bad_frame_window=sec.number("bad_frame_window", d.bad_frame_window, positive=True),
             fault_action=sec.string("fault_action", d.fault_action, choices={"hold", "zero"}),
             hold_time=sec.number("hold_time", d.hold_time, min=0.0),
             stop_hold_time=sec.number("stop_hold_time", d.stop_hold_time, min=0.0),
@@ -100,6 +106,9 @@ class Supervisor:
         self._infeasible = 0
         self._sat_cycles = 0
         self._overruns_row = 0
+        self._bad_base = None
+        self._bad_t0 = 0.0
+        self._bucket = 0.0
         self.counts: dict[str, int] = {}
 
     def transition(self, state: State, t: float, why: str = ""):
@@ -118,7 +127,8 @@ class Supervisor:
 
     def check(self, *, cycle: int, t: float, vision_age: float | None, loadcell_age: float, drive_age: float,
               tension_min: float, tension_max: float, n_saturated: int, error_norm: float | None,
-              feasible: bool, bus_off: str | None, drive_fault: str | None, overrun: bool) -> Fault | None:
+              feasible: bool, bus_off: str | None, drive_fault: str | None, overrun: bool,
+              bad_frames: int = 0) -> Fault | None:
         """Evaluate every trigger for this cycle; returns the (latched) fault or None."""
         if self.fault is not None:
             return self.fault
@@ -155,6 +165,16 @@ class Supervisor:
         if self._infeasible >= c.infeasible_cycles:
             return self.trip("workspace", f"wrench infeasible for {self._infeasible} cycles: pose outside the "
                                           f"wrench-closure workspace or tensions beyond bounds", cycle, t)
+        # leaky bucket: each bad frame adds one, the bucket drains at limit / window per second, so bursts of up
+        # to `limit` and a sustained rate below limit / window are tolerated (counted), more trips
+        if self._bad_base is None:
+            self._bad_base, self._bad_t0, self._bucket = bad_frames, t, 0.0
+        new = bad_frames - self._bad_base
+        self._bucket = max(0.0, self._bucket + new - (t - self._bad_t0) * c.bad_frame_limit / c.bad_frame_window)
+        self._bad_base, self._bad_t0 = bad_frames, t
+        if self._bucket > c.bad_frame_limit:
+            return self.trip("bad_frames", f"malformed / wrong-DLC / unknown-id frames above {c.bad_frame_limit} "
+                                           f"per {c.bad_frame_window} s ({bad_frames} dropped in all)", cycle, t)
         if self._overruns_row >= c.overrun_limit:
             return self.trip("overruns", f"{self._overruns_row} deadline misses in a row", cycle, t)
         return None

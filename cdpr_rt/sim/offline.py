@@ -65,7 +65,9 @@ def initial_motor_torque(rig, plant: Plant, ctrl: Controller) -> np.ndarray:
 
 
 def run_scenario(rig, name: str, duration: float | None = None, log_rate: float = 100.0,
-                 progress=None, solver: str | None = None) -> dict:
+                 progress=None, solver: str | None = None, plant_t0: float = 0.0) -> dict:
+    """One scenario; `plant_t0` starts the plant's clock (the disturbance phase) later than the trajectory's,
+    as on the rig, where the arming sequence runs before the trajectory starts."""
     spec = scenario_spec(rig, name)
     sim = rig.simulation
     duration = float(duration or sim["duration"])
@@ -75,6 +77,7 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
         theta0 = rig.body.theta * spec.theta_scale
     ctrl = Controller(rig, inner=spec.inner, adapt=spec.adapt, theta_hat0=theta0, solver=solver)
     plant = Plant(rig)
+    plant.t = float(plant_t0)
     plant.tau_m = initial_motor_torque(rig, plant, ctrl)
     plant.measure()
     rng = np.random.default_rng(sim["seed"])

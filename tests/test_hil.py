@@ -1,0 +1,286 @@
+"""Hardware-in-the-loop over the virtual CAN bus: the controller (this process), the sim_bus hub and the
+simulated robot (child processes, stopped by PID in every case).
+
+Lockstep runs check accuracy (against the offline simulation of the same rig); real-time runs check the loop
+keeps running, detects each fault, reports it and goes to the safe state. No assertion is on wall-clock time.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+
+from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
+from cdpr_rt.runtime.loop import RigError, Runtime
+from cdpr_rt.runtime.runner import SimRig
+from cdpr_rt.runtime.supervisor import State
+from tests.conftest import CONFIG, ROOT
+
+RIG = CONFIG / "sim_planar4.toml"
+pytestmark = pytest.mark.slow
+
+
+@contextlib.contextmanager
+def sim_runtime(*, lockstep: bool, ideal: bool = True, mutate=None, tmp_path=None):
+    rig = load_rig(RIG)
+    rig.raw.pop("telemetry", None)
+    if mutate:
+        mutate(rig)
+    sim = SimRig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path)
+    try:
+        sim.start_hub()
+        rt = Runtime(rig, lockstep=lockstep, bus_overrides=sim.bus_overrides(), log=lambda m: None)
+        rt.configure()
+        sim.start_robot(rt.vision_port)
+        sim.wait_ready()
+        yield rt, sim
+    finally:
+        sim.stop()
+        if getattr(rt, "vision_poller", None) is not None:
+            with contextlib.suppress(Exception):
+                rt.vision_poller.close()
+
+
+def rms(t, e, a, b):
+    m = (t >= a) & (t <= b)
+    return float(np.sqrt(np.mean(np.asarray(e)[m] ** 2)))
+
+
+def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
+    """The same rig file, ideal sensors: the HIL run's rms error over 10-30 s is within 10 % of the offline one."""
+    from cdpr_rt.sim.offline import run_scenario
+    with sim_runtime(lockstep=True, ideal=True, tmp_path=tmp_path) as (rt, sim):
+        res = rt.run(30.0)
+        status = sim.robot_status()
+    assert res["faults"] == [] and res["state"] == "stopped"
+    # lockstep is exact: one plant period per controller cycle
+    assert status["counters"]["run_rounds"] == res["cycles"]
+    s = rt.series
+    hil = rms(s["t"], s["e_norm"], 10.0, 30.0)
+    assert hil == pytest.approx(res["rms_e_10_30"], rel=0.02)  # decimated series vs every cycle
+    # the offline run with the plant clock started when the rig's trajectory started (after arming), so the
+    # disturbance sin(t) has the same phase
+    rig = load_rig(RIG)
+    off = run_scenario(rig, "nominal", 30.0, plant_t0=res["run_t0"])["metrics"]["rms_e_10_30"]
+    assert hil == pytest.approx(off, rel=0.10), (hil, off)   # measured 4 %
+    assert res["tau_min"] > 0.0
+    assert res["counters"]["vision"]["accepted"] > 0.19 * 200 * 30  # 200 Hz vision fused throughout
+
+
+def _run_in_thread(rt, duration):
+    box = {}
+
+    def main():
+        try:
+            box["result"] = rt.run(duration)
+        except BaseException as exc:  # noqa: BLE001 - reported to the test
+            box["error"] = exc
+    th = threading.Thread(target=main, daemon=True)
+    th.start()
+    return th, box
+
+
+def _wait_running(rt, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sup = getattr(rt, "supervisor", None)
+        if sup is not None and sup.state == State.RUNNING:
+            return True
+        if sup is not None and sup.state in (State.FAULT, State.STOPPED):
+            raise AssertionError(f"the rig ended before running: {sup.fault}")
+        time.sleep(0.01)
+    return False
+
+
+def _garbage(sim, channel, frames):
+    bus = can.Bus(interface="sim_bus", channel=channel, socket_path=sim.socket)
+    try:
+        for m in frames:
+            bus.send(m)
+        # the hub drops a node's queued frames when it disconnects: let them reach the bus first
+        time.sleep(0.1 + 0.001 * len(frames))
+    finally:
+        bus.shutdown()
+
+
+FAULTS = {
+    # name: (inject(sim, rt), expected trigger)
+    "garbage_and_wrong_dlc": (lambda sim, rt: _garbage(sim, "drives_a", [
+        can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False) for _ in range(40)] + [
+        can.Message(arbitration_id=0x050, data=b"\xff" * 3, is_extended_id=False) for _ in range(40)]),
+        "bad_frames"),
+    "unknown_identifier": (lambda sim, rt: _garbage(sim, "sensors", [
+        can.Message(arbitration_id=0x5A5, data=bytes(8), is_extended_id=False) for _ in range(80)]), "bad_frames"),
+    "silent_load_cell": (lambda sim, rt: sim_ctl(sim, "silence_loadcells", on=True), "loadcell_timeout"),
+    "drive_stops_answering": (lambda sim, rt: sim_ctl(sim, "silence_drive", axis=2, on=True), "drive_timeout"),
+    "sim_robot_killed": (lambda sim, rt: (sim.robot.send_signal(signal.SIGKILL), sim.robot.wait(10)),
+                         ("loadcell_timeout", "drive_timeout")),   # both go silent at once
+    "vision_stops": (lambda sim, rt: sim_ctl(sim, "stop_vision", on=True), "vision_timeout"),
+    "bus_off": (lambda sim, rt: hub_ctl(sim).bus_off("drives_b"), "bus_off"),
+}
+
+
+def sim_ctl(sim, cmd, **kw):
+    from sim_bus.sim_robot import SimRobotControl
+    c = SimRobotControl(sim.socket)
+    try:
+        return c.request(cmd, **kw) if hasattr(c, "request") else getattr(c, cmd)(**kw)
+    finally:
+        with contextlib.suppress(Exception):
+            c.close()
+
+
+def hub_ctl(sim):
+    from sim_bus.control import HubControl
+    return HubControl(sim.socket)
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
+    inject, trigger = FAULTS[fault]
+    with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
+        th, box = _run_in_thread(rt, 20.0)
+        assert _wait_running(rt), "the rig never reached the running state"
+        time.sleep(0.3)
+        cycles_before = rt.heartbeat
+        t_inject = time.monotonic()
+        inject(sim, rt)
+        th.join(30.0)
+        assert not th.is_alive(), "the loop did not finish its safe sequence"
+    assert "error" not in box, box.get("error")
+    res = box["result"]
+    assert res["state"] == "fault"
+    triggers = trigger if isinstance(trigger, tuple) else (trigger,)
+    assert len(res["faults"]) == 1 and res["faults"][0]["trigger"] in triggers, res["faults"]
+    f = res["faults"][0]
+    trigger = f["trigger"]
+    # detected within the stated bound: the trigger's limit plus a margin for the injection path
+    limits = {"loadcell_timeout": rt.safety.loadcell_timeout, "drive_timeout": rt.safety.drive_timeout,
+              "vision_timeout": rt.safety.vision_timeout, "bus_off": 0.0, "bad_frames": rt.safety.bad_frame_window}
+    assert f["t"] - t_inject < limits[trigger] + 0.5
+    assert f["t"] >= t_inject - 0.05
+    # the loop kept cycling through the fault and the whole safe sequence (hold, ramp down), then disabled
+    # the drives; cycles lost to overruns are skipped, never caught up
+    seq = rt.safety.hold_time + rt.safety.ramp_time
+    assert res["t_end"] - f["t"] >= seq - 2 * rt.T
+    safe_cycles = rt.heartbeat - cycles_before
+    assert 0.5 * seq / rt.T < safe_cycles <= (res["t_end"] - t_inject) / rt.T + 2
+    # and the last command sent was zero torque, from the fault state
+    assert np.all(rt.last_command == 0.0)
+    assert rt.supervisor.state == State.FAULT
+    # the counters report it
+    c = res["counters"]
+    if trigger == "bad_frames":
+        assert sum(x["unclaimed"] for x in c["router"].values()) + c["drives"]["bad_dlc"] + \
+            c["loadcells"]["bad_dlc"] > rt.safety.bad_frame_limit
+
+
+def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
+    with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
+        th, box = _run_in_thread(rt, 1.5)
+        assert _wait_running(rt)
+        _garbage(sim, "drives_a", [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)] * 5
+                 + [can.Message(arbitration_id=0x6F0, data=b"", is_extended_id=False)] * 5)
+        th.join(30.0)
+    res = box["result"]
+    assert res["faults"] == [] and res["state"] == "stopped"
+    assert res["counters"]["drives"]["bad_dlc"] == 5
+    assert res["counters"]["router"]["drives_a"]["unclaimed"] == 5
+
+
+def test_realtime_run_keeps_its_period(tmp_path):
+    with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
+        res = rt.run(3.0)
+    assert res["faults"] == [] and res["state"] == "stopped"
+    # cycles executed + cycles skipped on overruns = elapsed periods: the loop paced itself, never caught up
+    assert res["cycles"] > 0
+    assert res["deadline_miss_ratio"] < 0.05   # reported by bench/loop.py; here only a sanity bound
+    s = res["stats"]
+    assert s["cycle_p99_us"] is not None and s["sensor_to_cmd_p99_us"] is not None
+
+
+# ---- configuration refused --------------------------------------------------------------------------------
+
+
+def _rig(mutate):
+    d = read_rig_dict(RIG)
+    mutate(d)
+    return parse_rig(d, "bad_rig.toml", CONFIG)
+
+
+def test_a_rig_with_an_over_budget_bus_is_refused_listing_frame_costs():
+    def all_on_one_bus(d):
+        d["can"]["drives"]["buses"] = ["drives_a"] * 4
+    rig = _rig(all_on_one_bus)
+    with pytest.raises(RigError) as ei:
+        Runtime(rig).configure()
+    msg = str(ei.value)
+    assert "budget" in msg and "drives_a" in msg and "RPDO1" in msg and "%" in msg
+
+
+def test_a_cable_anchor_that_makes_the_trajectory_infeasible_is_refused():
+    def move_anchor(d):
+        d["geometry"]["anchors"][2] = [0.2, 0.6]   # an anchor inside the circle: no wrench closure there
+    rig = _rig(move_anchor)
+    with pytest.raises(RigError, match=r"trajectory refused at sample \d+ \(t = [\d.]+ s\)"):
+        Runtime(rig).configure()
+
+
+@pytest.mark.parametrize("mutate,msg", [
+    (lambda d: d["can"]["drives"].pop("protocol"), "protocol"),
+    (lambda d: d["can"]["buses"]["sensors"].__setitem__("bitrate", "fast"), "bitrate"),
+    (lambda d: d["safety"].__setitem__("vision_timeout", -1), r"\[safety\] vision_timeout"),
+    (lambda d: d["vision"].__setitem__("transport", "carrier-pigeon"), r"\[vision\] transport"),
+])
+def test_bad_can_or_safety_config_is_refused_naming_the_key(mutate, msg):
+    rig = _rig(mutate)
+    with pytest.raises((ConfigError, RigError, ValueError), match=msg):
+        Runtime(rig).configure()
+
+
+def test_main_job_command_runs_and_prints_one_json_line(tmp_path):
+    """`cdpr-rt run --json` end to end, as README's main job (shortened)."""
+    proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "2",
+                           "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=180, cwd=ROOT, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert set(last) == {"rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us",
+                         "bus_load", "faults"}
+    assert last["faults"] == []
+    assert set(last["bus_load"]) == {"drives_a", "drives_b", "sensors"}
+    assert all(0.05 < v <= 0.7 for v in last["bus_load"].values())
+    assert last["tau_min"] > 0
+    assert (tmp_path / "run_xy_path.png").exists() and (tmp_path / "result.json").exists()
+    assert "summary:" in proc.stderr
+
+
+def test_bad_cli_arguments_give_clear_errors():
+    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", "nope.toml"], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and "cannot read rig file" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--duration", "-3"], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and "--duration" in p.stderr
+    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "simulate", "--rig", str(RIG), "--scenario", "x",
+                        "--out", "/tmp/x"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and "unknown scenario" in p.stderr
+
+
+def _free_port():
+    import socket
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
