@@ -305,6 +305,16 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
+def _resolve_relative_files(data: dict, here: Path) -> None:
+    """File names in a rig file ([can.loadcells] dbc, [trajectory] file) are relative to that rig file."""
+    for table, key in (("can.loadcells", "dbc"), ("trajectory", "file")):
+        sec = config_get(data, table)
+        if isinstance(sec, dict) and isinstance(sec.get(key), str) and not Path(sec[key]).is_absolute():
+            cand = here / sec[key]
+            if cand.exists():
+                sec[key] = str(cand.resolve())
+
+
 def read_rig_dict(path, _seen=()) -> dict:
     """The rig file as a dict, with `extends = "other.toml"` (relative to this file) merged underneath."""
     path = Path(path)
@@ -316,6 +326,7 @@ def read_rig_dict(path, _seen=()) -> dict:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    _resolve_relative_files(data, path.parent)
     base = data.pop("extends", None)
     if base is not None:
         if not isinstance(base, str):
