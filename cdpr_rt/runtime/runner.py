@@ -265,8 +265,10 @@ def _start_telemetry(rig, rt, args):
     sess = dict(st["session"])
     if args.telemetry_port is not None:
         sess["listen"] = [f"tcp/127.0.0.1:{args.telemetry_port}"]
+    from cdpr_rt.runtime.supervisor import State
     th = TelemetryThread(rt.ring, rig.name, sess, st["rates"] or None,
-                         config={"rig": rig.name, "source": rig.source})
+                         config={"rig": rig.name, "source": rig.source},
+                         state_names=[s.name.lower() for s in State])   # the loop writes int(State) per sample
     th.start()
     rt.events = th.events
     _log(f"telemetry on {sess.get('listen')}")

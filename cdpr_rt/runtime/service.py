@@ -45,10 +45,11 @@ class ServiceRuntime:
         commands.validator = self.rt.validate_trajectory
         if raw.get("telemetry") is not None:
             from cdpr_rt.telemetry.publisher import TelemetryThread, settings_from_rig
+            from cdpr_rt.runtime.supervisor import State
             st = settings_from_rig(raw)
             self.tele = TelemetryThread(self.rt.ring, self.rig.name, st["session"], st["rates"] or None,
                                         config={"rig": self.rig.name, "source": self.rig.source},
-                                        commands=commands)
+                                        commands=commands, state_names=[s.name.lower() for s in State])
             self.tele.start()
             self.rt.events = self.tele.events
 
