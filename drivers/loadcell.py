@@ -83,8 +83,12 @@ def loadcell_options(rig_cfg: Mapping) -> dict:
     msgs = [msgs] if isinstance(msgs, str) else list(msgs)
     if not msgs or not all(isinstance(m, str) for m in msgs):
         raise LoadCellConfigError(f"[can.loadcells].message must be a message name or a list of names, got {msgs!r}")
+    trigger = lc.get("trigger", "timer")
+    if trigger not in ("timer", "sync"):
+        raise LoadCellConfigError(f"[can.loadcells].trigger must be 'timer' (the amplifier's own clock) or 'sync' "
+                                  f"(sample and send on the controller's SYNC), got {trigger!r}")
     return {"bus": lc["bus"], "dbc": lc.get("dbc", "config/can/loadcells.dbc"), "messages": msgs,
-            "offset": lc.get("offset"), "gain": lc.get("gain"), "rate_hz": lc.get("rate_hz")}
+            "offset": lc.get("offset"), "gain": lc.get("gain"), "rate_hz": lc.get("rate_hz"), "trigger": trigger}
 
 
 def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
@@ -94,6 +98,10 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     for name, cid, dlc, _, _, cycle in compile_layout(opt["dbc"], opt["messages"]):
         rate = opt["rate_hz"] or (1000.0 / cycle if cycle else 1000.0)
         plan.append((opt["bus"], name, cid, dlc, float(rate)))
+    if opt["trigger"] == "sync":
+        # the controller sends a SYNC on the load-cell bus every cycle; the amplifier answers it
+        period = rig_cfg.get("control", {}).get("period", 0.001)
+        plan.append((opt["bus"], "SYNC (load cells)", 0x080, 0, 1.0 / float(period)))
     return plan
 
 

@@ -45,9 +45,60 @@ DEFAULT_ODRIVE_FAULT = 0x00000800               # any non-zero axis_error is a f
 EPS = 1e-9
 
 
+BUS_INTERFACES = ("sim_bus", "rig")
+
+
 def ctl_path(socket_path: str) -> str:
-    """The control-channel socket of the sim robot serving hub ``socket_path``."""
+    """The control-channel socket of the sim robot serving hub ``socket_path`` (with ``bus_interface="rig"``:
+    the path given as ``socket_path``, which then names only the control channel)."""
     return os.fspath(socket_path) + CTL_SUFFIX
+
+
+class _SocketcanEchoAware:
+    """A python-can socketcan bus whose received frames tell our own echoes from other nodes' frames.
+
+    python-can sets ``Message.is_rx = not MSG_DONTROUTE``, but the kernel sets MSG_DONTROUTE on every frame that
+    originated on this host: on a vcan bus, where the controller is local too, every frame would look like our
+    own echo.  The kernel flags the frames this very socket sent (``receive_own_messages``) with MSG_CONFIRM
+    (Documentation/networking/can.rst, "RAW socket option CAN_RAW_RECV_OWN_MSGS"); we read the socket ourselves
+    and set ``is_rx = not MSG_CONFIRM``.  ``send``, ``fileno`` (select) and ``shutdown`` are the bus' own."""
+
+    def __init__(self, bus, channel):
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import dissect_can_frame
+        self.bus = bus
+        self.sock = bus.socket
+        self.channel = channel
+        self._mtu = constants.CANFD_MTU
+        self._dissect = dissect_can_frame
+        self._c = constants
+
+    def fileno(self) -> int:
+        return self.bus.fileno()
+
+    def send(self, msg, timeout=None) -> None:
+        self.bus.send(msg, timeout)
+
+    def shutdown(self) -> None:
+        self.bus.shutdown()
+
+    def recv(self, timeout=None):
+        """Non-blocking only (the robot selects first): the next frame or None."""
+        try:
+            cf, _anc, flags, _addr = self.sock.recvmsg(self._mtu, 0, socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            raise can.CanOperationError(f"Error receiving: {exc.strerror}", exc.errno) from exc
+        can_id, dlc, fdflags, data = self._dissect(cf)
+        c = self._c
+        ext = bool(can_id & c.CAN_EFF_FLAG)
+        return can.Message(timestamp=time.time(), channel=self.channel,
+                           arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
+                           is_remote_frame=bool(can_id & c.CAN_RTR_FLAG), is_error_frame=bool(can_id & c.CAN_ERR_FLAG),
+                           is_fd=len(cf) == c.CANFD_MTU, bitrate_switch=bool(fdflags & c.CANFD_BRS),
+                           error_state_indicator=bool(fdflags & c.CANFD_ESI),
+                           is_rx=not flags & socket.MSG_CONFIRM, dlc=dlc, data=data)
 
 
 # =============================================================================================================
@@ -213,11 +264,14 @@ def _sim_cfg(rig) -> dict:
 class SimRobot:
     """One simulated robot on the hub at ``socket_path``; :meth:`run` serves it until stopped.
 
-    Construct, then ``open()``, ``run(...)``, ``close()`` (or use :func:`run_sim_robot`)."""
+    ``bus_interface="sim_bus"`` (default): every bus on the sim_bus hub at ``socket_path``.  ``"rig"``: the rig's
+    own ``[can.buses.NAME]`` python-can configuration as given (e.g. socketcan vcan0..2 in the VM); then
+    ``socket_path`` (optional) only names the control channel, ``socket_path + ".simctl"``; None: no control
+    channel.  Construct, then ``open()``, ``run(...)``, ``close()`` (or use :func:`run_sim_robot`)."""
 
-    def __init__(self, rig, *, socket_path, mode: str = "lockstep", vision_port: int | None = None,
+    def __init__(self, rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                  zenoh_connect=None, ideal: bool | None = None, barrier_timeout: float = 0.05,
-                 fast_plant: bool = True):
+                 fast_plant: bool = True, bus_interface: str = "sim_bus"):
         from cdpr_rt.config import load_rig
         from cdpr_rt.model.dynamics import gravity
         from cdpr_rt.sim.plant import Plant
@@ -231,7 +285,12 @@ class SimRobot:
         self.raw = rig.raw
         self.mode = mode
         self.lockstep = mode == "lockstep"
-        self.socket_path = os.fspath(socket_path)
+        if bus_interface not in BUS_INTERFACES:
+            raise ValueError(f"bus_interface must be one of {BUS_INTERFACES}, got {bus_interface!r}")
+        if bus_interface == "sim_bus" and socket_path is None:
+            raise ValueError("bus_interface='sim_bus' needs the hub's socket_path")
+        self.bus_interface = bus_interface
+        self.socket_path = None if socket_path is None else os.fspath(socket_path)
         self.T = float(rig.control["period"])
         self.barrier_timeout = float(barrier_timeout)
         sr = _sim_cfg(rig)
@@ -294,6 +353,7 @@ class SimRobot:
         from drivers.loadcell import loadcell_options, resolve_path
         lo = loadcell_options(self.raw)
         self.lc_bus = lo["bus"]
+        self.lc_trigger = lo.get("trigger", "timer")   # "sync": realtime, the amplifier answers each SYNC
         rate = lo["rate_hz"] or 1000.0
         self.amp = LoadCellAmp(str(resolve_path(str(lo["dbc"]))), lo["messages"], lo["offset"], lo["gain"],
                                rate_hz=float(rate))
@@ -341,21 +401,30 @@ class SimRobot:
         try:
             for name, cfg in self.raw["can"]["buses"].items():
                 kw = bus_kwargs(name, cfg)
-                kw["interface"] = "sim_bus"
-                kw["socket_path"] = self.socket_path
-                kw.setdefault("channel", name)
-                # lockstep: our own drive frames come back once delivered (the barrier before the load cells)
+                if self.bus_interface == "sim_bus":
+                    kw["interface"] = "sim_bus"
+                    kw["socket_path"] = self.socket_path
+                    kw.setdefault("channel", name)
+                # lockstep: our own drive frames come back once delivered (the barrier before the load cells);
+                # on socketcan the kernel's local loopback echoes a frame to its sender in the same pass that
+                # queues it on every other socket of the interface
                 kw["receive_own_messages"] = self.lockstep and name in self.drive_buses
-                self.buses[name] = can.Bus(**kw)
+                bus = can.Bus(**kw)
+                if kw["interface"] == "socketcan":
+                    bus = _SocketcanEchoAware(bus, kw.get("channel"))
+                self.buses[name] = bus
             for b in set(self.drive_buses) | {self.lc_bus}:
                 if b not in self.buses:
                     raise ValueError(f"bus {b!r} used by a drive or the load cells is not a [can.buses] table")
-            cp = ctl_path(self.socket_path)
-            if os.path.exists(cp):
-                os.unlink(cp)
-            self._ctl = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            self._ctl.bind(cp)
-            self._ctl.setblocking(False)
+            if self.socket_path is not None:
+                cp = ctl_path(self.socket_path)
+                if os.path.exists(cp):
+                    os.unlink(cp)
+                self._ctl = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+                self._ctl.bind(cp)
+                self._ctl.setblocking(False)
+            else:
+                log.info("no socket path: the control channel is off")
             if self.vision_port:
                 from drivers.vision import UdpPoseSender
                 self._udp = UdpPoseSender(int(self.vision_port))
@@ -374,8 +443,9 @@ class SimRobot:
         for i, d in enumerate(self.drives):
             if isinstance(d, SimCia402Device):
                 self._send(self.drive_bus[i], d.boot(), count_echo=False, axis=i)
-        log.info("sim robot %s: %s, %d %s drives on %s, load cells on %s, vision %s, ideal=%s",
+        log.info("sim robot %s: %s, %d %s drives on %s, load cells on %s, buses %s, vision %s, ideal=%s",
                  self.rig.name, self.mode, len(self.drives), self.protocol, self.drive_buses, self.lc_bus,
+                 "sim_bus hub" if self.bus_interface == "sim_bus" else "of the rig",
                  f"udp:{self.vision_port}" if self._udp else ("zenoh" if self._pub else "off"), self.ideal)
         return self
 
@@ -391,7 +461,7 @@ class SimRobot:
             self._ctl = None
             try:
                 os.unlink(ctl_path(self.socket_path))
-            except OSError:
+            except (OSError, TypeError):
                 pass
         if self._udp is not None:
             self._udp.close()
@@ -529,6 +599,15 @@ class SimRobot:
         if msg.is_error_frame:
             self.counters["error_frames"] += 1
             return False
+        if (bus_name == self.lc_bus and msg.arbitration_id == SYNC_ID and not msg.data and not self.lockstep
+                and self.lc_trigger == "sync"):
+            # a SYNC-triggered amplifier: sample now (the plant state of the last step) and send
+            if not self.silent_loadcells:
+                frames = self._loadcell_frames()
+                self._send(self.lc_bus, frames)
+                self.counters["loadcell_frames"] += len(frames)
+            if bus_name not in self.drive_buses:
+                return False
         idx = self.devs_on.get(bus_name)
         if not idx:
             return False
@@ -722,6 +801,7 @@ class SimRobot:
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
         self._early: dict[str, deque] = {}
         all_buses = list(self.buses.items())
+        ctl = [] if self._ctl is None else [self._ctl]
         next_status = time.monotonic() + 1.0
         while not self.stop_flag and not (stop_event is not None and stop_event.is_set()):
             if duration is not None and self.t >= duration - EPS:
@@ -737,7 +817,7 @@ class SimRobot:
                 for b in synced:
                     synced[b] = False
                 continue
-            fds = [self._ctl] + [bus for name, bus in all_buses if not synced.get(name, False)]
+            fds = ctl + [bus for name, bus in all_buses if not synced.get(name, False)]
             try:
                 r, _, _ = select.select(fds, [], [], 0.05)
             except InterruptedError:
@@ -786,7 +866,7 @@ class SimRobot:
                 for i, d in enumerate(self.drives):
                     self._send(self.drive_bus[i], d.tick(t_wall), axis=i)
                 self._vision_step(self.t, t0)
-                if now >= next_lc:
+                if self.lc_trigger != "sync" and now >= next_lc:
                     if not self.silent_loadcells:
                         frames = self._loadcell_frames()
                         self._send(self.lc_bus, frames)
@@ -810,7 +890,8 @@ class SimRobot:
                     next_status = now + 1.0
             timeout = max(0.0, nxt - time.monotonic())
             try:
-                r, _, _ = select.select([self._ctl] + list(self.buses.values()), [], [], timeout)
+                r, _, _ = select.select(([] if self._ctl is None else [self._ctl]) + list(self.buses.values()),
+                                        [], [], timeout)
             except InterruptedError:
                 continue
             for obj in r:
@@ -844,15 +925,16 @@ class SimRobot:
         return st
 
 
-def run_sim_robot(rig_path_or_rig, *, socket_path, mode: str = "lockstep", vision_port: int | None = None,
+def run_sim_robot(rig_path_or_rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                   zenoh_connect=None, ideal: bool | None = None, duration: float | None = None,
                   status_file=None, stop_event: threading.Event | None = None, ready_event=None,
-                  barrier_timeout: float = 0.05) -> dict:
+                  barrier_timeout: float = 0.05, bus_interface: str = "sim_bus") -> dict:
     """Run the simulated robot until ``stop_event`` is set, a ``stop`` control command, or ``duration`` seconds
     of sim time; returns the final status dict (also written to ``status_file``).  ``ready_event`` (optional)
-    is set once the buses and the control channel are open."""
+    is set once the buses and the control channel are open.  ``bus_interface``: see :class:`SimRobot`."""
     robot = SimRobot(rig_path_or_rig, socket_path=socket_path, mode=mode, vision_port=vision_port,
-                     zenoh_connect=zenoh_connect, ideal=ideal, barrier_timeout=barrier_timeout)
+                     zenoh_connect=zenoh_connect, ideal=ideal, barrier_timeout=barrier_timeout,
+                     bus_interface=bus_interface)
     robot.open()
     try:
         if ready_event is not None:
@@ -930,7 +1012,13 @@ class SimRobotControl:
 
 def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (TOML)")
-    parser.add_argument("--socket", required=True, help="sim_bus hub socket path")
+    parser.add_argument("--socket", default=None,
+                        help="sim_bus hub socket path (required with --bus-config sim_bus); the control channel is "
+                             "SOCKET.simctl")
+    parser.add_argument("--bus-config", choices=BUS_INTERFACES, default="sim_bus",
+                        help="sim_bus: every bus on the hub at --socket (default); rig: the rig's own [can.buses] "
+                             "python-can config (e.g. socketcan vcan0..2); --socket then only names the control "
+                             "channel (optional)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     parser.add_argument("--vision-port", type=int, default=None, help="UDP port of the controller's vision receiver")
     parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
@@ -955,10 +1043,15 @@ def run_from_args(args) -> int:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _term)
         signal.signal(signal.SIGINT, _term)
+    bus_config = getattr(args, "bus_config", "sim_bus")
+    if bus_config == "sim_bus" and not args.socket:
+        log.error("--socket is required with --bus-config sim_bus")
+        return 2
     try:
         run_sim_robot(args.rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
                       zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
-                      status_file=args.status_file, stop_event=stop, barrier_timeout=args.barrier_timeout)
+                      status_file=args.status_file, stop_event=stop, barrier_timeout=args.barrier_timeout,
+                      bus_interface=bus_config)
     except (OSError, ValueError, can.CanError) as exc:
         log.error("%s", exc)
         return 2

@@ -19,6 +19,7 @@ import tempfile
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
 
@@ -384,8 +385,10 @@ def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
             ctl.t = time.monotonic()
             n0 = ctl.lc.counters["rx"]
             end = time.monotonic() + 0.3
+            sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
             while time.monotonic() < end:
                 ctl.drives.send(ctl.buses, np.full(4, 0.2))
+                ctl.buses["sensors"].send(sync)   # the rig's amplifier is SYNC-triggered ([can.loadcells] trigger)
                 time.sleep(0.002)
                 ctl.t = time.monotonic()
                 ctl.router.drain(ctl.t)

@@ -36,6 +36,7 @@ from cdpr_rt.runtime.ring import Ring, make_sample_dtype
 from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
 
 SYNC_ID = 0x080
+_wall = time.time
 
 
 class RigError(RuntimeError):
@@ -56,7 +57,8 @@ class HoldTrajectory:
 
 
 class _Stamped:
-    """Wraps the load-cell consumer to keep the receive timestamp of the newest frame and count frames."""
+    """Wraps the load-cell consumer to count frames and keep the time the newest one reached this process
+    (wall clock, as python-can timestamps): the start of the sensor-to-command latency."""
 
     def __init__(self, inner):
         self.inner = inner
@@ -69,7 +71,7 @@ class _Stamped:
     def handle(self, bus_name, msg, t):
         ok = self.inner.handle(bus_name, msg, t)
         if ok:
-            self.stamp = msg.timestamp
+            self.stamp = _wall()
             self.frames += 1
         return ok
 
@@ -206,6 +208,15 @@ class Runtime:
         self.router = FrameRouter(self.buses, [self.drives, self._lc])
         self.drive_bus_names = sorted(set(raw["can"]["drives"]["buses"]))
         self.sensor_bus = raw["can"]["loadcells"]["bus"]
+        # a SYNC-triggered load-cell amplifier: in real time the cycle starts with a SYNC on its bus and waits
+        # (at most sensor_wait of the period) for the tensions, so they are fresh when the law runs
+        self.lc_trigger = raw["can"]["loadcells"].get("trigger", "timer")
+        self._sensor_sync = None
+        if self.lc_trigger == "sync" and self.sensor_bus not in self.drive_bus_names:
+            import can
+            self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
+        self.sensor_wait = self.safety.sensor_wait
+        self.sensor_wait_timeouts = 0  # cycles that ran on the previous tensions (the SYNC answer came late)
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
             import can
@@ -393,6 +404,14 @@ class Runtime:
                     next_deadline += skipped * T
                     self._k += skipped
                 next_deadline += T
+                if self._sensor_sync is not None:
+                    seen = self._lc.frames
+                    try:
+                        self.buses[self.sensor_bus].send(self._sensor_sync)
+                    except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
+                        self.router.counters[self.sensor_bus]["recv_fail"] += 1
+                    if not self._wait_lockstep(seen, self.sensor_wait * T):
+                        self.sensor_wait_timeouts += 1
             c0 = clock()
             c1 = c2 = c3 = c0
             t = self.now()
@@ -607,7 +626,7 @@ class Runtime:
             "stats": summ,
             "phase_mean_us": {k: round(v / max(1, cycles) * 1e6, 1) for k, v in
                               zip(("drain", "sensors_control", "send", "supervise_telemetry"), self.phase_us)},
-            "counters": {"router": self.router.counters, "drives": dict(drives.counters),
+            "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
                                        "out_of_order": est.out_of_order},

@@ -55,6 +55,7 @@ class SafetyConfig:
     stop_hold_time: float = 0.3     # graceful stop: hold, then ramp down over ramp_time, then disable
     ramp_time: float = 1.0
     arm_ramp_time: float = 1.0      # ramp to pretension
+    sensor_wait: float = 0.5        # SYNC-triggered load cells: wait at most this fraction of the period
 
     @classmethod
     def from_section(cls, sec, t_max: float) -> "SafetyConfig":
@@ -77,6 +78,7 @@ class SafetyConfig:
             stop_hold_time=sec.number("stop_hold_time", d.stop_hold_time, min=0.0),
             ramp_time=sec.number("ramp_time", d.ramp_time, positive=True),
             arm_ramp_time=sec.number("arm_ramp_time", d.arm_ramp_time, positive=True),
+            sensor_wait=sec.number("sensor_wait", d.sensor_wait, min=0.0, max=0.9),
         )
 
 
