@@ -378,6 +378,7 @@ class Runtime:
         lockstep_timeout = 30.0
         clock = time.perf_counter
         ev_seen = 0
+        t_first = None
         while True:
             # ---- 1. wait --------------------------------------------------------------------------------------
             late_us = 0.0
@@ -415,6 +416,8 @@ class Runtime:
             c0 = clock()
             c1 = c2 = c3 = c0
             t = self.now()
+            if t_first is None:
+                t_first = t
             try:
                 # ---- 2.-3. sensors -------------------------------------------------------------------------
                 router.drain(t)
@@ -541,8 +544,9 @@ class Runtime:
                     ctrl_ok = sup.state != State.RUNNING or ctrl.tension is None or ctrl.tension.feasible
                     sup.check(cycle=self._k, t=t,
                               vision_age=est.age(t) if est.initialised else None,
-                              loadcell_age=t - float(lc.last_rx.min()),
-                              drive_age=t - float(drives.last_rx.min()),
+                              # a sensor never heard from counts from the first cycle
+                              loadcell_age=t - max(float(lc.last_rx.min()), t_first),
+                              drive_age=t - max(float(drives.last_rx.min()), t_first),
                               tension_min=float(tau_meas.min()) if sup.state == State.RUNNING else 1e9,
                               tension_max=float(tau_meas.max()),
                               n_saturated=ctrl.n_saturated if sup.state == State.RUNNING else 0,
