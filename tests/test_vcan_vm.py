@@ -1,23 +1,28 @@
-"""Real socketcan over vcan0, inside the QEMU VM of scripts/vm_run.sh (docs/vcan_vm.md).
+"""Real socketcan over vcan0..2, inside the QEMU VM of scripts/vm_run.sh (docs/vcan_vm.md).
 
-Skips only when the VM cannot start on this machine (no qemu, no kernel image, ...; fails instead
-with CDPR_VM_REQUIRED=1). Anything that goes wrong inside the VM fails the test.
+Tests marked `vm` skip only when the VM cannot start on this machine (no qemu, no kernel image, ...;
+they fail instead with CDPR_VM_REQUIRED=1). Anything that goes wrong inside the VM fails the test.
+The closed-loop scenario (tests/vm_scenarios/vcan_closed_loop.py) also runs on the host over the
+sim_bus hub (not marked `vm`), and the vcan run is compared with it.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import signal
+import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
 try:
-    from vmutil import require_vm, run_in_vm, vm_skip_or_fail
+    from vmutil import REPO, require_vm, run_in_vm, vm_skip_or_fail
 except ImportError:  # tests/ imported as a package
-    from tests.vmutil import require_vm, run_in_vm, vm_skip_or_fail
-
-pytestmark = pytest.mark.vm
+    from tests.vmutil import REPO, require_vm, run_in_vm, vm_skip_or_fail
 
 N_FRAMES = 100
 
@@ -99,6 +104,7 @@ GUEST_SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.vm
 def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
     require_vm()
     script = tmp_path / "guest_vcan.py"
@@ -133,3 +139,206 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
     assert res["err_rx_default"] is not None, "error frame not received with error filter on"
     assert res["err_rx_default"]["is_error_frame"] is True
     assert res["err_rx_ignored"] is False, "error frame delivered despite ignore_rx_error_frames"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The closed loop in lockstep over vcan0..2 (controller = cdpr_rt.runtime.loop.Runtime, robot = sim_bus/sim_robot.py
+# with bus_interface="rig"), and the same scenario over the sim_bus hub on the host.
+
+SCENARIO = REPO / "tests" / "vm_scenarios" / "vcan_closed_loop.py"
+CL_RIG = REPO / "config" / "vcan_planar4.toml"
+# 3 s of trajectory: the error peaks (0.205 m at ~1.45 s from the initial 0.158 m off the circle) and has fallen to a
+# third by the end, so "bounded and not diverging" is visible. 3603 lockstep cycles, measured ~90 s inside the VM
+# (~24 ms per cycle under TCG), ~150 s for the whole VM run at host load ~2 (docs/vcan_vm.md).
+CL_DURATION = 3.0
+CL_VM_TIMEOUT = 600.0
+
+
+def expected_cycles(rig, duration: float) -> int:
+    """The number of cycles Runtime.run(duration) executes in lockstep, with the loop's own float arithmetic.
+
+    Lockstep: t_k = k T. Cycle 0 already has the t = 0 pose (ideal sensors: no latency), so the pretension ramp
+    starts at t = 0 and RUNNING begins on the first cycle with (t - 0) / arm_ramp_time >= 1 (run_t0 = that t); the
+    stop starts on the first RUNNING cycle with t - run_t0 >= duration; then stop_hold_time of hold, then the
+    ramp-down over ramp_time, and the cycle on which the ramp reaches 0 (STOPPED) is the last one counted."""
+    from cdpr_rt.runtime.supervisor import SafetyConfig
+    sc = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
+    T = rig.control["period"]
+    state, phase, phase_t0, run_t0 = "arming", None, 0.0, None
+    k = 0
+    while k < 10_000_000:
+        t = k * T
+        if state == "arming":
+            if min(1.0, (t - phase_t0) / sc.arm_ramp_time) >= 1.0:
+                state, run_t0 = "running", t
+        elif state == "running":
+            if t - run_t0 >= float(duration):
+                state, phase, phase_t0 = "stopping", "hold", t
+        elif phase == "hold":
+            if t - phase_t0 >= sc.stop_hold_time:
+                phase, phase_t0 = "ramp", t
+        elif max(0.0, 1.0 - (t - phase_t0) / sc.ramp_time) <= 0.0:
+            return k + 1
+        k += 1
+    raise AssertionError("no stop")
+
+
+def expected_vision_frames(rig, cycles: int) -> int:
+    """Ideal lockstep vision: captures at j / rate, j = 0, 1, ..., each delivered in the reply of its own round,
+    so the poses fused up to the last cycle (t = (cycles - 1) T) are j = 0 .. floor((cycles - 1) T rate)."""
+    rate = float(rig.raw["sim_robot"]["vision_rate"])
+    return math.floor((cycles - 1) * rig.control["period"] * rate + 1e-9) + 1
+
+
+def _load_result(path: Path, rc: int, out: str, err: str) -> dict:
+    assert path.exists(), f"the scenario wrote no result (rc={rc})\nstdout:\n{out}\nstderr:\n{err[-6000:]}"
+    res = json.loads(path.read_text())
+    assert "exception" not in res, res["exception"] + "\n" + err[-6000:]
+    assert res.get("robot_error") is None, res["robot_error"]
+    assert rc == 0, f"scenario exit {rc}\n{err[-6000:]}"
+    return res
+
+
+@pytest.fixture(scope="module")
+def cl_rig():
+    from cdpr_rt.config import load_rig
+    return load_rig(CL_RIG)
+
+
+@pytest.fixture(scope="module")
+def sim_bus_closed_loop(tmp_path_factory):
+    """The scenario on the host over the sim_bus hub (instant mode), in its own process group: on a timeout the
+    group (the scenario and the hub it started) is killed, by its id."""
+    d = tmp_path_factory.mktemp("cl_sim_bus")
+    out_file = d / "result.json"
+    proc = subprocess.Popen([sys.executable, str(SCENARIO), "--transport", "sim_bus", "--duration", str(CL_DURATION),
+                             "--rig", str(CL_RIG), "--out", str(out_file), "--workdir", str(d / "w")],
+                            cwd=str(REPO), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    return _load_result(out_file, proc.returncode, out, err)
+
+
+@pytest.fixture(scope="module")
+def vcan_closed_loop(tmp_path_factory):
+    """The scenario inside the VM over socketcan vcan0..2 (skips only if the VM cannot start)."""
+    require_vm()
+    d = tmp_path_factory.mktemp("cl_vcan")
+    out_file = d / "result.json"
+    # no --workdir: the robot's control-channel socket must be guest-local (Unix sockets cannot be bound on 9p)
+    rc, out, err, wall = run_in_vm(["python", str(SCENARIO), "--transport", "vcan", "--duration", str(CL_DURATION),
+                                    "--rig", str(CL_RIG), "--out", str(out_file)],
+                                   timeout=CL_VM_TIMEOUT, rwdirs=[d])
+    vm_skip_or_fail(rc, err)
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = float("nan")
+    print(f"closed loop over vcan: VM wall time {wall:.1f}s (host load {load:.1f})\n--- stderr\n{err[-4000:]}",
+          file=sys.stderr)
+    res = _load_result(out_file, rc, out, err)
+    res["vm_wall_s"] = wall
+    return res
+
+
+def _check_closed_loop(res: dict, rig) -> None:
+    """What a lockstep run of CL_DURATION must show, on either transport."""
+    r = res["result"]
+    assert r["faults"] == [], r["faults"]
+    assert r["state"] == "stopped"
+    n = expected_cycles(rig, CL_DURATION)
+    # k = 0..300 arming (RUNNING from t = 0.3), 301..3300 running, 3301..3401 hold (3.401 - 3.3 is the first
+    # difference >= 0.1 in floats), 3402..3602 ramp (1 - (3.601 - 3.401) / 0.2 = 1.3e-15 > 0): 3603 cycles
+    assert n == 3603
+    assert r["cycles"] == n
+    assert r["run_t0"] == pytest.approx(0.3)
+    assert [e[2] for e in r["events"]] == ["configured -> arming: enable drives",
+                                           "arming -> running: pretension reached",
+                                           f"running -> stopping: trajectory done ({CL_DURATION:.0f} s)",
+                                           "stopping -> stopped: ramped down"]
+    assert [e[0] for e in r["events"]] == pytest.approx([0.0, 0.3, 0.3 + CL_DURATION, (n - 1) * 0.001])
+    assert res["robot_thread_stopped"] is True
+    assert res["ctl_status_before"]["rig"] == rig.name and res["ctl_status_before"]["ideal"] is True
+    # every measured tension stays positive while running (tau_min is over all cycles, the series every 10th)
+    assert r["tau_min"] > 1.0 and res["tau_series_min"] > 1.0          # measured 2.45 N
+    assert r["tau_max"] < rig.tension["t_max"]
+    # the error is bounded and does not diverge: it starts 0.158 m off the circle, peaks at 0.205 m and falls
+    e = res["series"]["e_norm"]
+    assert len(e) == 3000 // 10 and all(math.isfinite(x) for x in e)
+    assert res["e_norm_first"] == pytest.approx(0.158, abs=0.002)
+    assert res["e_norm_max"] < 0.3
+    assert res["e_norm_final"] < 0.1 and res["e_norm_final"] < 0.5 * res["e_norm_max"]
+    assert max(e[-50:]) < max(e[-100:-50])                          # still falling over the last 1 s
+    # frames on all three buses, no error frames, nothing unclaimed; the vision poses all fused
+    drive_buses = sorted(set(rig.raw["can"]["drives"]["buses"]))
+    for b in drive_buses:
+        assert res["frames_rx"][b] >= 2 * n, (b, res["frames_rx"])     # TPDO1 of 2 axes per SYNC, + TPDO2, heartbeats
+    assert res["frames_rx"]["sensors"] >= n                          # one load-cell frame per cycle
+    assert res["error_frames"] == {b: 0 for b in res["frames_rx"]}
+    assert res["unclaimed"] == {b: 0 for b in res["frames_rx"]}
+    v = res["vision"]
+    assert v["accepted"] == expected_vision_frames(rig, n) == 721
+    assert res["vision_fused"] == v["accepted"]
+    assert v["malformed"] == v["late"] == v["duplicate"] == v["out_of_order"] == 0
+    rc = res["robot"]["counters"]
+    # the robot told its own echoes from the controller's frames (on socketcan: MSG_CONFIRM) and every barrier held
+    assert rc["echo_rx"] > 0 and rc["frames_rx"] > 0
+    assert rc["barrier_timeouts"] == 0 and rc["send_fail"] == 0 and rc["error_frames"] == 0
+    assert rc["vision_sent"] >= v["accepted"]
+
+
+def test_closed_loop_over_sim_bus_lockstep(sim_bus_closed_loop, cl_rig):
+    res = sim_bus_closed_loop
+    assert "sim_bus" in res["channels"]["drives_a"]
+    _check_closed_loop(res, cl_rig)
+
+
+@pytest.mark.vm
+def test_closed_loop_over_vcan_lockstep(vcan_closed_loop, cl_rig):
+    res = vcan_closed_loop
+    assert res["in_vm"] is True
+    assert res["channels"] == {"drives_a": "socketcan channel 'vcan0'", "drives_b": "socketcan channel 'vcan1'",
+                               "sensors": "socketcan channel 'vcan2'"}
+    _check_closed_loop(res, cl_rig)
+
+
+@pytest.mark.vm
+def test_closed_loop_vcan_equals_sim_bus(vcan_closed_loop, sim_bus_closed_loop, cl_rig):
+    """Lockstep + ideal sensors: the controller sees the same numbers over the kernel's CAN stack as over the hub.
+
+    Measured: every recorded series (q, q_des, tau_meas, tau_des, theta_hat, delta_hat) bit-identical; e_norm
+    differs by 1 ulp (2.8e-17) at some samples: it is sqrt(e @ e) of identical e, and numpy's dot takes a different
+    SIMD path on the host (AVX-512) than in the TCG guest (AVX2, no AVX-512), summing in another order. e_norm is
+    only logged, never fed back, so this does not grow; the tolerance below (1e-12 relative) is that, with margin.
+    Not compared: the robot's final state and the drive-bus frame counts beyond a bound, both set by wall-clock
+    steps outside the lockstep: the drivers' set-up pokes SYNC every 1 ms until the drives answer (1-3 bare rounds,
+    each answered by a TPDO1 of both axes of a bus, read either by the set-up's notifier or later by the loop's
+    router), and after the last cycle the loop sends zero torques and the disable without waiting for replies, so
+    how many of those rounds the robot runs before it is stopped is a race."""
+    import numpy as np
+    a, b = vcan_closed_loop, sim_bus_closed_loop
+    ra, rb = a["result"], b["result"]
+    assert ra["cycles"] == rb["cycles"]
+    assert ra["events"] == rb["events"]
+    assert ra["run_t0"] == rb["run_t0"]
+    assert ra["tau_min"] == rb["tau_min"] and ra["tau_max"] == rb["tau_max"]
+    assert set(a["series"]) == set(b["series"])
+    for k in a["series"]:
+        x, y = np.asarray(a["series"][k], float), np.asarray(b["series"][k], float)
+        assert x.shape == y.shape, k
+        assert np.allclose(x, y, rtol=1e-12, atol=1e-15), (k, float(np.max(np.abs(x - y))))
+    for k in ("q", "q_des", "tau_meas", "tau_des", "theta_hat", "delta_hat", "t"):
+        assert a["series"][k] == b["series"][k], k                  # measured: bit-identical
+    assert a["e_norm_final"] == pytest.approx(b["e_norm_final"], rel=1e-12)
+    assert a["e_norm_max"] == pytest.approx(b["e_norm_max"], rel=1e-12)
+    assert a["tau_final"] == b["tau_final"]
+    assert a["vision"] == b["vision"] and a["vision_fused"] == b["vision_fused"]
+    assert a["frames_rx"]["sensors"] == b["frames_rx"]["sensors"]
+    bare = max(a["robot"]["counters"]["bare_rounds"], b["robot"]["counters"]["bare_rounds"])
+    for bus in sorted(set(cl_rig.raw["can"]["drives"]["buses"])):
+        assert abs(a["frames_rx"][bus] - b["frames_rx"][bus]) <= 2 * bare, (bus, a["frames_rx"], b["frames_rx"])
