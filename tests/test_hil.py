@@ -61,10 +61,11 @@ def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
     from cdpr_rt.sim.offline import run_scenario
     with sim_runtime(lockstep=True, ideal=True, tmp_path=tmp_path) as (rt, sim):
         res = rt.run(30.0)
-        status = sim.robot_status()
+    status = sim.robot_status()   # written by the simulated robot on exit
     assert res["faults"] == [] and res["state"] == "stopped"
-    # lockstep is exact: one plant period per controller cycle
-    assert status["counters"]["run_rounds"] == res["cycles"]
+    # lockstep: one plant period per controller cycle; the zero-torque + disable frames sent after the last
+    # cycle may or may not make one or two more rounds before the robot is stopped
+    assert res["cycles"] - 1 <= status["counters"]["run_rounds"] <= res["cycles"] + 2
     s = rt.series
     hil = rms(s["t"], s["e_norm"], 10.0, 30.0)
     assert hil == pytest.approx(res["rms_e_10_30"], rel=0.02)  # decimated series vs every cycle
