@@ -572,11 +572,7 @@ def test_command_channel_off_requests_get_no_reply_and_change_nothing(tmp_path):
 
 @pytest.mark.parametrize("hold_cycles", [
     0,
-    pytest.param(500, marks=pytest.mark.xfail(strict=True, reason=(
-        "runtime bug: Runtime._cycles calls ctrl.reset() when a start command ends the hold, which drops the "
-        "inner/outer loop states built up while holding; after a hold of ~0.1 s or more the torque step slackens "
-        "cable 1 (0 N) and the supervisor trips tension_low. Without that reset a 0.3 s and a 3 s hold start "
-        "cleanly (checked by patching it out)."), raises=AssertionError)),
+    500,
 ], ids=["start_soon", "start_after_0.5s_hold"])
 def test_command_channel_on_holds_refuses_bad_input_and_runs_the_uploaded_trajectory(tmp_path, hold_cycles):
     """Command channel on: after arming the robot holds its pose until a valid start; malformed requests and a

@@ -439,6 +439,9 @@ class Runtime:
                 if state == State.ARMING:
                     if tau_pre is None and est.initialised:
                         # bumpless start: pretension = the tensions the controller will ask for at t = 0
+                        # (holding the present pose when a command channel decides when to start)
+                        if self.commands is not None:
+                            ctrl.trajectory = HoldTrajectory(q)
                         ctrl.step(0.0, q, qdot, tau_meas, omega, T)
                         tau_pre = ctrl.tau_d.copy()
                         ctrl.reset()
@@ -451,7 +454,6 @@ class Runtime:
                             run_t0 = t
                             if self.commands is not None:
                                 self.holding = True
-                                ctrl.trajectory = HoldTrajectory(q)
                             sup.transition(State.RUNNING, t, "pretension reached")
                             self.log(f"pretension reached (tensions {np.array2string(tau_meas, precision=1)} N); "
                                      f"running {self.duration:.0f} s")
@@ -463,8 +465,9 @@ class Runtime:
                     if self.commands is not None:
                         cmd = self.commands.poll()
                         if cmd is not None and self._handle_command(cmd, t, q):
+                            # the trajectory starts now; the loops keep the state they built while holding
+                            # (a reset would re-seed RISE's e_tau(0) and theta_hat mid-run: a torque step)
                             run_t0 = t
-                            ctrl.reset()
                     tr = t - run_t0
                     tm = ctrl.step(tr, q, qdot, tau_meas, omega, T)
                     tau_cmd[:] = tm
