@@ -110,8 +110,12 @@ def procs(tmp_path):
 
 @contextlib.contextmanager
 def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extra=(), vision_port=None,
-        **runtime_kw):
-    """Hub + simulated robot (child processes) + a configured Runtime on them; everything stopped on exit."""
+        before_robot=None, **runtime_kw):
+    """Hub + simulated robot (child processes) + a configured Runtime on them; everything stopped on exit.
+
+    ``before_robot(rt)`` runs between configure() and the robot's start: in real time, set-up that takes a while
+    belongs there, since the loop trips "no vision pose while arming" at its first cycle if the vision socket
+    holds only stale poses by then."""
     tmp_path.mkdir(parents=True, exist_ok=True)
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
@@ -123,6 +127,8 @@ def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extr
         sim.start_hub()
         rt = Runtime(rig, lockstep=lockstep, bus_overrides=sim.bus_overrides(), log=lambda m: None, **runtime_kw)
         rt.configure()
+        if before_robot is not None:
+            before_robot(rt)
         sim.start_robot(rt.vision_port if vision_port is None else vision_port, extra=robot_extra)
         sim.wait_ready()
         yield rt, sim
@@ -318,57 +324,61 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
     fault, its cycles paced (sanity bounds only)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     duration = 3.0
-    with hil(tmp_path, lockstep=False, ideal=False) as (rt, sim):
+    slow = threading.Event()
+    lock = threading.Lock()
+    dec = Decoder()
+    end_event = {}
+    slow_calls = [0]
+    box = {"subs": []}
+
+    def on_state(sample):
+        if slow.is_set():
+            slow_calls[0] += 1
+            time.sleep(0.02)     # a stalled consumer: nothing more is read from the link meanwhile
+        with lock:
+            dec.decode(sample.payload)
+
+    def on_event(sample):
+        ev = json.loads(sample.payload.to_bytes())
+        if ev["kind"] == "telemetry_end":
+            end_event.update(ev)
+
+    def setup(rt):
         name = rt.rig.name
-        tele = TelemetryThread(rt.ring, name, small_buffers(make_config(listen=[ep]), "so_sndbuf"),
-                               {"state_hz": 0}, state_names=STATE_NAMES)
+        tele = box["tele"] = TelemetryThread(rt.ring, name, small_buffers(make_config(listen=[ep]), "so_sndbuf"),
+                                             {"state_hz": 0}, state_names=STATE_NAMES)
         tele.start()
         rt.events = tele.events
-        s = None
-        subs = []
-        slow = threading.Event()
-        lock = threading.Lock()
-        dec = Decoder()
-        end_event = {}
-        slow_calls = [0]
-        try:
-            s = open_session(config=small_buffers(make_config(connect=[ep]), "so_rcvbuf"))
-            for r in s.get(wire.key(name, "schema"), timeout=10):
-                assert dec.set_schema(r.ok.payload.to_bytes())
+        s = box["session"] = open_session(config=small_buffers(make_config(connect=[ep]), "so_rcvbuf"))
+        for r in s.get(wire.key(name, "schema"), timeout=10):
+            assert dec.set_schema(r.ok.payload.to_bytes())
+        # indirect=False: the callback runs on Zenoh's network thread (zenoh-python's default runs callbacks on a
+        # Python thread behind an unbounded queue, which never slows the link down)
+        box["subs"].append(s.declare_subscriber(wire.key(name, "state"),
+                                                zenoh.handlers.Callback(on_state, indirect=False)))
+        box["subs"].append(s.declare_subscriber(wire.key(name, "events"), on_event))
+        assert tele.wait_for_subscribers(30) and tele.wait_for_subscribers(30, "events")
 
-            def on_state(sample):
-                if slow.is_set():
-                    slow_calls[0] += 1
-                    time.sleep(0.02)     # a stalled consumer: nothing more is read from the link meanwhile
-                with lock:
-                    dec.decode(sample.payload)
-
-            def on_event(sample):
-                ev = json.loads(sample.payload.to_bytes())
-                if ev["kind"] == "telemetry_end":
-                    end_event.update(ev)
-
-            # indirect=False: the callback runs on Zenoh's network thread (zenoh-python's default runs callbacks
-            # on a Python thread behind an unbounded queue, which never slows the link down)
-            subs.append(s.declare_subscriber(wire.key(name, "state"),
-                                             zenoh.handlers.Callback(on_state, indirect=False)))
-            subs.append(s.declare_subscriber(wire.key(name, "events"), on_event))
-            assert tele.wait_for_subscribers(30) and tele.wait_for_subscribers(30, "events")
-            th, box = run_in_thread(rt, duration)
-            wait_running(rt, box)
+    try:
+        with hil(tmp_path, lockstep=False, ideal=False, before_robot=setup) as (rt, sim):
+            tele = box["tele"]
+            th, run = run_in_thread(rt, duration)
+            wait_running(rt, run)
             slow.set()                       # slow while the trajectory runs, fast again when it stops
             wait_for(lambda: rt.supervisor.state != State.RUNNING, 60, "the end of the trajectory")
             slow.clear()
-            res = join(rt, th, box)
-        finally:
-            slow.clear()
-            tele.stop()
-            try:
-                # telemetry_end comes after every state message on the same link: once it is here, what has not
-                # arrived was lost. It is itself published with congestion control DROP, so it may be lost too:
-                # then wait until nothing more arrives (the publisher's session is closed by now).
+            res = join(rt, th, run)
+    finally:
+        slow.clear()
+        if "tele" in box:
+            box["tele"].stop()
+        try:
+            # telemetry_end comes after every state message on the same link: once it is here, what has not
+            # arrived was lost. It is itself published with congestion control DROP, so it may be lost too:
+            # then wait until nothing more arrives (the publisher's session is closed by now).
+            if "tele" in box:
                 try:
-                    wait_for(lambda: bool(end_event) or dec.next_seq == tele.seq, 20, "telemetry_end")
+                    wait_for(lambda: bool(end_event) or dec.next_seq == box["tele"].seq, 20, "telemetry_end")
                 except AssertionError:
                     last = [-1]
 
@@ -380,11 +390,11 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
                         if quiet():
                             break
                         time.sleep(1.0)
-            finally:
-                for sub in subs:
-                    sub.undeclare()
-                if s is not None:
-                    s.close()
+        finally:
+            for sub in box["subs"]:
+                sub.undeclare()
+            if "session" in box:
+                box["session"].close()
     c = tele.counters()
     with lock:
         received, gaps, nxt = dec.received, dec.gaps, dec.next_seq
