@@ -459,8 +459,8 @@ class Runtime:
                                      f"running {self.duration:.0f} s")
                     else:
                         tau_cmd[:] = 0.0
-                        if t > 2.0:
-                            sup.trip("vision_timeout", "no vision pose while arming", self._k, t)
+                        if t - t_first > 2.0:
+                            sup.trip("vision_timeout", "no vision pose within 2 s of arming", self._k, t)
                 elif state == State.RUNNING:
                     if self.commands is not None:
                         cmd = self.commands.poll()

@@ -21,6 +21,17 @@ import numpy as np
 from cdpr_rt.config import ConfigError, load_rig
 
 
+def _initial_cpus():
+    try:
+        return frozenset(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+
+
+# the cores this process may use when it starts, before pin_controller() narrows them
+_INITIAL_CPUS = _initial_cpus()
+
+
 def _log(msg):
     print(f"cdpr-rt: {msg}", file=sys.stderr, flush=True)
 
@@ -60,10 +71,7 @@ class SimRig:
     def cpu_plan():
         """(controller cores, stand-in cores): with >= 2 cores the hub and the simulated robot get the first core
         and the controller the others, so a frame sent to the hub does not preempt the control loop."""
-        try:
-            cores = sorted(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            return None, None
+        cores = sorted(_INITIAL_CPUS or ())
         if len(cores) < 2:
             return None, None
         return set(cores[1:]), {cores[0]}
