@@ -46,6 +46,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool) -> dic
         rt.configure()
         sim.start_robot(rt.vision_port)
         sim.wait_ready()
+        sim.pin_controller()
         if telemetry:
             args = argparse.Namespace(telemetry_port=free_port())
             tele = _start_telemetry(rig, rt, args)
