@@ -1,11 +1,13 @@
 """Telemetry on vs off, in one run of this script: the 1 kHz loop in real time against the simulated robot (hub,
 simulated robot and controller as three processes on this machine), once without telemetry and once (or more)
-with the telemetry thread publishing on loopback Zenoh and a `cdpr-rt record` subscriber connected, as a rig
-engineer would record. Prints cycle compute median / p99 / max per mode, wake-up lateness, deadline misses,
+with the telemetry publisher (by default the publisher process, ``[telemetry] process = true``; ``--publisher
+thread`` for the in-process thread) publishing on loopback Zenoh and a `cdpr-rt record` subscriber connected, as
+a rig engineer would record. Prints cycle compute median / p99 / max per mode, wake-up lateness, deadline misses,
 sensor-to-command p99, what the telemetry sent/dropped and what the recorder got, and the p99 ratio on / off
 (target: within 10 %).
 
     python bench/loop_telemetry.py [--duration 25] [--modes off,100hz,1khz] [--rounds 1] [--no-subscriber]
+                                   [--publisher process|thread] [--telemetry-cpus auto|loop|other]
                                    [--switch-interval S] [--json]
 
 Modes: ``off`` (no telemetry thread), ``100hz`` (the rig file's rate: state decimated to 100 Hz),
@@ -14,10 +16,12 @@ machine's load hits every mode alike) and reports each mode's median of its roun
 With --json the last line is ``{"modes": {mode: {...}}, "ratio_p99_on_off": {mode: r}, "machine": {...}}``.
 
 The hub and the simulated robot are pinned to the first core and the controller to the others (SimRig's CPU
-plan); the telemetry thread and Zenoh's threads are threads of the controller process started after the pinning
-(as `cdpr-rt run` does), so they share the loop's core and the GIL: that is the cost measured here. The recorder
-runs on the stand-in core. ``--telemetry-cpus other`` starts the telemetry and Zenoh threads on the stand-in
-core instead; ``--switch-interval S`` sets Python's GIL switch interval for every mode.
+plan). With ``--publisher thread`` the telemetry thread and Zenoh's threads are threads of the controller process
+(they share the GIL); started after the pinning (as `cdpr-rt run` did) they also share the loop's core. With the
+publisher process (default) only the shared-memory ring is in the loop's process; ``--telemetry-cpus auto``
+(default) puts the child on the stand-in core as `cdpr-rt run` does, and threads on the loop's core as before;
+``loop`` / ``other`` force the loop's core / the stand-in core. The recorder runs on the stand-in core.
+``--switch-interval S`` sets Python's GIL switch interval for every mode.
 """
 from __future__ import annotations
 
@@ -50,7 +54,7 @@ def free_port() -> int:
 
 
 def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir: Path,
-             telemetry_cpus: str = "loop") -> dict:
+             telemetry_cpus: str = "loop", publisher: str = "process") -> dict:
     from cdpr_rt.config import load_rig
     from cdpr_rt.runtime.loop import Runtime
     from cdpr_rt.runtime.runner import SimRig, _start_telemetry
@@ -60,7 +64,8 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     if state_hz is not None:
-        rig.raw["telemetry"] = {"listen": [ep], "state_hz": state_hz, "stats_hz": 10.0}
+        rig.raw["telemetry"] = {"listen": [ep], "state_hz": state_hz, "stats_hz": 10.0,
+                                "process": publisher == "process"}
     workdir.mkdir(parents=True, exist_ok=True)
     # every mode starts from the same CPU plan: the previous mode pinned this thread to the controller core, and
     # SimRig plans from the current affinity (one core left = no plan: hub and robot would join the loop's core)
@@ -169,9 +174,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-subscriber", action="store_true", help="telemetry on without a recorder connected")
     ap.add_argument("--switch-interval", type=float, default=None, metavar="S",
                     help="sys.setswitchinterval(S) for every mode (Python's default is 0.005 s)")
-    ap.add_argument("--telemetry-cpus", choices=("loop", "other"), default="loop",
-                    help="where the telemetry and Zenoh threads run: on the loop's core (as cdpr-rt run starts "
-                         "them, default) or on the other core (with the stand-ins)")
+    ap.add_argument("--publisher", choices=("process", "thread"), default="process",
+                    help="telemetry publisher: a child process (default, [telemetry] process = true) or a thread "
+                         "of the loop's process")
+    ap.add_argument("--telemetry-cpus", choices=("auto", "loop", "other"), default="auto",
+                    help="where the publisher (and its Zenoh threads) runs: auto (default) = as cdpr-rt run places "
+                         "it (process: the stand-in core; thread: the loop's core), loop, or other (stand-in core)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.switch_interval is not None:
@@ -188,14 +196,17 @@ def main(argv=None) -> int:
         ap.error("--duration must be in (0, 3600] s and --rounds >= 1")
     before = machine()
     before["switch_interval_s"] = sys.getswitchinterval()
+    if args.telemetry_cpus == "auto":
+        args.telemetry_cpus = "other" if args.publisher == "process" else "loop"
     before["telemetry_cpus"] = args.telemetry_cpus
+    before["publisher"] = args.publisher
     print(f"machine: {before}", flush=True)
     runs = {m: [] for m in modes}
     with tempfile.TemporaryDirectory(prefix="cdpr-bench-") as tmp:
         for rnd in range(args.rounds):
             for m in modes:
                 r = run_mode(args.rig, args.duration, MODES[m], not args.no_subscriber, Path(tmp) / f"{m}{rnd}",
-                             args.telemetry_cpus)
+                             args.telemetry_cpus, args.publisher)
                 runs[m].append(r)
                 show(m, r)
     after = machine()

@@ -138,6 +138,20 @@ class CycleStats:
                 "sensor_to_cmd_max_us": pct(s, 100)}
 
 
+def validate_trajectory(rig: Rig, t, q):
+    """(ok, message) for time-stamped poses, checked like the rig's trajectory; pure (no buses), so the telemetry
+    process can run it for the command channel."""
+    from cdpr_rt.control.trajectory import SplineTrajectory, TrajectoryError
+    try:
+        tr = SplineTrajectory(t, q)
+    except TrajectoryError as exc:
+        return False, str(exc)
+    if tr.dof != rig.dof:
+        return False, f"poses have {tr.dof} coordinates, the rig has {rig.dof}"
+    rep = check_trajectory(rig, tr, duration=tr.duration, dt=0.01)
+    return rep.ok, str(rep)
+
+
 class Runtime:
     """The rig program: configure(), arm+run via run(duration), request_stop(); `heartbeat` advances per cycle."""
 
@@ -253,15 +267,7 @@ class Runtime:
 
     def validate_trajectory(self, t, q):
         """Command-channel validator: (ok, message) for time-stamped poses, checked like the rig's trajectory."""
-        from cdpr_rt.control.trajectory import SplineTrajectory, TrajectoryError
-        try:
-            tr = SplineTrajectory(t, q)
-        except TrajectoryError as exc:
-            return False, str(exc)
-        if tr.dof != self.rig.dof:
-            return False, f"poses have {tr.dof} coordinates, the rig has {self.rig.dof}"
-        rep = check_trajectory(self.rig, tr, duration=tr.duration, dt=0.01)
-        return rep.ok, str(rep)
+        return validate_trajectory(self.rig, t, q)
 
     def _handle_command(self, cmd, t, q):
         from cdpr_rt.control.trajectory import SplineTrajectory

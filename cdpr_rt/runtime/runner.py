@@ -195,7 +195,8 @@ def run_main(args) -> int:
             simrig.pin_controller()
             _log("simulated robot up")
         if args.telemetry_port is not None or rig.raw.get("telemetry"):
-            tele = _start_telemetry(rig, rt, args)
+            # the publisher process on the stand-in core(s), off the loop's core
+            tele = _start_telemetry(rig, rt, args, cpus=SimRig.cpu_plan()[1] if sim else None)
         result = rt.run(args.duration)
         if not args.quiet:
             print("", file=sys.stderr)
@@ -264,20 +265,47 @@ def _summary(r):
     print("summary:\n  " + "\n  ".join(lines), file=sys.stderr, flush=True)
 
 
-def _start_telemetry(rig, rt, args):
+def _start_telemetry(rig, rt, args, cpus=None):
+    """The `cdpr-rt run` publisher (``[telemetry] process = true``: a child process, else a thread)."""
     try:
-        from cdpr_rt.telemetry.publisher import TelemetryThread, settings_from_rig
+        from cdpr_rt.telemetry.publisher import settings_from_rig
     except ImportError:
         return None
     st = settings_from_rig(rig.raw)
     sess = dict(st["session"])
     if args.telemetry_port is not None:
         sess["listen"] = [f"tcp/127.0.0.1:{args.telemetry_port}"]
+    tele = start_publisher(rig, rt, sess, st["rates"] or None, process=st["process"], cpus=st["cpus"] or cpus)
+    _log(f"telemetry on {sess.get('listen')}" + (f" (process {tele.pid})" if st["process"] else " (thread)"))
+    return tele
+
+
+def start_publisher(rig, rt, session_cfg, rates, *, process: bool = True, commands=None, cpus=None):
+    """Start the telemetry publisher for a configured Runtime and wire the loop to it (before ``rt.run()``).
+
+    ``process=True``: a :class:`~cdpr_rt.telemetry.process.TelemetryProcess`; ``rt.ring`` becomes its
+    shared-memory ring (same dtype and capacity), ``rt.events`` its event ring, and with ``commands`` enabled
+    (a CommandChannel) the channel's queryables and validation move to the child and ``rt.commands`` becomes the
+    relay the loop polls. ``cpus``: the child's cores (None: those of the calling thread).
+    ``process=False``: the TelemetryThread in this process, on ``rt.ring``, as before.
+    """
     from cdpr_rt.runtime.supervisor import State
-    th = TelemetryThread(rt.ring, rig.name, sess, st["rates"] or None,
-                         config={"rig": rig.name, "source": rig.source},
-                         state_names=[s.name.lower() for s in State])   # the loop writes int(State) per sample
-    th.start()
-    rt.events = th.events
-    _log(f"telemetry on {sess.get('listen')}")
-    return th
+    names = [s.name.lower() for s in State]   # the loop writes int(State) per sample
+    config = {"rig": rig.name, "source": rig.source}
+    if process:
+        from cdpr_rt.telemetry.process import TelemetryProcess
+        enabled = commands is not None and commands.enabled
+        tele = TelemetryProcess(rt.ring.dtype, rt.ring.capacity, rig.name, session_cfg, rates, config=config,
+                                state_names=names, command_rig=rig if enabled else None, cpus=cpus)
+        tele.start()
+        rt.ring = tele.ring
+        rt.events = tele.events
+        if enabled:
+            rt.commands = tele.commands
+        return tele
+    from cdpr_rt.telemetry.publisher import TelemetryThread
+    tele = TelemetryThread(rt.ring, rig.name, session_cfg, rates, config=config, commands=commands,
+                           state_names=names)
+    tele.start()
+    rt.events = tele.events
+    return tele

@@ -44,14 +44,13 @@ class ServiceRuntime:
         self.rt.configure()
         commands.validator = self.rt.validate_trajectory
         if raw.get("telemetry") is not None:
-            from cdpr_rt.telemetry.publisher import TelemetryThread, settings_from_rig
-            from cdpr_rt.runtime.supervisor import State
+            from cdpr_rt.runtime.runner import start_publisher
+            from cdpr_rt.telemetry.publisher import settings_from_rig
             st = settings_from_rig(raw)
-            self.tele = TelemetryThread(self.rt.ring, self.rig.name, st["session"], st["rates"] or None,
-                                        config={"rig": self.rig.name, "source": self.rig.source},
-                                        commands=commands, state_names=[s.name.lower() for s in State])
-            self.tele.start()
-            self.rt.events = self.tele.events
+            # [telemetry] process = true (default): the publisher, the command queryables and the trajectory
+            # validation run in a child process; the loop polls the relayed commands
+            self.tele = start_publisher(self.rig, self.rt, st["session"], st["rates"] or None,
+                                        process=st["process"], commands=commands, cpus=st["cpus"])
 
     def _main(self):
         try:

@@ -351,15 +351,25 @@ class TelemetryThread(threading.Thread):
 
 
 def settings_from_rig(rig_cfg: dict) -> dict:
-    """Read ``[telemetry]`` from a rig dict: listen, connect, state_hz, stats_hz, command_channel."""
+    """Read ``[telemetry]`` from a rig dict: listen, connect, state_hz, stats_hz, command_channel, process
+    (publish from a child process, default true; false = a thread of the loop's process), cpus (the child's
+    cores, default: see cdpr_rt.runtime.runner)."""
     tel = (rig_cfg or {}).get("telemetry", {}) or {}
     if not isinstance(tel, dict):
         raise ValueError("[telemetry] must be a table")
-    known = {"listen", "connect", "mode", "state_hz", "stats_hz", "command_channel", "ring_capacity"}
+    known = {"listen", "connect", "mode", "state_hz", "stats_hz", "command_channel", "ring_capacity", "process",
+             "cpus"}
     unknown = set(tel) - known
     if unknown:
         raise ValueError(f"[telemetry] unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
     session = {k: tel[k] for k in ("listen", "connect", "mode") if k in tel}
     rates = {k: tel[k] for k in ("state_hz", "stats_hz") if k in tel}
+    process = tel.get("process", True)
+    if not isinstance(process, bool):
+        raise ValueError(f"[telemetry] process must be true or false, got {process!r}")
+    cpus = tel.get("cpus")
+    if cpus is not None and (not isinstance(cpus, list) or not cpus or not all(
+            isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)):
+        raise ValueError(f"[telemetry] cpus must be a non-empty list of core numbers, got {cpus!r}")
     return {"session": session, "rates": rates, "command_channel": tel.get("command_channel", False),
-            "ring_capacity": tel.get("ring_capacity", 4096)}
+            "ring_capacity": tel.get("ring_capacity", 4096), "process": process, "cpus": cpus}
