@@ -509,18 +509,24 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
     summary = json.loads(rec_out.strip().splitlines()[-1])
     cnt = summary["counters"]
     n_garbage = sum(len(v) for v in tel_garbage.values())
-    assert summary["samples"] == tele.sent == res["cycles"] and summary["gaps"] == 0
+    # Zenoh's DROP congestion control may lose a burst on a loaded machine: every loss is counted (seq gaps,
+    # or missing after the last one received); the every-sample property is test_hil_run_is_monitored...'s
+    tail = tele.sent - 1 - (summary["last_seq"] if summary["last_seq"] is not None else -1)
+    assert tele.sent == res["cycles"]
+    assert summary["samples"] + summary["gaps"] + tail == tele.sent and summary["samples"] > 0.9 * tele.sent
     assert summary["malformed"] == n_garbage, cnt
     for reason in ("short", "magic", "length", "schema_id", "schema", "stats.json", "stats.type",
                    "events.json", "events.type"):
         assert cnt.get(f"malformed.{reason}", 0) >= 1, (reason, cnt)
     msgs, _ = read_mcap(out)
-    assert [d["seq"] for d in msgs["state"]] == list(range(tele.sent))
+    seqs = [d["seq"] for d in msgs["state"]]
+    assert seqs == sorted(set(seqs)) and len(seqs) == summary["samples"]
     lines = [json.loads(x) for x in mon_out.strip().splitlines()]
     msum = json.loads(mon_err.strip().splitlines()[-1])["monitor_summary"]
-    assert msum["malformed"] == n_garbage and msum["gaps"] == 0
+    assert msum["malformed"] == n_garbage
     assert len(lines) == msum["received"] > 0.5 * res["cycles"]
-    assert [x["seq"] for x in lines] == list(range(lines[0]["seq"], lines[0]["seq"] + len(lines)))
+    mseq = [x["seq"] for x in lines]
+    assert mseq == sorted(set(mseq)) and len(mseq) + msum["gaps"] == mseq[-1] - mseq[0] + 1
     assert lines[-1]["rx_malformed"] == n_garbage
 
 

@@ -77,12 +77,18 @@ class SimRig:
         return set(cores[1:]), {cores[0]}
 
     def _pin(self, pid):
+        """The stand-ins play hardware, which does not stall: their core, and real-time priority where this
+        machine allows it (root or RLIMIT_RTPRIO), so that a busy shell or telemetry does not delay the robot."""
         _, standin = self.cpu_plan()
         if standin:
             try:
                 os.sched_setaffinity(pid, standin)
             except OSError:
                 pass
+        try:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(40))
+        except (AttributeError, OSError):
+            pass
 
     def pin_controller(self):
         ctrl, _ = self.cpu_plan()
