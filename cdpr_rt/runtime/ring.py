@@ -60,6 +60,26 @@ def make_sample_dtype(dof: int, n_cables: int, n_params: int) -> np.dtype:
     ])
 
 
+def copy_batch(buf: np.ndarray, capacity: int, head: int, tail: int, max_n, out):
+    """Copy records tail..head (at most max_n, at most len(out)) out of the ring buffer `buf`, oldest first.
+    Returns (view of the copied records, count); shared by Ring and ShmRing (the caller stores the new tail)."""
+    n = head - tail
+    if max_n is not None:
+        n = min(n, int(max_n))
+    if out is not None:
+        n = min(n, len(out))
+    else:
+        out = np.empty(max(n, 0), dtype=buf.dtype)
+    if n <= 0:
+        return out[:0], 0
+    i0 = tail % capacity
+    first = min(n, capacity - i0)
+    out[:first] = buf[i0:i0 + first]
+    if n > first:
+        out[first:n] = buf[:n - first]
+    return out[:n], n
+
+
 class Ring:
     """SPSC ring of ``capacity`` records of ``dtype``; see the module docstring."""
 
@@ -137,23 +157,9 @@ class Ring:
         """
         h = self._head                     # read once: records below h are complete
         t = self._tail
-        n = h - t
-        if max_n is not None:
-            n = min(n, int(max_n))
-        if out is not None:
-            n = min(n, len(out))
-        else:
-            out = np.empty(max(n, 0), dtype=self.dtype)
-        if n <= 0:
-            return out[:0]
-        cap = self.capacity
-        i0 = t % cap
-        first = min(n, cap - i0)
-        out[:first] = self._buf[i0:i0 + first]
-        if n > first:
-            out[first:n] = self._buf[:n - first]
+        batch, n = copy_batch(self._buf, self.capacity, h, t, max_n, out)
         self._tail = t + n                 # single store: frees the slots for the producer
-        return out[:n]
+        return batch
 
     def stats(self) -> dict:
         return {"capacity": self.capacity, "pushed": self.pushed, "dropped": self.dropped,

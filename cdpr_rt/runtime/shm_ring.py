@@ -38,6 +38,8 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
+from cdpr_rt.runtime.ring import copy_batch
+
 _HEAD, _DROPPED, _TAIL = 0, 1, 8          # word indexes (8-byte words)
 _HDR = 128                                # bytes before the records
 
@@ -162,23 +164,9 @@ class ShmRing:
         """Remove up to ``max_n`` records (oldest first); with ``out`` they are copied into it (no allocation)."""
         h = self._mv[_HEAD]                # load once: records below h are complete
         t = self._mv[_TAIL]
-        n = h - t
-        if max_n is not None:
-            n = min(n, int(max_n))
-        if out is not None:
-            n = min(n, len(out))
-        else:
-            out = np.empty(max(n, 0), dtype=self.dtype)
-        if n <= 0:
-            return out[:0]
-        cap = self.capacity
-        i0 = t % cap
-        first = min(n, cap - i0)
-        out[:first] = self._buf[i0:i0 + first]
-        if n > first:
-            out[first:n] = self._buf[:n - first]
+        batch, n = copy_batch(self._buf, self.capacity, h, t, max_n, out)
         self._mv[_TAIL] = t + n            # after the copy: frees the slots for the producer
-        return out[:n]
+        return batch
 
     # ---- lifetime ------------------------------------------------------------------------------------------
     def close(self) -> None:
