@@ -87,7 +87,6 @@ def main(argv=None) -> int:
         print(f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
               f"   ({args.steps} steps)", flush=True)
     ref = bench_case("paper_planar4.toml", "closed_form", args.steps, reference=True)
-    out["planar4_cf_numpy_reference"] = {"median_us": ref["median_us"], "p99_us": ref["p99_us"]}
     print(f"{'planar4_cf, vectorised numpy laws (reference)':12s}: median {ref['median_us']:.1f} us, p99 "
           f"{ref['p99_us']:.1f} us; fast path is {ref['median_us'] / out['planar4_cf']['median_us']:.2f}x faster "
           f"at the median, {ref['p99_us'] / out['planar4_cf']['p99_us']:.2f}x at p99 (same run)")
