@@ -7,7 +7,8 @@ telemetry on and off in the same run.
     python bench/loop.py [--duration 60] [--json] [--no-fifo] [--telemetry-compare]
 
 With --json the last line is {"deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us",
-"bus_load"} for the default scheduling (plus "fifo" and "telemetry" sub-objects when measured).
+"bus_load"} for the default scheduling; the line before it ("details: {...}") has medians, maxima, faults and the
+"fifo" / "telemetry" runs.
 """
 from __future__ import annotations
 
@@ -118,7 +119,9 @@ def main(argv=None) -> int:
     print("targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, "
           "every bus <= 70 %")
     if args.json:
-        print(json.dumps(out))
+        print("details:", json.dumps(out))
+        keys = ("deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us", "bus_load")
+        print(json.dumps({k: out[k] for k in keys}))
     return 0
 
 
