@@ -329,10 +329,18 @@ class Cia402Device:
                 self._controlword(v)
 
     def _on_sync(self) -> list[can.Message]:
+        self._apply_latched()
+        return self._sync_tpdos()
+
+    def _apply_latched(self) -> None:
+        """SYNC, first half: count it and apply the RPDOs latched for it (synchronous transmission types)."""
         self.sync_count += 1
         for k in list(self._latched):
             if self._get(0x1400 + k, 2) <= 0xF0:
                 self._apply_rpdo(k)
+
+    def _sync_tpdos(self) -> list[can.Message]:
+        """SYNC, second half: the synchronous TPDOs due at this SYNC count, from the present actual values."""
         self._update_actuals()
         out = []
         for k in range(4):

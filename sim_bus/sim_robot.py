@@ -119,10 +119,7 @@ class SimCia402Device(Cia402Device):
     def _on_sync(self):
         if not self.defer_tpdo:
             return super()._on_sync()
-        self.sync_count += 1
-        for k in list(self._latched):
-            if self._get(0x1400 + k, 2) <= 0xF0:
-                self._apply_rpdo(k)
+        self._apply_latched()
         self.sync_pending = True
         return []
 
@@ -131,17 +128,7 @@ class SimCia402Device(Cia402Device):
         if not self.sync_pending:
             return []
         self.sync_pending = False
-        self._update_actuals()
-        out = []
-        for k in range(4):
-            cob = self._get(0x1800 + k, 1)
-            ttype = self._get(0x1800 + k, 2)
-            if cob & 0x80000000 or not 1 <= ttype <= 240 or self.sync_count % ttype:
-                continue
-            mapping = self._mapping(0x1A00 + k)
-            fmt = "<" + "".join(_FMT[t][1] for _, _, t in mapping)
-            out.append(_msg(cob & 0x7FF, struct.pack(fmt, *(self._get(i, s) for i, s, _ in mapping))))
-        return out
+        return self._sync_tpdos()
 
     @property
     def is_enabled(self) -> bool:
