@@ -123,6 +123,15 @@ class CycleStats:
         self.s2c_us[i] = s2c
         self.n += 1
 
+    def recent_p99(self, n: int = 1000) -> float:
+        """p99 of the last n cycles' compute time: cheap enough for a status line called from the loop."""
+        m = min(self.n, self.capacity, n)
+        if m == 0:
+            return 0.0
+        i = self.n % self.capacity
+        a = self.compute_us[i - m:i] if i >= m else np.concatenate((self.compute_us[i - m:], self.compute_us[:i]))
+        return float(np.percentile(a, 99))
+
     def summary(self) -> dict:
         m = min(self.n, self.capacity)
         if m == 0:
@@ -341,7 +350,7 @@ class Runtime:
                 return
             seen = self._lc.frames
             self._send_cycle(zeros)
-            if not self._wait_lockstep(seen, 30.0):
+            if not self._wait_loadcells(seen, 30.0):
                 raise RigError("lockstep: no load-cell frame while enabling the drives")
             self.router.drain(0.0)
             if self.vision_poller is not None:
@@ -391,7 +400,7 @@ class Runtime:
             overrun = False
             if self.lockstep:
                 # cycle 0 uses the t = 0 round's reply, received while enabling
-                ok = self._k == 0 or self._wait_lockstep(lc_frames_seen, lockstep_timeout)
+                ok = self._k == 0 or self._wait_loadcells(lc_frames_seen, lockstep_timeout)
                 if not ok:
                     sup.trip("loadcell_timeout", f"lockstep: no load-cell frame for {lockstep_timeout:.0f} s "
                                                  "(simulated robot gone?)", self._k, self._k * T)
@@ -417,7 +426,7 @@ class Runtime:
                         self.buses[self.sensor_bus].send(self._sensor_sync)
                     except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
                         self.router.counters[self.sensor_bus]["recv_fail"] += 1
-                    if not self._wait_lockstep(seen, self.sensor_wait * T):
+                    if not self._wait_loadcells(seen, self.sensor_wait * T):
                         self.sensor_wait_timeouts += 1
             c0 = clock()
             c1 = c2 = c3 = c0
@@ -658,8 +667,9 @@ class Runtime:
         return (n + dc.get("bad_dlc", 0) + dc.get("garbage", 0) + lcc.get("bad_dlc", 0)
                 + self.mailbox.counters["malformed"])
 
-    def _wait_lockstep(self, seen: int, timeout: float) -> bool:
-        """Block until a new load-cell frame arrives on the sensor bus (lockstep cycle start)."""
+    def _wait_loadcells(self, seen: int, timeout: float) -> bool:
+        """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus: the start of a lockstep
+        cycle, or the answer to the SYNC of a SYNC-triggered amplifier."""
         bus = self.buses[self.sensor_bus]
         deadline = time.monotonic() + timeout
         while self._lc.frames == seen:

@@ -162,9 +162,10 @@ class SimRig:
 
 def status_line(rt, t_run, e_norm, tau):
     st = rt.supervisor.state.name.lower()
-    s = rt.stats.summary()
+    # called from the loop once a second: the p99 of the last second only (the whole run's is the summary's)
+    p99 = rt.stats.recent_p99(1000)
     print(f"\r[{st:8s}] t = {t_run:6.1f} s  |e| = {e_norm * 1000:7.2f} mm  tau = "
-          f"{' '.join(f'{x:6.1f}' for x in tau)} N  cycle p99 {s.get('cycle_p99_us') or 0:6.0f} us ",
+          f"{' '.join(f'{x:6.1f}' for x in tau)} N  cycle p99 (1 s) {p99:6.0f} us ",
           end="", file=sys.stderr, flush=True)
 
 
