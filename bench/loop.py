@@ -4,7 +4,10 @@ processes on this machine): deadline misses, wake-up lateness, cycle compute tim
 scheduler and once with SCHED_FIFO where the machine allows it (root with RLIMIT_RTPRIO), and optionally with
 telemetry on and off in the same run.
 
-    python bench/loop.py [--duration 60] [--json] [--no-fifo] [--telemetry-compare]
+    python bench/loop.py [--duration 60] [--json] [--no-fifo] [--telemetry-compare] [--standin-sched nice|fifo]
+
+First it measures the machine floor (a null 1 kHz loop and a fixed workload on the controller's core), so that
+the loop's figures can be read against what this machine gives any Python loop in the same run.
 
 With --json the last line is {"deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us",
 "bus_load"} for the default scheduling; the line before it ("details: {...}") has medians, maxima, faults and the
@@ -31,7 +34,74 @@ def free_port() -> int:
     return p
 
 
-def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool) -> dict:
+def machine_floor(duration: float, work_iters: int = 100) -> dict:
+    """What this machine gives any 1 kHz Python loop, measured on the controller's core with nothing else of
+    ours running: the same absolute-deadline timing as the runtime (sleep, then spin the last 50 us) around
+    (a) nothing: deadline misses and wake-up lateness; (b) a fixed, allocation-free workload: its compute
+    time's median and p99 (the spread is the machine's, since the work is identical every cycle)."""
+    import gc
+    import time
+
+    import numpy as np
+    from cdpr_rt.runtime.runner import SimRig
+
+    ctrl, _ = SimRig.cpu_plan()
+    old_aff = os.sched_getaffinity(0)
+    if ctrl:
+        os.sched_setaffinity(0, ctrl)
+    a = np.ones(4)
+
+    def work():
+        x = 0.0
+        for _ in range(work_iters):
+            x += float(a @ a)
+        return x
+
+    out = {}
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        for name, fn in (("null", None), ("fixed_work", work)):
+            T = 1e-3
+            nxt = time.monotonic() + T
+            end = nxt + duration / 2
+            lates, comp, misses, cycles = [], [], 0, 0
+            while nxt < end:
+                now = time.monotonic()
+                if now < nxt:
+                    time.sleep(max(0.0, nxt - now - 50e-6))
+                    while time.monotonic() < nxt:
+                        pass
+                now = time.monotonic()
+                lates.append((now - nxt) * 1e6)
+                if now - nxt > T:
+                    sk = int((now - nxt) // T)
+                    misses += sk
+                    nxt += sk * T
+                nxt += T
+                cycles += 1
+                if fn is not None:
+                    c0 = time.perf_counter()
+                    fn()
+                    comp.append((time.perf_counter() - c0) * 1e6)
+            la = np.array(lates)
+            r = {"deadline_miss_ratio": misses / max(1, cycles + misses),
+                 "wake_late_median_us": round(float(np.median(la)), 1),
+                 "wake_late_p99_us": round(float(np.percentile(la, 99)), 1),
+                 "wake_late_max_us": round(float(la.max()), 1)}
+            if comp:
+                ca = np.array(comp)
+                r.update(work_median_us=round(float(np.median(ca)), 1), work_p99_us=round(float(np.percentile(ca, 99)), 1),
+                         work_p99_over_median=round(float(np.percentile(ca, 99) / np.median(ca)), 2))
+            out[name] = r
+    finally:
+        if was:
+            gc.enable()
+        os.sched_setaffinity(0, old_aff)
+    return out
+
+
+def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standin_sched: str = "nice") -> dict:
     from cdpr_rt.config import load_rig
     from cdpr_rt.runtime.loop import Runtime
     from cdpr_rt.runtime.runner import SimRig, _start_telemetry
@@ -39,7 +109,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool) -> dic
     rig = load_rig(rig_path)
     if not telemetry:
         rig.raw.pop("telemetry", None)
-    sim = SimRig(rig_path, rig, lockstep=False).start_hub()
+    sim = SimRig(rig_path, rig, lockstep=False, standin_sched=standin_sched).start_hub()
     tele = None
     old = None
     try:
@@ -68,7 +138,8 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool) -> dic
             "bus_load": loads, "cycle_median_us": s.get("cycle_median_us"),
             "wake_late_median_us": s.get("wake_late_median_us"), "wake_late_max_us": s.get("wake_late_max_us"),
             "cycle_max_us": s.get("cycle_max_us"), "sensor_to_cmd_median_us": s.get("sensor_to_cmd_median_us"),
-            "cycles": res["cycles"], "faults": res["faults"], "rms_e_10_30": res["rms_e_10_30"]}
+            "cycles": res["cycles"], "faults": res["faults"], "rms_e_10_30": res["rms_e_10_30"],
+            "phases": res.get("phases")}
 
 
 def fifo_allowed() -> tuple[bool, str]:
@@ -88,6 +159,9 @@ def show(name, r):
           f"{r['sensor_to_cmd_median_us']}/{r['sensor_to_cmd_p99_us']} us  bus load "
           + ", ".join(f"{k} {v * 100:.1f} %" for k, v in r["bus_load"].items() if v is not None)
           + (f"  FAULTS {r['faults']}" if r["faults"] else ""), flush=True)
+    if r.get("phases"):
+        print(f"{'':22s} phases median/p99/max us: " + ", ".join(
+            f"{k} {v['median_us']}/{v['p99_us']}/{v['max_us']}" for k, v in r["phases"].items()), flush=True)
 
 
 def main(argv=None) -> int:
@@ -96,22 +170,39 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-fifo", action="store_true")
+    ap.add_argument("--standin-sched", choices=("mixed", "nice", "fifo", "none"), default="fifo",
+                    help="scheduling of the hub and simulated robot on their core (default SCHED_FIFO 40)")
+    ap.add_argument("--floor-duration", type=float, default=20.0,
+                    help="seconds of the machine-floor measurement (null loop, fixed work); 0 skips it")
     ap.add_argument("--telemetry-compare", action="store_true",
                     help="also run with telemetry on, to compare cycle p99 with it off")
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
-    out = run_once(args.rig, args.duration, fifo=False, telemetry=False)
+    floor = None
+    if args.floor_duration > 0:
+        floor = machine_floor(args.floor_duration)
+        nl, fw = floor["null"], floor["fixed_work"]
+        print(f"{'machine floor':22s} null 1 kHz loop: misses {nl['deadline_miss_ratio'] * 100:.3f} %, wake-late "
+              f"median/p99/max {nl['wake_late_median_us']}/{nl['wake_late_p99_us']}/{nl['wake_late_max_us']} us; "
+              f"fixed work median/p99 {fw['work_median_us']}/{fw['work_p99_us']} us "
+              f"(p99/median {fw['work_p99_over_median']})", flush=True)
+    out = run_once(args.rig, args.duration, fifo=False, telemetry=False, standin_sched=args.standin_sched)
+    out["standin_sched"] = args.standin_sched
+    if floor is not None:
+        out["machine_floor"] = floor
     show("default scheduler", out)
     if not args.no_fifo:
         ok, why = fifo_allowed()
         if ok:
-            out["fifo"] = run_once(args.rig, args.duration, fifo=True, telemetry=False)
+            out["fifo"] = run_once(args.rig, args.duration, fifo=True, telemetry=False,
+                                   standin_sched=args.standin_sched)
             show("SCHED_FIFO 50", out["fifo"])
         else:
             print(f"SCHED_FIFO not allowed here: {why}")
     if args.telemetry_compare:
-        out["telemetry"] = run_once(args.rig, args.duration, fifo=False, telemetry=True)
+        out["telemetry"] = run_once(args.rig, args.duration, fifo=False, telemetry=True,
+                                    standin_sched=args.standin_sched)
         show("telemetry on", out["telemetry"])
         ratio = out["telemetry"]["cycle_p99_us"] / out["cycle_p99_us"]
         out["telemetry"]["cycle_p99_ratio_on_off"] = round(ratio, 3)

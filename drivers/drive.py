@@ -148,7 +148,10 @@ class DriveGroup:
         # pulley-side clamp and motor-side scale per axis, as plain floats (fast in the per-axis loop)
         self._limit = [a.max_torque for a in self.axes]
         self._rx: dict[str, dict[int, tuple]] = {b: {} for b in self.bus_names}
-        self.send_timeout = self.drives_cfg.get("send_timeout")  # None: fail at once if the TX queue is full
+        # seconds a command frame may wait for room in a full TX queue: 0 (the default) never waits, so a bus that
+        # stopped draining (hub stalled, no ACK on a real bus) costs a counted send_fail, never the loop's period
+        # (python-can's timeout=None means "wait" on some interfaces)
+        self.send_timeout = float(self.drives_cfg.get("send_timeout", 0.0))
 
     # ---- receive -------------------------------------------------------------------------------------------
     def rx_ids(self) -> dict[str, list[int]]:

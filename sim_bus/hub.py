@@ -897,6 +897,9 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     signal.signal(signal.SIGINT, _term)
+    if a.mode == "realtime":
+        from cdpr_rt.rtsched import set_timer_slack
+        set_timer_slack(1)     # frames are delivered at their bus time, not up to 50 us after it
     hub.serve_forever()
     return 0
 

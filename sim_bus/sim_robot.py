@@ -290,6 +290,12 @@ class SimRobot:
         off = np.broadcast_to(np.asarray(off, float), (rig.n,)).copy()
         self.loadcell_offset = np.zeros(rig.n) if self.ideal else off
         self.rng = np.random.default_rng(int(sr.get("seed", int(rig.plant.get("seed", 7)) + 1)))
+        # real time: advance the plant when a SYNC reaches the drives (as a synchronous CiA 402 drive samples
+        # and applies on SYNC), so that the robot's compute follows the controller's send and leaves it free to
+        # answer the next cycle's load-cell SYNC at once; its own 1 kHz timer advances the plant only while no
+        # SYNC has come for 1.5 periods (controller silent or gone)
+        self.step_on_sync = bool(sr.get("step_on_sync", True))
+        self._last_sync_step = -math.inf
 
         # plant, frozen on the fixture at q0 until released
         self.plant = Plant(rig)
@@ -372,7 +378,7 @@ class SimRobot:
         self.counters = {"rounds": 0, "bare_rounds": 0, "setup_rounds": 0, "run_rounds": 0, "frames_rx": 0, "frames_tx": 0,
                          "echo_rx": 0, "error_frames": 0, "send_fail": 0, "vision_sent": 0, "vision_fail": 0,
                          "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0,
-                         "plant_steps": 0}
+                         "plant_steps": 0, "sync_steps": 0}
         self.min_tension = math.inf
         self.max_tension = -math.inf
         self.cost = {"n": 0, "sum_us": 0.0, "max_us": 0.0}
@@ -599,6 +605,8 @@ class SimRobot:
         if not idx:
             return False
         is_sync = msg.arbitration_id == SYNC_ID and not msg.is_extended_id and not msg.is_remote_frame
+        if is_sync and self.step_on_sync and not self.lockstep:
+            self._step_to_wall()
         if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
             self._cmd_seen = True
         for i in idx:
@@ -827,6 +835,26 @@ class SimRobot:
                 next_status = time.monotonic() + 1.0
 
     # ---- realtime --------------------------------------------------------------------------------------------
+    def _step_to_wall(self) -> None:
+        """Real time, on a drive SYNC: advance the plant to the wall clock (the drives then apply the latched
+        torques and report the state at this instant). The second bus's SYNC of the same cycle, < T/2 later,
+        reuses the step."""
+        now = time.monotonic()
+        if now - self._last_sync_step < 0.5 * self.T:
+            return
+        self._last_sync_step = now
+        c0 = time.perf_counter()
+        t_target = now - self.t0_mono
+        if t_target > self.t + EPS:
+            self._advance(t_target - self.t)
+            self._update_feedback()
+            self.counters["sync_steps"] += 1
+        us = (time.perf_counter() - c0) * 1e6
+        c = self.cost
+        c["n"] += 1
+        c["sum_us"] += us
+        c["max_us"] = max(c["max_us"], us)
+
     def _run_realtime(self, duration, stop_event, status_file) -> None:
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
         self.t0_mono = t0 = time.monotonic()
@@ -846,9 +874,9 @@ class SimRobot:
                     self.counters["overruns"] += 1
                 k += m
                 t_target = (k + 0) * T
-                if t_target > self.t + EPS:
+                if now - self._last_sync_step > 1.5 * T and t_target > self.t + EPS:
                     self._advance(t_target - self.t)
-                self._update_feedback()
+                    self._update_feedback()
                 t_wall = now - t0
                 for i, d in enumerate(self.drives):
                     self._send(self.drive_bus[i], d.tick(t_wall), axis=i)
@@ -1031,6 +1059,9 @@ def run_from_args(args) -> int:
         signal.signal(signal.SIGTERM, _term)
         signal.signal(signal.SIGINT, _term)
     bus_config = getattr(args, "bus_config", "sim_bus")
+    if args.mode == "realtime":
+        from cdpr_rt.rtsched import set_timer_slack
+        set_timer_slack(1)     # the 1 kHz rounds start on time, not up to 50 us late
     if bus_config == "sim_bus" and not args.socket:
         log.error("--socket is required with --bus-config sim_bus")
         return 2

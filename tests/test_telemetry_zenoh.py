@@ -226,7 +226,7 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
     tt, ep = telemetry(ring, {"state_hz": 0}, events=events, config={"rig": {"name": RIG}})
     out = tmp_path / "rec.mcap"
     rec = procs.start("record", "--connect", ep, "--rig", RIG, "--out", str(out), "--until-end")
-    assert tt.wait_for_subscribers(30), "recorder not matched"
+    assert tt.wait_for_subscribers(30) and tt.wait_for_subscribers(30, key="events"), "recorder not matched"
     mon = procs.start("monitor", "--connect", ep, "--json", "--count", "100", "--timeout", "60")
     events.push("fault", "tension 2 above t_max", cable=2)
     worst = produce(ring, 0, n)
@@ -423,7 +423,8 @@ def test_monitor_live_view(telemetry, procs):
     ring = Ring(make_sample_dtype(3, 4, 2), 1024)
     tt, ep = telemetry(ring, {"state_hz": 50})
     mon = procs.start("monitor", "--connect", ep, "--timeout", "4", "--refresh", "0.1")
-    assert tt.wait_for_subscribers(30)
+    # the monitor declares its subscribers one by one: the event is pushed only once the events one matched too
+    assert tt.wait_for_subscribers(30) and tt.wait_for_subscribers(30, key="events")
     tt.events.push("fault", "cable 1 slack")
     produce(ring, 0, 1500)
     out, err = mon.communicate(timeout=60)

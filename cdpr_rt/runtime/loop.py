@@ -71,7 +71,11 @@ class _Stamped:
     def handle(self, bus_name, msg, t):
         ok = self.inner.handle(bus_name, msg, t)
         if ok:
-            self.stamp = _wall()
+            # the frame's receive time where the interface stamps it (socketcan: the kernel; sim_bus: the end of
+            # the frame on the bus), else now; a stamp from another clock (off by > 1 s) is not used
+            now = _wall()
+            ts = msg.timestamp
+            self.stamp = ts if 0.0 < now - ts < 1.0 else now
             self.frames += 1
         return ok
 
@@ -111,17 +115,36 @@ class CycleStats:
     s2c_us: np.ndarray = field(init=False)
     n: int = 0
 
+    PHASES = ("lc_wait", "drain", "sensors_control", "send", "supervise")
+
     def __post_init__(self):
         self.compute_us = np.zeros(self.capacity, np.float32)
         self.late_us = np.zeros(self.capacity, np.float32)
         self.s2c_us = np.full(self.capacity, np.nan, np.float32)
+        # per-cycle phase times (us), so that a p99 can be attributed to a phase
+        self.phase = np.zeros((self.capacity, len(self.PHASES)), np.float32)
 
-    def add(self, compute, late, s2c):
+    def add(self, compute, late, s2c, wait=0.0, drain=0.0, control=0.0, send=0.0, supervise=0.0):
         i = self.n % self.capacity
         self.compute_us[i] = compute
         self.late_us[i] = late
         self.s2c_us[i] = s2c
+        ph = self.phase[i]
+        ph[0] = wait
+        ph[1] = drain
+        ph[2] = control
+        ph[3] = send
+        ph[4] = supervise
         self.n += 1
+
+    def phase_summary(self) -> dict:
+        """{phase: {"median_us", "p99_us", "max_us"}} over the recorded cycles."""
+        m = min(self.n, self.capacity)
+        if m == 0:
+            return {}
+        pc = np.percentile(self.phase[:m], [50, 99, 100], axis=0)
+        return {name: {"median_us": round(float(pc[0, j]), 1), "p99_us": round(float(pc[1, j]), 1),
+                       "max_us": round(float(pc[2, j]), 1)} for j, name in enumerate(self.PHASES)}
 
     def recent_p99(self, n: int = 1000) -> float:
         """p99 of the last n cycles' compute time: cheap enough for a status line called from the loop."""
@@ -208,6 +231,11 @@ class Runtime:
         max_age = vis.number("max_age", 0.05, positive=True)
         vis_port = vis.integer("port", 0, min=0, max=65535)
         pose_std = vis.number("pose_std", 5e-4, positive=True)
+        # the estimator's white-acceleration intensity (m/s^2): what it assumes the platform can do between frames.
+        # 2.0 passed a 0.2 mm vision noise through as 4 cm/s of velocity noise (the trajectory itself is 5 cm/s),
+        # which the PD term turned into +-20 N of tension chatter and, in real time, slack cables; 0.3 gives
+        # 1 cm/s (docs/protocols.md, "Vision feed")
+        accel_std = vis.number("accel_std", 0.3, positive=True)
         try:
             self.budget = compute_budget(raw)
             check_budget(raw, self.budget)
@@ -234,6 +262,7 @@ class Runtime:
         # a SYNC-triggered load-cell amplifier: in real time the cycle starts with a SYNC on its bus and waits
         # (at most sensor_wait of the period) for the tensions, so they are fresh when the law runs
         self.lc_trigger = raw["can"]["loadcells"].get("trigger", "timer")
+        self.loadcell_stale = 0        # cycles that found no load-cell frame newer than the previous cycle's
         self._sensor_sync = None
         if self.lc_trigger == "sync" and self.sensor_bus not in self.drive_bus_names:
             import can
@@ -257,7 +286,7 @@ class Runtime:
                 raise RigError(f"{rig.source}: [vision] transport = 'zenoh' needs a Zenoh session (telemetry)")
             from drivers.vision import ZenohPoseReceiver
             self.zenoh_vision = ZenohPoseReceiver(self.zenoh_session, rig.name, self.mailbox)
-        self.estimator = PoseEstimator(rig.dof, pose_std=pose_std)
+        self.estimator = PoseEstimator(rig.dof, pose_std=pose_std, accel_std=accel_std)
         self.supervisor = Supervisor(self.safety, self.T)
         n_params = self.controller.outer.n_params
         self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
@@ -333,7 +362,7 @@ class Runtime:
         fails = self.drives.send(self.buses, tau)
         for b, m in self._sync_msgs:
             try:
-                self.buses[b].send(m)
+                self.buses[b].send(m, 0.0)   # never waits for room: the period is the loop's, not the bus'
             except Exception:  # noqa: BLE001 - counted like a failed drive frame
                 fails += 1
         return fails
@@ -361,6 +390,9 @@ class Runtime:
         return 30.0 if self.lockstep else 3.0
 
     def _cycles(self) -> dict:
+        if not self.lockstep:
+            from cdpr_rt.rtsched import set_timer_slack
+            set_timer_slack(1)   # this thread's sleeps end on time (SCHED_OTHER's default slack is 50 us)
         rig, T = self.rig, self.T
         n, dof = rig.n, rig.dof
         sup = self.supervisor
@@ -397,6 +429,7 @@ class Runtime:
         while True:
             # ---- 1. wait --------------------------------------------------------------------------------------
             late_us = 0.0
+            wait_us = 0.0
             overrun = False
             if self.lockstep:
                 # cycle 0 uses the t = 0 round's reply, received while enabling
@@ -421,13 +454,20 @@ class Runtime:
                     self._k += skipped
                 next_deadline += T
                 if self._sensor_sync is not None:
+                    # (an answer to the previous SYNC that came after that cycle stopped waiting ends this wait at
+                    # once: that cycle then runs on tensions ~1 ms old, which its sensor-to-command time shows,
+                    # since the stamp is the frame's receive time. Draining such answers first and waiting for
+                    # this SYNC's own was tried: the stand-ins' ~480 us round trip then filled the wait in most
+                    # cycles and left too little of the period.)
                     seen = self._lc.frames
                     try:
-                        self.buses[self.sensor_bus].send(self._sensor_sync)
+                        self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
                     except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
                         self.router.counters[self.sensor_bus]["recv_fail"] += 1
+                    w0 = clock()
                     if not self._wait_loadcells(seen, self.sensor_wait * T):
                         self.sensor_wait_timeouts += 1
+                    wait_us = (clock() - w0) * 1e6
             c0 = clock()
             c1 = c2 = c3 = c0
             t = self.now()
@@ -437,6 +477,8 @@ class Runtime:
                 # ---- 2.-3. sensors -------------------------------------------------------------------------
                 router.drain(t)
                 c1 = clock()
+                if self._lc.frames == lc_frames_seen and self._k > 0:
+                    self.loadcell_stale += 1
                 lc_frames_seen = self._lc.frames
                 if self.vision_poller is not None:
                     self.vision_poller.poll(t)
@@ -588,7 +630,6 @@ class Runtime:
             ph[3] += (c4 - c3)
             if overrun:
                 overruns_total += 1
-            self.stats.add(compute_us, late_us, s2c)
             # ---- 9. telemetry sample -----------------------------------------------------------------------
             rec = self.ring.push()
             rec["t"] = t
@@ -614,6 +655,9 @@ class Runtime:
                 for ev in sup.events[ev_seen:]:
                     self.events.push(ev[1], ev[2], t=ev[0])
                 ev_seen = len(sup.events)
+            # the compute time is the one the telemetry record carries (up to c4, before the record is written)
+            self.stats.add(compute_us, late_us, s2c, wait_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6,
+                           (c3 - c2) * 1e6, (c4 - c3) * 1e6)
             self.heartbeat += 1
             self._k += 1
             if sup.state == State.STOPPED:
@@ -646,9 +690,10 @@ class Runtime:
             "t_end": self.t_end,
             "wall_s": round(wall, 2),
             "stats": summ,
+            "phases": self.stats.phase_summary(),
             "phase_mean_us": {k: round(v / max(1, cycles) * 1e6, 1) for k, v in
                               zip(("drain", "sensors_control", "send", "supervise_telemetry"), self.phase_us)},
-            "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "router": self.router.counters, "drives": dict(drives.counters),
+            "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
                                        "out_of_order": est.out_of_order},

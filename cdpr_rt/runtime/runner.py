@@ -44,7 +44,13 @@ def uses_sim_bus(rig) -> bool:
 class SimRig:
     """The hub and the simulated robot, as child processes."""
 
-    def __init__(self, rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None):
+    STANDIN_SCHED = "fifo"
+
+    def __init__(self, rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None,
+                 standin_sched: str | None = None):
+        if standin_sched is not None and standin_sched not in ("mixed", "nice", "fifo", "none"):
+            raise ValueError(f"standin_sched must be mixed, nice, fifo or none, not {standin_sched!r}")
+        self.standin_sched = standin_sched or self.STANDIN_SCHED
         self.rig_path = str(rig_path)
         self.rig = rig
         self.lockstep = lockstep
@@ -77,18 +83,35 @@ class SimRig:
         return set(cores[1:]), {cores[0]}
 
     def _pin(self, pid):
-        """The stand-ins play hardware, which does not stall: their core, and real-time priority where this
-        machine allows it (root or RLIMIT_RTPRIO), so that a busy shell or telemetry does not delay the robot."""
+        """The stand-ins play hardware, which does not stall: their own core, and a scheduling class that keeps a
+        busy shell, Zenoh threads or telemetry from delaying them (STANDIN_SCHED, or $CDPR_STANDIN_SCHED):
+
+        - "fifo" (default): SCHED_FIFO 40 where allowed (root or RLIMIT_RTPRIO). Hub and simulated robot keep
+          their core ~90 % busy, so the kernel's RT throttling (sched_rt_runtime_us = 950000 of every 1 s) now
+          and then stops both for the rest of that second, <= 50 ms (dmesg: "sched: RT throttling activated"):
+          the default rig's CAN sensor limits are 100 ms for this reason (docs/realtime.md).
+        - "nice": normal scheduler at nice -15: no throttling, but Zenoh and pytest threads on the same core
+          delayed the stand-ins by more than 100 ms under the full test suite.
+        - "mixed": hub FIFO, robot nice (starved the robot while arming); "none": as started."""
         _, standin = self.cpu_plan()
         if standin:
             try:
                 os.sched_setaffinity(pid, standin)
             except OSError:
                 pass
-        try:
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(40))
-        except (AttributeError, OSError):
-            pass
+        policy = os.environ.get("CDPR_STANDIN_SCHED", self.standin_sched)
+        if policy == "mixed":
+            policy = "fifo" if pid == getattr(self.hub, "pid", None) else "nice"
+        if policy == "fifo":
+            try:
+                os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(40))
+            except (AttributeError, OSError):
+                pass
+        elif policy == "nice":
+            try:
+                os.setpriority(os.PRIO_PROCESS, pid, -15)
+            except (AttributeError, OSError):
+                pass
 
     def pin_controller(self):
         ctrl, _ = self.cpu_plan()
