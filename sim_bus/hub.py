@@ -865,11 +865,8 @@ def stop_hub_process(proc: subprocess.Popen, timeout: float = 5.0) -> int:
 def _reduce_timer_slack(ns: int = 1000) -> None:
     """Linux wakes a sleeping select() up to 50 us late by default (timer slack); the hub sleeps until the end of
     each frame's bit time, so ask for 1 us. Best effort: ignored where prctl is unavailable."""
-    try:
-        import ctypes
-        ctypes.CDLL(None, use_errno=True).prctl(29, ns, 0, 0, 0)  # PR_SET_TIMERSLACK
-    except (OSError, AttributeError):
-        pass
+    from cdpr_rt.rtsched import set_timer_slack
+    set_timer_slack(ns)
 
 
 def main(argv=None) -> int:
@@ -897,9 +894,6 @@ def main(argv=None) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     signal.signal(signal.SIGINT, _term)
-    if a.mode == "realtime":
-        from cdpr_rt.rtsched import set_timer_slack
-        set_timer_slack(1)     # frames are delivered at their bus time, not up to 50 us after it
     hub.serve_forever()
     return 0
 

@@ -784,12 +784,7 @@ class SimRobot:
             p.tau_m = self.applied_torque()
             p.measure()
         self._reply()
-        us = (time.perf_counter() - c0 - self._barrier_s) * 1e6   # our work, not the wait for the hub
-        c = self.cost
-        c["n"] += 1
-        c["sum_us"] += us
-        if us > c["max_us"]:
-            c["max_us"] = us
+        self._account_cost(c0, self._barrier_s)   # our work, not the wait for the hub
 
     def _run_lockstep(self, duration, stop_event, status_file) -> None:
         synced = {b: False for b in self.drive_buses}
@@ -849,7 +844,12 @@ class SimRobot:
             self._advance(t_target - self.t)
             self._update_feedback()
             self.counters["sync_steps"] += 1
-        us = (time.perf_counter() - c0) * 1e6
+        self._account_cost(c0)
+
+    def _account_cost(self, c0: float, excluded_s: float = 0.0) -> None:
+        """Add one round's compute, from perf_counter() value c0 to now less ``excluded_s`` of waiting, to the
+        cycle-cost statistics."""
+        us = (time.perf_counter() - c0 - excluded_s) * 1e6
         c = self.cost
         c["n"] += 1
         c["sum_us"] += us
@@ -890,11 +890,7 @@ class SimRobot:
                     if next_lc < now:
                         next_lc = now + lc_period
                 self.counters["rounds"] += 1
-                us = (time.perf_counter() - c0) * 1e6
-                c = self.cost
-                c["n"] += 1
-                c["sum_us"] += us
-                c["max_us"] = max(c["max_us"], us)
+                self._account_cost(c0)
                 k += 1
                 nxt = t0 + k * T
                 if duration is not None and self.t >= duration - EPS:

@@ -146,6 +146,12 @@ class CycleStats:
         return {name: {"median_us": round(float(pc[0, j]), 1), "p99_us": round(float(pc[1, j]), 1),
                        "max_us": round(float(pc[2, j]), 1)} for j, name in enumerate(self.PHASES)}
 
+    def phase_means(self) -> dict:
+        """Mean time per compute phase (us) over the recorded cycles (the load-cell wait is not compute)."""
+        m = min(self.n, self.capacity)
+        mean = self.phase[:m].mean(axis=0) if m else np.zeros(len(self.PHASES))
+        return {name: round(float(mean[j]), 1) for j, name in enumerate(self.PHASES) if name != "lc_wait"}
+
     def recent_p99(self, n: int = 1000) -> float:
         """p99 of the last n cycles' compute time: cheap enough for a status line called from the loop."""
         m = min(self.n, self.capacity, n)
@@ -292,7 +298,6 @@ class Runtime:
         self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
         self.stats = CycleStats(200_000)
         # accumulated seconds per phase: drain buses, sensors+control, send, supervisor+telemetry
-        self.phase_us = [0.0, 0.0, 0.0, 0.0]
         self.configured = True
         self.state = State.CONFIGURED
         return self
@@ -623,11 +628,6 @@ class Runtime:
                 s2c = math.nan
             c4 = clock()
             compute_us = (c4 - c0) * 1e6
-            ph = self.phase_us
-            ph[0] += (c1 - c0)
-            ph[1] += (c2 - c1)
-            ph[2] += (c3 - c2)
-            ph[3] += (c4 - c3)
             if overrun:
                 overruns_total += 1
             # ---- 9. telemetry sample -----------------------------------------------------------------------
@@ -691,8 +691,7 @@ class Runtime:
             "wall_s": round(wall, 2),
             "stats": summ,
             "phases": self.stats.phase_summary(),
-            "phase_mean_us": {k: round(v / max(1, cycles) * 1e6, 1) for k, v in
-                              zip(("drain", "sensors_control", "send", "supervise_telemetry"), self.phase_us)},
+            "phase_mean_us": self.stats.phase_means(),
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
