@@ -78,11 +78,15 @@ def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
     assert res["counters"]["vision"]["accepted"] > 0.19 * 200 * 30  # 200 Hz vision fused throughout
 
 
-def _run_in_thread(rt, duration):
+def _run_in_thread(rt, duration, sim):
+    """rt.run(duration) on a thread of its own, pinned to the controller's cores as `cdpr-rt run` pins its loop:
+    unpinned, the scheduler may put the loop on the stand-ins' core, where the SCHED_FIFO hub and robot keep it
+    waiting (a CI run tripped `overruns`, 10 late cycles in a row, while arming)."""
     box = {}
 
     def main():
         try:
+            sim.pin_controller()       # this thread only
             box["result"] = rt.run(duration)
         except BaseException as exc:  # noqa: BLE001 - reported to the test
             box["error"] = exc
@@ -150,7 +154,7 @@ def hub_ctl(sim):
 def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
     inject, trigger = FAULTS[fault]
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
-        th, box = _run_in_thread(rt, 20.0)
+        th, box = _run_in_thread(rt, 20.0, sim)
         assert _wait_running(rt), "the rig never reached the running state"
         time.sleep(0.3)
         cycles_before = rt.heartbeat
@@ -188,7 +192,7 @@ def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
 
 def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
-        th, box = _run_in_thread(rt, 1.5)
+        th, box = _run_in_thread(rt, 1.5, sim)
         assert _wait_running(rt)
         _garbage(sim, "drives_a", [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)] * 5
                  + [can.Message(arbitration_id=0x6F0, data=b"", is_extended_id=False)] * 5)
@@ -201,7 +205,11 @@ def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
 
 def test_realtime_run_keeps_its_period(tmp_path):
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
-        res = rt.run(3.0)
+        th, box = _run_in_thread(rt, 3.0, sim)
+        th.join(60.0)
+        assert not th.is_alive(), "the loop did not finish"
+    assert "error" not in box, box.get("error")
+    res = box["result"]
     assert res["faults"] == [] and res["state"] == "stopped"
     # cycles executed + cycles skipped on overruns = elapsed periods: the loop paced itself, never caught up
     assert res["cycles"] > 0

@@ -70,6 +70,20 @@ class Proc:
     def poll(self):
         return self.p.poll()
 
+    def wait_subscribed(self, timeout=60.0):
+        """Until the CLI says it has subscribed (its stderr line, printed after the schema reply came back over
+        the same link: the rig has seen the subscriptions by then)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self._err.flush()
+            if "cdpr-rt: subscribed to" in self.err_path.read_text():
+                return
+            if self.p.poll() is not None:
+                raise AssertionError(f"exited {self.p.returncode} before subscribing: "
+                                     f"{self.err_path.read_text()[-2000:]}")
+            time.sleep(0.02)
+        raise AssertionError(f"not subscribed after {timeout} s: {self.err_path.read_text()[-2000:]}")
+
     def interrupt(self):
         """SIGINT (Ctrl-C): monitor and record stop cleanly and print their summary."""
         if self.p.poll() is None:
@@ -140,11 +154,15 @@ def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extr
             rt._shutdown_io()       # idempotent: closes buses and the vision socket if run() never did
 
 
-def run_in_thread(rt, duration):
+def run_in_thread(rt, duration, sim=None):
+    """rt.run(duration) on its own thread; with ``sim``, pinned to the controller's cores as `cdpr-rt run` pins
+    its loop (off the core of the SCHED_FIFO stand-ins)."""
     box = {}
 
     def main():
         try:
+            if sim is not None:
+                sim.pin_controller()   # this thread only
             box["result"] = rt.run(duration)
         except BaseException as exc:  # noqa: BLE001 - reported to the test
             box["error"] = exc
@@ -228,8 +246,12 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
     with hil(tmp_path, lockstep=True, mutate=telemetry_rig(ep)) as (rt, sim):
         tele = _start_telemetry(rt.rig, rt, argparse.Namespace(telemetry_port=None))
         try:
-            mon = procs("monitor", "--connect", ep, "--json", "--count", 2000, "--timeout", 120)
+            # both subscribed before the run: the publisher's matching status says only that *some* subscriber
+            # matched (a CI run started with the monitor matched and the recorder not yet: 6 samples missing)
             rec = procs("record", "--connect", ep, "--out", out, "--until-end", "--wait", 60)
+            mon = procs("monitor", "--connect", ep, "--json", "--count", 2000, "--timeout", 120)
+            rec.wait_subscribed()
+            mon.wait_subscribed()
             assert tele.wait_for_subscribers(60) and tele.wait_for_subscribers(60, "events"), "nobody subscribed"
             res = rt.run(2.0)
         finally:
@@ -311,9 +333,15 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
 
 # ---- 2. a slow subscriber -------------------------------------------------------------------------------------
 def small_buffers(cfg, which):
-    """A slow link: 16 kB TCP socket buffers (no autotuning). Loopback TCP otherwise buffers megabytes, i.e.
-    several seconds of 1 kHz telemetry, before Zenoh has anything to drop."""
+    """A slow link that holds little: 16 kB TCP socket buffers (no autotuning; loopback TCP otherwise buffers
+    megabytes), 4 kB Zenoh batches, one batch in the data-priority transmit queue (default 4 x 64 kB).
+
+    With Zenoh's default queue a CI run lost nothing: 3 s of samples (3000 x 309 B) fit, just, in what the queue
+    and the socket buffers hold while the consumer sleeps. Here they hold ~70 kB, about 230 samples, so a
+    consumer that takes 20 ms per message during the 3 s of trajectory must lose most of them."""
     cfg.insert_json5(f"transport/link/tcp/{which}", "16384")
+    cfg.insert_json5("transport/link/tx/batch_size", "4096")
+    cfg.insert_json5("transport/link/tx/queue/size/data", "1")
     return cfg
 
 
@@ -362,7 +390,7 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
     try:
         with hil(tmp_path, lockstep=False, ideal=False, before_robot=setup) as (rt, sim):
             tele = box["tele"]
-            th, run = run_in_thread(rt, duration)
+            th, run = run_in_thread(rt, duration, sim)
             wait_running(rt, run)
             slow.set()                       # slow while the trajectory runs, fast again when it stops
             wait_for(lambda: rt.supervisor.state != State.RUNNING, 60, "the end of the trajectory")
@@ -459,6 +487,8 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
             try:
                 rec = procs("record", "--connect", ep, "--out", out, "--until-end", "--wait", 60)
                 mon = procs("monitor", "--connect", ep, "--rig", name, "--json")
+                rec.wait_subscribed()     # both, not just one of them (a CI run missed the first 51 samples)
+                mon.wait_subscribed()
                 assert tele.wait_for_subscribers(60) and tele.wait_for_subscribers(60, "events")
                 attacker = open_session(connect=[ep])
                 vis_pub = attacker.declare_publisher(zenoh_key(name))
@@ -511,9 +541,12 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
     n_garbage = sum(len(v) for v in tel_garbage.values())
     # Zenoh's DROP congestion control may lose a burst on a loaded machine: every loss is counted (seq gaps,
     # or missing after the last one received); the every-sample property is test_hil_run_is_monitored...'s
+    # (or lost before the first one received: the recorder was subscribed before the run started)
+    head = summary["first_seq"] if summary["first_seq"] is not None else 0
     tail = tele.sent - 1 - (summary["last_seq"] if summary["last_seq"] is not None else -1)
     assert tele.sent == res["cycles"]
-    assert summary["samples"] + summary["gaps"] + tail == tele.sent and summary["samples"] > 0.9 * tele.sent
+    assert head + summary["samples"] + summary["gaps"] + tail == tele.sent, (head, summary, tail, tele.sent)
+    assert summary["samples"] > 0.9 * tele.sent
     assert summary["malformed"] == n_garbage, cnt
     for reason in ("short", "magic", "length", "schema_id", "schema", "stats.json", "stats.type",
                    "events.json", "events.type"):

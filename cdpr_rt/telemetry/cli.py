@@ -117,6 +117,10 @@ def _open_receiver(args, wait: float):
         rx.close()
         print(f"cdpr-rt: {exc}", file=sys.stderr)
         raise SystemExit(1)
+    # subscribe() declared the subscribers, then asked for the schema over the same link: the rig has seen the
+    # subscriptions by now (tests wait for this line before the run starts, so no sample is missed)
+    print(f"cdpr-rt: subscribed to cdpr/{rx.rig}/{{state,stats,events,schema}} via {args.connect}"
+          f"{'' if rx.decoder.schema is not None else ' (no schema yet)'}", file=sys.stderr, flush=True)
     return rx
 
 
