@@ -73,7 +73,9 @@ def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
     # disturbance sin(t) has the same phase
     rig = load_rig(RIG)
     off = run_scenario(rig, "nominal", 30.0, plant_t0=res["run_t0"])["metrics"]["rms_e_10_30"]
-    assert hil == pytest.approx(off, rel=0.10), (hil, off)   # measured 4 %
+    # measured 5 % (qdot from the winch encoders through the nominal J, 2 mm from the true anchors; 2.7 % with
+    # [vision] velocity = "vision")
+    assert hil == pytest.approx(off, rel=0.10), (hil, off)
     assert res["tau_min"] > 0.0
     assert res["counters"]["vision"]["accepted"] > 0.19 * 200 * 30  # 200 Hz vision fused throughout
 

@@ -38,6 +38,30 @@ def test_structure_matrix_matches_finite_differences_of_lengths(rigname, request
         np.testing.assert_allclose(Jb @ g.upsilon(q), dl_dq, rtol=1e-6, atol=1e-8)
 
 
+@pytest.mark.parametrize("rigname", ["planar_rig", "spatial_rig"])
+def test_velocity_from_winch_length_rates_inverts_the_length_rates(rigname, request):
+    """Encoder velocity: the cable length rates of a motion, measured as finite differences of the cable lengths
+    along it, give back its qdot; noise on one encoder is spread over the least-squares solution."""
+    rig = request.getfixturevalue(rigname)
+    g = rig.geometry
+    for _ in range(20):
+        q = random_pose(rig)
+        qdot = rng.normal(0.0, 0.05, rig.dof)
+        h = 1e-6
+        ldot = (g.lengths(q + h * qdot) - g.lengths(q - h * qdot)) / (2 * h)   # what the winches measure
+        out = np.zeros(rig.dof)
+        np.testing.assert_allclose(g.velocity_from_length_rates(q, ldot, out=out), qdot, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(out, qdot, rtol=1e-6, atol=1e-9)
+    # redundancy (n > dof): 1 mm/s of error on one cable moves the estimate by less than it would with n = dof
+    q = random_pose(rig)
+    J = g.structure_matrix(q)
+    bump = np.zeros(g.n)
+    bump[0] = 1e-3
+    dq = g.velocity_from_length_rates(q, bump, J=J)
+    assert np.linalg.norm(-J.T @ dq - bump) > 0             # not fitted exactly: the others disagree
+    assert np.linalg.norm(-J.T @ dq) < np.linalg.norm(bump)  # the projection onto J's range shrinks it
+
+
 def test_planar_fast_path_equals_general_formula(planar_rig):
     g = planar_rig.geometry
     out = np.zeros((3, g.n))

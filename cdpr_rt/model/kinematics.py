@@ -183,3 +183,31 @@ class Geometry:
     def length_rates(self, q, qdot) -> np.ndarray:
         """ldot = -J^T qdot."""
         return -self.structure_matrix(q).T @ np.asarray(qdot, dtype=float)
+
+    def velocity_from_length_rates(self, q, ldot, J: np.ndarray | None = None, out: np.ndarray | None = None):
+        """qdot from the n cable length rates (winch encoders): the least-squares solution of -J^T qdot = ldot.
+
+        n >= dof cables in a wrench-closure pose give J full row rank, so J J^T (dof x dof) is invertible; with
+        n > dof the redundant rates are averaged in the least-squares sense (an encoder's noise is spread over
+        the others instead of passing through). ``J``: the structure matrix at q if the caller already has it."""
+        if J is None:
+            J = self.structure_matrix(q)
+        rhs = -(J @ np.asarray(ldot, dtype=float))
+        A = J @ J.T
+        if self.planar:
+            # 3 x 3 by Cramer's rule in scalars: np.linalg.solve's call overhead is ~8 us, this ~1 us
+            (a, b, c), (d, e, f), (g, h, i) = A.tolist()
+            r0, r1, r2 = rhs.tolist()
+            c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
+            det = a * c0 + b * c1 + c * c2
+            if det == 0.0:
+                raise np.linalg.LinAlgError("singular J J^T: the pose has no wrench closure")
+            sol = ((r0 * c0 + b * (f * r2 - r1 * i) + c * (r1 * h - e * r2)) / det,
+                   (a * (r1 * i - f * r2) + r0 * c1 + c * (d * r2 - r1 * g)) / det,
+                   (a * (e * r2 - r1 * h) + b * (r1 * g - d * r2) + r0 * c2) / det)
+        else:
+            sol = np.linalg.solve(A, rhs)
+        if out is None:
+            return sol
+        out[:] = sol
+        return out

@@ -242,6 +242,13 @@ class Runtime:
         # which the PD term turned into +-20 N of tension chatter and, in real time, slack cables; 0.3 gives
         # 1 cm/s (docs/protocols.md, "Vision feed")
         accel_std = vis.number("accel_std", 0.3, positive=True)
+        # qdot for the control law: "encoders" (default: the least-squares qdot of the winch speeds every drive
+        # reports every cycle, through J at the estimated pose; the vision feed still gives the pose) or "vision"
+        # (the estimator's, from the pose feed). With "vision", 0.2 mm of vision noise reaches r of eq. 17 as
+        # ~1 cm/s, the robust term (28) multiplies it by delta_hat^2 / epsilon, which grows as delta_hat adapts,
+        # and the tensions chatter by 5 -> 13 N (lockstep) / 6 -> 18 N (real time) over 30 s; with encoders
+        # 0.8 N, the load cells' own noise (docs/realtime.md, "Velocity from the winch encoders").
+        self.velocity_source = vis.string("velocity", "encoders", choices={"vision", "encoders"})
         try:
             self.budget = compute_budget(raw)
             check_budget(raw, self.budget)
@@ -405,6 +412,10 @@ class Runtime:
         rp = rig.actuator["pulley_radius"]
         cv, cc, ck = rig.actuator["comp_viscous"], rig.actuator["comp_coulomb"], rig.actuator["friction_tanh"]
         lc, drives, router, est = self.loadcells, self.drives, self.router, self.estimator
+        enc_velocity = self.velocity_source == "encoders"
+        geom = rig.geometry
+        ldot = np.zeros(n)
+        J_v = np.zeros((dof, n))
         tau_cmd = np.zeros(n)
         tau_hold = np.zeros(n)
         tau_pre = None
@@ -490,12 +501,17 @@ class Runtime:
                 p = self.mailbox.take()
                 if p is not None:
                     est.update(p.capture_time, p.pose)
+                tau_meas = lc.tension
+                omega = drives.omega
                 if est.initialised:
                     qe, qde = est.predict(t)
                     q[:] = qe
-                    qdot[:] = qde
-                tau_meas = lc.tension
-                omega = drives.omega
+                    if enc_velocity:
+                        # ldot = -r_p omega (omega > 0 winds the cable in)
+                        np.multiply(omega, -rp, out=ldot)
+                        geom.velocity_from_length_rates(q, ldot, J=geom.structure_matrix(q, out=J_v), out=qdot)
+                    else:
+                        qdot[:] = qde
                 # ---- 4.-6. command by state ----------------------------------------------------------------
                 state = sup.state
                 if state == State.ARMING:
