@@ -192,12 +192,25 @@ class Geometry:
         the others instead of passing through). ``J``: the structure matrix at q if the caller already has it."""
         if J is None:
             J = self.structure_matrix(q)
-        rhs = -(J @ np.asarray(ldot, dtype=float))
-        A = J @ J.T
         if self.planar:
-            # 3 x 3 by Cramer's rule in scalars: np.linalg.solve's call overhead is ~8 us, this ~1 us
-            (a, b, c), (d, e, f), (g, h, i) = A.tolist()
-            r0, r1, r2 = rhs.tolist()
+            # in Python scalars: np.linalg.solve's call overhead is ~8 us of the ~10; and the result is the same
+            # bit for bit on every CPU (numpy's matmul sums in an order that depends on its SIMD path, so the
+            # TCG guest of the vcan test and the host would differ in the last bit, and qdot is fed back)
+            j0, j1, j2 = J.tolist()
+            ld = ldot.tolist() if isinstance(ldot, np.ndarray) else [float(x) for x in ldot]
+            r0 = r1 = r2 = a = b = c = e = f = i = 0.0
+            for x0, x1, x2, lk in zip(j0, j1, j2, ld):      # rhs = -J ldot and A = J J^T in one pass
+                r0 -= x0 * lk
+                r1 -= x1 * lk
+                r2 -= x2 * lk
+                a += x0 * x0
+                b += x0 * x1
+                c += x0 * x2
+                e += x1 * x1
+                f += x1 * x2
+                i += x2 * x2
+            d, g, h = b, c, f
+            # 3 x 3 by Cramer's rule
             c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
             det = a * c0 + b * c1 + c * c2
             if det == 0.0:
@@ -206,7 +219,7 @@ class Geometry:
                    (a * (r1 * i - f * r2) + r0 * c1 + c * (d * r2 - r1 * g)) / det,
                    (a * (e * r2 - r1 * h) + b * (r1 * g - d * r2) + r0 * c2) / det)
         else:
-            sol = np.linalg.solve(A, rhs)
+            sol = np.linalg.solve(J @ J.T, -(J @ np.asarray(ldot, dtype=float)))
         if out is None:
             return sol
         out[:] = sol
