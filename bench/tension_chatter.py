@@ -26,8 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cdpr_rt.config import load_rig  # noqa: E402
-from cdpr_rt.runtime.loop import Runtime  # noqa: E402
-from cdpr_rt.runtime.runner import SimRig  # noqa: E402
+from cdpr_rt.runtime.runner import simulated_rig  # noqa: E402
 
 RIG = ROOT / "config" / "sim_planar4.toml"
 
@@ -37,15 +36,9 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     rig.raw.setdefault("vision", {})["velocity"] = velocity
-    sim = SimRig(RIG, rig, lockstep=lock, ideal=False, workdir=tempfile.mkdtemp(prefix="cdpr-chatter-"))
     box = {}
-    rt = None
-    try:
-        sim.start_hub()
-        rt = Runtime(rig, lockstep=lock, bus_overrides=sim.bus_overrides(), log=lambda m: None)
-        rt.configure()
-        sim.start_robot(rt.vision_port)
-        sim.wait_ready()
+    with simulated_rig(RIG, rig, lockstep=lock, ideal=False,
+                       workdir=tempfile.mkdtemp(prefix="cdpr-chatter-")) as (rt, sim):
 
         def main():
             try:
@@ -59,8 +52,6 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
         if th.is_alive():
             rt.request_stop("bench: timeout")
             th.join(30)
-    finally:
-        sim.stop()
     if "error" in box:
         raise box["error"]
     res = box["r"]
@@ -69,7 +60,7 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
     tm = np.asarray(s["tau_meas"])
     td = np.asarray(s["tau_des"])
     out = {"mode": mode, "velocity": velocity, "faults": [f["trigger"] for f in res["faults"]],
-           "rms_e_10_30_mm": round(1e3 * res["rms_e_10_30"], 2) if res["rms_e_10_30"] == res["rms_e_10_30"] else None,
+           "rms_e_10_30_mm": round(1e3 * res["rms_e_10_30"], 2) if res["rms_e_10_30"] is not None else None,
            "tau_min": res["tau_min"], "delta_hat_end": round(float(np.asarray(s["delta_hat"])[-1]), 3),
            "windows": {}}
     for a in range(0, int(duration), 10):

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
-import os
 import signal
 import subprocess
 import sys
@@ -22,7 +20,7 @@ import pytest
 
 from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
 from cdpr_rt.runtime.loop import RigError, Runtime
-from cdpr_rt.runtime.runner import SimRig
+from cdpr_rt.runtime.runner import simulated_rig
 from cdpr_rt.runtime.supervisor import State
 from tests.conftest import CONFIG, ROOT
 
@@ -30,25 +28,12 @@ RIG = CONFIG / "sim_planar4.toml"
 pytestmark = pytest.mark.slow
 
 
-@contextlib.contextmanager
 def sim_runtime(*, lockstep: bool, ideal: bool = True, mutate=None, tmp_path=None):
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    sim = SimRig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path)
-    try:
-        sim.start_hub()
-        rt = Runtime(rig, lockstep=lockstep, bus_overrides=sim.bus_overrides(), log=lambda m: None)
-        rt.configure()
-        sim.start_robot(rt.vision_port)
-        sim.wait_ready()
-        yield rt, sim
-    finally:
-        sim.stop()
-        if getattr(rt, "vision_poller", None) is not None:
-            with contextlib.suppress(Exception):
-                rt.vision_poller.close()
+    return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path)
 
 
 def rms(t, e, a, b):

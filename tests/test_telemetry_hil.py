@@ -8,7 +8,6 @@ No assertion is on wall-clock time; the realtime runs only get generous sanity b
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import os
@@ -28,8 +27,8 @@ zenoh = pytest.importorskip("zenoh")
 
 from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.control.trajectory import SplineTrajectory, check_trajectory  # noqa: E402
-from cdpr_rt.runtime.loop import HoldTrajectory, Runtime  # noqa: E402
-from cdpr_rt.runtime.runner import SimRig, _start_telemetry  # noqa: E402
+from cdpr_rt.runtime.loop import HoldTrajectory  # noqa: E402
+from cdpr_rt.runtime.runner import _start_telemetry, simulated_rig  # noqa: E402
 from cdpr_rt.runtime.supervisor import State  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402
 from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
@@ -122,36 +121,16 @@ def procs(tmp_path):
             p.kill()
 
 
-@contextlib.contextmanager
 def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extra=(), vision_port=None,
         before_robot=None, **runtime_kw):
-    """Hub + simulated robot (child processes) + a configured Runtime on them; everything stopped on exit.
-
-    ``before_robot(rt)`` runs between configure() and the robot's start: in real time, set-up that takes a while
-    belongs there, since the loop trips "no vision pose while arming" at its first cycle if the vision socket
-    holds only stale poses by then."""
-    tmp_path.mkdir(parents=True, exist_ok=True)
+    """Hub + simulated robot (child processes) + a configured Runtime on them; everything stopped on exit
+    (cdpr_rt.runtime.runner.simulated_rig, whose docstring says what ``before_robot`` is for)."""
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    sim = SimRig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path)
-    rt = None
-    try:
-        sim.start_hub()
-        rt = Runtime(rig, lockstep=lockstep, bus_overrides=sim.bus_overrides(), log=lambda m: None, **runtime_kw)
-        rt.configure()
-        if before_robot is not None:
-            before_robot(rt)
-        sim.start_robot(rt.vision_port if vision_port is None else vision_port, extra=robot_extra)
-        sim.wait_ready()
-        yield rt, sim
-    finally:
-        if rt is not None:
-            rt.request_stop("test teardown")
-        sim.stop()
-        if rt is not None:
-            rt._shutdown_io()       # idempotent: closes buses and the vision socket if run() never did
+    return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path, before_robot=before_robot,
+                         robot_extra=robot_extra, vision_port=vision_port, **runtime_kw)
 
 
 def run_in_thread(rt, duration, sim=None):

@@ -6,6 +6,7 @@ Every process it starts is stopped by PID in a finally block, also on failure or
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -56,6 +57,7 @@ class SimRig:
         self.lockstep = lockstep
         self.ideal = ideal
         self.dir = Path(workdir or tempfile.mkdtemp(prefix="cdpr-rt-"))
+        self.dir.mkdir(parents=True, exist_ok=True)    # the hub's socket and the robot's status file go here
         self.socket = str(self.dir / "hub.sock")
         self.status_file = str(self.dir / "sim_robot.json")
         self.hub = None
@@ -181,6 +183,39 @@ class SimRig:
         if self.hub is not None:
             stop_hub_process(self.hub)
             self.hub = None
+
+
+@contextlib.contextmanager
+def simulated_rig(rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None,
+                  standin_sched: str | None = None, before_robot=None, robot_extra=(), vision_port=None,
+                  **runtime_kw):
+    """Hub + simulated robot (child processes) + a configured Runtime on them, for tests and benchmarks:
+    ``with simulated_rig(path, rig, lockstep=False) as (rt, sim): rt.run(3.0)``. On exit, also on error, the
+    runtime is asked to stop, both processes are stopped by PID and the runtime's buses and vision socket closed.
+
+    ``before_robot(rt)`` runs between configure() and the robot's start: in real time, set-up that takes a while
+    belongs there, since the loop trips "no vision pose while arming" if the vision socket holds only stale poses
+    by its first cycle. ``vision_port``: where the robot sends poses (default the runtime's own UDP port)."""
+    from cdpr_rt.runtime.loop import Runtime
+
+    runtime_kw.setdefault("log", lambda m: None)
+    sim = SimRig(rig_path, rig, lockstep=lockstep, ideal=ideal, workdir=workdir, standin_sched=standin_sched)
+    rt = None
+    try:
+        sim.start_hub()
+        rt = Runtime(rig, lockstep=lockstep, bus_overrides=sim.bus_overrides(), **runtime_kw)
+        rt.configure()
+        if before_robot is not None:
+            before_robot(rt)
+        sim.start_robot(rt.vision_port if vision_port is None else vision_port, extra=robot_extra)
+        sim.wait_ready()
+        yield rt, sim
+    finally:
+        if rt is not None:
+            rt.request_stop("simulated rig closed")
+        sim.stop()
+        if rt is not None:
+            rt._shutdown_io()       # idempotent: closes buses and the vision socket if run() never did
 
 
 def status_line(rt, t_run, e_norm, tau):
