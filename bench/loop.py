@@ -43,6 +43,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
     import time
 
     import numpy as np
+    from cdpr_rt.rtsched import wait_until
     from cdpr_rt.runtime.runner import SimRig
 
     ctrl, _ = SimRig.cpu_plan()
@@ -67,12 +68,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
             end = nxt + duration / 2
             lates, comp, misses, cycles = [], [], 0, 0
             while nxt < end:
-                now = time.monotonic()
-                if now < nxt:
-                    time.sleep(max(0.0, nxt - now - 50e-6))
-                    while time.monotonic() < nxt:
-                        pass
-                now = time.monotonic()
+                now = wait_until(nxt)           # the loop's own wait
                 lates.append((now - nxt) * 1e6)
                 if now - nxt > T:
                     sk = int((now - nxt) // T)
@@ -103,35 +99,30 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
 
 def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standin_sched: str = "nice") -> dict:
     from cdpr_rt.config import load_rig
-    from cdpr_rt.runtime.loop import Runtime
-    from cdpr_rt.runtime.runner import SimRig, _start_telemetry
+    from cdpr_rt.runtime.runner import _start_telemetry, simulated_rig
 
     rig = load_rig(rig_path)
     if not telemetry:
         rig.raw.pop("telemetry", None)
-    sim = SimRig(rig_path, rig, lockstep=False, standin_sched=standin_sched).start_hub()
     tele = None
     old = None
-    try:
-        rt = Runtime(rig, bus_overrides=sim.bus_overrides(), log=lambda m: print(f"  {m}", file=sys.stderr))
-        rt.configure()
-        sim.start_robot(rt.vision_port)
-        sim.wait_ready()
-        sim.pin_controller()
-        if telemetry:
-            args = argparse.Namespace(telemetry_port=free_port())
-            tele = _start_telemetry(rig, rt, args)
-        if fifo:
-            old = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-        res = rt.run(duration)
-    finally:
-        if old is not None:
-            os.sched_setscheduler(0, old[0], old[1])
-        if tele is not None:
-            tele.stop()
-        loads = sim.bus_load()
-        sim.stop()
+    with simulated_rig(rig_path, rig, lockstep=False, standin_sched=standin_sched,
+                       log=lambda m: print(f"  {m}", file=sys.stderr)) as (rt, sim):
+        try:
+            sim.pin_controller()
+            if telemetry:
+                args = argparse.Namespace(telemetry_port=free_port())
+                tele = _start_telemetry(rig, rt, args)
+            if fifo:
+                old = os.sched_getscheduler(0), os.sched_getparam(0)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+            res = rt.run(duration)
+        finally:
+            if old is not None:
+                os.sched_setscheduler(0, old[0], old[1])
+            if tele is not None:
+                tele.stop()
+            loads = sim.bus_load()
     s = res["stats"]
     return {"deadline_miss_ratio": res["deadline_miss_ratio"], "wake_late_p99_us": s.get("wake_late_p99_us"),
             "cycle_p99_us": s.get("cycle_p99_us"), "sensor_to_cmd_p99_us": s.get("sensor_to_cmd_p99_us"),

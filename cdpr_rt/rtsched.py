@@ -45,3 +45,18 @@ def timer_slack() -> int | None:
         return None
     r = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
     return int(r) if r >= 0 else None
+
+
+def wait_until(deadline: float, spin: float = 50e-6) -> float:
+    """Sleep until ``spin`` s before ``deadline`` (time.monotonic), spin the rest; returns the wake-up time.
+
+    The 1 kHz loop's wait, and bench/loop.py's machine floor measures this same wait with nothing else."""
+    import time
+
+    now = time.monotonic()
+    if now < deadline:
+        time.sleep(max(0.0, deadline - now - spin))
+        while time.monotonic() < deadline:
+            pass
+        now = time.monotonic()
+    return now

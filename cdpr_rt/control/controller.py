@@ -64,10 +64,13 @@ class Controller:
         self.trajectory.sample(t, self.qd, self.qd_dot, self.qd_ddot)
         return self.qd, self.qd_dot, self.qd_ddot
 
-    def step(self, t: float, q, qdot, tau_meas, omega, dt: float) -> np.ndarray:
+    def step(self, t: float, q, qdot, tau_meas, omega, dt: float, J_ready: bool = False) -> np.ndarray:
+        """One control step. ``J_ready``: the caller has already put the structure matrix at this q in self.J
+        (the loop does, for the encoder velocity), so it is not computed twice."""
         self.trajectory.sample(t, self.qd, self.qd_dot, self.qd_ddot)
         tau0 = self.outer.step(q, qdot, self.qd, self.qd_dot, self.qd_ddot, dt)
-        self.rig.geometry.structure_matrix(q, out=self.J)
+        if not J_ready:
+            self.rig.geometry.structure_matrix(q, out=self.J)
         res = self.solver.solve(self.J, tau0)
         self.tension = res
         tau_d = self.tau_d

@@ -31,6 +31,7 @@ from cdpr_rt.config import ConfigError, Rig
 from cdpr_rt.control.controller import Controller
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
+from cdpr_rt.rtsched import set_timer_slack, wait_until
 from cdpr_rt.runtime.estimator import PoseEstimator
 from cdpr_rt.runtime.ring import Ring, make_sample_dtype
 from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
@@ -403,7 +404,6 @@ class Runtime:
 
     def _cycles(self) -> dict:
         if not self.lockstep:
-            from cdpr_rt.rtsched import set_timer_slack
             set_timer_slack(1)   # this thread's sleeps end on time (SCHED_OTHER's default slack is 50 us)
         rig, T = self.rig, self.T
         n, dof = rig.n, rig.dof
@@ -415,7 +415,6 @@ class Runtime:
         enc_velocity = self.velocity_source == "encoders"
         geom = rig.geometry
         ldot = np.zeros(n)
-        J_v = np.zeros((dof, n))
         tau_cmd = np.zeros(n)
         tau_hold = np.zeros(n)
         tau_pre = None
@@ -455,12 +454,7 @@ class Runtime:
                                                  "(simulated robot gone?)", self._k, self._k * T)
                     break
             else:
-                now = time.monotonic()
-                if now < next_deadline:
-                    time.sleep(max(0.0, next_deadline - now - 50e-6))
-                    while time.monotonic() < next_deadline:
-                        pass
-                now = time.monotonic()
+                now = wait_until(next_deadline)
                 late_us = (now - next_deadline) * 1e6
                 if now - next_deadline > T:
                     skipped = int((now - next_deadline) // T)
@@ -503,13 +497,16 @@ class Runtime:
                     est.update(p.capture_time, p.pose)
                 tau_meas = lc.tension
                 omega = drives.omega
+                j_ready = False        # ctrl.J holds J at this cycle's q
                 if est.initialised:
                     qe, qde = est.predict(t)
                     q[:] = qe
                     if enc_velocity:
                         # ldot = -r_p omega (omega > 0 winds the cable in)
                         np.multiply(omega, -rp, out=ldot)
-                        geom.velocity_from_length_rates(q, ldot, J=geom.structure_matrix(q, out=J_v), out=qdot)
+                        # J at q into the controller's own array: its step() this cycle reuses it (J_ready)
+                        geom.velocity_from_length_rates(q, ldot, J=geom.structure_matrix(q, out=ctrl.J), out=qdot)
+                        j_ready = True
                     else:
                         qdot[:] = qde
                 # ---- 4.-6. command by state ----------------------------------------------------------------
@@ -520,7 +517,7 @@ class Runtime:
                         # (holding the present pose when a command channel decides when to start)
                         if self.commands is not None:
                             ctrl.trajectory = HoldTrajectory(q)
-                        ctrl.step(0.0, q, qdot, tau_meas, omega, T)
+                        ctrl.step(0.0, q, qdot, tau_meas, omega, T, J_ready=j_ready)
                         tau_pre = ctrl.tau_d.copy()
                         ctrl.reset()
                         phase_t0 = t
@@ -547,7 +544,7 @@ class Runtime:
                             # (a reset would re-seed RISE's e_tau(0) and theta_hat mid-run: a torque step)
                             run_t0 = t
                     tr = t - run_t0
-                    tm = ctrl.step(tr, q, qdot, tau_meas, omega, T)
+                    tm = ctrl.step(tr, q, qdot, tau_meas, omega, T, J_ready=j_ready)
                     tau_cmd[:] = tm
                     tau_hold[:] = tm
                     np.subtract(q, ctrl.qd, out=e)
@@ -573,7 +570,7 @@ class Runtime:
                         stop_phase, phase_t0 = "hold", t
                 elif state == State.STOPPING:
                     if stop_phase == "hold":
-                        tm = ctrl.step(t - run_t0, q, qdot, tau_meas, omega, T)
+                        tm = ctrl.step(t - run_t0, q, qdot, tau_meas, omega, T, J_ready=j_ready)
                         tau_cmd[:] = tm
                         if t - phase_t0 >= self.safety.stop_hold_time:
                             ramp_from[:] = tm
