@@ -11,7 +11,6 @@ import json
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import can
@@ -22,7 +21,7 @@ from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
 from cdpr_rt.runtime.loop import RigError, Runtime
 from cdpr_rt.runtime.runner import simulated_rig
 from cdpr_rt.runtime.supervisor import State
-from tests.conftest import CONFIG, ROOT
+from tests.conftest import CONFIG, ROOT, run_in_thread
 
 RIG = CONFIG / "sim_planar4.toml"
 pytestmark = pytest.mark.slow
@@ -63,23 +62,6 @@ def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
     assert hil == pytest.approx(off, rel=0.10), (hil, off)
     assert res["tau_min"] > 0.0
     assert res["counters"]["vision"]["accepted"] > 0.19 * 200 * 30  # 200 Hz vision fused throughout
-
-
-def _run_in_thread(rt, duration, sim):
-    """rt.run(duration) on a thread of its own, pinned to the controller's cores as `cdpr-rt run` pins its loop:
-    unpinned, the scheduler may put the loop on the stand-ins' core, where the SCHED_FIFO hub and robot keep it
-    waiting (a CI run tripped `overruns`, 10 late cycles in a row, while arming)."""
-    box = {}
-
-    def main():
-        try:
-            sim.pin_controller()       # this thread only
-            box["result"] = rt.run(duration)
-        except BaseException as exc:  # noqa: BLE001 - reported to the test
-            box["error"] = exc
-    th = threading.Thread(target=main, daemon=True)
-    th.start()
-    return th, box
 
 
 def _wait_running(rt, timeout=30.0):
@@ -141,7 +123,7 @@ def hub_ctl(sim):
 def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
     inject, trigger = FAULTS[fault]
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
-        th, box = _run_in_thread(rt, 20.0, sim)
+        th, box = run_in_thread(rt, 20.0, sim)
         assert _wait_running(rt), "the rig never reached the running state"
         time.sleep(0.3)
         cycles_before = rt.heartbeat
@@ -179,7 +161,7 @@ def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
 
 def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
-        th, box = _run_in_thread(rt, 1.5, sim)
+        th, box = run_in_thread(rt, 1.5, sim)
         assert _wait_running(rt)
         _garbage(sim, "drives_a", [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)] * 5
                  + [can.Message(arbitration_id=0x6F0, data=b"", is_extended_id=False)] * 5)
@@ -192,7 +174,7 @@ def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
 
 def test_realtime_run_keeps_its_period(tmp_path):
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
-        th, box = _run_in_thread(rt, 3.0, sim)
+        th, box = run_in_thread(rt, 3.0, sim)
         th.join(60.0)
         assert not th.is_alive(), "the loop did not finish"
     assert "error" not in box, box.get("error")

@@ -36,7 +36,7 @@ from cdpr_rt.telemetry.decode import Decoder  # noqa: E402
 from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread, _matching  # noqa: E402
 from cdpr_rt.telemetry.zenoh_session import make_config, open_session  # noqa: E402
 from drivers.vision import BODY, MAGIC, encode_pose, zenoh_key  # noqa: E402
-from tests.conftest import CONFIG, ROOT  # noqa: E402
+from tests.conftest import CONFIG, ROOT, run_in_thread  # noqa: E402
 
 RIG = CONFIG / "sim_planar4.toml"
 STATE_NAMES = [s.name.lower() for s in State]
@@ -131,23 +131,6 @@ def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extr
         mutate(rig)
     return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path, before_robot=before_robot,
                          robot_extra=robot_extra, vision_port=vision_port, **runtime_kw)
-
-
-def run_in_thread(rt, duration, sim=None):
-    """rt.run(duration) on its own thread; with ``sim``, pinned to the controller's cores as `cdpr-rt run` pins
-    its loop (off the core of the SCHED_FIFO stand-ins)."""
-    box = {}
-
-    def main():
-        try:
-            if sim is not None:
-                sim.pin_controller()   # this thread only
-            box["result"] = rt.run(duration)
-        except BaseException as exc:  # noqa: BLE001 - reported to the test
-            box["error"] = exc
-    th = threading.Thread(target=main, name="test-loop", daemon=True)
-    th.start()
-    return th, box
 
 
 def join(rt, th, box, timeout=90.0):
