@@ -1,5 +1,9 @@
+import os
+import signal
+import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -40,3 +44,59 @@ def run_in_thread(rt, duration, sim=None):
     th = threading.Thread(target=main, name="test-loop", daemon=True)
     th.start()
     return th, box
+
+
+class CliProc:
+    """A `cdpr-rt` CLI subprocess (monitor, record, ...) for the telemetry tests, output to files (a pipe nobody
+    reads would block the child); stopped by PID with kill()."""
+
+    def __init__(self, args, tmpdir, n):
+        self.out_path = tmpdir / f"cli{n}.out"
+        self.err_path = tmpdir / f"cli{n}.err"
+        self._out = open(self.out_path, "w")
+        self._err = open(self.err_path, "w")
+        self.p = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", *map(str, args)], cwd=ROOT,
+                                  stdout=self._out, stderr=self._err, stdin=subprocess.DEVNULL, text=True)
+        self.pid = self.p.pid
+
+    @property
+    def returncode(self):
+        return self.p.returncode
+
+    def poll(self):
+        return self.p.poll()
+
+    def wait_subscribed(self, timeout=60.0):
+        """Until the CLI says it has subscribed (its stderr line, printed after the schema reply came back over
+        the same link: the rig has seen the subscriptions by then)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self._err.flush()
+            if "cdpr-rt: subscribed to" in self.err_path.read_text():
+                return
+            if self.p.poll() is not None:
+                raise AssertionError(f"exited {self.p.returncode} before subscribing: "
+                                     f"{self.err_path.read_text()[-2000:]}")
+            time.sleep(0.02)
+        raise AssertionError(f"not subscribed after {timeout} s: {self.err_path.read_text()[-2000:]}")
+
+    def interrupt(self):
+        """SIGINT (Ctrl-C): monitor and record stop cleanly and print their summary."""
+        if self.p.poll() is None:
+            os.kill(self.pid, signal.SIGINT)
+
+    def communicate(self, timeout):
+        self.p.wait(timeout)
+        self._close()
+        return self.out_path.read_text(), self.err_path.read_text()
+
+    def _close(self):
+        for f in (self._out, self._err):
+            if not f.closed:
+                f.close()
+
+    def kill(self):
+        if self.p.poll() is None:
+            os.kill(self.pid, signal.SIGKILL)
+            self.p.wait(10)
+        self._close()

@@ -4,11 +4,7 @@ Every session uses explicit tcp/127.0.0.1 endpoints on a free port with scouting
 subprocess started here is stopped in a finally/fixture teardown, by PID.
 """
 import json
-import os
-import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,6 +21,7 @@ from cdpr_rt.telemetry.decode import Decoder  # noqa: E402
 from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread  # noqa: E402
 from cdpr_rt.telemetry.receiver import Receiver  # noqa: E402
 from cdpr_rt.telemetry.zenoh_session import ZenohConfigError, config_dict, make_config, open_session  # noqa: E402
+from tests.conftest import CliProc  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RIG = "testrig"
@@ -70,46 +67,13 @@ def produce(ring, start, n, period=1e-3):
     return worst
 
 
-class Proc:
-    """A CLI subprocess whose stdout/stderr go to files (a pipe nobody reads would block the child)."""
-
-    def __init__(self, args, tmpdir, n):
-        self.out_path = tmpdir / f"proc{n}.out"
-        self.err_path = tmpdir / f"proc{n}.err"
-        self._out = open(self.out_path, "w")
-        self._err = open(self.err_path, "w")
-        self.p = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", *args], cwd=ROOT, stdout=self._out,
-                                  stderr=self._err, text=True)
-        self.pid = self.p.pid
-
-    def poll(self):
-        return self.p.poll()
-
-    @property
-    def returncode(self):
-        return self.p.returncode
-
-    def communicate(self, timeout):
-        self.p.wait(timeout)
-        self._out.close()
-        self._err.close()
-        return self.out_path.read_text(), self.err_path.read_text()
-
-    def kill(self):
-        if self.p.poll() is None:
-            os.kill(self.p.pid, signal.SIGKILL)
-            self.p.wait(10)
-        self._out.close()
-        self._err.close()
-
-
 class Procs:
     def __init__(self, tmpdir):
         self.tmpdir = tmpdir
         self.procs = []
 
     def start(self, *args):
-        p = Proc(args, self.tmpdir, len(self.procs))
+        p = CliProc(args, self.tmpdir, len(self.procs))
         self.procs.append(p)
         return p
 
