@@ -131,6 +131,7 @@ class Cia402Device:
         add(0x6077, 0, "i16", 0, False)                       # torque actual value
         self.od = od
         self._latched: dict[int, bytes] = {}
+        self._pdo_cache: dict[int, tuple] = {}   # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
 
     def _get(self, index: int, sub: int = 0) -> int:
         return self.od[(index, sub)][1]
@@ -273,6 +274,8 @@ class Cia402Device:
             if code:
                 return self._abort(index, sub, code)
             entry[1] = new
+            if 0x1400 <= index < 0x1C00:
+                self._pdo_cache.clear()   # a PDO's COB-ID, type or mapping changed: recompile on the next use
             self.sdo_log.append(("w", index, sub, new))
             if index == 0x6060:
                 self._set(0x6061, 0, new)   # mode switch is immediate here
@@ -315,17 +318,27 @@ class Cia402Device:
             out.append((index, sub, self.od[(index, sub)][0]))
         return out
 
+    def _compiled(self, mapidx: int) -> tuple:
+        """(struct.Struct of the mapped objects, [(index, sub)]) of PDO mapping ``mapidx``, cached until an SDO
+        write to a PDO object (0x1400-0x1BFF) changes it: the SYNC path of every drive uses it every cycle."""
+        c = self._pdo_cache.get(mapidx)
+        if c is None:
+            mapping = self._mapping(mapidx)
+            c = (struct.Struct("<" + "".join(_FMT[t][1] for _, _, t in mapping)), [(i, s) for i, s, _ in mapping])
+            self._pdo_cache[mapidx] = c
+        return c
+
     def _apply_rpdo(self, k: int) -> None:
         data = self._latched.pop(k, None)
         if data is None:
             return
-        mapping = self._mapping(0x1600 + k)
-        fmt = "<" + "".join(_FMT[t][1] for _, _, t in mapping)
-        if struct.calcsize(fmt) != len(data):
+        st, keys = self._compiled(0x1600 + k)
+        if st.size != len(data):
             return   # a wrong-length RPDO is ignored (CiA 301 would emit EMCY 0x8210)
-        for (index, sub, _), v in zip(mapping, struct.unpack(fmt, data)):
-            self._set(index, sub, v)
-            if index == 0x6040:
+        od = self.od
+        for key, v in zip(keys, st.unpack(data)):
+            od[key][1] = v
+            if key[0] == 0x6040:
                 self._controlword(v)
 
     def _on_sync(self) -> list[can.Message]:
@@ -343,14 +356,14 @@ class Cia402Device:
         """SYNC, second half: the synchronous TPDOs due at this SYNC count, from the present actual values."""
         self._update_actuals()
         out = []
+        od = self.od
         for k in range(4):
-            cob = self._get(0x1800 + k, 1)
-            ttype = self._get(0x1800 + k, 2)
+            cob = od[(0x1800 + k, 1)][1]
+            ttype = od[(0x1800 + k, 2)][1]
             if cob & 0x80000000 or not 1 <= ttype <= 240 or self.sync_count % ttype:
                 continue
-            mapping = self._mapping(0x1A00 + k)
-            fmt = "<" + "".join(_FMT[t][1] for _, _, t in mapping)
-            out.append(_msg(cob & 0x7FF, struct.pack(fmt, *(self._get(i, s) for i, s, _ in mapping))))
+            st, keys = self._compiled(0x1A00 + k)
+            out.append(_msg(cob & 0x7FF, st.pack(*[od[key][1] for key in keys])))
         return out
 
     # ---- 402 state machine ---------------------------------------------------------------------------------

@@ -164,77 +164,134 @@ class SimODriveAxis(ODriveAxisDevice):
 
 class _PlanarStepper:
     """RK4 of :meth:`cdpr_rt.sim.plant.Plant.advance` for the planar plant in plain floats (numpy call overhead
-    dominates 3 x 4 arrays): identical equations, checked against Plant.advance by a test."""
+    dominates 3 x 4 arrays): identical equations, checked against Plant.advance by a test. The stages are
+    unrolled into scalars and the final measurement (Plant.measure) is done here too: on a slow machine the
+    list-based version cost 240 us per 1 ms step, enough to push the stand-in core into RT throttling."""
 
     def __init__(self, plant):
         g = plant.geometry
-        self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1])) for a, b in zip(g.A, g.B)]
-        self.n = len(self.pts)
+        self.n = len(g.A)
+        fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
+        fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
+        self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1]), fv[i], fc[i])
+                    for i, (a, b) in enumerate(zip(g.A, g.B))]
         self.rp = float(plant.rp)
-        self.fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
-        self.fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
         self.fk = float(plant.fk)
         b = plant.body
-        self.inv_m = [1.0 / b.mass, 1.0 / b.mass, 1.0 / float(b.inertia[0])]
-        self.G = [0.0, b.mass * b.gravity, 0.0]
-        self.bv = [float(v) for v in b.viscous]
-        self.bc = [float(v) for v in b.coulomb]
+        self.inv_m = (1.0 / b.mass, 1.0 / b.mass, 1.0 / float(b.inertia[0]))
+        self.G = (0.0, b.mass * b.gravity, 0.0)
+        self.bv = tuple(float(v) for v in b.viscous)
+        self.bc = tuple(float(v) for v in b.coulomb)
         self.beps = float(b.coulomb_eps)
-        self.dist = [float(v) for v in np.broadcast_to(plant.dist_amp, (3,))]
+        self.dist = tuple(float(v) for v in np.broadcast_to(plant.dist_amp, (3,)))
         self.dist_w = float(plant.dist_w)
 
-    def deriv(self, t, q, v, tau_m):
-        x, y, phi = q
-        vx, vy, vphi = v
+    def deriv(self, t, x, y, phi, vx, vy, vphi, tau_m):
+        """(ax, ay, aphi) at the state; tau_m a list of pulley torques."""
         c, s_ = math.cos(phi), math.sin(phi)
         fx = fy = mz = 0.0
-        rp, fv, fc, fk = self.rp, self.fv, self.fc, self.fk
-        for i, (ax, ay, bx0, by0) in enumerate(self.pts):
+        rp, fk = self.rp, self.fk
+        tanh, sqrt = math.tanh, math.sqrt
+        i = 0
+        for ax, ay, bx0, by0, fv, fc in self.pts:
             bx = bx0 * c - by0 * s_
             by = bx0 * s_ + by0 * c
             sx = bx + x - ax
             sy = by + y - ay
-            inv = 1.0 / math.sqrt(sx * sx + sy * sy)
+            inv = 1.0 / sqrt(sx * sx + sy * sy)
             ux, uy = sx * inv, sy * inv
-            j0, j1, j2 = -ux, -uy, by * ux - bx * uy
-            omega = (j0 * vx + j1 * vy + j2 * vphi) / rp          # -ldot / rp, ldot = -J^T qd
-            tau = (tau_m[i] - (fv[i] * omega + fc[i] * math.tanh(fk * omega))) / rp
+            j2 = by * ux - bx * uy
+            omega = (-ux * vx - uy * vy + j2 * vphi) / rp          # -ldot / rp, ldot = -J^T qd
+            tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
+            i += 1
             if tau > 0.0:
-                fx += j0 * tau
-                fy += j1 * tau
+                fx -= ux * tau
+                fy -= uy * tau
                 mz += j2 * tau
         sd = math.sin(self.dist_w * t)
         d, G, bv, bc, eps, im = self.dist, self.G, self.bv, self.bc, self.beps, self.inv_m
-        ax_ = (fx - sd * d[0] - G[0] - bv[0] * vx - bc[0] * math.tanh(vx / eps)) * im[0]
-        ay_ = (fy - sd * d[1] - G[1] - bv[1] * vy - bc[1] * math.tanh(vy / eps)) * im[1]
-        aphi = (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * math.tanh(vphi / eps)) * im[2]
-        return ax_, ay_, aphi
+        return ((fx - sd * d[0] - G[0] - bv[0] * vx - bc[0] * tanh(vx / eps)) * im[0],
+                (fy - sd * d[1] - G[1] - bv[1] * vy - bc[1] * tanh(vy / eps)) * im[1],
+                (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * tanh(vphi / eps)) * im[2])
 
     def advance(self, plant, tau_m, duration: float) -> None:
         tm = [float(v) for v in tau_m]
         plant.tau_m = np.array(tm)
         steps = max(1, int(round(duration / plant.dt)))
         h = duration / steps
-        q = plant.q.tolist()
-        v = plant.qd.tolist()
+        h2, h6 = h / 2, h / 6
+        x, y, p = (float(v) for v in plant.q)
+        vx, vy, vp = (float(v) for v in plant.qd)
         t = plant.t
         f = self.deriv
         for _ in range(steps):
-            a1 = f(t, q, v, tm)
-            q2 = [q[j] + h / 2 * v[j] for j in range(3)]
-            v2 = [v[j] + h / 2 * a1[j] for j in range(3)]
-            a2 = f(t + h / 2, q2, v2, tm)
-            q3 = [q[j] + h / 2 * v2[j] for j in range(3)]
-            v3 = [v[j] + h / 2 * a2[j] for j in range(3)]
-            a3 = f(t + h / 2, q3, v3, tm)
-            q4 = [q[j] + h * v3[j] for j in range(3)]
-            v4 = [v[j] + h * a3[j] for j in range(3)]
-            a4 = f(t + h, q4, v4, tm)
-            q = [q[j] + h / 6 * (v[j] + 2 * v2[j] + 2 * v3[j] + v4[j]) for j in range(3)]
-            v = [v[j] + h / 6 * (a1[j] + 2 * a2[j] + 2 * a3[j] + a4[j]) for j in range(3)]
+            a1x, a1y, a1p = f(t, x, y, p, vx, vy, vp, tm)
+            v2x, v2y, v2p = vx + h2 * a1x, vy + h2 * a1y, vp + h2 * a1p
+            a2x, a2y, a2p = f(t + h2, x + h2 * vx, y + h2 * vy, p + h2 * vp, v2x, v2y, v2p, tm)
+            v3x, v3y, v3p = vx + h2 * a2x, vy + h2 * a2y, vp + h2 * a2p
+            a3x, a3y, a3p = f(t + h2, x + h2 * v2x, y + h2 * v2y, p + h2 * v2p, v3x, v3y, v3p, tm)
+            v4x, v4y, v4p = vx + h * a3x, vy + h * a3y, vp + h * a3p
+            a4x, a4y, a4p = f(t + h, x + h * v3x, y + h * v3y, p + h * v3p, v4x, v4y, v4p, tm)
+            x += h6 * (vx + 2 * v2x + 2 * v3x + v4x)
+            y += h6 * (vy + 2 * v2y + 2 * v3y + v4y)
+            p += h6 * (vp + 2 * v2p + 2 * v3p + v4p)
+            vx += h6 * (a1x + 2 * a2x + 2 * a3x + a4x)
+            vy += h6 * (a1y + 2 * a2y + 2 * a3y + a4y)
+            vp += h6 * (a1p + 2 * a2p + 2 * a3p + a4p)
             t += h
-        plant.q, plant.qd, plant.t = np.array(q), np.array(v), t
-        plant.measure()
+        plant.q, plant.qd, plant.t = np.array((x, y, p)), np.array((vx, vy, vp)), t
+        self.measure(plant, tm)
+
+    def measure(self, plant, tm) -> None:
+        """Plant.measure (tension and shaft speed at the present state) in floats."""
+        x, y, p = plant.q.tolist()
+        vx, vy, vp = plant.qd.tolist()
+        c, s_ = math.cos(p), math.sin(p)
+        rp, fk = self.rp, self.fk
+        tau_out, om_out, lengths = [], [], []
+        slack = 0
+        for i, (ax, ay, bx0, by0, fv, fc) in enumerate(self.pts):
+            bx = bx0 * c - by0 * s_
+            by = bx0 * s_ + by0 * c
+            sx = bx + x - ax
+            sy = by + y - ay
+            ln = math.sqrt(sx * sx + sy * sy)
+            lengths.append(ln)
+            inv = 1.0 / ln
+            ux, uy = sx * inv, sy * inv
+            omega = (-ux * vx - uy * vy + (by * ux - bx * uy) * vp) / rp
+            tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
+            if tau < 0.0:
+                slack += 1
+                tau = 0.0
+            tau_out.append(tau)
+            om_out.append(omega)
+        plant.slack_events += slack
+        plant.tau = np.array(tau_out)
+        plant.omega = np.array(om_out)
+        self.lengths = lengths          # cable lengths at plant.q (the drives' position feedback)
+        self.lengths_q = (x, y, p)
+
+    def wrench_error(self, plant, tm) -> float:
+        """||J tau - G|| at rest (qd = 0) on the fixture with pulley torques tm (SimRobot.wrench_error)."""
+        x, y, p = plant.q.tolist()
+        c, s_ = math.cos(p), math.sin(p)
+        rp, fk = self.rp, self.fk
+        fx = fy = mz = 0.0
+        for i, (ax, ay, bx0, by0, fv, fc) in enumerate(self.pts):
+            bx = bx0 * c - by0 * s_
+            by = bx0 * s_ + by0 * c
+            sx = bx + x - ax
+            sy = by + y - ay
+            inv = 1.0 / math.sqrt(sx * sx + sy * sy)
+            ux, uy = sx * inv, sy * inv
+            tau = tm[i] / rp                       # omega = 0: no gearbox friction
+            if tau > 0.0:
+                fx -= ux * tau
+                fy -= uy * tau
+                mz += (by * ux - bx * uy) * tau
+        G = self.G
+        return math.sqrt((fx - G[0]) ** 2 + (fy - G[1]) ** 2 + (mz - G[2]) ** 2)
 
 
 # =============================================================================================================
@@ -299,6 +356,15 @@ class SimRobot:
 
         # plant, frozen on the fixture at q0 until released
         self.plant = Plant(rig)
+        # real time may integrate with a longer step than the offline simulation's plant_dt (lockstep keeps
+        # plant_dt, so that it matches the offline run): the RK4 step is most of the robot's compute per cycle
+        rt_dt = sr.get("realtime_plant_dt")
+        if rt_dt is not None:
+            if isinstance(rt_dt, bool) or not isinstance(rt_dt, (int, float)) or not 0 < rt_dt <= 0.01:
+                raise ValueError(f"{rig.source}: [sim_robot].realtime_plant_dt must be a step in (0, 0.01] s, "
+                                 f"got {rt_dt!r}")
+            if not self.lockstep:
+                self.plant.dt = float(rt_dt)
         self.q0 = self.plant.q.copy()
         self.G = gravity(self.plant.body, self.plant.q)
         self.stepper = _PlanarStepper(self.plant) if (fast_plant and rig.dof == 3) else None
@@ -377,7 +443,7 @@ class SimRobot:
         self.buses: dict[str, can.BusABC] = {}
         self.counters = {"rounds": 0, "bare_rounds": 0, "setup_rounds": 0, "run_rounds": 0, "frames_rx": 0, "frames_tx": 0,
                          "echo_rx": 0, "error_frames": 0, "send_fail": 0, "vision_sent": 0, "vision_fail": 0,
-                         "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0,
+                         "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0, "sync_coalesced": 0,
                          "plant_steps": 0, "sync_steps": 0}
         self.min_tension = math.inf
         self.max_tension = -math.inf
@@ -513,7 +579,10 @@ class SimRobot:
         p = self.plant
         t_end = self.t + duration
         if self.frozen and self.all_enabled():
-            err, gn = self.wrench_error(tau_m)
+            if self.stepper is not None:
+                err, gn = self.stepper.wrench_error(p, tau_m.tolist()), float(np.linalg.norm(self.G))
+            else:
+                err, gn = self.wrench_error(tau_m)
             if err <= 0.1 * gn:
                 self.frozen = False
                 self.released_at = self.t
@@ -522,7 +591,10 @@ class SimRobot:
         if self.frozen:
             p.tau_m = tau_m
             p.t = t_end
-            p.measure()
+            if self.stepper is not None:
+                self.stepper.measure(p, tau_m.tolist())
+            else:
+                p.measure()
         else:
             p.t = self.t
             if self.stepper is not None:
@@ -539,10 +611,15 @@ class SimRobot:
 
     def _update_feedback(self) -> None:
         p = self.plant
-        angle = -(p.geometry.lengths(p.q) - self.l0) / p.rp      # winding in shortens the cable
-        om = p.omega
+        st = self.stepper
+        if st is not None and getattr(st, "lengths_q", None) == tuple(p.q.tolist()):
+            lengths = st.lengths                                  # computed by the step's measurement
+        else:
+            lengths = p.geometry.lengths(p.q).tolist()
+        rp, l0 = p.rp, self.l0
+        om = p.omega.tolist()
         for i, d in enumerate(self.drives):
-            d.set_feedback(float(om[i]), float(angle[i]))
+            d.set_feedback(om[i], -(lengths[i] - float(l0[i])) / rp)   # winding in shortens the cable
 
     # ---- sensors ---------------------------------------------------------------------------------------------
     def _vision_step(self, t: float, clock_offset: float) -> None:
@@ -855,8 +932,45 @@ class SimRobot:
         c["sum_us"] += us
         c["max_us"] = max(c["max_us"], us)
 
+    def _on_batch(self, bus_name: str, batch: list) -> None:
+        """Real time: the frames one bus had waiting, in order. When the robot fell behind (several SYNCs of
+        the same bus waiting), only the newest SYNC is acted on: the RPDOs before the older ones are latched and
+        overwritten as on the drive, but the older SYNCs' plant steps, TPDOs and load-cell answers, all stale
+        by now, are skipped and counted (``sync_coalesced``). A stand-in that queued them would answer later
+        and later, until the controller's sensor timeouts trip (seen on a machine 5x slower than usual)."""
+        if len(batch) > 1:
+            last = -1
+            n_sync = 0
+            for j, msg in enumerate(batch):
+                if msg.arbitration_id == SYNC_ID and not msg.is_extended_id and msg.is_rx:
+                    last = j
+                    n_sync += 1
+            if n_sync > 1:
+                self.counters["sync_coalesced"] += n_sync - 1
+                for j, msg in enumerate(batch):
+                    if j != last and msg.arbitration_id == SYNC_ID and not msg.is_extended_id and msg.is_rx:
+                        self.counters["frames_rx"] += 1
+                        continue
+                    self._on_frame(bus_name, msg)
+                return
+        for msg in batch:
+            self._on_frame(bus_name, msg)
+
+    @staticmethod
+    def _make_fast_recv(bus):
+        """recv(0) without python-can's per-frame filter and log wrapper where the interface allows it (as
+        drivers.bus.FrameRouter does): a third of the cost of a frame here."""
+        internal = getattr(bus, "_recv_internal", None)
+        if internal is None or getattr(bus, "_filters", None) or not isinstance(bus, can.BusABC):
+            return lambda: bus.recv(0)
+
+        def recv():
+            return internal(0.0)[0]
+        return recv
+
     def _run_realtime(self, duration, stop_event, status_file) -> None:
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
+        self._fast_recv = {id(bus): self._make_fast_recv(bus) for bus in self.buses.values()}
         self.t0_mono = t0 = time.monotonic()
         T = self.T
         k = 0
@@ -910,11 +1024,14 @@ class SimRobot:
                     self._on_ctl()
                     continue
                 name = self._name_of[id(obj)]
+                recv = self._fast_recv[id(obj)]
+                batch = []
                 for _ in range(256):
-                    msg = obj.recv(0)
+                    msg = recv()
                     if msg is None:
                         break
-                    self._on_frame(name, msg)
+                    batch.append(msg)
+                self._on_batch(name, batch)
 
     def run(self, duration: float | None = None, stop_event: threading.Event | None = None,
             status_file=None) -> dict:

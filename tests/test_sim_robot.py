@@ -196,6 +196,13 @@ def test_planar_stepper_matches_plant_advance(rig):
     assert np.allclose(a.q, b.q, atol=1e-12, rtol=0) and np.allclose(a.qd, b.qd, atol=1e-10, rtol=0)
     assert np.allclose(a.tau, b.tau, atol=1e-9) and np.allclose(a.omega, b.omega, atol=1e-10)
     assert a.t == pytest.approx(b.t)
+    # the step's by-products: cable lengths for the drives' position feedback, and the fixture's release test
+    assert np.allclose(st.lengths, b.geometry.lengths(b.q), atol=1e-14, rtol=0)
+    J = b.geometry.structure_matrix(b.q)
+    G = np.array([0.0, b.body.mass * b.body.gravity, 0.0])
+    tau_m = np.array([0.9, -0.2, 1.3, 1.1])           # one slack cable: no push
+    expect = np.linalg.norm(J @ np.maximum(tau_m / b.rp, 0.0) - G)
+    assert st.wrench_error(b, tau_m.tolist()) == pytest.approx(expect, rel=1e-12)
 
 
 def test_lockstep_ideal_pretension_hold(rig, hub):
