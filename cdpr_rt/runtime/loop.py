@@ -59,12 +59,20 @@ class HoldTrajectory:
 
 class _Stamped:
     """Wraps the load-cell consumer to count frames and keep the time the newest one reached this process
-    (wall clock, as python-can timestamps): the start of the sensor-to-command latency."""
+    (wall clock, as python-can timestamps): the start of the sensor-to-command latency. With a SYNC-triggered
+    amplifier it also measures the SYNC -> answer round trip (the first frame after each SYNC), which sets how
+    far ahead of the cycle the loop sends the next SYNC (``[can.loadcells] sync_lead = "auto"``)."""
+
+    RTT_N = 256
 
     def __init__(self, inner):
         self.inner = inner
         self.stamp = 0.0
         self.frames = 0
+        self.sync_wall = 0.0        # when the last SYNC was sent (wall clock), 0: none outstanding
+        self.sync_frames = 0        # self.frames at that moment
+        self.rtt = np.full(self.RTT_N, np.nan)
+        self.rtt_n = 0
 
     def rx_ids(self):
         return self.inner.rx_ids()
@@ -76,9 +84,22 @@ class _Stamped:
             # the frame on the bus), else now; a stamp from another clock (off by > 1 s) is not used
             now = _wall()
             ts = msg.timestamp
-            self.stamp = ts if 0.0 < now - ts < 1.0 else now
+            self.stamp = ts = ts if 0.0 < now - ts < 1.0 else now
+            if self.sync_wall and self.frames == self.sync_frames:
+                rtt = ts - self.sync_wall
+                if 0.0 < rtt < 0.1:
+                    self.rtt[self.rtt_n % self.RTT_N] = rtt
+                    self.rtt_n += 1
+                self.sync_wall = 0.0
             self.frames += 1
         return ok
+
+    def rtt_median(self) -> float | None:
+        """Median of the last RTT_N round trips (s), None before 16 of them."""
+        if self.rtt_n < 16:
+            return None
+        a = self.rtt if self.rtt_n >= self.RTT_N else self.rtt[:self.rtt_n]
+        return float(np.median(a))
 
 
 class UdpVisionPoller:
@@ -282,6 +303,15 @@ class Runtime:
             import can
             self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
         self.sensor_wait = self.safety.sensor_wait
+        # SYNC phasing (real time): the SYNC for cycle k goes out `lead` seconds before its deadline, so that the
+        # answer arrives about when the cycle starts and the law runs on tensions a few hundred us old instead
+        # of ~1 ms (sending it at the cycle start meant waiting the whole round trip inside the cycle, or, when
+        # it did not fit the sensor_wait, running on the previous answer). "auto": the median measured round
+        # trip (re-estimated every 64 cycles; 0.5 T until 16 are measured); a number: fixed; 0: at the start.
+        from drivers.loadcell import loadcell_options
+        lead = loadcell_options(raw)["sync_lead"]
+        self.sync_lead_auto = lead == "auto"
+        self.sync_lead = 0.5 * self.T if self.sync_lead_auto else min(float(lead), 0.95 * self.T)
         self.sensor_wait_timeouts = 0  # cycles that ran on the previous tensions (the SYNC answer came late)
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
@@ -441,6 +471,7 @@ class Runtime:
         clock = time.perf_counter
         ev_seen = 0
         t_first = None
+        sync_seen = None       # load-cell frame count when this cycle's SYNC was sent ahead (None: not yet sent)
         while True:
             # ---- 1. wait --------------------------------------------------------------------------------------
             late_us = 0.0
@@ -464,20 +495,18 @@ class Runtime:
                     self._k += skipped
                 next_deadline += T
                 if self._sensor_sync is not None:
-                    # (an answer to the previous SYNC that came after that cycle stopped waiting ends this wait at
-                    # once: that cycle then runs on tensions ~1 ms old, which its sensor-to-command time shows,
-                    # since the stamp is the frame's receive time. Draining such answers first and waiting for
-                    # this SYNC's own was tried: the stand-ins' ~480 us round trip then filled the wait in most
-                    # cycles and left too little of the period.)
-                    seen = self._lc.frames
-                    try:
-                        self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
-                    except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
-                        self.router.counters[self.sensor_bus]["recv_fail"] += 1
+                    # this cycle's SYNC went out `sync_lead` before the deadline at the end of the previous
+                    # cycle (or goes now); wait for its answer until sensor_wait T past the deadline. (An answer
+                    # that comes later is used by the next cycle: its sensor-to-command time shows the age.)
+                    if sync_seen is None:
+                        sync_seen = self._send_sensor_sync()
                     w0 = clock()
-                    if not self._wait_loadcells(seen, self.sensor_wait * T):
+                    budget = next_deadline - T + self.sensor_wait * T - time.monotonic()
+                    if self._lc.frames == sync_seen and (budget <= 0 or
+                                                         not self._wait_loadcells(sync_seen, budget)):
                         self.sensor_wait_timeouts += 1
                     wait_us = (clock() - w0) * 1e6
+                    sync_seen = None
             c0 = clock()
             c1 = c2 = c3 = c0
             t = self.now()
@@ -678,6 +707,17 @@ class Runtime:
             if self.status_cb is not None and time.monotonic() - last_status > 1.0:
                 last_status = time.monotonic()
                 self.status_cb(self, t - (run_t0 or t), float(np.sqrt(e @ e)), tau_meas)
+            if self._sensor_sync is not None and not self.lockstep:
+                # ---- 10. the next cycle's load-cell SYNC, one round trip ahead of its deadline ----------------
+                if self.sync_lead_auto and self._k % 64 == 0:
+                    m = self._lc.rtt_median()
+                    if m is not None:
+                        self.sync_lead = min(m, 0.95 * T)
+                if self.sync_lead > 0.0:
+                    ts = next_deadline - self.sync_lead
+                    if time.monotonic() < ts:
+                        wait_until(ts)
+                    sync_seen = self._send_sensor_sync()
         self.last_command = tau_cmd.copy()   # what the loop last sent before disabling the drives
         self.t_end = self.now()
         # drives off
@@ -705,6 +745,9 @@ class Runtime:
             "stats": summ,
             "phases": self.stats.phase_summary(),
             "phase_mean_us": self.stats.phase_means(),
+            "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
+            "loadcell_rtt_median_us": (round(self._lc.rtt_median() * 1e6, 1)
+                                       if self._lc.rtt_median() is not None else None),
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
@@ -723,6 +766,18 @@ class Runtime:
         dc, lcc = self.drives.counters, self.loadcells.counters
         return (n + dc.get("bad_dlc", 0) + dc.get("garbage", 0) + lcc.get("bad_dlc", 0)
                 + self.mailbox.counters["malformed"])
+
+    def _send_sensor_sync(self) -> int:
+        """Send the load-cell SYNC; returns the load-cell frame count at that moment (its answer raises it)."""
+        lc = self._lc
+        seen = lc.frames
+        try:
+            self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
+            lc.sync_wall = _wall()
+            lc.sync_frames = seen
+        except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
+            self.router.counters[self.sensor_bus]["recv_fail"] += 1
+        return seen
 
     def _wait_loadcells(self, seen: int, timeout: float) -> bool:
         """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus: the start of a lockstep
