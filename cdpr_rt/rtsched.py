@@ -60,3 +60,52 @@ def wait_until(deadline: float, spin: float = 50e-6) -> float:
             pass
         now = time.monotonic()
     return now
+
+
+# ---- machine speed ----------------------------------------------------------------------------------------------
+#: median of fixed_work() in a tight loop on the machines the real-time simulated rig was tuned on. Sessions 1-3
+#: of this project measured it inside bench/loop.py's 1 kHz floor loop at 61-87 us, which reads ~1.2x the tight
+#: loop's figure (420 vs 350 us measured back to back on a slow day): ~60 us. There the hub, the simulated robot
+#: and the controller together used ~1.3 of the 2 cores at 1 kHz, the stand-ins ~90 % of their own core.
+FIXED_WORK_REFERENCE_US = 60.0
+#: a machine slower than this factor times the reference cannot run the real-time simulated rig: on a day when
+#: this machine ran it 2.2-4.7x slower (165-360 us, changing minute to minute and from core to core), the
+#: stand-ins needed more than their core and every real-time run ended in a sensor timeout, a slack cable or a
+#: tracking fault within seconds (docs/realtime.md, "A slow machine").
+REALTIME_SLOWDOWN_LIMIT = 2.0
+
+
+def fixed_work(iters: int = 100, _a=None) -> float:
+    """The fixed, allocation-free workload of bench/loop.py's machine floor: ``iters`` small numpy dot products,
+    the kind of call the control loop is made of."""
+    import numpy as np
+    a = np.ones(4) if _a is None else _a
+    x = 0.0
+    for _ in range(iters):
+        x += float(a @ a)
+    return x
+
+
+def machine_speed(duration: float = 0.3) -> dict:
+    """Median time of fixed_work() (us) over ``duration`` s on this thread, and its ratio to the reference:
+    ``{"fixed_work_median_us", "slowdown"}``. Takes about ``duration`` s; no I/O."""
+    import time
+
+    import numpy as np
+    a = np.ones(4)
+    ts = []
+    end = time.perf_counter() + duration
+    while time.perf_counter() < end or len(ts) < 20:
+        c0 = time.perf_counter()
+        fixed_work(100, a)
+        ts.append(time.perf_counter() - c0)
+    med = float(np.median(ts)) * 1e6
+    return {"fixed_work_median_us": round(med, 1), "slowdown": round(med / FIXED_WORK_REFERENCE_US, 2)}
+
+
+def realtime_capable(duration: float = 0.3) -> tuple[bool, str]:
+    """(ok, message): can this machine run the real-time simulated rig (hub + simulated robot + controller)?"""
+    m = machine_speed(duration)
+    msg = (f"a fixed workload takes {m['fixed_work_median_us']:.0f} us here (median), {m['slowdown']:.1f}x the "
+           f"{FIXED_WORK_REFERENCE_US:.0f} us of the machines the real-time simulated rig was tuned on")
+    return m["slowdown"] <= REALTIME_SLOWDOWN_LIMIT, msg

@@ -27,6 +27,24 @@ def spatial_rig():
     return load_rig(CONFIG / "spatial8.toml")
 
 
+@pytest.fixture
+def realtime_machine():
+    """Real-time HIL tests need a machine that can run the hub, the simulated robot and the controller in real
+    time at 1 kHz. Measured right before the test (this machine's speed changes minute to minute): where a
+    fixed workload is more than REALTIME_SLOWDOWN_LIMIT x slower than on the machines the rig was tuned on, the
+    test is skipped with the figures (CDPR_REALTIME_REQUIRED=1 fails it instead). A machine 5.6x slower made
+    every real-time run end in a sensor timeout within seconds; the lockstep HIL tests, which cover the same
+    paths without wall-clock timing, run everywhere."""
+    from cdpr_rt.rtsched import realtime_capable
+    ok, msg = realtime_capable()
+    if not ok:
+        why = f"machine too slow for the real-time simulated rig: {msg}"
+        if os.environ.get("CDPR_REALTIME_REQUIRED", "") not in ("", "0"):
+            pytest.fail(f"CDPR_REALTIME_REQUIRED: {why}", pytrace=False)
+        pytest.skip(why)
+    return msg
+
+
 def run_in_thread(rt, duration, sim=None):
     """rt.run(duration) on its own thread: (thread, box), box["result"] or box["error"] once it ends. With ``sim``
     (a SimRig) the thread is pinned to the controller's cores as `cdpr-rt run` pins its loop: unpinned, the

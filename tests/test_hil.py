@@ -120,7 +120,7 @@ def hub_ctl(sim):
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))
-def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
+def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path, realtime_machine):
     inject, trigger = FAULTS[fault]
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
         th, box = run_in_thread(rt, 20.0, sim)
@@ -159,7 +159,7 @@ def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path):
             c["loadcells"]["bad_dlc"] > rt.safety.bad_frame_limit
 
 
-def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
+def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path, realtime_machine):
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
         th, box = run_in_thread(rt, 1.5, sim)
         assert _wait_running(rt)
@@ -172,7 +172,7 @@ def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path):
     assert res["counters"]["router"]["drives_a"]["unclaimed"] == 5
 
 
-def test_realtime_run_keeps_its_period(tmp_path):
+def test_realtime_run_keeps_its_period(tmp_path, realtime_machine):
     with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
         th, box = run_in_thread(rt, 3.0, sim)
         th.join(60.0)
@@ -226,7 +226,7 @@ def test_bad_can_or_safety_config_is_refused_naming_the_key(mutate, msg):
         Runtime(rig).configure()
 
 
-def test_main_job_command_runs_and_prints_one_json_line(tmp_path):
+def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machine):
     """`cdpr-rt run --json` end to end, as README's main job (shortened)."""
     proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "2",
                            "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path)],
@@ -241,6 +241,22 @@ def test_main_job_command_runs_and_prints_one_json_line(tmp_path):
     assert last["tau_min"] > 0
     assert (tmp_path / "run_xy_path.png").exists() and (tmp_path / "result.json").exists()
     assert "summary:" in proc.stderr
+
+
+def test_main_job_command_in_lockstep_runs_everywhere(tmp_path):
+    """The same command with --lockstep (no wall-clock timing: it runs on a machine too slow for real time too):
+    the JSON line, a clean stop and the figures."""
+    proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "1.5",
+                           "--lockstep", "--json", "--quiet", "--telemetry-port", str(_free_port()),
+                           "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert last["faults"] == [] and last["deadline_miss_ratio"] == 0.0
+    # arming (~0.5 s ramp) + 1.5 s of trajectory + the stop sequence, one cycle per millisecond of rig time
+    assert last["cycles"] > 1500
+    assert 0 < last["tau_min"] < last["tau_max"] <= 150.0
+    assert (tmp_path / "run_xy_path.png").exists() and (tmp_path / "result.json").exists()
 
 
 def test_bad_cli_arguments_give_clear_errors():

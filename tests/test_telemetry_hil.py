@@ -251,7 +251,7 @@ def small_buffers(cfg, which):
     return cfg
 
 
-def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_path):
+def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_path, realtime_machine):
     """Real time; a subscriber whose callback sleeps 20 ms per sample on Zenoh's network thread while the
     trajectory runs, behind a slow link: Zenoh drops (congestion control DROP), every sample is either received
     or counted (gaps, loss after the last one received, ring/put drops), and the loop runs as without it: no

@@ -243,6 +243,14 @@ def run_main(args) -> int:
     rt = None
     try:
         overrides = {}
+        slow_msg = None
+        if sim and not args.lockstep:
+            from cdpr_rt.rtsched import realtime_capable
+            ok, msg = realtime_capable(0.2)
+            if not ok:
+                slow_msg = msg
+                _log(f"warning: this machine looks too slow for the real-time simulated rig ({msg}); expect "
+                     f"sensor timeouts or slack cables. --lockstep runs the same rig without wall-clock timing")
         if sim:
             simrig = SimRig(args.rig, rig, lockstep=args.lockstep, ideal=args.ideal).start_hub()
             overrides = simrig.bus_overrides()
@@ -289,6 +297,14 @@ def run_main(args) -> int:
         if simrig is not None:
             simrig.stop()
     _summary(result)
+    if sim and not args.lockstep and result["faults"]:
+        robot = (result.get("sim_robot") or {}).get("counters", {})
+        behind = robot.get("sync_coalesced", 0)
+        if slow_msg or behind:
+            _log("the fault may be this machine's, not the rig's: "
+                 + "; ".join(x for x in (slow_msg, f"the simulated robot fell behind and skipped {behind} stale "
+                                                    f"SYNCs" if behind else None) if x)
+                 + ". --lockstep runs the same rig without wall-clock timing")
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
