@@ -219,6 +219,8 @@ def test_a_cable_anchor_that_makes_the_trajectory_infeasible_is_refused():
     (lambda d: d["can"]["buses"]["sensors"].__setitem__("bitrate", "fast"), "bitrate"),
     (lambda d: d["safety"].__setitem__("vision_timeout", -1), r"\[safety\] vision_timeout"),
     (lambda d: d["vision"].__setitem__("transport", "carrier-pigeon"), r"\[vision\] transport"),
+    (lambda d: d["can"]["loadcells"].__setitem__("sync_lead", "soon"), r"\[can.loadcells\].sync_lead"),
+    (lambda d: d["can"]["loadcells"].__setitem__("sync_lead", -0.001), r"\[can.loadcells\].sync_lead"),
 ])
 def test_bad_can_or_safety_config_is_refused_naming_the_key(mutate, msg):
     rig = _rig(mutate)
@@ -241,6 +243,36 @@ def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machi
     assert last["tau_min"] > 0
     assert (tmp_path / "run_xy_path.png").exists() and (tmp_path / "result.json").exists()
     assert "summary:" in proc.stderr
+
+
+def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
+    """The SYNC lead of "auto" phasing: the round trip is the answer's stamp minus the SYNC's send time, taken
+    from the first load-cell frame after each SYNC only (a second frame, or one with no SYNC outstanding, is not
+    a round trip); the median needs 16 of them."""
+    from cdpr_rt.runtime import loop as loopmod
+
+    class Inner:
+        def rx_ids(self):
+            return {"sensors": [0x50]}
+
+        def handle(self, bus, msg, t):
+            return True
+
+    st = loopmod._Stamped(Inner())
+    now = time.time() - 0.5                                   # stamps must be in the last second (wall clock)
+    msg = can.Message(arbitration_id=0x50, data=bytes(8))
+    rtts = [200e-6 + 10e-6 * k for k in range(21)]            # 200..400 us, median 300 us
+    for k, rtt in enumerate(rtts):
+        st.sync_wall, st.sync_frames = now + k * 1e-3, st.frames
+        msg.timestamp = st.sync_wall + rtt
+        assert st.handle("sensors", msg, 0.0)
+        msg.timestamp += 50e-6                                # a second frame: no round trip
+        st.handle("sensors", msg, 0.0)
+        if k == 14:
+            assert st.rtt_median() is None                    # 15 measured
+    assert st.rtt_n == 21 and st.frames == 42
+    assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)   # wall-clock doubles: ~0.2 us resolution
+    assert st.stamp == pytest.approx(now + 20e-3 + 400e-6 + 50e-6, abs=1e-6)
 
 
 def test_main_job_command_in_lockstep_runs_everywhere(tmp_path):

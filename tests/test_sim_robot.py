@@ -420,3 +420,115 @@ def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
     st = json.loads(status.read_text())
     assert st["mode"] == "realtime" and st["frozen"] and st["counters"]["loadcell_frames"] > 50
     assert "stopped" in err
+
+
+# ---- real-time frame handling without a hub (stub buses) -----------------------------------------------------
+
+class _StubBus:
+    def __init__(self):
+        self.sent = []
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+
+def _enabled_realtime_robot(rig):
+    """A realtime SimRobot on stub buses whose four drives are mapped and enabled by SDO, as the drivers set them
+    up (CiA 301 expedited downloads through the device's own object dictionary)."""
+    import struct
+    from drivers.cia402 import RPDO1_MAP, TPDO1_MAP
+    r = SimRobot(rig, socket_path="/nonexistent/hub.sock", mode="realtime")
+    r.buses = {b: _StubBus() for b in ("drives_a", "drives_b", "sensors")}
+
+    def sdo(d, index, sub, fmt, value):
+        n = struct.calcsize(fmt)
+        data = struct.pack("<BHB", 0x23 | ((4 - n) << 2), index, sub) + struct.pack(fmt, value).ljust(4, b"\0")
+        rep = d.on_frame(can.Message(arbitration_id=0x600 + d.node, is_extended_id=False, data=data))
+        assert rep and rep[0].data[0] == 0x60, f"SDO 0x{index:04X}.{sub} refused: {bytes(rep[0].data).hex()}"
+
+    for d in r.drives:
+        d.on_frame(can.Message(arbitration_id=0, is_extended_id=False, data=bytes([0x80, d.node])))  # pre-op
+        for comm, mapidx, cob, entries in ((0x1400, 0x1600, 0x200 + d.node, RPDO1_MAP),
+                                           (0x1800, 0x1A00, 0x180 + d.node, TPDO1_MAP)):
+            sdo(d, comm, 1, "<I", 0x80000000 | cob)
+            sdo(d, comm, 2, "<B", 1)
+            sdo(d, mapidx, 0, "<B", 0)
+            for k, e in enumerate(entries):
+                sdo(d, mapidx, k + 1, "<I", e)
+            sdo(d, mapidx, 0, "<B", len(entries))
+            sdo(d, comm, 1, "<I", cob)
+        sdo(d, 0x6060, 0, "<b", 10)
+        d.on_frame(can.Message(arbitration_id=0, is_extended_id=False, data=bytes([0x01, d.node])))  # start
+        for cw in (0x06, 0x07, 0x0F):
+            d._controlword(cw)
+        assert d.is_enabled
+    r.frozen = False
+    r.t0_mono = time.monotonic()
+    return r
+
+
+def _rpdo(node, raw_torque):
+    from drivers.cia402 import RPDO1
+    return can.Message(arbitration_id=0x200 + node, is_extended_id=False, data=RPDO1.pack(0x0F, raw_torque))
+
+
+SYNC = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+
+
+def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
+    """Three cycles waiting on drives_a (RPDOs + SYNC each): one plant step, one TPDO per drive, the newest
+    torques applied, two SYNCs counted as coalesced; one cycle alone is handled as before."""
+    r = _enabled_realtime_robot(rig)
+    bus = r.buses["drives_a"]
+    nodes = [r.drives[i].node for i in r.devs_on["drives_a"]]
+    batch = []
+    for raw in (100, 200, 300):
+        batch += [_rpdo(n, raw) for n in nodes] + [SYNC]
+    steps0 = r.counters["sync_steps"]
+    r._last_sync_step = -1.0
+    time.sleep(0.002)
+    r._on_batch("drives_a", batch)
+    assert r.counters["sync_coalesced"] == 2
+    assert r.counters["sync_steps"] == steps0 + 1
+    tpdo1 = [m for m in bus.sent if m.arbitration_id in {0x180 + n for n in nodes}]
+    assert sorted(m.arbitration_id for m in tpdo1) == sorted(0x180 + n for n in nodes)   # one each
+    for i in r.devs_on["drives_a"]:
+        assert r.drives[i]._get(0x6071) == 300                     # the newest command
+    bus.sent.clear()
+    r._last_sync_step = -1.0
+    time.sleep(0.002)
+    r._on_batch("drives_a", [_rpdo(n, 50) for n in nodes] + [SYNC])
+    assert r.counters["sync_coalesced"] == 2 and len(bus.sent) == len(nodes)
+    assert all(r.drives[i]._get(0x6071) == 50 for i in r.devs_on["drives_a"])
+    # the load-cell bus: two SYNCs waiting get one answer
+    lc0 = r.counters["loadcell_frames"]
+    r._on_batch("sensors", [SYNC, SYNC])
+    assert r.counters["loadcell_frames"] == lc0 + 1 and r.counters["sync_coalesced"] == 3
+
+
+def test_pdo_mapping_cache_follows_sdo_writes(rig):
+    """The compiled TPDO1 layout is rebuilt after the mapping is changed by SDO: statusword only -> 2 bytes."""
+    import struct
+    r = _enabled_realtime_robot(rig)
+    d = r.drives[0]
+    assert len(d._sync_tpdos()[0].data) == 6                       # statusword + velocity actual
+    d.nmt = 0x7F                                                   # mapping writes need pre-operational
+    for index, sub, fmt, v in ((0x1800, 1, "<I", 0x80000000 | (0x180 + d.node)), (0x1A00, 0, "<B", 0),
+                               (0x1A00, 0, "<B", 1), (0x1800, 1, "<I", 0x180 + d.node)):
+        n = struct.calcsize(fmt)
+        data = struct.pack("<BHB", 0x23 | ((4 - n) << 2), index, sub) + struct.pack(fmt, v).ljust(4, b"\0")
+        rep = d.on_frame(can.Message(arbitration_id=0x600 + d.node, is_extended_id=False, data=data))
+        assert rep[0].data[0] == 0x60
+    out = d._sync_tpdos()
+    assert len(out[0].data) == 2 and struct.unpack("<H", out[0].data)[0] == d._get(0x6041)
+
+
+def test_realtime_plant_dt_is_used_in_real_time_only_and_checked(rig):
+    rt = SimRobot(rig, socket_path="/nonexistent/hub.sock", mode="realtime")
+    ls = SimRobot(rig, socket_path="/nonexistent/hub.sock", mode="lockstep")
+    assert rt.plant.dt == rig.raw["sim_robot"]["realtime_plant_dt"] == 0.001
+    assert ls.plant.dt == rig.simulation["plant_dt"] == 0.00025
+    bad = copy.deepcopy(rig)
+    bad.raw["sim_robot"]["realtime_plant_dt"] = 0.5
+    with pytest.raises(ValueError, match=r"\[sim_robot\].realtime_plant_dt"):
+        SimRobot(bad, socket_path="/nonexistent/hub.sock", mode="realtime")
