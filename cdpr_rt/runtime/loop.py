@@ -456,6 +456,7 @@ class Runtime:
         err_log = []           # (t_run, e_norm) decimated
         series = {k: [] for k in ("t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", "delta_hat")}
         tmin_seen, tmax_seen = math.inf, -math.inf
+        en = 0.0               # |e|, recomputed wherever e changes (the RUNNING branch)
         e2_sum, e2_n = 0.0, 0
         misses = 0
         overruns_total = 0
@@ -581,8 +582,9 @@ class Runtime:
                     if 10.0 <= tr <= 30.0:
                         e2_sum += en * en
                         e2_n += 1
-                    tmin_seen = min(tmin_seen, float(tau_meas.min()))
-                    tmax_seen = max(tmax_seen, float(tau_meas.max()))
+                    tl = tau_meas.tolist()     # list reductions: ~1 us against ~4 us per numpy call here
+                    tmin_seen = min(tmin_seen, min(tl))
+                    tmax_seen = max(tmax_seen, max(tl))
                     if self._k % self.record_every == 0:
                         series["t"].append(tr)
                         series["q"].append(q.copy())
@@ -633,7 +635,7 @@ class Runtime:
                         if s <= 0.0:
                             break
                 # ---- 7. send ---------------------------------------------------------------------------------
-                if not np.all(np.isfinite(tau_cmd)):
+                if not all(map(math.isfinite, tau_cmd.tolist())):
                     tau_cmd[:] = 0.0
                     sup.trip("exception", "non-finite torque command", self._k, t)
                 c2 = clock()
@@ -642,22 +644,27 @@ class Runtime:
                 sent_wall = time.time()
                 s2c = (sent_wall - self._lc.stamp) * 1e6 if self._lc.stamp else math.nan
                 # ---- 8. supervisor ---------------------------------------------------------------------------
-                if sup.state in (State.RUNNING, State.ARMING, State.STOPPING):
+                sst = sup.state
+                if sst in (State.RUNNING, State.ARMING, State.STOPPING):
+                    # (plain-list reductions of the 4-element arrays: each numpy call costs more than the check)
                     bus_off = next((b for b, v in router.bus_off.items() if v), None)
                     dfault = None
-                    if np.any(drives.fault):
-                        i = int(np.argmax(drives.fault))
+                    fl = drives.fault.tolist()
+                    if True in fl:
+                        i = fl.index(True)
                         dfault = f"drive of cable {i + 1} reports a fault (status 0x{int(drives.status[i]):04X})"
-                    ctrl_ok = sup.state != State.RUNNING or ctrl.tension is None or ctrl.tension.feasible
+                    running = sst == State.RUNNING
+                    ctrl_ok = not running or ctrl.tension is None or ctrl.tension.feasible
+                    tl = tau_meas.tolist()
                     sup.check(cycle=self._k, t=t,
                               vision_age=est.age(t) if est.initialised else None,
                               # a sensor never heard from counts from the first cycle
-                              loadcell_age=t - max(float(lc.last_rx.min()), t_first),
-                              drive_age=t - max(float(drives.last_rx.min()), t_first),
-                              tension_min=float(tau_meas.min()) if sup.state == State.RUNNING else 1e9,
-                              tension_max=float(tau_meas.max()),
-                              n_saturated=ctrl.n_saturated if sup.state == State.RUNNING else 0,
-                              error_norm=math.sqrt(float(e @ e)) if sup.state == State.RUNNING else None,
+                              loadcell_age=t - max(min(lc.last_rx.tolist()), t_first),
+                              drive_age=t - max(min(drives.last_rx.tolist()), t_first),
+                              tension_min=min(tl) if running else 1e9,
+                              tension_max=max(tl),
+                              n_saturated=ctrl.n_saturated if running else 0,
+                              error_norm=en if running else None,
                               feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=overrun,
                               bad_frames=self.bad_frame_count())
             except Exception as exc:  # noqa: BLE001 - the loop never lets an exception out
