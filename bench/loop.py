@@ -123,6 +123,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
             if tele is not None:
                 tele.stop()
             loads = sim.bus_load()
+            sim_counters = sim.robot_status().get("counters", {})
     s = res["stats"]
     return {"deadline_miss_ratio": res["deadline_miss_ratio"], "wake_late_p99_us": s.get("wake_late_p99_us"),
             "cycle_p99_us": s.get("cycle_p99_us"), "sensor_to_cmd_p99_us": s.get("sensor_to_cmd_p99_us"),
@@ -130,7 +131,9 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
             "wake_late_median_us": s.get("wake_late_median_us"), "wake_late_max_us": s.get("wake_late_max_us"),
             "cycle_max_us": s.get("cycle_max_us"), "sensor_to_cmd_median_us": s.get("sensor_to_cmd_median_us"),
             "cycles": res["cycles"], "faults": res["faults"], "rms_e_10_30": res["rms_e_10_30"],
-            "phases": res.get("phases")}
+            "phases": res.get("phases"), "sync_lead_us": res.get("sync_lead_us"),
+            "loadcell_rtt_median_us": res.get("loadcell_rtt_median_us"),
+            "sim_robot": {k: sim_counters.get(k) for k in ("sync_coalesced", "overruns", "frames_rx")}}
 
 
 def fifo_allowed() -> tuple[bool, str]:
@@ -150,6 +153,10 @@ def show(name, r):
           f"{r['sensor_to_cmd_median_us']}/{r['sensor_to_cmd_p99_us']} us  bus load "
           + ", ".join(f"{k} {v * 100:.1f} %" for k, v in r["bus_load"].items() if v is not None)
           + (f"  FAULTS {r['faults']}" if r["faults"] else ""), flush=True)
+    sr = r.get("sim_robot") or {}
+    print(f"{'':22s} load-cell SYNC lead {r.get('sync_lead_us')} us (measured round trip median "
+          f"{r.get('loadcell_rtt_median_us')} us); simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
+          f"skipped, {sr.get('overruns')} late rounds", flush=True)
     if r.get("phases"):
         print(f"{'':22s} phases median/p99/max us: " + ", ".join(
             f"{k} {v['median_us']}/{v['p99_us']}/{v['max_us']}" for k, v in r["phases"].items()), flush=True)
@@ -170,6 +177,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
+    from cdpr_rt.rtsched import REALTIME_SLOWDOWN_LIMIT, machine_speed
+    speed = machine_speed(0.5)
+    print(f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
+          f"{speed['slowdown']}x the reference (the real-time rig needs <= {REALTIME_SLOWDOWN_LIMIT}x)", flush=True)
     floor = None
     if args.floor_duration > 0:
         floor = machine_floor(args.floor_duration)
@@ -180,6 +191,7 @@ def main(argv=None) -> int:
               f"(p99/median {fw['work_p99_over_median']})", flush=True)
     out = run_once(args.rig, args.duration, fifo=False, telemetry=False, standin_sched=args.standin_sched)
     out["standin_sched"] = args.standin_sched
+    out["machine_speed"] = speed
     if floor is not None:
         out["machine_floor"] = floor
     show("default scheduler", out)

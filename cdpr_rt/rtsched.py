@@ -64,8 +64,8 @@ def wait_until(deadline: float, spin: float = 50e-6) -> float:
 
 # ---- machine speed ----------------------------------------------------------------------------------------------
 #: median of fixed_work() in a tight loop on the machines the real-time simulated rig was tuned on. Sessions 1-3
-#: of this project measured it inside bench/loop.py's 1 kHz floor loop at 61-87 us, which reads ~1.2x the tight
-#: loop's figure (420 vs 350 us measured back to back on a slow day): ~60 us. There the hub, the simulated robot
+#: of this project measured it inside bench/loop.py's 1 kHz floor loop at 61-87 us, which reads 1.2-2.3x the tight
+#: loop's figure (420 vs 350 and 388 vs 172 us, back to back on a slow day): <= ~60 us. There the hub, the robot
 #: and the controller together used ~1.3 of the 2 cores at 1 kHz, the stand-ins ~90 % of their own core.
 FIXED_WORK_REFERENCE_US = 60.0
 #: a machine slower than this factor times the reference cannot run the real-time simulated rig: on a day when
