@@ -177,7 +177,12 @@ class Cia402Drives(DriveGroup):
             if raw_max > 32767:
                 self._limit[a.index] = 32767 / abs(self._tx[a.index][2])
         self._sync = {b: can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"") for b in self.bus_names}
-        self._frames = [(b, m) for b, m, _ in self._tx] + [(b, self._sync[b]) for b in self.bus_names]
+        # per bus: its RPDOs, then its SYNC (the drives apply the RPDOs on it); grouped so that a bus with
+        # send_batch (sim_bus) takes them in one call (DriveGroup.send)
+        self._frames = []
+        for bus in self.bus_names:
+            self._frames += [(b, m) for b, m, _ in self._tx if b == bus]
+            self._frames.append((bus, self._sync[bus]))
         self._pack = RPDO1.pack_into
         self._networks: dict[str, canopen.Network] = {}
 

@@ -222,11 +222,32 @@ class DriveGroup:
         raise NotImplementedError
 
     def send(self, buses: Mapping[str, can.BusABC], tau_m: Sequence[float]) -> int:
-        """Encode and send one cycle's command frames; returns the number of frames that failed to send."""
+        """Encode and send one cycle's command frames; returns the number of frames that failed to send.
+
+        Frames for one bus that come one after another go out in one call where the bus has ``send_batch``
+        (sim_bus: one datagram instead of one per frame); elsewhere (socketcan) one ``send`` per frame."""
         fails = 0
-        for bus_name, msg in self.command_frames(tau_m):
-            if not self._send(buses[bus_name], msg):
-                fails += 1
+        frames = self.command_frames(tau_m)
+        i, n = 0, len(frames)
+        while i < n:
+            bus_name, msg = frames[i]
+            bus = buses[bus_name]
+            batch = getattr(bus, "send_batch", None)
+            j = i + 1
+            while j < n and frames[j][0] == bus_name:
+                j += 1
+            if batch is None or j - i == 1:
+                for k in range(i, j):
+                    if not self._send(bus, frames[k][1]):
+                        fails += 1
+            else:
+                try:
+                    batch([m for _, m in frames[i:j]], self.send_timeout)
+                    self.counters["sent"] += j - i
+                except (can.CanError, OSError):
+                    self.counters["send_fail"] += j - i
+                    fails += j - i
+            i = j
         return fails
 
     # ---- arming --------------------------------------------------------------------------------------------

@@ -18,8 +18,8 @@ from can import BusState, CanInitializationError, CanOperationError, CanProtocol
 from .control import HubControl, default_socket_path
 from .wire import (
     CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR, HDR, HDR_SIZE, MAX_DATAGRAM, T_FRAME,
-    T_HELLO, T_HELLO_REPLY, pack_json, unpack_json,
+    CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR, HDR, HDR_SIZE, MAX_BATCH, MAX_DATAGRAM,
+    T_FRAME, T_FRAMES, T_HELLO, T_HELLO_REPLY, pack_json, unpack_json,
 )
 
 __all__ = ["SimBus"]
@@ -36,6 +36,7 @@ def _boolish(v) -> bool | None:
 _DONTWAIT = socket.MSG_DONTWAIT
 _SEND_FLAGS = socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0)
 _pack = HDR.pack
+_BATCH_BYTES = 1024   # the hub reads a bus client's datagrams with recv(1024)
 _unpack = HDR.unpack_from
 
 
@@ -111,11 +112,8 @@ class SimBus(can.BusABC):
         super().__init__(channel=self.channel, can_filters=can_filters, **kwargs)
 
     # ----------------------------------------------------------------- send
-    def send(self, msg: Message, timeout: float | None = None) -> None:
-        if self._closed:
-            raise CanOperationError("sim_bus: bus is shut down")
-        if self._state is BusState.ERROR and self.state is BusState.ERROR:  # re-asks the hub: recovered yet?
-            raise CanOperationError(f"sim_bus: channel {self.channel!r} is bus-off")
+    def _record(self, msg: Message) -> bytes:
+        """One FRAME datagram (wire.py) for ``msg``."""
         flags = 0
         if msg.is_extended_id:
             flags |= F_EXT
@@ -137,7 +135,37 @@ class SimBus(can.BusABC):
             data = b""
         else:
             dlc = len(data)
-        pkt = _pack(T_FRAME, flags, self._cid, msg.arbitration_id, msg.timestamp or 0.0, dlc) + data
+        return _pack(T_FRAME, flags, self._cid, msg.arbitration_id, msg.timestamp or 0.0, dlc) + data
+
+    def _check_sendable(self) -> None:
+        if self._closed:
+            raise CanOperationError("sim_bus: bus is shut down")
+        if self._state is BusState.ERROR and self.state is BusState.ERROR:  # re-asks the hub: recovered yet?
+            raise CanOperationError(f"sim_bus: channel {self.channel!r} is bus-off")
+
+    def send(self, msg: Message, timeout: float | None = None) -> None:
+        self._check_sendable()
+        self._send_pkt(self._record(msg), timeout)
+
+    def send_batch(self, msgs, timeout: float | None = None) -> None:
+        """Send several frames in order with one datagram (wire.py FRAMES; split where it would exceed the hub's
+        read size): the hub queues them exactly as if they had been sent one by one. Not python-can API: the
+        drivers use it where a bus has it (a drive bus's RPDOs and SYNC each cycle)."""
+        self._check_sendable()
+        recs = [self._record(m) for m in msgs]
+        i = 0
+        while i < len(recs):
+            chunk, size = [], 2
+            while i < len(recs) and len(chunk) < MAX_BATCH and size + len(recs[i]) <= _BATCH_BYTES:
+                size += len(recs[i])
+                chunk.append(recs[i])
+                i += 1
+            if len(chunk) == 1:
+                self._send_pkt(chunk[0], timeout)
+            else:
+                self._send_pkt(bytes((T_FRAMES, len(chunk))) + b"".join(chunk), timeout)
+
+    def _send_pkt(self, pkt: bytes, timeout: float | None) -> None:
         sock = self._sock
         try:
             sock.send(pkt, _SEND_FLAGS)

@@ -29,7 +29,8 @@ from collections import deque
 from . import timing
 from .wire import (
     CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD,
-    F_KNOWN, F_RTR, HDR, HDR_SIZE, MAX_DATAGRAM, MAX_FRAME_SIZE, T_CMD, T_FRAME, T_HELLO, T_HELLO_REPLY, T_REPLY,
+    F_KNOWN, F_RTR, HDR, HDR_SIZE, MAX_BATCH, MAX_DATAGRAM, MAX_FRAME_SIZE, T_CMD, T_FRAME, T_FRAMES, T_HELLO,
+    T_HELLO_REPLY, T_REPLY,
     pack_json, unpack_json,
 )
 
@@ -611,43 +612,42 @@ class Hub:
                 if n < HDR_SIZE or n > MAX_FRAME_SIZE:
                     self._bad(c)
                     continue
-                _, flags, cid, aid, _ts, dlc = HDR.unpack_from(d)
-                data = d[HDR_SIZE:]
-                ln = n - HDR_SIZE
-                ok = cid == ch.cid and not (flags & ~F_KNOWN) and not (flags & F_ECHO)
-                if ok:
-                    if flags & F_ERR:
-                        ok = aid <= 0x1FFFFFFF and ln <= 8 and dlc == ln
-                    elif flags & F_FD:
-                        ok = not (flags & F_RTR) and ln == dlc and ln in _FD_LENGTHS
-                        if ok and not ch.fd:
-                            ch.rejected += 1  # FD frame on a classic bus: a real bus would see errors
-                            continue
-                    elif flags & F_RTR:
-                        ok = ln == 0 and dlc <= 8 and not (flags & (F_BRS | F_ESI))
-                    else:
-                        ok = ln == dlc and dlc <= 8 and not (flags & (F_BRS | F_ESI))
-                    if ok:
-                        ok = aid <= (0x1FFFFFFF if flags & F_EXT else 0x7FF)
-                if not ok:
+                r = self._take_frame(c, ch, d, 0, n, now)
+                if r:
+                    touched = ch
+                    if r == 2:
+                        break
+            elif kind == T_FRAMES and ch is not None:
+                # a batch: records back to back, each a whole FRAME; a malformed record ends the batch (counted)
+                n = len(d)
+                count = d[1] if n > 1 else 0
+                off = 2
+                throttled = False
+                if not 1 <= count <= MAX_BATCH:
                     self._bad(c)
                     continue
-                if ch.bus_off:
-                    ch.rejected += 1
-                    continue
-                if flags & F_ERR:
-                    ch.err_q.append((now, aid, data, c))
-                else:
-                    if not c.txq:
-                        ch.pending.append(c)
-                    c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
-                                  flags, aid, dlc, data))
-                    if len(c.txq) >= self.tx_queue_len:
-                        c.throttled = True
-                        self._rlist_dirty = True
-                        touched = ch
+                for _ in range(count):
+                    if off + HDR_SIZE > n or d[off] != T_FRAME:
+                        self._bad(c)
                         break
-                touched = ch
+                    flags, dlc = d[off + 1], d[off + HDR_SIZE - 1]
+                    ln = 0 if flags & F_RTR else dlc
+                    end = off + HDR_SIZE + ln
+                    if end > n or ln > 64:
+                        self._bad(c)
+                        break
+                    r = self._take_frame(c, ch, d, off, end, now)
+                    off = end
+                    if r:
+                        touched = ch
+                        if r == 2:
+                            throttled = True
+                            break
+                else:
+                    if off != n:
+                        self._bad(c)       # trailing bytes after the last record
+                if throttled:
+                    break
             elif kind == T_HELLO and c.role is None:
                 self._hello(c, d, now)
                 ch = c.channel
@@ -665,6 +665,46 @@ class Hub:
             else:
                 self._bad(c)
         return touched
+
+    def _take_frame(self, c: _Client, ch, d: bytes, off: int, end: int, now: float) -> int:
+        """Validate the FRAME at d[off:end] from client c and queue it: 0 not queued (malformed: counted; or
+        refused: bus-off, FD on a classic bus), 1 queued, 2 queued and the client's TX queue is now full."""
+        _, flags, cid, aid, _ts, dlc = HDR.unpack_from(d, off)
+        data = d[off + HDR_SIZE:end]
+        ln = end - off - HDR_SIZE
+        ok = cid == ch.cid and not (flags & ~F_KNOWN) and not (flags & F_ECHO)
+        if ok:
+            if flags & F_ERR:
+                ok = aid <= 0x1FFFFFFF and ln <= 8 and dlc == ln
+            elif flags & F_FD:
+                ok = not (flags & F_RTR) and ln == dlc and ln in _FD_LENGTHS
+                if ok and not ch.fd:
+                    ch.rejected += 1  # FD frame on a classic bus: a real bus would see errors
+                    return 0
+            elif flags & F_RTR:
+                ok = ln == 0 and dlc <= 8 and not (flags & (F_BRS | F_ESI))
+            else:
+                ok = ln == dlc and dlc <= 8 and not (flags & (F_BRS | F_ESI))
+            if ok:
+                ok = aid <= (0x1FFFFFFF if flags & F_EXT else 0x7FF)
+        if not ok:
+            self._bad(c)
+            return 0
+        if ch.bus_off:
+            ch.rejected += 1
+            return 0
+        if flags & F_ERR:
+            ch.err_q.append((now, aid, data, c))
+            return 1
+        if not c.txq:
+            ch.pending.append(c)
+        c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
+                      flags, aid, dlc, data))
+        if len(c.txq) >= self.tx_queue_len:
+            c.throttled = True
+            self._rlist_dirty = True
+            return 2
+        return 1
 
     def _hello(self, c: _Client, d: bytes, now: float):
         try:

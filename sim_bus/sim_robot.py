@@ -545,6 +545,17 @@ class SimRobot:
         if axis is not None and self.silent_drive[axis]:
             return
         bus = self.buses[bus_name]
+        batch = getattr(bus, "send_batch", None) if len(msgs) > 1 else None
+        if batch is not None:
+            try:
+                batch(msgs, 0.1)
+            except (can.CanError, OSError):
+                self.counters["send_fail"] += len(msgs)
+                return
+            self.counters["frames_tx"] += len(msgs)
+            if count_echo and self.lockstep and bus_name in self._outstanding:
+                self._outstanding[bus_name] += len(msgs)
+            return
         for m in msgs:
             try:
                 bus.send(m, 0.1)
@@ -686,6 +697,7 @@ class SimRobot:
             self._step_to_wall()
         if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
             self._cmd_seen = True
+        out = []            # every drive's answer on this bus, sent together (one datagram on sim_bus)
         for i in idx:
             d = self.drives[i]
             if is_sync and not isinstance(d, SimCia402Device):
@@ -694,7 +706,9 @@ class SimRobot:
             if (self.lockstep and isinstance(d, SimODriveAxis) and not msg.is_remote_frame
                     and msg.arbitration_id >> 5 == d.node and msg.arbitration_id & 0x1F in ODRIVE_STATE_CMDS):
                 replies = list(replies) + d.status_frames()   # set-up/arming answered at once (no SYNC needed)
-            self._send(bus_name, replies, axis=i)
+            if replies and not self.silent_drive[i]:
+                out.extend(replies)
+        self._send(bus_name, out)
         return is_sync
 
     # ---- control channel -------------------------------------------------------------------------------------

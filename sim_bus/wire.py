@@ -12,6 +12,11 @@ FRAME (both directions), little endian, 17-byte header followed by the payload b
     16     u8   dlc: number of data bytes (classic remote frames: requested length, no payload)
     17     ...  data, 0..8 bytes (classic) or one of 0..8,12,16,20,24,32,48,64 (FD)
 
+FRAMES (0x02, client -> hub only): type byte, u8 count (1..MAX_BATCH), then ``count`` FRAME records back to back,
+each a whole FRAME as above (its own 17-byte header, type 0x01); a record's payload is ``dlc`` bytes, none for a
+remote frame. The hub queues them in order as if they had come as ``count`` datagrams: one system call on each
+side instead of ``count`` for the frames a node sends together (a drive bus's RPDOs and SYNC each cycle).
+
 HELLO (0x10, client -> hub) / HELLO_REPLY (0x11), CMD (0x20) / REPLY (0x21): type byte followed by a UTF-8 JSON
 object. The first datagram of a connection must be a HELLO: ``{"role": "bus", "channel": NAME,
 "receive_own_messages": bool, "bitrate": int|null, "data_bitrate": int|null, "fd": bool|null}`` or
@@ -23,6 +28,8 @@ import json
 import struct
 
 T_FRAME = 0x01
+T_FRAMES = 0x02
+MAX_BATCH = 32
 T_HELLO = 0x10
 T_HELLO_REPLY = 0x11
 T_CMD = 0x20

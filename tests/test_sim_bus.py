@@ -25,8 +25,8 @@ from sim_bus.can_plugin import SimBus
 from sim_bus.control import HubControl, HubError
 from sim_bus.hub import Hub, start_hub_process, stop_hub_process
 from sim_bus.wire import (
-    CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_ECHO, F_FD, HDR, T_CMD, T_FRAME, T_HELLO,
-    T_HELLO_REPLY, pack_json,
+    CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_ECHO, F_FD, HDR, MAX_BATCH, T_CMD, T_FRAME,
+    T_FRAMES, T_HELLO, T_HELLO_REPLY, pack_json,
 )
 
 
@@ -589,3 +589,66 @@ def test_malformed_datagrams_are_counted_and_dropped(hub, mkbus, ctl_for):
     finally:
         raw.close()
         raw2.close()
+
+
+def test_send_batch_is_one_datagram_queued_like_separate_sends(hub, mkbus, ctl_for):
+    """SimBus.send_batch (wire FRAMES): the frames keep their order behind each other (a node's own frames),
+    arbitrate against other nodes one by one, and take back-to-back bus time as if sent one by one."""
+    path = hub("bt:1000000")
+    ctl = ctl_for(path)
+    rx = mkbus(path, "bt")
+    A, B = mkbus(path, "bt"), mkbus(path, "bt")
+    ctl.hold("bt")
+    A.send_batch([msg(0x300, b"A1"), msg(0x050, b"A2"),
+                  can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
+                  msg(0x080)])
+    B.send(msg(0x100, b"B1"))
+    assert ctl.wait_pending("bt", 5)
+    ctl.release("bt")
+    got = recv_n(rx, 5)
+    labels = [bytes(m.data) if not m.is_remote_frame else b"rtr" for m in got]
+    assert labels == [b"B1", b"A1", b"A2", b"rtr", b""]           # B's 0x100 beats A's head 0x300; A in order
+    assert got[3].is_remote_frame and got[3].dlc == 3 and got[4].arbitration_id == 0x080
+    durs = [timing.frame_bits(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.is_remote_frame) / 1e6
+            for m in got]
+    for i in range(1, 5):
+        assert got[i].timestamp - got[i - 1].timestamp == pytest.approx(durs[i], abs=2e-6)
+    # a batch larger than one hub read is split, nothing lost, order kept
+    many = [msg(0x200 + k, bytes([k % 256]) * 8) for k in range(70)]
+    A.send_batch(many)
+    got = recv_n(rx, 70)
+    assert [m.arbitration_id for m in got] == [0x200 + k for k in range(70)]
+    assert ctl.malformed() == 0
+
+
+def test_malformed_batches_are_counted_and_the_good_records_before_them_kept(hub, mkbus, ctl_for):
+    path = hub("mb:1000000")
+    ctl = ctl_for(path)
+    rx = mkbus(path, "mb")
+    raw = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        raw.settimeout(5)
+        raw.connect(path)
+        raw.send(pack_json(T_HELLO, {"role": "bus", "channel": "mb"}))
+        assert raw.recv(4096)[0] == T_HELLO_REPLY
+        cid = 0
+        good = HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 2) + b"ok"
+        bad = [
+            bytes((T_FRAMES,)),                                            # no count
+            bytes((T_FRAMES, 0)),                                          # zero records
+            bytes((T_FRAMES, MAX_BATCH + 1)) + good * (MAX_BATCH + 1),     # too many records
+            bytes((T_FRAMES, 2)) + good,                                   # fewer records than counted
+            bytes((T_FRAMES, 1)) + good + b"x",                            # trailing byte
+            bytes((T_FRAMES, 2)) + good + HDR.pack(T_FRAME, 0, cid, 0x800, 0.0, 0),   # 2nd: 12-bit id
+            bytes((T_FRAMES, 1)) + HDR.pack(T_HELLO, 0, cid, 0x10, 0.0, 0),           # record not a FRAME
+        ]
+        for d in bad:
+            raw.send(d)
+        raw.send(bytes((T_FRAMES, 2)) + good + HDR.pack(T_FRAME, 0, cid, 0x11, 0.0, 1) + b"!")
+        got = recv_n(rx, 5)
+        # the good records in front of a bad one went out: 3 from the bad batches, then the 2 of the last
+        assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x10, b"ok")] * 4 + [(0x11, b"!")]
+        assert ctl.malformed() == len(bad)
+        assert recv_n(rx, 1, timeout=0.3) == []
+    finally:
+        raw.close()
