@@ -54,6 +54,12 @@ def ctl_path(socket_path: str) -> str:
     return os.fspath(socket_path) + CTL_SUFFIX
 
 
+def _is_sync(msg) -> bool:
+    """A CANopen SYNC from another node (not an error frame of class 0x080, a remote frame or our own echo)."""
+    return (msg.arbitration_id == SYNC_ID and msg.is_rx
+            and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame))
+
+
 class _SocketcanEchoAware:
     """A python-can socketcan bus whose received frames tell our own echoes from other nodes' frames.
 
@@ -953,16 +959,12 @@ class SimRobot:
         by now, are skipped and counted (``sync_coalesced``). A stand-in that queued them would answer later
         and later, until the controller's sensor timeouts trip (seen on a machine 5x slower than usual)."""
         if len(batch) > 1:
-            last = -1
-            n_sync = 0
-            for j, msg in enumerate(batch):
-                if msg.arbitration_id == SYNC_ID and not msg.is_extended_id and msg.is_rx:
-                    last = j
-                    n_sync += 1
-            if n_sync > 1:
-                self.counters["sync_coalesced"] += n_sync - 1
+            syncs = [j for j, msg in enumerate(batch) if _is_sync(msg)]
+            if len(syncs) > 1:
+                self.counters["sync_coalesced"] += len(syncs) - 1
+                skip = set(syncs[:-1])
                 for j, msg in enumerate(batch):
-                    if j != last and msg.arbitration_id == SYNC_ID and not msg.is_extended_id and msg.is_rx:
+                    if j in skip:
                         self.counters["frames_rx"] += 1
                         continue
                     self._on_frame(bus_name, msg)

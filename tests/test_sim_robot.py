@@ -500,10 +500,13 @@ def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
     r._on_batch("drives_a", [_rpdo(n, 50) for n in nodes] + [SYNC])
     assert r.counters["sync_coalesced"] == 2 and len(bus.sent) == len(nodes)
     assert all(r.drives[i]._get(0x6071) == 50 for i in r.devs_on["drives_a"])
-    # the load-cell bus: two SYNCs waiting get one answer
-    lc0 = r.counters["loadcell_frames"]
-    r._on_batch("sensors", [SYNC, SYNC])
+    # the load-cell bus: two SYNCs waiting get one answer; an error frame of class 0x080 (bus error) among them
+    # is no SYNC: it is counted as an error frame, not skipped
+    lc0, err0 = r.counters["loadcell_frames"], r.counters["error_frames"]
+    busy = can.Message(arbitration_id=0x080, is_error_frame=True, data=bytes(8))
+    r._on_batch("sensors", [SYNC, busy, SYNC])
     assert r.counters["loadcell_frames"] == lc0 + 1 and r.counters["sync_coalesced"] == 3
+    assert r.counters["error_frames"] == err0 + 1
 
 
 def test_pdo_mapping_cache_follows_sdo_writes(rig):
