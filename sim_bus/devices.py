@@ -130,6 +130,12 @@ class Cia402Device:
         add(0x6076, 0, "u32", round(self._rated0 * 1000))     # motor rated torque, mN m
         add(0x6077, 0, "i16", 0, False)                       # torque actual value
         self.od = od
+        # the entries the SYNC path reads and writes every cycle (SDO writes and _set change entry[1] in place,
+        # so these stay the object dictionary's own until the next reset)
+        self._e_mode_disp, self._e_target, self._e_max_tq, self._e_rated = (
+            od[(0x6061, 0)], od[(0x6071, 0)], od[(0x6072, 0)], od[(0x6076, 0)])
+        self._e_vel, self._e_pos, self._e_tq, self._e_sw = (
+            od[(0x606C, 0)], od[(0x6064, 0)], od[(0x6077, 0)], od[(0x6041, 0)])
         self._latched: dict[int, bytes] = {}
         self._pdo_cache: dict[int, tuple] = {}   # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
 
@@ -143,17 +149,17 @@ class Cia402Device:
     @property
     def rated_torque(self) -> float:
         """Motor rated torque (N m) from 0x6076."""
-        return self._get(0x6076) / 1000.0
+        return self._e_rated[1] / 1000.0
 
     @property
     def motor_torque(self) -> float:
         """Torque the drive applies now, motor side, in its own sign convention (N m)."""
-        if self.state != "OPERATION ENABLED" or self._get(0x6061) != 10:
+        if self.state != "OPERATION ENABLED" or self._e_mode_disp[1] != 10:
             return 0.0
-        raw = self._get(0x6071)
-        lim = self._get(0x6072)
+        raw = self._e_target[1]
+        lim = self._e_max_tq[1]
         raw = max(-lim, min(lim, raw))
-        return raw * self.rated_torque / 1000.0
+        return raw * (self._e_rated[1] / 1000.0) / 1000.0
 
     @property
     def torque(self) -> float:
@@ -169,10 +175,11 @@ class Cia402Device:
     def _update_actuals(self) -> None:
         motor_rev_s = self.winding_sign * self.omega * self.gear_ratio / (2 * math.pi)
         motor_rev = self.winding_sign * self.angle * self.gear_ratio / (2 * math.pi)
-        self._set(0x606C, 0, _wrap32(round(motor_rev_s * self.vel_counts)))
-        self._set(0x6064, 0, _wrap32(round(motor_rev * self.pos_counts)))
-        self._set(0x6077, 0, round(self.motor_torque / self.rated_torque * 1000) if self.rated_torque else 0)
-        self._set(0x6041, 0, SW[self.state])
+        self._e_vel[1] = _wrap32(round(motor_rev_s * self.vel_counts))
+        self._e_pos[1] = _wrap32(round(motor_rev * self.pos_counts))
+        rated = self._e_rated[1] / 1000.0
+        self._e_tq[1] = round(self.motor_torque / rated * 1000) if rated else 0
+        self._e_sw[1] = SW[self.state]
 
     # ---- frames --------------------------------------------------------------------------------------------
     def boot(self) -> list[can.Message]:
