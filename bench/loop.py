@@ -43,7 +43,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
     import time
 
     import numpy as np
-    from cdpr_rt.rtsched import wait_until
+    from cdpr_rt.rtsched import fixed_work, wait_until
     from cdpr_rt.runtime.runner import SimRig
 
     ctrl, _ = SimRig.cpu_plan()
@@ -53,10 +53,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
     a = np.ones(4)
 
     def work():
-        x = 0.0
-        for _ in range(work_iters):
-            x += float(a @ a)
-        return x
+        return fixed_work(work_iters, a)
 
     out = {}
     was = gc.isenabled()

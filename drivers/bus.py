@@ -91,6 +91,21 @@ def close_buses(buses: Mapping[str, can.BusABC]) -> None:
             pass
 
 
+def fast_recv(bus) -> Callable:
+    """A non-blocking receive ``() -> Message | None`` for draining a bus: python-can's ``BusABC.recv(0)`` wraps
+    ``_recv_internal`` with software filtering and a debug log per frame, about a third of the cost of a frame
+    in the loop. When the bus has no software filters we call ``_recv_internal(0.0)`` directly (python-can 4.x
+    interface API; a bus without it keeps ``recv``). Used by FrameRouter and the simulated robot."""
+    internal = getattr(bus, "_recv_internal", None)
+    if internal is None or getattr(bus, "_filters", None):
+        return lambda: bus.recv(0)
+
+    def recv():
+        msg, _filtered = internal(0.0)
+        return msg
+    return recv
+
+
 class FrameRouter:
     """Drain buses without blocking and hand each frame to the device group that owns its identifier.
 
@@ -119,23 +134,8 @@ class FrameRouter:
                         raise BusConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
                                              f"({type(consumer).__name__} and another consumer)")
                     table[i] = consumer.handle
-        self._items = [(name, self._fast_recv(bus), self._routes[name], self.counters[name])
+        self._items = [(name, fast_recv(bus), self._routes[name], self.counters[name])
                        for name, bus in self.buses.items()]
-
-    @staticmethod
-    def _fast_recv(bus):
-        """A non-blocking receive for the drain: python-can's ``BusABC.recv(0)`` wraps ``_recv_internal`` with
-        software filtering and a debug log per frame, about a third of the cost of a frame in this loop. When
-        the bus has no software filters we call ``_recv_internal(0.0)`` directly (python-can 4.x interface API;
-        a bus without it keeps ``recv``)."""
-        internal = getattr(bus, "_recv_internal", None)
-        if internal is None or getattr(bus, "_filters", None):
-            return lambda: bus.recv(0)
-
-        def recv():
-            msg, _filtered = internal(0.0)
-            return msg
-        return recv
 
     def drain(self, t: float) -> int:
         """Receive everything waiting on every bus (at most ``max_per_bus`` each); returns frames received."""

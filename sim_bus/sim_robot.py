@@ -279,23 +279,17 @@ class _PlanarStepper:
         self.lengths_q = (x, y, p)
 
     def wrench_error(self, plant, tm) -> float:
-        """||J tau - G|| at rest (qd = 0) on the fixture with pulley torques tm (SimRobot.wrench_error)."""
-        x, y, p = plant.q.tolist()
-        c, s_ = math.cos(p), math.sin(p)
-        rp, fk = self.rp, self.fk
+        """||J tau - G|| at rest (qd = 0) on the fixture with pulley torques tm (SimRobot.wrench_error); J from
+        the plant's own geometry (Geometry.structure_matrix, its scalar planar path)."""
+        j0, j1, j2 = plant.geometry.structure_matrix(plant.q).tolist()
+        rp = self.rp
         fx = fy = mz = 0.0
-        for i, (ax, ay, bx0, by0, fv, fc) in enumerate(self.pts):
-            bx = bx0 * c - by0 * s_
-            by = bx0 * s_ + by0 * c
-            sx = bx + x - ax
-            sy = by + y - ay
-            inv = 1.0 / math.sqrt(sx * sx + sy * sy)
-            ux, uy = sx * inv, sy * inv
-            tau = tm[i] / rp                       # omega = 0: no gearbox friction
+        for i, t in enumerate(tm):
+            tau = t / rp                           # omega = 0: no gearbox friction
             if tau > 0.0:
-                fx -= ux * tau
-                fy -= uy * tau
-                mz += (by * ux - bx * uy) * tau
+                fx += j0[i] * tau
+                fy += j1[i] * tau
+                mz += j2[i] * tau
         G = self.G
         return math.sqrt((fx - G[0]) ** 2 + (fy - G[1]) ** 2 + (mz - G[2]) ** 2)
 
@@ -698,7 +692,7 @@ class SimRobot:
         idx = self.devs_on.get(bus_name)
         if not idx:
             return False
-        is_sync = msg.arbitration_id == SYNC_ID and not msg.is_extended_id and not msg.is_remote_frame
+        is_sync = _is_sync(msg)   # (echoes and error frames have returned above)
         if is_sync and self.step_on_sync and not self.lockstep:
             self._step_to_wall()
         if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
@@ -972,21 +966,10 @@ class SimRobot:
         for msg in batch:
             self._on_frame(bus_name, msg)
 
-    @staticmethod
-    def _make_fast_recv(bus):
-        """recv(0) without python-can's per-frame filter and log wrapper where the interface allows it (as
-        drivers.bus.FrameRouter does): a third of the cost of a frame here."""
-        internal = getattr(bus, "_recv_internal", None)
-        if internal is None or getattr(bus, "_filters", None) or not isinstance(bus, can.BusABC):
-            return lambda: bus.recv(0)
-
-        def recv():
-            return internal(0.0)[0]
-        return recv
-
     def _run_realtime(self, duration, stop_event, status_file) -> None:
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
-        self._fast_recv = {id(bus): self._make_fast_recv(bus) for bus in self.buses.values()}
+        from drivers.bus import fast_recv
+        self._fast_recv = {id(bus): fast_recv(bus) for bus in self.buses.values()}
         self.t0_mono = t0 = time.monotonic()
         T = self.T
         k = 0

@@ -736,6 +736,7 @@ class Runtime:
         wall = time.monotonic() - t_start_wall
         cycles = self.stats.n
         summ = self.stats.summary()
+        rtt_med = self._lc.rtt_median()
         result = {
             "rms_e_10_30": math.sqrt(e2_sum / e2_n) if e2_n else None,
             "tau_min": tmin_seen if math.isfinite(tmin_seen) else None,
@@ -753,8 +754,7 @@ class Runtime:
             "phases": self.stats.phase_summary(),
             "phase_mean_us": self.stats.phase_means(),
             "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
-            "loadcell_rtt_median_us": (round(self._lc.rtt_median() * 1e6, 1)
-                                       if self._lc.rtt_median() is not None else None),
+            "loadcell_rtt_median_us": None if rtt_med is None else round(rtt_med * 1e6, 1),
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
