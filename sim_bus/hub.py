@@ -34,7 +34,7 @@ from .wire import (
     pack_json, unpack_json,
 )
 
-__all__ = ["Hub", "start_hub_process", "stop_hub_process", "parse_bus_spec", "main"]
+__all__ = ["Hub", "LocalBus", "LocalFrame", "start_hub_process", "stop_hub_process", "parse_bus_spec", "main"]
 
 PROTOCOL_VERSION = 1
 _FD_LENGTHS = frozenset(timing.FD_LENGTHS)
@@ -62,11 +62,15 @@ def parse_bus_spec(spec) -> tuple[str, int, int | None]:
 
 
 class _Client:
-    __slots__ = ("sock", "fd", "role", "channel", "own", "txq", "outq", "malformed", "throttled", "dead", "name")
+    __slots__ = ("sock", "fd", "role", "channel", "own", "txq", "outq", "malformed", "throttled", "dead", "name",
+                 "local", "inbox", "handler")
 
-    def __init__(self, sock: socket.socket):
+    def __init__(self, sock: socket.socket | None):
         self.sock = sock
-        self.fd = sock.fileno()
+        self.fd = sock.fileno() if sock is not None else -1
+        self.local = False        # an in-process node's bus (Hub.local_bus): frames go to inbox, not a socket
+        self.inbox = None
+        self.handler = None       # local: callable(list[LocalFrame]) the loop hands the inbox to
         self.role = None          # None until HELLO, then "bus" or "control"
         self.channel = None
         self.own = False
@@ -265,13 +269,20 @@ class _Channel:
 
     def _deliver(self, flags, aid, dlc, data, t_mono, sender):
         ts = t_mono + self.hub._epoch
-        pkt = HDR.pack(T_FRAME, flags, self.cid, aid, ts, dlc) + data
+        pkt = None
         send = self.hub._send
         for cl in self.clients:
+            if cl.local:
+                if cl is not sender or cl.own:
+                    cl.inbox.append((flags if cl is not sender else flags | F_ECHO, aid, dlc, data, ts))
+                    self.hub._local_ready.add(cl)
+                continue
             if cl is sender:
                 if cl.own:
                     send(cl, HDR.pack(T_FRAME, flags | F_ECHO, self.cid, aid, ts, dlc) + data, self)
             else:
+                if pkt is None:
+                    pkt = HDR.pack(T_FRAME, flags, self.cid, aid, ts, dlc) + data
                 send(cl, pkt, self)
 
     def broadcast_error(self, eclass: int, data: bytes, now: float):
@@ -306,6 +317,70 @@ class _Channel:
         self.recover_at = None
         self.busy_until = max(self.busy_until, now)
         self.broadcast_error(CAN_ERR_RESTARTED, bytes(8), now)
+
+
+class LocalFrame:
+    """A frame delivered to an in-process node: the attributes of python-can's Message that the emulated
+    devices read (a Message costs ~1 us to build, and a simulated rig receives thousands a second)."""
+    __slots__ = ("arbitration_id", "data", "dlc", "timestamp", "channel", "is_extended_id", "is_remote_frame",
+                 "is_error_frame", "is_fd", "bitrate_switch", "error_state_indicator", "is_rx")
+
+    def __init__(self, flags, aid, dlc, data, ts, channel):
+        self.arbitration_id = aid
+        self.data = data
+        self.dlc = dlc
+        self.timestamp = ts
+        self.channel = channel
+        self.is_extended_id = bool(flags & F_EXT)
+        self.is_remote_frame = bool(flags & F_RTR)
+        self.is_error_frame = bool(flags & F_ERR)
+        self.is_fd = bool(flags & F_FD)
+        self.bitrate_switch = bool(flags & F_BRS)
+        self.error_state_indicator = bool(flags & F_ESI)
+        self.is_rx = not (flags & F_ECHO)
+
+    def __repr__(self):
+        return (f"LocalFrame(channel={self.channel!r}, id=0x{self.arbitration_id:X}, dlc={self.dlc}, "
+                f"data={bytes(self.data).hex()}, t={self.timestamp:.6f}, rx={self.is_rx})")
+
+
+class LocalBus:
+    """A bus of an in-process node (Hub.local_bus): ``send``/``send_batch`` queue python-can messages on the
+    channel as a socket client's frames are queued; received frames go to ``handler`` (set by the node), called
+    from the hub's loop. Frames the hub refuses (bus-off, CAN FD on a classic bus) are counted by the channel,
+    as for socket clients; a malformed message raises can.CanError, as python-can buses do."""
+
+    def __init__(self, hub: "Hub", client: _Client):
+        self.hub = hub
+        self._c = client
+        self.channel_info = f"sim_bus local {client.channel.name}"
+        self.channel = client.channel.name
+
+    @property
+    def handler(self):
+        return self._c.handler
+
+    @handler.setter
+    def handler(self, fn):
+        self._c.handler = fn
+
+    def send(self, msg, timeout=None) -> None:
+        self.send_batch((msg,), timeout)
+
+    def send_batch(self, msgs, timeout=None) -> None:
+        import can
+        if self._c.channel is None or self._c not in self._c.channel.clients:
+            raise can.CanOperationError("sim_bus: local bus is shut down")
+        now = time.monotonic()
+        take = self.hub._take_local
+        for m in msgs:
+            try:
+                take(self._c, m, now)
+            except (ValueError, BufferError) as exc:
+                raise can.CanOperationError(f"sim_bus: {exc}") from exc
+
+    def shutdown(self) -> None:
+        self.hub._drop_local(self._c)
 
 
 class Hub:
@@ -354,6 +429,11 @@ class Hub:
         self._running = False
         self._dead: list = []
         self._touched: set = set()
+        # in-process nodes (attach_node): their buses are _Client objects without a socket
+        self._local_ready: set = set()      # local clients with frames in their inbox
+        self._nodes: list = []
+        self._node_fds: dict = {}           # fd -> callback() of a node's own file descriptors
+        self.commands: dict = {}            # extra control commands: name -> callable(req, now) -> reply dict
         for spec in buses:
             name, rate, drate = parse_bus_spec(spec)
             self.add_channel(name, rate, drate)
@@ -371,6 +451,48 @@ class Hub:
         self.channels[name] = ch
         self._by_id.append(ch)
         return ch
+
+    def local_bus(self, channel: str, *, receive_own_messages: bool = False, name: str = "") -> "LocalBus":
+        """A bus client inside this process (for a node run by the hub's own loop, see attach_node): its frames
+        take the same queue, arbitration and bit time as a socket client's, and the frames delivered to it wait
+        in its inbox until the loop hands them to the node (``node.hub_frames``). Only from the hub's thread (or
+        before it serves)."""
+        ch = self.channels.get(channel)
+        if ch is None:
+            raise KeyError(f"no channel {channel!r} on this hub (known: {sorted(self.channels)})")
+        c = _Client(None)
+        c.local = True
+        c.inbox = deque()
+        c.role = "bus"
+        c.channel = ch
+        c.own = bool(receive_own_messages)
+        c.name = name or f"local:{channel}"
+        ch.clients.append(c)
+        return LocalBus(self, c)
+
+    def attach_node(self, node) -> None:
+        """Run ``node`` in the hub's loop, as a simulated device that shares no socket with the hub:
+
+        - ``node.hub_frames(bus, frames)``: the frames delivered to one of its local buses since the last call,
+          in order (``LocalFrame`` objects, the python-can Message attributes the devices read);
+        - ``node.hub_poll(now) -> float | None``: called every loop turn with monotonic ``now``; does what is due
+          and returns the monotonic time it next wants to run (the loop's select wakes up by then);
+        - ``node.hub_fds() -> dict[fd, callback()]`` (optional): its own sockets, read when readable.
+        A node's exception is printed and the node detached; the hub goes on serving."""
+        self._nodes.append(node)
+        fds = getattr(node, "hub_fds", None)
+        if fds is not None:
+            self._node_fds.update(fds())
+        self._rlist_dirty = True
+
+    def detach_node(self, node) -> None:
+        if node in self._nodes:
+            self._nodes.remove(node)
+        fds = getattr(node, "hub_fds", None)
+        if fds is not None:
+            for fd in fds():
+                self._node_fds.pop(fd, None)
+        self._rlist_dirty = True
 
     def bind(self):
         """Create and listen on the socket (done by serve_forever/start if not called before)."""
@@ -437,7 +559,8 @@ class Hub:
         try:
             while not self._stopping:
                 if self._rlist_dirty:
-                    rlist = [lfd, wake] + [fd for fd, c in clients.items() if not c.throttled]
+                    rlist = [lfd, wake] + [fd for fd, c in clients.items() if not c.throttled] + \
+                        list(self._node_fds)
                     self._rlist_dirty = False
                 # next event
                 timeout = None
@@ -450,6 +573,14 @@ class Hub:
                         active.discard(ch)
                     elif nxt is not None and (nxt_all is None or nxt < nxt_all):
                         nxt_all = nxt
+                if self._nodes or self._local_ready:
+                    nxt_node = self._run_nodes(now)
+                    if self._touched:           # a node queued frames: they may go on the bus at once
+                        active |= self._touched
+                        self._touched.clear()
+                        continue
+                    if nxt_node is not None and (nxt_all is None or nxt_node < nxt_all):
+                        nxt_all = nxt_node
                 if self._rlist_dirty:
                     continue
                 if nxt_all is not None:
@@ -470,6 +601,12 @@ class Hub:
                             os.read(wake, 4096)
                         except OSError:
                             pass
+                    elif fd in self._node_fds:
+                        try:
+                            self._node_fds[fd]()
+                        except Exception as exc:  # noqa: BLE001 - a node's error must not end the hub
+                            print(f"sim_bus.hub: node input on fd {fd} failed: {type(exc).__name__}: {exc}",
+                                  file=sys.stderr)
                     else:
                         c = clients.get(fd)
                         if c is not None:
@@ -496,6 +633,93 @@ class Hub:
         finally:
             self._running = False
             self._close_all()
+
+    def _run_nodes(self, now: float):
+        """Hand every local inbox to its handler, then poll the nodes; returns the earliest time a node wants."""
+        while self._local_ready:
+            ready = list(self._local_ready)
+            self._local_ready.clear()
+            for c in ready:
+                q = c.inbox
+                if not q or c.handler is None:
+                    continue
+                name = c.channel.name
+                frames = [LocalFrame(fl, aid, dlc, data, ts, name) for fl, aid, dlc, data, ts in q]
+                q.clear()
+                try:
+                    c.handler(frames)
+                except Exception as exc:  # noqa: BLE001
+                    self._node_failed(c.handler, exc)
+        nxt_all = None
+        for node in list(self._nodes):
+            try:
+                nxt = node.hub_poll(now)
+            except Exception as exc:  # noqa: BLE001
+                self._node_failed(node, exc)
+                continue
+            if nxt is not None and (nxt_all is None or nxt < nxt_all):
+                nxt_all = nxt
+        return nxt_all
+
+    def _node_failed(self, who, exc):
+        import traceback
+        node = getattr(who, "__self__", who)
+        print(f"sim_bus.hub: in-process node {type(node).__name__} failed and is detached: "
+              f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}", file=sys.stderr)
+        self.detach_node(node)
+        for ch in self.channels.values():
+            for c in ch.clients:
+                if c.local and getattr(c.handler, "__self__", c.handler) is node:
+                    c.handler = None
+
+    def _take_local(self, c: _Client, msg, now: float) -> None:
+        """Queue python-can message ``msg`` of local client c (LocalBus.send): the checks of _take_frame."""
+        ch = c.channel
+        data = bytes(msg.data) if msg.data else b""
+        flags = F_EXT if msg.is_extended_id else 0
+        aid = msg.arbitration_id
+        if msg.is_error_frame:
+            flags |= F_ERR
+            dlc = len(data)
+        elif msg.is_fd:
+            flags |= F_FD | (F_BRS if msg.bitrate_switch else 0) | (F_ESI if msg.error_state_indicator else 0)
+            dlc = len(data)
+            if dlc not in _FD_LENGTHS:
+                raise ValueError(f"CAN FD frame of {dlc} bytes (valid: {sorted(_FD_LENGTHS)})")
+            if not ch.fd:
+                ch.rejected += 1
+                raise ValueError(f"sim_bus: channel {ch.name!r} is not CAN FD")
+        elif msg.is_remote_frame:
+            flags |= F_RTR
+            dlc = msg.dlc
+            data = b""
+        else:
+            dlc = len(data)
+            if dlc > 8:
+                raise ValueError(f"classic CAN frame of {dlc} bytes")
+        if not 0 <= aid <= (0x1FFFFFFF if flags & F_EXT else 0x7FF):
+            raise ValueError(f"arbitration id 0x{aid:X} out of range")
+        if ch.bus_off:
+            ch.rejected += 1
+            return
+        self._touched.add(ch)
+        if flags & F_ERR:
+            ch.err_q.append((now, aid, data, c))
+            return
+        if len(c.txq) >= self.tx_queue_len:
+            raise BufferError("TX queue full")
+        if not c.txq:
+            ch.pending.append(c)
+        c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
+                      flags, aid, dlc, data))
+
+    def _drop_local(self, c: _Client) -> None:
+        ch = c.channel
+        if ch is not None and c in ch.clients:
+            ch.clients.remove(c)
+        c.inbox.clear()
+        c.handler = None
+        self._local_ready.discard(c)
 
     def _close_all(self):
         if self._closed:
@@ -786,6 +1010,9 @@ class Hub:
         if cmd == "shutdown":
             self._stopping = True
             return {"ok": True}
+        extra = self.commands.get(cmd)
+        if extra is not None:
+            return extra(req, now)
         ch = self._chan(req)
         self._touched.add(ch)
         if cmd == "channel_state":
@@ -850,15 +1077,19 @@ class Hub:
 
 # --------------------------------------------------------------------- process helpers
 def start_hub_process(socket_path, buses=(), mode: str = "realtime", timeout: float = 10.0,
-                      extra_args=(), python: str | None = None, **popen_kwargs) -> subprocess.Popen:
+                      extra_args=(), python: str | None = None, argv=None, **popen_kwargs) -> subprocess.Popen:
     """Start ``python -m sim_bus.hub`` as a child process and return once its socket answers a ping.
+    ``argv``: another command that serves a hub at ``socket_path`` (e.g. ``cdpr-rt sim-robot --host-hub``).
 
     On failure the child is stopped and RuntimeError raised (with its stderr). Stop it with stop_hub_process()."""
-    args = [python or sys.executable, "-m", "sim_bus.hub", "--socket", os.fspath(socket_path), "--mode", mode]
-    for spec in buses:
-        name, rate, drate = parse_bus_spec(spec)
-        args += ["--bus", f"{name}:{rate}" + (f":{drate}" if drate else "")]
-    args += list(extra_args)
+    if argv is not None:
+        args = list(argv)
+    else:
+        args = [python or sys.executable, "-m", "sim_bus.hub", "--socket", os.fspath(socket_path), "--mode", mode]
+        for spec in buses:
+            name, rate, drate = parse_bus_spec(spec)
+            args += ["--bus", f"{name}:{rate}" + (f":{drate}" if drate else "")]
+        args += list(extra_args)
     popen_kwargs.setdefault("stdout", subprocess.DEVNULL)
     popen_kwargs.setdefault("stderr", subprocess.PIPE)
     proc = subprocess.Popen(args, **popen_kwargs)

@@ -315,7 +315,7 @@ class SimRobot:
 
     def __init__(self, rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                  zenoh_connect=None, ideal: bool | None = None, barrier_timeout: float = 0.05,
-                 fast_plant: bool = True, bus_interface: str = "sim_bus"):
+                 fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None):
         from cdpr_rt.config import load_rig
         from cdpr_rt.model.dynamics import gravity
         from cdpr_rt.sim.plant import Plant
@@ -329,10 +329,13 @@ class SimRobot:
         self.raw = rig.raw
         self.mode = mode
         self.lockstep = mode == "lockstep"
-        if bus_interface not in BUS_INTERFACES:
-            raise ValueError(f"bus_interface must be one of {BUS_INTERFACES}, got {bus_interface!r}")
+        if bus_interface not in BUS_INTERFACES + ("local",):
+            raise ValueError(f"bus_interface must be one of {BUS_INTERFACES + ('local',)}, got {bus_interface!r}")
         if bus_interface == "sim_bus" and socket_path is None:
             raise ValueError("bus_interface='sim_bus' needs the hub's socket_path")
+        if bus_interface == "local" and (hub is None or self.lockstep):
+            raise ValueError("bus_interface='local' (inside the hub's process) needs the hub and real-time mode")
+        self._hub = hub if bus_interface == "local" else None
         self.bus_interface = bus_interface
         self.socket_path = None if socket_path is None else os.fspath(socket_path)
         self.T = float(rig.control["period"])
@@ -459,6 +462,11 @@ class SimRobot:
         from drivers.bus import bus_kwargs
         try:
             for name, cfg in self.raw["can"]["buses"].items():
+                if self._hub is not None:
+                    bus = self._hub.local_bus(cfg.get("channel", name), name=f"sim_robot:{name}")
+                    bus.handler = (lambda frames, _n=name: self._on_batch(_n, frames))
+                    self.buses[name] = bus
+                    continue
                 kw = bus_kwargs(name, cfg)
                 if self.bus_interface == "sim_bus":
                     kw["interface"] = "sim_bus"
@@ -504,7 +512,7 @@ class SimRobot:
                 self._send(self.drive_bus[i], d.boot(), count_echo=False, axis=i)
         log.info("sim robot %s: %s, %d %s drives on %s, load cells on %s, buses %s, vision %s, ideal=%s",
                  self.rig.name, self.mode, len(self.drives), self.protocol, self.drive_buses, self.lc_bus,
-                 "sim_bus hub" if self.bus_interface == "sim_bus" else "of the rig",
+                 {"sim_bus": "sim_bus hub", "local": "inside the sim_bus hub"}.get(self.bus_interface, "of the rig"),
                  f"udp:{self.vision_port}" if self._udp else ("zenoh" if self._pub else "off"), self.ideal)
         return self
 
@@ -966,52 +974,70 @@ class SimRobot:
         for msg in batch:
             self._on_frame(bus_name, msg)
 
+    def _rt_begin(self, duration=None, status_file=None) -> None:
+        """Real time starts now (t = 0 at this monotonic instant)."""
+        self.t0_mono = time.monotonic()
+        self._rt_k = 0
+        self._rt_next = self.t0_mono
+        self._rt_next_status = self.t0_mono + 1.0
+        self._rt_next_lc = self.t0_mono
+        self._rt_duration = duration
+        self._rt_status_file = status_file
+
+    def _rt_poll(self, now: float) -> float | None:
+        """Real time: run the 1 kHz round if it is due at monotonic ``now``; returns when the next one is due, or
+        None once the run is over (duration reached or a stop command)."""
+        if self.stop_flag:
+            return None
+        if now < self._rt_next:
+            return self._rt_next
+        c0 = time.perf_counter()
+        T = self.T
+        t0 = self.t0_mono
+        # plant step(s) to this deadline; missed deadlines are integrated in one go (plant time = wall)
+        m = int((now - self._rt_next) // T)
+        if m:
+            self.counters["overruns"] += 1
+        self._rt_k += m
+        t_target = self._rt_k * T
+        if now - self._last_sync_step > 1.5 * T and t_target > self.t + EPS:
+            self._advance(t_target - self.t)
+            self._update_feedback()
+        t_wall = now - t0
+        for i, d in enumerate(self.drives):
+            self._send(self.drive_bus[i], d.tick(t_wall), axis=i)
+        self._vision_step(self.t, t0)
+        if self.lc_trigger != "sync" and now >= self._rt_next_lc:
+            if not self.silent_loadcells:
+                frames = self._loadcell_frames()
+                self._send(self.lc_bus, frames)
+                self.counters["loadcell_frames"] += len(frames)
+            self._rt_next_lc += self.amp.period
+            if self._rt_next_lc < now:
+                self._rt_next_lc = now + self.amp.period
+        self.counters["rounds"] += 1
+        self._account_cost(c0)
+        self._rt_k += 1
+        self._rt_next = t0 + self._rt_k * T
+        duration = self._rt_duration
+        if duration is not None and self.t >= duration - EPS:
+            log.info("duration %.3f s reached", duration)
+            self.stop_flag = True
+            return None
+        if self._rt_status_file and now >= self._rt_next_status:
+            self.write_status(self._rt_status_file)
+            self._rt_next_status = now + 1.0
+        return self._rt_next
+
     def _run_realtime(self, duration, stop_event, status_file) -> None:
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
         from drivers.bus import fast_recv
         self._fast_recv = {id(bus): fast_recv(bus) for bus in self.buses.values()}
-        self.t0_mono = t0 = time.monotonic()
-        T = self.T
-        k = 0
-        nxt = t0
-        next_status = t0 + 1.0
-        lc_period = self.amp.period
-        next_lc = t0
-        while not self.stop_flag and not (stop_event is not None and stop_event.is_set()):
-            now = time.monotonic()
-            if now >= nxt:
-                c0 = time.perf_counter()
-                # plant step(s) to this deadline; missed deadlines are integrated in one go (plant time = wall)
-                m = int((now - nxt) // T)
-                if m:
-                    self.counters["overruns"] += 1
-                k += m
-                t_target = (k + 0) * T
-                if now - self._last_sync_step > 1.5 * T and t_target > self.t + EPS:
-                    self._advance(t_target - self.t)
-                    self._update_feedback()
-                t_wall = now - t0
-                for i, d in enumerate(self.drives):
-                    self._send(self.drive_bus[i], d.tick(t_wall), axis=i)
-                self._vision_step(self.t, t0)
-                if self.lc_trigger != "sync" and now >= next_lc:
-                    if not self.silent_loadcells:
-                        frames = self._loadcell_frames()
-                        self._send(self.lc_bus, frames)
-                        self.counters["loadcell_frames"] += len(frames)
-                    next_lc += lc_period
-                    if next_lc < now:
-                        next_lc = now + lc_period
-                self.counters["rounds"] += 1
-                self._account_cost(c0)
-                k += 1
-                nxt = t0 + k * T
-                if duration is not None and self.t >= duration - EPS:
-                    log.info("duration %.3f s reached", duration)
-                    break
-                if status_file and now >= next_status:
-                    self.write_status(status_file)
-                    next_status = now + 1.0
+        self._rt_begin(duration, status_file)
+        while not (stop_event is not None and stop_event.is_set()):
+            nxt = self._rt_poll(time.monotonic())
+            if nxt is None:
+                break
             timeout = max(0.0, nxt - time.monotonic())
             try:
                 r, _, _ = select.select(([] if self._ctl is None else [self._ctl]) + list(self.buses.values()),
@@ -1031,6 +1057,17 @@ class SimRobot:
                         break
                     batch.append(msg)
                 self._on_batch(name, batch)
+
+    # ---- inside the hub's process (bus_interface="local", sim_bus.hub.Hub.attach_node) -------------------------
+    def hub_poll(self, now: float) -> float | None:
+        nxt = self._rt_poll(now)
+        if nxt is None and self._hub is not None:
+            self._hub.detach_node(self)
+            self._hub.stop()       # the robot is the rig: when it ends, its hub ends with it
+        return nxt
+
+    def hub_fds(self) -> dict:
+        return {} if self._ctl is None else {self._ctl.fileno(): self._on_ctl}
 
     def run(self, duration: float | None = None, stop_event: threading.Event | None = None,
             status_file=None) -> dict:
@@ -1069,6 +1106,80 @@ def run_sim_robot(rig_path_or_rig, *, socket_path=None, mode: str = "lockstep", 
         return robot.run(duration, stop_event, status_file)
     finally:
         robot.close()
+
+
+def rig_bus_specs(rig) -> list[str]:
+    """The hub's channel specs for the rig's [can.buses] ('NAME:BITRATE[:DATA_BITRATE]')."""
+    specs = []
+    for name, b in rig.raw["can"]["buses"].items():
+        spec = f"{b.get('channel', name)}:{int(b.get('bitrate', 1_000_000))}"
+        if b.get("fd"):
+            spec += f":{int(b.get('data_bitrate', 5_000_000))}"
+        specs.append(spec)
+    return specs
+
+
+def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, zenoh_connect=None,
+               ideal: bool | None = None, duration: float | None = None, status_file=None, hub_kwargs=None,
+               on_serving=None) -> dict:
+    """The sim_bus hub and the simulated robot in one process and one loop (real time only): the robot is a node
+    of the hub's loop (Hub.attach_node) on local buses, so a frame between them costs no socket, no wake-up of
+    a second process and no python-can message. The controller and every other client reach the hub at
+    ``socket_path`` as before; the robot's control channel is ``socket_path + ".simctl"`` as before.
+
+    With ``vision_port`` (or a Zenoh endpoint) the robot starts at once; without, the hub serves and the robot
+    waits for the hub control command ``robot_start`` (``vision_port``: the controller's UDP port, known only
+    once it has opened it), so that real time (t = 0, the drives' boot-up, the vision feed) starts when the
+    controller is ready for it. The hub command ``robot_status`` returns the robot's status. Ends on SIGTERM /
+    SIGINT (Hub.stop), a ``stop`` command to the robot, or ``duration``; returns the robot's final status."""
+    from cdpr_rt.config import load_rig
+
+    from .hub import Hub
+    rig = rig_path_or_rig if hasattr(rig_path_or_rig, "raw") else load_rig(rig_path_or_rig)
+    hub = Hub(socket_path, rig_bus_specs(rig), mode="realtime", auto_create=False, **(hub_kwargs or {}))
+    robot = SimRobot(rig, socket_path=socket_path, mode="realtime", vision_port=vision_port,
+                     zenoh_connect=zenoh_connect, ideal=ideal, bus_interface="local", hub=hub)
+    state = {"started": False}
+
+    def start(req=None, now=None):
+        if state["started"]:
+            raise ValueError("the simulated robot is already running")
+        if req is not None and req.get("vision_port") is not None:
+            vp = req["vision_port"]
+            if isinstance(vp, bool) or not isinstance(vp, int) or not 0 < vp < 65536:
+                raise ValueError(f"vision_port must be a UDP port number, got {vp!r}")
+            robot.vision_port = vp
+        robot.open()
+        robot._rt_begin(duration, status_file)
+        if status_file:
+            robot.write_status(status_file)
+        hub.attach_node(robot)
+        state["started"] = True
+        return {"ok": True}
+
+    hub.commands["robot_start"] = start
+    hub.commands["robot_status"] = lambda req, now: {"ok": True, "started": state["started"],
+                                                      "status": robot.status()}
+    try:
+        hub.bind()
+        if robot.vision_port or robot._zenoh_wanted:
+            start()
+        if on_serving is not None:
+            on_serving(hub)
+        hub.serve_forever()
+    finally:
+        st = robot.status()
+        if status_file and state["started"]:
+            try:
+                robot.write_status(status_file)
+            except OSError as exc:
+                log.error("cannot write the status file %s: %s", status_file, exc)
+        robot.close()
+        hub.stop()
+        if state["started"]:
+            log.info("stopped: %d rounds, t=%.4f s, released_at=%s, cycle cost mean %.0f us",
+                     st["counters"]["rounds"], st["t"], st["released_at"], st["cycle_cost_us"]["mean"] or 0.0)
+    return st
 
 
 # =============================================================================================================
@@ -1155,6 +1266,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--status-file", default=None, help="JSON status, written every second and on exit")
     parser.add_argument("--barrier-timeout", type=float, default=0.05,
                         help="lockstep: max wait for our drive frames' echoes before the load cells (s)")
+    parser.add_argument("--host-hub", action="store_true",
+                        help="real time: be the sim_bus hub at --socket too, with the robot inside the hub's loop "
+                             "(no sockets between them; the rig's buses are the hub's channels). Without "
+                             "--vision-port the robot starts on the hub command robot_start")
     parser.add_argument("--log-level", default="INFO")
     return parser
 
@@ -1177,6 +1292,33 @@ def run_from_args(args) -> int:
     if bus_config == "sim_bus" and not args.socket:
         log.error("--socket is required with --bus-config sim_bus")
         return 2
+    if getattr(args, "host_hub", False):
+        if args.mode != "realtime" or bus_config != "sim_bus":
+            log.error("--host-hub needs --mode realtime and the sim_bus buses")
+            return 2
+        box = {}
+
+        def _term_hub(signum, frame):
+            stop.set()
+            if "hub" in box:
+                box["hub"].stop()
+
+        def _serving(hub):
+            box["hub"] = hub
+            if stop.is_set():
+                hub.stop()
+
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, _term_hub)
+            signal.signal(signal.SIGINT, _term_hub)
+        try:
+            run_hosted(args.rig, socket_path=args.socket, vision_port=args.vision_port,
+                       zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
+                       status_file=args.status_file, on_serving=_serving)
+        except (OSError, ValueError, RuntimeError, can.CanError) as exc:
+            log.error("%s", exc)
+            return 2
+        return 0
     try:
         run_sim_robot(args.rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
                       zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,

@@ -27,12 +27,12 @@ RIG = CONFIG / "sim_planar4.toml"
 pytestmark = pytest.mark.slow
 
 
-def sim_runtime(*, lockstep: bool, ideal: bool = True, mutate=None, tmp_path=None):
+def sim_runtime(*, lockstep: bool, ideal: bool = True, mutate=None, tmp_path=None, robot_in_hub=None):
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path)
+    return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path, robot_in_hub=robot_in_hub)
 
 
 def rms(t, e, a, b):
@@ -122,7 +122,11 @@ def hub_ctl(sim):
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path, realtime_machine):
     inject, trigger = FAULTS[fault]
-    with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path) as (rt, sim):
+    # the robot killed alone needs it in its own process; the other faults run on the default real-time rig,
+    # the robot inside the hub's process
+    in_hub = False if fault == "sim_robot_killed" else None
+    with sim_runtime(lockstep=False, ideal=False, tmp_path=tmp_path, robot_in_hub=in_hub) as (rt, sim):
+        assert sim.robot_in_hub == (fault != "sim_robot_killed")
         th, box = run_in_thread(rt, 20.0, sim)
         assert _wait_running(rt), "the rig never reached the running state"
         time.sleep(0.3)

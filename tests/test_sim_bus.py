@@ -652,3 +652,121 @@ def test_malformed_batches_are_counted_and_the_good_records_before_them_kept(hub
         assert recv_n(rx, 1, timeout=0.3) == []
     finally:
         raw.close()
+
+
+# --------------------------------------------------------------------------- in-process nodes (Hub.local_bus)
+class _EchoNode:
+    """A node of the hub's loop: answers every frame on its local bus with id + 1 and the same data, sends what
+    the test puts in ``to_send`` on its next poll, and polls itself every 2 ms."""
+
+    def __init__(self, hub, channel, own=False):
+        self.bus = hub.local_bus(channel, receive_own_messages=own)
+        self.bus.handler = self.hub_frames
+        self.got = []
+        self.to_send = []
+        self.polls = 0
+        self.fail = False
+
+    def hub_frames(self, frames):
+        if self.fail:
+            raise RuntimeError("node broke")
+        self.got.extend(frames)
+        self.bus.send_batch([msg(f.arbitration_id + 1, bytes(f.data)) for f in frames if f.is_rx
+                             and not f.is_error_frame and f.arbitration_id < 0x700])
+
+    def hub_poll(self, now):
+        self.polls += 1
+        while self.to_send:
+            self.bus.send(self.to_send.pop(0))
+        return now + 0.002
+
+
+def _wait(cond, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.005)
+    return cond()
+
+
+def test_local_bus_node_runs_in_the_hub_loop_with_bus_time(tmp_path, mkbus, ctl_for):
+    """A node's local bus is a client of the channel like a socket client: it receives every frame at the end
+    of its bit time (the attributes of a python-can Message), and its answers take their own bit time after."""
+    h = Hub(str(tmp_path / "l.sock"), ["loc:1000000"])
+    node = _EchoNode(h, "loc")
+    h.attach_node(node)
+    h.start()
+    try:
+        a = mkbus(h.socket_path, "loc")
+        sent = [msg(0x100 + 2 * i, bytes([i] * (i % 9))) for i in range(20)]
+        for m in sent:
+            a.send(m)
+        got = recv_n(a, 20)
+        assert [m.arbitration_id for m in got] == [m.arbitration_id + 1 for m in sent]
+        assert [bytes(m.data) for m in got] == [bytes(m.data) for m in sent]
+        assert _wait(lambda: len(node.got) == 20)
+        f = node.got[3]
+        assert (f.arbitration_id, bytes(f.data), f.dlc, f.channel) == (0x106, bytes([3] * 3), 3, "loc")
+        assert f.is_rx and not f.is_extended_id and not f.is_remote_frame and not f.is_error_frame
+        # each answer starts once its request has been delivered and lasts its own bit time
+        for req, ans in zip(node.got, got):
+            bits = timing.frame_bits(ans.arbitration_id, False, ans.dlc, bytes(ans.data))
+            assert ans.timestamp - req.timestamp >= bits / 1e6 - 1e-6
+        assert node.polls > 0
+        st = ctl_for(h.socket_path).stats("loc")
+        assert st["frames"] == 40 and st["clients"] == 2
+    finally:
+        h.stop()
+
+
+def test_local_bus_arbitrates_against_socket_clients_and_obeys_bus_off(tmp_path, mkbus, ctl_for):
+    h = Hub(str(tmp_path / "l.sock"), ["loc:1000000"])
+    node = _EchoNode(h, "loc")
+    node.bus.handler = lambda frames: node.got.extend(frames)       # listen only
+    h.attach_node(node)
+    h.start()
+    try:
+        ctl = ctl_for(h.socket_path)
+        a, rx = mkbus(h.socket_path, "loc"), mkbus(h.socket_path, "loc")
+        ctl.hold("loc")
+        a.send(msg(0x300, b"A"))
+        node.to_send += [msg(0x050, b"L1"), msg(0x400, b"L2")]
+        assert ctl.wait_pending("loc", 3)
+        ctl.release("loc")
+        got = recv_n(rx, 3)
+        assert [bytes(m.data) for m in got] == [b"L1", b"A", b"L2"]     # lowest id first, then the rest
+        ctl.bus_off("loc")
+        node.to_send.append(msg(0x051, b"X"))
+        assert _wait(lambda: not node.to_send)
+        assert _wait(lambda: ctl.stats("loc")["rejected"] >= 1)
+        ctl.recover("loc")
+        # refused before anything is queued (so calling it from this thread is safe)
+        with pytest.raises(can.CanError, match="not CAN FD"):
+            node.bus.send(can.Message(arbitration_id=1, data=bytes(12), is_fd=True))
+        with pytest.raises(can.CanError, match="out of range"):
+            node.bus.send(can.Message(arbitration_id=0x800, is_extended_id=False))
+        node.bus.shutdown()
+        with pytest.raises(can.CanError, match="shut down"):
+            node.bus.send(msg(0x10))
+        assert ctl.stats("loc")["clients"] == 2
+    finally:
+        h.stop()
+
+
+def test_a_failing_node_is_detached_and_the_hub_goes_on(tmp_path, mkbus, capfd):
+    h = Hub(str(tmp_path / "l.sock"), ["loc:1000000"])
+    node = _EchoNode(h, "loc")
+    node.fail = True
+    h.attach_node(node)
+    h.start()
+    try:
+        a, rx = mkbus(h.socket_path, "loc"), mkbus(h.socket_path, "loc")
+        a.send(msg(0x100, b"1"))
+        assert _wait(lambda: node not in h._nodes)
+        a.send(msg(0x102, b"2"))
+        got = recv_n(rx, 2)
+        assert [m.arbitration_id for m in got] == [0x100, 0x102]     # no answers, but the bus serves on
+        assert "failed and is detached: RuntimeError: node broke" in capfd.readouterr().err
+    finally:
+        h.stop()

@@ -30,6 +30,7 @@ from drivers.bus import FrameRouter, close_buses, open_buses
 from drivers.drive import make_drives
 from drivers.loadcell import LoadCells
 from drivers.vision import PoseMailbox
+from sim_bus.control import HubControl, HubError
 from sim_bus.hub import start_hub_process, stop_hub_process
 from sim_bus.sim_robot import SimRobot, SimRobotControl, _PlanarStepper
 
@@ -535,3 +536,66 @@ def test_realtime_plant_dt_is_used_in_real_time_only_and_checked(rig):
     bad.raw["sim_robot"]["realtime_plant_dt"] = 0.5
     with pytest.raises(ValueError, match=r"\[sim_robot\].realtime_plant_dt"):
         SimRobot(bad, socket_path="/nonexistent/hub.sock", mode="realtime")
+
+
+# ---- the robot inside the hub's process (cdpr-rt sim-robot --host-hub, the real-time default of SimRig) -------
+
+def test_robot_inside_the_hub_process_serves_the_same_protocols(rig, tmp_path):
+    """`sim-robot --host-hub`: one process is the hub and the robot. It serves the hub's protocol at once and
+    starts the robot on the hub command robot_start (with the controller's vision port); then the same set-up,
+    enable, feedback and load cells as the robot in its own process; its control channel works; a stop command
+    ends the process (exit 0) with the status file written."""
+    path = str(tmp_path / "hub.sock")
+    status = tmp_path / "status.json"
+    argv = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", RIG, "--socket", path, "--mode", "realtime",
+            "--host-hub", "--ideal", "--status-file", str(status)]
+    proc = start_hub_process(path, argv=argv, timeout=60.0, cwd=ROOT)
+    ctl = None
+    try:
+        with HubControl(path) as hc:
+            assert hc.ping()["pid"] == proc.pid
+            assert sorted(hc.ping()["channels"]) == ["drives_a", "drives_b", "sensors"]
+            st = hc.request("robot_status")
+            assert st["started"] is False and st["status"]["counters"]["rounds"] == 0
+            with pytest.raises(HubError, match="vision_port"):
+                hc.request("robot_start", vision_port="abc")
+            ctl = MiniController(rig.raw, path)
+            hc.request("robot_start", vision_port=ctl.vision_port)
+            with pytest.raises(HubError, match="already running"):
+                hc.request("robot_start", vision_port=ctl.vision_port)
+        with SimRobotControl(path) as simctl:
+            simctl.wait_ready(10.0)
+            ctl.drives.setup(ctl.buses, timeout=WAIT)
+            ctl.drives.enable(ctl.buses, timeout=WAIT)
+            assert ctl.drives.enabled.all()
+            n0 = ctl.lc.counters["rx"]
+            end = time.monotonic() + 0.3
+            sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+            while time.monotonic() < end:
+                ctl.drives.send(ctl.buses, np.full(4, 0.2))
+                ctl.buses["sensors"].send(sync)
+                time.sleep(0.002)
+                ctl.t = time.monotonic()
+                ctl.router.drain(ctl.t)
+                ctl.drain_vision()
+            assert ctl.lc.counters["rx"] - n0 > 50
+            assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
+            assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
+            st = simctl.status()
+            assert st["frozen"] and st["counters"]["rounds"] > 50 and st["counters"]["frames_rx"] > 100
+            simctl.stop()
+        assert proc.wait(10) == 0
+    finally:
+        if ctl is not None:
+            ctl.close()
+        stop_hub_process(proc)
+    st = json.loads(status.read_text())
+    assert st["mode"] == "realtime" and st["frozen"] and st["counters"]["loadcell_frames"] > 50
+    assert not os.path.exists(path)          # the hub removed its socket on the way out
+
+
+def test_host_hub_needs_real_time(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", RIG, "--socket",
+                        str(tmp_path / "h.sock"), "--mode", "lockstep", "--host-hub"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--host-hub needs --mode realtime" in r.stderr

@@ -43,15 +43,25 @@ def uses_sim_bus(rig) -> bool:
 
 
 class SimRig:
-    """The hub and the simulated robot, as child processes."""
+    """The hub and the simulated robot, as child processes: one process in real time (the robot inside the
+    hub's loop, ``robot_in_hub``), two in lockstep."""
 
     STANDIN_SCHED = "fifo"
 
     def __init__(self, rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None,
-                 standin_sched: str | None = None):
+                 standin_sched: str | None = None, robot_in_hub: bool | None = None):
         if standin_sched is not None and standin_sched not in ("mixed", "nice", "fifo", "none"):
             raise ValueError(f"standin_sched must be mixed, nice, fifo or none, not {standin_sched!r}")
         self.standin_sched = standin_sched or self.STANDIN_SCHED
+        # real time: the simulated robot runs inside the hub's process and loop (sim_robot.run_hosted), which
+        # halves the stand-ins' work per frame; lockstep keeps two processes (its handshake uses the sockets'
+        # echoes). $CDPR_ROBOT_IN_HUB=0/1 overrides; a test that kills the robot alone needs two processes.
+        if robot_in_hub is None:
+            env = os.environ.get("CDPR_ROBOT_IN_HUB", "")
+            robot_in_hub = (env != "0") if env in ("0", "1") else not lockstep
+        if robot_in_hub and lockstep:
+            raise ValueError("the robot inside the hub runs in real time only")
+        self.robot_in_hub = bool(robot_in_hub)
         self.rig_path = str(rig_path)
         self.rig = rig
         self.lockstep = lockstep
@@ -65,13 +75,17 @@ class SimRig:
 
     def start_hub(self):
         from sim_bus.hub import start_hub_process
-        specs = []
-        for name, b in self.rig.raw["can"]["buses"].items():
-            spec = f"{b.get('channel', name)}:{int(b.get('bitrate', 1_000_000))}"
-            if b.get("fd"):
-                spec += f":{int(b.get('data_bitrate', 5_000_000))}"
-            specs.append(spec)
-        self.hub = start_hub_process(self.socket, specs, mode="instant" if self.lockstep else "realtime")
+        from sim_bus.sim_robot import rig_bus_specs
+        if self.robot_in_hub:
+            # one process: hub + simulated robot, the robot waiting for robot_start (start_robot)
+            cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket",
+                   self.socket, "--mode", "realtime", "--host-hub", "--status-file", self.status_file]
+            if self.ideal:
+                cmd.append("--ideal")
+            self.hub = start_hub_process(self.socket, argv=cmd, timeout=60.0, stdout=None, stderr=None)
+        else:
+            self.hub = start_hub_process(self.socket, rig_bus_specs(self.rig),
+                                         mode="instant" if self.lockstep else "realtime")
         self._pin(self.hub.pid)
         return self
 
@@ -102,6 +116,8 @@ class SimRig:
             except OSError:
                 pass
         policy = os.environ.get("CDPR_STANDIN_SCHED", self.standin_sched)
+        if policy == "mixed" and self.robot_in_hub:
+            policy = "fifo"         # one process: hub and robot share its scheduling
         if policy == "mixed":
             policy = "fifo" if pid == getattr(self.hub, "pid", None) else "nice"
         if policy == "fifo":
@@ -127,6 +143,14 @@ class SimRig:
         return {"*": {"socket_path": self.socket}}
 
     def start_robot(self, vision_port: int, extra=()):
+        if self.robot_in_hub:
+            if extra:
+                raise ValueError(f"robot options {list(extra)} need the robot in its own process "
+                                 "(robot_in_hub=False)")
+            from sim_bus.control import HubControl
+            with HubControl(self.socket, timeout=10.0) as hc:
+                hc.request("robot_start", vision_port=int(vision_port))
+            return self
         cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket", self.socket,
                "--mode", "lockstep" if self.lockstep else "realtime", "--vision-port", str(vision_port),
                "--status-file", self.status_file, *extra]
@@ -140,8 +164,9 @@ class SimRig:
         """The simulated robot is up when its drives answer; we wait for its status file's ready flag."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if self.robot is not None and self.robot.poll() is not None:
-                raise RuntimeError(f"the simulated robot exited with code {self.robot.returncode} during start-up")
+            proc = self.hub if self.robot_in_hub else self.robot
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(f"the simulated robot exited with code {proc.returncode} during start-up")
             try:
                 st = json.loads(Path(self.status_file).read_text())
                 if st.get("rig"):  # the first status is written once its buses and sockets are open
@@ -188,7 +213,7 @@ class SimRig:
 @contextlib.contextmanager
 def simulated_rig(rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None,
                   standin_sched: str | None = None, before_robot=None, robot_extra=(), vision_port=None,
-                  **runtime_kw):
+                  robot_in_hub: bool | None = None, **runtime_kw):
     """Hub + simulated robot (child processes) + a configured Runtime on them, for tests and benchmarks:
     ``with simulated_rig(path, rig, lockstep=False) as (rt, sim): rt.run(3.0)``. On exit, also on error, the
     runtime is asked to stop, both processes are stopped by PID and the runtime's buses and vision socket closed.
@@ -199,7 +224,10 @@ def simulated_rig(rig_path, rig, *, lockstep: bool, ideal: bool | None = None, w
     from cdpr_rt.runtime.loop import Runtime
 
     runtime_kw.setdefault("log", lambda m: None)
-    sim = SimRig(rig_path, rig, lockstep=lockstep, ideal=ideal, workdir=workdir, standin_sched=standin_sched)
+    if robot_in_hub is None and robot_extra:
+        robot_in_hub = False            # the robot's command-line options need its own process
+    sim = SimRig(rig_path, rig, lockstep=lockstep, ideal=ideal, workdir=workdir, standin_sched=standin_sched,
+                 robot_in_hub=robot_in_hub)
     rt = None
     try:
         sim.start_hub()
