@@ -105,6 +105,8 @@ class SimBus(can.BusABC):
         self.data_bitrate = reply.get("data_bitrate")
         self.fd = bool(reply.get("fd"))
         self.hub_mode = reply.get("mode")
+        # the hub stamps frames with its monotonic clock + this offset (wall clock at its start)
+        self.hub_epoch = reply.get("epoch")
         if reply.get("state") == "bus_off":
             self._state = BusState.ERROR
         self._can_protocol = CanProtocol.CAN_FD if self.fd else CanProtocol.CAN_20

@@ -974,6 +974,7 @@ class Hub:
         ch.clients.append(c)
         self._send(c, pack_json(T_HELLO_REPLY, {
             "ok": True, "version": PROTOCOL_VERSION, "mode": self.mode, "channel": name, "channel_id": ch.cid,
+            "epoch": self._epoch,
             "bitrate": ch.bitrate, "data_bitrate": ch.data_bitrate, "fd": ch.fd,
             "state": "bus_off" if ch.bus_off else "active"}))
 

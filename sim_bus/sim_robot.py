@@ -356,6 +356,7 @@ class SimRobot:
         # SYNC has come for 1.5 periods (controller silent or gone)
         self.step_on_sync = bool(sr.get("step_on_sync", True))
         self._last_sync_step = -math.inf
+        self._epoch = time.time() - time.monotonic()   # frame stamps (wall clock) -> monotonic
 
         # plant, frozen on the fixture at q0 until released
         self.plant = Plant(rig)
@@ -463,6 +464,7 @@ class SimRobot:
         try:
             for name, cfg in self.raw["can"]["buses"].items():
                 if self._hub is not None:
+                    self._epoch = self._hub._epoch
                     bus = self._hub.local_bus(cfg.get("channel", name), name=f"sim_robot:{name}")
                     bus.handler = (lambda frames, _n=name: self._on_batch(_n, frames))
                     self.buses[name] = bus
@@ -479,6 +481,8 @@ class SimRobot:
                 bus = can.Bus(**kw)
                 if kw["interface"] == "socketcan":
                     bus = _SocketcanEchoAware(bus, kw.get("channel"))
+                elif isinstance(getattr(bus, "hub_epoch", None), float):
+                    self._epoch = bus.hub_epoch       # the hub's own offset of its frame stamps
                 self.buses[name] = bus
             for b in set(self.drive_buses) | {self.lc_bus}:
                 if b not in self.buses:
@@ -702,7 +706,7 @@ class SimRobot:
             return False
         is_sync = _is_sync(msg)   # (echoes and error frames have returned above)
         if is_sync and self.step_on_sync and not self.lockstep:
-            self._step_to_wall()
+            self._step_to_sync(msg)
         if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
             self._cmd_seen = True
         out = []            # every drive's answer on this bus, sent together (one datagram on sim_bus)
@@ -929,21 +933,51 @@ class SimRobot:
                 next_status = time.monotonic() + 1.0
 
     # ---- realtime --------------------------------------------------------------------------------------------
-    def _step_to_wall(self) -> None:
-        """Real time, on a drive SYNC: advance the plant to the wall clock (the drives then apply the latched
-        torques and report the state at this instant). The second bus's SYNC of the same cycle, < T/2 later,
-        reuses the step."""
+    def _sync_time(self, msg) -> float:
+        """The monotonic time a SYNC ended on the bus (its receive stamp; sim_bus and socketcan stamp frames on
+        the wall clock), kept between the last SYNC step and now: a stamp from a clock that was stepped or
+        slewed meanwhile must not move the plant backwards or ahead of the wall clock."""
         now = time.monotonic()
-        if now - self._last_sync_step < 0.5 * self.T:
+        ts = getattr(msg, "timestamp", None)
+        if not ts:
+            return now
+        t = ts - self._epoch
+        if t > now or t < self._last_sync_step or t < now - 0.25:
+            return now
+        return t
+
+    def _step_to_sync(self, msg) -> None:
+        """Real time, on a drive SYNC: advance the plant to the SYNC's time with the torques applied until then
+        (the drives then apply the torques latched for this SYNC and report the state at this instant, as a
+        synchronous drive samples and applies on SYNC). The second bus's SYNC of the same cycle, < T/2 later,
+        reuses the step."""
+        at = self._sync_time(msg)
+        if at - self._last_sync_step < 0.5 * self.T:
             return
-        self._last_sync_step = now
+        self._last_sync_step = at
         c0 = time.perf_counter()
-        t_target = now - self.t0_mono
+        t_target = at - self.t0_mono
         if t_target > self.t + EPS:
             self._advance(t_target - self.t)
             self._update_feedback()
             self.counters["sync_steps"] += 1
         self._account_cost(c0)
+
+    def _catch_up_sync(self, bus_name: str, msg) -> None:
+        """A SYNC the robot reached late, with a newer one of the same bus waiting behind it: what the drives
+        do with it physically (the plant advanced to its time, the torques latched for it applied), without the
+        answers (TPDOs, load-cell frames) that would all be stale by now. So the torques of a late stretch reach
+        the plant at the times a drive would have applied them. Skipping these SYNCs altogether (session 4)
+        integrated the whole stretch with the torque from before it: a delay of the actuation by the stretch,
+        which the closed loop does not tolerate beyond ~3 ms (docs/sim_robot.md)."""
+        idx = self.devs_on.get(bus_name)
+        if not idx or not self.step_on_sync or self.lockstep:
+            return
+        self._step_to_sync(msg)
+        for i in idx:
+            d = self.drives[i]
+            if isinstance(d, SimCia402Device) and not self.silent_drive[i]:
+                d._apply_latched()
 
     def _account_cost(self, c0: float, excluded_s: float = 0.0) -> None:
         """Add one round's compute, from perf_counter() value c0 to now less ``excluded_s`` of waiting, to the
@@ -968,6 +1002,7 @@ class SimRobot:
                 for j, msg in enumerate(batch):
                     if j in skip:
                         self.counters["frames_rx"] += 1
+                        self._catch_up_sync(bus_name, msg)
                         continue
                     self._on_frame(bus_name, msg)
                 return

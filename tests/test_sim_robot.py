@@ -510,6 +510,47 @@ def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
     assert r.counters["error_frames"] == err0 + 1
 
 
+def test_late_syncs_reach_the_plant_at_their_own_times_with_their_own_torques(rig):
+    """Three stamped cycles waiting on drives_a (SYNCs 3, 2 and 1 ms ago): the plant is advanced to each SYNC's
+    time with the torque applied until then (the one from before the stretch, then the first and second
+    command), the newest torque is applied at the last SYNC, and only the last SYNC is answered. Integrating the
+    stretch in one step with the old torque (session 4) delayed the actuation by the stretch."""
+    r = _enabled_realtime_robot(rig)
+    bus = r.buses["drives_a"]
+    idx = r.devs_on["drives_a"]
+    nodes = [r.drives[i].node for i in idx]
+    steps = []
+    advance = r._advance
+
+    def spy(duration):
+        steps.append((r.t, duration, r.applied_torque()[idx].copy()))
+        advance(duration)
+    r._advance = spy
+    r._last_sync_step = -1.0
+    r.t = time.monotonic() - r.t0_mono - 0.010          # the plant's last step was 10 ms ago
+    wall0 = time.time()
+    batch = []
+    for raw, ago in ((100, 0.003), (200, 0.002), (300, 0.001)):
+        batch += [_rpdo(n, raw) for n in nodes] + [can.Message(arbitration_id=0x080, is_extended_id=False,
+                                                                data=b"", timestamp=wall0 - ago)]
+    r._on_batch("drives_a", batch)
+    assert r.counters["sync_coalesced"] == 2 and r.counters["sync_steps"] == 3
+    assert len(steps) == 3
+    ends = [t + d for t, d, _ in steps]
+    t_sync = [wall0 - ago - r._epoch - r.t0_mono for ago in (0.003, 0.002, 0.001)]
+    assert np.allclose(ends, t_sync, atol=2e-4)          # each step ends at its SYNC (stamp -> monotonic)
+    assert np.allclose(np.diff(ends), 0.001, atol=1e-6)
+    tau_final = r.applied_torque()[idx]
+    assert np.all(np.abs(tau_final) > 0)
+    assert np.allclose(steps[0][2], 0.0)                               # before the stretch: no torque yet
+    assert np.allclose(steps[1][2], tau_final / 3) and np.allclose(steps[2][2], 2 * tau_final / 3)
+    tpdo1 = [m for m in bus.sent if m.arbitration_id in {0x180 + n for n in nodes}]
+    assert sorted(m.arbitration_id for m in tpdo1) == sorted(0x180 + n for n in nodes)   # answered once
+    # a stamp from the future or older than the last step is not trusted: the wall clock is used
+    assert r._sync_time(can.Message(arbitration_id=0x80, timestamp=time.time() + 5.0)) <= time.monotonic()
+    assert r._sync_time(can.Message(arbitration_id=0x80, timestamp=1.0)) >= r._last_sync_step
+
+
 def test_pdo_mapping_cache_follows_sdo_writes(rig):
     """The compiled TPDO1 layout is rebuilt after the mapping is changed by SDO: statusword only -> 2 bytes."""
     import struct
