@@ -174,10 +174,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
-    from cdpr_rt.rtsched import REALTIME_SLOWDOWN_LIMIT, machine_speed
+    from cdpr_rt.rtsched import machine_speed, slowdown_limit
     speed = machine_speed(0.5)
     print(f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
-          f"{speed['slowdown']}x the reference (the real-time rig needs <= {REALTIME_SLOWDOWN_LIMIT}x)", flush=True)
+          f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)", flush=True)
     floor = None
     if args.floor_duration > 0:
         floor = machine_floor(args.floor_duration)

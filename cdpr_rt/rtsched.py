@@ -103,9 +103,27 @@ def machine_speed(duration: float = 0.3) -> dict:
     return {"fixed_work_median_us": round(med, 1), "slowdown": round(med / FIXED_WORK_REFERENCE_US, 2)}
 
 
+def slowdown_limit() -> float:
+    """REALTIME_SLOWDOWN_LIMIT, or $CDPR_REALTIME_LIMIT where set (a number > 0; to try the real-time rig and
+    its tests on a slower machine on purpose). ValueError naming the variable for anything else."""
+    import os
+    raw = os.environ.get("CDPR_REALTIME_LIMIT", "").strip()
+    if not raw:
+        return REALTIME_SLOWDOWN_LIMIT
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not v > 0 or v == float("inf"):
+        raise ValueError(f"CDPR_REALTIME_LIMIT must be a slowdown factor > 0 (e.g. 3), got {raw!r}")
+    return v
+
+
 def realtime_capable(duration: float = 0.3) -> tuple[bool, str]:
     """(ok, message): can this machine run the real-time simulated rig (hub + simulated robot + controller)?"""
+    limit = slowdown_limit()
     m = machine_speed(duration)
     msg = (f"a fixed workload takes {m['fixed_work_median_us']:.0f} us here (median), {m['slowdown']:.1f}x the "
-           f"{FIXED_WORK_REFERENCE_US:.0f} us of the machines the real-time simulated rig was tuned on")
-    return m["slowdown"] <= REALTIME_SLOWDOWN_LIMIT, msg
+           f"{FIXED_WORK_REFERENCE_US:.0f} us of the machines the real-time simulated rig was tuned on (limit "
+           f"{limit:g}x)")
+    return m["slowdown"] <= limit, msg

@@ -274,7 +274,11 @@ def run_main(args) -> int:
         slow_msg = None
         if sim and not args.lockstep:
             from cdpr_rt.rtsched import realtime_capable
-            ok, msg = realtime_capable(0.2)
+            try:
+                ok, msg = realtime_capable(0.2)
+            except ValueError as exc:          # a bad $CDPR_REALTIME_LIMIT
+                print(f"cdpr-rt run: {exc}", file=sys.stderr)
+                return 2
             if not ok:
                 slow_msg = msg
                 _log(f"warning: this machine looks too slow for the real-time simulated rig ({msg}); expect "

@@ -1,0 +1,43 @@
+"""cdpr_rt/rtsched.py: the machine-speed precondition of the real-time simulated rig (no timing assertions)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from cdpr_rt import rtsched
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_slowdown_limit_default_and_override(monkeypatch):
+    monkeypatch.delenv("CDPR_REALTIME_LIMIT", raising=False)
+    assert rtsched.slowdown_limit() == rtsched.REALTIME_SLOWDOWN_LIMIT
+    monkeypatch.setenv("CDPR_REALTIME_LIMIT", " 3.5 ")
+    assert rtsched.slowdown_limit() == 3.5
+    for bad in ("abc", "0", "-1", "inf", "nan"):
+        monkeypatch.setenv("CDPR_REALTIME_LIMIT", bad)
+        with pytest.raises(ValueError, match="CDPR_REALTIME_LIMIT"):
+            rtsched.slowdown_limit()
+
+
+def test_realtime_capable_compares_the_measured_slowdown_with_the_limit(monkeypatch):
+    m = rtsched.machine_speed(0.05)
+    assert m["fixed_work_median_us"] > 0
+    assert m["slowdown"] == pytest.approx(m["fixed_work_median_us"] / rtsched.FIXED_WORK_REFERENCE_US, abs=0.01)
+    monkeypatch.setenv("CDPR_REALTIME_LIMIT", "1e9")
+    ok, msg = rtsched.realtime_capable(0.05)
+    assert ok and "limit 1e+09x" in msg
+    monkeypatch.setenv("CDPR_REALTIME_LIMIT", "1e-9")
+    ok, msg = rtsched.realtime_capable(0.05)
+    assert not ok and "us here (median)" in msg
+
+
+def test_run_refuses_a_bad_limit_with_a_message_naming_it():
+    env = dict(os.environ, CDPR_REALTIME_LIMIT="fast")
+    r = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", "config/sim_planar4.toml",
+                        "--duration", "1", "--quiet"], cwd=ROOT, env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and "CDPR_REALTIME_LIMIT must be a slowdown factor" in r.stderr, r.stderr
