@@ -19,7 +19,7 @@ from .control import HubControl, default_socket_path
 from .wire import (
     CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
     CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR, HDR, HDR_SIZE, MAX_BATCH, MAX_DATAGRAM,
-    T_FRAME, T_FRAMES, T_HELLO, T_HELLO_REPLY, pack_json, unpack_json,
+    T_FRAME, T_FRAMES, T_HELLO, T_HELLO_REPLY, message_fields, pack_json, unpack_json,
 )
 
 __all__ = ["SimBus"]
@@ -116,27 +116,9 @@ class SimBus(can.BusABC):
     # ----------------------------------------------------------------- send
     def _record(self, msg: Message) -> bytes:
         """One FRAME datagram (wire.py) for ``msg``."""
-        flags = 0
-        if msg.is_extended_id:
-            flags |= F_EXT
-        if msg.is_error_frame:
-            flags |= F_ERR
-        data = bytes(msg.data) if msg.data else b""
-        if msg.is_fd:
-            if not self.fd:
-                raise CanOperationError(f"sim_bus: channel {self.channel!r} is not CAN FD")
-            flags |= F_FD
-            if msg.bitrate_switch:
-                flags |= F_BRS
-            if msg.error_state_indicator:
-                flags |= F_ESI
-            dlc = len(data)
-        elif msg.is_remote_frame:
-            flags |= F_RTR
-            dlc = msg.dlc
-            data = b""
-        else:
-            dlc = len(data)
+        if msg.is_fd and not self.fd:
+            raise CanOperationError(f"sim_bus: channel {self.channel!r} is not CAN FD")
+        flags, dlc, data = message_fields(msg)
         return _pack(T_FRAME, flags, self._cid, msg.arbitration_id, msg.timestamp or 0.0, dlc) + data
 
     def _check_sendable(self) -> None:

@@ -31,7 +31,7 @@ from .wire import (
     CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD,
     F_KNOWN, F_RTR, HDR, HDR_SIZE, MAX_BATCH, MAX_DATAGRAM, MAX_FRAME_SIZE, T_CMD, T_FRAME, T_FRAMES, T_HELLO,
     T_HELLO_REPLY, T_REPLY,
-    pack_json, unpack_json,
+    message_fields, pack_json, unpack_json,
 )
 
 __all__ = ["Hub", "LocalBus", "LocalFrame", "start_hub_process", "stop_hub_process", "parse_bus_spec", "main"]
@@ -675,28 +675,16 @@ class Hub:
     def _take_local(self, c: _Client, msg, now: float) -> None:
         """Queue python-can message ``msg`` of local client c (LocalBus.send): the checks of _take_frame."""
         ch = c.channel
-        data = bytes(msg.data) if msg.data else b""
-        flags = F_EXT if msg.is_extended_id else 0
+        flags, dlc, data = message_fields(msg)
         aid = msg.arbitration_id
-        if msg.is_error_frame:
-            flags |= F_ERR
-            dlc = len(data)
-        elif msg.is_fd:
-            flags |= F_FD | (F_BRS if msg.bitrate_switch else 0) | (F_ESI if msg.error_state_indicator else 0)
-            dlc = len(data)
+        if flags & F_FD and not flags & F_ERR:
             if dlc not in _FD_LENGTHS:
                 raise ValueError(f"CAN FD frame of {dlc} bytes (valid: {sorted(_FD_LENGTHS)})")
             if not ch.fd:
                 ch.rejected += 1
                 raise ValueError(f"sim_bus: channel {ch.name!r} is not CAN FD")
-        elif msg.is_remote_frame:
-            flags |= F_RTR
-            dlc = msg.dlc
-            data = b""
-        else:
-            dlc = len(data)
-            if dlc > 8:
-                raise ValueError(f"classic CAN frame of {dlc} bytes")
+        elif dlc > 8:
+            raise ValueError(f"classic CAN frame of {dlc} bytes")
         if not 0 <= aid <= (0x1FFFFFFF if flags & F_EXT else 0x7FF):
             raise ValueError(f"arbitration id 0x{aid:X} out of range")
         if ch.bus_off:

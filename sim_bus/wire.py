@@ -72,6 +72,20 @@ CAN_ERR_PROT_FORM = 0x02
 CAN_ERR_PROT_STUFF = 0x04
 
 
+def message_fields(msg) -> tuple[int, int, bytes]:
+    """(flags, dlc, payload) of a python-can Message as a FRAME carries them: remote frames keep their requested
+    dlc and no payload, every other frame's dlc is its payload length."""
+    flags = F_EXT if msg.is_extended_id else 0
+    if msg.is_error_frame:
+        flags |= F_ERR
+    data = bytes(msg.data) if msg.data else b""
+    if msg.is_fd:
+        flags |= F_FD | (F_BRS if msg.bitrate_switch else 0) | (F_ESI if msg.error_state_indicator else 0)
+    elif msg.is_remote_frame:
+        return flags | F_RTR, msg.dlc, b""
+    return flags, len(data), data
+
+
 def pack_json(kind: int, obj: dict) -> bytes:
     return bytes((kind,)) + json.dumps(obj, separators=(",", ":")).encode()
 

@@ -375,6 +375,33 @@ def test_lockstep_odrive(rig, hub):
         ctl.close()
 
 
+def _exercise_realtime_robot(ctl, simctl) -> dict:
+    """A real-time robot through the real drivers: blocking set-up + enable, then 0.3 s of torque commands and
+    load-cell SYNCs; the frozen plant reports tau_m / r_p on every cell, vision poses arrive on the monotonic
+    clock. Returns the robot's status."""
+    simctl.wait_ready(10.0)
+    ctl.drives.setup(ctl.buses, timeout=WAIT)
+    ctl.drives.enable(ctl.buses, timeout=WAIT)
+    assert ctl.drives.enabled.all()
+    ctl.t = time.monotonic()
+    n0 = ctl.lc.counters["rx"]
+    end = time.monotonic() + 0.3
+    sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
+    while time.monotonic() < end:
+        ctl.drives.send(ctl.buses, np.full(4, 0.2))
+        ctl.buses["sensors"].send(sync)   # the rig's amplifier is SYNC-triggered ([can.loadcells] trigger)
+        time.sleep(0.002)
+        ctl.t = time.monotonic()
+        ctl.router.drain(ctl.t)
+        ctl.drain_vision()
+    assert ctl.lc.counters["rx"] - n0 > 50
+    assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
+    assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
+    st = simctl.status()
+    assert st["frozen"] and st["counters"]["rounds"] > 50
+    return st
+
+
 def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
     """The CLI entry as a process, realtime mode: blocking set-up + enable, feedback, load cells at 1 kHz,
     vision on the monotonic clock; SIGTERM writes the status file and exits 0."""
@@ -386,26 +413,7 @@ def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         with SimRobotControl(hub) as simctl:
-            simctl.wait_ready(10.0)
-            ctl.drives.setup(ctl.buses, timeout=WAIT)
-            ctl.drives.enable(ctl.buses, timeout=WAIT)
-            assert ctl.drives.enabled.all()
-            ctl.t = time.monotonic()
-            n0 = ctl.lc.counters["rx"]
-            end = time.monotonic() + 0.3
-            sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
-            while time.monotonic() < end:
-                ctl.drives.send(ctl.buses, np.full(4, 0.2))
-                ctl.buses["sensors"].send(sync)   # the rig's amplifier is SYNC-triggered ([can.loadcells] trigger)
-                time.sleep(0.002)
-                ctl.t = time.monotonic()
-                ctl.router.drain(ctl.t)
-                ctl.drain_vision()
-            assert ctl.lc.counters["rx"] - n0 > 50
-            assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
-            assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
-            st = simctl.status()
-            assert st["frozen"] and st["counters"]["rounds"] > 50
+            _exercise_realtime_robot(ctl, simctl)
     finally:
         ctl.close()
         if proc.poll() is None:
@@ -605,25 +613,8 @@ def test_robot_inside_the_hub_process_serves_the_same_protocols(rig, tmp_path):
             with pytest.raises(HubError, match="already running"):
                 hc.request("robot_start", vision_port=ctl.vision_port)
         with SimRobotControl(path) as simctl:
-            simctl.wait_ready(10.0)
-            ctl.drives.setup(ctl.buses, timeout=WAIT)
-            ctl.drives.enable(ctl.buses, timeout=WAIT)
-            assert ctl.drives.enabled.all()
-            n0 = ctl.lc.counters["rx"]
-            end = time.monotonic() + 0.3
-            sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
-            while time.monotonic() < end:
-                ctl.drives.send(ctl.buses, np.full(4, 0.2))
-                ctl.buses["sensors"].send(sync)
-                time.sleep(0.002)
-                ctl.t = time.monotonic()
-                ctl.router.drain(ctl.t)
-                ctl.drain_vision()
-            assert ctl.lc.counters["rx"] - n0 > 50
-            assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
-            assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
-            st = simctl.status()
-            assert st["frozen"] and st["counters"]["rounds"] > 50 and st["counters"]["frames_rx"] > 100
+            st = _exercise_realtime_robot(ctl, simctl)
+            assert st["counters"]["frames_rx"] > 100
             simctl.stop()
         assert proc.wait(10) == 0
     finally:
