@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -235,9 +236,11 @@ def test_bad_can_or_safety_config_is_refused_naming_the_key(mutate, msg):
 def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machine):
     """`cdpr-rt run --json` end to end, as README's main job (shortened)."""
     proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "2",
-                           "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path)],
+                           "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path),
+                           "--realtime"],
                           capture_output=True, text=True, timeout=180, cwd=ROOT, stdin=subprocess.DEVNULL)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads((tmp_path / "result.json").read_text())["mode"] == "realtime"
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(last) == {"rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us",
                          "bus_load", "faults"}
@@ -293,6 +296,28 @@ def test_main_job_command_in_lockstep_runs_everywhere(tmp_path):
     assert last["cycles"] > 1500
     assert 0 < last["tau_min"] < last["tau_max"] <= 150.0
     assert (tmp_path / "run_xy_path.png").exists() and (tmp_path / "result.json").exists()
+
+
+def test_main_job_on_a_machine_too_slow_for_real_time_runs_in_lockstep_and_says_so(tmp_path):
+    """The README main job where the machine is measured too slow for the real-time simulated rig (forced here
+    with CDPR_REALTIME_LIMIT): the same rig in lockstep, a warning before and the mode in the summary and in
+    result.json; the JSON line keeps its keys."""
+    env = dict(os.environ, CDPR_REALTIME_LIMIT="1e-6")
+    proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "1",
+                           "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT, stdin=subprocess.DEVNULL, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "too slow for the real-time simulated rig" in proc.stderr and "LOCKSTEP instead" in proc.stderr
+    assert "mode lockstep (machine too slow" in proc.stderr
+    res = json.loads((tmp_path / "result.json").read_text())
+    assert res["mode"] == "lockstep" and "limit 1e-06x" in res["lockstep_because"]
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert last["faults"] == [] and last["deadline_miss_ratio"] == 0.0 and last["cycles"] > 1000
+    assert set(last) == {"rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us",
+                         "bus_load", "faults"}
+    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--realtime"],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert p.returncode == 2 and "not allowed with argument" in p.stderr
 
 
 def test_bad_cli_arguments_give_clear_errors():

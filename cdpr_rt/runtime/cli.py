@@ -11,8 +11,12 @@ def register(sub):
     p.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (default config/sim_planar4.toml)")
     p.add_argument("--duration", type=float, default=None, help="seconds of trajectory (default: the rig's, 30)")
     p.add_argument("--json", action="store_true", help="end with one JSON line of results")
-    p.add_argument("--lockstep", action="store_true",
-                   help="the simulated robot advances one period per controller cycle (deterministic)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true",
+                      help="the simulated robot advances one period per controller cycle (deterministic)")
+    mode.add_argument("--realtime", action="store_true",
+                      help="the simulated rig in real time even on a machine measured too slow for it (by "
+                           "default such a machine runs it in lockstep, with a warning)")
     p.add_argument("--ideal", action="store_true", help="simulated sensors without noise, latency or offsets")
     sim = p.add_mutually_exclusive_group()
     sim.add_argument("--sim", dest="sim", action="store_true", default=None,

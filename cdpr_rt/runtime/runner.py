@@ -272,7 +272,9 @@ def run_main(args) -> int:
     try:
         overrides = {}
         slow_msg = None
-        if sim and not args.lockstep:
+        lockstep = bool(args.lockstep)
+        fallback = None
+        if sim and not lockstep:
             from cdpr_rt.rtsched import realtime_capable
             try:
                 ok, msg = realtime_capable(0.2)
@@ -281,13 +283,24 @@ def run_main(args) -> int:
                 return 2
             if not ok:
                 slow_msg = msg
-                _log(f"warning: this machine looks too slow for the real-time simulated rig ({msg}); expect "
-                     f"sensor timeouts or slack cables. --lockstep runs the same rig without wall-clock timing")
+                if getattr(args, "realtime", False):
+                    _log(f"warning: this machine looks too slow for the real-time simulated rig ({msg}); expect "
+                         f"sensor timeouts or slack cables (--realtime given; without it the simulated rig "
+                         f"would run in lockstep)")
+                else:
+                    # the stand-ins would lag the controller by more than its delay margin and turn their own
+                    # lag into slack cables (docs/realtime.md, "Session 5"): run the same rig without wall-clock
+                    # timing, and say so
+                    lockstep, fallback = True, msg
+                    _log(f"this machine is too slow for the real-time simulated rig ({msg}): running it in "
+                         f"LOCKSTEP instead (the simulated robot advances one period per controller cycle: tracking "
+                         f"and tensions are the rig's, the timing figures are not real-time figures). --realtime "
+                         f"forces real time")
         if sim:
-            simrig = SimRig(args.rig, rig, lockstep=args.lockstep, ideal=args.ideal).start_hub()
+            simrig = SimRig(args.rig, rig, lockstep=lockstep, ideal=args.ideal).start_hub()
             overrides = simrig.bus_overrides()
             _log(f"virtual CAN hub up ({simrig.socket}), {len(rig.raw['can']['buses'])} buses")
-        rt = Runtime(rig, lockstep=args.lockstep, bus_overrides=overrides,
+        rt = Runtime(rig, lockstep=lockstep, bus_overrides=overrides,
                      status=None if args.quiet else status_line)
         try:
             rt.configure()
@@ -312,6 +325,9 @@ def run_main(args) -> int:
             result["bus_load"] = {b: round(v.load, 4) for b, v in rt.budget.items()}
         if tele is not None:
             result["telemetry"] = tele.counters() if hasattr(tele, "counters") else {}
+        result["mode"] = "lockstep" if lockstep else "realtime"
+        if fallback:
+            result["lockstep_because"] = f"machine too slow for the real-time simulated rig: {fallback}"
     except RigError as exc:
         print(f"\ncdpr-rt run: {exc}", file=sys.stderr)
         return 1
@@ -329,7 +345,7 @@ def run_main(args) -> int:
         if simrig is not None:
             simrig.stop()
     _summary(result)
-    if sim and not args.lockstep and result["faults"]:
+    if sim and not lockstep and result["faults"]:
         robot = (result.get("sim_robot") or {}).get("counters", {})
         behind = robot.get("sync_coalesced", 0)
         if slow_msg or behind:
@@ -375,6 +391,9 @@ def _summary(r):
         "bus load: " + ", ".join(f"{k} {v * 100:.1f} %" for k, v in r.get("bus_load", {}).items() if v is not None),
         "faults: " + ("none" if not r["faults"] else "; ".join(f"{x['trigger']}: {x['reason']}" for x in r["faults"])),
     ]
+    if r.get("mode"):
+        lines.insert(0, f"mode {r['mode']}" + (f" ({r['lockstep_because']}; --realtime forces real time)"
+                                                if r.get("lockstep_because") else ""))
     print("summary:\n  " + "\n  ".join(lines), file=sys.stderr, flush=True)
 
 
