@@ -1199,6 +1199,9 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
         hub.bind()
         if robot.vision_port or robot._zenoh_wanted:
             start()
+        else:
+            log.info("sim_bus hub at %s (channels %s) with the simulated robot inside; the robot starts on the hub "
+                     "command robot_start", socket_path, ", ".join(sorted(hub.channels)))
         if on_serving is not None:
             on_serving(hub)
         hub.serve_forever()
