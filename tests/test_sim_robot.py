@@ -631,3 +631,51 @@ def test_host_hub_needs_real_time(tmp_path):
                         str(tmp_path / "h.sock"), "--mode", "lockstep", "--host-hub"],
                        cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--host-hub needs --mode realtime" in r.stderr
+
+
+def test_odrive_robot_inside_a_hub_thread(rig, tmp_path):
+    """run_hosted (hub + robot, one loop) with the ODrive CANSimple drives, in a thread of the test: set-up,
+    enable, torques and load cells through the real drivers, then a stop command ends the loop."""
+    raw = copy.deepcopy(rig.raw)
+    raw["can"]["drives"]["protocol"] = "odrive"
+    raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
+    from cdpr_rt.config import parse_rig
+    from sim_bus.sim_robot import run_hosted
+    orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
+    path = str(tmp_path / "hub.sock")
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    udp.bind(("127.0.0.1", 0))
+    port = udp.getsockname()[1]
+    udp.close()
+    served, box = threading.Event(), {}
+
+    def serve():
+        try:
+            box["status"] = run_hosted(orig, socket_path=path, vision_port=port, ideal=True,
+                                       on_serving=lambda h: (box.__setitem__("hub", h), served.set()))
+        except BaseException as exc:  # noqa: BLE001 - reported to the test
+            box["error"] = exc
+            served.set()
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    ctl = None
+    try:
+        assert served.wait(30) and "error" not in box, box.get("error")
+        ctl = MiniController(raw, path)
+        ctl.udp.close()                                  # the robot sends its poses to `port` (chosen above)
+        ctl.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        ctl.udp.bind(("127.0.0.1", port))
+        ctl.udp.setblocking(False)
+        with SimRobotControl(path) as simctl:
+            st = _exercise_realtime_robot(ctl, simctl)
+            assert st["protocol"] == "odrive"
+            simctl.stop()
+        th.join(10)
+        assert not th.is_alive() and "error" not in box, box.get("error")
+        assert box["status"]["counters"]["frames_rx"] > 100
+    finally:
+        if ctl is not None:
+            ctl.close()
+        if th.is_alive() and "hub" in box:
+            box["hub"].stop()
+            th.join(10)
