@@ -687,19 +687,10 @@ class Hub:
             raise ValueError(f"classic CAN frame of {dlc} bytes")
         if not 0 <= aid <= (0x1FFFFFFF if flags & F_EXT else 0x7FF):
             raise ValueError(f"arbitration id 0x{aid:X} out of range")
-        if ch.bus_off:
-            ch.rejected += 1
-            return
-        self._touched.add(ch)
-        if flags & F_ERR:
-            ch.err_q.append((now, aid, data, c))
-            return
-        if len(c.txq) >= self.tx_queue_len:
+        if not ch.bus_off and not flags & F_ERR and len(c.txq) >= self.tx_queue_len:
             raise BufferError("TX queue full")
-        if not c.txq:
-            ch.pending.append(c)
-        c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
-                      flags, aid, dlc, data))
+        if self._enqueue(c, ch, flags, aid, dlc, data, now):
+            self._touched.add(ch)
 
     def _drop_local(self, c: _Client) -> None:
         ch = c.channel
@@ -902,21 +893,28 @@ class Hub:
         if not ok:
             self._bad(c)
             return 0
-        if ch.bus_off:
-            ch.rejected += 1
+        if not self._enqueue(c, ch, flags, aid, dlc, data, now):
             return 0
-        if flags & F_ERR:
-            ch.err_q.append((now, aid, data, c))
-            return 1
-        if not c.txq:
-            ch.pending.append(c)
-        c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
-                      flags, aid, dlc, data))
-        if len(c.txq) >= self.tx_queue_len:
+        if not flags & F_ERR and len(c.txq) >= self.tx_queue_len:
             c.throttled = True
             self._rlist_dirty = True
             return 2
         return 1
+
+    def _enqueue(self, c: _Client, ch, flags: int, aid: int, dlc: int, data: bytes, now: float) -> bool:
+        """Queue a validated frame of client c (socket or local): an error frame on the channel's error queue, any
+        other frame on c's TX queue to arbitrate. False when the channel is bus-off (refused, counted)."""
+        if ch.bus_off:
+            ch.rejected += 1
+            return False
+        if flags & F_ERR:
+            ch.err_q.append((now, aid, data, c))
+            return True
+        if not c.txq:
+            ch.pending.append(c)
+        c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
+                      flags, aid, dlc, data))
+        return True
 
     def _hello(self, c: _Client, d: bytes, now: float):
         try:

@@ -78,11 +78,8 @@ class SimRig:
         from sim_bus.sim_robot import rig_bus_specs
         if self.robot_in_hub:
             # one process: hub + simulated robot, the robot waiting for robot_start (start_robot)
-            cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket",
-                   self.socket, "--mode", "realtime", "--host-hub", "--status-file", self.status_file]
-            if self.ideal:
-                cmd.append("--ideal")
-            self.hub = start_hub_process(self.socket, argv=cmd, timeout=60.0, stdout=None, stderr=None)
+            self.hub = start_hub_process(self.socket, argv=self._robot_cmd("--host-hub"), timeout=60.0,
+                                         stdout=None, stderr=None)
         else:
             self.hub = start_hub_process(self.socket, rig_bus_specs(self.rig),
                                          mode="instant" if self.lockstep else "realtime")
@@ -142,6 +139,14 @@ class SimRig:
     def bus_overrides(self) -> dict:
         return {"*": {"socket_path": self.socket}}
 
+    def _robot_cmd(self, *args) -> list[str]:
+        """`cdpr-rt sim-robot` for this rig, its hub socket, mode and status file, plus ``args``."""
+        cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket", self.socket,
+               "--mode", "lockstep" if self.lockstep else "realtime", "--status-file", self.status_file, *args]
+        if self.ideal:
+            cmd.append("--ideal")
+        return cmd
+
     def start_robot(self, vision_port: int, extra=()):
         if self.robot_in_hub:
             if extra:
@@ -151,12 +156,8 @@ class SimRig:
             with HubControl(self.socket, timeout=10.0) as hc:
                 hc.request("robot_start", vision_port=int(vision_port))
             return self
-        cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket", self.socket,
-               "--mode", "lockstep" if self.lockstep else "realtime", "--vision-port", str(vision_port),
-               "--status-file", self.status_file, *extra]
-        if self.ideal:
-            cmd.append("--ideal")
-        self.robot = subprocess.Popen(cmd, stdin=subprocess.DEVNULL)
+        self.robot = subprocess.Popen(self._robot_cmd("--vision-port", str(vision_port), *extra),
+                                      stdin=subprocess.DEVNULL)
         self._pin(self.robot.pid)
         return self
 
