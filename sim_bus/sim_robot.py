@@ -1112,15 +1112,20 @@ class SimRobot:
             else:
                 self._run_realtime(duration, stop_event, status_file)
         finally:
-            st = self.status()
-            if status_file:
-                try:
-                    self.write_status(status_file)
-                except OSError as exc:
-                    log.error("cannot write the status file %s: %s", status_file, exc)
-            log.info("stopped: %d rounds (%d run), t=%.4f s, released_at=%s, q=%s, cycle cost mean %.0f us",
-                     st["counters"]["rounds"], st["counters"]["run_rounds"], st["t"], st["released_at"],
-                     np.round(st["q"], 5).tolist(), st["cycle_cost_us"]["mean"] or 0.0)
+            st = self._finish(status_file)
+        return st
+
+    def _finish(self, status_file) -> dict:
+        """End of a run: the final status, written to ``status_file`` (if any) and summarised in the log."""
+        st = self.status()
+        if status_file:
+            try:
+                self.write_status(status_file)
+            except OSError as exc:
+                log.error("cannot write the status file %s: %s", status_file, exc)
+        log.info("stopped: %d rounds (%d run), t=%.4f s, released_at=%s, q=%s, cycle cost mean %.0f us",
+                 st["counters"]["rounds"], st["counters"]["run_rounds"], st["t"], st["released_at"],
+                 np.round(st["q"], 5).tolist(), st["cycle_cost_us"]["mean"] or 0.0)
         return st
 
 
@@ -1206,17 +1211,9 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
             on_serving(hub)
         hub.serve_forever()
     finally:
-        st = robot.status()
-        if status_file and state["started"]:
-            try:
-                robot.write_status(status_file)
-            except OSError as exc:
-                log.error("cannot write the status file %s: %s", status_file, exc)
+        st = robot._finish(status_file) if state["started"] else robot.status()
         robot.close()
         hub.stop()
-        if state["started"]:
-            log.info("stopped: %d rounds, t=%.4f s, released_at=%s, cycle cost mean %.0f us",
-                     st["counters"]["rounds"], st["t"], st["released_at"], st["cycle_cost_us"]["mean"] or 0.0)
     return st
 
 

@@ -485,14 +485,19 @@ SYNC = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
 
 
 def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
-    """Three cycles waiting on drives_a (RPDOs + SYNC each): one plant step, one TPDO per drive, the newest
-    torques applied, two SYNCs counted as coalesced; one cycle alone is handled as before."""
+    """Three cycles waiting on drives_a (RPDOs + SYNC each, the SYNCs stamped at one instant): one plant step,
+    one TPDO per drive, the newest torques applied, two SYNCs counted as coalesced; one cycle alone is handled
+    as before. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the older
+    ones could step the plant too; SYNCs stamped 1 ms apart are the next test.)"""
     r = _enabled_realtime_robot(rig)
     bus = r.buses["drives_a"]
     nodes = [r.drives[i].node for i in r.devs_on["drives_a"]]
+    time.sleep(0.002)                 # the SYNCs come after the robot's t = 0
+    stamp = time.time()
     batch = []
     for raw in (100, 200, 300):
-        batch += [_rpdo(n, raw) for n in nodes] + [SYNC]
+        batch += [_rpdo(n, raw) for n in nodes] + [can.Message(arbitration_id=0x080, is_extended_id=False,
+                                                               data=b"", timestamp=stamp)]
     steps0 = r.counters["sync_steps"]
     r._last_sync_step = -1.0
     time.sleep(0.002)
