@@ -130,6 +130,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
             "cycles": res["cycles"], "faults": res["faults"], "rms_e_10_30": res["rms_e_10_30"],
             "phases": res.get("phases"), "sync_lead_us": res.get("sync_lead_us"),
             "loadcell_rtt_median_us": res.get("loadcell_rtt_median_us"),
+            "ready_median_us": res.get("ready_median_us"),
             "sim_robot": {k: sim_counters.get(k) for k in ("sync_coalesced", "overruns", "frames_rx")}}
 
 
@@ -152,7 +153,8 @@ def show(name, r):
           + (f"  FAULTS {r['faults']}" if r["faults"] else ""), flush=True)
     sr = r.get("sim_robot") or {}
     print(f"{'':22s} load-cell SYNC lead {r.get('sync_lead_us')} us (measured round trip median "
-          f"{r.get('loadcell_rtt_median_us')} us); simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
+          f"{r.get('loadcell_rtt_median_us')} us, cycle ready for it {r.get('ready_median_us')} us after its "
+          f"deadline); simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
           f"skipped, {sr.get('overruns')} late rounds", flush=True)
     if r.get("phases"):
         print(f"{'':22s} phases median/p99/max us: " + ", ".join(

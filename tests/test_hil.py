@@ -254,8 +254,9 @@ def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machi
 
 def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
     """The SYNC lead of "auto" phasing: the round trip is the answer's stamp minus the SYNC's send time, taken
-    from the first load-cell frame after each SYNC only (a second frame, or one with no SYNC outstanding, is not
-    a round trip); the median needs 16 of them."""
+    from the first load-cell frame stamped after each SYNC only (a second frame, one with no SYNC outstanding,
+    or a late answer to an earlier SYNC still queued when this one went out, is not a round trip and not an
+    answer); the median needs 16 of them."""
     from cdpr_rt.runtime import loop as loopmod
 
     class Inner:
@@ -270,14 +271,18 @@ def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
     msg = can.Message(arbitration_id=0x50, data=bytes(8))
     rtts = [200e-6 + 10e-6 * k for k in range(21)]            # 200..400 us, median 300 us
     for k, rtt in enumerate(rtts):
-        st.sync_wall, st.sync_frames = now + k * 1e-3, st.frames
+        st.sync_wall = now + k * 1e-3
+        msg.timestamp = st.sync_wall - 300e-6                 # stamped before the SYNC: a late earlier answer
+        assert st.handle("sensors", msg, 0.0)
+        assert st.answers == k and st.sync_wall
         msg.timestamp = st.sync_wall + rtt
         assert st.handle("sensors", msg, 0.0)
+        assert st.answers == k + 1
         msg.timestamp += 50e-6                                # a second frame: no round trip
         st.handle("sensors", msg, 0.0)
         if k == 14:
             assert st.rtt_median() is None                    # 15 measured
-    assert st.rtt_n == 21 and st.frames == 42
+    assert st.rtt_n == 21 and st.frames == 63 and st.answers == 21
     assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)   # wall-clock doubles: ~0.2 us resolution
     assert st.stamp == pytest.approx(now + 20e-3 + 400e-6 + 50e-6, abs=1e-6)
 

@@ -67,6 +67,14 @@ class Controller:
     def step(self, t: float, q, qdot, tau_meas, omega, dt: float, J_ready: bool = False) -> np.ndarray:
         """One control step. ``J_ready``: the caller has already put the structure matrix at this q in self.J
         (the loop does, for the encoder velocity), so it is not computed twice."""
+        self.prepare(t, q, qdot, dt, J_ready)
+        return self.finish(tau_meas, omega, dt)
+
+    def prepare(self, t: float, q, qdot, dt: float, J_ready: bool = False) -> np.ndarray:
+        """The part of a step that needs no tension measurement: trajectory, outer loop, structure matrix and
+        tension distribution. Returns the desired tensions tau_d (internal array). The real-time loop runs it
+        before the load-cell answer arrives, so that only :meth:`finish` lies between that frame and the torque
+        command (the sensor-to-command latency). ``prepare`` then ``finish`` is exactly ``step``."""
         self.trajectory.sample(t, self.qd, self.qd_dot, self.qd_ddot)
         tau0 = self.outer.step(q, qdot, self.qd, self.qd_dot, self.qd_ddot, dt)
         if not J_ready:
@@ -75,7 +83,12 @@ class Controller:
         self.tension = res
         tau_d = self.tau_d
         tau_d[:] = res.tau
-        tm = self.inner.step(tau_meas, tau_d, omega, dt)  # clamped to the drive limit by the inner loop
+        return tau_d
+
+    def finish(self, tau_meas, omega, dt: float) -> np.ndarray:
+        """The inner loop on the measured tensions and winch speeds, towards the tau_d of the last
+        :meth:`prepare`: the motor torques, clamped to the drive limit (internal array)."""
+        tm = self.inner.step(tau_meas, self.tau_d, omega, dt)  # clamped to the drive limit by the inner loop
         self.n_saturated = self.inner.n_saturated
         self.tau_m = tm
         return tm

@@ -60,8 +60,10 @@ class HoldTrajectory:
 class _Stamped:
     """Wraps the load-cell consumer to count frames and keep the time the newest one reached this process
     (wall clock, as python-can timestamps): the start of the sensor-to-command latency. With a SYNC-triggered
-    amplifier it also measures the SYNC -> answer round trip (the first frame after each SYNC), which sets how
-    far ahead of the cycle the loop sends the next SYNC (``[can.loadcells] sync_lead = "auto"``)."""
+    amplifier it also counts the answers to SYNCs (``answers``: the first frame *stamped after* each SYNC; a
+    frame still queued from before the SYNC is a late answer to an earlier one, not this SYNC's) and measures
+    their round trips, which set how far ahead of the cycle the loop sends the next SYNC
+    (``[can.loadcells] sync_lead = "auto"``)."""
 
     RTT_N = 256
 
@@ -70,7 +72,7 @@ class _Stamped:
         self.stamp = 0.0
         self.frames = 0
         self.sync_wall = 0.0        # when the last SYNC was sent (wall clock), 0: none outstanding
-        self.sync_frames = 0        # self.frames at that moment
+        self.answers = 0            # SYNCs answered (a frame stamped after the SYNC arrived)
         self.rtt = np.full(self.RTT_N, np.nan)
         self.rtt_n = 0
 
@@ -85,12 +87,13 @@ class _Stamped:
             now = _wall()
             ts = msg.timestamp
             self.stamp = ts = ts if 0.0 < now - ts < 1.0 else now
-            if self.sync_wall and self.frames == self.sync_frames:
+            if self.sync_wall and ts >= self.sync_wall:
                 rtt = ts - self.sync_wall
-                if 0.0 < rtt < 0.1:
+                if rtt < 0.1:
                     self.rtt[self.rtt_n % self.RTT_N] = rtt
                     self.rtt_n += 1
                 self.sync_wall = 0.0
+                self.answers += 1
             self.frames += 1
         return ok
 
@@ -313,6 +316,11 @@ class Runtime:
         self.sync_lead_auto = lead == "auto"
         self.sync_lead = 0.5 * self.T if self.sync_lead_auto else min(float(lead), 0.95 * self.T)
         self.sensor_wait_timeouts = 0  # cycles that ran on the previous tensions (the SYNC answer came late)
+        # per cycle: seconds from the deadline to the point where the cycle waits for the load-cell answer
+        # (wake-up lateness + drain + estimation + the tension-independent part of the law); "auto" lead =
+        # median round trip - median of this, so that the answer arrives when the cycle is ready for it
+        self._ready = np.full(256, np.nan)
+        self._ready_n = 0
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
             import can
@@ -495,21 +503,13 @@ class Runtime:
                     next_deadline += skipped * T
                     self._k += skipped
                 next_deadline += T
-                if self._sensor_sync is not None:
-                    # this cycle's SYNC went out `sync_lead` before the deadline at the end of the previous
-                    # cycle (or goes now); wait for its answer until sensor_wait T past the deadline. (An answer
-                    # that comes later is used by the next cycle: its sensor-to-command time shows the age.)
-                    if sync_seen is None:
-                        sync_seen = self._send_sensor_sync()
-                    w0 = clock()
-                    budget = next_deadline - T + self.sensor_wait * T - time.monotonic()
-                    if self._lc.frames == sync_seen and (budget <= 0 or
-                                                         not self._wait_loadcells(sync_seen, budget)):
-                        self.sensor_wait_timeouts += 1
-                    wait_us = (clock() - w0) * 1e6
-                    sync_seen = None
+                if self._sensor_sync is not None and sync_seen is None:
+                    # this cycle's SYNC normally went out `sync_lead` before the deadline at the end of the
+                    # previous cycle; with no lead (or on the first cycle) it goes now. Its answer is waited for
+                    # below, after the part of the cycle that needs no tensions.
+                    sync_seen = self._send_sensor_sync()
             c0 = clock()
-            c1 = c2 = c3 = c0
+            c1 = c2 = c3 = cw = c0
             t = self.now()
             if t_first is None:
                 t_first = t
@@ -517,15 +517,11 @@ class Runtime:
                 # ---- 2.-3. sensors -------------------------------------------------------------------------
                 router.drain(t)
                 c1 = clock()
-                if self._lc.frames == lc_frames_seen and self._k > 0:
-                    self.loadcell_stale += 1
-                lc_frames_seen = self._lc.frames
                 if self.vision_poller is not None:
                     self.vision_poller.poll(t)
                 p = self.mailbox.take()
                 if p is not None:
                     est.update(p.capture_time, p.pose)
-                tau_meas = lc.tension
                 omega = drives.omega
                 j_ready = False        # ctrl.J holds J at this cycle's q
                 if est.initialised:
@@ -539,8 +535,41 @@ class Runtime:
                         j_ready = True
                     else:
                         qdot[:] = qde
-                # ---- 4.-6. command by state ----------------------------------------------------------------
+                # ---- 4.-5. the part of the law that needs no tension: trajectory, outer loop, distribution --
                 state = sup.state
+                if state == State.RUNNING:
+                    if self.commands is not None:
+                        cmd = self.commands.poll()
+                        if cmd is not None and self._handle_command(cmd, t, q):
+                            # the trajectory starts now; the loops keep the state they built while holding
+                            # (a reset would re-seed RISE's e_tau(0) and theta_hat mid-run: a torque step)
+                            run_t0 = t
+                    tr = t - run_t0
+                    ctrl.prepare(tr, q, qdot, T, J_ready=j_ready)
+                elif state == State.STOPPING and stop_phase == "hold":
+                    ctrl.prepare(t - run_t0, q, qdot, T, J_ready=j_ready)
+                # ---- the load cells: this cycle's SYNC answer (real time), waited for only now, so that
+                # between that frame and the torque frames lie just the inner loop and the send -------------
+                cw = clock()
+                if sync_seen is not None:
+                    # how far past its deadline this cycle is ready for the tensions: the SYNC lead aims the
+                    # answer at this point (step 10)
+                    rd = self._ready
+                    rd[self._ready_n % rd.size] = time.monotonic() - (next_deadline - T)
+                    self._ready_n += 1
+                    budget = next_deadline - T + self.sensor_wait * T - time.monotonic()
+                    if self._lc.answers == sync_seen and (budget <= 0 or
+                                                          not self._wait_loadcells(sync_seen, budget, True)):
+                        # (an answer that comes later is used by the next cycle: its sensor-to-command time
+                        # shows the age)
+                        self.sensor_wait_timeouts += 1
+                    sync_seen = None
+                    wait_us = (clock() - cw) * 1e6
+                if self._lc.frames == lc_frames_seen and self._k > 0:
+                    self.loadcell_stale += 1
+                lc_frames_seen = self._lc.frames
+                tau_meas = lc.tension
+                # ---- 6. command by state -------------------------------------------------------------------
                 if state == State.ARMING:
                     if tau_pre is None and est.initialised:
                         # bumpless start: pretension = the tensions the controller will ask for at t = 0
@@ -567,14 +596,7 @@ class Runtime:
                         if t - t_first > 2.0:
                             sup.trip("vision_timeout", "no vision pose within 2 s of arming", self._k, t)
                 elif state == State.RUNNING:
-                    if self.commands is not None:
-                        cmd = self.commands.poll()
-                        if cmd is not None and self._handle_command(cmd, t, q):
-                            # the trajectory starts now; the loops keep the state they built while holding
-                            # (a reset would re-seed RISE's e_tau(0) and theta_hat mid-run: a torque step)
-                            run_t0 = t
-                    tr = t - run_t0
-                    tm = ctrl.step(tr, q, qdot, tau_meas, omega, T, J_ready=j_ready)
+                    tm = ctrl.finish(tau_meas, omega, T)
                     tau_cmd[:] = tm
                     tau_hold[:] = tm
                     np.subtract(q, ctrl.qd, out=e)
@@ -601,7 +623,7 @@ class Runtime:
                         stop_phase, phase_t0 = "hold", t
                 elif state == State.STOPPING:
                     if stop_phase == "hold":
-                        tm = ctrl.step(t - run_t0, q, qdot, tau_meas, omega, T, J_ready=j_ready)
+                        tm = ctrl.finish(tau_meas, omega, T)
                         tau_cmd[:] = tm
                         if t - phase_t0 >= self.safety.stop_hold_time:
                             ramp_from[:] = tm
@@ -676,7 +698,7 @@ class Runtime:
                     pass
                 s2c = math.nan
             c4 = clock()
-            compute_us = (c4 - c0) * 1e6
+            compute_us = (c4 - c0) * 1e6 - wait_us     # the load-cell wait is not compute
             if overrun:
                 overruns_total += 1
             # ---- 9. telemetry sample -----------------------------------------------------------------------
@@ -705,7 +727,7 @@ class Runtime:
                     self.events.push(ev[1], ev[2], t=ev[0])
                 ev_seen = len(sup.events)
             # the compute time is the one the telemetry record carries (up to c4, before the record is written)
-            self.stats.add(compute_us, late_us, s2c, wait_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6,
+            self.stats.add(compute_us, late_us, s2c, wait_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6 - wait_us,
                            (c3 - c2) * 1e6, (c4 - c3) * 1e6)
             self.heartbeat += 1
             self._k += 1
@@ -719,7 +741,7 @@ class Runtime:
                 if self.sync_lead_auto and self._k % 64 == 0:
                     m = self._lc.rtt_median()
                     if m is not None:
-                        self.sync_lead = min(m, 0.95 * T)
+                        self.sync_lead = min(max(0.0, m - self.ready_median()), 0.95 * T)
                 if self.sync_lead > 0.0:
                     ts = next_deadline - self.sync_lead
                     if time.monotonic() < ts:
@@ -755,6 +777,7 @@ class Runtime:
             "phase_mean_us": self.stats.phase_means(),
             "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
             "loadcell_rtt_median_us": None if rtt_med is None else round(rtt_med * 1e6, 1),
+            "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready_n else None,
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
@@ -764,6 +787,14 @@ class Runtime:
         }
         self.series = {k: np.array(v) for k, v in series.items()}
         return result
+
+    def ready_median(self) -> float:
+        """Median over the last 256 cycles of how long after its deadline a cycle was ready for the load-cell
+        answer (s); 0 before 16 cycles (the SYNC then aims at the deadline itself)."""
+        if self._ready_n < 16:
+            return 0.0
+        a = self._ready if self._ready_n >= self._ready.size else self._ready[:self._ready_n]
+        return float(np.median(a))
 
     def bad_frame_count(self) -> int:
         """Frames dropped as malformed, wrong-DLC or unknown, on every bus, plus malformed vision packets."""
@@ -775,23 +806,25 @@ class Runtime:
                 + self.mailbox.counters["malformed"])
 
     def _send_sensor_sync(self) -> int:
-        """Send the load-cell SYNC; returns the load-cell frame count at that moment (its answer raises it)."""
+        """Send the load-cell SYNC; returns the count of answered SYNCs at that moment (its answer raises it)."""
         lc = self._lc
-        seen = lc.frames
+        seen = lc.answers
         try:
-            self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
+            # stamped just before the send: an answer cannot complete on the bus before its SYNC was sent
             lc.sync_wall = _wall()
-            lc.sync_frames = seen
+            self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
         except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
             self.router.counters[self.sensor_bus]["recv_fail"] += 1
         return seen
 
-    def _wait_loadcells(self, seen: int, timeout: float) -> bool:
-        """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus: the start of a lockstep
-        cycle, or the answer to the SYNC of a SYNC-triggered amplifier."""
+    def _wait_loadcells(self, seen: int, timeout: float, answers: bool = False) -> bool:
+        """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus (the start of a
+        lockstep cycle: `seen` is a frame count) or, with ``answers``, until the SYNC of a SYNC-triggered
+        amplifier is answered (`seen` is the answer count when it was sent)."""
         bus = self.buses[self.sensor_bus]
         deadline = time.monotonic() + timeout
-        while self._lc.frames == seen:
+        lc = self._lc
+        while (lc.answers if answers else lc.frames) == seen:
             rem = deadline - time.monotonic()
             if rem <= 0:
                 return False
