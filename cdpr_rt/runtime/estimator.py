@@ -17,6 +17,10 @@ import numpy as np
 
 
 class PoseEstimator:
+    """The state is kept in Python floats, one list entry per coordinate: for 3-6 coordinates that is ~4x
+    cheaper than numpy's per-call overhead on 3-element arrays (a fused frame took ~95 us at the slow machine's
+    speed, 1 in 5 cycles at 200 Hz; tests/test_estimator.py checks it against the vectorised form)."""
+
     def __init__(self, dof: int, *, pose_std: float = 1e-3, accel_std: float = 2.0, gate: float = 8.0,
                  max_rejects: int = 5):
         self.dof = dof
@@ -24,8 +28,6 @@ class PoseEstimator:
         self.qa = accel_std ** 2        # white-acceleration process noise intensity
         self.gate = gate
         self.max_rejects = max_rejects
-        self.q = np.zeros(dof)
-        self.qdot = np.zeros(dof)
         self._out_q = np.zeros(dof)
         self._out_qd = np.zeros(dof)
         self.reset()
@@ -33,34 +35,45 @@ class PoseEstimator:
     def reset(self):
         self.initialised = False
         self.t = -math.inf               # time of the fused state
-        self.P = np.zeros((self.dof, 2, 2))
+        n = self.dof
+        self._q = [0.0] * n
+        self._v = [0.0] * n
+        self._p00 = [0.0] * n            # covariance of [q, qdot] per coordinate (symmetric 2 x 2)
+        self._p01 = [0.0] * n
+        self._p11 = [0.0] * n
         self.frames = 0
         self.rejected = 0
         self.out_of_order = 0
         self._rejects_in_row = 0
 
-    def _predict_cov(self, dt: float):
-        P = self.P
-        qa = self.qa
-        p00, p01, p11 = P[:, 0, 0], P[:, 0, 1], P[:, 1, 1]
-        n00 = p00 + dt * (2 * p01 + dt * p11) + qa * dt ** 3 / 3
-        n01 = p01 + dt * p11 + qa * dt ** 2 / 2
-        n11 = p11 + qa * dt
-        P[:, 0, 0], P[:, 0, 1], P[:, 1, 0], P[:, 1, 1] = n00, n01, n01, n11
+    @property
+    def q(self) -> np.ndarray:
+        """The fused position (at the capture time of the newest frame)."""
+        return np.array(self._q)
+
+    @property
+    def qdot(self) -> np.ndarray:
+        return np.array(self._v)
+
+    @property
+    def P(self) -> np.ndarray:
+        """Covariance per coordinate, shape (dof, 2, 2)."""
+        return np.array([[[a, b], [b, c]] for a, b, c in zip(self._p00, self._p01, self._p11)])
 
     def update(self, t_capture: float, pose) -> bool:
         """Fuse one vision frame (capture time on the controller's clock). Returns False if it was ignored."""
-        z = np.asarray(pose, float)[: self.dof]
-        if not np.all(np.isfinite(z)):
+        n = self.dof
+        z = pose.tolist()[:n] if isinstance(pose, np.ndarray) else [float(x) for x in pose][:n]
+        if not all(map(math.isfinite, z)):
             self.rejected += 1
             return False
         if not self.initialised:
             # first frame: position known to the sensor noise, velocity unknown (1 m/s standard deviation)
-            self.q[:] = z
-            self.qdot[:] = 0.0
-            self.P[:] = 0.0
-            self.P[:, 0, 0] = self.r
-            self.P[:, 1, 1] = 1.0
+            self._q = z
+            self._v = [0.0] * n
+            self._p00 = [self.r] * n
+            self._p01 = [0.0] * n
+            self._p11 = [1.0] * n
             self.t = t_capture
             self.initialised = True
             self.frames += 1
@@ -69,11 +82,29 @@ class PoseEstimator:
         if dt <= 0:
             self.out_of_order += 1
             return False
-        self.q += dt * self.qdot
-        self._predict_cov(dt)
-        innov = z - self.q
-        S = self.P[:, 0, 0] + self.r
-        if np.any(innov * innov > (self.gate ** 2) * S):
+        qa, r, g2 = self.qa, self.r, self.gate ** 2
+        a00, a01, a11 = qa * dt ** 3 / 3, qa * dt ** 2 / 2, qa * dt
+        qp, n00, n01, n11, innov, S = [], [], [], [], [], []
+        outlier = False
+        for qi, vi, p00, p01, p11, zi in zip(self._q, self._v, self._p00, self._p01, self._p11, z):
+            # predict to the capture time (constant velocity, white acceleration)
+            qi += dt * vi
+            m00 = p00 + dt * (2 * p01 + dt * p11) + a00
+            m01 = p01 + dt * p11 + a01
+            m11 = p11 + a11
+            d = zi - qi
+            s = m00 + r
+            if d * d > g2 * s:
+                outlier = True
+            qp.append(qi)
+            n00.append(m00)
+            n01.append(m01)
+            n11.append(m11)
+            innov.append(d)
+            S.append(s)
+        if outlier:
+            # the prediction is kept (as a fused state with no measurement at this time)
+            self._q, self._p00, self._p01, self._p11 = qp, n00, n01, n11
             self._rejects_in_row += 1
             self.rejected += 1
             self.t = t_capture
@@ -83,24 +114,26 @@ class PoseEstimator:
                 self.update(t_capture, z)
             return False
         self._rejects_in_row = 0
-        K0 = self.P[:, 0, 0] / S
-        K1 = self.P[:, 1, 0] / S
-        self.q += K0 * innov
-        self.qdot += K1 * innov
-        p00, p01, p11 = self.P[:, 0, 0].copy(), self.P[:, 0, 1].copy(), self.P[:, 1, 1].copy()
-        self.P[:, 0, 0] = (1 - K0) * p00
-        self.P[:, 0, 1] = self.P[:, 1, 0] = (1 - K0) * p01
-        self.P[:, 1, 1] = p11 - K1 * p01
+        q_new, v_new, p00_new, p01_new, p11_new = [], [], [], [], []
+        for qi, vi, m00, m01, m11, d, s in zip(qp, self._v, n00, n01, n11, innov, S):
+            k0 = m00 / s
+            k1 = m01 / s
+            q_new.append(qi + k0 * d)
+            v_new.append(vi + k1 * d)
+            p00_new.append((1 - k0) * m00)
+            p01_new.append((1 - k0) * m01)
+            p11_new.append(m11 - k1 * m01)
+        self._q, self._v, self._p00, self._p01, self._p11 = q_new, v_new, p00_new, p01_new, p11_new
         self.t = t_capture
         self.frames += 1
         return True
 
     def predict(self, t: float):
-        """(q, qdot) at time t (>= the last fused capture time: prediction between frames)."""
+        """(q, qdot) at time t (>= the last fused capture time: prediction between frames). The arrays are
+        internal and overwritten by the next call."""
         dt = t - self.t
-        np.multiply(self.qdot, dt, out=self._out_q)
-        self._out_q += self.q
-        self._out_qd[:] = self.qdot
+        self._out_q[:] = [qi + dt * vi for qi, vi in zip(self._q, self._v)]
+        self._out_qd[:] = self._v
         return self._out_q, self._out_qd
 
     def age(self, t: float) -> float:
