@@ -190,6 +190,10 @@ def test_realtime_run_keeps_its_period(tmp_path, realtime_machine):
     assert res["deadline_miss_ratio"] < 0.05   # reported by bench/loop.py; here only a sanity bound
     s = res["stats"]
     assert s["cycle_p99_us"] is not None and s["sensor_to_cmd_p99_us"] is not None
+    # the law runs on the answer to this cycle's own SYNC: its tensions are younger than a period on the median
+    # (counting a late answer to the previous SYNC as this one's had kept the loop one period behind: ~1.05 ms)
+    assert s["sensor_to_cmd_median_us"] < 800.0, s
+    assert res["counters"]["sensor_wait_timeouts"] < 0.2 * res["cycles"], res["counters"]
 
 
 # ---- configuration refused --------------------------------------------------------------------------------
@@ -285,6 +289,54 @@ def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
     assert st.rtt_n == 21 and st.frames == 63 and st.answers == 21
     assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)   # wall-clock doubles: ~0.2 us resolution
     assert st.stamp == pytest.approx(now + 20e-3 + 400e-6 + 50e-6, abs=1e-6)
+
+
+def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
+    """A load-cell answer to the previous SYNC that is still queued when this cycle's SYNC goes out is not this
+    SYNC's answer: the wait goes on until a frame stamped after the SYNC arrives (counting the late one had kept
+    the loop running one answer behind, once one answer came late), and times out if none comes."""
+    from cdpr_rt.runtime import loop as loopmod
+
+    class Inner:
+        def rx_ids(self):
+            return {"sensors": [0x50]}
+
+        def handle(self, bus, msg, t):
+            return True
+
+    class Bus:
+        def __init__(self):
+            self.queue, self.sent = [], []
+
+        def send(self, msg, timeout=None):
+            self.sent.append(msg)
+
+        def recv(self, timeout=None):
+            return self.queue.pop(0) if self.queue else None
+
+    class Router:
+        counters = {"sensors": {"rx": 0, "unclaimed": 0, "error_frames": 0, "recv_fail": 0}}
+
+    rt = Runtime.__new__(Runtime)
+    rt.buses, rt.sensor_bus, rt.router, rt.lockstep = {"sensors": Bus()}, "sensors", Router(), False
+    rt._lc = loopmod._Stamped(Inner())
+    rt._sensor_sync = can.Message(arbitration_id=loopmod.SYNC_ID, is_extended_id=False, data=b"")
+    seen = rt._send_sensor_sync()
+    sync_wall = rt._lc.sync_wall
+    bus = rt.buses["sensors"]
+    assert len(bus.sent) == 1 and sync_wall > 0
+    late = can.Message(arbitration_id=0x50, data=bytes(8), timestamp=sync_wall - 400e-6)
+    bus.queue.append(late)
+    t0 = time.monotonic()
+    assert not rt._wait_loadcells(seen, 0.05, answers=True)          # only the late one came: a timeout
+    assert time.monotonic() - t0 >= 0.045
+    assert rt._lc.frames == 1 and rt._lc.answers == seen and rt._lc.rtt_n == 0
+    fresh = can.Message(arbitration_id=0x50, data=bytes(8), timestamp=sync_wall + 300e-6)
+    bus.queue += [late, fresh]
+    assert rt._wait_loadcells(seen, 0.05, answers=True)
+    assert rt._lc.frames == 3 and rt._lc.answers == seen + 1 and not bus.queue
+    assert rt._lc.rtt[0] == pytest.approx(300e-6, abs=1e-6)
+    assert rt._lc.stamp == fresh.timestamp
 
 
 def test_main_job_command_in_lockstep_runs_everywhere(tmp_path):
