@@ -90,8 +90,9 @@ def loadcell_options(rig_cfg: Mapping) -> dict:
     lead = lc.get("sync_lead", "auto")
     if not (lead == "auto" or (isinstance(lead, (int, float)) and not isinstance(lead, bool)
                                and math.isfinite(lead) and 0.0 <= lead < 1.0)):
-        raise LoadCellConfigError(f"[can.loadcells].sync_lead must be \"auto\" (send the SYNC one measured round "
-                                  f"trip before the cycle) or seconds before the cycle in [0, 1), got {lead!r}")
+        raise LoadCellConfigError(f"[can.loadcells].sync_lead must be \"auto\" (send the SYNC so that its answer "
+                                  f"arrives when the cycle needs it, from the measured round trip) or seconds "
+                                  f"before the cycle in [0, 1), got {lead!r}")
     return {"bus": lc["bus"], "dbc": lc.get("dbc", "config/can/loadcells.dbc"), "messages": msgs,
             "offset": lc.get("offset"), "gain": lc.get("gain"), "rate_hz": lc.get("rate_hz"), "trigger": trigger,
             "sync_lead": lead}

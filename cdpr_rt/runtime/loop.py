@@ -7,7 +7,11 @@ One cycle, period T:
   2. drain every bus without blocking (FrameRouter): load cells, drive feedback, error frames;
   3. drain the vision socket (our own non-blocking UDP socket, or the Zenoh callback's mailbox) and fuse the
      newest pose in the estimator, predict q, qdot to this cycle's time;
-  4.-6. controller step (trajectory, outer loop, tension distribution, inner loop, clamp) by lifecycle state;
+  4.-5. the part of the law that needs no tension (Controller.prepare: trajectory, outer loop, tension
+     distribution); then, with a SYNC-triggered amplifier in real time, wait (bounded) for the answer to this
+     cycle's SYNC, sent ahead at the end of the previous cycle;
+  6. the inner loop on the measured tensions (Controller.finish) and clamp, by lifecycle state: only this and
+     the send lie between the load-cell frame and the torque frames (the sensor-to-command latency);
   7. send torque frames (+ SYNC);
   8. supervisor checks; on a fault the safe command starts on the next cycle;
   9. copy one telemetry sample into the preallocated ring (the telemetry thread publishes it).
@@ -737,7 +741,8 @@ class Runtime:
                 last_status = time.monotonic()
                 self.status_cb(self, t - (run_t0 or t), float(np.sqrt(e @ e)), tau_meas)
             if self._sensor_sync is not None and not self.lockstep:
-                # ---- 10. the next cycle's load-cell SYNC, one round trip ahead of its deadline ----------------
+                # ---- 10. the next cycle's load-cell SYNC, ahead of its deadline by the round trip less the ---
+                # ---- time the cycle takes to be ready for the tensions --------------------------------------
                 if self.sync_lead_auto and self._k % 64 == 0:
                     m = self._lc.rtt_median()
                     if m is not None:
