@@ -603,28 +603,7 @@ class Runtime:
                     tm = ctrl.finish(tau_meas, omega, T)
                     tau_cmd[:] = tm
                     tau_hold[:] = tm
-                    np.subtract(q, ctrl.qd, out=e)
-                    en = math.sqrt(float(e @ e))
-                    if 10.0 <= tr <= 30.0:
-                        e2_sum += en * en
-                        e2_n += 1
-                    tl = tau_meas.tolist()     # list reductions: ~1 us against ~4 us per numpy call here
-                    tmin_seen = min(tmin_seen, min(tl))
-                    tmax_seen = max(tmax_seen, max(tl))
-                    if self._k % self.record_every == 0:
-                        series["t"].append(tr)
-                        series["q"].append(q.copy())
-                        series["q_des"].append(ctrl.qd.copy())
-                        series["e_norm"].append(en)
-                        series["tau_meas"].append(tau_meas.copy())
-                        series["tau_des"].append(ctrl.tau_d.copy())
-                        series["theta_hat"].append(ctrl.outer.theta_hat.copy())
-                        series["delta_hat"].append(ctrl.outer.delta_hat)
-                    if (tr >= self.duration and not self.holding) or self._stop_requested:
-                        why = self._stop_reason or f"trajectory done ({self.duration:.0f} s)"
-                        sup.transition(State.STOPPING, t, why)
-                        ctrl.trajectory = HoldTrajectory(ctrl.qd)
-                        stop_phase, phase_t0 = "hold", t
+                    # (the error, the records and the end of the trajectory are looked at after the send)
                 elif state == State.STOPPING:
                     if stop_phase == "hold":
                         tm = ctrl.finish(tau_meas, omega, T)
@@ -669,6 +648,30 @@ class Runtime:
                 c3 = clock()
                 sent_wall = time.time()
                 s2c = (sent_wall - self._lc.stamp) * 1e6 if self._lc.stamp else math.nan
+                if state == State.RUNNING:
+                    # ---- what of a running cycle can wait until its torques are out --------------------------
+                    np.subtract(q, ctrl.qd, out=e)
+                    en = math.sqrt(float(e @ e))
+                    if 10.0 <= tr <= 30.0:
+                        e2_sum += en * en
+                        e2_n += 1
+                    tl = tau_meas.tolist()     # list reductions: ~1 us against ~4 us per numpy call here
+                    tmin_seen = min(tmin_seen, min(tl))
+                    tmax_seen = max(tmax_seen, max(tl))
+                    if self._k % self.record_every == 0:
+                        series["t"].append(tr)
+                        series["q"].append(q.copy())
+                        series["q_des"].append(ctrl.qd.copy())
+                        series["e_norm"].append(en)
+                        series["tau_meas"].append(tau_meas.copy())
+                        series["tau_des"].append(ctrl.tau_d.copy())
+                        series["theta_hat"].append(ctrl.outer.theta_hat.copy())
+                        series["delta_hat"].append(ctrl.outer.delta_hat)
+                    if (tr >= self.duration and not self.holding) or self._stop_requested:
+                        why = self._stop_reason or f"trajectory done ({self.duration:.0f} s)"
+                        sup.transition(State.STOPPING, t, why)
+                        ctrl.trajectory = HoldTrajectory(ctrl.qd)
+                        stop_phase, phase_t0 = "hold", t
                 # ---- 8. supervisor ---------------------------------------------------------------------------
                 sst = sup.state
                 if sst in (State.RUNNING, State.ARMING, State.STOPPING):
@@ -826,15 +829,20 @@ class Runtime:
         """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus (the start of a
         lockstep cycle: `seen` is a frame count) or, with ``answers``, until the SYNC of a SYNC-triggered
         amplifier is answered (`seen` is the answer count when it was sent)."""
+        from drivers.bus import fast_recv
         bus = self.buses[self.sensor_bus]
         deadline = time.monotonic() + timeout
         lc = self._lc
+        # waiting for a SYNC answer (at most sensor_wait T, on the loop's own core): spin on a non-blocking
+        # receive, as wait_until spins its last 50 us; sleeping in select added its wake-up to every answer's
+        # sensor-to-command time. The lockstep wait (seconds, for the robot's round) blocks.
+        poll = fast_recv(bus) if answers else None
         while (lc.answers if answers else lc.frames) == seen:
             rem = deadline - time.monotonic()
             if rem <= 0:
                 return False
             try:
-                msg = bus.recv(min(rem, 0.5))
+                msg = poll() if poll is not None else bus.recv(min(rem, 0.5))
             except Exception:  # noqa: BLE001
                 return False
             if msg is None:
