@@ -339,6 +339,32 @@ def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
     assert rt._lc.stamp == fresh.timestamp
 
 
+def test_the_answer_wait_never_runs_into_the_next_sync():
+    """The wait for the SYNC answer ends at sensor_wait T past the deadline, or earlier where the rest of the
+    cycle (1.5 x its measured median) would then end after the next SYNC is due (T - lead); before 16 cycles
+    are measured only sensor_wait applies, and the "ready" median that the auto lead subtracts is 0."""
+    rt = Runtime.__new__(Runtime)
+    rt.T, rt.sensor_wait, rt.sync_lead = 1e-3, 0.8, 150e-6
+    rt._post, rt._post_n = np.full(256, np.nan), 0
+    rt._ready, rt._ready_n = np.full(256, np.nan), 0
+    rt._update_wait_limit()
+    assert rt.wait_limit() == pytest.approx(800e-6)
+    assert rt.ready_median() == 0.0
+    for k in range(40):                                     # the rest of the cycle: 100..139 us, median 119.5 us
+        rt._post[k] = 100e-6 + 1e-6 * k
+        rt._ready[k] = 130e-6
+    rt._post_n = rt._ready_n = 40
+    rt._update_wait_limit()
+    assert rt.wait_limit() == pytest.approx(1e-3 - 150e-6 - 1.5 * 119.5e-6)
+    assert rt.ready_median() == pytest.approx(130e-6)
+    rt.sync_lead = 0.0                                      # SYNC at the cycle start: sensor_wait binds
+    rt._update_wait_limit()
+    assert rt.wait_limit() == pytest.approx(800e-6)
+    rt.sync_lead = 0.95e-3                                  # no room at all: no wait, never negative
+    rt._update_wait_limit()
+    assert rt.wait_limit() == 0.0
+
+
 def test_main_job_command_in_lockstep_runs_everywhere(tmp_path):
     """The same command with --lockstep (no wall-clock timing: it runs on a machine too slow for real time too):
     the JSON line, a clean stop and the figures."""

@@ -318,13 +318,18 @@ class Runtime:
         from drivers.loadcell import loadcell_options
         lead = loadcell_options(raw)["sync_lead"]
         self.sync_lead_auto = lead == "auto"
-        self.sync_lead = 0.5 * self.T if self.sync_lead_auto else min(float(lead), 0.95 * self.T)
+        self.sync_lead = 0.0 if self.sync_lead_auto else min(float(lead), 0.95 * self.T)
         self.sensor_wait_timeouts = 0  # cycles that ran on the previous tensions (the SYNC answer came late)
         # per cycle: seconds from the deadline to the point where the cycle waits for the load-cell answer
         # (wake-up lateness + drain + estimation + the tension-independent part of the law); "auto" lead =
         # median round trip - median of this, so that the answer arrives when the cycle is ready for it
         self._ready = np.full(256, np.nan)
         self._ready_n = 0
+        # per cycle: seconds from the end of that wait to the end of the cycle (inner loop, send, supervisor):
+        # the wait stops in time for the cycle to end before the next cycle's SYNC is due (wait_limit)
+        self._post = np.full(256, np.nan)
+        self._post_n = 0
+        self._wait_limit = self.sensor_wait * self.T
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
             import can
@@ -513,7 +518,7 @@ class Runtime:
                     # below, after the part of the cycle that needs no tensions.
                     sync_seen = self._send_sensor_sync()
             c0 = clock()
-            c1 = c2 = c3 = cw = c0
+            c1 = c2 = c3 = cw = cw_end = c0
             t = self.now()
             if t_first is None:
                 t_first = t
@@ -561,14 +566,15 @@ class Runtime:
                     rd = self._ready
                     rd[self._ready_n % rd.size] = time.monotonic() - (next_deadline - T)
                     self._ready_n += 1
-                    budget = next_deadline - T + self.sensor_wait * T - time.monotonic()
+                    budget = next_deadline - T + self.wait_limit() - time.monotonic()
                     if self._lc.answers == sync_seen and (budget <= 0 or
                                                           not self._wait_loadcells(sync_seen, budget, True)):
                         # (an answer that comes later is used by the next cycle: its sensor-to-command time
                         # shows the age)
                         self.sensor_wait_timeouts += 1
                     sync_seen = None
-                    wait_us = (clock() - cw) * 1e6
+                    cw_end = clock()
+                    wait_us = (cw_end - cw) * 1e6
                 if self._lc.frames == lc_frames_seen and self._k > 0:
                     self.loadcell_stale += 1
                 lc_frames_seen = self._lc.frames
@@ -706,6 +712,10 @@ class Runtime:
                 s2c = math.nan
             c4 = clock()
             compute_us = (c4 - c0) * 1e6 - wait_us     # the load-cell wait is not compute
+            if cw_end > c0:
+                po = self._post
+                po[self._post_n % po.size] = c4 - cw_end
+                self._post_n += 1
             if overrun:
                 overruns_total += 1
             # ---- 9. telemetry sample -----------------------------------------------------------------------
@@ -750,6 +760,8 @@ class Runtime:
                     m = self._lc.rtt_median()
                     if m is not None:
                         self.sync_lead = min(max(0.0, m - self.ready_median()), 0.95 * T)
+                if self._k % 64 == 0:
+                    self._update_wait_limit()
                 if self.sync_lead > 0.0:
                     ts = next_deadline - self.sync_lead
                     if time.monotonic() < ts:
@@ -786,6 +798,7 @@ class Runtime:
             "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
             "loadcell_rtt_median_us": None if rtt_med is None else round(rtt_med * 1e6, 1),
             "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready_n else None,
+            "wait_limit_us": round(self._wait_limit * 1e6, 1) if self._sensor_sync is not None else None,
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
@@ -795,6 +808,21 @@ class Runtime:
         }
         self.series = {k: np.array(v) for k, v in series.items()}
         return result
+
+    def wait_limit(self) -> float:
+        """How long past its deadline a cycle waits at most for its SYNC answer (s): `[safety] sensor_wait` T,
+        but never so long that the rest of the cycle (1.5 x its median, measured) would end after the next
+        cycle's SYNC is due (T - sync_lead): a wait that runs into it delays that SYNC and so the next answer.
+        Re-estimated with the lead, every 64 cycles."""
+        return self._wait_limit
+
+    def _update_wait_limit(self):
+        T = self.T
+        lim = self.sensor_wait * T
+        if self._post_n >= 16:
+            a = self._post if self._post_n >= self._post.size else self._post[:self._post_n]
+            lim = min(lim, T - self.sync_lead - 1.5 * float(np.median(a)))
+        self._wait_limit = max(0.0, lim)
 
     def ready_median(self) -> float:
         """Median over the last 256 cycles of how long after its deadline a cycle was ready for the load-cell

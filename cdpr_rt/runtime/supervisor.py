@@ -55,7 +55,8 @@ class SafetyConfig:
     stop_hold_time: float = 0.3     # graceful stop: hold, then ramp down over ramp_time, then disable
     ramp_time: float = 1.0
     arm_ramp_time: float = 1.0      # ramp to pretension
-    sensor_wait: float = 0.5        # SYNC-triggered load cells: wait at most this fraction of the period
+    sensor_wait: float = 0.8        # SYNC-triggered load cells: wait at most this fraction of the period
+    # past the deadline for the answer (and never into the next SYNC: Runtime.wait_limit)
 
     @classmethod
     def from_section(cls, sec, t_max: float) -> "SafetyConfig":
