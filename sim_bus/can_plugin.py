@@ -38,6 +38,29 @@ _SEND_FLAGS = socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0)
 _pack = HDR.pack
 _BATCH_BYTES = 1024   # the hub reads a bus client's datagrams with recv(1024)
 _unpack = HDR.unpack_from
+_new_message = Message.__new__
+
+
+def received_message(ts: float, aid: int, flags: int, dlc: int, datagram: bytes, channel) -> Message:
+    """The python-can Message of a FRAME datagram, as ``Message(timestamp=ts, ..., data=payload)`` makes it, with
+    every slot set directly: its keyword call was ~1/5 of a received frame's cost in the loop's drain.
+    (tests/test_sim_bus.py checks the result slot by slot against the constructor, so a python-can release
+    that adds a slot fails there, not in the field.)"""
+    m = _new_message(Message)
+    m.timestamp = ts
+    m.arbitration_id = aid
+    m.is_extended_id = (flags & F_EXT) != 0
+    rtr = (flags & F_RTR) != 0
+    m.is_remote_frame = rtr
+    m.is_error_frame = (flags & F_ERR) != 0
+    m.channel = channel
+    m.is_fd = (flags & F_FD) != 0
+    m.is_rx = not (flags & F_ECHO)
+    m.bitrate_switch = (flags & F_BRS) != 0
+    m.error_state_indicator = (flags & F_ESI) != 0
+    m.data = bytearray() if rtr else bytearray(datagram[HDR_SIZE:])
+    m.dlc = dlc
+    return m
 
 
 class SimBus(can.BusABC):
@@ -183,6 +206,8 @@ class SimBus(can.BusABC):
             try:
                 d = sock.recv(1024, _DONTWAIT)
             except BlockingIOError:
+                if timeout == 0.0:
+                    return None, False          # the loop's drain: nothing waiting
                 if timeout is not None:
                     if deadline is None:
                         deadline = time.monotonic() + timeout
@@ -207,15 +232,9 @@ class SimBus(can.BusABC):
             if d[0] != T_FRAME or len(d) < HDR_SIZE:
                 continue
             _, flags, _, aid, ts, dlc = _unpack(d)
-            data = d[HDR_SIZE:]
             if flags & F_ERR:
-                self._track_error(aid, data)
-            msg = Message(timestamp=ts, arbitration_id=aid, is_extended_id=bool(flags & F_EXT),
-                          is_remote_frame=bool(flags & F_RTR), is_error_frame=bool(flags & F_ERR),
-                          channel=self.channel, dlc=dlc, data=data, is_fd=bool(flags & F_FD),
-                          is_rx=not (flags & F_ECHO), bitrate_switch=bool(flags & F_BRS),
-                          error_state_indicator=bool(flags & F_ESI))
-            return msg, False
+                self._track_error(aid, d[HDR_SIZE:])
+            return received_message(ts, aid, flags, dlc, d, self.channel), False
 
     def _track_error(self, eclass: int, data: bytes):
         if eclass & CAN_ERR_BUSOFF:

@@ -770,3 +770,34 @@ def test_a_failing_node_is_detached_and_the_hub_goes_on(tmp_path, mkbus, capfd):
         assert "failed and is detached: RuntimeError: node broke" in capfd.readouterr().err
     finally:
         h.stop()
+
+
+def test_received_message_equals_python_cans_constructor_slot_by_slot():
+    """The plugin builds received Messages slot by slot (cheaper than the keyword call); for every flag
+    combination and payload it is the Message the constructor makes, and it sets every slot python-can has."""
+    import itertools
+
+    from sim_bus import wire
+    from sim_bus.can_plugin import received_message
+
+    slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    names = ("F_EXT", "F_RTR", "F_ERR", "F_FD", "F_ECHO", "F_BRS", "F_ESI")
+    bits = [getattr(wire, n) for n in names]
+    n_checked = 0
+    for combo in itertools.product((0, 1), repeat=len(bits)):
+        flags = sum(b for b, on in zip(bits, combo) if on)
+        for payload in (b"", b"\x01", bytes(range(8)), bytes(range(64))):
+            dgram = bytes(wire.HDR_SIZE) + payload
+            dlc = 3 if flags & wire.F_RTR else len(payload)
+            got = received_message(12.5, 0x1234, flags, dlc, dgram, "drives_a")
+            want = can.Message(timestamp=12.5, arbitration_id=0x1234, is_extended_id=bool(flags & wire.F_EXT),
+                               is_remote_frame=bool(flags & wire.F_RTR), is_error_frame=bool(flags & wire.F_ERR),
+                               channel="drives_a", dlc=dlc, data=payload, is_fd=bool(flags & wire.F_FD),
+                               is_rx=not (flags & wire.F_ECHO), bitrate_switch=bool(flags & wire.F_BRS),
+                               error_state_indicator=bool(flags & wire.F_ESI))
+            for s in slots:
+                a, b = getattr(got, s), getattr(want, s)
+                assert a == b and type(a) is type(b), (s, names, combo, payload, a, b)
+            assert got.equals(want, timestamp_delta=None)
+            n_checked += 1
+    assert n_checked == 2 ** len(bits) * 4
