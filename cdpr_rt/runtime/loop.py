@@ -489,7 +489,7 @@ class Runtime:
         clock = time.perf_counter
         ev_seen = 0
         t_first = None
-        sync_seen = None       # load-cell frame count when this cycle's SYNC was sent ahead (None: not yet sent)
+        sync_seen = None       # answered-SYNC count when this cycle's SYNC was sent ahead (None: not yet sent)
         while True:
             # ---- 1. wait --------------------------------------------------------------------------------------
             late_us = 0.0
