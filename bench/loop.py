@@ -176,7 +176,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
-    from cdpr_rt.rtsched import machine_speed, slowdown_limit
+    from cdpr_rt.rtsched import FIXED_WORK_REFERENCE_US, machine_speed, slowdown_limit
     speed = machine_speed(0.5)
     print(f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
           f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)", flush=True)
@@ -211,6 +211,16 @@ def main(argv=None) -> int:
         print(f"cycle p99 telemetry on / off: {ratio:.3f}")
     print("targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, "
           "every bus <= 70 %")
+    # the cycle against the machine's fixed workload, measured in this run: a figure to compare runs on machines
+    # of different speed (Python code scales about as the fixed work does; docs/realtime.md, "A slow machine")
+    fw_med = (floor or {}).get("fixed_work", {}).get("work_median_us") or speed["fixed_work_median_us"]
+    if out.get("cycle_p99_us") and fw_med:
+        r99, r50 = out["cycle_p99_us"] / fw_med, (out.get("cycle_median_us") or 0.0) / fw_med
+        out["cycle_over_fixed_work"] = {"median": round(r50, 3), "p99": round(r99, 3),
+                                        "fixed_work_median_us": fw_med}
+        print(f"cycle / fixed work of this run ({fw_med} us): median {r50:.2f}, p99 {r99:.2f} (the reference "
+              f"machine's fixed work is {FIXED_WORK_REFERENCE_US:.0f} us; the target p99 of 200 us is "
+              f"{200 / FIXED_WORK_REFERENCE_US:.2f} of it)")
     if args.json:
         print("details:", json.dumps(out))
         keys = ("deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us", "bus_load")
