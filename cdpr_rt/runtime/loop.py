@@ -103,10 +103,14 @@ class _Stamped:
 
     def rtt_median(self) -> float | None:
         """Median of the last RTT_N round trips (s), None before 16 of them."""
+        return self.rtt_quantile(0.5)
+
+    def rtt_quantile(self, q: float) -> float | None:
+        """Quantile q of the last RTT_N round trips (s), None before 16 of them."""
         if self.rtt_n < 16:
             return None
         a = self.rtt if self.rtt_n >= self.RTT_N else self.rtt[:self.rtt_n]
-        return float(np.median(a))
+        return float(np.quantile(a, q))
 
 
 class UdpVisionPoller:
@@ -222,6 +226,12 @@ def validate_trajectory(rig: Rig, t, q):
 class Runtime:
     """The rig program: configure(), arm+run via run(duration), request_stop(); `heartbeat` advances per cycle."""
 
+    # "auto" SYNC lead = this quantile of the measured round trips - the median "ready" time. A low quantile:
+    # most answers then come just after the cycle is ready for them (a short wait), and where the round trip
+    # grows with the lead (the stand-ins: an early SYNC meets the hub still busy with the drive SYNC) the lead
+    # is drawn back to the short fixed point instead of settling at the long one (docs/realtime.md, session 6)
+    LEAD_QUANTILE = 0.1
+
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
                  vision_port: int | None = None, zenoh_session=None, log=None, status=None,
                  record_every: int = 10, trajectory=None, commands=None):
@@ -311,10 +321,11 @@ class Runtime:
             self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
         self.sensor_wait = self.safety.sensor_wait
         # SYNC phasing (real time): the SYNC for cycle k goes out `lead` seconds before its deadline, so that the
-        # answer arrives about when the cycle starts and the law runs on tensions a few hundred us old instead
+        # answer arrives about when the cycle is ready for it and the law runs on tensions ~100 us old instead
         # of ~1 ms (sending it at the cycle start meant waiting the whole round trip inside the cycle, or, when
-        # it did not fit the sensor_wait, running on the previous answer). "auto": the median measured round
-        # trip (re-estimated every 64 cycles; 0.5 T until 16 are measured); a number: fixed; 0: at the start.
+        # it did not fit the sensor_wait, running on the previous answer). "auto": the LEAD_QUANTILE of the
+        # measured round trips minus the median ready time (re-estimated every 64 cycles; 0 until 16 are
+        # measured); a number: fixed; 0: at the cycle start.
         from drivers.loadcell import loadcell_options
         lead = loadcell_options(raw)["sync_lead"]
         self.sync_lead_auto = lead == "auto"
@@ -322,7 +333,7 @@ class Runtime:
         self.sensor_wait_timeouts = 0  # cycles that ran on the previous tensions (the SYNC answer came late)
         # per cycle: seconds from the deadline to the point where the cycle waits for the load-cell answer
         # (wake-up lateness + drain + estimation + the tension-independent part of the law); "auto" lead =
-        # median round trip - median of this, so that the answer arrives when the cycle is ready for it
+        # round-trip quantile - median of this, so that the answer arrives when the cycle is ready for it
         self._ready = np.full(256, np.nan)
         self._ready_n = 0
         # per cycle: seconds from the end of that wait to the end of the cycle (inner loop, send, supervisor):
@@ -757,7 +768,7 @@ class Runtime:
                 # ---- 10. the next cycle's load-cell SYNC, ahead of its deadline by the round trip less the ---
                 # ---- time the cycle takes to be ready for the tensions --------------------------------------
                 if self.sync_lead_auto and self._k % 64 == 0:
-                    m = self._lc.rtt_median()
+                    m = self._lc.rtt_quantile(self.LEAD_QUANTILE)
                     if m is not None:
                         self.sync_lead = min(max(0.0, m - self.ready_median()), 0.95 * T)
                 if self._k % 64 == 0:
@@ -797,6 +808,8 @@ class Runtime:
             "phase_mean_us": self.stats.phase_means(),
             "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
             "loadcell_rtt_median_us": None if rtt_med is None else round(rtt_med * 1e6, 1),
+            "loadcell_rtt_p10_us": (None if self._lc.rtt_quantile(0.1) is None
+                                    else round(self._lc.rtt_quantile(0.1) * 1e6, 1)),
             "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready_n else None,
             "wait_limit_us": round(self._wait_limit * 1e6, 1) if self._sensor_sync is not None else None,
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
