@@ -53,25 +53,17 @@ def test_out_of_order_and_outliers_are_ignored_and_counted():
 
 
 # ---- the scalar estimator against its vectorised form -----------------------------------------------------
-class _VectorisedEstimator:
-    """The numpy form of the estimator (before the scalar rewrite), kept as the reference."""
+class _VectorisedEstimator(PoseEstimator):
+    """The numpy form of the estimator (before the scalar rewrite), kept as the reference; it shares only the
+    parameters of PoseEstimator.__init__ (its q, qdot, P are plain arrays here)."""
 
-    def __init__(self, dof: int, *, pose_std: float = 1e-3, accel_std: float = 2.0, gate: float = 8.0,
-                 max_rejects: int = 5):
-        self.dof = dof
-        self.r = pose_std ** 2          # measurement variance (m^2, rad^2)
-        self.qa = accel_std ** 2        # white-acceleration process noise intensity
-        self.gate = gate
-        self.max_rejects = max_rejects
-        self.q = np.zeros(dof)
-        self.qdot = np.zeros(dof)
-        self._out_q = np.zeros(dof)
-        self._out_qd = np.zeros(dof)
-        self.reset()
+    q = qdot = P = None
 
     def reset(self):
         self.initialised = False
         self.t = -math.inf               # time of the fused state
+        self.q = np.zeros(self.dof)
+        self.qdot = np.zeros(self.dof)
         self.P = np.zeros((self.dof, 2, 2))
         self.frames = 0
         self.rejected = 0
@@ -113,14 +105,7 @@ class _VectorisedEstimator:
         innov = z - self.q
         S = self.P[:, 0, 0] + self.r
         if np.any(innov * innov > (self.gate ** 2) * S):
-            self._rejects_in_row += 1
-            self.rejected += 1
-            self.t = t_capture
-            if self._rejects_in_row >= self.max_rejects:
-                self.initialised = False
-                self._rejects_in_row = 0
-                self.update(t_capture, z)
-            return False
+            return self._reject(t_capture, z)
         self._rejects_in_row = 0
         K0 = self.P[:, 0, 0] / S
         K1 = self.P[:, 1, 0] / S

@@ -60,6 +60,18 @@ class PoseEstimator:
         """Covariance per coordinate, shape (dof, 2, 2)."""
         return np.array([[[a, b], [b, c]] for a, b, c in zip(self._p00, self._p01, self._p11)])
 
+    def _reject(self, t_capture: float, z) -> bool:
+        """Count an outlier (the state stays predicted to t_capture); after max_rejects in a row the filter
+        re-initialises on the frame (a real move, not an outlier). Returns False (the frame was not fused)."""
+        self._rejects_in_row += 1
+        self.rejected += 1
+        self.t = t_capture
+        if self._rejects_in_row >= self.max_rejects:
+            self.initialised = False
+            self._rejects_in_row = 0
+            self.update(t_capture, z)
+        return False
+
     def update(self, t_capture: float, pose) -> bool:
         """Fuse one vision frame (capture time on the controller's clock). Returns False if it was ignored."""
         n = self.dof
@@ -105,14 +117,7 @@ class PoseEstimator:
         if outlier:
             # the prediction is kept (as a fused state with no measurement at this time)
             self._q, self._p00, self._p01, self._p11 = qp, n00, n01, n11
-            self._rejects_in_row += 1
-            self.rejected += 1
-            self.t = t_capture
-            if self._rejects_in_row >= self.max_rejects:
-                self.initialised = False
-                self._rejects_in_row = 0
-                self.update(t_capture, z)
-            return False
+            return self._reject(t_capture, z)
         self._rejects_in_row = 0
         q_new, v_new, p00_new, p01_new, p11_new = [], [], [], [], []
         for qi, vi, m00, m01, m11, d, s in zip(qp, self._v, n00, n01, n11, innov, S):
