@@ -338,6 +338,15 @@ def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
     assert rt._lc.rtt[0] == pytest.approx(300e-6, abs=1e-6)
     assert rt._lc.stamp == fresh.timestamp
 
+    def refuse(msg, timeout=None):
+        raise can.CanOperationError("TX queue full")
+    bus.send = refuse                                                # a SYNC that did not go out ...
+    seen = rt._send_sensor_sync()
+    assert rt._lc.sync_wall == 0.0 and Router.counters["sensors"]["recv_fail"] == 1
+    bus.queue.append(can.Message(arbitration_id=0x50, data=bytes(8), timestamp=time.time()))
+    assert not rt._wait_loadcells(seen, 0.02, answers=True)          # ... has no answer
+    assert rt._lc.answers == seen and rt._lc.frames == 4
+
 
 def test_the_answer_wait_never_runs_into_the_next_sync():
     """The wait for the SYNC answer ends at sensor_wait T past the deadline, or earlier where the rest of the

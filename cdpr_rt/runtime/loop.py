@@ -308,6 +308,7 @@ class Runtime:
             c.update(self.bus_overrides.get(name, self.bus_overrides.get("*", {})))
             can_cfg["buses"][name] = c
         self.buses = open_buses(can_cfg)
+        self._sensor_poll = None      # the sensor bus' non-blocking receive (_wait_loadcells), made on first use
         self.router = FrameRouter(self.buses, [self.drives, self._lc])
         self.drive_bus_names = sorted(set(raw["can"]["drives"]["buses"]))
         self.sensor_bus = raw["can"]["loadcells"]["bus"]
@@ -863,6 +864,7 @@ class Runtime:
             lc.sync_wall = _wall()
             self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
         except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
+            lc.sync_wall = 0.0          # no SYNC went out: no frame is its answer
             self.router.counters[self.sensor_bus]["recv_fail"] += 1
         return seen
 
@@ -870,14 +872,18 @@ class Runtime:
         """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus (the start of a
         lockstep cycle: `seen` is a frame count) or, with ``answers``, until the SYNC of a SYNC-triggered
         amplifier is answered (`seen` is the answer count when it was sent)."""
-        from drivers.bus import fast_recv
         bus = self.buses[self.sensor_bus]
         deadline = time.monotonic() + timeout
         lc = self._lc
         # waiting for a SYNC answer (at most sensor_wait T, on the loop's own core): spin on a non-blocking
         # receive, as wait_until spins its last 50 us; sleeping in select added its wake-up to every answer's
         # sensor-to-command time. The lockstep wait (seconds, for the robot's round) blocks.
-        poll = fast_recv(bus) if answers else None
+        poll = None
+        if answers:
+            poll = self.__dict__.get("_sensor_poll")
+            if poll is None:
+                from drivers.bus import fast_recv
+                poll = self._sensor_poll = fast_recv(bus)
         while (lc.answers if answers else lc.frames) == seen:
             rem = deadline - time.monotonic()
             if rem <= 0:
