@@ -47,6 +47,22 @@ def timer_slack() -> int | None:
     return int(r) if r >= 0 else None
 
 
+def freeze_heap(collect: bool = True) -> float:
+    """Move every object alive now (modules, numpy, scipy, the configuration, the buses) to the garbage
+    collector's permanent generation, after collecting what is already garbage (``collect``). A full collection
+    during a run then scans only the objects the run made: in the controller at 3x, 19 ms before against 19 us
+    after. (Full collections are rare, CPython runs one only when the survivors since the last reach a quarter
+    of the long-lived objects, but one is a 10-20 ms stall of a 1 kHz loop or of the stand-ins.) Returns the
+    seconds it took. Called once set-up is done, before the timed loop, in each process."""
+    import gc
+    import time
+    t = time.perf_counter()
+    if collect:
+        gc.collect()
+    gc.freeze()
+    return time.perf_counter() - t
+
+
 def wait_until(deadline: float, spin: float = 50e-6) -> float:
     """Sleep until ``spin`` s before ``deadline`` (time.monotonic), spin the rest; returns the wake-up time.
 

@@ -41,3 +41,31 @@ def test_run_refuses_a_bad_limit_with_a_message_naming_it():
                         "--duration", "1", "--quiet"], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 2 and "CDPR_REALTIME_LIMIT must be a slowdown factor" in r.stderr, r.stderr
+
+
+def test_freeze_heap_moves_start_up_objects_out_of_the_collectors_way():
+    """After freeze_heap a full collection scans only what was made since: the objects alive before are in the
+    permanent generation (and garbage made before was collected first)."""
+    import gc
+
+    from cdpr_rt.rtsched import freeze_heap
+
+    import weakref
+
+    class Node:
+        pass
+    a, b = Node(), Node()
+    a.other, b.other = b, a                     # a reference cycle: only the collector frees it
+    dead = weakref.ref(a)
+    del a, b
+    kept = Node()
+    try:
+        dt = freeze_heap()
+        assert dt >= 0.0
+        assert dead() is None                   # the cycle was collected first, not frozen
+        assert gc.get_freeze_count() > 1000     # this process' modules, pytest's objects, numpy ...
+        assert not any(o is kept for o in gc.get_objects())   # alive before: frozen, no longer scanned
+        new = Node()
+        assert any(o is new for o in gc.get_objects())        # made after: scanned as usual
+    finally:
+        gc.unfreeze()

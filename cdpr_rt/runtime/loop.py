@@ -35,7 +35,7 @@ from cdpr_rt.config import ConfigError, Rig
 from cdpr_rt.control.controller import Controller
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
-from cdpr_rt.rtsched import set_timer_slack, wait_until
+from cdpr_rt.rtsched import freeze_heap, set_timer_slack, wait_until
 from cdpr_rt.runtime.estimator import PoseEstimator
 from cdpr_rt.runtime.ring import Ring, make_sample_dtype
 from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
@@ -365,6 +365,8 @@ class Runtime:
         self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
         self.stats = CycleStats(200_000)
         # accumulated seconds per phase: drain buses, sensors+control, send, supervisor+telemetry
+        if not self.lockstep:
+            freeze_heap()          # start-up's objects out of the collector's way (a full collection: 19 ms)
         self.configured = True
         self.state = State.CONFIGURED
         return self
@@ -464,6 +466,7 @@ class Runtime:
     def _cycles(self) -> dict:
         if not self.lockstep:
             set_timer_slack(1)   # this thread's sleeps end on time (SCHED_OTHER's default slack is 50 us)
+            freeze_heap(collect=False)   # what arming made, too (cheap: no collection)
         rig, T = self.rig, self.T
         n, dof = rig.n, rig.dof
         sup = self.supervisor
