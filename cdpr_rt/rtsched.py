@@ -47,6 +47,15 @@ def timer_slack() -> int | None:
     return int(r) if r >= 0 else None
 
 
+def freeze_heap_if_main(collect: bool = True) -> float | None:
+    """freeze_heap where the caller runs its process's main thread (a hub or robot process of its own); in a
+    thread (tests, an in-process hub) the process is someone else's: its collection would stall their threads."""
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    return freeze_heap(collect)
+
+
 def freeze_heap(collect: bool = True) -> float:
     """Move every object alive now (modules, numpy, scipy, the configuration, the buses) to the garbage
     collector's permanent generation, after collecting what is already garbage (``collect``). A full collection

@@ -548,8 +548,8 @@ class Hub:
         self._running = True
         self.bind()
         _reduce_timer_slack()  # per thread: affects only the thread running the loop
-        from cdpr_rt.rtsched import freeze_heap
-        freeze_heap()          # start-up's objects out of the collector's way (cdpr_rt.rtsched.freeze_heap)
+        from cdpr_rt.rtsched import freeze_heap_if_main
+        freeze_heap_if_main()  # start-up's objects out of the collector's way (cdpr_rt.rtsched.freeze_heap)
         listener = self._listener
         lfd = listener.fileno()
         wake = self._wake_r

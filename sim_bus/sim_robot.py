@@ -1106,8 +1106,8 @@ class SimRobot:
 
     def run(self, duration: float | None = None, stop_event: threading.Event | None = None,
             status_file=None) -> dict:
-        from cdpr_rt.rtsched import freeze_heap
-        freeze_heap()
+        from cdpr_rt.rtsched import freeze_heap_if_main
+        freeze_heap_if_main()
         try:
             if self.lockstep:
                 self._run_lockstep(duration, stop_event, status_file)
@@ -1197,8 +1197,8 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
             robot.write_status(status_file)
         hub.attach_node(robot)
         state["started"] = True
-        from cdpr_rt.rtsched import freeze_heap
-        freeze_heap(collect=False)      # the robot's set-up objects, too (no collection: inside the hub's loop)
+        from cdpr_rt.rtsched import freeze_heap_if_main
+        freeze_heap_if_main(collect=False)   # the robot's set-up objects, too (no collection: in the hub's loop)
         return {"ok": True}
 
     hub.commands["robot_start"] = start

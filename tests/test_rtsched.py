@@ -69,3 +69,21 @@ def test_freeze_heap_moves_start_up_objects_out_of_the_collectors_way():
         assert any(o is new for o in gc.get_objects())        # made after: scanned as usual
     finally:
         gc.unfreeze()
+
+
+def test_freeze_heap_only_in_the_main_thread_of_a_process():
+    """A hub or robot started in a thread of someone else's process (tests) leaves that process' heap alone."""
+    import gc
+    import threading
+
+    from cdpr_rt.rtsched import freeze_heap_if_main
+
+    box = {}
+    th = threading.Thread(target=lambda: box.update(r=freeze_heap_if_main(), n=gc.get_freeze_count()))
+    th.start()
+    th.join(30)
+    assert box == {"r": None, "n": 0}
+    try:
+        assert freeze_heap_if_main(collect=False) >= 0.0 and gc.get_freeze_count() > 0
+    finally:
+        gc.unfreeze()
