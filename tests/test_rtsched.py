@@ -79,11 +79,12 @@ def test_freeze_heap_only_in_the_main_thread_of_a_process():
     from cdpr_rt.rtsched import freeze_heap_if_main
 
     box = {}
+    n0 = gc.get_freeze_count()                  # (an earlier test's real-time runtime may have frozen some)
     th = threading.Thread(target=lambda: box.update(r=freeze_heap_if_main(), n=gc.get_freeze_count()))
     th.start()
     th.join(30)
-    assert box == {"r": None, "n": 0}
+    assert box == {"r": None, "n": n0}
     try:
-        assert freeze_heap_if_main(collect=False) >= 0.0 and gc.get_freeze_count() > 0
+        assert freeze_heap_if_main(collect=False) >= 0.0 and gc.get_freeze_count() > n0
     finally:
         gc.unfreeze()
