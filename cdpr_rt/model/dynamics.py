@@ -127,11 +127,22 @@ def spatial_regressor(q, qd, qdd, g: float) -> np.ndarray:
     Y[0, 0] = qdd[0]
     Y[1, 0] = qdd[1]
     Y[2, 0] = qdd[2] + g
-    for k in range(3):
-        rk = R[:, k]
+    # in Python floats: np.cross on 3-vectors was a third of the spatial controller step
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+    (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = E.tolist()
+    w0, w1, w2 = w.tolist()
+    a0, a1, a2 = alpha.tolist()
+    for k, (x, y, z) in enumerate(((r00, r10, r20), (r01, r11, r21), (r02, r12, r22))):
         # I_A = sum_k I_k r_k r_k^T  ->  I_A alpha + w x I_A w is linear in I_k
-        col = rk * (rk @ alpha) + np.cross(w, rk * (rk @ w))
-        Y[3:, 1 + k] = E.T @ col
+        ra = x * a0 + y * a1 + z * a2
+        rw = x * w0 + y * w1 + z * w2
+        vx, vy, vz = x * rw, y * rw, z * rw
+        c0 = x * ra + (w1 * vz - w2 * vy)
+        c1 = y * ra + (w2 * vx - w0 * vz)
+        c2 = z * ra + (w0 * vy - w1 * vx)
+        Y[3, 1 + k] = e00 * c0 + e10 * c1 + e20 * c2          # E^T col
+        Y[4, 1 + k] = e01 * c0 + e11 * c1 + e21 * c2
+        Y[5, 1 + k] = e02 * c0 + e12 * c1 + e22 * c2
     return Y
 
 
