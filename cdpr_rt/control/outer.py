@@ -99,12 +99,49 @@ class OuterLoop:
         """Wrench tau0 (eq. 26) for this cycle; updates the estimates (eqs. 27, 29) by one Euler step.
 
         Returns an internal array, overwritten by the next call. The planar robot takes a scalar fast path
-        (numpy call overhead dominates 3-vectors); `step_reference` is the vectorised law, and the tests check
-        that both give the same numbers.
+        and the spatial one a list path (numpy call overhead dominates 3- and 6-vectors); `step_reference` is
+        the vectorised law, and the tests check that they give the same numbers.
         """
         if self.dof == 3:
             return self._step_planar(q, qdot, qd, qd_dot, qd_ddot, dt)
-        return self.step_reference(q, qdot, qd, qd_dot, qd_ddot, dt)
+        return self._step_lists(q, qdot, qd, qd_dot, qd_ddot, dt)
+
+    def _step_lists(self, q, qdot, qd, qd_dot, qd_ddot, dt):
+        """The law for any DOF in Python lists (the spatial robot: 6 coordinates, 4 parameters): the same
+        arithmetic as `step_reference` without ~20 numpy calls on 6-vectors."""
+        tanh = math.tanh
+        al = self.alpha1
+        ql = q.tolist() if isinstance(q, np.ndarray) else list(q)
+        vl = qdot.tolist() if isinstance(qdot, np.ndarray) else list(qdot)
+        e = [a - b for a, b in zip(ql, qd.tolist())]
+        th = [tanh(x) for x in e]
+        r = [v - dv + al * t for v, dv, t in zip(vl, qd_dot.tolist(), th)]
+        Y = self.regressor(qd, qd_dot, qd_ddot).tolist()
+        theta = self.theta_hat.tolist()
+        rn = math.sqrt(sum(x * x for x in r))
+        dh = self.delta_hat
+        c = -(dh * dh) / (rn * dh + self.epsilon)
+        u = [c * x for x in r]
+        w = [sum(yij * tj for yij, tj in zip(Yi, theta)) - kp * t - kd * tanh(ri) + ui
+             for Yi, kp, kd, t, ri, ui in zip(Y, self._kp_l, self._kd_l, th, r, u)]
+        self.e[:] = e
+        self.r[:] = r
+        self.u[:] = u
+        tau0 = self.tau0
+        tau0[:] = w
+        if self.adapt:
+            s1, band = self.sigma1, self.band
+            new = []
+            for j, (tj, gj, lo, hi) in enumerate(zip(theta, self._gamma_l, self._lo_l, self._hi_l)):
+                upd = -gj * (sum(ri * Yi[j] for ri, Yi in zip(r, Y)) + s1 * tj)     # -Gamma (Y^T r + s1 th)
+                x = tj + dt * _proj1(tj, upd, lo, hi, band * (hi - lo))
+                new.append(min(max(x, lo), hi))
+            self.theta_hat[:] = new
+        if self.adapt_delta:
+            dd = self.gamma_delta * (rn - self.sigma2 * dh)
+            dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
+            self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
+        return tau0
 
     def _step_planar(self, q, qdot, qd, qd_dot, qd_ddot, dt):
         tanh = math.tanh
