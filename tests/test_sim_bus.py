@@ -537,7 +537,11 @@ def test_hub_killed_client_raises_instead_of_hanging(hub_proc, mkbus):
 def test_hub_process_stops_cleanly(hub_proc, tmp_path):
     path, proc = hub_proc("c:125000", name="clean.sock")
     assert os.path.exists(path)
-    assert stop_hub_process(proc) == 0
+    t0 = time.monotonic()
+    # SIGTERM -> exit 0; a generous bound before SIGKILL: one CI run (session 6) saw the 5 s default run out
+    # on this shared machine, which 45 local runs (some with both cores loaded) did not reproduce
+    rc = stop_hub_process(proc, timeout=15.0)
+    assert rc == 0, f"hub exit code {rc} after {time.monotonic() - t0:.1f} s (-9: killed, SIGTERM not honoured)"
     assert not os.path.exists(path)
     with pytest.raises(RuntimeError, match="NAME:BITRATE"):
         start_hub_process(str(tmp_path / "bad.sock"), extra_args=["--bus", "bad"])
