@@ -539,7 +539,7 @@ def test_hub_process_stops_cleanly(hub_proc, tmp_path):
     assert os.path.exists(path)
     t0 = time.monotonic()
     # SIGTERM -> exit 0; a generous bound before SIGKILL: one CI run (session 6) saw the 5 s default run out
-    # on this shared machine, which 45 local runs (some with both cores loaded) did not reproduce
+    # on this shared machine, which 28 local runs (12 with both cores loaded) did not reproduce
     rc = stop_hub_process(proc, timeout=15.0)
     assert rc == 0, f"hub exit code {rc} after {time.monotonic() - t0:.1f} s (-9: killed, SIGTERM not honoured)"
     assert not os.path.exists(path)
