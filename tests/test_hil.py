@@ -286,7 +286,7 @@ def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
         st.handle("sensors", msg, 0.0)
         if k == 14:
             assert st.rtt_median() is None                    # 15 measured
-    assert st.rtt_n == 21 and st.frames == 63 and st.answers == 21
+    assert st.rtt.n == 21 and st.frames == 63 and st.answers == 21
     assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)   # wall-clock doubles: ~0.2 us resolution
     assert st.stamp == pytest.approx(now + 20e-3 + 400e-6 + 50e-6, abs=1e-6)
 
@@ -330,12 +330,12 @@ def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
     t0 = time.monotonic()
     assert not rt._wait_loadcells(seen, 0.05, answers=True)          # only the late one came: a timeout
     assert time.monotonic() - t0 >= 0.045
-    assert rt._lc.frames == 1 and rt._lc.answers == seen and rt._lc.rtt_n == 0
+    assert rt._lc.frames == 1 and rt._lc.answers == seen and rt._lc.rtt.n == 0
     fresh = can.Message(arbitration_id=0x50, data=bytes(8), timestamp=sync_wall + 300e-6)
     bus.queue += [late, fresh]
     assert rt._wait_loadcells(seen, 0.05, answers=True)
     assert rt._lc.frames == 3 and rt._lc.answers == seen + 1 and not bus.queue
-    assert rt._lc.rtt[0] == pytest.approx(300e-6, abs=1e-6)
+    assert rt._lc.rtt.a[0] == pytest.approx(300e-6, abs=1e-6)
     assert rt._lc.stamp == fresh.timestamp
 
     def refuse(msg, timeout=None):
@@ -352,17 +352,17 @@ def test_the_answer_wait_never_runs_into_the_next_sync():
     """The wait for the SYNC answer ends at sensor_wait T past the deadline, or earlier where the rest of the
     cycle (1.5 x its measured median) would then end after the next SYNC is due (T - lead); before 16 cycles
     are measured only sensor_wait applies, and the "ready" median that the auto lead subtracts is 0."""
+    from cdpr_rt.runtime import loop as loopmod
+
     rt = Runtime.__new__(Runtime)
     rt.T, rt.sensor_wait, rt.sync_lead = 1e-3, 0.8, 150e-6
-    rt._post, rt._post_n = np.full(256, np.nan), 0
-    rt._ready, rt._ready_n = np.full(256, np.nan), 0
+    rt._post, rt._ready = loopmod._Window(), loopmod._Window()
     rt._update_wait_limit()
     assert rt.wait_limit() == pytest.approx(800e-6)
     assert rt.ready_median() == 0.0
     for k in range(40):                                     # the rest of the cycle: 100..139 us, median 119.5 us
-        rt._post[k] = 100e-6 + 1e-6 * k
-        rt._ready[k] = 130e-6
-    rt._post_n = rt._ready_n = 40
+        rt._post.push(100e-6 + 1e-6 * k)
+        rt._ready.push(130e-6)
     rt._update_wait_limit()
     assert rt.wait_limit() == pytest.approx(1e-3 - 150e-6 - 1.5 * 119.5e-6)
     assert rt.ready_median() == pytest.approx(130e-6)

@@ -61,6 +61,27 @@ class HoldTrajectory:
         qdd[:] = 0.0
 
 
+class _Window:
+    """The last ``size`` values of a per-cycle figure and their quantiles: what the loop tunes itself from
+    (the SYNC round trips, when a cycle is ready for the tensions, the rest of a cycle after the wait)."""
+
+    def __init__(self, size: int = 256, min_n: int = 16):
+        self.a = np.full(size, np.nan)
+        self.n = 0
+        self.min_n = min_n
+
+    def push(self, x: float) -> None:
+        self.a[self.n % self.a.size] = x
+        self.n += 1
+
+    def quantile(self, q: float) -> float | None:
+        """Quantile q of the values kept (s), None before ``min_n`` of them."""
+        if self.n < self.min_n:
+            return None
+        a = self.a if self.n >= self.a.size else self.a[:self.n]
+        return float(np.quantile(a, q))
+
+
 class _Stamped:
     """Wraps the load-cell consumer to count frames and keep the time the newest one reached this process
     (wall clock, as python-can timestamps): the start of the sensor-to-command latency. With a SYNC-triggered
@@ -77,8 +98,7 @@ class _Stamped:
         self.frames = 0
         self.sync_wall = 0.0        # when the last SYNC was sent (wall clock), 0: none outstanding
         self.answers = 0            # SYNCs answered (a frame stamped after the SYNC arrived)
-        self.rtt = np.full(self.RTT_N, np.nan)
-        self.rtt_n = 0
+        self.rtt = _Window(self.RTT_N)
 
     def rx_ids(self):
         return self.inner.rx_ids()
@@ -94,8 +114,7 @@ class _Stamped:
             if self.sync_wall and ts >= self.sync_wall:
                 rtt = ts - self.sync_wall
                 if rtt < 0.1:
-                    self.rtt[self.rtt_n % self.RTT_N] = rtt
-                    self.rtt_n += 1
+                    self.rtt.push(rtt)
                 self.sync_wall = 0.0
                 self.answers += 1
             self.frames += 1
@@ -103,14 +122,7 @@ class _Stamped:
 
     def rtt_median(self) -> float | None:
         """Median of the last RTT_N round trips (s), None before 16 of them."""
-        return self.rtt_quantile(0.5)
-
-    def rtt_quantile(self, q: float) -> float | None:
-        """Quantile q of the last RTT_N round trips (s), None before 16 of them."""
-        if self.rtt_n < 16:
-            return None
-        a = self.rtt if self.rtt_n >= self.RTT_N else self.rtt[:self.rtt_n]
-        return float(np.quantile(a, q))
+        return self.rtt.quantile(0.5)
 
 
 class UdpVisionPoller:
@@ -335,12 +347,10 @@ class Runtime:
         # per cycle: seconds from the deadline to the point where the cycle waits for the load-cell answer
         # (wake-up lateness + drain + estimation + the tension-independent part of the law); "auto" lead =
         # round-trip quantile - median of this, so that the answer arrives when the cycle is ready for it
-        self._ready = np.full(256, np.nan)
-        self._ready_n = 0
+        self._ready = _Window()
         # per cycle: seconds from the end of that wait to the end of the cycle (inner loop, send, supervisor):
         # the wait stops in time for the cycle to end before the next cycle's SYNC is due (wait_limit)
-        self._post = np.full(256, np.nan)
-        self._post_n = 0
+        self._post = _Window()
         self._wait_limit = self.sensor_wait * self.T
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
@@ -578,9 +588,7 @@ class Runtime:
                 if sync_seen is not None:
                     # how far past its deadline this cycle is ready for the tensions: the SYNC lead aims the
                     # answer at this point (step 10)
-                    rd = self._ready
-                    rd[self._ready_n % rd.size] = time.monotonic() - (next_deadline - T)
-                    self._ready_n += 1
+                    self._ready.push(time.monotonic() - (next_deadline - T))
                     budget = next_deadline - T + self.wait_limit() - time.monotonic()
                     if self._lc.answers == sync_seen and (budget <= 0 or
                                                           not self._wait_loadcells(sync_seen, budget, True)):
@@ -728,9 +736,7 @@ class Runtime:
             c4 = clock()
             compute_us = (c4 - c0) * 1e6 - wait_us     # the load-cell wait is not compute
             if cw_end > c0:
-                po = self._post
-                po[self._post_n % po.size] = c4 - cw_end
-                self._post_n += 1
+                self._post.push(c4 - cw_end)
             if overrun:
                 overruns_total += 1
             # ---- 9. telemetry sample -----------------------------------------------------------------------
@@ -772,7 +778,7 @@ class Runtime:
                 # ---- 10. the next cycle's load-cell SYNC, ahead of its deadline by the round trip less the ---
                 # ---- time the cycle takes to be ready for the tensions --------------------------------------
                 if self.sync_lead_auto and self._k % 64 == 0:
-                    m = self._lc.rtt_quantile(self.LEAD_QUANTILE)
+                    m = self._lc.rtt.quantile(self.LEAD_QUANTILE)
                     if m is not None:
                         self.sync_lead = min(max(0.0, m - self.ready_median()), 0.95 * T)
                 if self._k % 64 == 0:
@@ -793,7 +799,7 @@ class Runtime:
         wall = time.monotonic() - t_start_wall
         cycles = self.stats.n
         summ = self.stats.summary()
-        rtt_med = self._lc.rtt_median()
+        rtt_med, rtt_p10 = self._lc.rtt_median(), self._lc.rtt.quantile(0.1)
         result = {
             "rms_e_10_30": math.sqrt(e2_sum / e2_n) if e2_n else None,
             "tau_min": tmin_seen if math.isfinite(tmin_seen) else None,
@@ -812,9 +818,8 @@ class Runtime:
             "phase_mean_us": self.stats.phase_means(),
             "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
             "loadcell_rtt_median_us": None if rtt_med is None else round(rtt_med * 1e6, 1),
-            "loadcell_rtt_p10_us": (None if self._lc.rtt_quantile(0.1) is None
-                                    else round(self._lc.rtt_quantile(0.1) * 1e6, 1)),
-            "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready_n else None,
+            "loadcell_rtt_p10_us": None if rtt_p10 is None else round(rtt_p10 * 1e6, 1),
+            "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready.n else None,
             "wait_limit_us": round(self._wait_limit * 1e6, 1) if self._sensor_sync is not None else None,
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
@@ -836,18 +841,16 @@ class Runtime:
     def _update_wait_limit(self):
         T = self.T
         lim = self.sensor_wait * T
-        if self._post_n >= 16:
-            a = self._post if self._post_n >= self._post.size else self._post[:self._post_n]
-            lim = min(lim, T - self.sync_lead - 1.5 * float(np.median(a)))
+        post = self._post.quantile(0.5)
+        if post is not None:
+            lim = min(lim, T - self.sync_lead - 1.5 * post)
         self._wait_limit = max(0.0, lim)
 
     def ready_median(self) -> float:
         """Median over the last 256 cycles of how long after its deadline a cycle was ready for the load-cell
         answer (s); 0 before 16 cycles (the SYNC then aims at the deadline itself)."""
-        if self._ready_n < 16:
-            return 0.0
-        a = self._ready if self._ready_n >= self._ready.size else self._ready[:self._ready_n]
-        return float(np.median(a))
+        m = self._ready.quantile(0.5)
+        return 0.0 if m is None else m
 
     def bad_frame_count(self) -> int:
         """Frames dropped as malformed, wrong-DLC or unknown, on every bus, plus malformed vision packets."""
