@@ -57,7 +57,7 @@ class _VectorisedEstimator(PoseEstimator):
     """The numpy form of the estimator (before the scalar rewrite), kept as the reference; it shares only the
     parameters of PoseEstimator.__init__ (its q, qdot, P are plain arrays here)."""
 
-    q = qdot = P = None
+    P = None                 # an attribute here, not PoseEstimator's read-only view
 
     def reset(self):
         self.initialised = False

@@ -47,15 +47,6 @@ class PoseEstimator:
         self._rejects_in_row = 0
 
     @property
-    def q(self) -> np.ndarray:
-        """The fused position (at the capture time of the newest frame)."""
-        return np.array(self._q)
-
-    @property
-    def qdot(self) -> np.ndarray:
-        return np.array(self._v)
-
-    @property
     def P(self) -> np.ndarray:
         """Covariance per coordinate, shape (dof, 2, 2)."""
         return np.array([[[a, b], [b, c]] for a, b, c in zip(self._p00, self._p01, self._p11)])
