@@ -160,12 +160,6 @@ class SimBus(can.BusABC):
         drivers use it where a bus has it (a drive bus's RPDOs and SYNC each cycle)."""
         self._check_sendable()
         recs = [self._record(m) for m in msgs]
-        n = len(recs)
-        if 1 < n <= MAX_BATCH:
-            pkt = bytes((T_FRAMES, n)) + b"".join(recs)
-            if len(pkt) <= _BATCH_BYTES:          # the common case (a bus' RPDOs + SYNC): one datagram
-                self._send_pkt(pkt, timeout)
-                return
         i = 0
         while i < len(recs):
             chunk, size = [], 2
