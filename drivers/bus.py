@@ -106,6 +106,36 @@ def fast_recv(bus) -> Callable:
     return recv
 
 
+def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callable, int]]:
+    """How to send a fixed list of ``(bus_name, Message)`` every cycle (the drives' command frames, whose
+    Message objects are reused and only their data change): ``[(send(timeout), number of frames)]`` in order.
+    Frames for one bus that come one after another form one entry where the bus has ``cyclic_batch`` (sim_bus:
+    one datagram, encoded once); every other frame is one ``bus.send``. A send raises ``can.CanError`` or
+    ``OSError`` as the bus does; the caller counts its frames as failed."""
+    out = []
+    i, n = 0, len(frames)
+    while i < n:
+        name = frames[i][0]
+        bus = buses[name]
+        j = i + 1
+        while j < n and frames[j][0] == name:
+            j += 1
+        make = getattr(bus, "cyclic_batch", None)
+        batch = None
+        if make is not None and j - i > 1:
+            try:
+                batch = make([m for _, m in frames[i:j]])
+            except can.CanError:      # a frame this bus refuses (e.g. FD on a classic bus): each send says so
+                batch = None
+        if batch is not None:
+            out.append((batch.send, j - i))
+        else:
+            for _, m in frames[i:j]:
+                out.append((lambda timeout, _send=bus.send, _m=m: _send(_m, timeout), 1))
+        i = j
+    return out
+
+
 class FrameRouter:
     """Drain buses without blocking and hand each frame to the device group that owns its identifier.
 

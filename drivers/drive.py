@@ -152,6 +152,7 @@ class DriveGroup:
         # stopped draining (hub stalled, no ACK on a real bus) costs a counted send_fail, never the loop's period
         # (python-can's timeout=None means "wait" on some interfaces)
         self.send_timeout = float(self.drives_cfg.get("send_timeout", 0.0))
+        self._send_plan = None    # (buses, frames, [(send(timeout), frames in it)]): DriveGroup.send
 
     # ---- receive -------------------------------------------------------------------------------------------
     def rx_ids(self) -> dict[str, list[int]]:
@@ -224,30 +225,25 @@ class DriveGroup:
     def send(self, buses: Mapping[str, can.BusABC], tau_m: Sequence[float]) -> int:
         """Encode and send one cycle's command frames; returns the number of frames that failed to send.
 
-        Frames for one bus that come one after another go out in one call where the bus has ``send_batch``
-        (sim_bus: one datagram instead of one per frame); elsewhere (socketcan) one ``send`` per frame."""
-        fails = 0
+        Frames for one bus that come one after another go out in one call where the bus can batch them
+        (sim_bus: one datagram, encoded once, :func:`drivers.bus.cyclic_senders`); elsewhere (socketcan) one
+        ``send`` per frame."""
         frames = self.command_frames(tau_m)
-        i, n = 0, len(frames)
-        while i < n:
-            bus_name, msg = frames[i]
-            bus = buses[bus_name]
-            batch = getattr(bus, "send_batch", None)
-            j = i + 1
-            while j < n and frames[j][0] == bus_name:
-                j += 1
-            if batch is None or j - i == 1:
-                for k in range(i, j):
-                    if not self._send(bus, frames[k][1]):
-                        fails += 1
+        plan = self._send_plan
+        if plan is None or plan[0] is not buses or plan[1] is not frames:
+            from drivers.bus import cyclic_senders
+            plan = self._send_plan = (buses, frames, cyclic_senders(buses, frames))
+        fails = 0
+        timeout = self.send_timeout
+        c = self.counters
+        for send, k in plan[2]:
+            try:
+                send(timeout)
+            except (can.CanError, OSError):
+                c["send_fail"] += k
+                fails += k
             else:
-                try:
-                    batch([m for _, m in frames[i:j]], self.send_timeout)
-                    self.counters["sent"] += j - i
-                except (can.CanError, OSError):
-                    self.counters["send_fail"] += j - i
-                    fails += j - i
-            i = j
+                c["sent"] += k
         return fails
 
     # ---- arming --------------------------------------------------------------------------------------------

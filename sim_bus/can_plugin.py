@@ -22,7 +22,7 @@ from .wire import (
     T_FRAME, T_FRAMES, T_HELLO, T_HELLO_REPLY, message_fields, pack_json, unpack_json,
 )
 
-__all__ = ["SimBus"]
+__all__ = ["SimBus", "CyclicBatch"]
 
 
 def _boolish(v) -> bool | None:
@@ -39,6 +39,19 @@ _pack = HDR.pack
 _BATCH_BYTES = 1024   # the hub reads a bus client's datagrams with recv(1024)
 _unpack = HDR.unpack_from
 _new_message = Message.__new__
+
+
+def _chunks(recs):
+    """Indices of FRAME records grouped into datagrams in order: at most MAX_BATCH records and _BATCH_BYTES bytes
+    (with the 2-byte FRAMES header) each; a group of one goes as a plain FRAME datagram."""
+    i = 0
+    while i < len(recs):
+        chunk, size = [], 2
+        while i < len(recs) and len(chunk) < MAX_BATCH and size + len(recs[i]) <= _BATCH_BYTES:
+            size += len(recs[i])
+            chunk.append(i)
+            i += 1
+        yield chunk
 
 
 def received_message(ts: float, aid: int, flags: int, dlc: int, datagram: bytes, channel) -> Message:
@@ -160,17 +173,18 @@ class SimBus(can.BusABC):
         drivers use it where a bus has it (a drive bus's RPDOs and SYNC each cycle)."""
         self._check_sendable()
         recs = [self._record(m) for m in msgs]
-        i = 0
-        while i < len(recs):
-            chunk, size = [], 2
-            while i < len(recs) and len(chunk) < MAX_BATCH and size + len(recs[i]) <= _BATCH_BYTES:
-                size += len(recs[i])
-                chunk.append(recs[i])
-                i += 1
+        for chunk in _chunks(recs):
             if len(chunk) == 1:
-                self._send_pkt(chunk[0], timeout)
+                self._send_pkt(recs[chunk[0]], timeout)
             else:
-                self._send_pkt(bytes((T_FRAMES, len(chunk))) + b"".join(chunk), timeout)
+                self._send_pkt(bytes((T_FRAMES, len(chunk))) + b"".join(recs[j] for j in chunk), timeout)
+
+    def cyclic_batch(self, msgs) -> "CyclicBatch":
+        """A batch of frames sent together every cycle (a drive bus's RPDOs and SYNC), encoded once: each
+        ``send()`` copies the messages' present data into the prepared datagram and sends it with one system
+        call. The messages are the caller's reused ones: their identifiers and flags must stay as they were
+        (a changed data length re-encodes the batch). Not python-can API, like :meth:`send_batch`."""
+        return CyclicBatch(self, list(msgs))
 
     def _send_pkt(self, pkt: bytes, timeout: float | None) -> None:
         sock = self._sock
@@ -296,3 +310,43 @@ class SimBus(can.BusABC):
             except OSError:
                 pass
             self._ctl = None
+
+
+class CyclicBatch:
+    """:meth:`SimBus.cyclic_batch`: the datagram(s) of a fixed list of Messages, with the offset and length of each
+    message's payload in them; ``send(timeout)`` refreshes the payloads and sends. Only the data changes from
+    one cycle to the next, so the per-frame encoding (message_fields, the header pack, the join) is done once;
+    what is sent is byte for byte what :meth:`SimBus.send_batch` sends for the same messages (tested)."""
+
+    def __init__(self, bus: SimBus, msgs: list):
+        self.bus = bus
+        self.msgs = msgs
+        self._encode()
+
+    def _encode(self) -> None:
+        bus = self.bus
+        recs = [bus._record(m) for m in self.msgs]
+        self.pkts = []       # [bytearray datagram]
+        self.slots = []      # per message: (datagram index, payload offset, payload length)
+        for chunk in _chunks(recs):
+            single = len(chunk) == 1
+            off = 0 if single else 2
+            for j in chunk:
+                n = len(recs[j]) - HDR_SIZE
+                self.slots.append((len(self.pkts), off + HDR_SIZE, n))
+                off += len(recs[j])
+            body = b"".join(recs[j] for j in chunk)
+            self.pkts.append(bytearray(body if single else bytes((T_FRAMES, len(chunk))) + body))
+        self._plan = [(m, self.pkts[p], o, o + n, n) for m, (p, o, n) in zip(self.msgs, self.slots)]
+
+    def send(self, timeout: float | None = None) -> None:
+        bus = self.bus
+        bus._check_sendable()
+        for m, pkt, a, b, n in self._plan:
+            d = m.data
+            if len(d) != n:
+                self._encode()          # a payload changed length: encode afresh (not the cyclic case)
+                return self.send(timeout)
+            pkt[a:b] = d
+        for pkt in self.pkts:
+            bus._send_pkt(pkt, timeout)

@@ -625,6 +625,65 @@ def test_send_batch_is_one_datagram_queued_like_separate_sends(hub, mkbus, ctl_f
     assert ctl.malformed() == 0
 
 
+def _recording_bus(fd=False):
+    """A SimBus with no hub behind it whose datagrams are recorded instead of sent."""
+    from can import BusState
+    b = SimBus.__new__(SimBus)
+    b.fd, b._cid, b._closed, b._state, b.channel = fd, 7, False, BusState.ACTIVE, "rec"
+    b.sent = []
+    b._send_pkt = lambda pkt, timeout: b.sent.append(bytes(pkt))
+    return b
+
+
+def test_cyclic_batch_sends_what_send_batch_sends_with_the_present_data():
+    """SimBus.cyclic_batch encodes once and refreshes the payloads in place: every send is byte for byte the
+    datagram(s) send_batch makes of the same messages at that moment, also split over several datagrams, with
+    a remote frame and an empty SYNC among them, and after a payload changes length (re-encoded)."""
+    a, b = _recording_bus(), _recording_bus()
+    rpdo = [can.Message(arbitration_id=0x201 + k, is_extended_id=False, data=bytearray(4)) for k in range(2)]
+    rtr = can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3)
+    sync = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+    msgs = rpdo + [rtr, sync]
+    batch = a.cyclic_batch(msgs)
+    rng = random.Random(3)
+    for _ in range(5):
+        for m in rpdo:
+            struct.pack_into("<Hh", m.data, 0, rng.randrange(65536), rng.randrange(-32768, 32768))
+        batch.send(0.0)
+        b.send_batch(msgs, 0.0)
+        assert a.sent == b.sent and len(a.sent) == 1 and a.sent[0][0] == T_FRAMES
+        a.sent.clear(), b.sent.clear()
+    rpdo[1].data = bytearray(b"\x01\x02\x03\x04\x05\x06")        # a changed length: encoded afresh
+    batch.send(0.0)
+    b.send_batch(msgs, 0.0)
+    assert a.sent == b.sent
+    a.sent.clear(), b.sent.clear()
+    many = [can.Message(arbitration_id=0x300 + k, is_extended_id=False, data=bytearray(8)) for k in range(70)]
+    big = a.cyclic_batch(many)
+    for k, m in enumerate(many):
+        m.data[:] = bytes([k]) * 8
+    big.send(0.0)
+    b.send_batch(many, 0.0)
+    assert a.sent == b.sent and len(a.sent) > 1
+    a._closed = True
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        batch.send(0.0)
+
+
+def test_cyclic_batch_through_the_hub_delivers_each_cycles_data(hub, mkbus):
+    path = hub("cb:1000000")
+    rx, tx = mkbus(path, "cb"), mkbus(path, "cb")
+    m1 = can.Message(arbitration_id=0x201, is_extended_id=False, data=bytearray(4))
+    sync = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
+    batch = tx.cyclic_batch([m1, sync])
+    for k in range(3):
+        struct.pack_into("<Hh", m1.data, 0, 0x0F, 100 * k - 100)
+        batch.send(0.0)
+    got = recv_n(rx, 6)
+    assert [m.arbitration_id for m in got] == [0x201, 0x080] * 3
+    assert [struct.unpack("<Hh", bytes(m.data))[1] for m in got[::2]] == [-100, 0, 100]
+
+
 def test_malformed_batches_are_counted_and_the_good_records_before_them_kept(hub, mkbus, ctl_for):
     path = hub("mb:1000000")
     ctl = ctl_for(path)
