@@ -136,11 +136,23 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
     return out
 
 
+def raw_reader(bus) -> Callable:
+    """The drain loop's receive for ``bus``: ``() -> None | (arbitration_id, data, timestamp) | can.Message``.
+    A bus with ``raw_reader`` (sim_bus) gives plain frames as tuples, without a Message object; any other bus
+    gives Messages (:func:`fast_recv`)."""
+    make = getattr(bus, "raw_reader", None)
+    if make is not None and not getattr(bus, "_filters", None):
+        return make()
+    return fast_recv(bus)
+
+
 class FrameRouter:
     """Drain buses without blocking and hand each frame to the device group that owns its identifier.
 
     ``consumers`` are objects with ``rx_ids() -> {bus_name: iterable of arbitration ids}`` and
-    ``handle(bus_name, msg, t) -> bool`` (:class:`drivers.drive.DriveGroup`, :class:`drivers.loadcell.LoadCells`).
+    ``handle(bus_name, msg, t) -> bool`` (:class:`drivers.drive.DriveGroup`, :class:`drivers.loadcell.LoadCells`);
+    a consumer may also have ``raw_handlers() -> {bus_name: {id: fn(data, timestamp, t) -> bool}}`` for plain
+    frames (classic, standard id, data) that a bus delivers without a Message (:func:`raw_reader`).
     Dispatch is one dict lookup per frame.  ``counters[bus]`` holds ``rx``, ``unclaimed`` (an identifier no
     consumer owns), ``error_frames``, ``recv_fail``; ``bus_off[bus]`` is set by a bus-off error frame and cleared
     by a "restarted" one; ``error_passive[bus]`` follows the controller-status byte of error frames.
@@ -153,41 +165,62 @@ class FrameRouter:
         self.bus_off = {name: False for name in self.buses}
         self.error_passive = {name: False for name in self.buses}
         self._routes: dict[str, dict[int, Callable]] = {name: {} for name in self.buses}
+        self._raw: dict[str, dict[int, Callable]] = {name: {} for name in self.buses}
         for consumer in consumers:
+            raw = consumer.raw_handlers() if hasattr(consumer, "raw_handlers") else {}
             for bus_name, ids in consumer.rx_ids().items():
                 if bus_name not in self._routes:
                     raise BusConfigError(f"{type(consumer).__name__} listens on bus {bus_name!r}, "
                                          f"which is not in [can.buses] ({sorted(self.buses)})")
                 table = self._routes[bus_name]
+                raw_table = raw.get(bus_name, {})
                 for i in ids:
                     if i in table and table[i] != consumer.handle:
                         raise BusConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
                                              f"({type(consumer).__name__} and another consumer)")
                     table[i] = consumer.handle
-        self._items = [(name, fast_recv(bus), self._routes[name], self.counters[name])
-                       for name, bus in self.buses.items()]
+                    self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
+        self._items = {name: (name, raw_reader(bus), self._raw[name], self._routes[name], self.counters[name])
+                       for name, bus in self.buses.items()}
+        self._all = list(self._items.values())
 
     def drain(self, t: float) -> int:
         """Receive everything waiting on every bus (at most ``max_per_bus`` each); returns frames received."""
         total = 0
-        for name, recv, routes, c in self._items:
-            for _ in range(self.max_per_bus):
-                try:
-                    msg = recv()
-                except (can.CanError, OSError):
-                    c["recv_fail"] += 1
-                    break
-                if msg is None:
-                    break
-                total += 1
-                c["rx"] += 1
-                if msg.is_error_frame:
-                    self._error_frame(name, msg)
-                    continue
-                handle = routes.get(msg.arbitration_id)
-                if handle is None or not handle(name, msg, t):
-                    c["unclaimed"] += 1
+        for item in self._all:
+            total += self._drain(item, t, self.max_per_bus)
         return total
+
+    def receive(self, bus_name: str, t: float) -> bool:
+        """Receive and dispatch at most one frame of ``bus_name`` without blocking; True if there was one."""
+        return self._drain(self._items[bus_name], t, 1) > 0
+
+    def _drain(self, item, t: float, max_n: int) -> int:
+        name, read, raw, routes, c = item
+        k = 0
+        while k < max_n:
+            try:
+                r = read()
+            except (can.CanError, OSError):
+                c["recv_fail"] += 1
+                break
+            if r is None:
+                break
+            k += 1
+            c["rx"] += 1
+            if r.__class__ is tuple:
+                handle = raw.get(r[0])
+                if handle is None or not handle(r[1], r[2], t):
+                    c["unclaimed"] += 1
+                continue
+            if r.is_error_frame:
+                self._error_frame(name, r)
+                continue
+            handle = routes.get(r.arbitration_id)
+            if handle is None or not handle(name, r, t):
+                c["unclaimed"] += 1
+        return k
+
     def _error_frame(self, name: str, msg: can.Message) -> None:
         self.counters[name]["error_frames"] += 1
         cls = msg.arbitration_id
@@ -198,3 +231,11 @@ class FrameRouter:
             self.error_passive[name] = False
         if cls & CAN_ERR_CRTL and len(msg.data) > 1:
             self.error_passive[name] = bool(msg.data[1] & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE))
+
+
+def _as_message(bus_name: str, aid: int, handle: Callable) -> Callable:
+    """A raw handler for a consumer that has none: the plain frame as the Message python-can would make."""
+    def h(data, ts, t):
+        return handle(bus_name, can.Message(timestamp=ts, arbitration_id=aid, is_extended_id=False, data=data,
+                                            channel=bus_name), t)
+    return h

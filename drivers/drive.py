@@ -175,6 +175,23 @@ class DriveGroup:
             self.counters["garbage"] += 1
         return True
 
+    def raw_handlers(self) -> dict[str, dict[int, callable]]:
+        """``{bus: {id: fn(data, timestamp, t)}}`` for :class:`drivers.bus.FrameRouter`: :meth:`handle` for a
+        plain frame (classic, standard id, data) that the bus delivers without a Message."""
+        return {b: {aid: self._raw_handler(*entry) for aid, entry in table.items()} for b, table in self._rx.items()}
+
+    def _raw_handler(self, decode, i):
+        counters = self.counters
+
+        def handle(data, ts, t):
+            counters["rx"] += 1
+            try:
+                decode(i, data, t)
+            except Exception:  # noqa: BLE001 - as in handle()
+                counters["garbage"] += 1
+            return True
+        return handle
+
     def drain(self, buses: Mapping[str, can.BusABC], t: float | None = None, max_per_bus: int = 256) -> int:
         """Receive without blocking on this group's buses and handle every frame (set-up helper)."""
         t = time.monotonic() if t is None else t

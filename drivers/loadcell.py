@@ -161,11 +161,29 @@ class LoadCells:
         if entry is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
             self.counters["unknown_id"] += 1
             return False
+        return self._take(entry, msg.data, t)
+
+    def raw_handlers(self) -> dict[str, dict[int, callable]]:
+        """``{bus: {id: fn(data, timestamp, t)}}`` for :class:`drivers.bus.FrameRouter`: :meth:`handle` for a
+        plain frame (classic, standard id, data) that the bus delivers without a Message."""
+        take = self._take
+        return {self.bus: {cid: (lambda data, ts, t, _e=entry: take(_e, data, t)) for cid, entry in self._table.items()}}
+
+    def _take(self, entry, data, t: float) -> bool:
         dlc, unpack, cells, gains, offsets, extremes = entry
-        data = msg.data
         if len(data) != dlc:
             self.counters["bad_dlc"] += 1
             return True
+        self.counters["rx"] += 1
+        tension, raw_arr, last = self.tension, self.raw, self.last_rx
+        for j, raw in enumerate(unpack(data)):
+            i = cells[j]
+            if raw in extremes:
+                self.counters["saturated"] += 1
+            raw_arr[i] = raw
+            tension[i] = gains[j] * raw + offsets[j]
+            last[i] = t
+        return True
         self.counters["rx"] += 1
         tension, raw_arr, last = self.tension, self.raw, self.last_rx
         for j, raw in enumerate(unpack(data)):

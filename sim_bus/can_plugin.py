@@ -8,8 +8,10 @@ to create it when the hub auto-creates channels.
 """
 from __future__ import annotations
 
+import fcntl
 import select
 import socket
+import termios
 import time
 
 import can
@@ -249,6 +251,43 @@ class SimBus(can.BusABC):
             if flags & F_ERR:
                 self._track_error(aid, d[HDR_SIZE:])
             return received_message(ts, aid, flags, dlc, d, self.channel), False
+
+    def raw_reader(self):
+        """A non-blocking reader for a drain loop (drivers.bus.FrameRouter): ``() -> None`` when nothing is
+        waiting, ``(arbitration_id, data, timestamp)`` for a plain frame (classic, standard id, data, received
+        from another node), and the python-can Message of any other frame (error, remote, extended, FD, echo).
+        A plain frame is most of a rig's traffic, and going without its Message object and python-can's receive
+        wrapper halves its cost. "Anything waiting?" is asked with FIONREAD (the size of the next datagram;
+        the hub never sends an empty one): ~0.6 us against ~2.5 us for a receive that raises BlockingIOError.
+        Raises CanOperationError on a bus shut down or a connection error; a hub that went away looks like a
+        silent bus here (FIONREAD is 0 at end of file), which the loop's sensor and drive timeouts report."""
+        sock, fd = self._sock, self._fd
+        recv, ioctl, fionread, zero = sock.recv, fcntl.ioctl, termios.FIONREAD, bytes(4)
+        channel, unpack, plain_max = self.channel, _unpack, HDR_SIZE + 8
+
+        def read():
+            while True:
+                if self._closed:           # (its descriptor number may belong to another file by now)
+                    raise CanOperationError("sim_bus: bus is shut down")
+                try:
+                    if ioctl(fd, fionread, zero) == zero:
+                        return None
+                    d = recv(1024, _DONTWAIT)
+                except BlockingIOError:
+                    return None
+                except OSError as exc:
+                    raise CanOperationError(f"sim_bus: hub connection lost: {exc}") from exc
+                if not d:
+                    raise CanOperationError("sim_bus: the hub closed the connection")
+                if d[0] != T_FRAME or len(d) < HDR_SIZE:
+                    continue
+                _, flags, _, aid, ts, dlc = unpack(d)
+                if flags == 0 and len(d) <= plain_max:
+                    return aid, d[HDR_SIZE:], ts
+                if flags & F_ERR:
+                    self._track_error(aid, d[HDR_SIZE:])
+                return received_message(ts, aid, flags, dlc, d, channel)
+        return read
 
     def _track_error(self, eclass: int, data: bytes):
         if eclass & CAN_ERR_BUSOFF:

@@ -10,6 +10,7 @@ import contextlib
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -22,6 +23,7 @@ from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
 from cdpr_rt.runtime.loop import RigError, Runtime
 from cdpr_rt.runtime.runner import simulated_rig
 from cdpr_rt.runtime.supervisor import State
+from drivers.bus import FrameRouter
 from tests.conftest import CONFIG, ROOT, run_in_thread
 
 RIG = CONFIG / "sim_planar4.toml"
@@ -289,6 +291,17 @@ def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
     assert st.rtt.n == 21 and st.frames == 63 and st.answers == 21
     assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)   # wall-clock doubles: ~0.2 us resolution
     assert st.stamp == pytest.approx(now + 20e-3 + 400e-6 + 50e-6, abs=1e-6)
+    # the router's raw path (plain frames without a Message) stamps and counts the same way
+    from drivers.loadcell import LoadCells
+    from tests.test_drivers import make_rig
+    lc = loopmod._Stamped(LoadCells(make_rig("cia402")))
+    h = lc.raw_handlers()["sensors"][0x50]
+    lc.sync_wall = now
+    assert h(struct.pack("<4h", 100, 0, 0, 0), now - 1e-4, 0.5) and lc.answers == 0 and lc.frames == 1
+    assert h(struct.pack("<4h", 200, 0, 0, 0), now + 2e-4, 0.6) and lc.answers == 1 and lc.frames == 2
+    assert lc.rtt.a[0] == pytest.approx(2e-4, abs=1e-6) and lc.stamp == now + 2e-4
+    assert lc.inner.tension[0] == pytest.approx(1.0 + 0.01 * 200) and lc.inner.last_rx[0] == 0.6   # offset 1 N
+    assert h(bytes(3), now + 3e-4, 0.7) and lc.inner.counters["bad_dlc"] == 1
 
 
 def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
@@ -314,12 +327,11 @@ def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
         def recv(self, timeout=None):
             return self.queue.pop(0) if self.queue else None
 
-    class Router:
-        counters = {"sensors": {"rx": 0, "unclaimed": 0, "error_frames": 0, "recv_fail": 0}}
-
     rt = Runtime.__new__(Runtime)
-    rt.buses, rt.sensor_bus, rt.router, rt.lockstep = {"sensors": Bus()}, "sensors", Router(), False
+    rt.buses, rt.sensor_bus, rt.lockstep = {"sensors": Bus()}, "sensors", False
     rt._lc = loopmod._Stamped(Inner())
+    rt.router = FrameRouter(rt.buses, [rt._lc])
+    Router = rt.router
     rt._sensor_sync = can.Message(arbitration_id=loopmod.SYNC_ID, is_extended_id=False, data=b"")
     seen = rt._send_sensor_sync()
     sync_wall = rt._lc.sync_wall

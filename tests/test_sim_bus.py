@@ -684,6 +684,97 @@ def test_cyclic_batch_through_the_hub_delivers_each_cycles_data(hub, mkbus):
     assert [struct.unpack("<Hh", bytes(m.data))[1] for m in got[::2]] == [-100, 0, 100]
 
 
+def _read_all(read, n, timeout=5.0):
+    out, end = [], time.monotonic() + timeout
+    while len(out) < n and time.monotonic() < end:
+        r = read()
+        if r is not None:
+            out.append(r)
+    return out
+
+
+def test_raw_reader_gives_plain_frames_as_tuples_and_every_other_frame_as_the_message_recv_gives(
+        hub, mkbus, ctl_for):
+    """SimBus.raw_reader (the loop's drain): a classic standard-id data frame from another node comes as
+    (id, data, timestamp), equal to what recv() makes of it on a second node; remote, extended, FD, error and
+    echoed frames come as python-can Messages, as recv() makes them; nothing waiting is None, at once."""
+    path = hub("rr:1000000:2000000")
+    ctl = ctl_for(path)
+    raw_bus = mkbus(path, "rr", receive_own_messages=True, fd=True)
+    ref = mkbus(path, "rr", fd=True)
+    tx = mkbus(path, "rr", fd=True)
+    read = raw_bus.raw_reader()
+    t0 = time.monotonic()
+    assert read() is None and time.monotonic() - t0 < 0.05
+    sent = [msg(0x181, b"\x37\x02\x10\x00\x00\x00"), msg(0x080), msg(0x1ABCDE, b"ext", ext=True),
+            can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
+            can.Message(arbitration_id=0x300, is_extended_id=False, is_fd=True, data=bytes(range(12)))]
+    for m in sent:
+        tx.send(m)
+    ctl.inject_error("rr", error_class=0x008)
+    raw_bus.send(msg(0x222, b"own"))                       # echoed back: is_rx False, a Message
+    got = _read_all(read, 7)
+    want = recv_n(ref, 6)                                  # ref does not receive raw_bus' own frame
+    assert len(got) == 7
+    echo = [g for g in got if not isinstance(g, tuple) and not g.is_rx]
+    assert len(echo) == 1 and echo[0].arbitration_id == 0x222 and bytes(echo[0].data) == b"own"
+    got = [g for g in got if g is not echo[0]]
+    assert [type(g) is tuple for g in got] == [True, True, False, False, False, False]
+    for g, w in zip(got, want):
+        if type(g) is tuple:
+            aid, data, ts = g
+            assert (aid, bytes(data), ts) == (w.arbitration_id, bytes(w.data), w.timestamp)
+            assert not (w.is_extended_id or w.is_remote_frame or w.is_error_frame or w.is_fd)
+        else:
+            for slot in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd",
+                         "dlc", "timestamp"):
+                assert getattr(g, slot) == getattr(w, slot), slot
+            assert bytes(g.data) == bytes(w.data)
+    assert read() is None
+    raw_bus.shutdown()
+    with pytest.raises(can.CanOperationError, match="shut down"):
+        read()
+
+
+def test_router_raw_path_leaves_the_consumers_as_the_message_path_does(hub, mkbus):
+    """The same frames, drained by FrameRouter from sim_bus (raw tuples) and handed one by one as Messages to
+    the consumers' handle(): the same drive and load-cell state and counters, including wrong-DLC, unknown-id
+    and garbage frames."""
+    import numpy as np
+
+    from drivers.bus import FrameRouter
+    from drivers.cia402 import Cia402Drives
+    from drivers.loadcell import LoadCells
+    from tests.test_drivers import make_rig
+    rig = make_rig("cia402", plan="single", lc_bus="drives_a")
+    path = hub("drives_a:1000000")
+    bus, tx = mkbus(path, "drives_a"), mkbus(path, "drives_a")
+    frames = [msg(0x50, struct.pack("<4h", 100, -20, 3, 4)), msg(0x181, struct.pack("<Hi", 0x0237, 1000)),
+              msg(0x182, struct.pack("<Hi", 0x0208, -77)), msg(0x281, struct.pack("<ih", 12345, -6)),
+              msg(0x181, bytes(5)), msg(0x50, bytes(3)), msg(0x333, b"x"), msg(0x701, b"\x05"),
+              msg(0x081, struct.pack("<HB5s", 0x2310, 1, b"vend!")), msg(0x182, struct.pack("<Hi", 0x0237, 5))]
+    a_drv, a_lc = Cia402Drives(rig), LoadCells(rig)
+    router = FrameRouter({"drives_a": bus}, [a_drv, a_lc])
+    b_drv, b_lc = Cia402Drives(rig), LoadCells(rig)
+    for m in frames:
+        tx.send(m)
+    n, end = 0, time.monotonic() + 5
+    while n < len(frames) and time.monotonic() < end:
+        n += router.drain(2.5)
+    assert n == len(frames)
+    owner = {i: c for c in (b_drv, b_lc) for i in c.rx_ids()["drives_a"]}
+    for m in frames:
+        if m.arbitration_id in owner:
+            owner[m.arbitration_id].handle("drives_a", m, 2.5)
+    for attr in ("omega", "position", "torque_actual", "status", "error", "enabled", "fault", "last_rx"):
+        assert np.array_equal(getattr(a_drv, attr), getattr(b_drv, attr), equal_nan=attr != "enabled"), attr
+    assert a_drv.nmt_state == b_drv.nmt_state and a_drv.last_emcy == b_drv.last_emcy
+    assert np.array_equal(a_lc.tension, b_lc.tension) and np.array_equal(a_lc.last_rx, b_lc.last_rx)
+    assert a_lc.counters == b_lc.counters and a_lc.counters["bad_dlc"] == 1
+    assert a_drv.counters == b_drv.counters and a_drv.counters["bad_dlc"] == 1 and a_drv.counters["emcy"] == 1
+    assert router.counters["drives_a"]["unclaimed"] == 1 and router.counters["drives_a"]["rx"] == len(frames)
+
+
 def test_malformed_batches_are_counted_and_the_good_records_before_them_kept(hub, mkbus, ctl_for):
     path = hub("mb:1000000")
     ctl = ctl_for(path)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import select
 import socket
 import sys
 import time
@@ -106,19 +107,37 @@ class _Stamped:
     def handle(self, bus_name, msg, t):
         ok = self.inner.handle(bus_name, msg, t)
         if ok:
-            # the frame's receive time where the interface stamps it (socketcan: the kernel; sim_bus: the end of
-            # the frame on the bus), else now; a stamp from another clock (off by > 1 s) is not used
-            now = _wall()
-            ts = msg.timestamp
-            self.stamp = ts = ts if 0.0 < now - ts < 1.0 else now
-            if self.sync_wall and ts >= self.sync_wall:
-                rtt = ts - self.sync_wall
-                if rtt < 0.1:
-                    self.rtt.push(rtt)
-                self.sync_wall = 0.0
-                self.answers += 1
-            self.frames += 1
+            self._stamp(msg.timestamp)
         return ok
+
+    def raw_handlers(self):
+        """The inner consumer's raw handlers (drivers.bus.FrameRouter), each followed by the stamping."""
+        stamp = self._stamp
+
+        def wrap(h):
+            def handle(data, ts, t):
+                ok = h(data, ts, t)
+                if ok:
+                    stamp(ts)
+                return ok
+            return handle
+        inner = getattr(self.inner, "raw_handlers", None)
+        if inner is None:
+            return {}          # the router then hands this consumer Messages (handle)
+        return {b: {aid: wrap(h) for aid, h in table.items()} for b, table in inner().items()}
+
+    def _stamp(self, ts: float) -> None:
+        # the frame's receive time where the interface stamps it (socketcan: the kernel; sim_bus: the end of
+        # the frame on the bus), else now; a stamp from another clock (off by > 1 s) is not used
+        now = _wall()
+        self.stamp = ts = ts if 0.0 < now - ts < 1.0 else now
+        if self.sync_wall and ts >= self.sync_wall:
+            rtt = ts - self.sync_wall
+            if rtt < 0.1:
+                self.rtt.push(rtt)
+            self.sync_wall = 0.0
+            self.answers += 1
+        self.frames += 1
 
     def rtt_median(self) -> float | None:
         """Median of the last RTT_N round trips (s), None before 16 of them."""
@@ -135,8 +154,14 @@ class UdpVisionPoller:
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
         self._buf = bytearray(2048)
+        # "anything waiting?" first: poll(0) costs ~1/2 of a receive that raises BlockingIOError, and 4 cycles
+        # in 5 find nothing (a 200 Hz feed at 1 kHz)
+        self._poller = select.poll()
+        self._poller.register(self.sock, select.POLLIN)
 
     def poll(self, now: float) -> int:
+        if not self._poller.poll(0):
+            return 0
         n = 0
         while True:
             try:
@@ -320,7 +345,6 @@ class Runtime:
             c.update(self.bus_overrides.get(name, self.bus_overrides.get("*", {})))
             can_cfg["buses"][name] = c
         self.buses = open_buses(can_cfg)
-        self._sensor_poll = None      # the sensor bus' non-blocking receive (_wait_loadcells), made on first use
         self.router = FrameRouter(self.buses, [self.drives, self._lc])
         self.drive_bus_names = sorted(set(raw["can"]["drives"]["buses"]))
         self.sensor_bus = raw["can"]["loadcells"]["bus"]
@@ -884,28 +908,26 @@ class Runtime:
         # waiting for a SYNC answer (at most sensor_wait T, on the loop's own core): spin on a non-blocking
         # receive, as wait_until spins its last 50 us; sleeping in select added its wake-up to every answer's
         # sensor-to-command time. The lockstep wait (seconds, for the robot's round) blocks.
-        poll = None
-        if answers:
-            poll = self.__dict__.get("_sensor_poll")
-            if poll is None:
-                from drivers.bus import fast_recv
-                poll = self._sensor_poll = fast_recv(bus)
+        router, name = self.router, self.sensor_bus
         while (lc.answers if answers else lc.frames) == seen:
             rem = deadline - time.monotonic()
             if rem <= 0:
                 return False
+            if answers:
+                router.receive(name, self.now())
+                continue
             try:
-                msg = poll() if poll is not None else bus.recv(min(rem, 0.5))
+                msg = bus.recv(min(rem, 0.5))
             except Exception:  # noqa: BLE001
                 return False
             if msg is None:
                 continue
-            self.router.counters[self.sensor_bus]["rx"] += 1
+            self.router.counters[name]["rx"] += 1
             if msg.is_error_frame:
-                self.router._error_frame(self.sensor_bus, msg)
+                self.router._error_frame(name, msg)
                 continue
-            if not self._lc.handle(self.sensor_bus, msg, self.now()):
-                self.router.counters[self.sensor_bus]["unclaimed"] += 1
+            if not self._lc.handle(name, msg, self.now()):
+                self.router.counters[name]["unclaimed"] += 1
         return True
 
     def _shutdown_io(self):
