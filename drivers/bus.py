@@ -12,6 +12,7 @@ one claimed, and watches error frames for bus-off (``BusABC.state`` is not relia
 """
 from __future__ import annotations
 
+import select
 from typing import Callable, Iterable, Mapping
 
 import can
@@ -182,13 +183,29 @@ class FrameRouter:
                     self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
         self._items = {name: (name, raw_reader(bus), self._raw[name], self._routes[name], self.counters[name])
                        for name, bus in self.buses.items()}
-        self._all = list(self._items.values())
+        # buses with a file descriptor (socketcan, sim_bus) are asked "anything waiting?" with one poll for all
+        # of them, and only those with frames are read: a read that finds nothing costs a raised
+        # BlockingIOError (~3 us at 3x), the poll ~2 us for all; buses without one are read every time
+        self._poller = select.poll()
+        self._by_fd = {}
+        self._unpolled = []
+        for name, bus in self.buses.items():
+            fd = _fileno(bus)
+            if fd is None or fd in self._by_fd:
+                self._unpolled.append(self._items[name])
+            else:
+                self._by_fd[fd] = self._items[name]
+                self._poller.register(fd, select.POLLIN)
 
     def drain(self, t: float) -> int:
         """Receive everything waiting on every bus (at most ``max_per_bus`` each); returns frames received."""
         total = 0
-        for item in self._all:
-            total += self._drain(item, t, self.max_per_bus)
+        by_fd, m = self._by_fd, self.max_per_bus
+        if by_fd:
+            for fd, _ in self._poller.poll(0):
+                total += self._drain(by_fd[fd], t, m)
+        for item in self._unpolled:
+            total += self._drain(item, t, m)
         return total
 
     def receive(self, bus_name: str, t: float) -> bool:
@@ -239,3 +256,12 @@ def _as_message(bus_name: str, aid: int, handle: Callable) -> Callable:
         return handle(bus_name, can.Message(timestamp=ts, arbitration_id=aid, is_extended_id=False, data=data,
                                             channel=bus_name), t)
     return h
+
+
+def _fileno(bus) -> int | None:
+    """The bus' file descriptor for poll, None where it has none (python-can's virtual bus raises)."""
+    try:
+        fd = bus.fileno()
+    except Exception:  # noqa: BLE001 - NotImplementedError, or an interface's own error: read it every time
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None

@@ -8,10 +8,8 @@ to create it when the hub auto-creates channels.
 """
 from __future__ import annotations
 
-import fcntl
 import select
 import socket
-import termios
 import time
 
 import can
@@ -256,13 +254,11 @@ class SimBus(can.BusABC):
         """A non-blocking reader for a drain loop (drivers.bus.FrameRouter): ``() -> None`` when nothing is
         waiting, ``(arbitration_id, data, timestamp)`` for a plain frame (classic, standard id, data, received
         from another node), and the python-can Message of any other frame (error, remote, extended, FD, echo).
-        A plain frame is most of a rig's traffic, and going without its Message object and python-can's receive
-        wrapper halves its cost. "Anything waiting?" is asked with FIONREAD (the size of the next datagram;
-        the hub never sends an empty one): ~0.6 us against ~2.5 us for a receive that raises BlockingIOError.
-        Raises CanOperationError on a bus shut down or a connection error; a hub that went away looks like a
-        silent bus here (FIONREAD is 0 at end of file), which the loop's sensor and drive timeouts report."""
-        sock, fd = self._sock, self._fd
-        recv, ioctl, fionread, zero = sock.recv, fcntl.ioctl, termios.FIONREAD, bytes(4)
+        A plain frame is most of a rig's traffic; going without its Message object and python-can's receive
+        wrapper saves ~1/3 of its cost. Raises CanOperationError where ``recv`` would (bus shut down, the hub
+        gone)."""
+        sock = self._sock
+        recv = sock.recv
         channel, unpack, plain_max = self.channel, _unpack, HDR_SIZE + 8
 
         def read():
@@ -270,8 +266,6 @@ class SimBus(can.BusABC):
                 if self._closed:           # (its descriptor number may belong to another file by now)
                     raise CanOperationError("sim_bus: bus is shut down")
                 try:
-                    if ioctl(fd, fionread, zero) == zero:
-                        return None
                     d = recv(1024, _DONTWAIT)
                 except BlockingIOError:
                     return None

@@ -719,7 +719,8 @@ def test_raw_reader_gives_plain_frames_as_tuples_and_every_other_frame_as_the_me
     echo = [g for g in got if not isinstance(g, tuple) and not g.is_rx]
     assert len(echo) == 1 and echo[0].arbitration_id == 0x222 and bytes(echo[0].data) == b"own"
     got = [g for g in got if g is not echo[0]]
-    assert [type(g) is tuple for g in got] == [True, True, False, False, False, False]
+    plain = [not (w.is_extended_id or w.is_remote_frame or w.is_error_frame or w.is_fd) for w in want]
+    assert [type(g) is tuple for g in got] == plain and sum(plain) == 2    # 0x181 and the SYNC
     for g, w in zip(got, want):
         if type(g) is tuple:
             aid, data, ts = g
@@ -773,6 +774,54 @@ def test_router_raw_path_leaves_the_consumers_as_the_message_path_does(hub, mkbu
     assert a_lc.counters == b_lc.counters and a_lc.counters["bad_dlc"] == 1
     assert a_drv.counters == b_drv.counters and a_drv.counters["bad_dlc"] == 1 and a_drv.counters["emcy"] == 1
     assert router.counters["drives_a"]["unclaimed"] == 1 and router.counters["drives_a"]["rx"] == len(frames)
+
+
+def test_router_polls_the_buses_with_a_descriptor_and_reads_the_others_every_time(tmp_path, mkbus):
+    """FrameRouter.drain asks every bus with a file descriptor (sim_bus) "anything waiting?" with one poll and
+    reads only those; a bus without one (python-can's virtual) is read every time; a hub that went away shows
+    as a receive failure on its buses, counted each drain, not as silence."""
+    from drivers.bus import FrameRouter
+
+    class Sink:
+        def __init__(self):
+            self.got = []
+
+        def rx_ids(self):
+            return {"a": [0x10], "b": [0x20], "v": [0x30]}
+
+        def handle(self, bus, m, t):
+            self.got.append((bus, m.arbitration_id, bytes(m.data)))
+            return True
+
+    v, tv = can.Bus(interface="virtual", channel="pv"), can.Bus(interface="virtual", channel="pv")
+    h = Hub(str(tmp_path / "p.sock"), ("a:1000000", "b:1000000")).start()
+    try:
+        a, b = mkbus(h.socket_path, "a"), mkbus(h.socket_path, "b")
+        ta, tb = mkbus(h.socket_path, "a"), mkbus(h.socket_path, "b")
+        sink = Sink()
+        router = FrameRouter({"a": a, "b": b, "v": v}, [sink])
+        assert sorted(router._by_fd) == sorted([a.fileno(), b.fileno()]) and len(router._unpolled) == 1
+        assert router.drain(0.0) == 0
+        tb.send(msg(0x20, b"b1"))
+        tv.send(msg(0x30, b"v1"))
+        ta.send(msg(0x10, b"a1"))
+        ta.send(msg(0x10, b"a2"))
+        n, end = 0, time.monotonic() + 5
+        while n < 4 and time.monotonic() < end:
+            n += router.drain(0.0)
+        assert n == 4 and sorted(sink.got) == [("a", 0x10, b"a1"), ("a", 0x10, b"a2"), ("b", 0x20, b"b1"),
+                                               ("v", 0x30, b"v1")]
+        assert router.drain(0.0) == 0 and all(c["recv_fail"] == 0 for c in router.counters.values())
+        h.stop()
+        end = time.monotonic() + 5
+        while router.counters["a"]["recv_fail"] < 2 and time.monotonic() < end:
+            router.drain(0.0)
+        assert router.counters["a"]["recv_fail"] >= 2 and router.counters["b"]["recv_fail"] >= 2
+        assert router.counters["v"]["recv_fail"] == 0
+    finally:
+        h.stop()
+        v.shutdown()
+        tv.shutdown()
 
 
 def test_malformed_batches_are_counted_and_the_good_records_before_them_kept(hub, mkbus, ctl_for):

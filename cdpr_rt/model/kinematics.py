@@ -197,7 +197,7 @@ class Geometry:
             # bit for bit on every CPU (numpy's matmul sums in an order that depends on its SIMD path, so the
             # TCG guest of the vcan test and the host would differ in the last bit, and qdot is fed back)
             j0, j1, j2 = J.tolist()
-            ld = ldot.tolist() if isinstance(ldot, np.ndarray) else [float(x) for x in ldot]
+            ld = ldot.tolist() if isinstance(ldot, np.ndarray) else ldot     # (a sequence of floats)
             r0 = r1 = r2 = a = b = c = e = f = i = 0.0
             for x0, x1, x2, lk in zip(j0, j1, j2, ld):      # rhs = -J ldot and A = J J^T in one pass
                 r0 -= x0 * lk

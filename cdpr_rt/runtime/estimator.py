@@ -124,13 +124,15 @@ class PoseEstimator:
         self.frames += 1
         return True
 
-    def predict(self, t: float):
+    def predict(self, t: float, q_out: np.ndarray | None = None):
         """(q, qdot) at time t (>= the last fused capture time: prediction between frames). The arrays are
-        internal and overwritten by the next call."""
+        internal and overwritten by the next call; with ``q_out`` the pose goes into the caller's array instead
+        (the loop's own q: one copy less), which is returned in its place."""
         dt = t - self.t
-        self._out_q[:] = [qi + dt * vi for qi, vi in zip(self._q, self._v)]
+        q = self._out_q if q_out is None else q_out
+        q[:] = [qi + dt * vi for qi, vi in zip(self._q, self._v)]
         self._out_qd[:] = self._v
-        return self._out_q, self._out_qd
+        return q, self._out_qd
 
     def age(self, t: float) -> float:
         return t - self.t

@@ -346,6 +346,7 @@ class Runtime:
             can_cfg["buses"][name] = c
         self.buses = open_buses(can_cfg)
         self.router = FrameRouter(self.buses, [self.drives, self._lc])
+        self._router_counters = list(self.router.counters.values())
         self.drive_bus_names = sorted(set(raw["can"]["drives"]["buses"]))
         self.sensor_bus = raw["can"]["loadcells"]["bus"]
         # a SYNC-triggered load-cell amplifier: in real time the cycle starts with a SYNC on its bus and waits
@@ -510,7 +511,6 @@ class Runtime:
         lc, drives, router, est = self.loadcells, self.drives, self.router, self.estimator
         enc_velocity = self.velocity_source == "encoders"
         geom = rig.geometry
-        ldot = np.zeros(n)
         tau_cmd = np.zeros(n)
         tau_hold = np.zeros(n)
         tau_pre = None
@@ -583,11 +583,10 @@ class Runtime:
                 omega = drives.omega
                 j_ready = False        # ctrl.J holds J at this cycle's q
                 if est.initialised:
-                    qe, qde = est.predict(t)
-                    q[:] = qe
+                    _, qde = est.predict(t, q)
                     if enc_velocity:
-                        # ldot = -r_p omega (omega > 0 winds the cable in)
-                        np.multiply(omega, -rp, out=ldot)
+                        # ldot = -r_p omega (omega > 0 winds the cable in), as a list: a numpy call costs more
+                        ldot = [-rp * w for w in omega.tolist()]
                         # J at q into the controller's own array: its step() this cycle reuses it (J_ready)
                         geom.velocity_from_length_rates(q, ldot, J=geom.structure_matrix(q, out=ctrl.J), out=qdot)
                         j_ready = True
@@ -729,7 +728,9 @@ class Runtime:
                 sst = sup.state
                 if sst in (State.RUNNING, State.ARMING, State.STOPPING):
                     # (plain-list reductions of the 4-element arrays: each numpy call costs more than the check)
-                    bus_off = next((b for b, v in router.bus_off.items() if v), None)
+                    bus_off = None
+                    if True in router.bus_off.values():
+                        bus_off = next(b for b, v in router.bus_off.items() if v)
                     dfault = None
                     fl = drives.fault.tolist()
                     if True in fl:
@@ -737,7 +738,8 @@ class Runtime:
                         dfault = f"drive of cable {i + 1} reports a fault (status 0x{int(drives.status[i]):04X})"
                     running = sst == State.RUNNING
                     ctrl_ok = not running or ctrl.tension is None or ctrl.tension.feasible
-                    tl = tau_meas.tolist()
+                    if state != State.RUNNING:
+                        tl = tau_meas.tolist()     # (a cycle that began running made it after the send)
                     sup.check(cycle=self._k, t=t,
                               vision_age=est.age(t) if est.initialised else None,
                               # a sensor never heard from counts from the first cycle
@@ -879,7 +881,7 @@ class Runtime:
     def bad_frame_count(self) -> int:
         """Frames dropped as malformed, wrong-DLC or unknown, on every bus, plus malformed vision packets."""
         n = 0
-        for c in self.router.counters.values():
+        for c in self._router_counters:
             n += c["unclaimed"]
         dc, lcc = self.drives.counters, self.loadcells.counters
         return (n + dc.get("bad_dlc", 0) + dc.get("garbage", 0) + lcc.get("bad_dlc", 0)
