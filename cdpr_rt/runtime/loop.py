@@ -703,7 +703,7 @@ class Runtime:
                 if state == State.RUNNING:
                     # ---- what of a running cycle can wait until its torques are out --------------------------
                     np.subtract(q, ctrl.qd, out=e)
-                    en = math.sqrt(float(e @ e))
+                    en = math.hypot(*e.tolist())       # (e @ e: a numpy matmul call, ~2x the time)
                     if 10.0 <= tr <= 30.0:
                         e2_sum += en * en
                         e2_n += 1
