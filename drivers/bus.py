@@ -111,7 +111,8 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
     """How to send a fixed list of ``(bus_name, Message)`` every cycle (the drives' command frames, whose
     Message objects are reused and only their data change): ``[(send(timeout), number of frames)]`` in order.
     Frames for one bus that come one after another form one entry where the bus has ``cyclic_batch`` (sim_bus:
-    one datagram, encoded once); every other frame is one ``bus.send``. A send raises ``can.CanError`` or
+    one datagram, encoded once); every other frame is one send (socketcan: drivers.socketcan_fast, its
+    ``struct can_frame`` built once; elsewhere ``bus.send``). A send raises ``can.CanError`` or
     ``OSError`` as the bus does; the caller counts its frames as failed."""
     out = []
     i, n = 0, len(frames)
@@ -131,8 +132,11 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
         if batch is not None:
             out.append((batch.send, j - i))
         else:
+            sc = _socketcan()
+            fast = sc is not None and sc.is_socketcan(bus)
             for _, m in frames[i:j]:
-                out.append((lambda timeout, _send=bus.send, _m=m: _send(_m, timeout), 1))
+                out.append((sc.frame_sender(bus, m) if fast else
+                            (lambda timeout, _send=bus.send, _m=m: _send(_m, timeout)), 1))
         i = j
     return out
 
@@ -140,10 +144,15 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
 def raw_reader(bus) -> Callable:
     """The drain loop's receive for ``bus``: ``() -> None | (arbitration_id, data, timestamp) | can.Message``.
     A bus with ``raw_reader`` (sim_bus) gives plain frames as tuples, without a Message object; any other bus
-    gives Messages (:func:`fast_recv`)."""
+    gives Messages (:func:`fast_recv`). On socketcan: drivers.socketcan_fast."""
+    if getattr(bus, "_filters", None):
+        return fast_recv(bus)          # python-can's software filtering
     make = getattr(bus, "raw_reader", None)
-    if make is not None and not getattr(bus, "_filters", None):
+    if make is not None:
         return make()
+    sc = _socketcan()
+    if sc is not None and sc.is_socketcan(bus):
+        return sc.raw_reader(bus)
     return fast_recv(bus)
 
 
@@ -265,3 +274,12 @@ def _fileno(bus) -> int | None:
     except Exception:  # noqa: BLE001 - NotImplementedError, or an interface's own error: read it every time
         return None
     return fd if isinstance(fd, int) and fd >= 0 else None
+
+
+def _socketcan():
+    """drivers.socketcan_fast, or None where python-can's socketcan interface does not import."""
+    try:
+        from drivers import socketcan_fast
+    except ImportError:
+        return None
+    return socketcan_fast

@@ -687,3 +687,68 @@ def test_cia402_blocking_enable_and_timeout(cia_rig):
             drives.enable(buses, timeout=0.2)
     finally:
         side.stop()
+
+
+# ================================================================================================= socketcan fast path
+def test_socketcan_fast_reader_and_sender_on_a_stand_in_socket():
+    """drivers.socketcan_fast on a Unix datagram socket carrying struct can_frame (the host has no AF_CAN; the
+    VM test compares it with python-can on vcan0, kernel timestamps included): plain frames as (id, data, t),
+    the others as python-can's Messages; the sender refreshes the payload of its reused frame; a full queue is
+    a CanOperationError."""
+    import socket
+
+    from can.interfaces.socketcan.socketcan import build_can_frame
+    from drivers import socketcan_fast as F
+
+    class FakeBus:
+        channel = "vcan0"
+
+        def __init__(self, sock):
+            self.socket = sock
+
+        def send(self, msg, timeout=None):
+            raise AssertionError("the fast sender used python-can's send without a timeout")
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    try:
+        bus = FakeBus(a)
+        read = F.raw_reader(bus)
+        assert read() is None
+        frames = [can.Message(arbitration_id=0x181, data=bytes([0x37, 2, 16, 0, 0, 0]), is_extended_id=False),
+                  can.Message(arbitration_id=0x1ABCDE, data=b"ext", is_extended_id=True),
+                  can.Message(arbitration_id=0x120, is_remote_frame=True, dlc=3, is_extended_id=False),
+                  can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8), is_extended_id=False)]
+        for m in frames:
+            b.send(build_can_frame(m))
+        got = [read() for _ in frames]
+        assert read() is None
+        # (no SO_TIMESTAMPNS on this socket: the plain frame too comes as a Message, stamped now)
+        for g, m in zip(got, frames):
+            assert isinstance(g, can.Message) and g.channel == "vcan0" and abs(g.timestamp - time.time()) < 5
+            for slot in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc"):
+                assert getattr(g, slot) == getattr(m, slot), slot
+            assert bytes(g.data) == bytes(m.data)
+        cmd = can.Message(arbitration_id=0x201, data=bytearray(4), is_extended_id=False)
+        send = F.frame_sender(bus, cmd)
+        for k in range(3):
+            struct.pack_into("<Hh", cmd.data, 0, 0x0F, 100 * k - 100)
+            send(0.0)
+            assert b.recv(100) == build_can_frame(cmd)
+        cmd.data = bytearray(b"\x01\x02\x03\x04\x05\x06")
+        send(0.0)
+        assert b.recv(100) == build_can_frame(cmd)
+        a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1)       # fill the queue: a counted failure, no wait
+        with pytest.raises(can.CanOperationError):
+            for _ in range(100000):
+                send(0.0)
+        while True:                                                 # empty b's queue, then close it: a
+            try:                                                    # read at end of file is an error
+                b.recv(100, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                break
+        b.close()
+        with pytest.raises(can.CanOperationError, match="no CAN frame"):
+            read()
+    finally:
+        a.close()
+        b.close()

@@ -48,6 +48,84 @@ GUEST_SCRIPT = textwrap.dedent(
         raw = bus.socket.getsockopt(C.SOL_CAN_RAW, C.CAN_RAW_ERR_FILTER, 4)
         return int.from_bytes(raw, sys.byteorder)
 
+    def fast_path(res):
+        """drivers.socketcan_fast (the loop's receive and send) against python-can's recv and send."""
+        import struct
+        from drivers import socketcan_fast as F
+        tx, a, ref = (can.Bus(interface="socketcan", channel="vcan0") for _ in range(3))
+        bad = []
+        read = F.raw_reader(a)
+        res["fast_is_socketcan"] = F.is_socketcan(a)
+        frames = [can.Message(arbitration_id=0x181, data=bytes([0x37, 2, 16, 0, 0, 0]), is_extended_id=False),
+                  can.Message(arbitration_id=0x080, data=b"", is_extended_id=False),
+                  can.Message(arbitration_id=0x1ABCDE, data=b"ext", is_extended_id=True),
+                  can.Message(arbitration_id=0x120, is_remote_frame=True, dlc=3, is_extended_id=False),
+                  can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8), is_extended_id=False),
+                  can.Message(arbitration_id=0x7FF, data=bytes(range(8)), is_extended_id=False)]
+        for m in frames:
+            tx.send(m)
+        got, end = [], time.monotonic() + 10
+        while len(got) < len(frames) and time.monotonic() < end:
+            r = read()
+            if r is None:
+                time.sleep(0.001)
+            else:
+                got.append(r)
+        want = [ref.recv(2.0) for _ in frames]
+        res["fast_rx_n"] = len(got)
+        res["fast_rx_kinds"] = [type(g).__name__ for g in got]
+        for g, w in zip(got, want):
+            if w is None:
+                bad.append("python-can received fewer frames")
+                break
+            if type(g) is tuple:
+                if (g[0], bytes(g[1]), g[2]) != (w.arbitration_id, bytes(w.data), w.timestamp):
+                    bad.append(f"raw {g!r} != {w!r}")
+            else:
+                for slot in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd",
+                             "is_rx", "bitrate_switch", "error_state_indicator", "dlc", "timestamp", "channel"):
+                    if getattr(g, slot) != getattr(w, slot):
+                        bad.append(f"{slot}: {getattr(g, slot)!r} != {getattr(w, slot)!r} ({w!r})")
+                if bytes(g.data) != bytes(w.data):
+                    bad.append(f"data {g!r} != {w!r}")
+        res["fast_rx_empty"] = read() is None
+        # the sender: a reused Message, its payload refreshed each send; then a changed length
+        cmd = can.Message(arbitration_id=0x201, data=bytearray(4), is_extended_id=False)
+        send = F.frame_sender(tx, cmd)
+        sent = []
+        for k in range(5):
+            struct.pack_into("<Hh", cmd.data, 0, 0x0F, 100 * k - 200)
+            send(0.0)
+            sent.append(bytes(cmd.data).hex())
+        cmd.data = bytearray(b"\x01\x02\x03\x04\x05\x06")
+        send(0.0)
+        sent.append(bytes(cmd.data).hex())
+        send(0.5)                                      # with a timeout: python-can's own send
+        sent.append(bytes(cmd.data).hex())
+        seen = [ref.recv(2.0) for _ in sent]
+        res["fast_tx"] = [None if m is None else [m.arbitration_id, bytes(m.data).hex()] for m in seen]
+        res["fast_tx_sent"] = [[0x201, h] for h in sent]
+        # cost per frame, python-can recv(0) against the raw reader, in this run (TCG: a ratio, not a time)
+        def cost(fn, k=150):
+            for i in range(k):
+                tx.send(can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=False))
+            time.sleep(0.2)
+            t0, n = time.perf_counter(), 0
+            while fn() is not None:
+                n += 1
+            return (time.perf_counter() - t0) / max(n, 1), n
+        time.sleep(0.2)
+        while read() is not None:                      # the sender's frames reached a as well
+            pass
+        rc, rn = cost(lambda: a.recv(0))
+        fc, fn_ = cost(read)
+        res["fast_rx_cost_us"] = {"python_can": round(rc * 1e6, 1), "raw": round(fc * 1e6, 1), "n": [rn, fn_]}
+        while ref.recv(0) is not None:
+            pass
+        res["fast_bad"] = bad
+        for b in (tx, a, ref):
+            b.shutdown()
+
     try:
         tx = can.Bus(interface="socketcan", channel="vcan0")
         rx = can.Bus(interface="socketcan", channel="vcan0")
@@ -93,6 +171,7 @@ GUEST_SCRIPT = textwrap.dedent(
         res["err_rx_ignored"] = rx_noerr.recv(timeout=0.5) is not None
         for b in (tx, rx, rx_noerr):
             b.shutdown()
+        fast_path(res)
     except Exception as e:  # reported to the host, which fails the test with it
         res["exception"] = f"{type(e).__name__}: {e}"
     res["log"] = logged
@@ -139,6 +218,15 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
     assert res["err_rx_default"] is not None, "error frame not received with error filter on"
     assert res["err_rx_default"]["is_error_frame"] is True
     assert res["err_rx_ignored"] is False, "error frame delivered despite ignore_rx_error_frames"
+
+    # drivers.socketcan_fast, the loop's drain and send on socketcan, against python-can's recv and send
+    print(f"socketcan receive per frame, python-can / raw reader: {res['fast_rx_cost_us']}", file=sys.stderr)
+    assert res["fast_is_socketcan"] is True
+    assert res["fast_rx_n"] == 6 and res["fast_bad"] == [], res["fast_bad"]
+    assert res["fast_rx_kinds"] == ["tuple", "tuple", "Message", "Message", "Message", "tuple"]
+    assert res["fast_rx_empty"] is True
+    assert res["fast_tx"] == res["fast_tx_sent"]
+    assert res["fast_rx_cost_us"]["n"] == [150, 150]
 
 
 # ---------------------------------------------------------------------------------------------------------------
