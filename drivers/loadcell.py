@@ -184,13 +184,3 @@ class LoadCells:
             tension[i] = gains[j] * raw + offsets[j]
             last[i] = t
         return True
-        self.counters["rx"] += 1
-        tension, raw_arr, last = self.tension, self.raw, self.last_rx
-        for j, raw in enumerate(unpack(data)):
-            i = cells[j]
-            if raw in extremes:
-                self.counters["saturated"] += 1
-            raw_arr[i] = raw
-            tension[i] = gains[j] * raw + offsets[j]
-            last[i] = t
-        return True

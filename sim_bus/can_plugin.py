@@ -136,6 +136,7 @@ class SimBus(can.BusABC):
             raise CanInitializationError(f"sim_bus: cannot reach the hub at {self.socket_path}: {exc}") from exc
         self._sock = sock
         self._fd = sock.fileno()
+        self._read = self._reader(plain=False)
         self._cid = reply["channel_id"]
         self.bitrate = reply["bitrate"]
         self.data_bitrate = reply.get("data_bitrate")
@@ -214,41 +215,26 @@ class SimBus(can.BusABC):
 
     # ----------------------------------------------------------------- receive
     def _recv_internal(self, timeout):
-        sock = self._sock
+        read = self._read
         deadline = None
         while True:
+            msg = read()
+            if msg is not None:
+                return msg, False
+            if timeout == 0.0:
+                return None, False              # the loop's drain: nothing waiting
+            if timeout is not None:
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None, False
+            else:
+                left = None
             try:
-                d = sock.recv(1024, _DONTWAIT)
-            except BlockingIOError:
-                if timeout == 0.0:
-                    return None, False          # the loop's drain: nothing waiting
-                if timeout is not None:
-                    if deadline is None:
-                        deadline = time.monotonic() + timeout
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        return None, False
-                else:
-                    left = None
-                try:
-                    select.select([sock], [], [], left)
-                except InterruptedError:
-                    pass
-                except (OSError, ValueError) as exc:
-                    raise CanOperationError(f"sim_bus: {exc}") from exc
-                continue
-            except InterruptedError:
-                continue
-            except OSError as exc:
-                raise CanOperationError(f"sim_bus: hub connection lost: {exc}") from exc
-            if not d:
-                raise CanOperationError("sim_bus: the hub closed the connection")
-            if d[0] != T_FRAME or len(d) < HDR_SIZE:
-                continue
-            _, flags, _, aid, ts, dlc = _unpack(d)
-            if flags & F_ERR:
-                self._track_error(aid, d[HDR_SIZE:])
-            return received_message(ts, aid, flags, dlc, d, self.channel), False
+                select.select([self._sock], [], [], left)
+            except (OSError, ValueError) as exc:
+                raise CanOperationError(f"sim_bus: {exc}") from exc
 
     def raw_reader(self):
         """A non-blocking reader for a drain loop (drivers.bus.FrameRouter): ``() -> None`` when nothing is
@@ -257,9 +243,13 @@ class SimBus(can.BusABC):
         A plain frame is most of a rig's traffic; going without its Message object and python-can's receive
         wrapper saves ~1/3 of its cost. Raises CanOperationError where ``recv`` would (bus shut down, the hub
         gone)."""
-        sock = self._sock
-        recv = sock.recv
-        channel, unpack, plain_max = self.channel, _unpack, HDR_SIZE + 8
+        return self._reader(plain=True)
+
+    def _reader(self, plain: bool):
+        """The one receive of this bus: ``() -> None | Message`` (``plain`` False: recv's) or with plain frames
+        as tuples (``plain`` True: :meth:`raw_reader`)."""
+        recv = self._sock.recv
+        channel, unpack, plain_max = self.channel, _unpack, HDR_SIZE + 8 if plain else -1
 
         def read():
             while True:
