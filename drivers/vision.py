@@ -88,12 +88,14 @@ def decode_pose(buf: bytes | bytearray | memoryview, recv_time: float = math.nan
     if version != VERSION:
         raise PoseDecodeError(f"vision packet version {version}, this receiver speaks {VERSION}")
     crc = rest[6]
-    if zlib.crc32(bytes(buf[:BODY.size])) != crc:
+    if zlib.crc32(memoryview(buf)[:BODY.size]) != crc:
         raise PoseDecodeError("vision packet crc32 mismatch")
     if dof not in (3, 6):
         raise PoseDecodeError(f"vision packet dof {dof}, expected 3 or 6")
     pose = tuple(rest[:6])
-    if not math.isfinite(tcap) or not all(math.isfinite(v) for v in pose):
+    # (a sum of finite numbers is finite unless it overflows, which no pose or time in seconds comes near)
+    s = tcap + sum(pose)
+    if s - s != 0.0:
         raise PoseDecodeError("vision packet has a non-finite capture time or pose")
     return Pose(seq, tcap, pose, dof, flags, recv_time)
 

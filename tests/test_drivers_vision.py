@@ -45,6 +45,10 @@ def _corrupt(pkt: bytes, offset: int, value: bytes, fix_crc: bool = True) -> byt
     (lambda p: _corrupt(p, 20, b"\x01", fix_crc=False), "crc32"),
     (lambda p: _corrupt(p, 20, struct.pack("<d", math.nan)), "non-finite"),
     (lambda p: _corrupt(p, 12, struct.pack("<d", math.inf)), "non-finite"),
+    (lambda p: _corrupt(p, 36, struct.pack("<d", -math.inf)), "non-finite"),
+    (lambda p: _corrupt(p, 20, struct.pack("<2d", math.inf, -math.inf)), "non-finite"),   # sum: nan
+    # finite but beyond any pose (the check sums the values; 2e308 overflows): refused as well
+    (lambda p: _corrupt(p, 20, struct.pack("<2d", 1e308, 1e308)), "non-finite"),
 ])
 def test_decode_errors_are_clear(make, match):
     with pytest.raises(v.PoseDecodeError, match=match):

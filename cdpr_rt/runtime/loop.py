@@ -153,25 +153,28 @@ class UdpVisionPoller:
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
-        self._buf = bytearray(2048)
         # "anything waiting?" first: poll(0) costs ~1/2 of a receive that raises BlockingIOError, and 4 cycles
         # in 5 find nothing (a 200 Hz feed at 1 kHz)
         self._poller = select.poll()
         self._poller.register(self.sock, select.POLLIN)
 
     def poll(self, now: float) -> int:
-        if not self._poller.poll(0):
+        ready = self._poller.poll
+        if not ready(0):
             return 0
+        recv, feed = self.sock.recv, self.mailbox.feed
         n = 0
-        while True:
+        while True:              # (asked again after each packet: cheaper than the receive that finds none)
             try:
-                k = self.sock.recv_into(self._buf)
+                d = recv(2048)
             except (BlockingIOError, InterruptedError):
                 return n
             except OSError:
                 return n
-            self.mailbox.feed(bytes(self._buf[:k]), now)
+            feed(d, now)
             n += 1
+            if not ready(0):
+                return n
 
     def close(self):
         self.sock.close()
