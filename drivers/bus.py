@@ -192,14 +192,15 @@ class FrameRouter:
                     self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
         self._items = {name: (name, raw_reader(bus), self._raw[name], self._routes[name], self.counters[name])
                        for name, bus in self.buses.items()}
-        # buses with a file descriptor (socketcan, sim_bus) are asked "anything waiting?" with one poll for all
-        # of them, and only those with frames are read: a read that finds nothing costs a raised
-        # BlockingIOError (~3 us at 3x), the poll ~2 us for all; buses without one are read every time
+        # buses read straight from their socket (sim_bus, socketcan) are asked "anything waiting?" with one poll
+        # for all of them, and only those with frames are read: a read that finds nothing costs a raised
+        # BlockingIOError (~3 us at 3x), the poll ~2 us for all. Every other bus is read every time (python-can
+        # may hold frames of its own there, e.g. slcan's serial buffer, that no poll of its descriptor shows)
         self._poller = select.poll()
         self._by_fd = {}
         self._unpolled = []
         for name, bus in self.buses.items():
-            fd = _fileno(bus)
+            fd = _fileno(bus) if _reads_its_socket(bus) else None
             if fd is None or fd in self._by_fd:
                 self._unpolled.append(self._items[name])
             else:
@@ -265,6 +266,17 @@ def _as_message(bus_name: str, aid: int, handle: Callable) -> Callable:
         return handle(bus_name, can.Message(timestamp=ts, arbitration_id=aid, is_extended_id=False, data=data,
                                             channel=bus_name), t)
     return h
+
+
+def _reads_its_socket(bus) -> bool:
+    """The drain reads this bus straight from its socket (raw_reader: sim_bus, socketcan), so the socket's
+    readiness is the bus's."""
+    if getattr(bus, "_filters", None):
+        return False
+    if getattr(bus, "raw_reader", None) is not None:
+        return True
+    sc = _socketcan()
+    return sc is not None and sc.is_socketcan(bus)
 
 
 def _fileno(bus) -> int | None:

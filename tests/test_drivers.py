@@ -672,6 +672,41 @@ def test_frame_router_dispatch_unclaimed_and_bus_off():
         close_buses(buses)
 
 
+def test_frame_router_reads_every_time_a_bus_it_does_not_read_from_its_socket():
+    """A python-can bus with a descriptor of its own but frames buffered inside python-can (slcan's serial
+    buffer, say) is not polled: its frames are read every drain, although its descriptor never becomes ready."""
+    import os
+
+    r, w = os.pipe()
+
+    class Buffered(can.BusABC):
+        def __init__(self):
+            super().__init__(channel="buffered")
+            self.queue = [can.Message(arbitration_id=0x50, data=struct.pack("<4h", 100, 0, 0, 0),
+                                      is_extended_id=False)]
+
+        def fileno(self):
+            return r                                     # never readable
+
+        def send(self, msg, timeout=None):
+            pass
+
+        def _recv_internal(self, timeout):
+            return (self.queue.pop(0) if self.queue else None), False
+
+    bus = Buffered()
+    try:
+        rig = make_rig("cia402", plan="single", lc_bus="drives_a")
+        lc = LoadCells(rig)
+        router = FrameRouter({"drives_a": bus}, [lc])
+        assert not router._by_fd and len(router._unpolled) == 1
+        assert router.drain(1.0) == 1 and lc.tension[0] == pytest.approx(1.0 + 0.01 * 100)
+    finally:
+        bus.shutdown()
+        os.close(r)
+        os.close(w)
+
+
 def test_cia402_blocking_enable_and_timeout(cia_rig):
     rig, buses, side, devs = cia_rig
     drives = make_drives(rig)
