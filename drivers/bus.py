@@ -143,17 +143,23 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
 
 def raw_reader(bus) -> Callable:
     """The drain loop's receive for ``bus``: ``() -> None | (arbitration_id, data, timestamp) | can.Message``.
-    A bus with ``raw_reader`` (sim_bus) gives plain frames as tuples, without a Message object; any other bus
-    gives Messages (:func:`fast_recv`). On socketcan: drivers.socketcan_fast."""
+    A bus with ``raw_reader`` (sim_bus) gives plain frames as tuples, without a Message object, and so does
+    socketcan (drivers.socketcan_fast); any other bus gives Messages (:func:`fast_recv`)."""
+    return _direct_reader(bus) or fast_recv(bus)
+
+
+def _direct_reader(bus) -> Callable | None:
+    """The raw reader of a bus read straight from its socket (sim_bus, socketcan), whose socket's readiness is
+    therefore the bus's; None for any other bus (and for one with python-can software filters)."""
     if getattr(bus, "_filters", None):
-        return fast_recv(bus)          # python-can's software filtering
+        return None
     make = getattr(bus, "raw_reader", None)
     if make is not None:
         return make()
     sc = _socketcan()
     if sc is not None and sc.is_socketcan(bus):
         return sc.raw_reader(bus)
-    return fast_recv(bus)
+    return None
 
 
 class FrameRouter:
@@ -190,7 +196,8 @@ class FrameRouter:
                                              f"({type(consumer).__name__} and another consumer)")
                     table[i] = consumer.handle
                     self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
-        self._items = {name: (name, raw_reader(bus), self._raw[name], self._routes[name], self.counters[name])
+        direct = {name: _direct_reader(bus) for name, bus in self.buses.items()}
+        self._items = {name: (name, direct[name] or fast_recv(bus), self._raw[name], self.counters[name])
                        for name, bus in self.buses.items()}
         # buses read straight from their socket (sim_bus, socketcan) are asked "anything waiting?" with one poll
         # for all of them, and only those with frames are read: a read that finds nothing costs a raised
@@ -200,7 +207,7 @@ class FrameRouter:
         self._by_fd = {}
         self._unpolled = []
         for name, bus in self.buses.items():
-            fd = _fileno(bus) if _reads_its_socket(bus) else None
+            fd = _fileno(bus) if direct[name] is not None else None
             if fd is None or fd in self._by_fd:
                 self._unpolled.append(self._items[name])
             else:
@@ -223,7 +230,7 @@ class FrameRouter:
         return self._drain(self._items[bus_name], t, 1) > 0
 
     def _drain(self, item, t: float, max_n: int) -> int:
-        name, read, raw, routes, c = item
+        name, read, raw, c = item
         k = 0
         while k < max_n:
             try:
@@ -234,19 +241,25 @@ class FrameRouter:
             if r is None:
                 break
             k += 1
-            c["rx"] += 1
             if r.__class__ is tuple:
+                c["rx"] += 1
                 handle = raw.get(r[0])
                 if handle is None or not handle(r[1], r[2], t):
                     c["unclaimed"] += 1
-                continue
-            if r.is_error_frame:
-                self._error_frame(name, r)
-                continue
-            handle = routes.get(r.arbitration_id)
-            if handle is None or not handle(name, r, t):
-                c["unclaimed"] += 1
+            else:
+                self.dispatch(name, r, t)
         return k
+
+    def dispatch(self, bus_name: str, msg: can.Message, t: float) -> None:
+        """Count and hand on one Message received from ``bus_name`` outside :meth:`drain` (the loop's blocking
+        lockstep wait), exactly as the drain does: error frames watched for bus-off, the rest to its consumer."""
+        self.counters[bus_name]["rx"] += 1
+        if msg.is_error_frame:
+            self._error_frame(bus_name, msg)
+            return
+        handle = self._routes[bus_name].get(msg.arbitration_id)
+        if handle is None or not handle(bus_name, msg, t):
+            self.counters[bus_name]["unclaimed"] += 1
 
     def _error_frame(self, name: str, msg: can.Message) -> None:
         self.counters[name]["error_frames"] += 1
@@ -266,17 +279,6 @@ def _as_message(bus_name: str, aid: int, handle: Callable) -> Callable:
         return handle(bus_name, can.Message(timestamp=ts, arbitration_id=aid, is_extended_id=False, data=data,
                                             channel=bus_name), t)
     return h
-
-
-def _reads_its_socket(bus) -> bool:
-    """The drain reads this bus straight from its socket (raw_reader: sim_bus, socketcan), so the socket's
-    readiness is the bus's."""
-    if getattr(bus, "_filters", None):
-        return False
-    if getattr(bus, "raw_reader", None) is not None:
-        return True
-    sc = _socketcan()
-    return sc is not None and sc.is_socketcan(bus)
 
 
 def _fileno(bus) -> int | None:

@@ -925,14 +925,8 @@ class Runtime:
                 msg = bus.recv(min(rem, 0.5))
             except Exception:  # noqa: BLE001
                 return False
-            if msg is None:
-                continue
-            self.router.counters[name]["rx"] += 1
-            if msg.is_error_frame:
-                self.router._error_frame(name, msg)
-                continue
-            if not self._lc.handle(name, msg, self.now()):
-                self.router.counters[name]["unclaimed"] += 1
+            if msg is not None:
+                router.dispatch(name, msg, self.now())
         return True
 
     def _shutdown_io(self):
