@@ -41,9 +41,9 @@ _unpack = HDR.unpack_from
 _new_message = Message.__new__
 
 
-def _chunks(recs):
-    """Indices of FRAME records grouped into datagrams in order: at most MAX_BATCH records and _BATCH_BYTES bytes
-    (with the 2-byte FRAMES header) each; a group of one goes as a plain FRAME datagram."""
+def _datagrams(recs):
+    """FRAME records grouped into datagrams in order: ``(indices of the records, datagram)``, at most MAX_BATCH
+    records and _BATCH_BYTES bytes (with the 2-byte FRAMES header) each; a group of one is a plain FRAME."""
     i = 0
     while i < len(recs):
         chunk, size = [], 2
@@ -51,7 +51,10 @@ def _chunks(recs):
             size += len(recs[i])
             chunk.append(i)
             i += 1
-        yield chunk
+        if len(chunk) == 1:
+            yield chunk, recs[chunk[0]]
+        else:
+            yield chunk, bytes((T_FRAMES, len(chunk))) + b"".join(recs[j] for j in chunk)
 
 
 def received_message(ts: float, aid: int, flags: int, dlc: int, datagram: bytes, channel) -> Message:
@@ -173,12 +176,8 @@ class SimBus(can.BusABC):
         read size): the hub queues them exactly as if they had been sent one by one. Not python-can API: the
         drivers use it where a bus has it (a drive bus's RPDOs and SYNC each cycle)."""
         self._check_sendable()
-        recs = [self._record(m) for m in msgs]
-        for chunk in _chunks(recs):
-            if len(chunk) == 1:
-                self._send_pkt(recs[chunk[0]], timeout)
-            else:
-                self._send_pkt(bytes((T_FRAMES, len(chunk))) + b"".join(recs[j] for j in chunk), timeout)
+        for _, pkt in _datagrams([self._record(m) for m in msgs]):
+            self._send_pkt(pkt, timeout)
 
     def cyclic_batch(self, msgs) -> "CyclicBatch":
         """A batch of frames sent together every cycle (a drive bus's RPDOs and SYNC), encoded once: each
@@ -350,17 +349,15 @@ class CyclicBatch:
         bus = self.bus
         recs = [bus._record(m) for m in self.msgs]
         self.pkts = []       # [bytearray datagram]
-        self.slots = []      # per message: (datagram index, payload offset, payload length)
-        for chunk in _chunks(recs):
-            single = len(chunk) == 1
-            off = 0 if single else 2
+        self._plan = []      # per message: (message, its datagram, payload start, end, length)
+        for chunk, pkt in _datagrams(recs):
+            pkt = bytearray(pkt)
+            off = 0 if len(chunk) == 1 else 2
             for j in chunk:
                 n = len(recs[j]) - HDR_SIZE
-                self.slots.append((len(self.pkts), off + HDR_SIZE, n))
+                self._plan.append((self.msgs[j], pkt, off + HDR_SIZE, off + HDR_SIZE + n, n))
                 off += len(recs[j])
-            body = b"".join(recs[j] for j in chunk)
-            self.pkts.append(bytearray(body if single else bytes((T_FRAMES, len(chunk))) + body))
-        self._plan = [(m, self.pkts[p], o, o + n, n) for m, (p, o, n) in zip(self.msgs, self.slots)]
+            self.pkts.append(pkt)
 
     def send(self, timeout: float | None = None) -> None:
         bus = self.bus
