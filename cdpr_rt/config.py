@@ -1,8 +1,10 @@
 """Rig configuration: TOML files under config/, validated with errors that name the key.
 
-`load_rig(path)` returns a `Rig` holding the raw dict and the typed pieces the pure layers need. Sections that
-belong to the I/O layers ([can], [vision], [safety], [telemetry]) are kept as dicts and validated by their
-owners through the same `ConfigError` and `Section` helpers, so every message reads like
+`load_rig(path)` reads the file and the files it ``extends``, checks the merged dict against the one schema of
+every rig key (cdpr_rt/rig_schema.py: unknown keys with the nearest valid one, types, lengths per cable, ranges)
+and returns a `Rig` holding the raw dict and the typed pieces the pure layers need. Sections that belong to the
+I/O layers ([can], [vision], [safety], [telemetry]) are kept as dicts and read by their owners through the same
+`ConfigError` and `Section` helpers, so every message reads like
 ``config/sim_planar4.toml: [control.outer] kp: expected 3 numbers, got 2``.
 """
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from cdpr_rt import rig_schema
 from cdpr_rt.model.dynamics import RigidBody
 from cdpr_rt.model.kinematics import Geometry
 
@@ -22,7 +25,15 @@ _MISSING = object()
 
 
 class ConfigError(ValueError):
-    """A rig file is wrong; the message names the file and the key."""
+    """A rig file is wrong; the message (one line) names the file and the key.
+
+    ``key``: the dotted key path (``"tension.t_min"``, ``"can.buses.drives_a.bitrate"``) or table where known;
+    ``source``: the file. The drivers' own config errors (bus, drive, load cell, vision, budget) are subclasses."""
+
+    def __init__(self, message: str = "", *, key: str | None = None, source: str | None = None):
+        super().__init__(message)
+        self.key = key
+        self.source = source
 
 
 class Section:
@@ -36,8 +47,9 @@ class Section:
 
     def _err(self, key: str, msg: str) -> ConfigError:
         if not self.path:
-            return ConfigError(f"{self.source}: [{key}]: {msg}")
-        return ConfigError(f"{self.source}: [{self.path}] {key}: {msg}")
+            return ConfigError(f"{self.source}: [{key}]: {msg}", key=key, source=self.source)
+        return ConfigError(f"{self.source}: [{self.path}] {key}: {msg}", key=f"{self.path}.{key}",
+                           source=self.source)
 
     def has(self, key: str) -> bool:
         return key in self.data
@@ -265,7 +277,12 @@ def _plant(s: Section, rig_body: RigidBody, actuator: dict, geometry: Geometry) 
     return p
 
 
-def parse_rig(data: dict, source: str = "<rig>", source_dir: Path | None = None) -> Rig:
+def parse_rig(data: dict, source: str = "<rig>", source_dir: Path | None = None, *, validate: bool = False,
+              origins: dict | None = None) -> Rig:
+    """The typed rig from a merged rig dict. ``validate``: check it against the schema first (load_rig does, with
+    ``origins``, the file of every key); without, only what the typed pieces read is checked."""
+    if validate:
+        rig_schema.validate(data, source, origins, strict_kinds=origins is not None)
     root = Section(data, "", source)
     source_dir = source_dir or Path(".")
     rig = root.sub("rig")
@@ -317,30 +334,68 @@ def _resolve_relative_files(data: dict, here: Path) -> None:
 
 def read_rig_dict(path, _seen=()) -> dict:
     """The rig file as a dict, with `extends = "other.toml"` (relative to this file) merged underneath."""
+    return merge_layers(read_rig_layers(path, _seen))
+
+
+def read_rig_layers(path, _seen=(), _name=None) -> list[tuple[str, dict]]:
+    """The extends chain of a rig file, base first: ``[(file, dict), ...]`` (each dict as read, files it names
+    resolved relative to it, ``extends`` removed). The top file is named as given, the others relative to the
+    current directory where they are under it."""
     path = Path(path)
+    name = _name if _name is not None else str(path)
     try:
         text = path.read_text()
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read rig file: {exc.strerror}") from None
+        raise ConfigError(f"{name}: cannot read rig file: {exc.strerror}", source=name) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+        raise ConfigError(f"{name}: not valid TOML: {exc}", source=name) from None
     _resolve_relative_files(data, path.parent)
     base = data.pop("extends", None)
-    if base is not None:
-        if not isinstance(base, str):
-            raise ConfigError(f"{path}: extends: expected a file name, got {base!r}")
-        bpath = (path.parent / base).resolve()
-        if bpath in _seen:
-            raise ConfigError(f"{path}: extends: {base} includes itself")
-        data = _merge(read_rig_dict(bpath, _seen + (path.resolve(),)), data)
+    if base is None:
+        return [(name, data)]
+    if not isinstance(base, str):
+        raise ConfigError(f"{name}: extends: expected a file name, got {base!r}", key="extends", source=name)
+    bpath = (path.parent / base).resolve()
+    if bpath in _seen or bpath == path.resolve():
+        raise ConfigError(f"{name}: extends: {base} includes itself", key="extends", source=name)
+    try:
+        bname = str(bpath.relative_to(Path.cwd()))
+    except ValueError:
+        bname = str(bpath)
+    return read_rig_layers(bpath, _seen + (path.resolve(),), bname) + [(name, data)]
+
+
+def merge_layers(layers) -> dict:
+    data: dict = {}
+    for _, d in layers:
+        data = _merge(data, d)
     return data
 
 
+def key_origins(layers) -> dict[str, str]:
+    """Dotted key or table -> the file of the extends chain that set it last (tables: the last file that has
+    them)."""
+    out: dict[str, str] = {}
+
+    def walk(d, prefix, name):
+        for k, v in d.items():
+            path = f"{prefix}.{k}" if prefix else k
+            out[path] = name
+            if isinstance(v, dict):
+                walk(v, path, name)
+    for name, d in layers:
+        walk(d, "", name)
+    return out
+
+
 def load_rig(path) -> Rig:
+    """Read, merge, check against the schema (every error names the file of the extends chain that set the
+    key) and parse a rig file."""
     path = Path(path)
-    return parse_rig(read_rig_dict(path), str(path), path.parent)
+    layers = read_rig_layers(path)
+    return parse_rig(merge_layers(layers), str(path), path.parent, validate=True, origins=key_origins(layers))
 
 
 def config_get(data: dict, dotted: str, default: Any = None) -> Any:

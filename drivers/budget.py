@@ -19,11 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
+from cdpr_rt.config import ConfigError
+
 FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 DEFAULT_LIMIT = 0.7
 
 
-class BudgetError(ValueError):
+class BudgetError(ConfigError):
     """A bus is over its budget (or two frames share an id); the message lists what each frame costs."""
 
 

@@ -17,6 +17,8 @@ from typing import Callable, Iterable, Mapping
 
 import can
 
+from cdpr_rt.config import ConfigError
+
 #: keys of ``[can.buses.NAME]`` that are ours and never reach python-can
 OWN_KEYS = ("budget_limit",)
 #: keys passed only when ``fd = true``
@@ -30,7 +32,7 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 
 
-class BusConfigError(ValueError):
+class BusConfigError(ConfigError):
     """A ``[can.buses.*]`` table is wrong; the message names the key."""
 
 

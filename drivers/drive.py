@@ -27,8 +27,10 @@ from typing import Mapping, Sequence
 import can
 import numpy as np
 
+from cdpr_rt.config import ConfigError
 
-class DriveConfigError(ValueError):
+
+class DriveConfigError(ConfigError):
     """The rig's ``[can.drives]``/``[actuator]`` tables are wrong; the message names the key."""
 
 

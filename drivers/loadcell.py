@@ -22,10 +22,12 @@ from typing import Mapping
 import can
 import numpy as np
 
+from cdpr_rt.config import ConfigError
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-class LoadCellConfigError(ValueError):
+class LoadCellConfigError(ConfigError):
     """``[can.loadcells]`` or the DBC it names is wrong; the message names the key."""
 
 

@@ -39,6 +39,8 @@ import time
 import zlib
 from typing import Callable, NamedTuple, Sequence
 
+from cdpr_rt.config import ConfigError
+
 MAGIC = b"CDPV"
 VERSION = 1
 FLAG_VALID = 0x1
@@ -282,7 +284,7 @@ class ZenohPoseReceiver:
         self._sub.undeclare()
 
 
-class VisionConfigError(ValueError):
+class VisionConfigError(ConfigError):
     """``[vision]`` is wrong; the message names the key."""
 
 

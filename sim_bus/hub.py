@@ -508,7 +508,8 @@ class Hub:
             except OSError:
                 os.unlink(path)  # stale socket file of a dead hub
             else:
-                raise RuntimeError(f"another hub is listening on {path}")
+                raise RuntimeError(f"socket {path} is in use (another sim_bus hub listens on it): choose another "
+                                   f"--socket")
             finally:
                 probe.close()
         s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -1145,8 +1146,8 @@ def main(argv=None) -> int:
         hub = Hub(a.socket, a.bus, mode=a.mode, stuffing=a.stuffing, default_bitrate=a.default_bitrate,
                   auto_create=not a.no_auto_create, tx_queue_len=a.tx_queue_len, window=a.window)
         hub.bind()
-    except (ValueError, RuntimeError, OSError) as exc:
-        print(f"sim_bus.hub: {exc}", file=sys.stderr)
+    except (ValueError, RuntimeError, OSError) as exc:     # one line, exit 2 (a parent relays it)
+        print(f"sim_bus hub: {exc}", file=sys.stderr)
         return 2
 
     def _term(signum, frame):

@@ -32,6 +32,7 @@ from collections import deque
 import can
 import numpy as np
 
+from cdpr_rt.config import ConfigError, load_rig
 from drivers.vision import encode_pose
 from sim_bus.devices import _FMT, Cia402Device, LoadCellAmp, ODriveAxisDevice, _msg
 
@@ -1310,7 +1311,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                              "(no sockets between them; the rig's buses are the hub's channels). Without "
                              "--vision-port the robot starts on the hub command robot_start")
     parser.add_argument("--log-level", default="INFO")
+    parser.add_argument("--error-file", default=None, help=argparse.SUPPRESS)   # cdpr-rt run: start-up error here
     return parser
+
+
+def _refuse(args, exc) -> int:
+    """An error as one line (config, socket in use, bus), exit code 2: during start-up (no status file written
+    yet) to --error-file when the parent gave one (the parent prints it), else to stderr."""
+    msg = str(exc).split("\n")[0] or type(exc).__name__
+    path = getattr(args, "error_file", None)
+    status = getattr(args, "status_file", None)
+    if path and not (status and os.path.exists(status)):
+        try:
+            with open(path, "w") as f:
+                f.write(msg + "\n")
+            return 2
+        except OSError:
+            pass
+    print(f"cdpr-rt sim-robot: {msg}", file=sys.stderr, flush=True)
+    return 2
 
 
 def run_from_args(args) -> int:
@@ -1329,12 +1348,14 @@ def run_from_args(args) -> int:
         from cdpr_rt.rtsched import set_timer_slack
         set_timer_slack(1)     # the 1 kHz rounds start on time, not up to 50 us late
     if bus_config == "sim_bus" and not args.socket:
-        log.error("--socket is required with --bus-config sim_bus")
-        return 2
+        return _refuse(args, "--socket is required with --bus-config sim_bus")
+    try:
+        rig = load_rig(args.rig)        # a bad rig: one line naming the key, before any socket is opened
+    except ConfigError as exc:
+        return _refuse(args, exc)
     if getattr(args, "host_hub", False):
         if args.mode != "realtime" or bus_config != "sim_bus":
-            log.error("--host-hub needs --mode realtime and the sim_bus buses")
-            return 2
+            return _refuse(args, "--host-hub needs --mode realtime and the sim_bus buses")
         box = {}
 
         def _term_hub(signum, frame):
@@ -1351,21 +1372,19 @@ def run_from_args(args) -> int:
             signal.signal(signal.SIGTERM, _term_hub)
             signal.signal(signal.SIGINT, _term_hub)
         try:
-            run_hosted(args.rig, socket_path=args.socket, vision_port=args.vision_port,
+            run_hosted(rig, socket_path=args.socket, vision_port=args.vision_port,
                        zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
                        status_file=args.status_file, on_serving=_serving)
         except (OSError, ValueError, RuntimeError, can.CanError) as exc:
-            log.error("%s", exc)
-            return 2
+            return _refuse(args, exc)
         return 0
     try:
-        run_sim_robot(args.rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
+        run_sim_robot(rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
                       zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
                       status_file=args.status_file, stop_event=stop, barrier_timeout=args.barrier_timeout,
                       bus_interface=bus_config)
     except (OSError, ValueError, can.CanError) as exc:
-        log.error("%s", exc)
-        return 2
+        return _refuse(args, exc)
     return 0
 
 

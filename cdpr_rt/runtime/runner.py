@@ -10,6 +10,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
+from cdpr_rt.runtime.preflight import preflight
 
 
 def _initial_cpus():
@@ -40,6 +42,21 @@ def _log(msg):
 def uses_sim_bus(rig) -> bool:
     buses = rig.raw.get("can", {}).get("buses", {})
     return bool(buses) and all(isinstance(b, dict) and b.get("interface") == "sim_bus" for b in buses.values())
+
+
+class StandinError(RuntimeError):
+    """A stand-in process (hub, simulated robot) failed to start: ``code`` 2 when it refused its configuration
+    (its one-line message is this one), 1 otherwise."""
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
+
+
+def _one_line(text: str) -> str:
+    """The last non-empty line of a child's error output (its one-line message, or a traceback's last line)."""
+    lines = [ln.strip() for ln in str(text).splitlines() if ln.strip()]
+    return lines[-1] if lines else ""
 
 
 class SimRig:
@@ -70,21 +87,35 @@ class SimRig:
         self.dir.mkdir(parents=True, exist_ok=True)    # the hub's socket and the robot's status file go here
         self.socket = str(self.dir / "hub.sock")
         self.status_file = str(self.dir / "sim_robot.json")
+        self.error_file = str(self.dir / "sim_robot.err")   # the robot's one-line start-up error, if any
         self.hub = None
         self.robot = None
 
     def start_hub(self):
         from sim_bus.hub import start_hub_process
         from sim_bus.sim_robot import rig_bus_specs
-        if self.robot_in_hub:
-            # one process: hub + simulated robot, the robot waiting for robot_start (start_robot)
-            self.hub = start_hub_process(self.socket, argv=self._robot_cmd("--host-hub"), timeout=60.0,
-                                         stdout=None, stderr=None)
-        else:
-            self.hub = start_hub_process(self.socket, rig_bus_specs(self.rig),
-                                         mode="instant" if self.lockstep else "realtime")
+        try:
+            if self.robot_in_hub:
+                # one process: hub + simulated robot, the robot waiting for robot_start (start_robot)
+                self.hub = start_hub_process(self.socket, argv=self._robot_cmd("--host-hub"), timeout=60.0,
+                                             stdout=None, stderr=None)
+            else:
+                self.hub = start_hub_process(self.socket, rig_bus_specs(self.rig),
+                                             mode="instant" if self.lockstep else "realtime")
+        except RuntimeError as exc:     # the child's own message: its stderr (hub) or its error file (robot)
+            text = str(exc)
+            m = re.match(r"sim_bus hub exited with (-?\d+): (.*)", text, re.S)
+            code = 2 if m and m.group(1) == "2" else 1
+            msg = self._child_error() or (m and _one_line(m.group(2))) or _one_line(text)
+            raise StandinError(msg, code) from None
         self._pin(self.hub.pid)
         return self
+
+    def _child_error(self) -> str:
+        try:
+            return Path(self.error_file).read_text().strip()
+        except OSError:
+            return ""
 
     @staticmethod
     def cpu_plan():
@@ -142,7 +173,8 @@ class SimRig:
     def _robot_cmd(self, *args) -> list[str]:
         """`cdpr-rt sim-robot` for this rig, its hub socket, mode and status file, plus ``args``."""
         cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket", self.socket,
-               "--mode", "lockstep" if self.lockstep else "realtime", "--status-file", self.status_file, *args]
+               "--mode", "lockstep" if self.lockstep else "realtime", "--status-file", self.status_file,
+               "--error-file", self.error_file, *args]
         if self.ideal:
             cmd.append("--ideal")
         return cmd
@@ -167,7 +199,10 @@ class SimRig:
         while time.monotonic() < deadline:
             proc = self.hub if self.robot_in_hub else self.robot
             if proc is not None and proc.poll() is not None:
-                raise RuntimeError(f"the simulated robot exited with code {proc.returncode} during start-up")
+                err = self._child_error()
+                if err:
+                    raise StandinError(err, 2 if proc.returncode == 2 else 1)
+                raise StandinError(f"the simulated robot exited with code {proc.returncode} during start-up")
             try:
                 st = json.loads(Path(self.status_file).read_text())
                 if st.get("rig"):  # the first status is written once its buses and sockets are open
@@ -175,7 +210,7 @@ class SimRig:
             except (OSError, ValueError):
                 pass
             time.sleep(0.05)
-        raise RuntimeError(f"the simulated robot was not ready within {timeout:.0f} s")
+        raise StandinError(f"the simulated robot was not ready within {timeout:.0f} s")
 
     def robot_status(self) -> dict:
         try:
@@ -267,6 +302,13 @@ def run_main(args) -> int:
         print("cdpr-rt run: --duration must be in (0, 86400] seconds", file=sys.stderr)
         return 2
     sim = uses_sim_bus(rig) if args.sim is None else args.sim
+    want_telemetry = args.telemetry_port is not None or bool(rig.raw.get("telemetry"))
+    try:
+        # everything that can be checked without starting anything: a bad rig never starts a process
+        preflight(rig, telemetry=want_telemetry, telemetry_port=args.telemetry_port)
+    except ConfigError as exc:
+        print(f"cdpr-rt run: {exc}", file=sys.stderr)
+        return 2
     simrig = None
     tele = None
     rt = None
@@ -305,7 +347,7 @@ def run_main(args) -> int:
                      status=None if args.quiet else status_line)
         try:
             rt.configure()
-        except (ConfigError, RigError, ValueError) as exc:
+        except (ConfigError, RigError, ValueError, OSError) as exc:
             print(f"cdpr-rt run: {exc}", file=sys.stderr)
             return 2
         if sim:
@@ -313,7 +355,7 @@ def run_main(args) -> int:
             simrig.wait_ready()
             simrig.pin_controller()
             _log("simulated robot up")
-        if args.telemetry_port is not None or rig.raw.get("telemetry"):
+        if want_telemetry:
             # the publisher process on the stand-in core(s), off the loop's core
             tele = _start_telemetry(rig, rt, args, cpus=SimRig.cpu_plan()[1] if sim else None)
         result = rt.run(args.duration)
@@ -332,6 +374,12 @@ def run_main(args) -> int:
     except RigError as exc:
         print(f"\ncdpr-rt run: {exc}", file=sys.stderr)
         return 1
+    except StandinError as exc:
+        print(f"cdpr-rt run: {exc}", file=sys.stderr)
+        return exc.code
+    except TelemetryError as exc:
+        print(f"cdpr-rt run: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         if rt is not None:
             rt.request_stop("interrupted")
@@ -345,6 +393,8 @@ def run_main(args) -> int:
                 pass
         if simrig is not None:
             simrig.stop()
+        if rt is not None:
+            rt._shutdown_io()       # idempotent: the buses and the vision socket, also when run() never ran
     _summary(result)
     if sim and not lockstep and result["faults"]:
         robot = (result.get("sim_robot") or {}).get("counters", {})
@@ -408,9 +458,28 @@ def _start_telemetry(rig, rt, args, cpus=None):
     sess = dict(st["session"])
     if args.telemetry_port is not None:
         sess["listen"] = [f"tcp/127.0.0.1:{args.telemetry_port}"]
-    tele = start_publisher(rig, rt, sess, st["rates"] or None, process=st["process"], cpus=st["cpus"] or cpus)
+    try:
+        tele = start_publisher(rig, rt, sess, st["rates"] or None, process=st["process"], cpus=st["cpus"] or cpus)
+    except Exception as exc:  # noqa: BLE001 - Zenoh's own errors (ZError) are not one class we can import here
+        raise TelemetryError(telemetry_start_message(exc, sess.get("listen"), rig.source,
+                                                     args.telemetry_port is not None)) from None
     _log(f"telemetry on {sess.get('listen')}" + (f" (process {tele.pid})" if st["process"] else " (thread)"))
     return tele
+
+
+class TelemetryError(RuntimeError):
+    """The telemetry publisher could not start; the message is one line."""
+
+
+def telemetry_start_message(exc, listen, source, port_option: bool) -> str:
+    """One line for a telemetry start-up failure: a listen port taken names the endpoint and what changes it."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if "Address already in use" in text or "os error 98" in text:
+        eps = ", ".join(listen) if isinstance(listen, list) else str(listen or "tcp/127.0.0.1:7447")
+        how = ("choose another --telemetry-port" if port_option else
+               f"change [telemetry] listen in {source} or pass --telemetry-port PORT")
+        return f"telemetry: {eps} is in use (another cdpr-rt run, service or Zenoh router listens there): {how}"
+    return text
 
 
 def start_publisher(rig, rt, session_cfg, rates, *, process: bool = True, commands=None, cpus=None):

@@ -168,6 +168,15 @@ def _counters(th) -> dict:
     return c
 
 
+class TelemetryStartError(RuntimeError):
+    """The telemetry child could not open its session: the message is the child's one-line error, ``detail``
+    its traceback."""
+
+    def __init__(self, message: str, detail: str = ""):
+        super().__init__(message)
+        self.detail = detail
+
+
 class TelemetryProcess:
     """Publish the loop's samples from a child process; the loop writes ``ring`` / ``events`` (shared memory).
 
@@ -237,7 +246,8 @@ class TelemetryProcess:
                 raise RuntimeError(f"telemetry process exited with code {self.proc.exitcode} during start-up "
                                    "(is the main module guarded by `if __name__ == '__main__':`?)") from None
             if kind != "ready":
-                raise RuntimeError(f"telemetry process failed to start: {info}")
+                first, _, detail = str(info).partition("\n")
+                raise TelemetryStartError(f"telemetry process failed to start: {first}", detail=detail)
         except BaseException:
             self.stop()
             raise
