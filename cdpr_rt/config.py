@@ -278,11 +278,12 @@ def _plant(s: Section, rig_body: RigidBody, actuator: dict, geometry: Geometry) 
 
 
 def parse_rig(data: dict, source: str = "<rig>", source_dir: Path | None = None, *, validate: bool = False,
-              origins: dict | None = None) -> Rig:
+              origins: dict | None = None, files=()) -> Rig:
     """The typed rig from a merged rig dict. ``validate``: check it against the schema first (load_rig does, with
-    ``origins``, the file of every key); without, only what the typed pieces read is checked."""
+    ``origins``, the file of every key, and ``files``, the extends chain); without, only what the typed pieces
+    read is checked."""
     if validate:
-        rig_schema.validate(data, source, origins, strict_kinds=origins is not None)
+        rig_schema.validate(data, source, origins, files=files, strict_kinds=origins is not None)
     root = Section(data, "", source)
     source_dir = source_dir or Path(".")
     rig = root.sub("rig")
@@ -395,7 +396,8 @@ def load_rig(path) -> Rig:
     key) and parse a rig file."""
     path = Path(path)
     layers = read_rig_layers(path)
-    return parse_rig(merge_layers(layers), str(path), path.parent, validate=True, origins=key_origins(layers))
+    return parse_rig(merge_layers(layers), str(path), path.parent, validate=True, origins=key_origins(layers),
+                     files=[name for name, _ in layers])
 
 
 def config_get(data: dict, dotted: str, default: Any = None) -> Any:

@@ -455,8 +455,9 @@ def _suggest(name: str, options) -> str:
 
 
 class _Ctx:
-    def __init__(self, data, source, origins, strict_kinds):
+    def __init__(self, data, source, origins, strict_kinds, files=()):
         self.data, self.source, self.origins, self.strict = data, source, origins or {}, strict_kinds
+        self._rank = {f: i for i, f in enumerate(files)}
         rig = data.get("rig") if isinstance(data.get("rig"), dict) else {}
         dof = rig.get("dof")
         self.dof = int(dof) if _is_num(dof) and dof in (3, 6) else None
@@ -465,6 +466,10 @@ class _Ctx:
         self.lengths = {"n": self.n, "dof": self.dof,
                         "params": None if self.dof is None else (2 if self.dof == 3 else 4),
                         "inertia": None if self.dof is None else (1 if self.dof == 3 else 3)}
+
+    def rank(self, file) -> int:
+        """Place of a file in the extends chain (0: the base); files not in it rank last."""
+        return self._rank.get(file, len(self._rank))
 
     def where(self, table, key=None) -> str:
         path = f"{table}.{key}" if key else table
@@ -574,7 +579,7 @@ def _check_table(ctx, table: str, td, resolved: list):
             continue
         kinds = [k.when for k in specs if k.key == key and k.when]
         sib = kinds[0][0]
-        if ctx.strict and ctx.where(table, key) == ctx.where(table, sib):
+        if ctx.strict and ctx.rank(ctx.where(table, key)) >= ctx.rank(ctx.where(table, sib)):
             allowed = " or ".join(repr(w[1]) for w in kinds)
             raise ctx.error(table, key, f"used only with {sib} = {allowed}, not {td.get(sib)!r}")
         resolved.append((table, key, td[key], ctx.where(table, key), f"unused with {sib} = {td.get(sib)!r}"))
@@ -586,16 +591,19 @@ def _check_table(ctx, table: str, td, resolved: list):
             raise ctx.error(s, None, "missing required table")
 
 
-def validate(data: dict, source: str = "<rig>", origins: dict | None = None, *,
+def validate(data: dict, source: str = "<rig>", origins: dict | None = None, *, files=(),
              strict_kinds: bool = True) -> list[tuple]:
     """Check a merged rig dict against the schema; raise ConfigError (file, table, key) at the first problem.
 
-    ``origins``: dotted key or table -> the file that set it (read_rig_layers); without it every error names
-    ``source``. Returns every key as ``(table, key, value, origin, note)`` (origin "default ..." for defaults)."""
+    ``origins``: dotted key or table -> the file that set it (cdpr_rt.config.key_origins); without it every
+    error names ``source``. ``files``: the extends chain, base first. A key of another kind (``when``) is refused
+    when ``strict_kinds`` and it was set in the file that chose the kind or a file extending it; one set in a
+    file that the kind's file extends is unused. Returns every key as ``(table, key, value, origin, note)``
+    (origin "default ..." for defaults)."""
     from cdpr_rt.config import ConfigError
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: a rig file must be a TOML table")
-    ctx = _Ctx(data, source, origins, strict_kinds)
+    ctx = _Ctx(data, source, origins, strict_kinds, files)
     top = [t for t in TABLES if "." not in t]
     for key in data:
         if key not in top:

@@ -1,4 +1,5 @@
-"""`cdpr-rt run` (the rig program, with the simulated rig when its buses are sim_bus) and `cdpr-rt sim-robot`."""
+"""`cdpr-rt run` (the rig program, with the simulated rig when its buses are sim_bus), `cdpr-rt check` (the
+resolved rig, its bus budget and trajectory check, starting nothing) and `cdpr-rt sim-robot`."""
 from __future__ import annotations
 
 import argparse
@@ -28,6 +29,15 @@ def register(sub):
     p.add_argument("--quiet", action="store_true", help="no live status line")
     p.set_defaults(func=_run)
 
+    c = sub.add_parser("check", help="check a rig file: every key with its value and source, bus budget, trajectory",
+                       description="Check a rig file against the schema of every rig key (after extends) and "
+                                   "print each key, its value and where it came from (a file of the extends chain "
+                                   "or the default), the CAN bus budget and the trajectory check. Starts nothing. "
+                                   "Exit code 0: good; 2: refused (the first error names file, table and key).")
+    c.add_argument("--rig", required=True, help="rig file (TOML)")
+    c.add_argument("--json", action="store_true", help="one JSON object instead of the listing")
+    c.set_defaults(func=_check)
+
     s = sub.add_parser("sim-robot", help="the simulated robot on the virtual CAN bus (normally started by run)")
     try:
         from sim_bus.sim_robot import add_arguments
@@ -50,6 +60,11 @@ def _port(v: str) -> int:
 def _run(args) -> int:
     from cdpr_rt.runtime.runner import run_main
     return run_main(args)
+
+
+def _check(args) -> int:
+    from cdpr_rt.runtime.check import check_main
+    return check_main(args)
 
 
 def _sim_robot(args) -> int:

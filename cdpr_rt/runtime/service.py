@@ -10,12 +10,13 @@ from __future__ import annotations
 import threading
 
 from cdpr_rt.config import parse_rig
+from cdpr_rt.runtime.preflight import preflight
 
 
 class ServiceRuntime:
     def __init__(self, rig_cfg: dict):
         source = rig_cfg.pop("__source__", "<rig>") if isinstance(rig_cfg, dict) else "<rig>"
-        self.rig = parse_rig(rig_cfg, source)
+        self.rig = parse_rig(rig_cfg, source, validate=True)   # the schema: unknown keys, types, lengths, ranges
         self.rt = None
         self.tele = None
         self.result = None
@@ -38,6 +39,8 @@ class ServiceRuntime:
         from cdpr_rt.runtime.loop import Runtime
         from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
         raw = self.rig.raw
+        # the budget, trajectory, telemetry settings and free ports, before any bus or process is opened
+        preflight(self.rig, telemetry=raw.get("telemetry") is not None)
         enabled = command_channel_enabled(raw)
         commands = CommandChannel(enabled=enabled, dof=self.rig.dof)
         self.rt = Runtime(self.rig, commands=commands)
