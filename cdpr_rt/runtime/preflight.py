@@ -148,8 +148,12 @@ def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None
         raise ConfigError(f"{rig.source}: {out.trajectory}", key="trajectory", source=rig.source)
     if telemetry:
         out.telemetry_listen = telemetry_listen(rig, telemetry_port)
-        if ports:
-            check_telemetry_ports(rig, out.telemetry_listen, telemetry_port)
     if ports:
-        check_vision_port(rig, vision_port)
+        check_ports(rig, out, telemetry_port, vision_port)
     return out
+
+
+def check_ports(rig, pre: Preflight, telemetry_port: int | None = None, vision_port: int | None = None) -> None:
+    """The telemetry listen endpoints of ``pre`` and the rig's vision UDP port are free (ResourceInUseError)."""
+    check_telemetry_ports(rig, pre.telemetry_listen, telemetry_port)
+    check_vision_port(rig, vision_port)

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
-from cdpr_rt.runtime.preflight import preflight
+from cdpr_rt.runtime.preflight import check_ports, preflight
 
 
 def _initial_cpus():
@@ -305,7 +305,7 @@ def run_main(args) -> int:
     want_telemetry = args.telemetry_port is not None or bool(rig.raw.get("telemetry"))
     try:
         # everything that can be checked without starting anything: a bad rig never starts a process
-        preflight(rig, telemetry=want_telemetry, telemetry_port=args.telemetry_port)
+        pre = preflight(rig, telemetry=want_telemetry, telemetry_port=args.telemetry_port, ports=False)
     except ConfigError as exc:
         print(f"cdpr-rt run: {exc}", file=sys.stderr)
         return 2
@@ -339,6 +339,12 @@ def run_main(args) -> int:
                          f"LOCKSTEP instead (the simulated robot advances one period per controller cycle: tracking "
                          f"and tensions are the rig's, the timing figures are not real-time figures). --realtime "
                          f"forces real time")
+        try:
+            # the ports the rig listens on are free (checked last: they may be taken any moment)
+            check_ports(rig, pre, args.telemetry_port)
+        except ConfigError as exc:
+            print(f"cdpr-rt run: {exc}", file=sys.stderr)
+            return 2
         if sim:
             simrig = SimRig(args.rig, rig, lockstep=lockstep, ideal=args.ideal).start_hub()
             overrides = simrig.bus_overrides()
