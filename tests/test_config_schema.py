@@ -423,3 +423,29 @@ def test_service_refuses_a_bad_rig_with_exit_2(tmp_path, caplog):
     msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
     assert len(msgs) == 1 and "[safety] loadcel_timeout: unknown key; did you mean loadcell_timeout?" in msgs[0]
     assert "\n" not in msgs[0]
+
+
+def test_a_telemetry_port_taken_after_the_check_is_still_one_line_and_exit_2(tmp_path, monkeypatch, capsys):
+    """The race: the port is free at the check and taken when the telemetry child opens its session. The child's
+    Zenoh error comes back as one line naming the endpoint and the option, exit 2, and everything is stopped."""
+    import argparse
+
+    from cdpr_rt.runtime import runner
+    port = _free_port()
+    monkeypatch.setattr(runner, "check_ports", lambda *a, **k: None)    # the check saw it free
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    holder = socket.socket()
+    holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    holder.bind(("127.0.0.1", port))
+    holder.listen()
+    args = argparse.Namespace(rig=str(SIM), duration=1.0, json=False, lockstep=True, realtime=False, ideal=True,
+                              sim=None, out=None, telemetry_port=port, quiet=True)
+    try:
+        rc = runner.run_main(args)
+    finally:
+        holder.close()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert err[-1] == f"cdpr-rt run: telemetry: tcp/127.0.0.1:{port} is in use (another cdpr-rt run, service or " \
+                      f"Zenoh router listens there): choose another --telemetry-port"
+    assert not any("Traceback" in line for line in err)
