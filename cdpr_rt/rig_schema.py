@@ -554,7 +554,7 @@ def _check_table(ctx, table: str, td, resolved: list):
             if close and key not in CAN_BUS_PASSTHROUGH:
                 raise ctx.error(table, key, f"unknown key; did you mean {close[0]}? (keys that are not ours "
                                             f"go to can.Bus unchecked)")
-            resolved.append((table, key, td[key], ctx.where(table, key), "passed to can.Bus"))
+            resolved.append((table, key, td[key], ctx.where(table, key), "passed to can.Bus", None))
             continue
         raise ctx.error(table, key, "unknown key" + _suggest(key, known))
     seen = set()
@@ -564,15 +564,15 @@ def _check_table(ctx, table: str, td, resolved: list):
         seen.add(k.key)
         if k.key in td:
             _check_value(ctx, table, k, td[k.key])
-            resolved.append((table, k.key, td[k.key], ctx.where(table, k.key), ""))
+            resolved.append((table, k.key, td[k.key], ctx.where(table, k.key), "", k))
         elif k.default is REQUIRED:
             raise ctx.error(table, k.key, "missing required key")
         elif k.default is NONE:
-            resolved.append((table, k.key, None, "default", k.doc))
+            resolved.append((table, k.key, None, "default", k.doc, k))
         elif isinstance(k.default, Derived):
-            resolved.append((table, k.key, k.default.fn(ctx.data), f"default ({k.default.text})", ""))
+            resolved.append((table, k.key, k.default.fn(ctx.data), f"default ({k.default.text})", "", k))
         else:
-            resolved.append((table, k.key, k.default, "default", ""))
+            resolved.append((table, k.key, k.default, "default", "", k))
     # keys of another kind of this table (e.g. [trajectory] center with kind = "csv")
     for key in td:
         if key in seen or key not in {k.key for k in specs}:
@@ -582,7 +582,8 @@ def _check_table(ctx, table: str, td, resolved: list):
         if ctx.strict and ctx.rank(ctx.where(table, key)) >= ctx.rank(ctx.where(table, sib)):
             allowed = " or ".join(repr(w[1]) for w in kinds)
             raise ctx.error(table, key, f"used only with {sib} = {allowed}, not {td.get(sib)!r}")
-        resolved.append((table, key, td[key], ctx.where(table, key), f"unused with {sib} = {td.get(sib)!r}"))
+        spec = next(k for k in specs if k.key == key)
+        resolved.append((table, key, td[key], ctx.where(table, key), f"unused with {sib} = {td.get(sib)!r}", spec))
     for s in subs:
         name = s.rsplit(".", 1)[1]
         if name in td:
@@ -598,8 +599,8 @@ def validate(data: dict, source: str = "<rig>", origins: dict | None = None, *, 
     ``origins``: dotted key or table -> the file that set it (cdpr_rt.config.key_origins); without it every
     error names ``source``. ``files``: the extends chain, base first. A key of another kind (``when``) is refused
     when ``strict_kinds`` and it was set in the file that chose the kind or a file extending it; one set in a
-    file that the kind's file extends is unused. Returns every key as ``(table, key, value, origin, note)``
-    (origin "default ..." for defaults)."""
+    file that the kind's file extends is unused. Returns every key as ``(table, key, value, origin, note, K)``
+    (origin "default ..." for defaults; K None for a key passed to can.Bus)."""
     from cdpr_rt.config import ConfigError
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: a rig file must be a TOML table")

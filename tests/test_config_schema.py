@@ -269,7 +269,8 @@ def test_check_cli_shows_the_extends_chain_and_exits_2_on_a_bad_rig(tmp_path):
     keys = {(k["table"], k["key"]): k for k in res["keys"]}
     assert keys[("can.buses.drives_a", "channel")] == {"table": "can.buses.drives_a", "key": "channel",
                                                         "value": "vcan0", "source": "config/vcan_planar4.toml",
-                                                        "note": ""}
+                                                        "note": "", "type": "string or integer", "rule": ""}
+    assert keys[("can.drives", "nodes")]["rule"] == ">= 0, <= 127, one per cable"
     assert keys[("can.buses.drives_a", "bitrate")]["source"] == "config/sim_planar4.toml"
     assert keys[("tension", "t_max")]["source"] == "config/paper_planar4.toml"
     assert keys[("safety", "tension_ceiling")]["value"] == pytest.approx(390.0)

@@ -23,7 +23,7 @@ def _fmt(v) -> str:
 
 def check_rig(path) -> dict:
     """The check as a dict: ``ok``, ``error`` (one line or None), ``files`` (base first), ``keys``
-    (table, key, value, source, note), ``budget`` (per bus) and ``trajectory``."""
+    (table, key, value, source, note, type, rule), ``budget`` (per bus) and ``trajectory``."""
     out = {"rig": str(path), "ok": False, "error": None, "files": [], "keys": [], "budget": None,
            "trajectory": None}
     try:
@@ -31,8 +31,9 @@ def check_rig(path) -> dict:
         out["files"] = [name for name, _ in layers]
         data = merge_layers(layers)
         resolved = rig_schema.validate(data, str(path), key_origins(layers), files=out["files"])
-        out["keys"] = [{"table": t, "key": k, "value": v, "source": src, "note": note}
-                       for t, k, v, src, note in resolved]
+        out["keys"] = [{"table": t, "key": k, "value": v, "source": src, "note": note,
+                        "type": spec.type.name if spec else "", "rule": spec.rule if spec else ""}
+                       for t, k, v, src, note, spec in resolved]
         rig = parse_rig(data, str(path), Path(path).parent)
         if isinstance(rig.raw.get("can"), dict):
             budgets = check_can(rig)
