@@ -343,14 +343,18 @@ def test_telemetry_port_in_use_is_one_line_naming_the_key_and_the_option(tmp_pat
 
 def test_telemetry_start_failure_of_the_child_is_one_line():
     """Where the port is taken between the check and the start (a race), the child's error becomes one line."""
-    from cdpr_rt.runtime.runner import telemetry_start_message
+    from cdpr_rt.runtime.preflight import listen_remedy, telemetry_start_message
     from cdpr_rt.telemetry.process import TelemetryStartError
     exc = TelemetryStartError("telemetry process failed to start: ZError: Can not create a new TCP listener bound "
                               "to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98) at "
                               "tcp.rs:61.]", detail="Traceback (most recent call last): ...")
-    msg = telemetry_start_message(exc, ["tcp/127.0.0.1:7447"], "r.toml", False)
+    msg = telemetry_start_message(exc, ["tcp/127.0.0.1:7447"], listen_remedy("r.toml"))
     assert msg == ("telemetry: tcp/127.0.0.1:7447 is in use (another cdpr-rt run, service or Zenoh router listens "
                    "there): change [telemetry] listen in r.toml or pass --telemetry-port PORT")
+    assert listen_remedy("r.toml", port_option=False) == "change [telemetry] listen in r.toml"   # the service
+    other = telemetry_start_message(RuntimeError("telemetry process failed to start: ZError: bad\nTraceback"),
+                                    None, "")
+    assert other == "telemetry process failed to start: ZError: bad"
 
 
 def test_vision_port_in_use_is_one_line_naming_the_key(tmp_path):
@@ -450,3 +454,24 @@ def test_a_telemetry_port_taken_after_the_check_is_still_one_line_and_exit_2(tmp
     assert err[-1] == f"cdpr-rt run: telemetry: tcp/127.0.0.1:{port} is in use (another cdpr-rt run, service or " \
                       f"Zenoh router listens there): choose another --telemetry-port"
     assert not any("Traceback" in line for line in err)
+
+
+def test_service_refuses_a_telemetry_port_in_use_with_exit_2(tmp_path, caplog):
+    from cdpr_rt import service as svc
+    from cdpr_rt.runtime.service import make_runtime
+    port = _free_port()
+    holder = socket.socket()
+    holder.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    holder.bind(("127.0.0.1", port))
+    holder.listen()
+    try:
+        rig = _bad(tmp_path, f'[telemetry]\nlisten = "tcp/127.0.0.1:{port}"')
+        with caplog.at_level("ERROR", logger="cdpr_rt.service"):
+            rc = svc.run_service(rig, make_runtime, notifier=svc.Notifier(None), stop_event=threading.Event())
+    finally:
+        holder.close()
+    assert rc == svc.EXIT_CONFIG
+    msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(msgs) == 1 and msgs[0].endswith(f"telemetry: tcp/127.0.0.1:{port} is in use (another cdpr-rt run, "
+                                               f"service or Zenoh router listens there): change [telemetry] listen "
+                                               f"in {rig}")

@@ -114,16 +114,35 @@ def port_in_use(kind: int, host: str, port: int) -> bool:
     return False
 
 
-def check_telemetry_ports(rig, endpoints, telemetry_port: int | None = None) -> None:
+def listen_remedy(source, telemetry_port: int | None = None, port_option: bool = True) -> str:
+    """What changes the telemetry listen endpoint: the option, or the key (and the option where there is one)."""
+    if telemetry_port is not None:
+        return "choose another --telemetry-port"
+    return f"change [telemetry] listen in {source}" + (" or pass --telemetry-port PORT" if port_option else "")
+
+
+def listen_in_use(endpoints, remedy: str) -> str:
+    eps = ", ".join(endpoints) if isinstance(endpoints, (list, tuple)) else str(endpoints)
+    return f"telemetry: {eps} is in use (another cdpr-rt run, service or Zenoh router listens there): {remedy}"
+
+
+def telemetry_start_message(exc, endpoints, remedy: str) -> str:
+    """One line for a telemetry start-up failure (the child's Zenoh error): a listen port taken after the check
+    names the endpoint and ``remedy``; anything else is the error's first line."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if "Address already in use" in text or "os error 98" in text:
+        return listen_in_use(endpoints or "tcp/127.0.0.1:7447", remedy)
+    return text
+
+
+def check_telemetry_ports(rig, endpoints, telemetry_port: int | None = None, port_option: bool = True) -> None:
     for ep in endpoints:
         if not ep.startswith("tcp/"):
             continue
         host, _, port = ep.split("/", 1)[1].split("#", 1)[0].rpartition(":")
         if port.isdigit() and port_in_use(socket.SOCK_STREAM, host, int(port)):
-            how = ("choose another --telemetry-port" if telemetry_port is not None else
-                   f"change [telemetry] listen in {rig.source} or pass --telemetry-port PORT")
-            raise ResourceInUseError(f"telemetry: {ep} is in use (another cdpr-rt run, service or Zenoh "
-                                     f"router listens there): {how}", key="telemetry.listen", source=rig.source)
+            raise ResourceInUseError(listen_in_use(ep, listen_remedy(rig.source, telemetry_port, port_option)),
+                                     key="telemetry.listen", source=rig.source)
 
 
 def check_vision_port(rig, override: int | None = None) -> None:
@@ -137,10 +156,11 @@ def check_vision_port(rig, override: int | None = None) -> None:
 
 
 def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None, ports: bool = True,
-              vision_port: int | None = None) -> Preflight:
+              vision_port: int | None = None, port_option: bool = True) -> Preflight:
     """Everything `cdpr-rt run` / `service` check before starting anything: [can] and the budget, the
     trajectory, [telemetry] (when ``telemetry``), and with ``ports`` that the telemetry and vision ports are
-    free. Raises ConfigError (ResourceInUseError for a port in use)."""
+    free (``port_option``: the command has --telemetry-port). Raises ConfigError (ResourceInUseError for a port
+    in use)."""
     out = Preflight()
     out.budgets = check_can(rig)
     out.trajectory = check_rig_trajectory(rig)
@@ -149,11 +169,12 @@ def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None
     if telemetry:
         out.telemetry_listen = telemetry_listen(rig, telemetry_port)
     if ports:
-        check_ports(rig, out, telemetry_port, vision_port)
+        check_ports(rig, out, telemetry_port, vision_port, port_option)
     return out
 
 
-def check_ports(rig, pre: Preflight, telemetry_port: int | None = None, vision_port: int | None = None) -> None:
+def check_ports(rig, pre: Preflight, telemetry_port: int | None = None, vision_port: int | None = None,
+                port_option: bool = True) -> None:
     """The telemetry listen endpoints of ``pre`` and the rig's vision UDP port are free (ResourceInUseError)."""
-    check_telemetry_ports(rig, pre.telemetry_listen, telemetry_port)
+    check_telemetry_ports(rig, pre.telemetry_listen, telemetry_port, port_option)
     check_vision_port(rig, vision_port)

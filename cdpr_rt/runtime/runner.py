@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
-from cdpr_rt.runtime.preflight import check_ports, preflight
+from cdpr_rt.runtime.preflight import check_ports, listen_remedy, preflight, telemetry_start_message
 
 
 def _initial_cpus():
@@ -467,25 +467,14 @@ def _start_telemetry(rig, rt, args, cpus=None):
     try:
         tele = start_publisher(rig, rt, sess, st["rates"] or None, process=st["process"], cpus=st["cpus"] or cpus)
     except Exception as exc:  # noqa: BLE001 - Zenoh's own errors (ZError) are not one class we can import here
-        raise TelemetryError(telemetry_start_message(exc, sess.get("listen"), rig.source,
-                                                     args.telemetry_port is not None)) from None
+        raise TelemetryError(telemetry_start_message(exc, sess.get("listen"),
+                                                     listen_remedy(rig.source, args.telemetry_port))) from None
     _log(f"telemetry on {sess.get('listen')}" + (f" (process {tele.pid})" if st["process"] else " (thread)"))
     return tele
 
 
 class TelemetryError(RuntimeError):
     """The telemetry publisher could not start; the message is one line."""
-
-
-def telemetry_start_message(exc, listen, source, port_option: bool) -> str:
-    """One line for a telemetry start-up failure: a listen port taken names the endpoint and what changes it."""
-    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-    if "Address already in use" in text or "os error 98" in text:
-        eps = ", ".join(listen) if isinstance(listen, list) else str(listen or "tcp/127.0.0.1:7447")
-        how = ("choose another --telemetry-port" if port_option else
-               f"change [telemetry] listen in {source} or pass --telemetry-port PORT")
-        return f"telemetry: {eps} is in use (another cdpr-rt run, service or Zenoh router listens there): {how}"
-    return text
 
 
 def start_publisher(rig, rt, session_cfg, rates, *, process: bool = True, commands=None, cpus=None):

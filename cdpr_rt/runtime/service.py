@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import threading
 
-from cdpr_rt.config import parse_rig
-from cdpr_rt.runtime.preflight import preflight
+from cdpr_rt.config import ConfigError, parse_rig
+from cdpr_rt.runtime.preflight import listen_remedy, preflight, telemetry_start_message
 
 
 class ServiceRuntime:
@@ -40,7 +40,7 @@ class ServiceRuntime:
         from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
         raw = self.rig.raw
         # the budget, trajectory, telemetry settings and free ports, before any bus or process is opened
-        preflight(self.rig, telemetry=raw.get("telemetry") is not None)
+        preflight(self.rig, telemetry=raw.get("telemetry") is not None, port_option=False)
         enabled = command_channel_enabled(raw)
         commands = CommandChannel(enabled=enabled, dof=self.rig.dof)
         self.rt = Runtime(self.rig, commands=commands)
@@ -52,8 +52,14 @@ class ServiceRuntime:
             st = settings_from_rig(raw)
             # [telemetry] process = true (default): the publisher, the command queryables and the trajectory
             # validation run in a child process; the loop polls the relayed commands
-            self.tele = start_publisher(self.rig, self.rt, st["session"], st["rates"] or None,
-                                        process=st["process"], commands=commands, cpus=st["cpus"])
+            try:
+                self.tele = start_publisher(self.rig, self.rt, st["session"], st["rates"] or None,
+                                            process=st["process"], commands=commands, cpus=st["cpus"])
+            except Exception as exc:  # noqa: BLE001 - Zenoh's errors: one line, exit 2 (bad configuration)
+                self.rt._shutdown_io()
+                raise ConfigError(telemetry_start_message(exc, st["session"].get("listen"),
+                                                          listen_remedy(self.rig.source, port_option=False)),
+                                  key="telemetry", source=self.rig.source) from None
 
     def _main(self):
         try:
