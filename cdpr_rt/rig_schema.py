@@ -421,7 +421,8 @@ KEYS: list[K] = [
     K("safety", "drive_watchdog", STR, "required", choices=("required", "off"),
       doc="the drives stop on a dead controller (heartbeat consumer / axis watchdog)"),
     K("safety", "drive_watchdog_timeout", NUM, 0.1, gt=0, doc="s"),
-    K("telemetry", "listen", ENDPOINTS, "tcp/127.0.0.1:7447", doc="Zenoh endpoint(s) to listen on"),
+    K("telemetry", "listen", ENDPOINTS, Derived("tcp/127.0.0.1:7447; none with connect", lambda d: [] if _get(
+        d, "telemetry.connect") else "tcp/127.0.0.1:7447"), doc="Zenoh endpoint(s) to listen on"),
     K("telemetry", "connect", ENDPOINTS, NONE, doc="Zenoh endpoint(s) to connect to"),
     K("telemetry", "mode", STR, "peer", choices=("peer", "client", "router")),
     K("telemetry", "state_hz", NUM, 100.0, ge=0.0, doc="Hz"),

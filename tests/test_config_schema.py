@@ -198,7 +198,8 @@ def test_schema_defaults_are_the_ones_the_code_uses():
     assert _schema_default("telemetry", "ring_capacity") == st["ring_capacity"]
     assert _schema_default("telemetry", "process") == st["process"]
     assert _schema_default("telemetry", "command_channel") == st["command_channel"]
-    assert _schema_default("telemetry", "listen") == DEFAULT_LISTEN
+    assert _schema_default("telemetry", "listen").fn({}) == DEFAULT_LISTEN
+    assert _schema_default("telemetry", "listen").fn({"telemetry": {"connect": "tcp/127.0.0.1:1"}}) == []
     assert _schema_default("can.buses.*", "budget_limit") == DEFAULT_LIMIT
     checked += 14
 
@@ -232,6 +233,22 @@ def test_schema_defaults_are_the_ones_the_code_uses():
             assert got == pytest.approx(want), (k.table, k.key)
         checked += 1
     assert rig.body.gravity == _schema_default("dynamics", "gravity")
+    # [vision] is read inside Runtime.configure (vis.number("max_age", 0.05, ...)): its defaults from the source
+    import ast
+    import re
+    src = (ROOT / "cdpr_rt" / "runtime" / "loop.py").read_text()
+    found = re.findall(r'vis\.(?:number|integer|string)\("(\w+)", ([^,)]+)', src)
+    assert {k for k, _ in found} >= {"transport", "max_age", "port", "pose_std", "accel_std", "velocity"}
+    for key, default in found:
+        assert _schema_default("vision", key) == ast.literal_eval(default), key
+        checked += 1
+    # [sim_robot] literal defaults (sr.get("vision_latency", 0.0)), read by the simulated robot
+    src = (ROOT / "sim_bus" / "sim_robot.py").read_text()
+    found = [(k, d) for k, d in re.findall(r'sr\.get\("(\w+)", ([^,()]+)\)', src)]
+    assert {k for k, _ in found} >= {"ideal", "vision_latency", "vision_noise", "loadcell_noise", "step_on_sync"}
+    for key, default in found:
+        assert _schema_default("sim_robot", key) == ast.literal_eval(default), key
+        checked += 1
     assert checked > 80
 
 
