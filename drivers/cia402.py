@@ -11,6 +11,7 @@ TPDO1      0x180+N     6    statusword 0x6041 u16, velocity actual 0x606C i32   
 TPDO2      0x280+N     6    position actual 0x6064 i32, torque actual 0x6077 i16        every ``position_divider``-th SYNC
 EMCY       0x080+N     8    error code u16, error register u8, 5 bytes vendor           on event
 heartbeat  0x700+N     1    NMT state u8                                                ``heartbeat_ms``
+ctrl hb    0x700+C     1    NMT state u8 = 0x05 (the controller, C = ``[can] controller_node``)  ``[can] heartbeat_period``
 =========  ==========  ===  ==========================================================  ======================
 
 Units: target/actual torque in 0.1 % of the motor rated torque 0x6076 (mN m, written from
@@ -22,6 +23,11 @@ factor, e.g. the encoder counts per revolution when the drive reports inc/s); po
 Set-up (blocking, before the loop) uses the ``canopen`` package's SDO client and NMT; the 402 state tables
 (statusword masks, transitions) are canopen's ``State402``.  The cyclic path is our own precompiled frames:
 canopen's SYNC producer thread has been measured at 1.2 ms jitter.
+
+Drive-side protection (docs/protocols.md, "Drive-side protection"): set-up makes every drive consume the
+controller's heartbeat (0x1016) and stop on its loss (0x6007 = 3 quick stop, 0x605A = 2 quick-stop ramp then
+SWITCH ON DISABLED, where the holding brake engages), with the RPDO deadline 0x1400:5 where the drive has it; each
+value is read back. ``[safety] drive_watchdog = "required"`` refuses a drive that cannot be given it.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ import numpy as np
 from canopen.profiles.p402 import State402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate
+from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate, watchdog_options
 
 SYNC_ID = 0x080
 MODE_CST = 10
@@ -53,6 +59,29 @@ OD_MAX_TORQUE = 0x6072
 OD_RATED_TORQUE = 0x6076
 OD_TORQUE_ACTUAL = 0x6077
 OD_HEARTBEAT_TIME = 0x1017
+OD_DEVICE_TYPE = 0x1000
+OD_CYCLE_PERIOD = 0x1006
+OD_CONSUMER_HEARTBEAT = 0x1016
+OD_ERROR_BEHAVIOUR = 0x1029
+OD_ABORT_CONNECTION = 0x6007
+OD_QUICK_STOP_OPTION = 0x605A
+OD_INTERPOLATION_PERIOD = 0x60C2
+
+DEVICE_PROFILE_402 = 0x0192       # 0x1000 low 16 bits of a CiA 402 drive
+NMT_OPERATIONAL = 0x05
+#: the reaction every drive gets to the loss of the controller's heartbeat or of its RPDO (docs/protocols.md):
+#: 0x6007 = 3 (quick stop), 0x605A = 2 (quick-stop ramp, then SWITCH ON DISABLED: power stage off, holding brake
+#: on), 0x1029:1 = 0 (communication error: to NMT pre-operational, no PDOs until set up again)
+ABORT_OPTION = 3
+QUICK_STOP_OPTION = 2
+ERROR_BEHAVIOUR = 0
+# SDO abort codes meaning "this drive does not have that object"
+SDO_NO_OBJECT = 0x06020000
+SDO_NO_SUBINDEX = 0x06090011
+# PDO COB-ID bits (CiA 301): 31 not valid, 30 no RTR, 29 29-bit id
+COB_INVALID = 0x80000000
+COB_NO_RTR = 0x40000000
+COB_EXTENDED = 0x20000000
 
 RPDO1 = struct.Struct("<Hh")     # controlword, target torque (0.1 % rated)
 TPDO1 = struct.Struct("<Hi")     # statusword, velocity actual
@@ -114,9 +143,12 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     _check_nodes(axes)
     f = control_rate(rig_cfg)
     opt = cia402_options(rig_cfg["can"]["drives"])
+    wd = watchdog_options(rig_cfg)
+    hb_rate = f / max(1, round(wd["heartbeat_period"] * f))    # as DriveGroup.send_heartbeat sends it
     plan = []
     for bus in sorted({a.bus for a in axes}):
         plan.append((bus, "SYNC", SYNC_ID, 0, f))
+        plan.append((bus, "controller heartbeat", 0x700 + wd["controller_node"], 1, hb_rate))
     for a in axes:
         n = a.node
         plan.append((a.bus, f"RPDO1 axis{a.index}", 0x200 + n, RPDO1.size, f))
@@ -185,6 +217,16 @@ class Cia402Drives(DriveGroup):
             self._frames.append((bus, self._sync[bus]))
         self._pack = RPDO1.pack_into
         self._networks: dict[str, canopen.Network] = {}
+        # the controller's heartbeat, one frame per drive bus (DriveGroup.send_heartbeat)
+        ctrl = self.watchdog["controller_node"]
+        for a in self.axes:
+            if a.node == ctrl:
+                raise DriveConfigError(f"[can] controller_node = {ctrl} is also the node of the drive of cable "
+                                       f"{a.index + 1} ([can.drives].nodes)")
+        self._hb_frames = [(b, can.Message(arbitration_id=0x700 + ctrl, is_extended_id=False,
+                                           data=bytes([NMT_OPERATIONAL]))) for b in self.bus_names]
+        # per axis after set-up: {(index, sub): value read back} of the protection objects the drive has
+        self.protection: list[dict[tuple[int, int], int]] = [{} for _ in range(self.n)]
 
     # ---- receive -------------------------------------------------------------------------------------------
     def _on_tpdo1(self, i: int, data, t: float) -> None:
@@ -244,9 +286,13 @@ class Cia402Drives(DriveGroup):
         if msg.arbitration_id in self._rx.get(bus_name, ()):
             self.handle(bus_name, msg, t)
 
-    def _sdo_plan(self, a) -> list[tuple[int, int, str, int, str]]:
-        """(index, subindex, struct format, value, what) written to each drive, in order."""
+    def _sdo_plan(self, a, cob_flags: Mapping[int, int] | None = None) -> list[tuple[int, int, str, int, str]]:
+        """(index, subindex, struct format, value, what) written to each drive, in order.
+
+        ``cob_flags``: per PDO communication index (0x1400, 0x1800, 0x1801), the COB-ID bits 29-30 the drive
+        reported (read first by :meth:`setup`); they are kept in every COB-ID written."""
         n, opt = a.node, self.opt
+        flags = cob_flags or {}
         max_pm = min(65535, max(1, round(a.max_torque / (a.gear_ratio * a.rated_torque) * 1000)))
         plan = [
             (OD_MODES, 0, "<b", MODE_CST, "modes of operation = 10 (cyclic synchronous torque)"),
@@ -256,7 +302,8 @@ class Cia402Drives(DriveGroup):
         ]
 
         def pdo(comm, mapidx, cob, ttype, entries, enabled=True):
-            out = [(comm, 1, "<I", 0x80000000 | cob, f"0x{comm:04X} disable"),
+            cob |= flags.get(comm, 0)
+            out = [(comm, 1, "<I", COB_INVALID | cob, f"0x{comm:04X} disable"),
                    (comm, 2, "<B", ttype, f"0x{comm:04X} transmission type"),
                    (mapidx, 0, "<B", 0, f"0x{mapidx:04X} clear mapping")]
             out += [(mapidx, k + 1, "<I", e, f"0x{mapidx:04X} entry {k + 1}") for k, e in enumerate(entries)]
@@ -271,12 +318,49 @@ class Cia402Drives(DriveGroup):
         plan += pdo(0x1801, 0x1A01, 0x280 + n, max(div, 1), TPDO2_MAP, enabled=div > 0)
         return plan
 
-    def setup(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0) -> None:
-        """Blocking: NMT pre-operational, SDO configuration (mode 10, rated/max torque, heartbeat, PDO
-        mapping), read-back of the mode, NMT start, then SYNC until every axis has sent TPDO1.
+    def _protection_plan(self) -> list[tuple[int, int, str, int, str, bool]]:
+        """(index, subindex, struct format, value, what, required) of the drive-side protection, written after
+        the PDO set-up and read back (docs/protocols.md, "Drive-side protection"). ``required``: a drive without
+        it (or that keeps another value) cannot be protected against a dead controller."""
+        wd = self.watchdog
+        ms = round(wd["drive_watchdog_timeout"] * 1000)
+        ctrl = wd["controller_node"]
+        period_us = round(1e6 / self.rate_hz)
+        # 0x60C2 interpolation time period = value * 10^index s: the largest index that gives an exact u8 value
+        # (1 ms: 1, -3), else the smallest index whose rounded value fits
+        for exp in range(0, -7, -1):
+            if period_us % 10 ** (6 + exp) == 0 and 1 <= period_us // 10 ** (6 + exp) <= 255:
+                ip_value = period_us // 10 ** (6 + exp)
+                break
+        else:
+            exp = next(e for e in range(-6, 1) if round(period_us / 10 ** (6 + e)) <= 255)
+            ip_value = max(1, round(period_us / 10 ** (6 + exp)))
+        return [
+            (OD_CONSUMER_HEARTBEAT, 1, "<I", (ctrl << 16) | ms,
+             f"consumer heartbeat time = node {ctrl}, {ms} ms", True),
+            (OD_ABORT_CONNECTION, 0, "<h", ABORT_OPTION, f"abort connection option code = {ABORT_OPTION} (quick stop)",
+             True),
+            (OD_QUICK_STOP_OPTION, 0, "<h", QUICK_STOP_OPTION,
+             f"quick stop option code = {QUICK_STOP_OPTION} (quick-stop ramp, then SWITCH ON DISABLED)", True),
+            (OD_ERROR_BEHAVIOUR, 1, "<B", ERROR_BEHAVIOUR,
+             f"error behaviour, communication error = {ERROR_BEHAVIOUR} (to pre-operational)", True),
+            (0x1400, 5, "<H", ms, f"RPDO1 event timer (deadline) = {ms} ms", False),
+            (OD_CYCLE_PERIOD, 0, "<I", period_us, f"communication cycle period = {period_us} us", False),
+            (OD_INTERPOLATION_PERIOD, 1, "<B", ip_value, f"interpolation time period value = {ip_value}", False),
+            (OD_INTERPOLATION_PERIOD, 2, "<b", exp, f"interpolation time index = {exp}", False),
+        ]
 
-        Raises :class:`DriveError` naming the axis and object on an SDO abort or a silent drive."""
+    def setup(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0) -> None:
+        """Blocking: NMT pre-operational; per drive: device type 0x1000 checked (a CiA 402 drive), the PDO
+        COB-IDs read, SDO configuration (mode 10, rated/max torque, heartbeat, PDO mapping), the drive-side
+        protection written and read back (:meth:`_protection_plan`), read-back of the mode; NMT start, then SYNC
+        until every axis has sent TPDO1.
+
+        Raises :class:`DriveError` naming the axis and object on an SDO abort or a silent drive, and, with
+        ``[safety] drive_watchdog = "required"``, naming the drive, object and setting when a drive cannot be
+        given its protection. With "off" that becomes a line in :attr:`warnings`."""
         notifiers = []
+        self.warnings = []
         try:
             for b in self.bus_names:
                 net = canopen.Network(buses[b])
@@ -292,19 +376,21 @@ class Cia402Drives(DriveGroup):
             for a in self.axes:
                 node = nodes[a.index]
                 where = f"axis {a.index} (node {a.node} on {a.bus})"
-                for index, sub, fmt, value, what in self._sdo_plan(a):
-                    try:
-                        node.sdo.download(index, sub, struct.pack(fmt, value))
-                    except SdoAbortedError as exc:
-                        raise DriveError(f"cia402: {where} refused 0x{index:04X}:{sub} ({what}): {exc}") from exc
-                    except SdoCommunicationError as exc:
-                        raise DriveError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): "
-                                         f"{exc}") from exc
-                try:
-                    mode = struct.unpack("<b", node.sdo.upload(OD_MODES_DISPLAY, 0)[:1])[0]
-                except (SdoAbortedError, SdoCommunicationError) as exc:
-                    raise DriveError(f"cia402: {where}: reading modes of operation display 0x6061 failed: "
-                                     f"{exc}") from exc
+                dtype = self._upload(node, where, OD_DEVICE_TYPE, 0, "<I", "device type")
+                if dtype & 0xFFFF != DEVICE_PROFILE_402:
+                    raise DriveError(f"cia402: {where} reports device type 0x{dtype:08X} in 0x1000, not a CiA 402 "
+                                     f"drive (low 16 bits 0x{DEVICE_PROFILE_402:04X})")
+                flags = {}
+                for comm in (0x1400, 0x1800, 0x1801):
+                    cob = self._upload(node, where, comm, 1, "<I", f"0x{comm:04X} COB-ID")
+                    if cob & COB_EXTENDED:
+                        raise DriveError(f"cia402: {where} reports 0x{comm:04X}:1 = 0x{cob:08X}: a 29-bit COB-ID; "
+                                         f"this driver uses the 11-bit pre-defined connection set")
+                    flags[comm] = cob & COB_NO_RTR
+                for index, sub, fmt, value, what in self._sdo_plan(a, flags):
+                    self._download(node, where, index, sub, fmt, value, what)
+                self._protect(node, a)
+                mode = self._upload(node, where, OD_MODES_DISPLAY, 0, "<b", "modes of operation display")
                 if mode != MODE_CST:
                     raise DriveError(f"cia402: {where} reports mode {mode} in 0x6061, expected {MODE_CST}")
             for a in self.axes:
@@ -323,6 +409,70 @@ class Cia402Drives(DriveGroup):
                 for node_id in list(net.keys()):
                     del net[node_id]
             self._networks.clear()
+        if self.watchdog["drive_watchdog"] == "off":
+            self.warnings.insert(0, "[safety] drive_watchdog = \"off\": a drive that cannot be given its protection "
+                                    "is not refused; such a drive keeps applying its last torque if this "
+                                    "controller dies")
+
+    @staticmethod
+    def _download(node, where, index, sub, fmt, value, what) -> None:
+        try:
+            node.sdo.download(index, sub, struct.pack(fmt, value))
+        except SdoAbortedError as exc:
+            raise DriveError(f"cia402: {where} refused 0x{index:04X}:{sub} ({what}): {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise DriveError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
+
+    @staticmethod
+    def _upload(node, where, index, sub, fmt, what) -> int:
+        try:
+            data = node.sdo.upload(index, sub)
+        except SdoAbortedError as exc:
+            raise DriveError(f"cia402: {where}: reading {what} 0x{index:04X}:{sub} failed: {exc}") from exc
+        except SdoCommunicationError as exc:
+            raise DriveError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
+        size = struct.calcsize(fmt)
+        if len(data) < size:
+            raise DriveError(f"cia402: {where}: {what} 0x{index:04X}:{sub} came back with {len(data)} bytes, "
+                             f"expected {size}")
+        return struct.unpack(fmt, data[:size])[0]
+
+    def _protect(self, node, a) -> None:
+        """Write and read back the drive-side protection of axis ``a`` (:meth:`_protection_plan`)."""
+        where = f"axis {a.index} (node {a.node} on {a.bus})"
+        who = f"cia402: drive of cable {a.index + 1}, {where}"
+        required = self.watchdog["drive_watchdog"] == "required"
+        got = self.protection[a.index] = {}
+        for index, sub, fmt, value, what, needed in self._protection_plan():
+            obj = f"0x{index:04X}:{sub}"
+            problem = None
+            try:
+                node.sdo.download(index, sub, struct.pack(fmt, value))
+                back = node.sdo.upload(index, sub)
+            except SdoAbortedError as exc:
+                if exc.code in (SDO_NO_OBJECT, SDO_NO_SUBINDEX):
+                    if not needed:
+                        continue           # "where the drive has them"
+                    problem = f"has no {obj}"
+                else:
+                    problem = f"refused {obj}: {exc}"
+            except SdoCommunicationError as exc:
+                raise DriveError(f"cia402: {where} did not answer SDO {obj} ({what}): {exc}") from exc
+            else:
+                size = struct.calcsize(fmt)
+                v = struct.unpack(fmt, back[:size])[0] if len(back) >= size else None
+                if v == value:
+                    got[(index, sub)] = v
+                    continue
+                problem = f"reads back {obj} = {v!r} after writing {value}"
+            if not needed:
+                self.warnings.append(f"{who} {problem} ({what}); running without it")
+                continue
+            msg = (f"{who} {problem} ({what}): it cannot be given its drive-side protection against a dead "
+                   f"controller; [safety] drive_watchdog = \"off\" runs without it")
+            if required:
+                raise DriveError(msg)
+            self.warnings.append(msg)
 
     def poll_enable(self, buses: Mapping[str, can.BusABC], t: float) -> bool:
         """One non-blocking step of the 402 state machine towards OPERATION ENABLED for every axis.

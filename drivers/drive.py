@@ -106,6 +106,42 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
     return [AxisConfig(i, buses[i], nodes[i], int(signs[i]), gear[i], rp[i], rated[i], tmax[i]) for i in range(n)]
 
 
+def _number(table: Mapping, where: str, key: str, default: float, lo: float, hi: float) -> float:
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+        raise DriveConfigError(f"[{where}] {key} must be a number in {lo:g}..{hi:g}, got {v!r}")
+    return float(v)
+
+
+def watchdog_options(rig_cfg: Mapping) -> dict:
+    """The controller's heartbeat and the drive-side watchdog (docs/protocols.md, "Drive-side protection"):
+
+    * ``[can] controller_node`` (int 1..127, default 127): the controller's CANopen node id; its heartbeat goes
+      out with COB-ID 0x700 + node, the drives' consumer heartbeat entries (0x1016) watch that node;
+    * ``[can] heartbeat_period`` (s, default 0.01): how often the control cycle sends it;
+    * ``[safety] drive_watchdog`` ("required" | "off", default "required"): "required" refuses at arming a drive
+      that cannot be given its protection; "off" runs without it (warned at every start);
+    * ``[safety] drive_watchdog_timeout`` (s, default 0.1, at least 2 heartbeat periods): the drives' consumer
+      heartbeat time and RPDO deadline."""
+    can_cfg = rig_cfg.get("can", {}) or {}
+    safety = rig_cfg.get("safety", {}) or {}
+    if not isinstance(safety, Mapping):
+        raise DriveConfigError("[safety] must be a table")
+    node = can_cfg.get("controller_node", 127)
+    if not isinstance(node, int) or isinstance(node, bool) or not 1 <= node <= 127:
+        raise DriveConfigError(f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}")
+    period = _number(can_cfg, "can", "heartbeat_period", 0.01, 1e-4, 65.535)
+    mode = safety.get("drive_watchdog", "required")
+    if mode not in ("required", "off"):
+        raise DriveConfigError(f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}")
+    timeout = _number(safety, "safety", "drive_watchdog_timeout", 0.1, 0.001, 65.535)
+    if timeout < 2 * period:
+        raise DriveConfigError(f"[safety] drive_watchdog_timeout ({timeout:g} s) must be at least two "
+                               f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives")
+    return {"controller_node": node, "heartbeat_period": period, "drive_watchdog": mode,
+            "drive_watchdog_timeout": timeout}
+
+
 def control_rate(rig_cfg: Mapping) -> float:
     period = rig_cfg.get("control", {}).get("period", 0.001)
     if not isinstance(period, (int, float)) or isinstance(period, bool) or not period > 0:
@@ -144,7 +180,7 @@ class DriveGroup:
         # poll_enable() never reports success from a status that predates the command
         self._stale = np.zeros(n, dtype=bool)
         self.counters = {"rx": 0, "unknown_id": 0, "bad_dlc": 0, "garbage": 0, "emcy": 0,
-                         "sent": 0, "send_fail": 0, "clamped": 0, "nan_cmd": 0}
+                         "sent": 0, "send_fail": 0, "clamped": 0, "nan_cmd": 0, "heartbeat": 0}
         # pulley-side clamp and motor-side scale per axis, as plain floats (fast in the per-axis loop)
         self._limit = [a.max_torque for a in self.axes]
         self._rx: dict[str, dict[int, tuple]] = {b: {} for b in self.bus_names}
@@ -153,6 +189,16 @@ class DriveGroup:
         # (python-can's timeout=None means "wait" on some interfaces)
         self.send_timeout = float(self.drives_cfg.get("send_timeout", 0.0))
         self._send_plan = None    # (buses, frames, [(send(timeout), frames in it)]): DriveGroup.send
+        # the controller's heartbeat (a protocol that has one fills _hb_frames): send_heartbeat, every
+        # heartbeat_every cycles of the loop
+        self.watchdog = watchdog_options(rig_cfg)
+        self.heartbeat_every = max(1, round(self.watchdog["heartbeat_period"] * self.rate_hz))
+        self._hb_frames: list[tuple[str, can.Message]] = []
+        self._hb_plan = None      # (buses, [(send(timeout), frames in it)])
+        self._hb_next = 0
+        # what set-up could not do and the rig allowed ([safety] drive_watchdog = "off"): the loop logs each line
+        # at every start
+        self.warnings: list[str] = []
 
     # ---- receive -------------------------------------------------------------------------------------------
     def rx_ids(self) -> dict[str, list[int]]:
@@ -261,6 +307,37 @@ class DriveGroup:
                 fails += k
             else:
                 c["sent"] += k
+        return fails
+
+    def heartbeat_frames(self) -> list[tuple[str, can.Message]]:
+        """The controller's heartbeat frames, one per drive bus (empty for a protocol without one)."""
+        return self._hb_frames
+
+    def send_heartbeat(self, buses: Mapping[str, can.BusABC], k: int) -> int:
+        """Send the controller's heartbeat if it is due at loop cycle ``k`` (every :attr:`heartbeat_every`
+        cycles; a ``k`` that went back, a new run, sends at once). Called by the control cycle itself after its
+        torque frames, so that a stalled or dead loop stops it. Returns the number of frames that failed."""
+        if not self._hb_frames:
+            return 0
+        nxt = self._hb_next
+        if nxt - self.heartbeat_every < k < nxt:
+            return 0
+        self._hb_next = k + self.heartbeat_every
+        plan = self._hb_plan
+        if plan is None or plan[0] is not buses:
+            from drivers.bus import cyclic_senders
+            plan = self._hb_plan = (buses, cyclic_senders(buses, self._hb_frames))
+        fails = 0
+        c = self.counters
+        for send, m in plan[1]:
+            try:
+                send(self.send_timeout)
+            except (can.CanError, OSError):
+                c["send_fail"] += m
+                fails += m
+            else:
+                c["sent"] += m
+                c["heartbeat"] += m
         return fails
 
     # ---- arming --------------------------------------------------------------------------------------------

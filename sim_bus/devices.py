@@ -54,6 +54,14 @@ ABORT_STATE = 0x08000022          # data cannot be transferred because of the pr
 ABORT_VALUE_RANGE = 0x06090030
 ABORT_COMMAND = 0x05040001        # client/server command specifier not valid (e.g. segmented transfers)
 
+EMCY_HEARTBEAT = 0x8130           # life guard error or heartbeat error (CiA 301)
+EMCY_RPDO_TIMEOUT = 0x8250        # RPDO timeout (deadline of the event timer 0x1400:5)
+ERR_REG_GENERIC, ERR_REG_COMM = 0x01, 0x10   # error register 0x1001 bits
+
+# the states in which the power stage is on (the drive controls the motor: the holding brake is released); in every
+# other state the brake is engaged (CiA 402 drives switch their brake output with the power stage)
+POWERED = ("OPERATION ENABLED", "QUICK STOP ACTIVE")
+
 # object types: struct format for the value
 _FMT = {"u8": "<B", "i8": "<b", "u16": "<H", "i16": "<h", "u32": "<I", "i32": "<i"}
 
@@ -71,10 +79,32 @@ class Cia402Device:
     applied at the next SYNC; every SYNC it emits its synchronous TPDOs (type n = every n-th SYNC); the 402
     state machine follows the controlword; torque is applied only in OPERATION ENABLED with mode 10.
     :meth:`inject_fault` goes to FAULT and emits an EMCY.
+
+    Protection against a dead controller, all timed on the device's own clock, the ``t`` of :meth:`tick` (the
+    simulated robot's time; lockstep-deterministic):
+
+    * 0x1016:1 consumer heartbeat time ``(producer node << 16) | ms``: monitoring starts with the first heartbeat
+      of that node; a heartbeat older than the time at a tick is a communication error (EMCY 0x8130);
+    * 0x1400+k:5 RPDO event timer (ms) = deadline: monitoring starts with the first RPDO; none for that long is a
+      communication error (EMCY 0x8250);
+    * a communication error applies 0x6007 (abort connection option: 0 none, 1 fault, 2 disable voltage, 3 quick
+      stop) and 0x1029:1 (0 to pre-operational if operational, 1 no change, 2 stopped); the monitor then waits
+      for the next heartbeat / RPDO;
+    * quick stop (0x6007 = 3 or controlword) follows 0x605A: 0 power stage off at once (SWITCH ON DISABLED);
+      1/5 slow-down ramp (the torque to zero at the torque slope 0x6087, per mille of rated per s); 2/6 (3, 4,
+      7, 8 likewise) quick-stop ramp (the torque to zero over ``quick_stop_time``); then 1-4 go to SWITCH ON
+      DISABLED, 5-8 stay in QUICK STOP ACTIVE (power stage on, zero torque: in torque mode nothing holds a load
+      there) and may be re-enabled with "enable operation";
+    * a tick that comes more than half a timeout after the previous one (this device was itself descheduled)
+      judges no timeout: the frames queued for it meanwhile are handed to it before the next tick judges.
+
+    :attr:`brake_engaged` (the power stage off: every state but OPERATION ENABLED and QUICK STOP ACTIVE) and
+    :attr:`torque_enabled` (following the target torque: OPERATION ENABLED in mode 10) are what the plant reads.
     """
 
     def __init__(self, node: int, gear_ratio: float = 1.0, winding_sign: int = 1, rated_torque: float = 1.0,
-                 vel_counts_per_rev_s: float = 1000.0, pos_counts_per_rev: float = 65536.0):
+                 vel_counts_per_rev_s: float = 1000.0, pos_counts_per_rev: float = 65536.0,
+                 quick_stop_time: float = 0.01):
         self.node = node
         self.gear_ratio = float(gear_ratio)
         self.winding_sign = int(winding_sign)
@@ -89,6 +119,12 @@ class Cia402Device:
         self.sdo_log: list[tuple[str, int, int, int]] = []  # ("w"/"r", index, sub, value)
         self._rated0 = rated_torque
         self._last_hb = -math.inf
+        self.quick_stop_time = float(quick_stop_time)
+        self._now = 0.0            # the device's clock: t of the last tick
+        self._last_tick = None
+        # (t, EMCY code, reaction) of every communication error (heartbeat / RPDO deadline) this device reacted to
+        self.comm_errors: list[tuple[float, int, str]] = []
+        self.heartbeats_seen = 0
         self._reset_od()
 
     # ---- object dictionary ---------------------------------------------------------------------------------
@@ -100,14 +136,21 @@ class Cia402Device:
             od[(index, sub)] = [typ, value, rw]
         add(0x1000, 0, "u32", 0x00020192, False)              # device type: 402 drive
         add(0x1001, 0, "u8", 0, False)                        # error register
+        add(0x1006, 0, "u32", 0)                              # communication cycle period, us (stored)
+        add(0x1016, 0, "u8", 1, False)                        # consumer heartbeat time: one entry
+        add(0x1016, 1, "u32", 0)                              # (producer node << 16) | ms; 0 = off
         add(0x1017, 0, "u16", 0)                              # producer heartbeat time, ms
+        add(0x1029, 0, "u8", 1, False)                        # error behaviour
+        add(0x1029, 1, "u8", 0)                               # communication error: 0 pre-op, 1 none, 2 stopped
         for k in range(4):                                    # RPDO1..4 / TPDO1..4, CiA 301 defaults
-            add(0x1400 + k, 0, "u8", 2, False)
+            add(0x1400 + k, 0, "u8", 5, False)
             add(0x1400 + k, 1, "u32", (0x200 + 0x100 * k + n) | (0 if k == 0 else 0x80000000))
             add(0x1400 + k, 2, "u8", 0xFF)
+            add(0x1400 + k, 5, "u16", 0)                      # event timer = RPDO deadline, ms; 0 = off
             add(0x1600 + k, 0, "u8", 0)
             add(0x1800 + k, 0, "u8", 5, False)
-            add(0x1800 + k, 1, "u32", (0x180 + 0x100 * k + n) | (0 if k == 0 else 0x80000000))
+            # bit 30: no RTR on this PDO (as many drives report it; the controller keeps the bit)
+            add(0x1800 + k, 1, "u32", (0x180 + 0x100 * k + n) | 0x40000000 | (0 if k == 0 else 0x80000000))
             add(0x1800 + k, 2, "u8", 0xFF)
             add(0x1A00 + k, 0, "u8", 0)
             for s in range(1, 9):
@@ -120,6 +163,7 @@ class Cia402Device:
         add(0x603F, 0, "u16", 0, False)                       # error code
         add(0x6040, 0, "u16", 0)                              # controlword
         add(0x6041, 0, "u16", SW[self.state], False)          # statusword
+        add(0x6007, 0, "i16", 1)                              # abort connection option code (402 default: fault)
         add(0x605A, 0, "i16", 2)                              # quick stop option code
         add(0x6060, 0, "i8", 0)                               # modes of operation
         add(0x6061, 0, "i8", 0, False)                        # modes of operation display
@@ -129,6 +173,10 @@ class Cia402Device:
         add(0x6072, 0, "u16", 3000)                           # max torque, 0.1 % rated
         add(0x6076, 0, "u32", round(self._rated0 * 1000))     # motor rated torque, mN m
         add(0x6077, 0, "i16", 0, False)                       # torque actual value
+        add(0x6087, 0, "u32", 10000)                          # torque slope, per mille of rated per s
+        add(0x60C2, 0, "u8", 2, False)                        # interpolation time period (stored)
+        add(0x60C2, 1, "u8", 1)                               # value
+        add(0x60C2, 2, "i8", -3)                              # index: value * 10^index s
         self.od = od
         # the entries the SYNC path reads and writes every cycle (SDO writes and _set change entry[1] in place,
         # so these stay the object dictionary's own until the next reset)
@@ -138,6 +186,11 @@ class Cia402Device:
             od[(0x606C, 0)], od[(0x6064, 0)], od[(0x6077, 0)], od[(0x6041, 0)])
         self._latched: dict[int, bytes] = {}
         self._pdo_cache: dict[int, tuple] = {}   # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
+        # heartbeat consumer (0x1016:1): the producer's COB-ID (-1: off), timeout (s), time of the last heartbeat
+        # on the device's clock (None: not monitoring)
+        self._hbc_cob, self._hbc_time, self._hbc_last = -1, 0.0, None
+        self._rpdo_last: dict[int, float] = {}   # RPDO k -> time of its last frame (deadline monitoring)
+        self._qs = None                          # quick stop in progress: (raw torque at entry, t0, ramp s)
 
     def _get(self, index: int, sub: int = 0) -> int:
         return self.od[(index, sub)][1]
@@ -151,15 +204,37 @@ class Cia402Device:
         """Motor rated torque (N m) from 0x6076."""
         return self._e_rated[1] / 1000.0
 
+    def _raw_torque(self) -> float:
+        """Applied torque now in 0.1 % of rated (the clamped target; the ramp in a quick stop)."""
+        st = self.state
+        if st == "OPERATION ENABLED":
+            if self._e_mode_disp[1] != 10:
+                return 0.0
+            lim = self._e_max_tq[1]
+            return max(-lim, min(lim, self._e_target[1]))
+        if st == "QUICK STOP ACTIVE" and self._qs is not None:
+            raw0, t0, ramp = self._qs
+            if ramp <= 0.0:
+                return 0.0
+            return raw0 * max(0.0, 1.0 - (self._now - t0) / ramp)
+        return 0.0
+
     @property
     def motor_torque(self) -> float:
         """Torque the drive applies now, motor side, in its own sign convention (N m)."""
-        if self.state != "OPERATION ENABLED" or self._e_mode_disp[1] != 10:
-            return 0.0
-        raw = self._e_target[1]
-        lim = self._e_max_tq[1]
-        raw = max(-lim, min(lim, raw))
-        return raw * (self._e_rated[1] / 1000.0) / 1000.0
+        raw = self._raw_torque()
+        return raw * (self._e_rated[1] / 1000.0) / 1000.0 if raw else 0.0
+
+    @property
+    def brake_engaged(self) -> bool:
+        """The holding brake holds: the power stage is off (every state but OPERATION ENABLED and QUICK STOP
+        ACTIVE)."""
+        return self.state not in POWERED
+
+    @property
+    def torque_enabled(self) -> bool:
+        """The drive follows the target torque (OPERATION ENABLED in cyclic synchronous torque, mode 10)."""
+        return self.state == "OPERATION ENABLED" and self._e_mode_disp[1] == 10
 
     @property
     def torque(self) -> float:
@@ -203,6 +278,12 @@ class Cia402Device:
         cid = msg.arbitration_id
         if cid == 0x000:
             return self._on_nmt(bytes(msg.data))
+        if cid == self._hbc_cob:
+            if not msg.is_remote_frame and len(msg.data) >= 1:
+                # stamped with the device's clock (the last tick: at most one step before the frame came)
+                self._hbc_last = self._now
+                self.heartbeats_seen += 1
+            return []
         if cid == 0x080 and self.nmt == NMT_OPERATIONAL:
             return self._on_sync()
         if cid == 0x600 + self.node and self.nmt in (NMT_PREOP, NMT_OPERATIONAL):
@@ -213,20 +294,107 @@ class Cia402Device:
                 if not cob & 0x80000000 and cid == cob & 0x7FF:
                     self._latched[k] = bytes(msg.data)
                     self.rpdo_count += 1
+                    self._rpdo_last[k] = self._now
                     if self._get(0x1400 + k, 2) >= 0xFE:   # asynchronous RPDO: apply now
                         self._apply_rpdo(k)
                     break
         return []
 
     def tick(self, t: float) -> list[can.Message]:
-        """Heartbeat (0x700+node) when due by 0x1017."""
+        """One step of the device's clock to ``t`` (s): the end of a quick-stop ramp, the heartbeat consumer and
+        RPDO deadlines (their EMCY and reaction), and the heartbeat (0x700+node) when due by 0x1017."""
+        last = self._last_tick
+        self._last_tick = self._now = t
+        out = []
+        if self._qs is not None and self.state == "QUICK STOP ACTIVE" and t - self._qs[1] >= self._qs[2] - 1e-12:
+            self._quick_stop_done()
+        # a tick more than half a timeout after the previous one follows a stall of this device: frames queued
+        # for it meanwhile are not handed to it yet, so it judges no timeout now (the next tick does)
+        gap = math.inf if last is None else t - last
+        hb = self._hbc_last
+        if hb is not None and t - hb > self._hbc_time and gap <= 0.5 * self._hbc_time:
+            self._hbc_last = None                      # monitoring again from the next heartbeat
+            out += self._comm_error(EMCY_HEARTBEAT)
+        if self._rpdo_last:
+            od = self.od
+            for k, last_rx in list(self._rpdo_last.items()):
+                dl = od[(0x1400 + k, 5)][1] / 1000.0
+                if dl > 0.0 and t - last_rx > dl and gap <= 0.5 * dl:
+                    del self._rpdo_last[k]
+                    out += self._comm_error(EMCY_RPDO_TIMEOUT)
         period = self._get(0x1017) / 1000.0
         if period <= 0 or self.nmt == NMT_BOOT:
-            return []
+            return out
         if t - self._last_hb >= period - 1e-9:
             self._last_hb = t
-            return [_msg(0x700 + self.node, bytes([self.nmt]))]
-        return []
+            out.append(_msg(0x700 + self.node, bytes([self.nmt])))
+        return out
+
+    # ---- communication errors (heartbeat consumer, RPDO deadline) ------------------------------------------
+    def _comm_error(self, code: int) -> list[can.Message]:
+        """A communication error: EMCY ``code``, the 0x6007 reaction, then the 0x1029:1 NMT behaviour."""
+        reg = self._get(0x1001) | ERR_REG_GENERIC | ERR_REG_COMM
+        self._set(0x1001, 0, reg)
+        out = [] if self.nmt == NMT_STOPPED else [_msg(0x080 + self.node, struct.pack("<HB5x", code, reg))]
+        option = self._get(0x6007)
+        reaction = {0: "none", 1: "fault", 2: "disable voltage", 3: "quick stop"}.get(option, "none")
+        if option == 1:
+            self.state = "FAULT"
+            self._qs = None
+            self._set(0x603F, 0, code)
+        elif option == 2:
+            self.state = "SWITCH ON DISABLED"
+            self._qs = None
+        elif option == 3:
+            self._quick_stop()
+        self._set(0x6041, 0, SW[self.state])
+        behaviour = self._get(0x1029, 1)
+        if behaviour == 0 and self.nmt == NMT_OPERATIONAL:
+            self._set_nmt(NMT_PREOP)
+        elif behaviour == 2:
+            self._set_nmt(NMT_STOPPED)
+        self.comm_errors.append((self._now, code, reaction))
+        return out
+
+    def _set_nmt(self, state: int) -> None:
+        self.nmt = state
+        if state != NMT_OPERATIONAL:
+            self._rpdo_last.clear()      # no PDOs outside operational: the deadlines restart with the next RPDO
+            self._latched.clear()
+
+    # ---- quick stop (0x605A) -------------------------------------------------------------------------------
+    def _quick_stop(self) -> None:
+        """Quick stop from the present state: from OPERATION ENABLED the 0x605A reaction, from any other state
+        with the power stage on (or about to be) SWITCH ON DISABLED."""
+        st = self.state
+        if st == "QUICK STOP ACTIVE" or st in ("FAULT", "FAULT REACTION ACTIVE"):
+            return
+        if st != "OPERATION ENABLED":
+            self.state = "SWITCH ON DISABLED"
+            return
+        option = self._get(0x605A)
+        if option == 0:                                # disable drive function: power stage off at once
+            self.state = "SWITCH ON DISABLED"
+            return
+        raw0 = self._raw_torque()
+        if option in (1, 5):                           # slow-down ramp at the torque slope 0x6087
+            slope = self._get(0x6087)
+            ramp = abs(raw0) / slope if slope > 0 else 0.0
+        else:                                          # quick-stop ramp (2, 6; current/voltage limit 3, 4, 7, 8)
+            ramp = self.quick_stop_time
+        self._qs = (raw0, self._now, ramp)
+        self.state = "QUICK STOP ACTIVE"
+        if ramp <= 0.0:
+            self._quick_stop_done()
+
+    def _quick_stop_done(self) -> None:
+        """End of the quick-stop ramp: options 1-4 switch the power stage off (SWITCH ON DISABLED, the brake
+        engages), 5-8 stay in QUICK STOP ACTIVE at zero torque."""
+        self._qs = (0.0, self._now, 0.0)
+        if self._get(0x605A) <= 4:
+            self.state = "SWITCH ON DISABLED"
+            self._qs = None
+        self._set(0x6041, 0, SW[self.state])
 
     # ---- NMT -----------------------------------------------------------------------------------------------
     def _on_nmt(self, data: bytes) -> list[can.Message]:
@@ -234,11 +402,11 @@ class Cia402Device:
             return []
         cmd = data[0]
         if cmd == 0x01:
-            self.nmt = NMT_OPERATIONAL
+            self._set_nmt(NMT_OPERATIONAL)
         elif cmd == 0x02:
-            self.nmt = NMT_STOPPED
+            self._set_nmt(NMT_STOPPED)
         elif cmd == 0x80:
-            self.nmt = NMT_PREOP
+            self._set_nmt(NMT_PREOP)
         elif cmd in (0x81, 0x82):
             return self.boot()
         return []
@@ -288,10 +456,27 @@ class Cia402Device:
                 self._set(0x6061, 0, new)   # mode switch is immediate here
             if index == 0x6040:
                 self._controlword(new)
+            if index == 0x1016:
+                self._consumer_config()
+            if 0x1400 <= index <= 0x1403 and sub == 5:
+                self._rpdo_last.pop(index - 0x1400, None)   # the deadline restarts with the next RPDO
             return [_msg(0x580 + self.node, struct.pack("<BHB4x", 0x60, index, sub))]
         return self._abort(index, sub, ABORT_COMMAND)
 
+    def _consumer_config(self) -> None:
+        """0x1016:1 written: watch that producer (monitoring starts with its first heartbeat), or nothing."""
+        v = self._get(0x1016, 1)
+        node, ms = (v >> 16) & 0x7F, v & 0xFFFF
+        self._hbc_cob, self._hbc_time = (0x700 + node, ms / 1000.0) if node and ms else (-1, 0.0)
+        self._hbc_last = None
+
     def _check_write(self, index: int, sub: int, value: int) -> int:
+        if index == 0x6007 and not 0 <= value <= 3:
+            return ABORT_VALUE_RANGE
+        if index == 0x605A and not 0 <= value <= 8:
+            return ABORT_VALUE_RANGE
+        if index == 0x1029 and not 0 <= value <= 2:
+            return ABORT_VALUE_RANGE
         if 0x1600 <= index <= 0x1603 or 0x1A00 <= index <= 0x1A03:
             comm = index - 0x1600 + 0x1400 if index < 0x1A00 else index - 0x1A00 + 0x1800
             if not self._get(comm, 1) & 0x80000000 or self.nmt != NMT_PREOP:
@@ -388,10 +573,14 @@ class Cia402Device:
             return
         if cw & 0x02 == 0:                                           # disable voltage
             self.state = "SWITCH ON DISABLED"
+            self._qs = None
         elif cw & 0x06 == 0x02:                                      # quick stop (bit 2 low)
-            self.state = "QUICK STOP ACTIVE" if st == "OPERATION ENABLED" else "SWITCH ON DISABLED"
-            if st == "QUICK STOP ACTIVE":
-                self.state = st
+            self._quick_stop()
+        elif st == "QUICK STOP ACTIVE":
+            # only "enable operation" leaves it, and only with 0x605A = 5..8 (the drive stays in quick stop)
+            if cw & 0x0F == 0x0F and self._get(0x605A) >= 5:
+                self.state = "OPERATION ENABLED"
+                self._qs = None
         elif cw & 0x07 == 0x06:                                      # shutdown
             if st in ("SWITCH ON DISABLED", "SWITCHED ON", "OPERATION ENABLED", "READY TO SWITCH ON"):
                 self.state = "READY TO SWITCH ON"
@@ -399,7 +588,7 @@ class Cia402Device:
             if st in ("READY TO SWITCH ON", "OPERATION ENABLED", "SWITCHED ON"):
                 self.state = "SWITCHED ON"
         elif cw & 0x0F == 0x0F:                                      # enable operation
-            if st in ("SWITCHED ON", "QUICK STOP ACTIVE", "OPERATION ENABLED"):
+            if st in ("SWITCHED ON", "OPERATION ENABLED"):
                 self.state = "OPERATION ENABLED"
         self._set(0x6041, 0, SW[self.state])
 

@@ -214,15 +214,16 @@ def test_frame_bits_worst_case_stuffing():
 def test_budget_four_cia402_axes_on_one_bus_refused():
     rig = make_rig("cia402", plan="single")
     b = bud.compute_budget(rig)["drives_a"]
-    # 4 x (RPDO1 95 + TPDO1 115 bits) + SYNC 55 per ms, + TPDO2 115 bits at 100 Hz, heartbeat 65 bits at 10 Hz
-    expected = (4 * (95 + 115) + 55 + 4 * 115 * 0.1 + 4 * 65 * 0.01) / 1000
+    # 4 x (RPDO1 95 + TPDO1 115 bits) + SYNC 55 per ms, + TPDO2 115 bits at 100 Hz, heartbeat 65 bits at 10 Hz,
+    # + the controller's heartbeat 65 bits at 100 Hz
+    expected = (4 * (95 + 115) + 55 + 4 * 115 * 0.1 + 4 * 65 * 0.01 + 65 * 0.1) / 1000
     assert b.load == pytest.approx(expected)
     assert 0.81 <= b.load <= 0.98
     with pytest.raises(bud.BudgetError) as ei:
         bud.check_budget(rig)
     msg = str(ei.value)
-    assert "drives_a" in msg and "94.4 %" in msg
-    for frame in ("RPDO1 axis3", "TPDO1 axis0", "SYNC", "id 0x181"):
+    assert "drives_a" in msg and "95.0 %" in msg
+    for frame in ("RPDO1 axis3", "TPDO1 axis0", "SYNC", "id 0x181", "controller heartbeat", "id 0x77F"):
         assert frame in msg
     assert "sensors" not in msg.split("over budget")[1]   # only the offending bus is listed
 
@@ -230,7 +231,7 @@ def test_budget_four_cia402_axes_on_one_bus_refused():
 def test_budget_split_plan_accepted_with_computed_loads():
     rig = make_rig("cia402", plan="split")
     budgets = bud.check_budget(rig)
-    per_pair = (2 * (95 + 115) + 55 + 2 * 115 * 0.1 + 2 * 65 * 0.01) / 1000
+    per_pair = (2 * (95 + 115) + 55 + 2 * 115 * 0.1 + 2 * 65 * 0.01 + 65 * 0.1) / 1000
     assert budgets["drives_a"].load == pytest.approx(per_pair)
     assert budgets["drives_b"].load == pytest.approx(per_pair)
     assert budgets["sensors"].load == pytest.approx(0.135)
@@ -249,7 +250,7 @@ def test_budget_limit_per_bus_and_fd():
     assert b.fd and b.load < bud.compute_budget(make_rig("cia402", plan="single"))["drives_a"].load
     # lower position rate: the knob the error message names
     rig2 = make_rig("cia402", plan="single", position_divider=0)
-    assert bud.compute_budget(rig2)["drives_a"].load == pytest.approx((4 * (95 + 115) + 55 + 4 * 0.65) / 1000)
+    assert bud.compute_budget(rig2)["drives_a"].load == pytest.approx((4 * (95 + 115) + 55 + 4 * 0.65 + 6.5) / 1000)
 
 
 def test_budget_odrive_and_id_conflicts():
@@ -355,22 +356,29 @@ def test_cia402_feedback_units_and_signs(cia_rig):
 def test_cia402_torque_zero_until_enabled_and_quick_stop_disable(cia_rig):
     rig, buses, side, devs = cia_rig
     drives = armed_cia(cia_rig)
-    lockstep(drives, buses, side, np.full(4, 2.0))
+    lockstep(drives, buses, side, np.full(4, 2.0), t=1.0)
     assert all(abs(d.torque) > 1.9 for d in all_devices(devs))
+    # quick stop with the 0x605A = 2 set-up wrote: the torque ramps to zero over the drive's quick-stop time
+    # (0.01 s on the device's clock), then SWITCH ON DISABLED, where the holding brake engages
     drives.quick_stop(buses)
-    side.pump(0.0)
+    side.pump()
     assert [d.state for d in all_devices(devs)] == ["QUICK STOP ACTIVE"] * 4
+    assert all(abs(d.torque) > 1.9 and not d.brake_engaged and not d.torque_enabled for d in all_devices(devs))
+    side.pump(1.005)
+    assert all(abs(d.torque) == pytest.approx(1.0, abs=0.01) for d in all_devices(devs))
+    side.pump(1.010)
+    assert [d.state for d in all_devices(devs)] == ["SWITCH ON DISABLED"] * 4
+    assert all(d.torque == 0.0 and d.brake_engaged for d in all_devices(devs))
+    lockstep(drives, buses, side, np.full(4, 2.0), t=1.011, cycles=2)   # no re-enable without poll_enable
     assert all(d.torque == 0.0 for d in all_devices(devs))
-    lockstep(drives, buses, side, np.full(4, 2.0), cycles=2)          # no re-enable without poll_enable
-    assert all(d.torque == 0.0 for d in all_devices(devs))
-    assert all(state_name(int(s)) == "QUICK STOP ACTIVE" for s in drives.status)
+    assert all(state_name(int(s)) == "SWITCH ON DISABLED" for s in drives.status)
     for k in range(10):
         if drives.poll_enable(buses, k):
             break
-        lockstep(drives, buses, side, np.zeros(4))
+        lockstep(drives, buses, side, np.zeros(4), t=1.02)
     assert drives.enabled.all()
     drives.disable(buses)
-    side.pump(0.0)
+    side.pump()
     assert [d.state for d in all_devices(devs)] == ["READY TO SWITCH ON"] * 4
 
 

@@ -457,6 +457,8 @@ class Runtime:
         self.state = State.ARMING
         try:
             self.drives.setup(self.buses, timeout=self._setup_timeout())
+            for w in getattr(self.drives, "warnings", ()):
+                self.log(f"WARNING: {w}")
             if self.lockstep:
                 self._enable_lockstep()
             else:
@@ -477,6 +479,9 @@ class Runtime:
                 self.buses[b].send(m, 0.0)   # never waits for room: the period is the loop's, not the bus'
             except Exception:  # noqa: BLE001 - counted like a failed drive frame
                 fails += 1
+        # the controller's CANopen heartbeat, from the cycle itself (after its torque frames), every
+        # [can] heartbeat_period: the drives stop on their own when it stops (docs/protocols.md)
+        fails += self.drives.send_heartbeat(self.buses, self._k)
         return fails
 
     def _enable_lockstep(self, max_rounds: int = 200):
