@@ -189,7 +189,9 @@ class Cia402Device:
         # heartbeat consumer (0x1016:1): the producer's COB-ID (-1: off), timeout (s), time of the last heartbeat
         # on the device's clock (None: not monitoring)
         self._hbc_cob, self._hbc_time, self._hbc_last = -1, 0.0, None
+        self._hbc_seen = False                   # a heartbeat came since the last tick
         self._rpdo_last: dict[int, float] = {}   # RPDO k -> time of its last frame (deadline monitoring)
+        self._rpdo_seen: set[int] = set()        # RPDOs that came since the last tick
         self._qs = None                          # quick stop in progress: (raw torque at entry, t0, ramp s)
 
     def _get(self, index: int, sub: int = 0) -> int:
@@ -280,8 +282,7 @@ class Cia402Device:
             return self._on_nmt(bytes(msg.data))
         if cid == self._hbc_cob:
             if not msg.is_remote_frame and len(msg.data) >= 1:
-                # stamped with the device's clock (the last tick: at most one step before the frame came)
-                self._hbc_last = self._now
+                self._hbc_seen = True          # stamped by the next tick, on the device's clock
                 self.heartbeats_seen += 1
             return []
         if cid == 0x080 and self.nmt == NMT_OPERATIONAL:
@@ -294,7 +295,7 @@ class Cia402Device:
                 if not cob & 0x80000000 and cid == cob & 0x7FF:
                     self._latched[k] = bytes(msg.data)
                     self.rpdo_count += 1
-                    self._rpdo_last[k] = self._now
+                    self._rpdo_seen.add(k)         # stamped by the next tick
                     if self._get(0x1400 + k, 2) >= 0xFE:   # asynchronous RPDO: apply now
                         self._apply_rpdo(k)
                     break
@@ -311,6 +312,15 @@ class Cia402Device:
         # a tick more than half a timeout after the previous one follows a stall of this device: frames queued
         # for it meanwhile are not handed to it yet, so it judges no timeout now (the next tick does)
         gap = math.inf if last is None else t - last
+        # frames that came since the last tick count from this tick (monitoring starts with the first one)
+        if self._hbc_seen:
+            self._hbc_seen = False
+            if self._hbc_cob >= 0:
+                self._hbc_last = t
+        if self._rpdo_seen:
+            for k in self._rpdo_seen:
+                self._rpdo_last[k] = t
+            self._rpdo_seen.clear()
         hb = self._hbc_last
         if hb is not None and t - hb > self._hbc_time and gap <= 0.5 * self._hbc_time:
             self._hbc_last = None                      # monitoring again from the next heartbeat
@@ -360,6 +370,7 @@ class Cia402Device:
         self.nmt = state
         if state != NMT_OPERATIONAL:
             self._rpdo_last.clear()      # no PDOs outside operational: the deadlines restart with the next RPDO
+            self._rpdo_seen.clear()
             self._latched.clear()
 
     # ---- quick stop (0x605A) -------------------------------------------------------------------------------
@@ -460,6 +471,7 @@ class Cia402Device:
                 self._consumer_config()
             if 0x1400 <= index <= 0x1403 and sub == 5:
                 self._rpdo_last.pop(index - 0x1400, None)   # the deadline restarts with the next RPDO
+                self._rpdo_seen.discard(index - 0x1400)
             return [_msg(0x580 + self.node, struct.pack("<BHB4x", 0x60, index, sub))]
         return self._abort(index, sub, ABORT_COMMAND)
 
@@ -469,6 +481,7 @@ class Cia402Device:
         node, ms = (v >> 16) & 0x7F, v & 0xFFFF
         self._hbc_cob, self._hbc_time = (0x700 + node, ms / 1000.0) if node and ms else (-1, 0.0)
         self._hbc_last = None
+        self._hbc_seen = False
 
     def _check_write(self, index: int, sub: int, value: int) -> int:
         if index == 0x6007 and not 0 <= value <= 3:
