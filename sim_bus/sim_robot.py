@@ -144,7 +144,8 @@ class SimCia402Device(Cia402Device):
         return self.inject_fault(DEFAULT_CIA_FAULT if code is None else int(code))
 
     def describe(self) -> str:
-        return f"{self.state} nmt=0x{self.nmt:02X}"
+        return (f"{self.state} nmt=0x{self.nmt:02X} brake={'on' if self.brake_engaged else 'off'} "
+                f"heartbeats={self.heartbeats_seen} comm_errors={len(self.comm_errors)}")
 
 
 class SimODriveAxis(ODriveAxisDevice):

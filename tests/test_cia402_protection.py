@@ -422,3 +422,37 @@ def test_readback_mismatch_and_missing_objects_on_the_emulated_drive(emulated):
     drives, buses, side, devs = emulated(NoAbortOption, safety={"drive_watchdog": "off"})
     assert len(drives.warnings) == 5 and all("has no 0x6007:0" in w for w in drives.warnings[1:])
     assert all(d._get(0x1016, 1) == (127 << 16) | 100 for d in devs)    # what the drive has is still set
+
+
+# ================================================================================================ HIL, lockstep
+@pytest.mark.slow
+def test_lockstep_rig_the_emulated_drives_watch_the_loops_heartbeat_and_off_is_warned(tmp_path):
+    """The whole rig in lockstep (hub, simulated robot, Runtime): set-up protects the simulated robot's drives,
+    the loop's heartbeat reaches every drive throughout (no false trip), and ``drive_watchdog = "off"`` is a
+    warning line at start."""
+    from cdpr_rt.config import load_rig
+    from cdpr_rt.runtime.runner import simulated_rig
+    from tests.conftest import CONFIG
+    path = CONFIG / "sim_planar4.toml"
+    for mode in ("required", "off"):
+        rig = load_rig(path)
+        rig.raw.pop("telemetry", None)
+        rig.raw.setdefault("safety", {})["drive_watchdog"] = mode
+        logs = []
+        with simulated_rig(path, rig, lockstep=True, ideal=True, workdir=tmp_path / mode, log=logs.append) \
+                as (rt, sim):
+            res = rt.run(1.0)
+        status = sim.robot_status()
+        assert res["faults"] == [] and res["state"] == "stopped"
+        assert res["counters"]["drives"]["heartbeat"] >= res["cycles"] // 10
+        warned = [m for m in logs if "drive_watchdog" in m]
+        if mode == "off":
+            assert len(warned) == 1 and warned[0].startswith("WARNING: [safety] drive_watchdog = \"off\"")
+        else:
+            assert not warned
+        assert len(status["drives"]) == 4
+        for desc in status["drives"]:
+            fields = dict(f.split("=") for f in desc.split() if "=" in f)
+            # every heartbeat of the run but those sent after the robot's last round
+            assert int(fields["heartbeats"]) >= res["cycles"] // 10 - 1, desc
+            assert fields["comm_errors"] == "0", desc
