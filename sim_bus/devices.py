@@ -184,6 +184,8 @@ class Cia402Device:
             od[(0x6061, 0)], od[(0x6071, 0)], od[(0x6072, 0)], od[(0x6076, 0)])
         self._e_vel, self._e_pos, self._e_tq, self._e_sw = (
             od[(0x606C, 0)], od[(0x6064, 0)], od[(0x6077, 0)], od[(0x6041, 0)])
+        self._e_hb_producer = od[(0x1017, 0)]                 # and these every tick
+        self._e_rpdo_timer = [od[(0x1400 + k, 5)] for k in range(4)]
         self._latched: dict[int, bytes] = {}
         self._pdo_cache: dict[int, tuple] = {}   # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
         # heartbeat consumer (0x1016:1): the producer's COB-ID (-1: off), timeout (s), time of the last heartbeat
@@ -306,39 +308,39 @@ class Cia402Device:
         RPDO deadlines (their EMCY and reaction), and the heartbeat (0x700+node) when due by 0x1017."""
         last = self._last_tick
         self._last_tick = self._now = t
-        out = []
+        out = None
         if self._qs is not None and self.state == "QUICK STOP ACTIVE" and t - self._qs[1] >= self._qs[2] - 1e-12:
             self._quick_stop_done()
-        # a tick more than half a timeout after the previous one follows a stall of this device: frames queued
-        # for it meanwhile are not handed to it yet, so it judges no timeout now (the next tick does)
-        gap = math.inf if last is None else t - last
         # frames that came since the last tick count from this tick (monitoring starts with the first one)
         if self._hbc_seen:
             self._hbc_seen = False
             if self._hbc_cob >= 0:
                 self._hbc_last = t
+        rpdo_last = self._rpdo_last
         if self._rpdo_seen:
             for k in self._rpdo_seen:
-                self._rpdo_last[k] = t
+                rpdo_last[k] = t
             self._rpdo_seen.clear()
+        # a tick more than half a timeout after the previous one follows a stall of this device: frames queued
+        # for it meanwhile are not handed to it yet, so it judges no timeout now (the next tick does)
+        gap = math.inf if last is None else t - last
         hb = self._hbc_last
         if hb is not None and t - hb > self._hbc_time and gap <= 0.5 * self._hbc_time:
             self._hbc_last = None                      # monitoring again from the next heartbeat
-            out += self._comm_error(EMCY_HEARTBEAT)
-        if self._rpdo_last:
-            od = self.od
-            for k, last_rx in list(self._rpdo_last.items()):
-                dl = od[(0x1400 + k, 5)][1] / 1000.0
+            out = self._comm_error(EMCY_HEARTBEAT)
+        if rpdo_last:
+            timers = self._e_rpdo_timer
+            for k, last_rx in rpdo_last.items():
+                dl = timers[k][1] * 1e-3
                 if dl > 0.0 and t - last_rx > dl and gap <= 0.5 * dl:
-                    del self._rpdo_last[k]
-                    out += self._comm_error(EMCY_RPDO_TIMEOUT)
-        period = self._get(0x1017) / 1000.0
-        if period <= 0 or self.nmt == NMT_BOOT:
-            return out
-        if t - self._last_hb >= period - 1e-9:
+                    del rpdo_last[k]
+                    out = (out or []) + self._comm_error(EMCY_RPDO_TIMEOUT)
+                    break                              # (one per tick; the dict changed)
+        ms = self._e_hb_producer[1]
+        if ms > 0 and self.nmt != NMT_BOOT and t - self._last_hb >= ms * 1e-3 - 1e-9:
             self._last_hb = t
-            out.append(_msg(0x700 + self.node, bytes([self.nmt])))
-        return out
+            out = (out or []) + [_msg(0x700 + self.node, bytes([self.nmt]))]
+        return out or []
 
     # ---- communication errors (heartbeat consumer, RPDO deadline) ------------------------------------------
     def _comm_error(self, code: int) -> list[can.Message]:
