@@ -16,6 +16,11 @@ A :class:`DriveGroup` holds the n winches spread over one or more buses.  The ho
 
 Arming: :meth:`setup` then :meth:`enable` (blocking, before the loop), or :meth:`poll_enable` once per cycle
 (non-blocking, inside the loop); :meth:`disable` and :meth:`quick_stop` to stop.
+
+The controller's heartbeat: :meth:`DriveGroup.send_heartbeat` once per cycle, after the torque frames (it sends
+when due, every ``[can] heartbeat_period``), for a protocol whose drives consume one (CiA 402: 0x1016, set up
+by :meth:`setup`; :func:`watchdog_options` has the keys). What set-up could not do and the rig allows
+(``[safety] drive_watchdog = "off"``) is in :attr:`DriveGroup.warnings`, which the loop logs at every start.
 """
 from __future__ import annotations
 
@@ -156,7 +161,9 @@ class DriveGroup:
     pulley), ``torque_actual`` (N m, pulley, where the protocol reports it), ``status`` (raw statusword /
     ODrive axis_state), ``error`` (raw error code: last EMCY code / ODrive axis_error), ``enabled``, ``fault``,
     ``last_rx`` (time ``t`` passed to :meth:`handle` with the last feedback frame, -inf before any),
-    ``tau_sent`` (the pulley torque actually encoded last cycle, after clamp and quantisation).
+    ``tau_sent`` (the pulley torque actually encoded last cycle, after clamp and quantisation); ``watchdog``
+    (:func:`watchdog_options`), ``heartbeat_every`` (loop cycles between two controller heartbeats), ``warnings``
+    (lines for the log after :meth:`setup`).
     """
 
     protocol = "base"
