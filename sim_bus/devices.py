@@ -194,7 +194,7 @@ class Cia402Device:
         self._hbc_seen = False                   # a heartbeat came since the last tick
         self._rpdo_last: dict[int, float] = {}   # RPDO k -> time of its last frame (deadline monitoring)
         self._rpdo_seen: set[int] = set()        # RPDOs that came since the last tick
-        self._qs = None                          # quick stop in progress: (raw torque at entry, t0, ramp s)
+        self._qs = None                          # quick-stop ramp in progress: (raw torque at entry, t0, ramp s)
 
     def _get(self, index: int, sub: int = 0) -> int:
         return self.od[(index, sub)][1]
@@ -403,10 +403,9 @@ class Cia402Device:
     def _quick_stop_done(self) -> None:
         """End of the quick-stop ramp: options 1-4 switch the power stage off (SWITCH ON DISABLED, the brake
         engages), 5-8 stay in QUICK STOP ACTIVE at zero torque."""
-        self._qs = (0.0, self._now, 0.0)
+        self._qs = None                 # (zero torque from here on: _raw_torque)
         if self._get(0x605A) <= 4:
             self.state = "SWITCH ON DISABLED"
-            self._qs = None
         self._set(0x6041, 0, SW[self.state])
 
     # ---- NMT -----------------------------------------------------------------------------------------------
