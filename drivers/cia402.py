@@ -289,8 +289,9 @@ class Cia402Drives(DriveGroup):
     def _sdo_plan(self, a, cob_flags: Mapping[int, int] | None = None) -> list[tuple[int, int, str, int, str]]:
         """(index, subindex, struct format, value, what) written to each drive, in order.
 
-        ``cob_flags``: per PDO communication index (0x1400, 0x1800, 0x1801), the COB-ID bits 29-30 the drive
-        reported (read first by :meth:`setup`); they are kept in every COB-ID written."""
+        ``cob_flags``: per PDO communication index (0x1400, 0x1800, 0x1801), the COB-ID flag bit 30 (no RTR) as
+        the drive reported it (read first by :meth:`setup`, which refuses bit 29, a 29-bit id); it is kept in
+        every COB-ID written, and bit 31 (not valid) is set and cleared around the mapping."""
         n, opt = a.node, self.opt
         flags = cob_flags or {}
         max_pm = min(65535, max(1, round(a.max_torque / (a.gear_ratio * a.rated_torque) * 1000)))
