@@ -257,7 +257,7 @@ def emulated():
 
 def run(drives, buses, side, k0, k1, tau, *, rpdo=True, heartbeat=True):
     """Cycles k0..k1-1 at t = k T: the controller's frames (torques + SYNC, heartbeat when due) unless switched
-    off, then the devices take their frames and tick at t. Returns the cycle each device reacted at (None)."""
+    off, then the devices take their frames and tick at t, then the controller drains their answers."""
     for k in range(k0, k1):
         if rpdo:
             drives.send(buses, tau)
@@ -279,6 +279,7 @@ def test_heartbeat_loss_quick_stops_within_timeout_plus_one_step(emulated, stall
     run(drives, buses, side, 0, k_dead, tau)
     assert all(d.torque_enabled and abs(d.torque) > 1.9 and not d.comm_errors for d in devs)
     assert all(d.heartbeats_seen == 101 for d in devs)
+    assert all(d._get(0x1800, 1) == 0x40000180 + d.node for d in devs)   # the drive's no-RTR bit kept
     # the controller dies at cycle k_dead (kill -9): no heartbeat; with stall_rpdo=False its torques still come
     # (the heartbeat alone lost: the consumer alone must catch it)
     run(drives, buses, side, k_dead, k_dead + 200, tau, rpdo=not stall_rpdo, heartbeat=False)
