@@ -11,7 +11,7 @@ TPDO1      0x180+N     6    statusword 0x6041 u16, velocity actual 0x606C i32   
 TPDO2      0x280+N     6    position actual 0x6064 i32, torque actual 0x6077 i16        every ``position_divider``-th SYNC
 EMCY       0x080+N     8    error code u16, error register u8, 5 bytes vendor           on event
 heartbeat  0x700+N     1    NMT state u8                                                ``heartbeat_ms``
-ctrl hb    0x700+C     1    NMT state u8 = 0x05 (controller, C = [can] controller_node)   [can] heartbeat_period
+ctrl hb    0x700+C     1    NMT state u8 = 0x05, C = [can] controller_node              [can] heartbeat_period
 =========  ==========  ===  ==========================================================  ======================
 
 Units: target/actual torque in 0.1 % of the motor rated torque 0x6076 (mN m, written from
