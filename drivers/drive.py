@@ -123,7 +123,8 @@ def watchdog_options(rig_cfg: Mapping) -> dict:
 
     * ``[can] controller_node`` (int 1..127, default 127): the controller's CANopen node id; its heartbeat goes
       out with COB-ID 0x700 + node, the drives' consumer heartbeat entries (0x1016) watch that node;
-    * ``[can] heartbeat_period`` (s, default 0.01): how often the control cycle sends it;
+    * ``[can] heartbeat_period`` (s, default 0.01): how often the control cycle sends it (rounded to whole
+      control periods, at least one);
     * ``[safety] drive_watchdog`` ("required" | "off", default "required"): "required" refuses at arming a drive
       that cannot be given its protection; "off" runs without it (warned at every start);
     * ``[safety] drive_watchdog_timeout`` (s, default 0.1, at least 2 heartbeat periods): the drives' consumer
