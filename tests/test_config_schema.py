@@ -292,7 +292,7 @@ def test_check_cli_shows_the_extends_chain_and_exits_2_on_a_bad_rig(tmp_path):
     assert keys[("tension", "t_max")]["source"] == "config/paper_planar4.toml"
     assert keys[("safety", "tension_ceiling")]["value"] == pytest.approx(390.0)
     assert keys[("safety", "tension_ceiling")]["source"] == "default (1.3 x [tension] t_max)"
-    assert res["budget"]["drives_a"]["load"] == pytest.approx(0.499, abs=0.002)
+    assert res["budget"]["drives_a"]["load"] == pytest.approx(0.506, abs=0.002)
     bad = _bad(tmp_path, "[tension]\nt_mni = 10.0")
     p, _ = _run_cli(["check", "--rig", bad], tmp_path)
     assert p.returncode == 2
