@@ -15,6 +15,7 @@ a ``heartbeat`` int the loop increments every cycle and a ``state`` str.
 """
 from __future__ import annotations
 
+import functools
 import importlib
 import logging
 import os
@@ -370,6 +371,10 @@ def cmd_service(args) -> int:
     except (ImportError, AttributeError, ValueError) as exc:
         log.error("cannot load runtime factory %s: %s", args.runtime, exc)
         return EXIT_CONFIG
+    if args.lockstep:
+        # the loop paced by a simulated robot (sim_bus/sim_robot.py --mode lockstep) instead of the wall clock:
+        # for tests of the service itself on a simulated rig; the factory must take lockstep=True
+        factory = functools.partial(factory, lockstep=True)
     stop = threading.Event()
     old = install_signal_handlers(stop)
     notifier = Notifier()
@@ -390,5 +395,8 @@ def register(subparsers) -> None:
                    help=f"runtime factory, called with the rig dict (default {DEFAULT_RUNTIME})")
     p.add_argument("--stop-timeout", type=float, default=10.0,
                    help="seconds to wait for the graceful stop (keep below TimeoutStopSec)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated rig only: the loop runs in lockstep with a simulated robot started in lockstep "
+                        "on the rig's sim_bus hub (tests; docs/service.md)")
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(func=cmd_service)

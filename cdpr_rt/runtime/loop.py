@@ -274,9 +274,23 @@ class Runtime:
 
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
                  vision_port: int | None = None, zenoh_session=None, log=None, status=None,
-                 record_every: int = 10, trajectory=None, commands=None):
+                 record_every: int = 10, trajectory=None, commands=None, lockstep_timeout: float = 30.0,
+                 lockstep_miss_wait: float = 0.05, lockstep_stall=None):
         self.rig = rig
         self.lockstep = lockstep
+        # lockstep: how long (wall s) a cycle waits for the simulated robot's load-cell frame of its round; a
+        # cycle that waited in vain runs on without it (counted: lockstep_misses), so the supervisor sees the
+        # silence on the simulated clock, as a real-time loop would; while frames stay missing the next cycles
+        # wait only lockstep_miss_wait each (docs/sim_robot.md, "Faults in lockstep")
+        if not (lockstep_timeout > 0 and lockstep_miss_wait > 0):
+            raise ValueError("lockstep_timeout and lockstep_miss_wait must be > 0")
+        self.lockstep_timeout = float(lockstep_timeout)
+        self.lockstep_miss_wait = float(lockstep_miss_wait)
+        # lockstep: ``lockstep_stall(cycle) -> s`` makes that cycle overrun by s periods, deterministically (the
+        # lockstep stand-in for a slow real-time cycle): its command goes out for s + 1 rounds, the robot
+        # advances s + 1 periods under it, and the loop skips s cycles, counted as an overrun (tests only)
+        self.lockstep_stall = lockstep_stall
+        self.lockstep_misses = 0
         self.T = rig.control["period"]
         self.bus_overrides = bus_overrides or {}
         self.vision_port = vision_port
@@ -537,7 +551,9 @@ class Runtime:
         stop_phase = None      # None | "hold" | "ramp"
         fault_reported = False
         ramp_from = np.zeros(n)
-        lockstep_timeout = 30.0
+        rounds = 1             # lockstep: robot rounds the last cycle's command was sent for (lockstep_stall)
+        lc_missing = False     # lockstep: the last cycle's wait found no load-cell frame
+        lc_per_round = max(1, len(next(iter(lc.rx_ids().values()), ())))
         clock = time.perf_counter
         ev_seen = 0
         t_first = None
@@ -548,12 +564,20 @@ class Runtime:
             wait_us = 0.0
             overrun = False
             if self.lockstep:
-                # cycle 0 uses the t = 0 round's reply, received while enabling
-                ok = self._k == 0 or self._wait_loadcells(lc_frames_seen, lockstep_timeout)
-                if not ok:
-                    sup.trip("loadcell_timeout", f"lockstep: no load-cell frame for {lockstep_timeout:.0f} s "
-                                                 "(simulated robot gone?)", self._k, self._k * T)
-                    break
+                # cycle 0 uses the t = 0 round's reply, received while enabling; a later cycle waits for the
+                # load-cell frame of the last of its command's rounds (each round ends with one sample)
+                if self._k > 0:
+                    wait = self.lockstep_miss_wait if lc_missing else self.lockstep_timeout
+                    lc_missing = not self._wait_loadcells(lc_frames_seen, wait, n=(rounds - 1) * lc_per_round + 1)
+                    if lc_missing:
+                        self.lockstep_misses += 1
+                if rounds > 1:
+                    # a stalled cycle (lockstep_stall): the rounds it held its command for are missed cycles
+                    skipped = rounds - 1
+                    misses += skipped
+                    overrun = True
+                    self._k += skipped
+                rounds = 1
             else:
                 now = wait_until(next_deadline)
                 late_us = (now - next_deadline) * 1e6
@@ -700,6 +724,11 @@ class Runtime:
                     sup.trip("exception", "non-finite torque command", self._k, t)
                 c2 = clock()
                 self._send_cycle(tau_cmd)
+                if self.lockstep_stall is not None and self.lockstep:
+                    stall = int(self.lockstep_stall(self._k))
+                    for _ in range(max(0, stall)):
+                        self._send_cycle(tau_cmd)     # the drives hold it: one more period per round
+                    rounds = 1 + max(0, stall)
                 c3 = clock()
                 sent_wall = time.time()
                 s2c = (sent_wall - self._lc.stamp) * 1e6 if self._lc.stamp else math.nan
@@ -850,7 +879,8 @@ class Runtime:
             "loadcell_rtt_p10_us": None if rtt_p10 is None else round(rtt_p10 * 1e6, 1),
             "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready.n else None,
             "wait_limit_us": round(self._wait_limit * 1e6, 1) if self._sensor_sync is not None else None,
-            "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
+            "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale,
+                         "lockstep_misses": self.lockstep_misses, "overruns": overruns_total, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
                                        "out_of_order": est.out_of_order},
@@ -903,8 +933,8 @@ class Runtime:
             self.router.counters[self.sensor_bus]["recv_fail"] += 1
         return seen
 
-    def _wait_loadcells(self, seen: int, timeout: float, answers: bool = False) -> bool:
-        """Block (at most `timeout`) until a new load-cell frame arrives on the sensor bus (the start of a
+    def _wait_loadcells(self, seen: int, timeout: float, answers: bool = False, n: int = 1) -> bool:
+        """Block (at most `timeout`) until ``n`` new load-cell frames arrived on the sensor bus (the start of a
         lockstep cycle: `seen` is a frame count) or, with ``answers``, until the SYNC of a SYNC-triggered
         amplifier is answered (`seen` is the answer count when it was sent)."""
         bus = self.buses[self.sensor_bus]
@@ -914,7 +944,8 @@ class Runtime:
         # receive, as wait_until spins its last 50 us; sleeping in select added its wake-up to every answer's
         # sensor-to-command time. The lockstep wait (seconds, for the robot's round) blocks.
         router, name = self.router, self.sensor_bus
-        while (lc.answers if answers else lc.frames) == seen:
+        target = seen + (1 if answers else n)
+        while (lc.answers if answers else lc.frames) < target:
             rem = deadline - time.monotonic()
             if rem <= 0:
                 return False

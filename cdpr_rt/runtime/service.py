@@ -13,9 +13,10 @@ from cdpr_rt.config import parse_rig
 
 
 class ServiceRuntime:
-    def __init__(self, rig_cfg: dict):
+    def __init__(self, rig_cfg: dict, *, lockstep: bool = False):
         source = rig_cfg.pop("__source__", "<rig>") if isinstance(rig_cfg, dict) else "<rig>"
         self.rig = parse_rig(rig_cfg, source)
+        self.lockstep = bool(lockstep)     # `cdpr-rt service --lockstep`: a simulated robot in lockstep (tests)
         self.rt = None
         self.tele = None
         self.result = None
@@ -40,7 +41,7 @@ class ServiceRuntime:
         raw = self.rig.raw
         enabled = command_channel_enabled(raw)
         commands = CommandChannel(enabled=enabled, dof=self.rig.dof)
-        self.rt = Runtime(self.rig, commands=commands)
+        self.rt = Runtime(self.rig, commands=commands, lockstep=self.lockstep)
         self.rt.configure()
         commands.validator = self.rt.validate_trajectory
         if raw.get("telemetry") is not None:
@@ -76,5 +77,6 @@ class ServiceRuntime:
         return not self._thread.is_alive()
 
 
-def make_runtime(rig_cfg: dict) -> ServiceRuntime:
-    return ServiceRuntime(rig_cfg)
+def make_runtime(rig_cfg: dict, **options) -> ServiceRuntime:
+    """The service's runtime; ``options``: ``lockstep`` (`cdpr-rt service --lockstep`)."""
+    return ServiceRuntime(rig_cfg, **options)
