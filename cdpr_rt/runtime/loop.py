@@ -3,7 +3,9 @@
 One cycle, period T:
   1. wait: real time — sleep to the absolute deadline t0 + k T (monotonic); an overrun is counted and the
      loop skips to the next deadline, never running two cycles back to back. Lockstep — block until the
-     simulated robot's load-cell frame of this cycle has arrived (sim_robot protocol, docs/sim_robot.md).
+     simulated robot's load-cell frame of this cycle has arrived (sim_robot protocol, docs/sim_robot.md), at
+     most lockstep_timeout; a cycle whose frame does not come runs on without it (the supervisor then sees the
+     silence on the simulated clock, docs/sim_robot.md "Faults in lockstep").
   2. drain every bus without blocking (FrameRouter): load cells, drive feedback, error frames;
   3. drain the vision socket (our own non-blocking UDP socket, or the Zenoh callback's mailbox) and fuse the
      newest pose in the estimator, predict q, qdot to this cycle's time;
