@@ -345,6 +345,8 @@ class _FaultInjection:
                 self.lc_extra[i] = float(req.get("offset", 0.0))
         elif cmd == "push":
             force = [float(v) for v in req["force"]]
+            if not all(map(math.isfinite, force)):
+                raise ValueError(f"push: force must be finite, got {force}")
             if len(force) != self.plant.dof:
                 raise ValueError(f"push: force needs {self.plant.dof} components (N / N m), got {len(force)}")
             dur = req.get("duration")
@@ -353,10 +355,10 @@ class _FaultInjection:
             bus = req["bus"]
             if bus not in self.buses:
                 raise ValueError(f"inject_frames: no bus {bus!r} (buses: {sorted(self.buses)})")
-            frames = []
-            for _ in range(int(req.get("count", 1))):
-                data = bytes(int(b) & 0xFF for b in req.get("data", ()))
-                frames.append(_msg(int(req["id"]) & 0x7FF, data))
+            data = bytes(int(b) & 0xFF for b in req.get("data", ()))
+            if len(data) > 8:
+                raise ValueError(f"inject_frames: a classic frame carries at most 8 bytes, got {len(data)}")
+            frames = [_msg(int(req["id"]) & 0x7FF, data) for _ in range(int(req.get("count", 1)))]
             self._babble.append([bus, frames, int(req.get("rounds", 1))])
         elif cmd == "hub":
             if self.bus_interface != "sim_bus":

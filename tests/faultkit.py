@@ -67,12 +67,17 @@ class BusTap:
             th.start()
 
     def _read(self, bus):
-        while not self._stop.is_set():
+        while True:
+            stopping = self._stop.is_set()
             try:
-                msg = bus.recv(0.05)
+                msg = bus.recv(0.0 if stopping else 0.05)
             except Exception:  # noqa: BLE001 - the hub went away: nothing more to record
                 return
-            if msg is None or msg.is_error_frame or msg.is_remote_frame:
+            if msg is None:
+                if stopping:
+                    return          # stopped and drained
+                continue
+            if msg.is_error_frame or msg.is_remote_frame:
                 continue
             node = msg.arbitration_id - 0x200
             if node in self.nodes and len(msg.data) == RPDO1.size:
@@ -148,30 +153,33 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
             if "error" in box:
                 raise box["error"]
             if kill_robot_at is None:
-                final = _robot_final(sim)
+                # the zero-torque and the disable frames after the last cycle are one robot round each
+                final = _robot_final(sim, rt.t_end + 2 * rt.T)
         finally:
             if tap is not None:
-                time.sleep(0.05)         # the last frames reach the tap's socket
-                tap.close()
+                time.sleep(0.2)          # the hub delivers the last frames to the tap's socket
+                tap.close()              # (and the tap reads what is there before it stops)
     samples = rt.ring.pop_batch()
     states = [text for _, kind, text in rt.supervisor.events if kind == "state"]
     return FaultRun(box["result"], rt, samples, states, tap.frames, final,
                     inject[0][0] if inject else kill_robot_at)
 
 
-def _robot_final(sim, timeout: float = 10.0):
-    """The robot's status once it has applied the loop's last frames (the zero torque and the disable, one
-    round each after the last cycle): its run_rounds stop growing. None if it does not answer."""
+def _robot_final(sim, t_min=None, timeout: float = 30.0):
+    """The robot's status once it has applied the loop's last frames: its clock at ``t_min`` (sim s) or later,
+    if given, and its round count unchanged over three polls 0.1 s apart (a robot whose rounds stopped early,
+    e.g. a drive bus bus-off, is returned as it is then). None if it does not answer."""
     try:
         with SimRobotControl(sim.socket, timeout=5.0) as ctl:
             end = time.monotonic() + timeout
-            last = ctl.status()
+            last, same = ctl.status(), 0
             while time.monotonic() < end:
                 time.sleep(0.1)
                 st = ctl.status()
-                if st["counters"]["rounds"] == last["counters"]["rounds"]:
-                    return st
+                same = same + 1 if st["counters"]["rounds"] == last["counters"]["rounds"] else 0
                 last = st
+                if same >= 3 and (t_min is None or st["t"] >= t_min - 1e-9 or same >= 20):
+                    break
             return last
     except (OSError, ValueError, RuntimeError):
         return None

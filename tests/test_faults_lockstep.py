@@ -164,8 +164,14 @@ def test_fault_goes_safe_in_lockstep(case, tmp_path):
     _check_bus_and_drives(run, faulted_axis=1 if case.startswith("drive_fault") else None,
                           quick_stop=action == "zero")
     if trigger == "bad_frames":
-        assert sum(x["unclaimed"] for x in c["router"].values()) + c["drives"]["bad_dlc"] + \
-            c["loadcells"]["bad_dlc"] > run.runtime.safety.bad_frame_limit
+        unclaimed = sum(x["unclaimed"] for x in c["router"].values())
+        assert unclaimed + c["drives"]["bad_dlc"] + c["loadcells"]["bad_dlc"] > run.runtime.safety.bad_frame_limit
+        if case == "unknown_id_frames":
+            assert unclaimed > run.runtime.safety.bad_frame_limit
+        else:
+            assert c["drives"]["bad_dlc"] > 0 and c["loadcells"]["bad_dlc"] > 0, c
+        # counted and dropped: the good frames went on being used until the trip (no sensor timed out)
+        assert "frames above" in run.fault["reason"]
     if trigger in ("loadcell_timeout",):
         # the robot answered every round but without the load cells: the loop ran on without them
         assert c["lockstep_misses"] >= round(LIMIT["loadcell_timeout"] / T)
@@ -214,3 +220,54 @@ def test_overruns_go_safe_in_lockstep(tmp_path):
     _check_bus_and_drives(run)
     # the robot advanced one period per round: its clock is the loop's (stalled rounds included)
     assert run.robot_final["t"] == pytest.approx(run.result["t_end"] + 2 * T, abs=1e-9)
+
+
+def test_fault_injection_commands_act_on_the_plant_and_refuse_bad_input():
+    """The robot's fault-injection part alone (no hub: the robot is not opened)."""
+    from cdpr_rt.config import load_rig
+    from sim_bus.sim_robot import SimRobot
+    from tests.faultkit import RIG
+
+    def fresh():
+        r = SimRobot(load_rig(RIG), socket_path="/nonexistent/hub.sock", mode="lockstep", ideal=True)
+        r.frozen = False                    # off the fixture: slack cables (no torque), the platform falls
+        return r
+    base, pushed = fresh(), fresh()
+    f = [20.0, -5.0, 0.5]
+    assert pushed.command({"cmd": "push", "force": f, "duration": 0.05})["ok"]
+    assert pushed.stepper is None           # the numpy plant integrates while a push acts
+    # the same state, the same torques: the push adds M^-1 f to the acceleration (planar, phi = 0:
+    # M = diag(m, m, I))
+    p0, p1 = base.plant, pushed.plant
+    tau_m = np.full(4, 2.0)
+    _, a0 = p0._deriv(0.3, p0.q, np.zeros(3), tau_m)
+    _, a1 = p1._deriv(0.3, p1.q, np.zeros(3), tau_m)
+    b = p0.body
+    np.testing.assert_allclose(a1 - a0, np.array(f) / [b.mass, b.mass, float(np.ravel(b.inertia)[0])],
+                               rtol=1e-9, atol=1e-12)
+    for _ in range(50):
+        pushed._advance(0.001)
+    assert pushed.stepper is None           # (50 ms of push: the tick at t = 0.05 ends it)
+    pushed._advance(0.001)                  # the push has ended: the scalar stepper again
+    assert pushed.stepper is not None and pushed.status()["faults"]["push"] is None
+    # a load-cell channel's gain and zero
+    r = fresh()
+    r.plant.tau[:] = [10.0, 20.0, 30.0, 40.0]
+    r.command({"cmd": "loadcell_error", "axis": 1, "scale": 0.5, "offset": 3.0})
+    np.testing.assert_allclose(r._loadcell_error(r.plant.tau), [10.0, 13.0, 30.0, 40.0])
+    r.command({"cmd": "clear"})
+    np.testing.assert_allclose(r._loadcell_error(r.plant.tau), r.plant.tau)
+    # scheduled: applied at the first advance at or after its time, not before
+    r.command({"cmd": "at", "t": 0.0025, "do": {"cmd": "stop_vision"}})
+    r._advance(0.001)
+    r._advance(0.001)
+    assert not r.vision_stopped
+    r._advance(0.001)
+    r._advance(0.001)
+    assert r.vision_stopped and r.status()["faults"]["scheduled"] == 0
+    for bad in ({"cmd": "push", "force": [1.0, 2.0]}, {"cmd": "push", "force": [float("nan"), 0.0, 0.0]},
+                {"cmd": "at", "t": 1.0, "do": {"cmd": "at", "t": 2.0}}, {"cmd": "at", "t": 1.0},
+                {"cmd": "inject_frames", "bus": "nope", "id": 1},
+                {"cmd": "loadcell_error", "axis": 9, "scale": 0.0}):
+        with pytest.raises((ValueError, KeyError)):
+            r.command(bad)

@@ -150,13 +150,14 @@ def _wait_running(listener, svc, log_path):
 def _robot_final(sock):
     """The simulated robot's status once its rounds have stopped (the service's last frames applied)."""
     with SimRobotControl(sock, timeout=5.0) as ctl:
-        last = ctl.status()
-        for _ in range(100):
+        last, same = ctl.status(), 0
+        for _ in range(300):
             time.sleep(0.1)
             st = ctl.status()
-            if st["counters"]["rounds"] == last["counters"]["rounds"]:
-                return st
+            same = same + 1 if st["counters"]["rounds"] == last["counters"]["rounds"] else 0
             last = st
+            if same >= 5:
+                break
         return last
 
 
