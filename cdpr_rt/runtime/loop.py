@@ -277,7 +277,7 @@ class Runtime:
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
                  vision_port: int | None = None, zenoh_session=None, log=None, status=None,
                  record_every: int = 10, trajectory=None, commands=None, lockstep_timeout: float = 30.0,
-                 lockstep_miss_wait: float = 0.05, lockstep_stall=None):
+                 lockstep_miss_wait: float = 0.01, lockstep_stall=None):
         self.rig = rig
         self.lockstep = lockstep
         # lockstep: how long (wall s) a cycle waits for the simulated robot's load-cell frame of its round; a
@@ -882,7 +882,8 @@ class Runtime:
             "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready.n else None,
             "wait_limit_us": round(self._wait_limit * 1e6, 1) if self._sensor_sync is not None else None,
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale,
-                         "lockstep_misses": self.lockstep_misses, "overruns": overruns_total, "router": self.router.counters, "drives": dict(drives.counters),
+                         "lockstep_misses": self.lockstep_misses, "overruns": overruns_total,
+                         "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
                                        "out_of_order": est.out_of_order},
