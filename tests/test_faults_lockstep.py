@@ -39,6 +39,9 @@ CASES = {
     "drive_fault_zero_action": ([(T_INJECT, "drive_fault", {"axis": 1})], "drive_fault", (0.0, 2 * T),
                                 {"safety": {"fault_action": "zero"}}),
     "bus_off": ([(T_INJECT, "hub", {"request": "bus_off", "channel": "drives_b"})], "bus_off", (0.0, 2 * T), {}),
+    # the sensor bus bus-off: the load cells' frames are lost, the drive buses carry the safe sequence
+    "bus_off_sensor_bus": ([(T_INJECT, "hub", {"request": "bus_off", "channel": "sensors"})], "bus_off",
+                           (0.0, 2 * T), {}),
     # a babbling node: 5 frames a round for 20 rounds; the supervisor tolerates 50 per second (leaky bucket)
     "unknown_id_frames": ([(T_INJECT, "inject_frames", {"bus": "sensors", "id": 0x5A5, "data": [0] * 8,
                                                          "count": 5, "rounds": 20})], "bad_frames",
@@ -172,9 +175,11 @@ def test_fault_goes_safe_in_lockstep(case, tmp_path):
             assert c["drives"]["bad_dlc"] > 0 and c["loadcells"]["bad_dlc"] > 0, c
         # counted and dropped: the good frames went on being used until the trip (no sensor timed out)
         assert "frames above" in run.fault["reason"]
-    if trigger in ("loadcell_timeout",):
+    if case == "silent_load_cells":
         # the robot answered every round but without the load cells: the loop ran on without them
         assert c["lockstep_misses"] >= round(LIMIT["loadcell_timeout"] / T)
+    elif case == "bus_off_sensor_bus":
+        assert run.fault["reason"] == "bus sensors is bus-off" and c["lockstep_misses"] > 0
     else:
         assert c["lockstep_misses"] == 0
 
