@@ -62,10 +62,11 @@ class NotifyListener:
                 self.messages.extend(d.decode(errors="replace").split("\n"))
                 self._cv.notify_all()
 
-    def wait_for(self, pred, timeout=WAIT, proc=None):
+    def wait_for(self, pred, timeout=WAIT, proc=None, start=0):
+        """Until a message from index ``start`` on satisfies ``pred`` (False if ``proc`` exits or on timeout)."""
         end = time.monotonic() + timeout
         with self._cv:
-            while not any(pred(m) for m in self.messages):
+            while not any(pred(m) for m in self.messages[start:]):
                 if proc is not None and proc.poll() is not None:
                     return False
                 left = end - time.monotonic()
@@ -165,8 +166,10 @@ def test_service_notifies_ready_watchdog_stopping_and_stops_cleanly_on_sigterm(t
     with service_on_simulated_rig(tmp_path) as (svc, nl, sock, log_path):
         assert nl.wait_for(lambda m: m == "READY=1", proc=svc), log_path.read_text()[-3000:]
         _wait_running(nl, svc, log_path)
-        # WATCHDOG_USEC = 0.2 s: a ping every 0.1 s while the loop's heartbeat advances
-        assert nl.wait_for(lambda m: m == "WATCHDOG=1", proc=svc), log_path.read_text()[-3000:]
+        # WATCHDOG_USEC = 0.2 s: a ping every 0.1 s while the loop's heartbeat advances; two while running
+        for _ in range(2):
+            k = len(nl.messages)
+            assert nl.wait_for(lambda m: m == "WATCHDOG=1", proc=svc, start=k), log_path.read_text()[-3000:]
         assert svc.poll() is None
         svc.send_signal(signal.SIGTERM)
         rc = svc.wait(WAIT)
@@ -178,7 +181,7 @@ def test_service_notifies_ready_watchdog_stopping_and_stops_cleanly_on_sigterm(t
         i_run = msgs.index("STATUS=rig sim_planar4: running")
         i_stopping = msgs.index("STOPPING=1")
         assert i_ready < i_run < i_stopping, msgs
-        assert "WATCHDOG=1" in msgs[i_run:i_stopping], msgs
+        assert msgs[i_run:i_stopping].count("WATCHDOG=1") >= 2, msgs
         statuses = [m for m in msgs if m.startswith("STATUS=")]
         assert "STATUS=rig sim_planar4: stopping" in statuses, statuses
         assert "STATUS=rig sim_planar4: fault" not in statuses, statuses
