@@ -380,7 +380,9 @@ def test_vision_port_in_use_is_one_line_naming_the_key(tmp_path):
     holder.bind(("127.0.0.1", port))
     try:
         bad = _bad(tmp_path, f"[vision]\nport = {port}")
-        p, made = _run_cli(["run", "--rig", bad, "--lockstep", "--duration", "1", "--quiet"], tmp_path)
+        # a free telemetry port: the default one may be taken by any other run on this machine
+        p, made = _run_cli(["run", "--rig", bad, "--lockstep", "--duration", "1", "--quiet",
+                            "--telemetry-port", _free_port(socket.SOCK_STREAM)], tmp_path)
         assert p.returncode == 2 and made == [] and "Traceback" not in p.stderr
         assert p.stderr.splitlines() == [f"cdpr-rt run: vision: UDP port {port} on 127.0.0.1 is in use (another "
                                          f"cdpr-rt run?): change [vision] port in {bad} (0 picks a free port)"]
