@@ -33,6 +33,7 @@ import can
 import numpy as np
 
 from drivers.vision import encode_pose
+from cdpr_rt.sim.plant import Plant
 from sim_bus.devices import _FMT, Cia402Device, LoadCellAmp, ODriveAxisDevice, _msg
 
 log = logging.getLogger("sim_robot")
@@ -177,6 +178,7 @@ class _PlanarStepper:
     def __init__(self, plant):
         g = plant.geometry
         self.n = len(g.A)
+        self.locks = [None] * self.n
         fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
         fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
         self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1]), fv[i], fc[i])
@@ -198,17 +200,25 @@ class _PlanarStepper:
         fx = fy = mz = 0.0
         rp, fk = self.rp, self.fk
         tanh, sqrt = math.tanh, math.sqrt
+        locks = self.locks
         i = 0
         for ax, ay, bx0, by0, fv, fc in self.pts:
             bx = bx0 * c - by0 * s_
             by = bx0 * s_ + by0 * c
             sx = bx + x - ax
             sy = by + y - ay
-            inv = 1.0 / sqrt(sx * sx + sy * sy)
+            ln = sqrt(sx * sx + sy * sy)
+            inv = 1.0 / ln
             ux, uy = sx * inv, sy * inv
             j2 = by * ux - bx * uy
             omega = (-ux * vx - uy * vy + j2 * vphi) / rp          # -ldot / rp, ldot = -J^T qd
-            tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
+            lk = locks[i]
+            if lk is None:
+                tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
+            else:                                                  # braked winch: the cable's own stretch
+                tau = lk[0] * (ln - lk[2]) - lk[1] * rp * omega
+                if tau > lk[3]:
+                    tau = lk[3]
             i += 1
             if tau > 0.0:
                 fx -= ux * tau
@@ -221,6 +231,7 @@ class _PlanarStepper:
                 (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * tanh(vphi / eps)) * im[2])
 
     def advance(self, plant, tau_m, duration: float) -> None:
+        self.locks = plant.locks
         tm = [float(v) for v in tau_m]
         plant.tau_m = np.array(tm)
         steps = max(1, int(round(duration / plant.dt)))
@@ -245,6 +256,8 @@ class _PlanarStepper:
             vy += h6 * (a1y + 2 * a2y + 2 * a3y + a4y)
             vp += h6 * (a1p + 2 * a2p + 2 * a3p + a4p)
             t += h
+            if plant.any_locked:
+                plant.slip((x, y, p))
         plant.q, plant.qd, plant.t = np.array((x, y, p)), np.array((vx, vy, vp)), t
         self.measure(plant, tm)
 
@@ -266,7 +279,11 @@ class _PlanarStepper:
             inv = 1.0 / ln
             ux, uy = sx * inv, sy * inv
             omega = (-ux * vx - uy * vy + (by * ux - bx * uy) * vp) / rp
-            tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
+            lk = plant.locks[i]
+            if lk is None:
+                tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
+            else:
+                tau = min(lk[0] * (ln - lk[2]) - lk[1] * rp * omega, lk[3])
             if tau < 0.0:
                 slack += 1
                 tau = 0.0
@@ -295,6 +312,123 @@ class _PlanarStepper:
 
 
 # =============================================================================================================
+# holding brakes
+# =============================================================================================================
+
+def brake_options(rig) -> dict:
+    """The winches' holding brakes: ``[actuator] brake`` (bool), ``brake_delay`` (s, engage delay),
+    ``brake_torque`` (N m at the pulley shaft, the holding torque), ``brake_hold`` (the drive keeps its last torque
+    until its brake has engaged), each overridden by the same key in ``[plant]``
+    (the simulated robot's truth); ``[plant] cable_ea`` (N, the cable's axial stiffness E*A) and
+    ``cable_damping_ratio`` give the locked cable's spring-damper."""
+    from cdpr_rt.config import Section
+    act = Section(rig.raw.get("actuator", {}) or {}, "actuator", rig.source)
+    pl = Section(rig.raw.get("plant", {}) or {}, "plant", rig.source)
+    enabled = act.boolean("brake", False)
+    delay = act.number("brake_delay", 0.02, min=0.0, max=1.0)
+    torque = act.number("brake_torque", 2.0 * float(rig.actuator["max_torque"]), positive=True)
+    return {
+        "enabled": pl.boolean("brake", enabled),
+        "delay": pl.number("brake_delay", delay, min=0.0, max=1.0),
+        "torque": pl.number("brake_torque", torque, positive=True),
+        "cable_ea": pl.number("cable_ea", 2.0e5, positive=True),
+        "damping_ratio": pl.number("cable_damping_ratio", 0.1, min=0.0, max=2.0),
+        "hold": pl.boolean("brake_hold", act.boolean("brake_hold", True)),
+    }
+
+
+def brake_wanted(dev) -> bool:
+    """True when the winch's brake is commanded on: ``dev.brake_engaged`` where the device says it, else
+    (CiA 402) any state but OPERATION ENABLED, (ODrive) any axis state but CLOSED_LOOP_CONTROL."""
+    b = getattr(dev, "brake_engaged", None)
+    if b is not None:
+        return bool(b)
+    st = getattr(dev, "state", None)
+    if isinstance(st, str):
+        return st != "OPERATION ENABLED"
+    return getattr(dev, "axis_state", 1) != 8
+
+
+def drive_state_name(dev) -> str:
+    """The drive's state as the fail-safe log records it (CiA 402 state, or the ODrive axis state name)."""
+    st = getattr(dev, "state", None)
+    if isinstance(st, str):
+        return st
+    from drivers.odrive import AXIS_STATES
+    name = AXIS_STATES.get(int(getattr(dev, "axis_state", 0)), f"STATE {getattr(dev, 'axis_state', '?')}")
+    err = getattr(dev, "axis_error", 0)
+    return f"{name} axis_error=0x{err:08X}" if err else name
+
+
+class BrakedPlant(Plant):
+    """:class:`~cdpr_rt.sim.plant.Plant` whose winches can be locked by their holding brakes.
+
+    A free winch follows eq. 13 (tension from the motor torque through the gearbox). A locked one does not turn:
+    the cable from its pulley to the end-effector is then an elastic member of rest length ``l_r``, tension
+    ``k (l - l_r) + c ldot`` (``k = EA / l`` at locking, ``c = 2 zeta sqrt(k m / n)``), zero when slack and at most
+    the holding tension ``brake_torque / r_p``: beyond it the brake slips and the cable pays out (``l_r`` follows,
+    :meth:`slip`, once per integration step). Locking keeps the tension continuous: ``l_r = l - tau / k`` with
+    ``tau`` the tension at that instant (the cable's elastic stretch is there already).
+
+    Why a spring-damper and not a hard constraint: it handles any mix of locked and driven cables with the same
+    RK4, and its modes stay far inside RK4's stability region at the plant's steps: the stiffest translation
+    mode is about sqrt(2 k / m) (two cables per direction of the square frame), 224 rad/s with EA = 2e5 N, l ~ 0.8
+    m, m = 8 kg, i.e. omega h = 0.22 at the real-time 1 ms step and 0.06 at lockstep's 0.25 ms (RK4 is stable
+    to |lambda h| ~ 2.8 on the imaginary axis, accurate to a few 1e-4 per period at 0.22); the damping adds
+    2 zeta omega ~ 45 /s. The sag it gives under the robot's weight is m g / (2 k) ~ 0.2 mm."""
+
+    def __init__(self, rig, brakes: dict | None = None, **kw):
+        super().__init__(rig, **kw)
+        self.brakes = brakes or brake_options(rig)
+        self.hold_tension = float(self.brakes["torque"]) / float(self.rp)
+        self.locks: list = [None] * self.n          # per cable None or (k, c, l_rest, hold_tension)
+        self.any_locked = False
+
+    def lock(self, i: int) -> None:
+        """Engage winch i's brake at the present state."""
+        ln = float(self.geometry.lengths(self.q)[i])
+        k = float(self.brakes["cable_ea"]) / ln
+        c = 2.0 * float(self.brakes["damping_ratio"]) * math.sqrt(k * self.body.mass / self.n)
+        tau = min(max(float(self.tau[i]), 0.0), self.hold_tension)
+        self.locks[i] = (k, c, ln - tau / k, self.hold_tension)
+        self.any_locked = True
+
+    def unlock(self, i: int) -> None:
+        self.locks[i] = None
+        self.any_locked = any(lk is not None for lk in self.locks)
+
+    def slip(self, q=None) -> None:
+        """A brake loaded beyond its holding torque slips: the rest length follows so that the spring's tension
+        is the holding tension."""
+        lengths = self.geometry.lengths(np.asarray(self.q if q is None else q, float))
+        for i, lk in enumerate(self.locks):
+            if lk is not None:
+                k, c, lr, th = lk
+                if k * (lengths[i] - lr) > th:
+                    self.locks[i] = (k, c, float(lengths[i]) - th / k, th)
+
+    def cable_state(self, q, qd, tau_m):
+        J, tau, omega, raw = super().cable_state(q, qd, tau_m)
+        if not self.any_locked:
+            return J, tau, omega, raw
+        lengths = self.geometry.lengths(q)
+        raw = raw.copy()
+        for i, lk in enumerate(self.locks):
+            if lk is not None:
+                k, c, lr, th = lk
+                raw[i] = min(k * (lengths[i] - lr) - c * self.rp * omega[i], th)
+        return J, np.maximum(raw, 0.0), omega, raw
+
+    def advance(self, tau_m, duration: float):
+        if not self.any_locked:
+            return super().advance(tau_m, duration)
+        steps = max(1, int(round(duration / self.dt)))
+        for _ in range(steps):
+            super().advance(tau_m, duration / steps)
+            self.slip()
+
+
+# =============================================================================================================
 # the simulated robot
 # =============================================================================================================
 
@@ -318,7 +452,6 @@ class SimRobot:
                  fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None):
         from cdpr_rt.config import load_rig
         from cdpr_rt.model.dynamics import gravity
-        from cdpr_rt.sim.plant import Plant
         from drivers.drive import axis_configs
 
         if not hasattr(rig, "raw"):
@@ -358,8 +491,9 @@ class SimRobot:
         self._last_sync_step = -math.inf
         self._epoch = time.time() - time.monotonic()   # frame stamps (wall clock) -> monotonic
 
-        # plant, frozen on the fixture at q0 until released
-        self.plant = Plant(rig)
+        # plant, frozen on the fixture at q0 until released; winches with holding brakes
+        self.brakes = brake_options(rig)
+        self.plant = BrakedPlant(rig, self.brakes)
         # real time may integrate with a longer step than the offline simulation's plant_dt (lockstep keeps
         # plant_dt, so that it matches the offline run): the RK4 step is most of the robot's compute per cycle
         rt_dt = sr.get("realtime_plant_dt")
@@ -432,6 +566,23 @@ class SimRobot:
         self._vis_j0 = math.floor(-self.vision_latency * self.vision_rate + EPS)
         self._vis_next_j = self._vis_j0
         self._vis_pending: deque = deque()
+
+        # brakes and the fail-safe log: per winch the sim time its drive started asking for the brake (None: it
+        # does not), the drives' last logged states, the log (drive state changes, brake engagements), trace
+        self._brake_since: list = [None] * len(self.drives)
+        self._held_torque: list = [0.0] * len(self.drives)
+        self._drive_states: list = [None] * len(self.drives)
+        self.events: deque = deque(maxlen=2000)
+        self.trace_path = None
+        self._trace = None
+        self.trace_dt = float(sr.get("trace_dt", 0.002))
+        self._trace_next = 0.0
+        fr = sr.get("free_run", 5.0)
+        if isinstance(fr, bool) or not isinstance(fr, (int, float)) or not 0 <= fr <= 3600:
+            raise ValueError(f"{rig.source}: [sim_robot].free_run must be a duration in [0, 3600] s, got {fr!r}")
+        self.free_run_after_disconnect = float(fr)
+        self.free_runs = 0
+        self._controller_seen = False
 
         # fault hooks
         self.silent_loadcells = False
@@ -521,6 +672,12 @@ class SimRobot:
         return self
 
     def close(self) -> None:
+        if self._trace is not None:
+            try:
+                self._trace.close()
+            except OSError:
+                pass
+            self._trace = None
         for bus in self.buses.values():
             try:
                 bus.shutdown()
@@ -589,7 +746,19 @@ class SimRobot:
         return all(d.is_enabled for d in self.drives)
 
     def applied_torque(self) -> np.ndarray:
-        return np.array([d.torque for d in self.drives])
+        """The pulley torques the winches apply now: the drives' own, except that a drive whose brake is closing
+        (asked for, not yet engaged) keeps the torque it applied last while enabled, with ``[actuator]
+        brake_hold = true`` (the brake control of servo drives: the power stage stays on for the brake's closing
+        time, so the load is never free)."""
+        out = [d.torque for d in self.drives]
+        if self.brakes["enabled"] and self.brakes["hold"]:
+            held, locks = self._held_torque, self.plant.locks
+            for i, d in enumerate(self.drives):
+                if not brake_wanted(d):
+                    held[i] = out[i]
+                elif locks[i] is None:
+                    out[i] = held[i]
+        return np.array(out)
 
     def wrench_error(self, tau_m) -> tuple[float, float]:
         """(||J tau - G||, ||G||) with the tensions tau_m gives at rest on the fixture."""
@@ -611,6 +780,7 @@ class SimRobot:
                 self.released_at = self.t
                 log.info("released from the fixture at t=%.4f s (||J tau - G|| = %.3g N, ||G|| = %.3g N)",
                          self.t, err, gn)
+        self._log_drive_states()
         if self.frozen:
             p.tau_m = tau_m
             p.t = t_end
@@ -619,11 +789,20 @@ class SimRobot:
             else:
                 p.measure()
         else:
-            p.t = self.t
-            if self.stepper is not None:
-                self.stepper.advance(p, tau_m, duration)
-            else:
-                p.advance(tau_m, duration)
+            t = self.t
+            while True:
+                # a brake that engages inside the step splits it there
+                nb = self._update_brakes(t)
+                tau_m = self.applied_torque()
+                seg = nb if nb is not None and t + EPS < nb < t_end - EPS else t_end
+                p.t = t
+                if self.stepper is not None:
+                    self.stepper.advance(p, tau_m, seg - t)
+                else:
+                    p.advance(tau_m, seg - t)
+                t = seg
+                if seg >= t_end - EPS:
+                    break
             self.counters["plant_steps"] += 1
             tmin, tmax = float(p.tau.min()), float(p.tau.max())
             if tmin < self.min_tension:
@@ -631,6 +810,64 @@ class SimRobot:
             if tmax > self.max_tension:
                 self.max_tension = tmax
         self.t = t_end
+        if self._trace is not None and t_end >= self._trace_next - EPS:
+            self._trace_sample()
+
+    # ---- brakes and the fail-safe log -------------------------------------------------------------------------
+    def _update_brakes(self, t: float) -> float | None:
+        """Brakes at sim time t: a winch whose drive asks for its brake (:func:`brake_wanted`) locks
+        ``brake_delay`` after it started asking, a winch whose drive is enabled again is released at once.
+        Returns the next engagement time still ahead, or None."""
+        if not self.brakes["enabled"]:
+            return None
+        nxt = None
+        p = self.plant
+        delay = self.brakes["delay"]
+        for i, d in enumerate(self.drives):
+            if brake_wanted(d):
+                since = self._brake_since[i]
+                if since is None:
+                    since = self._brake_since[i] = t
+                if p.locks[i] is None:
+                    due = since + delay
+                    if due <= t + EPS:
+                        p.lock(i)
+                        self._event(t, i, brake="engaged")
+                    elif nxt is None or due < nxt:
+                        nxt = due
+            else:
+                self._brake_since[i] = None
+                if p.locks[i] is not None:
+                    p.unlock(i)
+                    self._event(t, i, brake="released")
+        return nxt
+
+    def _event(self, t: float, axis: int, **what) -> None:
+        ev = {"t": round(t, 6), "axis": axis, **what}
+        self.events.append(ev)
+        if self._trace is not None:
+            self._trace.write(json.dumps({"ev": ev}) + "\n")
+
+    def _log_drive_states(self) -> None:
+        for i, d in enumerate(self.drives):
+            st = drive_state_name(d)
+            if st != self._drive_states[i]:
+                self._drive_states[i] = st
+                self._event(self.t, i, state=st)
+
+    def _trace_sample(self) -> None:
+        p = self.plant
+        self._trace.write(json.dumps({"t": round(self.t, 6), "q": [round(v, 7) for v in p.q.tolist()],
+                                      "tension": [round(v, 3) for v in p.tau.tolist()],
+                                      "locked": [lk is not None for lk in p.locks]}) + "\n")
+        self._trace_next = self.t + self.trace_dt
+
+    def open_trace(self, path) -> None:
+        """Write the fail-safe log to ``path`` (JSON lines): ``{"ev": {t, axis, state | brake}}`` on every drive
+        state change and brake engagement/release, ``{t, q, tension, locked}`` every ``[sim_robot] trace_dt`` of
+        sim time (default 2 ms) once the robot has left the fixture."""
+        self.trace_path = os.fspath(path)
+        self._trace = open(self.trace_path, "w", buffering=1 << 16)
 
     def _update_feedback(self) -> None:
         p = self.plant
@@ -792,6 +1029,9 @@ class SimRobot:
             "max_tension": None if math.isinf(self.max_tension) else self.max_tension,
             "slack_events": int(p.slack_events),
             "drives": [d.describe() for d in self.drives],
+            "drive_states": [drive_state_name(d) for d in self.drives],
+            "brakes": {"enabled": self.brakes["enabled"], "locked": [lk is not None for lk in p.locks]},
+            "events": list(self.events)[-50:], "free_runs": self.free_runs,
             "faults": {"silent_loadcells": self.silent_loadcells, "silent_drive": list(self.silent_drive),
                        "vision_stopped": self.vision_stopped},
             "cycle_cost_us": {"mean": c["sum_us"] / c["n"] if c["n"] else None, "max": c["max_us"], "n": c["n"]},

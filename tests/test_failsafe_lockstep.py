@@ -1,0 +1,196 @@
+"""The fail-safe chain in simulated time: holding brakes in the simulated winches, the simulated robot's free run
+when the controller is gone, and the controller killed or frozen in a lockstep run (docs/sim_robot.md, "Brakes"
+and "Free run")."""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdpr_rt.config import load_rig, parse_rig
+from sim_bus.sim_robot import BrakedPlant, SimRobot, SimRobotControl, _PlanarStepper, brake_options
+
+ROOT = Path(__file__).resolve().parent.parent
+RIG = ROOT / "config" / "sim_planar4.toml"
+ODRIVE_RIG = ROOT / "config" / "sim_planar4_odrive.toml"
+NEEDS_CIA402_HB = pytest.mark.xfail(strict=False, reason="needs the CiA 402 heartbeat consumer")
+
+
+class _Drive:
+    """A duck-typed drive for the plant-level tests: the applied pulley torque and the brake request."""
+
+    def __init__(self, torque=0.0):
+        self.torque = float(torque)
+        self.brake_engaged = False
+        self.state = "OPERATION ENABLED"
+        self.is_enabled = True
+
+
+def _rig(**plant):
+    rig = load_rig(RIG)
+    raw = copy.deepcopy(rig.raw)
+    raw.setdefault("plant", {}).update(plant)
+    raw["actuator"]["brake"] = True
+    return parse_rig(raw, str(RIG), RIG.parent)
+
+
+def _robot(rig, fast=True):
+    r = SimRobot(rig, bus_interface="rig", fast_plant=fast)
+    r.drives = [_Drive() for _ in range(rig.n)]
+    return r
+
+
+def _balancing_torques(plant, q, t_min=20.0):
+    """Pulley torques whose tensions hold the plant at rest at q (J tau = G), every tension >= t_min."""
+    from cdpr_rt.model.dynamics import gravity
+    J = plant.geometry.structure_matrix(q)
+    G = gravity(plant.body, q)
+    tau0 = np.linalg.lstsq(J, G, rcond=None)[0]
+    null = np.linalg.svd(J)[2][-1]
+    null = null if null.sum() > 0 else -null
+    alpha = max(0.0, float(np.max((t_min - tau0) / null)))
+    tau = tau0 + alpha * null
+    assert np.all(tau >= t_min - 1e-9) and np.linalg.norm(J @ tau - G) < 1e-9
+    return tau * plant.rp                       # at rest: no gearbox friction
+
+
+def _run(robot, seconds, dt=0.001, on_step=None):
+    qs = []
+    for _ in range(int(round(seconds / dt))):
+        robot._advance(dt)
+        qs.append(robot.plant.q.copy())
+        if on_step is not None:
+            on_step(robot)
+    return np.array(qs)
+
+
+@pytest.mark.parametrize("fast", [True, False], ids=["stepper", "numpy"])
+def test_all_brakes_engaged_hold_the_robot(fast):
+    rig = _rig(brake_delay=0.0)
+    robot = _robot(rig, fast)
+    p = robot.plant
+    p.tau_m = _balancing_torques(p, p.q)
+    p.measure()
+    q0 = p.q.copy()
+    for d in robot.drives:
+        d.brake_engaged, d.torque = True, 0.0
+    robot.frozen = False                         # released: only the locked cables hold it
+    qs = _run(robot, 2.0)
+    exc = np.max(np.linalg.norm(qs[:, :2] - q0[:2], axis=1))
+    assert all(lk is not None for lk in p.locks)
+    assert exc < 1e-3, f"end-effector moved {exc * 1e3:.3f} mm with every brake engaged"
+    assert abs(qs[-1, 2] - q0[2]) < 1e-3
+    assert np.linalg.norm(p.qd[:2]) < 1e-3
+    assert p.tau.min() > 0.0                    # held by every cable, none slack
+
+
+def test_without_brakes_the_disabled_robot_falls():
+    rig = _rig(brake=False)
+    robot = _robot(rig)
+    p = robot.plant
+    for d in robot.drives:
+        d.brake_engaged, d.torque = True, 0.0
+    robot.frozen = False
+    qs = _run(robot, 0.5)
+    assert rig.trajectory["q0"][1] - qs[-1, 1] > 0.020       # unbraked, gearbox friction only: > 20 mm in 0.5 s
+
+
+@pytest.mark.parametrize("delay,hold", [(0.01, True), (0.05, True), (0.02, False), (0.05, False)])
+def test_drives_disabled_mid_motion_come_to_rest_held(delay, hold):
+    """Moving at the circle's speed (52 mm/s) under torques that balance gravity, then every drive disabled
+    (torque 0, brake asked): the brakes lock after their delay, the robot stops within 20 mm and stays.
+    ``hold``: the drives keep their torque while the brakes close (brake_hold); without, the cables are free
+    for the delay: the robot drops, the pretension is lost and the robot, held by the upper cables, swings."""
+    rig = _rig(brake_delay=delay, brake_hold=hold)
+    robot = _robot(rig)
+    p = robot.plant
+    tm = _balancing_torques(p, p.q)
+
+    def drive(r):                                # hold gravity, cancel the gearbox friction: coast at ~52 mm/s
+        fr = p.fv * p.omega + p.fc * np.tanh(p.fk * p.omega)
+        for d, t, f in zip(r.drives, tm, fr):
+            d.torque = float(t + f)
+
+    p.qd = np.array([0.052, 0.0, 0.0])
+    p.measure()
+    drive(robot)
+    robot.frozen = False
+    _run(robot, 0.2, on_step=drive)              # moving, cables pulled
+    q_ev = p.q.copy()
+    v_ev = np.linalg.norm(p.qd[:2])
+    assert v_ev > 0.03
+    for d in robot.drives:
+        d.torque, d.brake_engaged, d.state = 0.0, True, "SWITCH ON DISABLED"
+    t_ev = robot.t
+    qs = _run(robot, 2.0)
+    exc = np.max(np.linalg.norm(qs[:, :2] - q_ev[:2], axis=1))
+    assert exc < 0.020, f"excursion {exc * 1e3:.1f} mm"
+    if hold:
+        assert np.linalg.norm(p.qd) < 1e-3, "not at rest 2 s after the stop"
+        assert np.linalg.norm(qs[-1, :2] - qs[-200, :2]) < 1e-4        # still over the last 0.2 s
+        assert p.tau.min() > 1.0                                       # pretension kept: no slack cable
+    assert all(lk is not None for lk in p.locks)
+    engaged = [e["t"] for e in robot.events if e.get("brake") == "engaged"]
+    assert len(engaged) == rig.n and all(abs(t - (t_ev + delay)) < 1e-6 for t in engaged)
+
+
+def test_brake_slips_beyond_its_holding_torque():
+    """A brake holds up to brake_torque / r_p: a weak brake lets the robot sink until the cables carry its
+    weight at that tension, never beyond it."""
+    rig = _rig(brake_delay=0.0, brake_torque=0.8)        # 20 N per cable at r_p = 0.04
+    robot = _robot(rig)
+    p = robot.plant
+    p.tau_m = _balancing_torques(p, p.q, t_min=5.0)
+    p.measure()
+    for d in robot.drives:
+        d.brake_engaged, d.torque = True, 0.0
+    robot.frozen = False
+    y0 = p.q[1]
+    tmax = []
+    _run(robot, 1.0, on_step=lambda r: tmax.append(r.plant.tau.max()))
+    assert max(tmax) <= 0.8 / p.rp + 1e-6
+    assert y0 - p.q[1] > 0.005                 # it slipped: the two upper cables cannot carry 78 N at 20 N each
+
+
+def test_braked_stepper_matches_braked_plant():
+    """The scalar stepper and the numpy plant integrate the same braked dynamics (two cables locked, two
+    driven)."""
+    rig = _rig()
+    a, b = BrakedPlant(rig), BrakedPlant(rig)
+    st = _PlanarStepper(a)
+    tm = _balancing_torques(a, a.q)
+    for p in (a, b):
+        p.qd = np.array([0.03, -0.02, 0.05])
+        p.tau_m = tm
+        p.measure()
+        p.lock(1)
+        p.lock(3)
+    for _ in range(300):
+        st.advance(a, tm, 0.001)
+        b.advance(tm, 0.001)
+    assert np.allclose(a.q, b.q, atol=1e-9) and np.allclose(a.qd, b.qd, atol=1e-7)
+    assert np.allclose(a.tau, b.tau, atol=1e-5)
+    assert a.locks == b.locks
+
+
+def test_brake_options_defaults_and_overrides():
+    rig = load_rig(RIG)
+    o = brake_options(rig)
+    assert o["enabled"] is True and 0.01 <= o["delay"] <= 0.05 and o["torque"] > 0
+    r2 = _rig(brake=False, brake_delay=0.03)
+    o2 = brake_options(r2)
+    assert o2["enabled"] is False and o2["delay"] == 0.03
+    raw = copy.deepcopy(rig.raw)
+    raw["actuator"]["brake_delay"] = "soon"
+    with pytest.raises(ValueError, match="brake_delay"):
+        brake_options(parse_rig(raw, str(RIG), RIG.parent))
