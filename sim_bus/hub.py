@@ -26,6 +26,8 @@ import threading
 import time
 from collections import deque
 
+from cdpr_rt.runtime.lifeline import child_env, die_with_parent
+
 from . import timing
 from .wire import (
     CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD,
@@ -1081,6 +1083,7 @@ def start_hub_process(socket_path, buses=(), mode: str = "realtime", timeout: fl
         args += list(extra_args)
     popen_kwargs.setdefault("stdout", subprocess.DEVNULL)
     popen_kwargs.setdefault("stderr", subprocess.PIPE)
+    popen_kwargs.setdefault("env", child_env())      # the hub ends when its starter dies (cdpr_rt.runtime.lifeline)
     proc = subprocess.Popen(args, **popen_kwargs)
     deadline = time.monotonic() + timeout
     try:
@@ -1130,6 +1133,7 @@ def _reduce_timer_slack(ns: int = 1000) -> None:
 
 
 def main(argv=None) -> int:
+    die_with_parent()       # started with lifeline.child_env(): end with the process that started us
     p = argparse.ArgumentParser(prog="python -m sim_bus.hub", description="sim_bus virtual CAN hub")
     p.add_argument("--socket", required=True, help="Unix socket path")
     p.add_argument("--bus", action="append", default=[], metavar="NAME:BITRATE[:DATA_BITRATE]",

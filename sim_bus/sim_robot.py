@@ -33,6 +33,7 @@ import can
 import numpy as np
 
 from drivers.vision import encode_pose
+from cdpr_rt.runtime.lifeline import die_with_parent
 from cdpr_rt.sim.plant import Plant
 from sim_bus.devices import _FMT, Cia402Device, LoadCellAmp, ODriveAxisDevice, _msg
 
@@ -178,7 +179,7 @@ class _PlanarStepper:
     def __init__(self, plant):
         g = plant.geometry
         self.n = len(g.A)
-        self.locks = [None] * self.n
+        self.locks = self._no_locks = [None] * self.n
         fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
         fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
         self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1]), fv[i], fc[i])
@@ -231,7 +232,8 @@ class _PlanarStepper:
                 (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * tanh(vphi / eps)) * im[2])
 
     def advance(self, plant, tau_m, duration: float) -> None:
-        self.locks = plant.locks
+        locks = self.locks = getattr(plant, "locks", self._no_locks)
+        braked = any(lk is not None for lk in locks)
         tm = [float(v) for v in tau_m]
         plant.tau_m = np.array(tm)
         steps = max(1, int(round(duration / plant.dt)))
@@ -256,7 +258,7 @@ class _PlanarStepper:
             vy += h6 * (a1y + 2 * a2y + 2 * a3y + a4y)
             vp += h6 * (a1p + 2 * a2p + 2 * a3p + a4p)
             t += h
-            if plant.any_locked:
+            if braked:
                 plant.slip((x, y, p))
         plant.q, plant.qd, plant.t = np.array((x, y, p)), np.array((vx, vy, vp)), t
         self.measure(plant, tm)
@@ -267,6 +269,7 @@ class _PlanarStepper:
         vx, vy, vp = plant.qd.tolist()
         c, s_ = math.cos(p), math.sin(p)
         rp, fk = self.rp, self.fk
+        locks = getattr(plant, "locks", self._no_locks)
         tau_out, om_out, lengths = [], [], []
         slack = 0
         for i, (ax, ay, bx0, by0, fv, fc) in enumerate(self.pts):
@@ -279,7 +282,7 @@ class _PlanarStepper:
             inv = 1.0 / ln
             ux, uy = sx * inv, sy * inv
             omega = (-ux * vx - uy * vy + (by * ux - bx * uy) * vp) / rp
-            lk = plant.locks[i]
+            lk = locks[i]
             if lk is None:
                 tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
             else:
@@ -1554,6 +1557,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
 
 
 def run_from_args(args) -> int:
+    die_with_parent()       # started with lifeline.child_env() (cdpr-rt run): end with the process that started us
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
                         format="%(asctime)s sim_robot %(levelname)s: %(message)s")
     stop = threading.Event()

@@ -194,3 +194,88 @@ def test_brake_options_defaults_and_overrides():
     raw["actuator"]["brake_delay"] = "soon"
     with pytest.raises(ValueError, match="brake_delay"):
         brake_options(parse_rig(raw, str(RIG), RIG.parent))
+
+
+# =============================================================================================================
+# children of `cdpr-rt run` end with it
+# =============================================================================================================
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+def _read_until(proc, pattern, lines, timeout=120.0):
+    """stderr lines of proc until one contains pattern (or it exits / timeout); returns that line or None."""
+    import select
+    deadline = time.monotonic() + timeout
+    buf = b""
+    while time.monotonic() < deadline:
+        r, _, _ = select.select([proc.stderr], [], [], 0.5)
+        if not r:
+            if proc.poll() is not None:
+                return None
+            continue
+        chunk = os.read(proc.stderr.fileno(), 65536)
+        if not chunk:
+            return None
+        buf += chunk
+        while b"\n" in buf or b"\r" in buf:
+            cut = min(i for i in (buf.find(b"\n"), buf.find(b"\r")) if i >= 0)
+            line, buf = buf[:cut].decode(errors="replace"), buf[cut + 1:]
+            lines.append(line)
+            if pattern in line:
+                return line
+    return None
+
+
+def _kill_all(pids):
+    for pid in pids:
+        if _alive(pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def test_children_end_when_run_is_killed():
+    """SIGKILL of `cdpr-rt run --lockstep` (hub, simulated robot and telemetry process as children): every child
+    is gone within a generous bound (PR_SET_PDEATHSIG + the getppid watch; the telemetry child's pipe)."""
+    import re
+    cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--rig", str(RIG), "--duration", "30",
+           "--quiet", "--telemetry-port", str(_free_port())]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    pids, lines = [], []
+    try:
+        up = _read_until(proc, "simulated robot up", lines)
+        assert up is not None, "\n".join(lines[-30:])
+        pids = [int(x) for x in re.search(r"children: ([\d ]+)", up).group(1).split()]
+        tel = _read_until(proc, "telemetry on", lines, timeout=60.0)
+        if tel is not None and "(process " in tel:
+            pids.append(int(re.search(r"\(process (\d+)\)", tel).group(1)))
+        assert len(pids) >= 2 and all(_alive(p) for p in pids)
+        proc.kill()
+        proc.wait(10)
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline and any(_alive(p) for p in pids):
+            time.sleep(0.1)
+        left = [p for p in pids if _alive(p)]
+        assert not left, f"children still alive 20 s after the SIGKILL of their parent: {left}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        _kill_all(pids)
+        proc.stderr.close()

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
+from cdpr_rt.runtime.lifeline import child_env
 
 
 def _initial_cpus():
@@ -157,7 +158,7 @@ class SimRig:
                 hc.request("robot_start", vision_port=int(vision_port))
             return self
         self.robot = subprocess.Popen(self._robot_cmd("--vision-port", str(vision_port), *extra),
-                                      stdin=subprocess.DEVNULL)
+                                      stdin=subprocess.DEVNULL, env=child_env())
         self._pin(self.robot.pid)
         return self
 
@@ -176,6 +177,10 @@ class SimRig:
                 pass
             time.sleep(0.05)
         raise RuntimeError(f"the simulated robot was not ready within {timeout:.0f} s")
+
+    def pids(self) -> list[int]:
+        """The pids of the stand-in processes this SimRig started (hub, then robot if in its own process)."""
+        return [p.pid for p in (self.hub, self.robot) if p is not None]
 
     def robot_status(self) -> dict:
         try:
@@ -312,7 +317,7 @@ def run_main(args) -> int:
             simrig.start_robot(rt.vision_port)
             simrig.wait_ready()
             simrig.pin_controller()
-            _log("simulated robot up")
+            _log(f"simulated robot up (children: {' '.join(str(p) for p in simrig.pids())})")
         if args.telemetry_port is not None or rig.raw.get("telemetry"):
             # the publisher process on the stand-in core(s), off the loop's core
             tele = _start_telemetry(rig, rt, args, cpus=SimRig.cpu_plan()[1] if sim else None)
