@@ -5,10 +5,19 @@
 =====================  ====  ===  ==========================================================  =================
 message                cmd   DLC  layout (little endian)                                      rate / direction
 =====================  ====  ===  ==========================================================  =================
-Heartbeat              0x01  8    axis_error u32, axis_state u8, procedure_result u8,         device, ``heartbeat_ms``
+Get_Version (0.6)      0x00  8    protocol u8, hw major/minor/variant u8, fw major/minor/     device, on RTR
+                                  revision u8, unreleased u8
+Heartbeat (0.6)        0x01  8    axis_error u32, axis_state u8, procedure_result u8,         device, ``heartbeat_ms``
                                   trajectory_done u8, reserved u8
+Heartbeat (0.5)        0x01  8    axis_error u32, axis_state u8, motor_error_flag u8,         device, ``heartbeat_ms``
+                                  encoder_error_flag u8, controller_error_flag (bit 0) and
+                                  trajectory_done (bit 7) u8
 Estop                  0x02  0    -                                                           controller, quick stop
-Get_Error              0x03  8    active_errors u32, disarm_reason u32                        device, on request
+Get_Error (0.6)        0x03  8    active_errors u32, disarm_reason u32                        device, on request
+Get_Motor_Error (0.5)  0x03  8    motor_error u64                                             device, on request
+RxSdo (0.6)            0x04  8    opcode u8 (0 read, 1 write), endpoint_id u16, reserved u8,  controller, set-up
+                                  value (4 bytes)
+TxSdo (0.6)            0x05  8    reserved u8, endpoint_id u16, reserved u8, value (4 bytes)  device, read reply
 Set_Axis_State         0x07  8    requested_state u32 (1 idle, 8 closed loop), 4 x pad        controller, arming
 Get_Encoder_Estimates  0x09  8    pos_estimate f32 (rev), vel_estimate f32 (rev/s)            device, ``encoder_ms`` (1 ms)
 Set_Controller_Mode    0x0B  8    control_mode u32 (1 torque), input_mode u32 (1 passthrough) controller, set-up
@@ -20,9 +29,21 @@ Positions and speeds are motor turns and turns/s; torque is the motor torque ODr
 ``torque_constant``.  The encoder-estimate period is a device setting (``axis.config.can.encoder_msg_rate_ms =
 1`` in firmware 0.6, ``encoder_rate_ms`` in 0.5) made once with odrivetool; the heartbeat period likewise.
 The error bits differ between firmware versions: any non-zero ``axis_error`` is a fault, reported raw.
+
+Firmware and watchdog (set-up, :meth:`ODriveDrives.setup`): every axis is asked for Get_Version (RTR); one that
+answers runs 0.6 (the heartbeat and Get_Error are decoded in 0.6 layout), one that does not runs 0.5 (0.5 layout;
+``[can.drives] firmware = "0.5"|"0.6"`` fixes it instead of asking). The axis watchdog is the drive-side line of
+defence against a dead or frozen controller (fed by every Set_Input_Torque; on expiry the axis goes IDLE with
+WATCHDOG_TIMER_EXPIRED). ``[safety] drive_watchdog = "required"`` (default): on 0.6 the driver reads
+``axis0.config.enable_watchdog`` and ``axis0.config.watchdog_timeout`` through RxSdo/TxSdo (endpoint ids of the
+firmware's flat_endpoints.json, ``[can.drives] watchdog_endpoints = [enable_id, timeout_id]``) and refuses an axis
+whose watchdog is off or whose timeout does not fit the loop (more than 2 periods, at most ``[safety]
+drive_watchdog_timeout``, default 0.1 s); on 0.5 (no parameter access over CAN) or without the endpoint ids it
+refuses, naming the odrivetool settings. ``"off"`` skips the check with a warning at every start.
 """
 from __future__ import annotations
 
+import logging
 import math
 import struct
 from typing import Mapping, Sequence
@@ -30,11 +51,16 @@ from typing import Mapping, Sequence
 import can
 import numpy as np
 
-from drivers.drive import DriveConfigError, DriveGroup, axis_configs, control_rate
+from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate
 
+log = logging.getLogger("drivers.odrive")
+
+CMD_GET_VERSION = 0x00
 CMD_HEARTBEAT = 0x01
 CMD_ESTOP = 0x02
 CMD_GET_ERROR = 0x03
+CMD_RX_SDO = 0x04
+CMD_TX_SDO = 0x05
 CMD_SET_AXIS_STATE = 0x07
 CMD_GET_ENCODER_ESTIMATES = 0x09
 CMD_SET_CONTROLLER_MODE = 0x0B
@@ -51,7 +77,15 @@ AXIS_STATES = {0: "UNDEFINED", 1: "IDLE", 2: "STARTUP_SEQUENCE", 3: "FULL_CALIBR
                8: "CLOSED_LOOP_CONTROL", 9: "LOCKIN_SPIN", 10: "ENCODER_DIR_FIND", 11: "HOMING",
                12: "ENCODER_HALL_POLARITY_CALIBRATION", 13: "ENCODER_HALL_PHASE_CALIBRATION"}
 
-HEARTBEAT = struct.Struct("<IBBBx")
+HEARTBEAT = struct.Struct("<IBBBx")            # 0.6
+HEARTBEAT_05 = struct.Struct("<IBBBB")         # 0.5: axis_error, axis_state, motor/encoder/controller flags
+VERSION = struct.Struct("<8B")
+SDO = struct.Struct("<BHB4s")                  # RxSdo: opcode, endpoint, reserved, value; TxSdo: reserved, ...
+SDO_READ, SDO_WRITE = 0, 1
+GET_MOTOR_ERROR_05 = struct.Struct("<Q")
+AXIS_ERROR_WATCHDOG_TIMER_EXPIRED = 0x00000800  # 0.5 and 0.6
+ODRIVETOOL_WATCHDOG = ("odrv0.axis0.config.enable_watchdog = True; odrv0.axis0.config.watchdog_timeout = {t:g}; "
+                       "odrv0.save_configuration()")
 ENCODER = struct.Struct("<ff")
 GET_ERROR = struct.Struct("<II")
 TORQUE = struct.Struct("<f4x")
@@ -74,7 +108,30 @@ def odrive_options(drives_cfg: Mapping) -> dict:
     if not isinstance(r, (int, float)) or isinstance(r, bool) or not r > 0:
         raise DriveConfigError(f"[can.drives].retry_s must be > 0, got {r!r}")
     out["retry_s"] = float(r)
+    fw = drives_cfg.get("firmware", "auto")
+    if fw not in ("auto", "0.5", "0.6"):
+        raise DriveConfigError(f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}")
+    out["firmware"] = fw
+    ep = drives_cfg.get("watchdog_endpoints")
+    if ep is not None and (not isinstance(ep, list) or len(ep) != 2 or not all(
+            isinstance(v, int) and not isinstance(v, bool) and 0 < v < 0x10000 for v in ep)):
+        raise DriveConfigError(f"[can.drives].watchdog_endpoints must be [enable_watchdog id, watchdog_timeout id] "
+                               f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}")
+    out["watchdog_endpoints"] = None if ep is None else (int(ep[0]), int(ep[1]))
     return out
+
+
+def watchdog_policy(rig_cfg: Mapping) -> tuple[str, float]:
+    """``[safety] drive_watchdog`` ("required" | "off", default required) and ``drive_watchdog_timeout`` (s, the
+    longest acceptable drive watchdog timeout, default 0.1)."""
+    sec = rig_cfg.get("safety", {}) or {}
+    pol = sec.get("drive_watchdog", "required")
+    if pol not in ("required", "off"):
+        raise DriveConfigError(f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}")
+    t = sec.get("drive_watchdog_timeout", 0.1)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 10:
+        raise DriveConfigError(f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}")
+    return pol, float(t)
 
 
 def _check_nodes(axes) -> None:
@@ -125,21 +182,47 @@ class ODriveDrives(DriveGroup):
             r[can_id(a.node, CMD_HEARTBEAT)] = (self._on_heartbeat, a.index)
             r[can_id(a.node, CMD_GET_ENCODER_ESTIMATES)] = (self._on_encoder, a.index)
             r[can_id(a.node, CMD_GET_ERROR)] = (self._on_error, a.index)
+            r[can_id(a.node, CMD_GET_VERSION)] = (self._on_version, a.index)
+            r[can_id(a.node, CMD_TX_SDO)] = (self._on_tx_sdo, a.index)
+        self.watchdog, self.watchdog_timeout = watchdog_policy(rig_cfg)
+        self.firmware: list = [None] * self.n          # (major, minor, revision) per axis, once known
+        self._fw05 = [self.opt["firmware"] == "0.5"] * self.n
+        self._sdo: list[dict] = [{} for _ in range(self.n)]   # endpoint id -> raw 4 value bytes
+        self.trajectory_done = np.zeros(self.n, dtype=bool)
         self._frames = [(b, m) for b, m, _ in self._tx]
         self._pack = TORQUE.pack_into
         self._last_request = [-math.inf] * self.n
         self._cleared = [False] * self.n
 
     # ---- receive -------------------------------------------------------------------------------------------
+    def _on_version(self, i: int, data, t: float) -> None:
+        if len(data) != 8:
+            self.counters["bad_dlc"] += 1
+            return
+        v = VERSION.unpack_from(data)
+        self.firmware[i] = (v[4], v[5], v[6])
+        self._fw05[i] = (v[4], v[5]) < (0, 6)
+
+    def _on_tx_sdo(self, i: int, data, t: float) -> None:
+        if len(data) != 8:
+            self.counters["bad_dlc"] += 1
+            return
+        _r, ep, _r2, value = SDO.unpack_from(data)
+        self._sdo[i][ep] = value
+
     def _on_heartbeat(self, i: int, data, t: float) -> None:
         if len(data) < 5:  # 0.5 and 0.6 firmware both send 8; the fields we read are in the first 5
             self.counters["bad_dlc"] += 1
             return
-        if len(data) >= 8:
-            err, state, proc, _traj = HEARTBEAT.unpack_from(data)
-        else:
+        if len(data) < 8:
             err, state = struct.unpack_from("<IB", data)
-            proc = 0
+            proc, traj = 0, 0
+        elif self._fw05[i]:
+            err, state, _motor, _enc, flags = HEARTBEAT_05.unpack_from(data)
+            proc, traj = 0, flags >> 7
+        else:
+            err, state, proc, traj = HEARTBEAT.unpack_from(data)
+        self.trajectory_done[i] = bool(traj)
         self.error[i] = err
         self.status[i] = state
         self.procedure_result[i] = proc
@@ -163,6 +246,11 @@ class ODriveDrives(DriveGroup):
     def _on_error(self, i: int, data, t: float) -> None:
         if len(data) != 8:
             self.counters["bad_dlc"] += 1
+            return
+        if self._fw05[i]:                       # 0.5: Get_Motor_Error, the motor's error bits (u64)
+            motor = GET_MOTOR_ERROR_05.unpack_from(data)[0]
+            self.disarm_reason[i] = motor
+            self.fault[i] = self.fault[i] or motor != 0
             return
         active, reason = GET_ERROR.unpack_from(data)
         self.error[i] = active
@@ -204,8 +292,74 @@ class ODriveDrives(DriveGroup):
                       CONTROLLER_MODE.pack(CONTROL_MODE_TORQUE, INPUT_MODE_PASSTHROUGH))
         self.last_rx[:] = -math.inf
         self.last_heartbeat[:] = -math.inf
+        self._identify(buses, min(timeout, 0.5))
         self._wait_for(buses, timeout, "encoder estimates (0x09) and heartbeat (0x01)",
                        lambda: np.isfinite(self.last_rx) & np.isfinite(self.last_heartbeat))
+        self.check_watchdog(buses, timeout)
+
+    def _identify(self, buses, timeout: float) -> None:
+        """Get_Version (RTR) on every axis; an axis that answers runs 0.6+, one silent for ``timeout`` is taken
+        for 0.5 (``[can.drives] firmware`` other than "auto": no question asked)."""
+        fw = self.opt["firmware"]
+        if fw != "auto":
+            self._fw05 = [fw == "0.5"] * self.n
+            return
+        self.firmware = [None] * self.n
+        for a in self.axes:
+            self._send(buses[a.bus], can.Message(arbitration_id=can_id(a.node, CMD_GET_VERSION),
+                                                 is_extended_id=False, is_remote_frame=True, dlc=8))
+        try:
+            self._wait_for(buses, timeout, "Get_Version (0x00)",
+                           lambda: np.array([f is not None for f in self.firmware]))
+        except DriveError:
+            pass
+        for i, f in enumerate(self.firmware):
+            self._fw05[i] = f is None or f[:2] < (0, 6)
+
+    def _sdo_read(self, buses, a, endpoint: int) -> None:
+        self._sdo[a.index].pop(endpoint, None)
+        self._cmd(buses, a, CMD_RX_SDO, SDO.pack(SDO_READ, endpoint, 0, b"\0\0\0\0"))
+
+    def check_watchdog(self, buses, timeout: float = 1.0) -> None:
+        """``[safety] drive_watchdog = "required"``: every axis' watchdog on, with a timeout that fits the loop
+        (more than 2 control periods, at most ``drive_watchdog_timeout``), read over RxSdo/TxSdo; raises
+        :class:`~drivers.drive.DriveError` naming the axis and the odrivetool settings otherwise. ``"off"``:
+        a warning."""
+        lim = self.watchdog_timeout
+        fix = ODRIVETOOL_WATCHDOG.format(t=lim)
+        if self.watchdog == "off":
+            log.warning("[safety] drive_watchdog = \"off\": the ODrive axis watchdogs are not checked; a dead or "
+                        "frozen controller leaves the axes running its last torque unless each has (%s)", fix)
+            return
+        period = 1.0 / self.rate_hz
+        ep = self.opt["watchdog_endpoints"]
+        old = [f"axis {a.index} (node {a.node})" for a in self.axes if self._fw05[a.index]]
+        if old:
+            raise DriveError(f"odrive: cannot check the axis watchdog of {', '.join(old)}: firmware 0.5 has no "
+                             f"parameter access over CAN. Set it with odrivetool ({fix}) and say so with "
+                             f"[safety] drive_watchdog = \"off\", or update to firmware 0.6")
+        if ep is None:
+            raise DriveError(f"odrive: [can.drives].watchdog_endpoints is not set: the endpoint ids of "
+                             f"axis0.config.enable_watchdog and axis0.config.watchdog_timeout in the firmware's "
+                             f"flat_endpoints.json are needed to check the axis watchdog over CAN (odrivetool: "
+                             f"{fix}); [safety] drive_watchdog = \"off\" skips the check")
+        for a in self.axes:
+            self._sdo_read(buses, a, ep[0])
+            self._sdo_read(buses, a, ep[1])
+        self._wait_for(buses, timeout, "TxSdo answer to the watchdog reads (RxSdo 0x04)",
+                       lambda: np.array([ep[0] in d and ep[1] in d for d in self._sdo]))
+        bad = []
+        for a in self.axes:
+            d = self._sdo[a.index]
+            on = d[ep[0]][0] != 0
+            wt = struct.unpack("<f", d[ep[1]])[0]
+            if not on:
+                bad.append(f"axis {a.index} (node {a.node}): watchdog off")
+            elif not (math.isfinite(wt) and 2 * period < wt <= lim + 1e-9):
+                bad.append(f"axis {a.index} (node {a.node}): watchdog_timeout {wt:g} s, needs > {2 * period:g} s "
+                           f"(2 control periods) and <= {lim:g} s ([safety] drive_watchdog_timeout)")
+        if bad:
+            raise DriveError("odrive: axis watchdog not fit for the loop: " + "; ".join(bad) + f". odrivetool: {fix}")
 
     def poll_enable(self, buses: Mapping[str, can.BusABC], t: float) -> bool:
         """Non-blocking: per axis not yet in CLOSED_LOOP_CONTROL, send Clear_Errors once if it has an error,

@@ -413,25 +413,41 @@ def _wrap32(v: int) -> int:
 # =============================================================================================================
 
 class ODriveAxisDevice:
-    """An emulated ODrive axis at ``node`` (CANSimple, ``can_id = node << 5 | cmd``).
+    """An emulated ODrive axis at ``node`` (CANSimple, ``can_id = node << 5 | cmd``), firmware ``firmware``
+    ((major, minor, revision); 0.6 and 0.5 frame layouts, drivers/odrive.py).
 
     Accepts Set_Axis_State (1 idle, 8 closed loop: refused with an error latched when the axis has an error),
     Set_Controller_Mode, Set_Input_Torque (applied in closed loop with torque control), Clear_Errors, Estop
-    (disarm + ``estop_error`` latched), RTR requests for Heartbeat / Get_Error / Get_Encoder_Estimates.
-    :meth:`tick` emits Get_Encoder_Estimates every ``encoder_ms`` and Heartbeat every ``heartbeat_ms``.
+    (disarm + ``estop_error`` latched), RTR requests for Heartbeat / Get_Error / Get_Encoder_Estimates, and on
+    0.6 Get_Version (RTR) and RxSdo reads/writes of the watchdog endpoints ``endpoints = (enable_watchdog id,
+    watchdog_timeout id)`` (answered by TxSdo; other endpoints are ignored, as the firmware ignores ids it does
+    not know).
+    :meth:`tick` emits Get_Encoder_Estimates every ``encoder_ms`` and Heartbeat every ``heartbeat_ms``, and runs
+    the axis watchdog: with ``enable_watchdog``, an axis in closed loop that has had no input frame
+    (Set_Input_Torque/Vel/Pos) for ``watchdog_timeout`` s of the tick clock goes IDLE with
+    WATCHDOG_TIMER_EXPIRED (a heartbeat says so at once). ``brake_engaged``: the mechanical brake output (0.6
+    ``mechanical_brake``), engaged unless the axis is in closed loop.
     """
 
     ERROR_INVALID_STATE = 0x00000001
+    ERROR_WATCHDOG_TIMER_EXPIRED = 0x00000800   # 0.5 and 0.6
     ESTOP_ERROR = 0x00004000    # firmware 0.5 AXIS_ERROR_ESTOP_REQUESTED (0.6 numbers differ; both are non-zero)
+    INPUT_CMDS = (0x0C, 0x0D, 0x0E)             # Set_Input_Pos, Set_Input_Vel, Set_Input_Torque
 
     def __init__(self, node: int, gear_ratio: float = 1.0, winding_sign: int = 1, encoder_ms: int = 1,
-                 heartbeat_ms: int = 100, torque_limit: float = math.inf):
+                 heartbeat_ms: int = 100, torque_limit: float = math.inf, firmware=(0, 6, 9),
+                 enable_watchdog: bool = False, watchdog_timeout: float = 0.0, endpoints=None):
         self.node = node
         self.gear_ratio = float(gear_ratio)
         self.winding_sign = int(winding_sign)
         self.encoder_ms = encoder_ms
         self.heartbeat_ms = heartbeat_ms
         self.torque_limit = torque_limit
+        self.firmware = tuple(int(v) for v in firmware)
+        self.fw05 = self.firmware[:2] < (0, 6)
+        self.enable_watchdog = bool(enable_watchdog)
+        self.watchdog_timeout = float(watchdog_timeout)
+        self.endpoints = None if endpoints is None else (int(endpoints[0]), int(endpoints[1]))
         self.axis_state = 1
         self.axis_error = 0
         self.disarm_reason = 0
@@ -441,11 +457,17 @@ class ODriveAxisDevice:
         self.omega = 0.0
         self.angle = 0.0
         self.torque_frames = 0
+        self.now = 0.0             # the tick clock (s)
+        self._fed = 0.0            # tick-clock time of the last watchdog feed
         self._last_enc = -math.inf
         self._last_hb = -math.inf
 
     def _id(self, cmd: int) -> int:
         return (self.node << 5) | cmd
+
+    @property
+    def brake_engaged(self) -> bool:
+        return self.axis_state != 8
 
     @property
     def motor_torque(self) -> float:
@@ -471,6 +493,8 @@ class ODriveAxisDevice:
         return [self._heartbeat()]
 
     def _heartbeat(self) -> can.Message:
+        if self.fw05:
+            return _msg(self._id(0x01), struct.pack("<IBBBB", self.axis_error, self.axis_state, 0, 0, 0))
         return _msg(self._id(0x01), struct.pack("<IBBBx", self.axis_error, self.axis_state, 0, 0))
 
     def _encoder(self) -> can.Message:
@@ -478,19 +502,45 @@ class ODriveAxisDevice:
         vel = self.winding_sign * self.omega * self.gear_ratio / (2 * math.pi)
         return _msg(self._id(0x09), struct.pack("<ff", pos, vel))
 
+    def _on_sdo(self, data: bytes) -> list[can.Message]:
+        if self.fw05 or self.endpoints is None or len(data) < 8:
+            return []
+        op, ep, _r, value = struct.unpack_from("<BHB4s", data)
+        if ep not in self.endpoints:
+            return []
+        if op == 1:                                   # write
+            if ep == self.endpoints[0]:
+                self.enable_watchdog = value[0] != 0
+            else:
+                self.watchdog_timeout = struct.unpack("<f", value)[0]
+            return []
+        if op != 0:
+            return []
+        if ep == self.endpoints[0]:
+            out = bytes([1 if self.enable_watchdog else 0, 0, 0, 0])
+        else:
+            out = struct.pack("<f", self.watchdog_timeout)
+        return [_msg(self._id(0x05), struct.pack("<BHB4s", 0, ep, 0, out))]
+
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         if msg.is_error_frame or msg.is_extended_id or msg.arbitration_id >> 5 != self.node:
             return []
         cmd = msg.arbitration_id & 0x1F
         data = bytes(msg.data)
         if msg.is_remote_frame:
+            if cmd == 0x00 and not self.fw05:
+                return [_msg(self._id(0x00), bytes([2, 3, 6, 0, *self.firmware[:3], 0]))]
             if cmd == 0x01:
                 return [self._heartbeat()]
             if cmd == 0x03:
+                if self.fw05:
+                    return [_msg(self._id(0x03), struct.pack("<Q", 0))]
                 return [_msg(self._id(0x03), struct.pack("<II", self.axis_error, self.disarm_reason))]
             if cmd == 0x09:
                 return [self._encoder()]
             return []
+        if cmd in self.INPUT_CMDS:
+            self._fed = self.now
         if cmd == 0x0E and len(data) >= 4:
             self.input_torque = struct.unpack_from("<f", data)[0]
             self.torque_frames += 1
@@ -500,6 +550,8 @@ class ODriveAxisDevice:
                 if self.axis_error:
                     self.axis_error |= self.ERROR_INVALID_STATE
                 else:
+                    if self.axis_state != 8:
+                        self._fed = self.now       # the watchdog starts counting in closed loop
                     self.axis_state = 8
             elif req == 1:
                 self.axis_state = 1
@@ -510,10 +562,17 @@ class ODriveAxisDevice:
             self.disarm_reason = 0
         elif cmd == 0x02:
             return self.inject_error(self.ESTOP_ERROR)
+        elif cmd == 0x04:
+            return self._on_sdo(data)
         return []
 
     def tick(self, t: float) -> list[can.Message]:
+        self.now = t
         out = []
+        if (self.enable_watchdog and self.axis_state == 8 and self.watchdog_timeout > 0
+                and t - self._fed > self.watchdog_timeout + 1e-9):
+            out.extend(self.inject_error(self.ERROR_WATCHDOG_TIMER_EXPIRED))
+            self._last_hb = t
         if self.encoder_ms and t - self._last_enc >= self.encoder_ms / 1000.0 - 1e-9:
             self._last_enc = t
             out.append(self._encoder())

@@ -452,7 +452,7 @@ class SimRobot:
 
     def __init__(self, rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                  zenoh_connect=None, ideal: bool | None = None, barrier_timeout: float = 0.05,
-                 fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None):
+                 fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None, trace=None):
         from cdpr_rt.config import load_rig
         from cdpr_rt.model.dynamics import gravity
         from drivers.drive import axis_configs
@@ -530,11 +530,27 @@ class SimRobot:
                 self.drives.append(d)
         elif self.protocol == "odrive":
             from drivers.odrive import odrive_options
+            from drivers.odrive import watchdog_policy
             opt = odrive_options(dcfg)
+            fw = str(sr.get("odrive_firmware", "0.6.9"))
+            try:
+                fw_t = tuple(int(v) for v in fw.split("."))
+                if len(fw_t) != 3:
+                    raise ValueError
+            except ValueError:
+                raise ValueError(f"{rig.source}: [sim_robot].odrive_firmware must be 'MAJOR.MINOR.REVISION', "
+                                 f"got {fw!r}") from None
+            wd = sr.get("odrive_watchdog", False)      # as shipped: off
+            wdt = sr.get("odrive_watchdog_timeout", watchdog_policy(self.raw)[1])
+            if not isinstance(wd, bool) or isinstance(wdt, bool) or not isinstance(wdt, (int, float)) or wdt < 0:
+                raise ValueError(f"{rig.source}: [sim_robot].odrive_watchdog must be true/false and "
+                                 f"odrive_watchdog_timeout a duration >= 0 s")
             for a in self.axes:
                 self.drives.append(SimODriveAxis(a.node, gear_ratio=a.gear_ratio, winding_sign=int(signs[a.index]),
                                                  encoder_ms=opt["encoder_ms"], heartbeat_ms=opt["heartbeat_ms"],
-                                                 torque_limit=a.max_torque / a.gear_ratio))
+                                                 torque_limit=a.max_torque / a.gear_ratio, firmware=fw_t,
+                                                 enable_watchdog=wd, watchdog_timeout=float(wdt),
+                                                 endpoints=opt["watchdog_endpoints"]))
         else:
             raise ValueError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {self.protocol!r}")
         self.drive_bus = [a.bus for a in self.axes]
@@ -576,7 +592,7 @@ class SimRobot:
         self._held_torque: list = [0.0] * len(self.drives)
         self._drive_states: list = [None] * len(self.drives)
         self.events: deque = deque(maxlen=2000)
-        self.trace_path = None
+        self.trace_path = None if trace is None else os.fspath(trace)
         self._trace = None
         self.trace_dt = float(sr.get("trace_dt", 0.002))
         self._trace_next = 0.0
@@ -585,7 +601,7 @@ class SimRobot:
             raise ValueError(f"{rig.source}: [sim_robot].free_run must be a duration in [0, 3600] s, got {fr!r}")
         self.free_run_after_disconnect = float(fr)
         self.free_runs = 0
-        self._controller_seen = False
+        self._gone_handled = False      # the free run after the controller left has been done
 
         # fault hooks
         self.silent_loadcells = False
@@ -602,7 +618,7 @@ class SimRobot:
         self.counters = {"rounds": 0, "bare_rounds": 0, "setup_rounds": 0, "run_rounds": 0, "frames_rx": 0, "frames_tx": 0,
                          "echo_rx": 0, "error_frames": 0, "send_fail": 0, "vision_sent": 0, "vision_fail": 0,
                          "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0, "sync_coalesced": 0,
-                         "plant_steps": 0, "sync_steps": 0}
+                         "plant_steps": 0, "sync_steps": 0, "free_run_rounds": 0, "free_run_frames": 0}
         self.min_tension = math.inf
         self.max_tension = -math.inf
         self.cost = {"n": 0, "sum_us": 0.0, "max_us": 0.0}
@@ -638,6 +654,8 @@ class SimRobot:
                 elif isinstance(getattr(bus, "hub_epoch", None), float):
                     self._epoch = bus.hub_epoch       # the hub's own offset of its frame stamps
                 self.buses[name] = bus
+            if self.trace_path is not None and self._trace is None:
+                self.open_trace(self.trace_path)
             for b in set(self.drive_buses) | {self.lc_bus}:
                 if b not in self.buses:
                     raise ValueError(f"bus {b!r} used by a drive or the load cells is not a [can.buses] table")
@@ -949,6 +967,7 @@ class SimRobot:
             self._step_to_sync(msg)
         if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
             self._cmd_seen = True
+            self._gone_handled = False
         out = []            # every drive's answer on this bus, sent together (one datagram on sim_bus)
         for i in idx:
             d = self.drives[i]
@@ -1012,6 +1031,12 @@ class SimRobot:
             self.silent_drive = [False] * len(self.drives)
         elif cmd == "stop":
             self.stop_flag = True
+        elif cmd == "free_run":
+            res = self.free_run(req.get("duration", self.free_run_after_disconnect or 2.0))
+            log.info("control: %s", req)
+            return {"ok": True, **res}
+        elif cmd == "trace":
+            self.open_trace(str(req["path"]))
         else:
             raise ValueError(f"unknown command {cmd!r}")
         log.info("control: %s", req)
@@ -1132,6 +1157,54 @@ class SimRobot:
         self._reply()
         self._account_cost(c0, self._barrier_s)   # our work, not the wait for the hub
 
+    # ---- free run (lockstep without a controller) -------------------------------------------------------------
+    def controller_gone(self) -> bool:
+        """Lockstep on a sim_bus hub: True when no client but this robot is left on any drive bus (the hub's
+        per-channel client count); False when it cannot tell (another bus interface, the hub unreachable)."""
+        if self.bus_interface != "sim_bus" or self.socket_path is None:
+            return False
+        from .control import HubControl
+        try:
+            with HubControl(self.socket_path, timeout=1.0) as hc:
+                chans = hc.request("stats")["channels"]
+        except (OSError, RuntimeError, KeyError):
+            return False
+        names = {b: self.raw["can"]["buses"][b].get("channel", b) for b in self.drive_buses}
+        return all(int(chans.get(ch, {}).get("clients", 0)) <= 1 for ch in names.values())
+
+    def free_run(self, duration: float) -> dict:
+        """Lockstep: advance sim time by ``duration`` (whole periods) as if the controller's SYNCs kept coming
+        with no new command: per period every CiA 402 drive gets a SYNC (its latched RPDO, i.e. the last
+        command, stays applied), the plant, the brakes and the fail-safe log advance, and every drive's clock
+        ticks (ODrive watchdog, heartbeat consumers). The drives' answers are counted, not sent: nobody is there
+        to read them, and a stopped controller's socket would only fill up. For a controller that died (run
+        after its hub clients left, ``[sim_robot] free_run``) or froze (the control command ``free_run``), so
+        that the drive-side timeouts, which count sim time, can fire."""
+        if not self.lockstep:
+            raise ValueError("free_run is for lockstep: in real time the simulated robot's clock runs anyway")
+        if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not 0 < duration <= 3600:
+            raise ValueError(f"free_run duration must be in (0, 3600] s, got {duration!r}")
+        n = int(round(duration / self.T))
+        sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"", is_rx=True,
+                           timestamp=time.time())
+        frames = 0
+        t0 = self.t
+        for _ in range(n):
+            for d in self.drives:
+                if isinstance(d, SimCia402Device):
+                    frames += len(d.on_frame(sync))
+            self._advance(self.T)
+            self._update_feedback()
+            for d in self.drives:
+                out = d.sync_frames() if isinstance(d, SimCia402Device) else []
+                frames += len(out) + len(d.tick(self.t))
+        self._log_drive_states()
+        self.free_runs += 1
+        self.counters["free_run_rounds"] += n
+        self.counters["free_run_frames"] += frames
+        log.info("free run: t %.4f -> %.4f s, drives %s", t0, self.t, [drive_state_name(d) for d in self.drives])
+        return {"t0": t0, "t": self.t, "rounds": n, "drives": [drive_state_name(d) for d in self.drives]}
+
     def _run_lockstep(self, duration, stop_event, status_file) -> None:
         synced = {b: False for b in self.drive_buses}
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
@@ -1139,6 +1212,7 @@ class SimRobot:
         all_buses = list(self.buses.items())
         ctl = [] if self._ctl is None else [self._ctl]
         next_status = time.monotonic() + 1.0
+        idle_since, next_probe = None, 0.0
         while not self.stop_flag and not (stop_event is not None and stop_event.is_set()):
             if duration is not None and self.t >= duration - EPS:
                 log.info("duration %.3f s of sim time reached", duration)
@@ -1158,6 +1232,20 @@ class SimRobot:
                 r, _, _ = select.select(fds, [], [], 0.05)
             except InterruptedError:
                 continue
+            if r:
+                idle_since = None
+            elif self.started and self.free_run_after_disconnect > 0 and not self._gone_handled:
+                now = time.monotonic()
+                idle_since = now if idle_since is None else idle_since
+                if now - idle_since >= 0.25 and now >= next_probe:
+                    next_probe = now + 0.25
+                    if self.controller_gone():
+                        log.warning("the controller has left the drive buses at t=%.4f s: free run of %.3f s",
+                                    self.t, self.free_run_after_disconnect)
+                        self._gone_handled = True
+                        self.free_run(self.free_run_after_disconnect)
+                        for b in synced:
+                            synced[b] = False
             for obj in r:
                 if obj is self._ctl:
                     self._on_ctl()
@@ -1377,13 +1465,13 @@ class SimRobot:
 def run_sim_robot(rig_path_or_rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                   zenoh_connect=None, ideal: bool | None = None, duration: float | None = None,
                   status_file=None, stop_event: threading.Event | None = None, ready_event=None,
-                  barrier_timeout: float = 0.05, bus_interface: str = "sim_bus") -> dict:
+                  barrier_timeout: float = 0.05, bus_interface: str = "sim_bus", trace=None) -> dict:
     """Run the simulated robot until ``stop_event`` is set, a ``stop`` control command, or ``duration`` seconds
     of sim time; returns the final status dict (also written to ``status_file``).  ``ready_event`` (optional)
     is set once the buses and the control channel are open.  ``bus_interface``: see :class:`SimRobot`."""
     robot = SimRobot(rig_path_or_rig, socket_path=socket_path, mode=mode, vision_port=vision_port,
                      zenoh_connect=zenoh_connect, ideal=ideal, barrier_timeout=barrier_timeout,
-                     bus_interface=bus_interface)
+                     bus_interface=bus_interface, trace=trace)
     robot.open()
     try:
         if ready_event is not None:
@@ -1406,7 +1494,7 @@ def rig_bus_specs(rig) -> list[str]:
 
 def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, zenoh_connect=None,
                ideal: bool | None = None, duration: float | None = None, status_file=None, hub_kwargs=None,
-               on_serving=None) -> dict:
+               on_serving=None, trace=None) -> dict:
     """The sim_bus hub and the simulated robot in one process and one loop (real time only): the robot is a node
     of the hub's loop (Hub.attach_node) on local buses, so a frame between them costs no socket, no wake-up of
     a second process and no python-can message. The controller and every other client reach the hub at
@@ -1423,7 +1511,7 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
     rig = rig_path_or_rig if hasattr(rig_path_or_rig, "raw") else load_rig(rig_path_or_rig)
     hub = Hub(socket_path, rig_bus_specs(rig), mode="realtime", auto_create=False, **(hub_kwargs or {}))
     robot = SimRobot(rig, socket_path=socket_path, mode="realtime", vision_port=vision_port,
-                     zenoh_connect=zenoh_connect, ideal=ideal, bus_interface="local", hub=hub)
+                     zenoh_connect=zenoh_connect, ideal=ideal, bus_interface="local", hub=hub, trace=trace)
     state = {"started": False}
 
     def start(req=None, now=None):
@@ -1502,6 +1590,16 @@ class SimRobotControl:
     def clear(self) -> dict:
         return self.request("clear")
 
+    def free_run(self, duration: float, timeout: float = 120.0) -> dict:
+        """Lockstep: advance the robot's own sim time by ``duration`` without the controller (SimRobot.free_run);
+        replies when done."""
+        old = self.sock.gettimeout()
+        self.sock.settimeout(timeout)
+        try:
+            return self.request("free_run", duration=duration)
+        finally:
+            self.sock.settimeout(old)
+
     def stop(self) -> dict:
         return self.request("stop")
 
@@ -1552,6 +1650,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="real time: be the sim_bus hub at --socket too, with the robot inside the hub's loop "
                              "(no sockets between them; the rig's buses are the hub's channels). Without "
                              "--vision-port the robot starts on the hub command robot_start")
+    parser.add_argument("--trace", default=None, metavar="FILE",
+                        help="fail-safe log (JSON lines): drive state changes, brake engagements, and the pose and "
+                             "true tensions every [sim_robot] trace_dt of sim time (docs/sim_robot.md)")
     parser.add_argument("--log-level", default="INFO")
     return parser
 
@@ -1597,7 +1698,7 @@ def run_from_args(args) -> int:
         try:
             run_hosted(args.rig, socket_path=args.socket, vision_port=args.vision_port,
                        zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
-                       status_file=args.status_file, on_serving=_serving)
+                       status_file=args.status_file, on_serving=_serving, trace=getattr(args, "trace", None))
         except (OSError, ValueError, RuntimeError, can.CanError) as exc:
             log.error("%s", exc)
             return 2
@@ -1606,7 +1707,7 @@ def run_from_args(args) -> int:
         run_sim_robot(args.rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
                       zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
                       status_file=args.status_file, stop_event=stop, barrier_timeout=args.barrier_timeout,
-                      bus_interface=bus_config)
+                      bus_interface=bus_config, trace=getattr(args, "trace", None))
     except (OSError, ValueError, can.CanError) as exc:
         log.error("%s", exc)
         return 2

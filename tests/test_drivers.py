@@ -52,6 +52,8 @@ def make_rig(protocol="cia402", plan="split", fd=False, nodes=(1, 2, 3, 4), lc_b
         "can": {"buses": buses, "drives": drives,
                 "loadcells": {"bus": lc_bus, "dbc": DBC, "message": "LoadCells",
                               "offset": [1.0, -2.0, 0.5, 0.0], "gain": [0.01, 0.02, 0.01, 0.005]}},
+        # the emulated ODrives here run without their watchdog (tests/test_odrive_watchdog.py checks it)
+        "safety": {"drive_watchdog": "off"},
     }
 
 
