@@ -217,9 +217,7 @@ class _PlanarStepper:
             if lk is None:
                 tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
             else:                                                  # braked winch: the cable's own stretch
-                tau = lk[0] * (ln - lk[2]) - lk[1] * rp * omega
-                if tau > lk[3]:
-                    tau = lk[3]
+                tau = locked_tension(lk, ln, -rp * omega, t)
             i += 1
             if tau > 0.0:
                 fx -= ux * tau
@@ -259,7 +257,7 @@ class _PlanarStepper:
             vp += h6 * (a1p + 2 * a2p + 2 * a3p + a4p)
             t += h
             if braked:
-                plant.slip((x, y, p))
+                plant.slip((x, y, p), t)
         plant.q, plant.qd, plant.t = np.array((x, y, p)), np.array((vx, vy, vp)), t
         self.measure(plant, tm)
 
@@ -286,7 +284,7 @@ class _PlanarStepper:
             if lk is None:
                 tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
             else:
-                tau = min(lk[0] * (ln - lk[2]) - lk[1] * rp * omega, lk[3])
+                tau = locked_tension(lk, ln, -rp * omega, plant.t)
             if tau < 0.0:
                 slack += 1
                 tau = 0.0
@@ -337,6 +335,7 @@ def brake_options(rig) -> dict:
         "cable_ea": pl.number("cable_ea", 2.0e5, positive=True),
         "damping_ratio": pl.number("cable_damping_ratio", 0.1, min=0.0, max=2.0),
         "hold": pl.boolean("brake_hold", act.boolean("brake_hold", True)),
+        "rise": pl.number("brake_rise", act.number("brake_rise", 0.02, min=0.0, max=1.0), min=0.0, max=1.0),
     }
 
 
@@ -363,6 +362,28 @@ def drive_state_name(dev) -> str:
     return f"{name} axis_error=0x{err:08X}" if err else name
 
 
+def _rest_shift(lk, t: float) -> tuple[float, float]:
+    """(rest-length shift, its rate) of a locked cable at time t: the pulley, paying out at ``v0`` when its brake
+    engaged at ``t0``, decelerates linearly to standstill over the brake's rise time."""
+    v0, t0, rise = lk[4], lk[5], lk[6]
+    if v0 == 0.0:
+        return 0.0, 0.0
+    s = t - t0
+    if s <= 0.0:
+        return 0.0, v0
+    if s >= rise:
+        return 0.5 * v0 * rise, 0.0
+    return v0 * (s - 0.5 * s * s / rise), v0 * (1.0 - s / rise)
+
+
+def locked_tension(lk, ln: float, ldot: float, t: float) -> float:
+    """Tension of a braked cable (may be negative: slack, clamped by the caller) of length ln, payout speed
+    ldot, at time t; lk = (k, c, l_rest0, hold, v0, t0, rise) (BrakedPlant.lock)."""
+    sh, rate = _rest_shift(lk, t)
+    tau = lk[0] * (ln - lk[2] - sh) + lk[1] * (ldot - rate)
+    return lk[3] if tau > lk[3] else tau
+
+
 class BrakedPlant(Plant):
     """:class:`~cdpr_rt.sim.plant.Plant` whose winches can be locked by their holding brakes.
 
@@ -384,31 +405,38 @@ class BrakedPlant(Plant):
         super().__init__(rig, **kw)
         self.brakes = brakes or brake_options(rig)
         self.hold_tension = float(self.brakes["torque"]) / float(self.rp)
-        self.locks: list = [None] * self.n          # per cable None or (k, c, l_rest, hold_tension)
+        self.locks: list = [None] * self.n          # per cable None or (k, c, l_rest0, hold, v0, t0, rise)
         self.any_locked = False
+        self._t_eval = 0.0                          # the time cable_state is evaluated at (RK4 stage, measure)
 
     def lock(self, i: int) -> None:
-        """Engage winch i's brake at the present state."""
+        """Engage winch i's brake at the present state: from now on the pulley decelerates from its present
+        payout speed to standstill over ``brake_rise`` (the brake's torque rising, the pulley slipping meanwhile),
+        then holds."""
         ln = float(self.geometry.lengths(self.q)[i])
         k = float(self.brakes["cable_ea"]) / ln
         c = 2.0 * float(self.brakes["damping_ratio"]) * math.sqrt(k * self.body.mass / self.n)
         tau = min(max(float(self.tau[i]), 0.0), self.hold_tension)
-        self.locks[i] = (k, c, ln - tau / k, self.hold_tension)
+        v0 = -float(self.rp) * float(self.omega[i])            # payout speed, ldot = -r_p omega
+        rise = float(self.brakes["rise"])
+        self.locks[i] = (k, c, ln - tau / k, self.hold_tension, v0 if rise > 0 else 0.0, float(self.t), rise)
         self.any_locked = True
 
     def unlock(self, i: int) -> None:
         self.locks[i] = None
         self.any_locked = any(lk is not None for lk in self.locks)
 
-    def slip(self, q=None) -> None:
+    def slip(self, q=None, t=None) -> None:
         """A brake loaded beyond its holding torque slips: the rest length follows so that the spring's tension
         is the holding tension."""
         lengths = self.geometry.lengths(np.asarray(self.q if q is None else q, float))
+        t = self.t if t is None else t
         for i, lk in enumerate(self.locks):
             if lk is not None:
-                k, c, lr, th = lk
-                if k * (lengths[i] - lr) > th:
-                    self.locks[i] = (k, c, float(lengths[i]) - th / k, th)
+                k, th = lk[0], lk[3]
+                sh = _rest_shift(lk, t)[0]
+                if k * (lengths[i] - lk[2] - sh) > th:
+                    self.locks[i] = (k, lk[1], float(lengths[i]) - th / k - sh, th, lk[4], lk[5], lk[6])
 
     def cable_state(self, q, qd, tau_m):
         J, tau, omega, raw = super().cable_state(q, qd, tau_m)
@@ -416,11 +444,19 @@ class BrakedPlant(Plant):
             return J, tau, omega, raw
         lengths = self.geometry.lengths(q)
         raw = raw.copy()
+        t = self._t_eval
         for i, lk in enumerate(self.locks):
             if lk is not None:
-                k, c, lr, th = lk
-                raw[i] = min(k * (lengths[i] - lr) - c * self.rp * omega[i], th)
+                raw[i] = locked_tension(lk, float(lengths[i]), -float(self.rp) * float(omega[i]), t)
         return J, np.maximum(raw, 0.0), omega, raw
+
+    def _deriv(self, t, q, qd, tau_m):
+        self._t_eval = t
+        return super()._deriv(t, q, qd, tau_m)
+
+    def measure(self):
+        self._t_eval = self.t
+        return super().measure()
 
     def advance(self, tau_m, duration: float):
         if not self.any_locked:
@@ -813,6 +849,7 @@ class SimRobot:
             t = self.t
             while True:
                 # a brake that engages inside the step splits it there
+                p.t = t
                 nb = self._update_brakes(t)
                 tau_m = self.applied_torque()
                 seg = nb if nb is not None and t + EPS < nb < t_end - EPS else t_end
@@ -1013,6 +1050,8 @@ class SimRobot:
         cmd = req.get("cmd")
         on = bool(req.get("on", True))
         if cmd == "status":
+            if self._trace is not None:
+                self._trace.flush()           # the fail-safe log is complete up to now for whoever reads it
             return {"ok": True, "status": self.status()}
         if cmd == "silence_loadcells":
             self.silent_loadcells = on
@@ -1033,6 +1072,8 @@ class SimRobot:
             self.stop_flag = True
         elif cmd == "free_run":
             res = self.free_run(req.get("duration", self.free_run_after_disconnect or 2.0))
+            if self._trace is not None:
+                self._trace.flush()
             log.info("control: %s", req)
             return {"ok": True, **res}
         elif cmd == "trace":
@@ -1199,6 +1240,7 @@ class SimRobot:
                 out = d.sync_frames() if isinstance(d, SimCia402Device) else []
                 frames += len(out) + len(d.tick(self.t))
         self._log_drive_states()
+        self._event(t0, -1, free_run=float(duration))
         self.free_runs += 1
         self.counters["free_run_rounds"] += n
         self.counters["free_run_frames"] += frames
@@ -1232,7 +1274,7 @@ class SimRobot:
                 r, _, _ = select.select(fds, [], [], 0.05)
             except InterruptedError:
                 continue
-            if r:
+            if any(obj is not self._ctl for obj in r):      # control commands do not count: a frame does
                 idle_since = None
             elif self.started and self.free_run_after_disconnect > 0 and not self._gone_handled:
                 now = time.monotonic()

@@ -26,7 +26,29 @@ def register(sub):
     p.add_argument("--telemetry-port", type=_port, default=None,
                    help="publish telemetry on tcp/127.0.0.1:PORT (default: the rig's [telemetry])")
     p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--connect-sim", default=None, metavar="SOCKET",
+                   help="use the simulated rig already serving at SOCKET (cdpr-rt sim-rig) instead of starting one: "
+                        "it outlives this process")
+    p.add_argument("--vision-port", type=_port, default=None,
+                   help="the controller's UDP vision port (default: [vision] port, 0 = any free one); with "
+                        "--connect-sim --lockstep the one given to cdpr-rt sim-rig")
+    p.add_argument("--inject-freeze", action="store_true",
+                   help="TEST AID (bench/failsafe.py): SIGUSR2 then blocks the loop inside its cycle for good, as "
+                        "a hung controller; never on a rig")
     p.set_defaults(func=_run)
+
+    r = sub.add_parser("sim-rig", help="the simulated rig (virtual CAN hub + simulated robot) alone, in the "
+                                       "foreground, for a controller started apart (run --connect-sim)")
+    r.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (default config/sim_planar4.toml)")
+    r.add_argument("--socket", required=True, help="hub socket path (the robot's control channel: SOCKET.simctl)")
+    r.add_argument("--lockstep", action="store_true", help="lockstep (default real time)")
+    r.add_argument("--vision-port", type=_port, default=None,
+                   help="lockstep: the controller's UDP vision port (run --vision-port); real time: given by the "
+                        "controller when it starts the robot")
+    r.add_argument("--ideal", action="store_true", help="simulated sensors without noise, latency or offsets")
+    r.add_argument("--trace", default=None, metavar="FILE",
+                   help="the simulated robot's fail-safe log (drive states, brakes, pose, true tensions)")
+    r.set_defaults(func=_sim_rig)
 
     s = sub.add_parser("sim-robot", help="the simulated robot on the virtual CAN bus (normally started by run)")
     try:
@@ -50,6 +72,11 @@ def _port(v: str) -> int:
 def _run(args) -> int:
     from cdpr_rt.runtime.runner import run_main
     return run_main(args)
+
+
+def _sim_rig(args) -> int:
+    from cdpr_rt.runtime.runner import sim_rig_main
+    return sim_rig_main(args)
 
 
 def _sim_robot(args) -> int:

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -50,7 +51,7 @@ class SimRig:
     STANDIN_SCHED = "fifo"
 
     def __init__(self, rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None,
-                 standin_sched: str | None = None, robot_in_hub: bool | None = None):
+                 standin_sched: str | None = None, robot_in_hub: bool | None = None, socket=None, trace=None):
         if standin_sched is not None and standin_sched not in ("mixed", "nice", "fifo", "none"):
             raise ValueError(f"standin_sched must be mixed, nice, fifo or none, not {standin_sched!r}")
         self.standin_sched = standin_sched or self.STANDIN_SCHED
@@ -69,8 +70,9 @@ class SimRig:
         self.ideal = ideal
         self.dir = Path(workdir or tempfile.mkdtemp(prefix="cdpr-rt-"))
         self.dir.mkdir(parents=True, exist_ok=True)    # the hub's socket and the robot's status file go here
-        self.socket = str(self.dir / "hub.sock")
+        self.socket = str(self.dir / "hub.sock") if socket is None else os.fspath(socket)
         self.status_file = str(self.dir / "sim_robot.json")
+        self.trace = None if trace is None else os.fspath(trace)
         self.hub = None
         self.robot = None
 
@@ -146,6 +148,8 @@ class SimRig:
                "--mode", "lockstep" if self.lockstep else "realtime", "--status-file", self.status_file, *args]
         if self.ideal:
             cmd.append("--ideal")
+        if self.trace:
+            cmd += ["--trace", self.trace]
         return cmd
 
     def start_robot(self, vision_port: int, extra=()):
@@ -271,7 +275,13 @@ def run_main(args) -> int:
     if args.duration is not None and not (0 < args.duration <= 24 * 3600):
         print("cdpr-rt run: --duration must be in (0, 86400] seconds", file=sys.stderr)
         return 2
-    sim = uses_sim_bus(rig) if args.sim is None else args.sim
+    connect = getattr(args, "connect_sim", None)
+    sim = (uses_sim_bus(rig) if args.sim is None else args.sim) and not connect
+    vision_port = getattr(args, "vision_port", None)
+    if connect and args.lockstep and vision_port is None:
+        print("cdpr-rt run: --connect-sim with --lockstep needs --vision-port (the one given to cdpr-rt sim-rig)",
+              file=sys.stderr)
+        return 2
     simrig = None
     tele = None
     rt = None
@@ -306,8 +316,12 @@ def run_main(args) -> int:
             simrig = SimRig(args.rig, rig, lockstep=lockstep, ideal=args.ideal).start_hub()
             overrides = simrig.bus_overrides()
             _log(f"virtual CAN hub up ({simrig.socket}), {len(rig.raw['can']['buses'])} buses")
-        rt = Runtime(rig, lockstep=lockstep, bus_overrides=overrides,
+        elif connect:
+            overrides = {"*": {"socket_path": os.fspath(connect)}}
+            _log(f"using the simulated rig at {connect} (cdpr-rt sim-rig)")
+        rt = Runtime(rig, lockstep=lockstep, bus_overrides=overrides, vision_port=vision_port,
                      status=None if args.quiet else status_line)
+        _install_stop_signals(rt, getattr(args, "inject_freeze", False))
         try:
             rt.configure()
         except (ConfigError, RigError, ValueError) as exc:
@@ -318,6 +332,8 @@ def run_main(args) -> int:
             simrig.wait_ready()
             simrig.pin_controller()
             _log(f"simulated robot up (children: {' '.join(str(p) for p in simrig.pids())})")
+        elif connect and not lockstep:
+            _start_connected_robot(connect, rt.vision_port)
         if args.telemetry_port is not None or rig.raw.get("telemetry"):
             # the publisher process on the stand-in core(s), off the loop's core
             tele = _start_telemetry(rig, rt, args, cpus=SimRig.cpu_plan()[1] if sim else None)
@@ -373,6 +389,85 @@ def run_main(args) -> int:
                 "faults")
         print(json.dumps({k: result.get(k) for k in keys}, default=_json_default))
     return 0 if not result["faults"] else 3
+
+
+def _install_stop_signals(rt, inject_freeze: bool = False) -> None:
+    """SIGTERM: a graceful stop (hold, ramp down, disable), as Ctrl-C. With ``inject_freeze`` (the test aid of
+    ``cdpr-rt run --inject-freeze``, used by bench/failsafe.py): SIGUSR2 blocks the loop inside its cycle for
+    good, as a controller hung in a cycle would (its process alive, its sockets open, no frame sent again)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    signal.signal(signal.SIGTERM, lambda signum, frame: rt.request_stop("SIGTERM"))
+    if inject_freeze:
+        def _freeze(signum, frame):
+            _log("--inject-freeze: SIGUSR2, the loop is blocked inside its cycle from now on")
+            while True:
+                time.sleep(3600)
+        signal.signal(signal.SIGUSR2, _freeze)
+
+
+def _start_connected_robot(socket_path, vision_port: int) -> None:
+    """Real time on a `cdpr-rt sim-rig`: the robot inside its hub starts now, sending poses to our port."""
+    from cdpr_rt.runtime.loop import RigError
+    from sim_bus.control import HubControl, HubError
+    with HubControl(socket_path, timeout=10.0) as hc:
+        try:
+            st = hc.request("robot_status")
+        except HubError as exc:
+            raise RigError(f"the simulated rig at {socket_path} has no robot inside its hub: {exc}") from None
+        if not st.get("started"):
+            hc.request("robot_start", vision_port=int(vision_port))
+    _log("simulated robot started")
+
+
+def sim_rig_main(args) -> int:
+    """`cdpr-rt sim-rig`: the simulated rig (hub + simulated robot) alone, in the foreground, until SIGTERM/SIGINT,
+    for a controller started apart (`cdpr-rt run --connect-sim SOCKET`) that may die without taking it along.
+    Real time: one process, the robot inside the hub, started by the controller (robot_start). Lockstep: the robot
+    in its own process, sending poses to --vision-port; after its controller has left it free-runs ([sim_robot]
+    free_run)."""
+    try:
+        rig = load_rig(args.rig)
+    except ConfigError as exc:
+        print(f"cdpr-rt sim-rig: {exc}", file=sys.stderr)
+        return 2
+    if not uses_sim_bus(rig):
+        print(f"cdpr-rt sim-rig: {args.rig}: every [can.buses] table must use interface = \"sim_bus\"",
+              file=sys.stderr)
+        return 2
+    if args.lockstep and args.vision_port is None:
+        print("cdpr-rt sim-rig: --lockstep needs --vision-port (the controller's, cdpr-rt run --vision-port)",
+              file=sys.stderr)
+        return 2
+    sock = os.path.abspath(args.socket)
+    stop = {"flag": False}
+
+    def _term(signum, frame):
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, _term)
+    signal.signal(signal.SIGINT, _term)
+    sim = SimRig(args.rig, rig, lockstep=bool(args.lockstep), ideal=args.ideal, workdir=os.path.dirname(sock),
+                 socket=sock, trace=args.trace)
+    try:
+        sim.start_hub()
+        if args.lockstep:
+            sim.start_robot(int(args.vision_port))
+            sim.wait_ready()
+        _log(f"simulated rig {rig.name} serving at {sock} ({'lockstep' if args.lockstep else 'real time'}; "
+             f"children: {' '.join(str(p) for p in sim.pids())}); status {sim.status_file}")
+        while not stop["flag"]:
+            dead = [p for p in (sim.hub, sim.robot) if p is not None and p.poll() is not None]
+            if dead:
+                _log(f"a stand-in process exited (pid {dead[0].pid}, code {dead[0].returncode})")
+                return 1
+            time.sleep(0.1)
+    except (RuntimeError, OSError, ValueError) as exc:
+        print(f"cdpr-rt sim-rig: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        sim.stop()
+    return 0
 
 
 def _json_default(o):
