@@ -46,6 +46,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import time
 from typing import Mapping, Sequence
 
 import can
@@ -292,7 +293,7 @@ class ODriveDrives(DriveGroup):
                       CONTROLLER_MODE.pack(CONTROL_MODE_TORQUE, INPUT_MODE_PASSTHROUGH))
         self.last_rx[:] = -math.inf
         self.last_heartbeat[:] = -math.inf
-        self._identify(buses, min(timeout, 0.5))
+        self._identify(buses, timeout)
         self._wait_for(buses, timeout, "encoder estimates (0x09) and heartbeat (0x01)",
                        lambda: np.isfinite(self.last_rx) & np.isfinite(self.last_heartbeat))
         self.check_watchdog(buses, timeout)
@@ -305,12 +306,20 @@ class ODriveDrives(DriveGroup):
             self._fw05 = [fw == "0.5"] * self.n
             return
         self.firmware = [None] * self.n
-        for a in self.axes:
-            self._send(buses[a.bus], can.Message(arbitration_id=can_id(a.node, CMD_GET_VERSION),
-                                                 is_extended_id=False, is_remote_frame=True, dlc=8))
+        last = [-math.inf]
+
+        def ask():                                   # again every 0.1 s: a request can be lost on a busy bus
+            now = time.monotonic()
+            if now - last[0] < 0.1:
+                return
+            last[0] = now
+            for a in self.axes:
+                if self.firmware[a.index] is None:
+                    self._send(buses[a.bus], can.Message(arbitration_id=can_id(a.node, CMD_GET_VERSION),
+                                                         is_extended_id=False, is_remote_frame=True, dlc=8))
         try:
             self._wait_for(buses, timeout, "Get_Version (0x00)",
-                           lambda: np.array([f is not None for f in self.firmware]))
+                           lambda: np.array([f is not None for f in self.firmware]), poke=ask)
         except DriveError:
             pass
         for i, f in enumerate(self.firmware):
@@ -355,7 +364,7 @@ class ODriveDrives(DriveGroup):
             wt = struct.unpack("<f", d[ep[1]])[0]
             if not on:
                 bad.append(f"axis {a.index} (node {a.node}): watchdog off")
-            elif not (math.isfinite(wt) and 2 * period < wt <= lim + 1e-9):
+            elif not (math.isfinite(wt) and 2 * period < wt <= lim * (1 + 1e-6)):    # float32 on the wire
                 bad.append(f"axis {a.index} (node {a.node}): watchdog_timeout {wt:g} s, needs > {2 * period:g} s "
                            f"(2 control periods) and <= {lim:g} s ([safety] drive_watchdog_timeout)")
         if bad:

@@ -1595,6 +1595,53 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
 
 
 # =============================================================================================================
+# the fail-safe log, read back (bench/failsafe.py, tests/test_failsafe_lockstep.py)
+# =============================================================================================================
+
+ENABLED_STATES = ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL")
+
+
+def read_trace(path):
+    """(events, samples) of a simulated robot's fail-safe log (SimRobot.open_trace); a line cut short by a kill
+    is skipped."""
+    events, samples = [], []
+    with open(path) as f:
+        for line in f:
+            try:
+                d = json.loads(line)
+            except ValueError:          # a line cut by a kill
+                continue
+            (events.append(d["ev"]) if "ev" in d else samples.append(d))
+    return events, samples
+
+
+def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
+    """stop_ms (event -> last drive leaving its enabled state, None if one never did), excursion_mm and
+    min_tension over [t_ev, t_ev + window], the drives' last states."""
+    enabled = ENABLED_STATES
+    state = [None] * n
+    left = [None] * n
+    for e in events:
+        if "state" in e and e["axis"] >= 0:
+            i = e["axis"]
+            state[i] = e["state"]
+            if e["state"] in enabled:
+                left[i] = None
+            elif left[i] is None and e["t"] >= t_ev - 1e-9:
+                left[i] = e["t"]
+    win = [s for s in samples if t_ev - 1e-9 <= s["t"] <= t_ev + window + 1e-9]
+    if not win:
+        return {"stop_ms": None, "excursion_mm": None, "min_tension": None, "drives_after": state, "samples": 0}
+    q0 = np.array(win[0]["q"][:2])
+    exc = max(float(np.linalg.norm(np.array(s["q"][:2]) - q0)) for s in win)
+    stop = None if any(s in enabled or s is None for s in state) or any(x is None for x in left) else \
+        round((max(left) - t_ev) * 1000.0, 1)
+    return {"stop_ms": stop, "excursion_mm": round(exc * 1000.0, 3),
+            "min_tension": round(min(min(s["tension"]) for s in win), 3), "drives_after": state,
+            "samples": len(win), "t_end": win[-1]["t"]}
+
+
+# =============================================================================================================
 # control-channel client
 # =============================================================================================================
 

@@ -4,13 +4,10 @@ and "Free run")."""
 from __future__ import annotations
 
 import copy
-import json
-import math
 import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -18,7 +15,8 @@ import numpy as np
 import pytest
 
 from cdpr_rt.config import load_rig, parse_rig
-from sim_bus.sim_robot import BrakedPlant, SimRobot, SimRobotControl, _PlanarStepper, brake_options
+from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, _PlanarStepper, brake_options, failsafe_figures,
+                               read_trace)
 
 ROOT = Path(__file__).resolve().parent.parent
 RIG = ROOT / "config" / "sim_planar4.toml"
@@ -287,45 +285,6 @@ def test_children_end_when_run_is_killed():
 # the controller killed or frozen in lockstep: the drives must stop it, the brakes hold the robot
 # =============================================================================================================
 
-def read_trace(path):
-    """(events, samples) of a simulated robot's fail-safe log (SimRobot.open_trace)."""
-    events, samples = [], []
-    with open(path) as f:
-        for line in f:
-            try:
-                d = json.loads(line)
-            except ValueError:          # a line cut by a kill
-                continue
-            (events.append(d["ev"]) if "ev" in d else samples.append(d))
-    return events, samples
-
-
-def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
-    """stop_ms (event -> last drive leaving its enabled state, None if one never did), excursion_mm and
-    min_tension over [t_ev, t_ev + window], the drives' last states."""
-    enabled = ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL")
-    state = [None] * n
-    left = [None] * n
-    for e in events:
-        if "state" in e and e["axis"] >= 0:
-            i = e["axis"]
-            state[i] = e["state"]
-            if e["state"] in enabled:
-                left[i] = None
-            elif left[i] is None and e["t"] >= t_ev - 1e-9:
-                left[i] = e["t"]
-    win = [s for s in samples if t_ev - 1e-9 <= s["t"] <= t_ev + window + 1e-9]
-    if not win:
-        return {"stop_ms": None, "excursion_mm": None, "min_tension": None, "drives_after": state, "samples": 0}
-    q0 = np.array(win[0]["q"][:2])
-    exc = max(float(np.linalg.norm(np.array(s["q"][:2]) - q0)) for s in win)
-    stop = None if any(s in enabled or s is None for s in state) or any(x is None for x in left) else \
-        round((max(left) - t_ev) * 1000.0, 1)
-    return {"stop_ms": stop, "excursion_mm": round(exc * 1000.0, 3),
-            "min_tension": round(min(min(s["tension"]) for s in win), 3), "drives_after": state,
-            "samples": len(win), "t_end": win[-1]["t"]}
-
-
 class LockstepRig:
     """`cdpr-rt sim-rig --lockstep` and `cdpr-rt run --lockstep --connect-sim` on it, as subprocesses."""
 
@@ -428,9 +387,12 @@ def _kill_case(rig_path, tmp):
         r.wait_sim_time(T_EVENT)
         r.ctl_proc.kill()
         r.ctl_proc.wait(20)
-        t_ev = r.ctl.status()["t"]
-        # the robot notices the controller's hub clients are gone and free-runs [sim_robot] free_run = 5 s
+        # the robot notices the controller's hub clients are gone and free-runs [sim_robot] free_run = 5 s from
+        # where its time stood (the event)
         r._wait(lambda: r.ctl.status()["free_runs"] >= 1, 120, "free run after the controller's death")
+        st = r.ctl.status()
+        t_ev = [e for e in st["events"] if "free_run" in e][0]["t"]
+        assert T_EVENT <= t_ev < T_EVENT + 0.1 and st["t"] == pytest.approx(t_ev + 5.0, abs=1e-6)
         return _check_held(r, t_ev, "controller killed")
     finally:
         r.close()
@@ -452,12 +414,12 @@ def _freeze_case(rig_path, tmp):
 
 def test_odrive_controller_killed_watchdog_stops_brakes_hold(tmp_path):
     fig = _kill_case(ODRIVE_RIG, tmp_path)
-    assert fig["stop_ms"] is not None and 50.0 <= fig["stop_ms"] <= 60.0    # the axes' 50 ms watchdog
+    assert fig["stop_ms"] is not None and 100.0 <= fig["stop_ms"] <= 110.0   # the axes' 100 ms watchdog
 
 
 def test_odrive_controller_frozen_watchdog_stops_brakes_hold(tmp_path):
     fig = _freeze_case(ODRIVE_RIG, tmp_path)
-    assert fig["stop_ms"] is not None and 50.0 <= fig["stop_ms"] <= 60.0
+    assert fig["stop_ms"] is not None and 100.0 <= fig["stop_ms"] <= 110.0
 
 
 @NEEDS_CIA402_HB

@@ -2,14 +2,12 @@
 over RxSdo/TxSdo and the emulated axis' reaction (drivers/odrive.py, sim_bus/devices.py ODriveAxisDevice)."""
 from __future__ import annotations
 
-import copy
 import struct
 import threading
 import time
 import uuid
 
 import can
-import numpy as np
 import pytest
 
 from drivers.drive import DriveError
