@@ -351,6 +351,7 @@ def test_lockstep_fault_hooks(rig, hub):
 def test_lockstep_odrive(rig, hub):
     raw = copy.deepcopy(rig.raw)
     raw["can"]["drives"]["protocol"] = "odrive"
+    raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
     from cdpr_rt.config import parse_rig
     orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
@@ -643,6 +644,7 @@ def test_odrive_robot_inside_a_hub_thread(rig, tmp_path):
     enable, torques and load cells through the real drivers, then a stop command ends the loop."""
     raw = copy.deepcopy(rig.raw)
     raw["can"]["drives"]["protocol"] = "odrive"
+    raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
     from cdpr_rt.config import parse_rig
     from sim_bus.sim_robot import run_hosted
