@@ -11,7 +11,8 @@ circle (after "pretension reached ... running") the event:
 - kill: SIGKILL of the controller; stop: SIGSTOP (SIGKILL + SIGCONT at the end); freeze: the loop blocked
   inside its cycle (`cdpr-rt run --inject-freeze`, then SIGUSR2);
 - graceful: SIGTERM (the controller's stop: hold, ramp down, disable); fault: the load cells go silent (the
-  simulated robot's control channel), the supervisor's sensor timeout and safe action.
+  simulated robot's control channel), the supervisor's sensor timeout and safe action (--lockstep: the vision
+  feed stops instead, since a lockstep loop takes silent load cells for a robot gone and waits for them).
 
 Figures, from the simulated robot's log (sim_bus.sim_robot.failsafe_figures): stop_ms from the event to the last
 drive leaving OPERATION ENABLED / CLOSED_LOOP_CONTROL (null: some drive never did), excursion_mm how far the
@@ -142,6 +143,10 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
             os.kill(ctl.pid, signal.SIGUSR2)
         elif case == "graceful":
             ctl.terminate()
+        elif case == "fault" and lockstep:
+            # lockstep: silent load cells are a robot gone (the loop waits 30 s of wall time for them, then
+            # stops at once); a stopped vision feed trips the supervisor after [safety] vision_timeout of sim time
+            robot.stop_vision(True)
         elif case == "fault":
             robot.silence_loadcells(True)
         if lockstep and case in ("stop", "freeze"):

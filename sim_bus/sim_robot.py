@@ -630,7 +630,10 @@ class SimRobot:
         self.events: deque = deque(maxlen=2000)
         self.trace_path = None if trace is None else os.fspath(trace)
         self._trace = None
-        self.trace_dt = float(sr.get("trace_dt", 0.002))
+        tdt = sr.get("trace_dt", 0.002)
+        if isinstance(tdt, bool) or not isinstance(tdt, (int, float)) or not 0 < tdt <= 1:
+            raise ValueError(f"{rig.source}: [sim_robot].trace_dt must be in (0, 1] s, got {tdt!r}")
+        self.trace_dt = float(tdt)
         self._trace_next = 0.0
         fr = sr.get("free_run", 5.0)
         if isinstance(fr, bool) or not isinstance(fr, (int, float)) or not 0 <= fr <= 3600:
