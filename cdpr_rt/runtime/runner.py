@@ -392,12 +392,20 @@ def run_main(args) -> int:
 
 
 def _install_stop_signals(rt, inject_freeze: bool = False) -> None:
-    """SIGTERM: a graceful stop (hold, ramp down, disable), as Ctrl-C. With ``inject_freeze`` (the test aid of
+    """SIGTERM: a graceful stop (hold, ramp down, disable); a second one: out at once, as Ctrl-C. With ``inject_freeze`` (the test aid of
     ``cdpr-rt run --inject-freeze``, used by bench/failsafe.py): SIGUSR2 blocks the loop inside its cycle for
     good, as a controller hung in a cycle would (its process alive, its sockets open, no frame sent again)."""
     if threading.current_thread() is not threading.main_thread():
         return
-    signal.signal(signal.SIGTERM, lambda signum, frame: rt.request_stop("SIGTERM"))
+    seen = []
+
+    def _term(signum, frame):
+        if seen:                         # a second SIGTERM: stop now (the children are stopped on the way out)
+            raise KeyboardInterrupt
+        seen.append(signum)
+        rt.request_stop("SIGTERM")
+
+    signal.signal(signal.SIGTERM, _term)
     if inject_freeze:
         def _freeze(signum, frame):
             _log("--inject-freeze: SIGUSR2, the loop is blocked inside its cycle from now on")
