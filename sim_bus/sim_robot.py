@@ -1285,10 +1285,15 @@ class SimRobot:
                 if now - idle_since >= 0.25 and now >= next_probe:
                     next_probe = now + 0.25
                     if self.controller_gone():
+                        # drives still enabled: their own timeouts must get the time to fire; all disabled (a
+                        # controller that stopped properly): only the brakes' time to lock
+                        dur = self.free_run_after_disconnect
+                        if all(brake_wanted(d) for d in self.drives):
+                            dur = min(dur, self.brakes["delay"] + self.brakes["rise"] + 10 * self.T)
                         log.warning("the controller has left the drive buses at t=%.4f s: free run of %.3f s",
-                                    self.t, self.free_run_after_disconnect)
+                                    self.t, dur)
                         self._gone_handled = True
-                        self.free_run(self.free_run_after_disconnect)
+                        self.free_run(dur)
                         for b in synced:
                             synced[b] = False
             for obj in r:
