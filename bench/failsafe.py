@@ -217,6 +217,11 @@ def main(argv=None) -> int:
         _log(f"{c}: stop {fig['stop_ms']} ms, excursion {fig['excursion_mm']} mm, min tension "
              f"{fig['min_tension']} N, drives {fig['drives_after']} ({fig['dir']})")
         out[c] = {k: fig[k] for k in ("stop_ms", "excursion_mm", "min_tension", "drives_after")}
+        if fig["enabled_at_event"] < len(fig["drives_after"]):
+            # the controller had stopped (a sensor timeout on a loaded machine) before the event: no figure
+            out[c]["invalid"] = f"only {fig['enabled_at_event']} drives enabled at the event"
+            _log(f"{c}: INVALID, the drives were not all enabled at the event (controller: "
+                 f"{fig['controller_tail']})")
     if a.json:
         print(json.dumps({"protocol": a.protocol, "mode": "lockstep" if a.lockstep else "realtime", "cases": out}))
     return 0

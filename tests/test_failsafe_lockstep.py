@@ -371,6 +371,7 @@ def _check_held(r, t_ev, case):
     st = r.ctl.status()
     events, samples = read_trace(r.trace)
     fig = failsafe_figures(events, samples, t_ev)
+    assert fig["enabled_at_event"] == 4, f"{case}: the controller had stopped before the event: {fig}"
     assert fig["samples"] > 900, f"{case}: the fail-safe log covers too little after the event: {fig}"
     assert fig["t_end"] >= t_ev + 2.0 - 0.003, fig
     assert all(s not in ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL") for s in st["drive_states"]), \
