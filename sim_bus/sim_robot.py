@@ -33,6 +33,8 @@ import can
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
+from cdpr_rt.runtime.lifeline import die_with_parent
+from cdpr_rt.sim.plant import Plant
 from drivers.vision import encode_pose
 from sim_bus.control import HubControl
 from sim_bus.devices import _FMT, Cia402Device, LoadCellAmp, ODriveAxisDevice, _msg
@@ -180,6 +182,7 @@ class _PlanarStepper:
     def __init__(self, plant):
         g = plant.geometry
         self.n = len(g.A)
+        self.locks = self._no_locks = [None] * self.n
         fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
         fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
         self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1]), fv[i], fc[i])
@@ -201,17 +204,23 @@ class _PlanarStepper:
         fx = fy = mz = 0.0
         rp, fk = self.rp, self.fk
         tanh, sqrt = math.tanh, math.sqrt
+        locks = self.locks
         i = 0
         for ax, ay, bx0, by0, fv, fc in self.pts:
             bx = bx0 * c - by0 * s_
             by = bx0 * s_ + by0 * c
             sx = bx + x - ax
             sy = by + y - ay
-            inv = 1.0 / sqrt(sx * sx + sy * sy)
+            ln = sqrt(sx * sx + sy * sy)
+            inv = 1.0 / ln
             ux, uy = sx * inv, sy * inv
             j2 = by * ux - bx * uy
             omega = (-ux * vx - uy * vy + j2 * vphi) / rp          # -ldot / rp, ldot = -J^T qd
-            tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
+            lk = locks[i]
+            if lk is None:
+                tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
+            else:                                                  # braked winch: the cable's own stretch
+                tau = locked_tension(lk, ln, -rp * omega, t)
             i += 1
             if tau > 0.0:
                 fx -= ux * tau
@@ -224,6 +233,8 @@ class _PlanarStepper:
                 (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * tanh(vphi / eps)) * im[2])
 
     def advance(self, plant, tau_m, duration: float) -> None:
+        locks = self.locks = getattr(plant, "locks", self._no_locks)
+        braked = any(lk is not None for lk in locks)
         tm = [float(v) for v in tau_m]
         plant.tau_m = np.array(tm)
         steps = max(1, int(round(duration / plant.dt)))
@@ -248,6 +259,8 @@ class _PlanarStepper:
             vy += h6 * (a1y + 2 * a2y + 2 * a3y + a4y)
             vp += h6 * (a1p + 2 * a2p + 2 * a3p + a4p)
             t += h
+            if braked:
+                plant.slip((x, y, p), t)
         plant.q, plant.qd, plant.t = np.array((x, y, p)), np.array((vx, vy, vp)), t
         self.measure(plant, tm)
 
@@ -257,6 +270,7 @@ class _PlanarStepper:
         vx, vy, vp = plant.qd.tolist()
         c, s_ = math.cos(p), math.sin(p)
         rp, fk = self.rp, self.fk
+        locks = getattr(plant, "locks", self._no_locks)
         tau_out, om_out, lengths = [], [], []
         slack = 0
         for i, (ax, ay, bx0, by0, fv, fc) in enumerate(self.pts):
@@ -269,7 +283,11 @@ class _PlanarStepper:
             inv = 1.0 / ln
             ux, uy = sx * inv, sy * inv
             omega = (-ux * vx - uy * vy + (by * ux - bx * uy) * vp) / rp
-            tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
+            lk = locks[i]
+            if lk is None:
+                tau = (tm[i] - (fv * omega + fc * math.tanh(fk * omega))) / rp
+            else:
+                tau = locked_tension(lk, ln, -rp * omega, plant.t)
             if tau < 0.0:
                 slack += 1
                 tau = 0.0
@@ -405,6 +423,161 @@ class _FaultInjection:
 
 
 # =============================================================================================================
+# holding brakes
+# =============================================================================================================
+
+def brake_options(rig) -> dict:
+    """The winches' holding brakes: ``[actuator] brake`` (bool), ``brake_delay`` (s, engage delay),
+    ``brake_torque`` (N m at the pulley shaft, the holding torque), ``brake_hold`` (the drive keeps its last torque
+    until its brake has engaged), each overridden by the same key in ``[plant]``
+    (the simulated robot's truth); ``[plant] cable_ea`` (N, the cable's axial stiffness E*A) and
+    ``cable_damping_ratio`` give the locked cable's spring-damper."""
+    from cdpr_rt.config import Section
+    act = Section(rig.raw.get("actuator", {}) or {}, "actuator", rig.source)
+    pl = Section(rig.raw.get("plant", {}) or {}, "plant", rig.source)
+    enabled = act.boolean("brake", False)
+    delay = act.number("brake_delay", 0.02, min=0.0, max=1.0)
+    torque = act.number("brake_torque", 2.0 * float(rig.actuator["max_torque"]), positive=True)
+    return {
+        "enabled": pl.boolean("brake", enabled),
+        "delay": pl.number("brake_delay", delay, min=0.0, max=1.0),
+        "torque": pl.number("brake_torque", torque, positive=True),
+        "cable_ea": pl.number("cable_ea", 2.0e5, positive=True),
+        "damping_ratio": pl.number("cable_damping_ratio", 0.1, min=0.0, max=2.0),
+        "hold": pl.boolean("brake_hold", act.boolean("brake_hold", True)),
+        "rise": pl.number("brake_rise", act.number("brake_rise", 0.02, min=0.0, max=1.0), min=0.0, max=1.0),
+    }
+
+
+def brake_wanted(dev) -> bool:
+    """True when the winch's brake is commanded on: ``dev.brake_engaged`` where the device says it, else
+    (CiA 402) any state but OPERATION ENABLED, (ODrive) any axis state but CLOSED_LOOP_CONTROL."""
+    b = getattr(dev, "brake_engaged", None)
+    if b is not None:
+        return bool(b)
+    st = getattr(dev, "state", None)
+    if isinstance(st, str):
+        return st != "OPERATION ENABLED"
+    return getattr(dev, "axis_state", 1) != 8
+
+
+def drive_state_name(dev) -> str:
+    """The drive's state as the fail-safe log records it (CiA 402 state, or the ODrive axis state name)."""
+    st = getattr(dev, "state", None)
+    if isinstance(st, str):
+        return st
+    from drivers.odrive import AXIS_STATES
+    name = AXIS_STATES.get(int(getattr(dev, "axis_state", 0)), f"STATE {getattr(dev, 'axis_state', '?')}")
+    err = getattr(dev, "axis_error", 0)
+    return f"{name} axis_error=0x{err:08X}" if err else name
+
+
+def _rest_shift(lk, t: float) -> tuple[float, float]:
+    """(rest-length shift, its rate) of a locked cable at time t: the pulley, paying out at ``v0`` when its brake
+    engaged at ``t0``, decelerates linearly to standstill over the brake's rise time."""
+    v0, t0, rise = lk[4], lk[5], lk[6]
+    if v0 == 0.0:
+        return 0.0, 0.0
+    s = t - t0
+    if s <= 0.0:
+        return 0.0, v0
+    if s >= rise:
+        return 0.5 * v0 * rise, 0.0
+    return v0 * (s - 0.5 * s * s / rise), v0 * (1.0 - s / rise)
+
+
+def locked_tension(lk, ln: float, ldot: float, t: float) -> float:
+    """Tension of a braked cable (may be negative: slack, clamped by the caller) of length ln, payout speed
+    ldot, at time t; lk = (k, c, l_rest0, hold, v0, t0, rise) (BrakedPlant.lock)."""
+    sh, rate = _rest_shift(lk, t)
+    tau = lk[0] * (ln - lk[2] - sh) + lk[1] * (ldot - rate)
+    return lk[3] if tau > lk[3] else tau
+
+
+class BrakedPlant(Plant):
+    """:class:`~cdpr_rt.sim.plant.Plant` whose winches can be locked by their holding brakes.
+
+    A free winch follows eq. 13 (tension from the motor torque through the gearbox). A locked one does not turn:
+    the cable from its pulley to the end-effector is then an elastic member of rest length ``l_r``, tension
+    ``k (l - l_r) + c ldot`` (``k = EA / l`` at locking, ``c = 2 zeta sqrt(k m / n)``), zero when slack and at most
+    the holding tension ``brake_torque / r_p``: beyond it the brake slips and the cable pays out (``l_r`` follows,
+    :meth:`slip`, once per integration step). Locking keeps the tension continuous: ``l_r = l - tau / k`` with
+    ``tau`` the tension at that instant (the cable's elastic stretch is there already).
+
+    Why a spring-damper and not a hard constraint: it handles any mix of locked and driven cables with the same
+    RK4, and its modes stay far inside RK4's stability region at the plant's steps: the stiffest translation
+    mode is about sqrt(2 k / m) (two cables per direction of the square frame), 224 rad/s with EA = 2e5 N, l ~ 0.8
+    m, m = 8 kg, i.e. omega h = 0.22 at the real-time 1 ms step and 0.06 at lockstep's 0.25 ms (RK4 is stable
+    to |lambda h| ~ 2.8 on the imaginary axis, accurate to a few 1e-4 per period at 0.22); the damping adds
+    2 zeta omega ~ 45 /s. The sag it gives under the robot's weight is m g / (2 k) ~ 0.2 mm."""
+
+    def __init__(self, rig, brakes: dict | None = None, **kw):
+        super().__init__(rig, **kw)
+        self.brakes = brakes or brake_options(rig)
+        self.hold_tension = float(self.brakes["torque"]) / float(self.rp)
+        self.locks: list = [None] * self.n          # per cable None or (k, c, l_rest0, hold, v0, t0, rise)
+        self.any_locked = False
+        self._t_eval = 0.0                          # the time cable_state is evaluated at (RK4 stage, measure)
+
+    def lock(self, i: int) -> None:
+        """Engage winch i's brake at the present state: from now on the pulley decelerates from its present
+        payout speed to standstill over ``brake_rise`` (the brake's torque rising, the pulley slipping meanwhile),
+        then holds."""
+        ln = float(self.geometry.lengths(self.q)[i])
+        k = float(self.brakes["cable_ea"]) / ln
+        c = 2.0 * float(self.brakes["damping_ratio"]) * math.sqrt(k * self.body.mass / self.n)
+        tau = min(max(float(self.tau[i]), 0.0), self.hold_tension)
+        v0 = -float(self.rp) * float(self.omega[i])            # payout speed, ldot = -r_p omega
+        rise = float(self.brakes["rise"])
+        self.locks[i] = (k, c, ln - tau / k, self.hold_tension, v0 if rise > 0 else 0.0, float(self.t), rise)
+        self.any_locked = True
+
+    def unlock(self, i: int) -> None:
+        self.locks[i] = None
+        self.any_locked = any(lk is not None for lk in self.locks)
+
+    def slip(self, q=None, t=None) -> None:
+        """A brake loaded beyond its holding torque slips: the rest length follows so that the spring's tension
+        is the holding tension."""
+        lengths = self.geometry.lengths(np.asarray(self.q if q is None else q, float))
+        t = self.t if t is None else t
+        for i, lk in enumerate(self.locks):
+            if lk is not None:
+                k, th = lk[0], lk[3]
+                sh = _rest_shift(lk, t)[0]
+                if k * (lengths[i] - lk[2] - sh) > th:
+                    self.locks[i] = (k, lk[1], float(lengths[i]) - th / k - sh, th, lk[4], lk[5], lk[6])
+
+    def cable_state(self, q, qd, tau_m):
+        J, tau, omega, raw = super().cable_state(q, qd, tau_m)
+        if not self.any_locked:
+            return J, tau, omega, raw
+        lengths = self.geometry.lengths(q)
+        raw = raw.copy()
+        t = self._t_eval
+        for i, lk in enumerate(self.locks):
+            if lk is not None:
+                raw[i] = locked_tension(lk, float(lengths[i]), -float(self.rp) * float(omega[i]), t)
+        return J, np.maximum(raw, 0.0), omega, raw
+
+    def _deriv(self, t, q, qd, tau_m):
+        self._t_eval = t
+        return super()._deriv(t, q, qd, tau_m)
+
+    def measure(self):
+        self._t_eval = self.t
+        return super().measure()
+
+    def advance(self, tau_m, duration: float):
+        if not self.any_locked:
+            return super().advance(tau_m, duration)
+        steps = max(1, int(round(duration / self.dt)))
+        for _ in range(steps):
+            super().advance(tau_m, duration / steps)
+            self.slip()
+
+
+# =============================================================================================================
 # the simulated robot
 # =============================================================================================================
 
@@ -425,10 +598,9 @@ class SimRobot(_FaultInjection):
 
     def __init__(self, rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                  zenoh_connect=None, ideal: bool | None = None, barrier_timeout: float = 0.05,
-                 fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None):
+                 fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None, trace=None):
         from cdpr_rt.config import load_rig
         from cdpr_rt.model.dynamics import gravity
-        from cdpr_rt.sim.plant import Plant
         from drivers.drive import axis_configs
 
         if not hasattr(rig, "raw"):
@@ -468,8 +640,9 @@ class SimRobot(_FaultInjection):
         self._last_sync_step = -math.inf
         self._epoch = time.time() - time.monotonic()   # frame stamps (wall clock) -> monotonic
 
-        # plant, frozen on the fixture at q0 until released
-        self.plant = Plant(rig)
+        # plant, frozen on the fixture at q0 until released; winches with holding brakes
+        self.brakes = brake_options(rig)
+        self.plant = BrakedPlant(rig, self.brakes)
         # real time may integrate with a longer step than the offline simulation's plant_dt (lockstep keeps
         # plant_dt, so that it matches the offline run): the RK4 step is most of the robot's compute per cycle
         rt_dt = sr.get("realtime_plant_dt")
@@ -503,11 +676,27 @@ class SimRobot(_FaultInjection):
                 self.drives.append(d)
         elif self.protocol == "odrive":
             from drivers.odrive import odrive_options
+            from drivers.odrive import watchdog_policy
             opt = odrive_options(dcfg)
+            fw = str(sr.get("odrive_firmware", "0.6.9"))
+            try:
+                fw_t = tuple(int(v) for v in fw.split("."))
+                if len(fw_t) != 3:
+                    raise ValueError
+            except ValueError:
+                raise ValueError(f"{rig.source}: [sim_robot].odrive_firmware must be 'MAJOR.MINOR.REVISION', "
+                                 f"got {fw!r}") from None
+            wd = sr.get("odrive_watchdog", False)      # as shipped: off
+            wdt = sr.get("odrive_watchdog_timeout", watchdog_policy(self.raw)[1])
+            if not isinstance(wd, bool) or isinstance(wdt, bool) or not isinstance(wdt, (int, float)) or wdt < 0:
+                raise ValueError(f"{rig.source}: [sim_robot].odrive_watchdog must be true/false and "
+                                 f"odrive_watchdog_timeout a duration >= 0 s")
             for a in self.axes:
                 self.drives.append(SimODriveAxis(a.node, gear_ratio=a.gear_ratio, winding_sign=int(signs[a.index]),
                                                  encoder_ms=opt["encoder_ms"], heartbeat_ms=opt["heartbeat_ms"],
-                                                 torque_limit=a.max_torque / a.gear_ratio))
+                                                 torque_limit=a.max_torque / a.gear_ratio, firmware=fw_t,
+                                                 enable_watchdog=wd, watchdog_timeout=float(wdt),
+                                                 endpoints=opt["watchdog_endpoints"]))
         else:
             raise ValueError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {self.protocol!r}")
         self.drive_bus = [a.bus for a in self.axes]
@@ -543,6 +732,26 @@ class SimRobot(_FaultInjection):
         self._vis_next_j = self._vis_j0
         self._vis_pending: deque = deque()
 
+        # brakes and the fail-safe log: per winch the sim time its drive started asking for the brake (None: it
+        # does not), the drives' last logged states, the log (drive state changes, brake engagements), trace
+        self._brake_since: list = [None] * len(self.drives)
+        self._held_torque: list = [0.0] * len(self.drives)
+        self._drive_states: list = [None] * len(self.drives)
+        self.events: deque = deque(maxlen=2000)
+        self.trace_path = None if trace is None else os.fspath(trace)
+        self._trace = None
+        tdt = sr.get("trace_dt", 0.002)
+        if isinstance(tdt, bool) or not isinstance(tdt, (int, float)) or not 0 < tdt <= 1:
+            raise ValueError(f"{rig.source}: [sim_robot].trace_dt must be in (0, 1] s, got {tdt!r}")
+        self.trace_dt = float(tdt)
+        self._trace_next = 0.0
+        fr = sr.get("free_run", 5.0)
+        if isinstance(fr, bool) or not isinstance(fr, (int, float)) or not 0 <= fr <= 3600:
+            raise ValueError(f"{rig.source}: [sim_robot].free_run must be a duration in [0, 3600] s, got {fr!r}")
+        self.free_run_after_disconnect = float(fr)
+        self.free_runs = 0
+        self._gone_handled = False      # the free run after the controller left has been done
+
         # fault hooks
         self.silent_loadcells = False
         self.silent_drive = [False] * len(self.drives)
@@ -559,7 +768,7 @@ class SimRobot(_FaultInjection):
         self.counters = {"rounds": 0, "bare_rounds": 0, "setup_rounds": 0, "run_rounds": 0, "frames_rx": 0, "frames_tx": 0,
                          "echo_rx": 0, "error_frames": 0, "send_fail": 0, "vision_sent": 0, "vision_fail": 0,
                          "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0, "sync_coalesced": 0,
-                         "plant_steps": 0, "sync_steps": 0}
+                         "plant_steps": 0, "sync_steps": 0, "free_run_rounds": 0, "free_run_frames": 0}
         self.min_tension = math.inf
         self.max_tension = -math.inf
         self.cost = {"n": 0, "sum_us": 0.0, "max_us": 0.0}
@@ -595,6 +804,8 @@ class SimRobot(_FaultInjection):
                 elif isinstance(getattr(bus, "hub_epoch", None), float):
                     self._epoch = bus.hub_epoch       # the hub's own offset of its frame stamps
                 self.buses[name] = bus
+            if self.trace_path is not None and self._trace is None:
+                self.open_trace(self.trace_path)
             for b in set(self.drive_buses) | {self.lc_bus}:
                 if b not in self.buses:
                     raise ValueError(f"bus {b!r} used by a drive or the load cells is not a [can.buses] table")
@@ -632,6 +843,12 @@ class SimRobot(_FaultInjection):
         return self
 
     def close(self) -> None:
+        if self._trace is not None:
+            try:
+                self._trace.close()
+            except OSError:
+                pass
+            self._trace = None
         for bus in self.buses.values():
             try:
                 bus.shutdown()
@@ -700,7 +917,19 @@ class SimRobot(_FaultInjection):
         return all(d.is_enabled for d in self.drives)
 
     def applied_torque(self) -> np.ndarray:
-        return np.array([d.torque for d in self.drives])
+        """The pulley torques the winches apply now: the drives' own, except that a drive whose brake is closing
+        (asked for, not yet engaged) keeps the torque it applied last while enabled, with ``[actuator]
+        brake_hold = true`` (the brake control of servo drives: the power stage stays on for the brake's closing
+        time, so the load is never free)."""
+        out = [d.torque for d in self.drives]
+        if self.brakes["enabled"] and self.brakes["hold"]:
+            held, locks = self._held_torque, self.plant.locks
+            for i, d in enumerate(self.drives):
+                if not brake_wanted(d):
+                    held[i] = out[i]
+                elif locks[i] is None:
+                    out[i] = held[i]
+        return np.array(out)
 
     def wrench_error(self, tau_m) -> tuple[float, float]:
         """(||J tau - G||, ||G||) with the tensions tau_m gives at rest on the fixture."""
@@ -723,6 +952,7 @@ class SimRobot(_FaultInjection):
                 self.released_at = self.t
                 log.info("released from the fixture at t=%.4f s (||J tau - G|| = %.3g N, ||G|| = %.3g N)",
                          self.t, err, gn)
+        self._log_drive_states()
         if self.frozen:
             p.tau_m = tau_m
             p.t = t_end
@@ -731,11 +961,21 @@ class SimRobot(_FaultInjection):
             else:
                 p.measure()
         else:
-            p.t = self.t
-            if self.stepper is not None:
-                self.stepper.advance(p, tau_m, duration)
-            else:
-                p.advance(tau_m, duration)
+            t = self.t
+            while True:
+                # a brake that engages inside the step splits it there
+                p.t = t
+                nb = self._update_brakes(t)
+                tau_m = self.applied_torque()
+                seg = nb if nb is not None and t + EPS < nb < t_end - EPS else t_end
+                p.t = t
+                if self.stepper is not None:
+                    self.stepper.advance(p, tau_m, seg - t)
+                else:
+                    p.advance(tau_m, seg - t)
+                t = seg
+                if seg >= t_end - EPS:
+                    break
             self.counters["plant_steps"] += 1
             tmin, tmax = float(p.tau.min()), float(p.tau.max())
             if tmin < self.min_tension:
@@ -743,6 +983,64 @@ class SimRobot(_FaultInjection):
             if tmax > self.max_tension:
                 self.max_tension = tmax
         self.t = t_end
+        if self._trace is not None and t_end >= self._trace_next - EPS:
+            self._trace_sample()
+
+    # ---- brakes and the fail-safe log -------------------------------------------------------------------------
+    def _update_brakes(self, t: float) -> float | None:
+        """Brakes at sim time t: a winch whose drive asks for its brake (:func:`brake_wanted`) locks
+        ``brake_delay`` after it started asking, a winch whose drive is enabled again is released at once.
+        Returns the next engagement time still ahead, or None."""
+        if not self.brakes["enabled"]:
+            return None
+        nxt = None
+        p = self.plant
+        delay = self.brakes["delay"]
+        for i, d in enumerate(self.drives):
+            if brake_wanted(d):
+                since = self._brake_since[i]
+                if since is None:
+                    since = self._brake_since[i] = t
+                if p.locks[i] is None:
+                    due = since + delay
+                    if due <= t + EPS:
+                        p.lock(i)
+                        self._event(t, i, brake="engaged")
+                    elif nxt is None or due < nxt:
+                        nxt = due
+            else:
+                self._brake_since[i] = None
+                if p.locks[i] is not None:
+                    p.unlock(i)
+                    self._event(t, i, brake="released")
+        return nxt
+
+    def _event(self, t: float, axis: int, **what) -> None:
+        ev = {"t": round(t, 6), "axis": axis, **what}
+        self.events.append(ev)
+        if self._trace is not None:
+            self._trace.write(json.dumps({"ev": ev}) + "\n")
+
+    def _log_drive_states(self) -> None:
+        for i, d in enumerate(self.drives):
+            st = drive_state_name(d)
+            if st != self._drive_states[i]:
+                self._drive_states[i] = st
+                self._event(self.t, i, state=st)
+
+    def _trace_sample(self) -> None:
+        p = self.plant
+        self._trace.write(json.dumps({"t": round(self.t, 6), "q": [round(v, 7) for v in p.q.tolist()],
+                                      "tension": [round(v, 3) for v in p.tau.tolist()],
+                                      "locked": [lk is not None for lk in p.locks]}) + "\n")
+        self._trace_next = self.t + self.trace_dt
+
+    def open_trace(self, path) -> None:
+        """Write the fail-safe log to ``path`` (JSON lines): ``{"ev": {t, axis, state | brake}}`` on every drive
+        state change and brake engagement/release, ``{t, q, tension, locked}`` every ``[sim_robot] trace_dt`` of
+        sim time (default 2 ms) once the robot has left the fixture."""
+        self.trace_path = os.fspath(path)
+        self._trace = open(self.trace_path, "w", buffering=1 << 16)
 
     def _update_feedback(self) -> None:
         p = self.plant
@@ -821,6 +1119,7 @@ class SimRobot(_FaultInjection):
             self._step_to_sync(msg)
         if not is_sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
             self._cmd_seen = True
+            self._gone_handled = False
         out = []            # every drive's answer on this bus, sent together (one datagram on sim_bus)
         for i in idx:
             d = self.drives[i]
@@ -866,6 +1165,8 @@ class SimRobot(_FaultInjection):
         cmd = req.get("cmd")
         on = bool(req.get("on", True))
         if cmd == "status":
+            if self._trace is not None:
+                self._trace.flush()           # the fail-safe log is complete up to now for whoever reads it
             return {"ok": True, "status": self.status()}
         if cmd == "silence_loadcells":
             self.silent_loadcells = on
@@ -887,6 +1188,14 @@ class SimRobot(_FaultInjection):
             self._fault_command(cmd, req)
         elif cmd == "stop":
             self.stop_flag = True
+        elif cmd == "free_run":
+            res = self.free_run(req.get("duration", self.free_run_after_disconnect or 2.0))
+            if self._trace is not None:
+                self._trace.flush()
+            log.info("control: %s", req)
+            return {"ok": True, **res}
+        elif cmd == "trace":
+            self.open_trace(str(req["path"]))
         else:
             raise ValueError(f"unknown command {cmd!r}")
         log.info("control: %s", req)
@@ -907,6 +1216,9 @@ class SimRobot(_FaultInjection):
             "max_tension": None if math.isinf(self.max_tension) else self.max_tension,
             "slack_events": int(p.slack_events),
             "drives": [d.describe() for d in self.drives],
+            "drive_states": [drive_state_name(d) for d in self.drives],
+            "brakes": {"enabled": self.brakes["enabled"], "locked": [lk is not None for lk in p.locks]},
+            "events": list(self.events)[-50:], "free_runs": self.free_runs,
             "faults": {"silent_loadcells": self.silent_loadcells, "silent_drive": list(self.silent_drive),
                        "vision_stopped": self.vision_stopped, **self._fault_state()},
             "cycle_cost_us": {"mean": c["sum_us"] / c["n"] if c["n"] else None, "max": c["max_us"], "n": c["n"]},
@@ -1004,6 +1316,55 @@ class SimRobot(_FaultInjection):
         self._reply()
         self._account_cost(c0, self._barrier_s)   # our work, not the wait for the hub
 
+    # ---- free run (lockstep without a controller) -------------------------------------------------------------
+    def controller_gone(self) -> bool:
+        """Lockstep on a sim_bus hub: True when no client but this robot is left on any drive bus (the hub's
+        per-channel client count); False when it cannot tell (another bus interface, the hub unreachable)."""
+        if self.bus_interface != "sim_bus" or self.socket_path is None:
+            return False
+        from .control import HubControl
+        try:
+            with HubControl(self.socket_path, timeout=1.0) as hc:
+                chans = hc.request("stats")["channels"]
+        except (OSError, RuntimeError, KeyError):
+            return False
+        names = {b: self.raw["can"]["buses"][b].get("channel", b) for b in self.drive_buses}
+        return all(int(chans.get(ch, {}).get("clients", 0)) <= 1 for ch in names.values())
+
+    def free_run(self, duration: float) -> dict:
+        """Lockstep: advance sim time by ``duration`` (whole periods) as if the controller's SYNCs kept coming
+        with no new command: per period every CiA 402 drive gets a SYNC (its latched RPDO, i.e. the last
+        command, stays applied), the plant, the brakes and the fail-safe log advance, and every drive's clock
+        ticks (ODrive watchdog, heartbeat consumers). The drives' answers are counted, not sent: nobody is there
+        to read them, and a stopped controller's socket would only fill up. For a controller that died (run
+        after its hub clients left, ``[sim_robot] free_run``) or froze (the control command ``free_run``), so
+        that the drive-side timeouts, which count sim time, can fire."""
+        if not self.lockstep:
+            raise ValueError("free_run is for lockstep: in real time the simulated robot's clock runs anyway")
+        if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not 0 < duration <= 3600:
+            raise ValueError(f"free_run duration must be in (0, 3600] s, got {duration!r}")
+        n = int(round(duration / self.T))
+        sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"", is_rx=True,
+                           timestamp=time.time())
+        frames = 0
+        t0 = self.t
+        for _ in range(n):
+            for d in self.drives:
+                if isinstance(d, SimCia402Device):
+                    frames += len(d.on_frame(sync))
+            self._advance(self.T)
+            self._update_feedback()
+            for d in self.drives:
+                out = d.sync_frames() if isinstance(d, SimCia402Device) else []
+                frames += len(out) + len(d.tick(self.t))
+        self._log_drive_states()
+        self._event(t0, -1, free_run=float(duration))
+        self.free_runs += 1
+        self.counters["free_run_rounds"] += n
+        self.counters["free_run_frames"] += frames
+        log.info("free run: t %.4f -> %.4f s, drives %s", t0, self.t, [drive_state_name(d) for d in self.drives])
+        return {"t0": t0, "t": self.t, "rounds": n, "drives": [drive_state_name(d) for d in self.drives]}
+
     def _run_lockstep(self, duration, stop_event, status_file) -> None:
         synced = {b: False for b in self.drive_buses}
         self._name_of = {id(bus): name for name, bus in self.buses.items()}
@@ -1011,6 +1372,7 @@ class SimRobot(_FaultInjection):
         all_buses = list(self.buses.items())
         ctl = [] if self._ctl is None else [self._ctl]
         next_status = time.monotonic() + 1.0
+        idle_since, next_probe = None, 0.0
         while not self.stop_flag and not (stop_event is not None and stop_event.is_set()):
             if duration is not None and self.t >= duration - EPS:
                 log.info("duration %.3f s of sim time reached", duration)
@@ -1030,6 +1392,25 @@ class SimRobot(_FaultInjection):
                 r, _, _ = select.select(fds, [], [], 0.05)
             except InterruptedError:
                 continue
+            if any(obj is not self._ctl for obj in r):      # control commands do not count: a frame does
+                idle_since = None
+            elif self.started and self.free_run_after_disconnect > 0 and not self._gone_handled:
+                now = time.monotonic()
+                idle_since = now if idle_since is None else idle_since
+                if now - idle_since >= 0.25 and now >= next_probe:
+                    next_probe = now + 0.25
+                    if self.controller_gone():
+                        # drives still enabled: their own timeouts must get the time to fire; all disabled (a
+                        # controller that stopped properly): only the brakes' time to lock
+                        dur = self.free_run_after_disconnect
+                        if all(brake_wanted(d) for d in self.drives):
+                            dur = min(dur, self.brakes["delay"] + self.brakes["rise"] + 10 * self.T)
+                        log.warning("the controller has left the drive buses at t=%.4f s: free run of %.3f s",
+                                    self.t, dur)
+                        self._gone_handled = True
+                        self.free_run(dur)
+                        for b in synced:
+                            synced[b] = False
             for obj in r:
                 if obj is self._ctl:
                     self._on_ctl()
@@ -1249,13 +1630,13 @@ class SimRobot(_FaultInjection):
 def run_sim_robot(rig_path_or_rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
                   zenoh_connect=None, ideal: bool | None = None, duration: float | None = None,
                   status_file=None, stop_event: threading.Event | None = None, ready_event=None,
-                  barrier_timeout: float = 0.05, bus_interface: str = "sim_bus") -> dict:
+                  barrier_timeout: float = 0.05, bus_interface: str = "sim_bus", trace=None) -> dict:
     """Run the simulated robot until ``stop_event`` is set, a ``stop`` control command, or ``duration`` seconds
     of sim time; returns the final status dict (also written to ``status_file``).  ``ready_event`` (optional)
     is set once the buses and the control channel are open.  ``bus_interface``: see :class:`SimRobot`."""
     robot = SimRobot(rig_path_or_rig, socket_path=socket_path, mode=mode, vision_port=vision_port,
                      zenoh_connect=zenoh_connect, ideal=ideal, barrier_timeout=barrier_timeout,
-                     bus_interface=bus_interface)
+                     bus_interface=bus_interface, trace=trace)
     robot.open()
     try:
         if ready_event is not None:
@@ -1278,7 +1659,7 @@ def rig_bus_specs(rig) -> list[str]:
 
 def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, zenoh_connect=None,
                ideal: bool | None = None, duration: float | None = None, status_file=None, hub_kwargs=None,
-               on_serving=None) -> dict:
+               on_serving=None, trace=None) -> dict:
     """The sim_bus hub and the simulated robot in one process and one loop (real time only): the robot is a node
     of the hub's loop (Hub.attach_node) on local buses, so a frame between them costs no socket, no wake-up of
     a second process and no python-can message. The controller and every other client reach the hub at
@@ -1295,7 +1676,7 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
     rig = rig_path_or_rig if hasattr(rig_path_or_rig, "raw") else load_rig(rig_path_or_rig)
     hub = Hub(socket_path, rig_bus_specs(rig), mode="realtime", auto_create=False, **(hub_kwargs or {}))
     robot = SimRobot(rig, socket_path=socket_path, mode="realtime", vision_port=vision_port,
-                     zenoh_connect=zenoh_connect, ideal=ideal, bus_interface="local", hub=hub)
+                     zenoh_connect=zenoh_connect, ideal=ideal, bus_interface="local", hub=hub, trace=trace)
     state = {"started": False}
 
     def start(req=None, now=None):
@@ -1334,6 +1715,61 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
         robot.close()
         hub.stop()
     return st
+
+
+# =============================================================================================================
+# the fail-safe log, read back (bench/failsafe.py, tests/test_failsafe_lockstep.py)
+# =============================================================================================================
+
+ENABLED_STATES = ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL")
+
+
+def read_trace(path):
+    """(events, samples) of a simulated robot's fail-safe log (SimRobot.open_trace); a line cut short by a kill
+    is skipped."""
+    events, samples = [], []
+    with open(path) as f:
+        for line in f:
+            try:
+                d = json.loads(line)
+            except ValueError:          # a line cut by a kill
+                continue
+            (events.append(d["ev"]) if "ev" in d else samples.append(d))
+    return events, samples
+
+
+def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
+    """stop_ms (event -> last drive leaving its enabled state, None if one never did or none was enabled at the
+    event), excursion_mm and min_tension over [t_ev, t_ev + window], the drives' last states, and
+    ``enabled_at_event`` (how many drives were enabled at the event: fewer than n means the controller had
+    stopped or faulted before it, and the case says nothing about the event)."""
+    enabled = ENABLED_STATES
+    state = [None] * n
+    left = [None] * n
+    at_event = None
+    for e in events:
+        if "state" in e and e["axis"] >= 0:
+            if at_event is None and e["t"] > t_ev + 1e-9:
+                at_event = sum(s in enabled for s in state)
+            i = e["axis"]
+            state[i] = e["state"]
+            if e["state"] in enabled:
+                left[i] = None
+            elif left[i] is None and e["t"] >= t_ev - 1e-9:
+                left[i] = e["t"]
+    if at_event is None:
+        at_event = sum(s in enabled for s in state)
+    win = [s for s in samples if t_ev - 1e-9 <= s["t"] <= t_ev + window + 1e-9]
+    if not win:
+        return {"stop_ms": None, "excursion_mm": None, "min_tension": None, "drives_after": state, "samples": 0,
+                "enabled_at_event": at_event}
+    q0 = np.array(win[0]["q"][:2])
+    exc = max(float(np.linalg.norm(np.array(s["q"][:2]) - q0)) for s in win)
+    stop = None if any(s in enabled or s is None for s in state) or any(x is None for x in left) else \
+        round((max(left) - t_ev) * 1000.0, 1)
+    return {"stop_ms": stop, "excursion_mm": round(exc * 1000.0, 3),
+            "min_tension": round(min(min(s["tension"]) for s in win), 3), "drives_after": state,
+            "samples": len(win), "t_end": win[-1]["t"], "enabled_at_event": at_event}
 
 
 # =============================================================================================================
@@ -1392,6 +1828,16 @@ class SimRobotControl:
     def hub(self, request: str, **args) -> dict:
         return self.request("hub", request=request, **args)
 
+    def free_run(self, duration: float, timeout: float = 120.0) -> dict:
+        """Lockstep: advance the robot's own sim time by ``duration`` without the controller (SimRobot.free_run);
+        replies when done."""
+        old = self.sock.gettimeout()
+        self.sock.settimeout(timeout)
+        try:
+            return self.request("free_run", duration=duration)
+        finally:
+            self.sock.settimeout(old)
+
     def stop(self) -> dict:
         return self.request("stop")
 
@@ -1442,6 +1888,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         help="real time: be the sim_bus hub at --socket too, with the robot inside the hub's loop "
                              "(no sockets between them; the rig's buses are the hub's channels). Without "
                              "--vision-port the robot starts on the hub command robot_start")
+    parser.add_argument("--trace", default=None, metavar="FILE",
+                        help="fail-safe log (JSON lines): drive state changes, brake engagements, and the pose and "
+                             "true tensions every [sim_robot] trace_dt of sim time (docs/sim_robot.md)")
     parser.add_argument("--log-level", default="INFO")
     parser.add_argument("--error-file", default=None, help=argparse.SUPPRESS)   # cdpr-rt run: start-up error here
     return parser
@@ -1465,6 +1914,7 @@ def _refuse(args, exc) -> int:
 
 
 def run_from_args(args) -> int:
+    die_with_parent()       # started with lifeline.child_env() (cdpr-rt run): end with the process that started us
     logging.basicConfig(level=getattr(logging, str(args.log_level).upper(), logging.INFO), stream=sys.stderr,
                         format="%(asctime)s sim_robot %(levelname)s: %(message)s")
     stop = threading.Event()
@@ -1506,7 +1956,7 @@ def run_from_args(args) -> int:
         try:
             run_hosted(rig, socket_path=args.socket, vision_port=args.vision_port,
                        zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
-                       status_file=args.status_file, on_serving=_serving)
+                       status_file=args.status_file, on_serving=_serving, trace=getattr(args, "trace", None))
         except (OSError, ValueError, RuntimeError, can.CanError) as exc:
             return _refuse(args, exc)
         return 0
@@ -1514,7 +1964,7 @@ def run_from_args(args) -> int:
         run_sim_robot(rig, socket_path=args.socket, mode=args.mode, vision_port=args.vision_port,
                       zenoh_connect=args.zenoh_connect, ideal=args.ideal, duration=args.duration,
                       status_file=args.status_file, stop_event=stop, barrier_timeout=args.barrier_timeout,
-                      bus_interface=bus_config)
+                      bus_interface=bus_config, trace=getattr(args, "trace", None))
     except (OSError, ValueError, can.CanError) as exc:
         return _refuse(args, exc)
     return 0
