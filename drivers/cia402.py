@@ -25,8 +25,8 @@ Set-up (blocking, before the loop) uses the ``canopen`` package's SDO client and
 canopen's SYNC producer thread has been measured at 1.2 ms jitter.
 
 Drive-side protection (docs/protocols.md, "Drive-side protection"): set-up makes every drive consume the
-controller's heartbeat (0x1016) and stop on its loss (0x6007 = 3 quick stop, 0x605A = 2 quick-stop ramp then
-SWITCH ON DISABLED, where the holding brake engages), with the RPDO deadline 0x1400:5 where the drive has it; each
+controller's heartbeat (0x1016) and stop on its loss (0x6007 = 2 disable voltage: straight to SWITCH ON DISABLED,
+where the holding brake engages while the drive's brake control holds the torque for the brake's closing time), with the RPDO deadline 0x1400:5 where the drive has it; each
 value is read back. ``[safety] drive_watchdog = "required"`` refuses a drive that cannot be given it.
 """
 from __future__ import annotations
@@ -70,9 +70,10 @@ OD_INTERPOLATION_PERIOD = 0x60C2
 DEVICE_PROFILE_402 = 0x0192       # 0x1000 low 16 bits of a CiA 402 drive
 NMT_OPERATIONAL = 0x05
 #: the reaction every drive gets to the loss of the controller's heartbeat or of its RPDO (docs/protocols.md):
-#: 0x6007 = 3 (quick stop), 0x605A = 2 (quick-stop ramp, then SWITCH ON DISABLED: power stage off, holding brake
-#: on), 0x1029:1 = 0 (communication error: to NMT pre-operational, no PDOs until set up again)
-ABORT_OPTION = 3
+#: 0x6007 = 2 (disable voltage: SWITCH ON DISABLED at once, holding brake on; the torque of the moment is kept for
+#: the brake's closing time, never ramped to zero first), 0x605A = 2 (the controller's own quick stop: ramp, then
+#: SWITCH ON DISABLED), 0x1029:1 = 0 (communication error: to NMT pre-operational, no PDOs until set up again)
+ABORT_OPTION = 2
 QUICK_STOP_OPTION = 2
 ERROR_BEHAVIOUR = 0
 # SDO abort codes meaning "this drive does not have that object"
@@ -339,7 +340,7 @@ class Cia402Drives(DriveGroup):
         return [
             (OD_CONSUMER_HEARTBEAT, 1, "<I", (ctrl << 16) | ms,
              f"consumer heartbeat time = node {ctrl}, {ms} ms", True),
-            (OD_ABORT_CONNECTION, 0, "<h", ABORT_OPTION, f"abort connection option code = {ABORT_OPTION} (quick stop)",
+            (OD_ABORT_CONNECTION, 0, "<h", ABORT_OPTION, f"abort connection option code = {ABORT_OPTION} (disable voltage)",
              True),
             (OD_QUICK_STOP_OPTION, 0, "<h", QUICK_STOP_OPTION,
              f"quick stop option code = {QUICK_STOP_OPTION} (quick-stop ramp, then SWITCH ON DISABLED)", True),

@@ -130,7 +130,7 @@ def test_setup_writes_the_protection_into_an_independent_canopen_drive(local_sid
     drives.setup(buses, timeout=2.0)
     v = lambda index, sub=0: side.value(5, index, sub)       # noqa: E731
     assert v(0x1016, 1) == (127 << 16) | 100                  # consumer heartbeat: controller node 127, 100 ms
-    assert v(0x6007) == 3                                      # abort connection: quick stop
+    assert v(0x6007) == 2                                      # abort connection: disable voltage
     assert v(0x605A) == 2                                      # quick-stop ramp, then SWITCH ON DISABLED
     assert v(0x1029, 1) == 0                                   # communication error: to pre-operational
     assert v(0x1400, 5) == 100                                 # RPDO deadline, ms
@@ -139,7 +139,7 @@ def test_setup_writes_the_protection_into_an_independent_canopen_drive(local_sid
     # the COB-IDs keep the flag bit the drive reported (bit 30: no RTR on its TPDOs), valid where enabled
     assert v(0x1400, 1) == 0x205 and v(0x1800, 1) == 0x40000185 and v(0x1801, 1) == 0x40000285
     assert v(0x6060) == 10 and v(0x1600, 1) == 0x60400010 and v(0x1A00, 2) == 0x606C0020
-    assert drives.protection[0][(0x1016, 1)] == (127 << 16) | 100 and drives.protection[0][(0x6007, 0)] == 3
+    assert drives.protection[0][(0x1016, 1)] == (127 << 16) | 100 and drives.protection[0][(0x6007, 0)] == 2
     assert drives.warnings == []
 
 

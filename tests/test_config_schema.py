@@ -185,7 +185,8 @@ def test_schema_defaults_are_the_ones_the_code_uses():
         assert _schema_default("can.drives", key, rig_schema.CIA) == v, key
         checked += 1
     for key, v in odrive_options({}).items():
-        assert _schema_default("can.drives", key, rig_schema.ODR) == v, key
+        sd = _schema_default("can.drives", key, rig_schema.ODR)
+        assert (sd is rig_schema.NONE) if v is None else sd == v, key
         checked += 1
     lo = loadcell_options({"can": {"loadcells": {"bus": "s"}}})
     assert _schema_default("can.loadcells", "dbc") == lo["dbc"]
@@ -271,7 +272,8 @@ def test_check_passes_every_shipped_rig_and_lists_every_key_with_its_source(path
     if "can" in read_rig_dict(path):
         assert set(res["budget"]) == {"drives_a", "drives_b", "sensors"}
         assert all(b["ok"] and 0 < b["load"] <= 0.7 for b in res["budget"].values())
-        assert "% of 1 Mbit/s" in text and "RPDO1 axis0" in text
+        first_frame = {"cia402": "RPDO1 axis0", "odrive": "Set_Input_Torque axis0"}
+        assert "% of 1 Mbit/s" in text and first_frame[read_rig_dict(path)["can"]["drives"]["protocol"]] in text
 
 
 def res_tables(res):

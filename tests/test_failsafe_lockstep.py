@@ -21,7 +21,6 @@ from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, _PlanarSt
 ROOT = Path(__file__).resolve().parent.parent
 RIG = ROOT / "config" / "sim_planar4.toml"
 ODRIVE_RIG = ROOT / "config" / "sim_planar4_odrive.toml"
-NEEDS_CIA402_HB = pytest.mark.xfail(strict=False, reason="needs the CiA 402 heartbeat consumer")
 
 
 class _Drive:
@@ -423,11 +422,9 @@ def test_odrive_controller_frozen_watchdog_stops_brakes_hold(tmp_path):
     assert fig["stop_ms"] is not None and 100.0 <= fig["stop_ms"] <= 110.0
 
 
-@NEEDS_CIA402_HB
 def test_cia402_controller_killed_drives_stop_brakes_hold(tmp_path):
     _kill_case(RIG, tmp_path)
 
 
-@NEEDS_CIA402_HB
 def test_cia402_controller_frozen_drives_stop_brakes_hold(tmp_path):
     _freeze_case(RIG, tmp_path)
