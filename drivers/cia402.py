@@ -37,6 +37,7 @@ from canopen.profiles.p402 import State402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate
+from drivers.monitor import DeviceMonitor
 
 SYNC_ID = 0x080
 MODE_CST = 10
@@ -141,7 +142,7 @@ class _SetupListener(can.Listener):
         self.drives._handle_setup(self.bus_name, msg, time.monotonic())
 
 
-class Cia402Drives(DriveGroup):
+class Cia402Drives(DeviceMonitor, DriveGroup):
     """CiA 402 cyclic synchronous torque over RPDO1/TPDO1/TPDO2 + SYNC (see module docstring)."""
 
     protocol = "cia402"
@@ -154,6 +155,7 @@ class Cia402Drives(DriveGroup):
         pos_scale = 2 * math.pi / self.opt["pos_counts_per_rev"]
         self.nmt_state = ["UNKNOWN"] * self.n
         self.last_emcy: list[tuple[int, int, bytes, float] | None] = [None] * self.n
+        self._init_monitor()
         self._cw = [0] * self.n
         self._tx = []     # per axis: (bus_name, Message, k = raw units per pulley N m)
         self._k_vel = []  # pulley rad/s per velocity count
@@ -192,12 +194,23 @@ class Cia402Drives(DriveGroup):
             self.counters["bad_dlc"] += 1
             return
         sw, vel = TPDO1.unpack_from(data)
+        w = vel * self._k_vel[i]
+        if not -self.max_omega <= w <= self.max_omega:
+            # beyond what the winch can turn: not a reading (the drive timeout acts if it persists)
+            self.counters["implausible"] += 1
+            return
         self.status[i] = sw
-        self.omega[i] = vel * self._k_vel[i]
-        self.enabled[i] = (sw & 0x6F) == 0x27
+        self.omega[i] = w
+        en = (sw & 0x6F) == 0x27
+        self.enabled[i] = en
         self.fault[i] = bool(sw & 0x08)
         self.last_rx[i] = t
         self._stale[i] = False
+        if self.nmt_state[i] == "START SENT":
+            self.nmt_state[i] = "OPERATIONAL"      # (PDOs flow only in OPERATIONAL)
+        if not en and self.armed:
+            self._device_event(i, "drive_state", sw, t, f"left OPERATION ENABLED: {state_name(sw)} "
+                                                        f"(statusword 0x{sw:04X})")
 
     def _on_tpdo2(self, i: int, data, t: float) -> None:
         if len(data) != 6:
@@ -215,12 +228,23 @@ class Cia402Drives(DriveGroup):
         self.counters["emcy"] += 1
         self.error[i] = code
         self.last_emcy[i] = (code, reg, bytes(vendor), t)
+        text = f"EMCY error code 0x{code:04X}, error register 0x{reg:02X}"
+        if self.armed and code != 0:       # (code 0: "error reset or no error")
+            self._device_event(i, "emcy", code, t, text)
+        else:
+            self._notice(i, t, text)
 
     def _on_heartbeat(self, i: int, data, t: float) -> None:
         if len(data) != 1:
             self.counters["bad_dlc"] += 1
             return
-        self.nmt_state[i] = NMT_STATES.get(data[0] & 0x7F, f"0x{data[0]:02X}")
+        raw = data[0] & 0x7F
+        name = NMT_STATES.get(raw, f"0x{data[0]:02X}")
+        prev, self.nmt_state[i] = self.nmt_state[i], name
+        if raw != 0x05 and self.armed:
+            self._device_event(i, "nmt_state", raw, t, f"heartbeat says NMT {name}")
+        elif name != prev:
+            self._notice(i, t, f"heartbeat: NMT {prev} -> {name}")
 
     # ---- transmit (hot path) -------------------------------------------------------------------------------
     def command_frames(self, tau_m: Sequence[float]) -> list[tuple[str, can.Message]]:
@@ -352,11 +376,40 @@ class Cia402Drives(DriveGroup):
         return ok
 
     def _send_cw(self, buses, cw: int) -> None:
+        self.armed = False       # the state changes that follow are ours
+        self.start_stopped_nodes(buses)
         for i in range(self.n):
             self._cw[i] = cw
         self.enabled[:] = False  # torque 0 from now on, whatever the statusword said
         self._stale[:] = True
         self.send(buses, np.zeros(self.n))
+
+    def start_stopped_nodes(self, buses: Mapping[str, can.BusABC]) -> list[int]:
+        """NMT start (CiA 301: 0x000 [0x01, node]) to every axis whose last heartbeat said anything but
+        OPERATIONAL: a drive in NMT STOPPED ignores PDOs, so a hold, ramp or disable would never reach it.
+        Returns the axes it was sent to (``nmt_started``, for the report of the safe stop)."""
+        out = []
+        for a in self.axes:
+            if self.nmt_state[a.index] in ("UNKNOWN", "OPERATIONAL"):
+                continue
+            msg = can.Message(arbitration_id=0x000, is_extended_id=False, data=bytes([0x01, a.node]))
+            self._send(buses[a.bus], msg)
+            self.nmt_state[a.index] = "START SENT"
+            out.append(a.index)
+            if a.index not in self.nmt_started:
+                self.nmt_started.append(a.index)
+        return out
+
+    def unreachable(self) -> list[str]:
+        """Axes whose last feedback does not show them out of OPERATION ENABLED, or whose heartbeat says they
+        are not OPERATIONAL (PDOs ignored): each as a line naming the drive and what it last said."""
+        out = []
+        for i in range(self.n):
+            sw = int(self.status[i])
+            st = state_name(sw) if math.isfinite(self.last_rx[i]) else "NO FEEDBACK"
+            if st in ("OPERATION ENABLED", "NO FEEDBACK") or self.nmt_state[i] not in ("OPERATIONAL", "UNKNOWN"):
+                out.append(f"{self._node_name(i)}: {st}, NMT {self.nmt_state[i]}")
+        return out
 
     def disable(self, buses: Mapping[str, can.BusABC]) -> None:
         """Controlword "shutdown" (0x06): power stage off, drive goes to READY TO SWITCH ON."""

@@ -113,8 +113,13 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
 
 
 class LoadCells:
-    """Receive side: ``tension`` (N, per cell), ``raw``, ``last_rx`` (t of the cell's last frame, -inf before),
-    ``counters`` (``rx``, ``unknown_id``, ``bad_dlc``, ``saturated``: a count at the end of its range)."""
+    """Receive side: ``tension`` (N, per cell), ``raw``, ``last_rx`` (t of the cell's last valid reading, -inf
+    before), ``counters`` (``rx``, ``unknown_id``, ``bad_dlc``, ``saturated``: a count at the end of its range).
+
+    A saturated count (either end of the signal's integer range) is not a measurement: the cell keeps its last
+    valid tension and ``last_rx``, so the load-cell timeout acts on a cell that stays saturated.
+    ``range_max`` (N) is the highest tension every cell can measure (one count below saturation): a tension
+    ceiling above it could never trip."""
 
     def __init__(self, rig_cfg: Mapping):
         opt = loadcell_options(rig_cfg)
@@ -140,14 +145,19 @@ class LoadCells:
         self.counters = {"rx": 0, "unknown_id": 0, "bad_dlc": 0, "saturated": 0}
         self._table = {}
         first = 0
+        self.range_max = math.inf
         for name, cid, dlc, st, names, _ in self.layout:
             k = len(names)
             sizes = {"b": 8, "B": 8, "h": 16, "H": 16, "i": 32, "I": 32}
             codes = [c for c in st.format if c in sizes]
             extremes = set()
-            for c in codes:
+            for j, c in enumerate(codes):
                 bits = sizes[c]
-                extremes |= {-(1 << (bits - 1)), (1 << (bits - 1)) - 1} if c.islower() else {(1 << bits) - 1}
+                lo_raw, hi_raw = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if c.islower() else (0, (1 << bits) - 1)
+                extremes |= {lo_raw, hi_raw} if c.islower() else {hi_raw}
+                i = first + j
+                top = max(self.gain[i] * (lo_raw + 1), self.gain[i] * (hi_raw - 1)) + self.offset[i]
+                self.range_max = min(self.range_max, top)
             cells = list(range(first, first + k))
             self._table[cid] = (dlc, st.unpack_from, cells, [self.gain[i] for i in cells],
                                 [self.offset[i] for i in cells], frozenset(extremes))
@@ -180,6 +190,7 @@ class LoadCells:
             i = cells[j]
             if raw in extremes:
                 self.counters["saturated"] += 1
+                continue
             raw_arr[i] = raw
             tension[i] = gains[j] * raw + offsets[j]
             last[i] = t

@@ -31,6 +31,7 @@ import can
 import numpy as np
 
 from drivers.drive import DriveConfigError, DriveGroup, axis_configs, control_rate
+from drivers.monitor import DeviceMonitor
 
 CMD_HEARTBEAT = 0x01
 CMD_ESTOP = 0x02
@@ -99,7 +100,7 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     return plan
 
 
-class ODriveDrives(DriveGroup):
+class ODriveDrives(DeviceMonitor, DriveGroup):
     """ODrive axes in torque control (passthrough) over CANSimple."""
 
     protocol = "odrive"
@@ -111,6 +112,7 @@ class ODriveDrives(DriveGroup):
         self.procedure_result = np.zeros(self.n, dtype=np.int64)
         self.disarm_reason = np.zeros(self.n, dtype=np.int64)
         self.last_heartbeat = np.full(self.n, -np.inf)
+        self._init_monitor()
         self._tx = []
         self._k_vel = []
         self._k_pos = []
@@ -144,9 +146,13 @@ class ODriveDrives(DriveGroup):
         self.status[i] = state
         self.procedure_result[i] = proc
         self.fault[i] = err != 0
-        self.enabled[i] = state == AXIS_STATE_CLOSED_LOOP and err == 0
+        en = state == AXIS_STATE_CLOSED_LOOP and err == 0
+        self.enabled[i] = en
         self.last_heartbeat[i] = t
         self._stale[i] = False
+        if state != AXIS_STATE_CLOSED_LOOP and self.armed:
+            self._device_event(i, "drive_state", state, t, f"left CLOSED_LOOP_CONTROL: "
+                                                           f"{AXIS_STATES.get(state, f'state {state}')}")
 
     def _on_encoder(self, i: int, data, t: float) -> None:
         if len(data) != 8:
@@ -155,6 +161,9 @@ class ODriveDrives(DriveGroup):
         pos, vel = ENCODER.unpack_from(data)
         if not (math.isfinite(pos) and math.isfinite(vel)):
             self.counters["garbage"] += 1
+            return
+        if not abs(vel * self._k_vel[i]) <= self.max_omega:
+            self.counters["implausible"] += 1
             return
         self.position[i] = pos * self._k_pos[i]
         self.omega[i] = vel * self._k_vel[i]
@@ -228,8 +237,18 @@ class ODriveDrives(DriveGroup):
             self._cmd(buses, a, CMD_SET_AXIS_STATE, AXIS_STATE.pack(AXIS_STATE_CLOSED_LOOP))
         return ok
 
+    def start_stopped_nodes(self, buses: Mapping[str, can.BusABC]) -> list[int]:
+        """(CANSimple has no NMT: nothing to start.)"""
+        return []
+
+    def unreachable(self) -> list[str]:
+        """Axes whose last heartbeat still says CLOSED_LOOP_CONTROL, each as a line."""
+        return [f"{self._node_name(i)}: {s}" for i, s in enumerate(self.axis_state_names())
+                if int(self.status[i]) == AXIS_STATE_CLOSED_LOOP or s == "NO HEARTBEAT"]
+
     def disable(self, buses: Mapping[str, can.BusABC]) -> None:
         """Torque 0, then Set_Axis_State(IDLE) on every axis."""
+        self.armed = False
         self.enabled[:] = False
         self._stale[:] = True
         self.send(buses, np.zeros(self.n))
@@ -239,6 +258,7 @@ class ODriveDrives(DriveGroup):
 
     def quick_stop(self, buses: Mapping[str, can.BusABC]) -> None:
         """Estop (0x02) on every axis: the ODrive disarms at once and latches an ESTOP error."""
+        self.armed = False
         self.enabled[:] = False
         self._stale[:] = True
         for a in self.axes:

@@ -22,9 +22,13 @@ to ``127.0.0.1:[vision].port``.
 pose in a one-slot mailbox (a single reference assignment: the control loop reads it with
 :meth:`PoseMailbox.latest` / :meth:`PoseMailbox.take` without a lock and without blocking).  Dropped and counted
 in ``counters``: ``malformed`` (size, magic, version, dof, crc, non-finite), ``late`` (older than ``max_age`` at
-arrival), ``duplicate`` (same seq as the newest accepted), ``out_of_order`` (older seq than the newest
-accepted); plus ``accepted``, ``restarts`` (seq went back but capture time forward: the sender restarted;
-accepted) and ``not_tracking`` (flag bit 0 clear; accepted into ``last_invalid`` only, never the mailbox).
+arrival), ``future`` (captured more than ``max_future`` after the receiver's clock says now), ``duplicate`` (same
+seq as the newest accepted), ``out_of_order`` (older seq than the newest accepted), ``out_of_bounds`` (a pose
+outside the rig's ``bounds``), ``jump`` (a step from the newest accepted pose beyond ``max_speed`` x the time
+between them + ``step_tol``), ``restart_pending`` (a packet of a new, lower sequence with a later capture time:
+a restart of the sender is accepted only after ``restart_packets`` consecutive packets of the new sequence, so
+one replayed packet cannot pass as a restart); plus ``accepted``, ``restarts`` (restarts accepted) and
+``not_tracking`` (flag bit 0 clear; accepted into ``last_invalid`` only, never the mailbox).
 Transports: :class:`UdpPoseReceiver` (a thread on a loopback socket) and :class:`ZenohPoseReceiver` (a Zenoh
 subscriber callback).
 """
@@ -115,20 +119,39 @@ class PoseMailbox:
     ``clock``: the receiver's monotonic clock (``time.monotonic``; injectable for tests).
     ``clock_offset``: added to capture times (sender clock -> receiver clock) when the sender is another host.
     ``dof``: if given, packets of another dof are malformed for this rig.
+    Plausibility (each None: not checked): ``max_future`` (s) a capture time may lie ahead of ``now``;
+    ``bounds`` = (lo, hi), per pose coordinate (the first ``dof`` of the packet's six), the box a real pose lies
+    in; ``max_speed`` (m/s and rad/s) and ``step_tol`` (m and rad): the largest step between two accepted poses
+    is ``max_speed * dt + step_tol``; ``restart_packets``: consecutive packets of a new sequence that make a
+    restart (default 3).
     """
 
     def __init__(self, max_age: float = 0.05, clock: Callable[[], float] = time.monotonic,
-                 clock_offset: float = 0.0, dof: int | None = None):
+                 clock_offset: float = 0.0, dof: int | None = None, *, max_future: float | None = None,
+                 bounds=None, max_speed: float | None = None, step_tol: float = 0.01, restart_packets: int = 3):
         self.max_age = float(max_age)
         self.clock = clock
         self.clock_offset = float(clock_offset)
         self.dof = dof
-        self.counters = {"accepted": 0, "malformed": 0, "late": 0, "duplicate": 0, "out_of_order": 0,
+        self.max_future = None if max_future is None else float(max_future)
+        self.bounds = None if bounds is None else (tuple(float(x) for x in bounds[0]),
+                                                    tuple(float(x) for x in bounds[1]))
+        self.max_speed = None if max_speed is None else float(max_speed)
+        self.step_tol = float(step_tol)
+        self.restart_packets = max(1, int(restart_packets))
+        self.counters = {"accepted": 0, "malformed": 0, "late": 0, "future": 0, "duplicate": 0,
+                         "out_of_order": 0, "out_of_bounds": 0, "jump": 0, "restart_pending": 0,
                          "restarts": 0, "not_tracking": 0}
         self.last_error = ""
         self.last_invalid: Pose | None = None
         self._slot: Pose | None = None     # written by the receiver thread, read by the loop: one reference
         self._taken_seq: int | None = None
+        self._restart: tuple[int, float, int] | None = None   # (seq, capture time, packets) of a new sequence
+
+    def rejected(self) -> int:
+        """Well-formed packets refused as implausible (future, out of bounds, jump, pending restart)."""
+        c = self.counters
+        return c["future"] + c["out_of_bounds"] + c["jump"] + c["restart_pending"]
 
     def feed(self, buf, now: float | None = None) -> bool:
         """Offer one packet; True if it became the newest pose.  Never raises."""
@@ -153,25 +176,61 @@ class PoseMailbox:
         if now - tcap > self.max_age:
             self.counters["late"] += 1
             return False
+        if self.max_future is not None and tcap - now > self.max_future:
+            self.counters["future"] += 1
+            self.last_error = f"vision packet captured {tcap - now:.3g} s in the future"
+            return False
+        b = self.bounds
+        if b is not None:
+            pose, lo, hi = p.pose, b[0], b[1]
+            for j in range(len(lo)):
+                if not lo[j] <= pose[j] <= hi[j]:
+                    self.counters["out_of_bounds"] += 1
+                    self.last_error = f"vision pose coordinate {j} = {pose[j]:.4g} outside [{lo[j]}, {hi[j]}]"
+                    return False
         cur = self._slot
+        restart = False
         if cur is not None:
             order = _seq_newer(p.seq, cur.seq)
             if order == 0:
                 self.counters["duplicate"] += 1
                 return False
             if order < 0:
-                if tcap > cur.capture_time:
-                    self.counters["restarts"] += 1
-                else:
+                if tcap <= cur.capture_time:
                     self.counters["out_of_order"] += 1
                     return False
+                # a lower seq with a later capture time: a restarted sender, or a replay. Accepted only as the
+                # restart_packets-th of consecutive packets of the new sequence
+                r = self._restart
+                if r is not None and p.seq == (r[0] + 1) & 0xFFFFFFFF and tcap > r[1]:
+                    r = (p.seq, tcap, r[2] + 1)
+                else:
+                    r = (p.seq, tcap, 1)
+                if r[2] < self.restart_packets:
+                    self._restart = r
+                    self.counters["restart_pending"] += 1
+                    return False
+                restart = True
             elif tcap < cur.capture_time:   # seq forward but time backward: reordered or bogus, drop
                 self.counters["out_of_order"] += 1
                 return False
+            if self.max_speed is not None and not restart:
+                lim = self.max_speed * (tcap - cur.capture_time) + self.step_tol
+                n = len(b[0]) if b is not None else (self.dof or 6)
+                a, c = p.pose, cur.pose
+                for j in range(n):
+                    if abs(a[j] - c[j]) > lim:
+                        self.counters["jump"] += 1
+                        self.last_error = (f"vision pose coordinate {j} moved {a[j] - c[j]:.4g} in "
+                                           f"{tcap - cur.capture_time:.4g} s (limit {lim:.4g})")
+                        return False
         if not p.flags & FLAG_VALID:
             self.counters["not_tracking"] += 1
             self.last_invalid = p
             return False
+        if restart:
+            self.counters["restarts"] += 1
+        self._restart = None
         self.counters["accepted"] += 1
         self._slot = p
         return True

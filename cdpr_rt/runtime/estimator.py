@@ -5,7 +5,10 @@ a frame captured at t_c is fused at t_c (latency compensation: its age is known 
 every control cycle the state is predicted forward to the cycle time t (prediction between frames). A frame
 older than the newest fused one (out of order) is ignored; a frame whose innovation is beyond `gate` standard
 deviations is rejected and counted (an outlier or a jump), unless `max_rejects` in a row were rejected, in which
-case the filter re-initialises on it.
+case the filter re-initialises on it. A frame outside `bounds` (the box a real pose lies in) is never fused nor
+re-initialised on (counted in `implausible`), nor is one captured after `t_now` + `max_future` when the caller
+passes the present time: the filter's state then never leaves the rig's workspace, and its age never goes
+negative by more than `max_future`.
 
 Pure: no clock; times come in as arguments. Angles are not wrapped (the workspace of a CDPR keeps them small).
 """
@@ -22,8 +25,11 @@ class PoseEstimator:
     speed, 1 in 5 cycles at 200 Hz; tests/test_estimator.py checks it against the vectorised form)."""
 
     def __init__(self, dof: int, *, pose_std: float = 1e-3, accel_std: float = 2.0, gate: float = 8.0,
-                 max_rejects: int = 5):
+                 max_rejects: int = 5, bounds=None, max_future: float = 0.01):
         self.dof = dof
+        self.bounds = None if bounds is None else ([float(x) for x in bounds[0]][:dof],
+                                                    [float(x) for x in bounds[1]][:dof])
+        self.max_future = float(max_future)
         self.r = pose_std ** 2          # measurement variance (m^2, rad^2)
         self.qa = accel_std ** 2        # white-acceleration process noise intensity
         self.gate = gate
@@ -44,6 +50,7 @@ class PoseEstimator:
         self.frames = 0
         self.rejected = 0
         self.out_of_order = 0
+        self.implausible = 0
         self._rejects_in_row = 0
 
     @property
@@ -63,13 +70,23 @@ class PoseEstimator:
             self.update(t_capture, z)
         return False
 
-    def update(self, t_capture: float, pose) -> bool:
-        """Fuse one vision frame (capture time on the controller's clock). Returns False if it was ignored."""
+    def update(self, t_capture: float, pose, t_now: float | None = None) -> bool:
+        """Fuse one vision frame (capture time on the controller's clock; ``t_now``: the present time, if
+        known, for the future check). Returns False if it was ignored."""
         n = self.dof
         z = pose.tolist()[:n] if isinstance(pose, np.ndarray) else [float(x) for x in pose][:n]
-        if not all(map(math.isfinite, z)):
+        if not all(map(math.isfinite, z)) or not math.isfinite(t_capture):
             self.rejected += 1
             return False
+        if t_now is not None and t_capture - t_now > self.max_future:
+            self.implausible += 1
+            return False
+        b = self.bounds
+        if b is not None:
+            for zi, lo, hi in zip(z, b[0], b[1]):
+                if not lo <= zi <= hi:
+                    self.implausible += 1
+                    return False
         if not self.initialised:
             # first frame: position known to the sensor noise, velocity unknown (1 m/s standard deviation)
             self._q = z

@@ -295,6 +295,7 @@ class Runtime:
         self.state = State.CONFIGURED
         self._stop_requested = False
         self._stop_reason = ""
+        self._fast_stop = False
         self.buses = {}
         self.configured = False
 
@@ -310,7 +311,6 @@ class Runtime:
         raw = rig.raw
         if "can" not in raw:
             raise ConfigError(f"{rig.source}: [can]: missing required table (buses, drives, load cells)")
-        self.safety = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
         vis = rig.section("vision")
         self.vision_transport = vis.string("transport", "udp", choices={"udp", "zenoh"})
         max_age = vis.number("max_age", 0.05, positive=True)
@@ -328,6 +328,20 @@ class Runtime:
         # and the tensions chatter by 5 -> 13 N (lockstep) / 6 -> 18 N (real time) over 30 s; with encoders
         # 0.8 N, the load cells' own noise (docs/realtime.md, "Velocity from the winch encoders").
         self.velocity_source = vis.string("velocity", "encoders", choices={"vision", "encoders"})
+        # plausibility of a pose (docs/architecture.md, "Input checks"): captured at most max_future ahead of
+        # the loop's clock; inside the anchors' box and within max_angle; a step from the last accepted pose of
+        # at most max_speed dt + step_tol; a sender restart (seq back, time forward) only after
+        # restart_packets consecutive packets of the new sequence
+        max_future = vis.number("max_future", 0.01, min=0.0)
+        vis_speed = vis.number("max_speed", 2.0 * rig.trajectory["max_speed"], positive=True)
+        step_tol = vis.number("step_tol", 0.02, min=0.0)
+        restart_packets = vis.integer("restart_packets", 3, min=1, max=1000)
+        max_angle = vis.number("max_angle", math.pi / 2, positive=True)
+        anchors = np.asarray(rig.raw["geometry"]["anchors"], float)
+        npos = anchors.shape[1]
+        lo = list(anchors.min(axis=0)) + [-max_angle] * (rig.dof - npos)
+        hi = list(anchors.max(axis=0)) + [max_angle] * (rig.dof - npos)
+        self.pose_bounds = (lo, hi)
         try:
             self.budget = compute_budget(raw)
             check_budget(raw, self.budget)
@@ -341,6 +355,14 @@ class Runtime:
         self.controller = Controller(rig, trajectory=self.trajectory)
         self.drives = make_drives(raw)
         self.loadcells = LoadCells(raw)
+        # plausibility limits from the rig (docs/architecture.md, "Input checks"): the winches turn at most
+        # 4x the speed the trajectory limit asks of a cable; the load cells' range caps the tension ceiling
+        v_max = rig.trajectory["max_speed"]
+        rp = float(np.max(np.atleast_1d(rig.actuator["pulley_radius"])))
+        self.safety = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"],
+                                                winch_speed=4.0 * v_max / rp,
+                                                tension_range=self.loadcells.range_max)
+        self.drives.max_omega = self.safety.max_winch_speed
         self._lc = _Stamped(self.loadcells)
         can_cfg = {"buses": {}}
         for name, cfg in raw["can"]["buses"].items():
@@ -385,7 +407,9 @@ class Runtime:
             import can
             self._sync_msgs = [(b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b""))
                                for b in self.drive_bus_names]
-        self.mailbox = PoseMailbox(max_age=max_age, clock=self.now, dof=rig.dof)
+        self.mailbox = PoseMailbox(max_age=max_age, clock=self.now, dof=rig.dof, max_future=max_future,
+                                   bounds=self.pose_bounds, max_speed=vis_speed, step_tol=step_tol,
+                                   restart_packets=restart_packets)
         self.vision_poller = None
         self.zenoh_vision = None
         if self.vision_transport == "udp":
@@ -397,7 +421,8 @@ class Runtime:
                 raise RigError(f"{rig.source}: [vision] transport = 'zenoh' needs a Zenoh session (telemetry)")
             from drivers.vision import ZenohPoseReceiver
             self.zenoh_vision = ZenohPoseReceiver(self.zenoh_session, rig.name, self.mailbox)
-        self.estimator = PoseEstimator(rig.dof, pose_std=pose_std, accel_std=accel_std)
+        self.estimator = PoseEstimator(rig.dof, pose_std=pose_std, accel_std=accel_std, bounds=self.pose_bounds,
+                                       max_future=max_future)
         self.supervisor = Supervisor(self.safety, self.T)
         n_params = self.controller.outer.n_params
         self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
@@ -437,9 +462,14 @@ class Runtime:
             return True
         return False
 
-    def request_stop(self, reason: str = "stop requested"):
+    def request_stop(self, reason: str = "stop requested", fast: bool = False):
+        """Graceful stop (hold, ramp down, disable); ``fast``: skip what is left of the hold and the ramp, but
+        still disable the drives (a second Ctrl-C)."""
         self._stop_requested = True
-        self._stop_reason = reason
+        if not self._stop_reason or not fast:
+            self._stop_reason = reason
+        if fast:
+            self._fast_stop = True
 
     # ---- main ------------------------------------------------------------------------------------------------
     def run(self, duration: float | None = None) -> dict:
@@ -464,6 +494,7 @@ class Runtime:
         except Exception as exc:  # noqa: BLE001 - drives not answering is a clear start-up error
             self._shutdown_io()
             raise RigError(f"drives did not arm: {exc}") from None
+        self.drives.armed = True      # from now on a drive's own state change is a fault (drivers/monitor.py)
         self.log("drives enabled; ramping to pretension")
         try:
             return self._cycles()
@@ -515,7 +546,7 @@ class Runtime:
         enc_velocity = self.velocity_source == "encoders"
         geom = rig.geometry
         tau_cmd = np.zeros(n)
-        tau_hold = np.zeros(n)
+        tau_hold = np.zeros(n)     # the last command that passed every check of its cycle: what a fault holds
         tau_pre = None
         phase_t0 = 0.0
         run_t0 = None
@@ -542,6 +573,50 @@ class Runtime:
         ev_seen = 0
         t_first = None
         sync_seen = None       # answered-SYNC count when this cycle's SYNC was sent ahead (None: not yet sent)
+        exc_logged = False
+        notices_seen = 0
+        safety = self.safety
+
+        def safe_command(t) -> bool:
+            """The fault state's command into tau_cmd (hold, then ramp down, or zero); True when it is done
+            and the drives are to be disabled. Reads nothing the cycle measured, so it runs even when the rest
+            of the cycle raises."""
+            nonlocal fault_reported, phase_t0
+            if not fault_reported:
+                fault_reported = True
+                f = sup.fault
+                self.log(f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
+                         f"safe action: {safety.fault_action}")
+                phase_t0 = t
+                ramp_from[:] = tau_hold
+                if f.trigger == "nmt_state":
+                    # a drive in NMT STOPPED ignores the torque frames: start it, so the hold, the ramp and the
+                    # disable reach it
+                    try:
+                        started = drives.start_stopped_nodes(self.buses)
+                        if started:
+                            self.log("NMT start sent to the drive(s) of cable(s) "
+                                     + ", ".join(str(i + 1) for i in started) + " (their heartbeat was not "
+                                     "OPERATIONAL): the hold and the disable reach them")
+                    except Exception:  # noqa: BLE001
+                        pass
+                if safety.fault_action == "zero":
+                    ramp_from[:] = 0.0
+                    try:
+                        drives.quick_stop(self.buses)
+                    except Exception:  # noqa: BLE001
+                        pass
+            if self._fast_stop:
+                tau_cmd[:] = 0.0
+                return True
+            el = t - phase_t0
+            if safety.fault_action == "hold" and el < safety.hold_time:
+                tau_cmd[:] = ramp_from
+                return False
+            s = 0.0 if safety.fault_action == "zero" else max(0.0, 1.0 - (el - safety.hold_time) / safety.ramp_time)
+            tau_cmd[:] = s * ramp_from
+            return s <= 0.0
+
         while True:
             # ---- 1. wait --------------------------------------------------------------------------------------
             late_us = 0.0
@@ -582,7 +657,7 @@ class Runtime:
                     self.vision_poller.poll(t)
                 p = self.mailbox.take()
                 if p is not None:
-                    est.update(p.capture_time, p.pose)
+                    est.update(p.capture_time, p.pose, t)
                 omega = drives.omega
                 j_ready = False        # ctrl.J holds J at this cycle's q
                 if est.initialised:
@@ -657,9 +732,11 @@ class Runtime:
                 elif state == State.RUNNING:
                     tm = ctrl.finish(tau_meas, omega, T)
                     tau_cmd[:] = tm
-                    tau_hold[:] = tm
                     # (the error, the records and the end of the trajectory are looked at after the send)
                 elif state == State.STOPPING:
+                    if self._fast_stop:
+                        tau_cmd[:] = 0.0
+                        break
                     if stop_phase == "hold":
                         tm = ctrl.finish(tau_meas, omega, T)
                         tau_cmd[:] = tm
@@ -672,28 +749,8 @@ class Runtime:
                         if s <= 0.0:
                             sup.transition(State.STOPPED, t, "ramped down")
                 elif state == State.FAULT:
-                    if not fault_reported:
-                        fault_reported = True
-                        f = sup.fault
-                        self.log(f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
-                                 f"safe action: {self.safety.fault_action}")
-                        phase_t0 = t
-                        ramp_from[:] = tau_hold
-                        if self.safety.fault_action == "zero":
-                            ramp_from[:] = 0.0
-                            try:
-                                drives.quick_stop(self.buses)
-                            except Exception:  # noqa: BLE001
-                                pass
-                    el = t - phase_t0
-                    if self.safety.fault_action == "hold" and el < self.safety.hold_time:
-                        tau_cmd[:] = ramp_from
-                    else:
-                        s = 0.0 if self.safety.fault_action == "zero" else max(
-                            0.0, 1.0 - (el - self.safety.hold_time) / self.safety.ramp_time)
-                        tau_cmd[:] = s * ramp_from
-                        if s <= 0.0:
-                            break
+                    if safe_command(t):
+                        break
                 # ---- 7. send ---------------------------------------------------------------------------------
                 if not all(map(math.isfinite, tau_cmd.tolist())):
                     tau_cmd[:] = 0.0
@@ -743,7 +800,11 @@ class Runtime:
                     ctrl_ok = not running or ctrl.tension is None or ctrl.tension.feasible
                     if state != State.RUNNING:
                         tl = tau_meas.tolist()     # (a cycle that began running made it after the send)
-                    sup.check(cycle=self._k, t=t,
+                    if len(drives.notices) != notices_seen:
+                        for line in drives.notices[notices_seen:]:
+                            self.log(line)
+                        notices_seen = len(drives.notices)
+                    checked = sup.check(cycle=self._k, t=t,
                               vision_age=est.age(t) if est.initialised else None,
                               # a sensor never heard from counts from the first cycle
                               loadcell_age=t - max(min(lc.last_rx.tolist()), t_first),
@@ -753,15 +814,28 @@ class Runtime:
                               n_saturated=ctrl.n_saturated if running else 0,
                               error_norm=en if running else None,
                               feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=overrun,
-                              bad_frames=self.bad_frame_count())
+                              bad_frames=self.bad_frame_count(), device_fault=drives.device_fault)
+                    if checked is None:
+                        tau_hold[:] = tau_cmd      # this command passed every check: a fault holds it
             except Exception as exc:  # noqa: BLE001 - the loop never lets an exception out
+                # a fault: logged with its traceback once, then the safe sequence (which reads no sensor, so
+                # it runs to its end even if every cycle raises)
+                if not exc_logged:
+                    exc_logged = True
+                    self.log(f"exception in cycle {self._k}: {type(exc).__name__}: {exc}\n"
+                             + traceback.format_exc().rstrip())
                 tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
                 sup.trip("exception", f"{type(exc).__name__}: {exc} ({tb})", self._k, t)
+                done = True
                 try:
-                    drives.send(self.buses, np.zeros(n) if self.safety.fault_action == "zero" else tau_hold)
-                except Exception:  # noqa: BLE001
-                    pass
+                    if sup.state == State.FAULT:
+                        done = safe_command(t)
+                        self._send_cycle(tau_cmd)
+                except Exception:  # noqa: BLE001 - the send itself fails: nothing more to do here
+                    done = True
                 s2c = math.nan
+                if done:
+                    break
             c4 = clock()
             compute_us = (c4 - c0) * 1e6 - wait_us     # the load-cell wait is not compute
             if cw_end > c0:
@@ -819,12 +893,9 @@ class Runtime:
                     sync_seen = self._send_sensor_sync()
         self.last_command = tau_cmd.copy()   # what the loop last sent before disabling the drives
         self.t_end = self.now()
-        # drives off
-        try:
-            drives.send(self.buses, np.zeros(n))
-            drives.disable(self.buses)
-        except Exception:  # noqa: BLE001
-            pass
+        # drives off: every drive that can be reached (a drive whose heartbeat said it is not OPERATIONAL is
+        # sent NMT start first: in STOPPED it ignores the disable), and a report of those that could not
+        safe_stop = self._disable_all()
         wall = time.monotonic() - t_start_wall
         cycles = self.stats.n
         summ = self.stats.summary()
@@ -856,9 +927,58 @@ class Runtime:
                                        "out_of_order": est.out_of_order},
                          "telemetry_ring": self.ring.stats()},
             "events": [(round(a, 4), b, c) for a, b, c in sup.events],
+            "safe_stop": safe_stop,
         }
+        result["counters"]["rejected"] = self.rejected_counts()
         self.series = {k: np.array(v) for k, v in series.items()}
         return result
+
+    def rejected_counts(self) -> dict:
+        """Readings refused as implausible, per reason (each was treated as missing)."""
+        v, d, lc, est = self.mailbox.counters, self.drives.counters, self.loadcells.counters, self.estimator
+        return {"vision_future": v["future"], "vision_out_of_bounds": v["out_of_bounds"], "vision_jump": v["jump"],
+                "vision_restart_pending": v["restart_pending"], "vision_late": v["late"],
+                "estimator_implausible": est.implausible, "drive_speed": d.get("implausible", 0),
+                "loadcell_saturated": lc["saturated"]}
+
+    def _disable_all(self) -> dict:
+        """Zero torque and the disable to every drive. Where a drive's state was in doubt (a device-state fault,
+        a drive sent NMT start), up to three more rounds of zero-torque frames are sent and the drives' answers
+        read, and every drive still enabled, or silent, is named in the log and the result."""
+        drives = self.drives
+        out = {"nmt_started": [], "unconfirmed": []}
+        try:
+            drives.send(self.buses, np.zeros(self.rig.n))
+            drives.disable(self.buses)
+        except Exception as exc:  # noqa: BLE001
+            self.log(f"safe stop: the disable could not be sent: {type(exc).__name__}: {exc}")
+            out["unconfirmed"] = ["all drives: the disable could not be sent"]
+            return out
+        started = list(getattr(drives, "nmt_started", []))
+        out["nmt_started"] = [i + 1 for i in started]
+        if not started and getattr(drives, "device_fault", None) is None:
+            return out
+        left = drives.unreachable()
+        for _ in range(3):
+            if not left:
+                break
+            try:
+                seen = self._lc.frames
+                self._send_cycle(np.zeros(self.rig.n))
+                if self.lockstep:
+                    self._wait_loadcells(seen, 2.0)
+                else:
+                    time.sleep(3 * self.T)
+                self.router.drain(self.now())
+            except Exception:  # noqa: BLE001
+                break
+            left = drives.unreachable()
+        out["unconfirmed"] = left
+        if left:
+            self.log("safe stop: not confirmed disabled: " + "; ".join(left))
+        else:
+            self.log("safe stop: every drive confirmed out of OPERATION ENABLED")
+        return out
 
     def wait_limit(self) -> float:
         """How long past its deadline a cycle waits at most for its SYNC answer (s): `[safety] sensor_wait` T,

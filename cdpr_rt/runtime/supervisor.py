@@ -14,16 +14,25 @@ Triggers, each checked every cycle from plain numbers the loop hands in (pure: n
                      tensions beyond bounds) for infeasible_cycles cycles in a row
   bus_off            a CAN bus reported bus-off (error frame)
   drive_fault        a drive reported a fault (statusword / heartbeat error)
+  drive_state        an armed drive left OPERATION ENABLED (CiA 402) / closed loop (ODrive) on its own, fault bit
+                     or not: the first statusword / heartbeat that says so
+  nmt_state          an armed drive's heartbeat says an NMT state other than OPERATIONAL (boot-up included):
+                     a drive in NMT STOPPED ignores the torque frames
+  emcy               an armed drive sent an EMCY frame (error code != 0)
+  exception          an exception inside a cycle (logged with its traceback), or a non-finite command
   overruns           overrun_limit deadline misses in a row
   bad_frames         more than bad_frame_limit malformed, wrong-DLC or unknown-identifier frames (and malformed
                      vision packets) within bad_frame_window seconds; fewer are counted, dropped and tolerated
   watchdog           the loop's heartbeat stopped (checked by the service)
+Readings are checked before any of this (docs/architecture.md, "Input checks"): an implausible reading is
+counted and treated as missing, so the timeouts above act on a sensor that only sends implausible ones.
 The fault is latched with its reason and the cycle it was detected on; detection happens on the first cycle at
 which the limit is exceeded, so the bound from the condition to the safe command is limit + one period.
 """
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 
@@ -57,16 +66,30 @@ class SafetyConfig:
     arm_ramp_time: float = 1.0      # ramp to pretension
     sensor_wait: float = 0.8        # SYNC-triggered load cells: wait at most this fraction of the period
     # past the deadline for the answer (and never into the next SYNC: Runtime.wait_limit)
+    max_winch_speed: float = 50.0   # rad/s at the pulley: a drive's feedback beyond it is not a reading
 
     @classmethod
-    def from_section(cls, sec, t_max: float) -> "SafetyConfig":
+    def from_section(cls, sec, t_max: float, *, winch_speed: float | None = None,
+                     tension_range: float | None = None) -> "SafetyConfig":
+        """``winch_speed``: the default of max_winch_speed (the rig's: from its trajectory limits);
+        ``tension_range``: the highest tension the load cells measure. The default tension_ceiling is
+        1.3 t_max, but never above 0.95 of that range (a ceiling the load cells cannot report never trips); a
+        tension_ceiling given above the range is refused."""
         d = cls()
+        ceiling = 1.3 * t_max
+        if tension_range is not None and math.isfinite(tension_range):
+            ceiling = min(ceiling, 0.95 * tension_range)
+        if tension_range is not None and sec.has("tension_ceiling") and math.isfinite(tension_range):
+            v = sec.number("tension_ceiling", ceiling, positive=True)
+            if v >= tension_range:
+                raise sec._err("tension_ceiling", f"{v} N is not below the load cells' range "
+                                                  f"({tension_range:.2f} N): it could never trip")
         return cls(
             vision_timeout=sec.number("vision_timeout", d.vision_timeout, positive=True),
             loadcell_timeout=sec.number("loadcell_timeout", d.loadcell_timeout, positive=True),
             drive_timeout=sec.number("drive_timeout", d.drive_timeout, positive=True),
             tension_floor=sec.number("tension_floor", d.tension_floor, min=0.0),
-            tension_ceiling=sec.number("tension_ceiling", 1.3 * t_max, positive=True),
+            tension_ceiling=sec.number("tension_ceiling", ceiling, positive=True),
             tension_cycles=sec.integer("tension_cycles", d.tension_cycles, min=1),
             saturation_time=sec.number("saturation_time", d.saturation_time, positive=True),
             max_error=sec.number("max_error", d.max_error, positive=True),
@@ -80,6 +103,7 @@ class SafetyConfig:
             ramp_time=sec.number("ramp_time", d.ramp_time, positive=True),
             arm_ramp_time=sec.number("arm_ramp_time", d.arm_ramp_time, positive=True),
             sensor_wait=sec.number("sensor_wait", d.sensor_wait, min=0.0, max=0.9),
+            max_winch_speed=sec.number("max_winch_speed", winch_speed or d.max_winch_speed, positive=True),
         )
 
 
@@ -131,7 +155,7 @@ class Supervisor:
     def check(self, *, cycle: int, t: float, vision_age: float | None, loadcell_age: float, drive_age: float,
               tension_min: float, tension_max: float, n_saturated: int, error_norm: float | None,
               feasible: bool, bus_off: str | None, drive_fault: str | None, overrun: bool,
-              bad_frames: int = 0) -> Fault | None:
+              bad_frames: int = 0, device_fault: tuple[str, str] | None = None) -> Fault | None:
         """Evaluate every trigger for this cycle; returns the (latched) fault or None."""
         if self.fault is not None:
             return self.fault
@@ -141,6 +165,8 @@ class Supervisor:
             return self.trip("bus_off", f"bus {bus_off} is bus-off", cycle, t)
         if drive_fault:
             return self.trip("drive_fault", drive_fault, cycle, t)
+        if device_fault is not None:
+            return self.trip(device_fault[0], device_fault[1], cycle, t)
         if loadcell_age > c.loadcell_timeout:
             return self.trip("loadcell_timeout", f"no load-cell frame for {loadcell_age * 1e3:.1f} ms "
                                                  f"(limit {c.loadcell_timeout * 1e3:.1f} ms)", cycle, t)
