@@ -252,7 +252,12 @@ def setup_logging(level=logging.INFO, stream=None, burst: int = 5, interval: flo
 
 # ---- signals and the service -------------------------------------------------------------------------------
 def install_signal_handlers(stop: threading.Event):
+    """SIGTERM and SIGINT alike set ``stop`` (the graceful stop); every signal's time is kept in
+    ``stop.signal_times``, so that a second one within FAST_STOP_WITHIN s asks for the fast stop."""
+    stop.signal_times = []
+
     def handler(signum, frame):
+        stop.signal_times.append(time.monotonic())
         stop.set()
     old = {}
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -334,7 +339,7 @@ def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, 
             notifier.stopping()
             notifier.status(f"rig {rig_name}: stopping")
             runtime.request_stop()
-            if not runtime.wait(stop_timeout):
+            if not _wait_stopped(runtime, stop, stop_timeout):
                 log.error("runtime did not stop within %.1f s", stop_timeout)
                 rc = EXIT_ERROR
         else:
@@ -361,6 +366,28 @@ def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, 
 
 class _StopBeforeStart(Exception):
     pass
+
+
+FAST_STOP_WITHIN = 1.0     # s: a second SIGINT/SIGTERM this soon after the first skips the ramp
+
+
+def _wait_stopped(runtime, stop, timeout: float, poll: float = 0.05) -> bool:
+    """Wait for the graceful stop; a second stop signal within FAST_STOP_WITHIN s of the first asks the runtime
+    for the fast stop (no hold, no ramp, the drives still disabled) where it has one."""
+    deadline = time.monotonic() + timeout
+    fast_sent = False
+    while True:
+        if runtime.wait(min(poll, max(0.0, deadline - time.monotonic()))):
+            return True
+        times = getattr(stop, "signal_times", [])
+        if not fast_sent and len(times) >= 2 and times[1] - times[0] <= FAST_STOP_WITHIN:
+            fast = getattr(runtime, "request_fast_stop", None)
+            if fast is not None:
+                log.info("second stop signal: skipping the ramp, disabling the drives")
+                fast()
+            fast_sent = True
+        if time.monotonic() >= deadline:
+            return False
 
 
 def cmd_service(args) -> int:

@@ -390,7 +390,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         Returns the axes it was sent to (``nmt_started``, for the report of the safe stop)."""
         out = []
         for a in self.axes:
-            if self.nmt_state[a.index] in ("UNKNOWN", "OPERATIONAL"):
+            if self.nmt_state[a.index] in ("UNKNOWN", "OPERATIONAL", "START SENT"):
                 continue
             msg = can.Message(arbitration_id=0x000, is_extended_id=False, data=bytes([0x01, a.node]))
             self._send(buses[a.bus], msg)

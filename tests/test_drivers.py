@@ -614,7 +614,12 @@ def test_loadcells_tension_and_amplifier_inverse():
     assert np.all(lc.last_rx == 3.0)
     amp.set_tension([1e6, 0, 0, 0])   # over range: saturates, flagged on both sides
     assert lc.handle("sensors", amp.frames()[0], 4.0)
-    assert amp.saturated == 1 and lc.counters["saturated"] == 1 and lc.raw[0] == 32767
+    assert amp.saturated == 1 and lc.counters["saturated"] == 1
+    # a saturated count is not a measurement: the cell keeps its last valid tension and time (the load-cell
+    # timeout acts on a cell that stays saturated); the other cells are read
+    assert lc.raw[0] == raw[0] and lc.tension[0] == pytest.approx(lc.gain[0] * raw[0] + lc.offset[0])
+    assert lc.last_rx[0] == 3.0 and np.all(lc.last_rx[1:] == 4.0)
+    assert lc.range_max == pytest.approx(min(g * 32766 + o for g, o in zip(lc.gain, lc.offset)))
 
 
 def test_loadcells_bad_frames_and_config():

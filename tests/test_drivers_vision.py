@@ -72,7 +72,8 @@ def test_mailbox_drop_reasons():
     assert mb.last_invalid.seq == 8
     assert mb.feed(v.encode_pose(9, now, [3, 0, 0]), now)
     assert mb.latest().pose[0] == 3 and mb.latest().recv_time == now
-    assert mb.counters == {"accepted": 2, "malformed": 3, "late": 1, "duplicate": 1, "out_of_order": 2,
+    assert mb.counters == {"accepted": 2, "malformed": 3, "late": 1, "future": 0, "duplicate": 1,
+                           "out_of_order": 2, "out_of_bounds": 0, "jump": 0, "restart_pending": 0,
                            "restarts": 0, "not_tracking": 1}
     assert "dof 6" in mb.last_error or "NoneType" in mb.last_error
 
@@ -85,8 +86,13 @@ def test_mailbox_seq_wraparound_and_sender_restart():
     assert mb.counters["out_of_order"] == 1 and mb.counters["accepted"] == 2 and mb.latest().seq == 0
     mb2 = v.PoseMailbox(max_age=1.0)
     assert mb2.feed(v.encode_pose(1000, 5.0, [0, 0, 0]), 5.0)
-    assert mb2.feed(v.encode_pose(1, 5.2, [0, 0, 0]), 5.2)         # seq back, time forward: restart, accepted
-    assert mb2.counters["restarts"] == 1 and mb2.latest().seq == 1
+    # seq back, time forward: a restart of the sender, accepted on the third consecutive packet of the new
+    # sequence (one replayed packet cannot pass for a restart)
+    assert not mb2.feed(v.encode_pose(1, 5.2, [0, 0, 0]), 5.2)
+    assert not mb2.feed(v.encode_pose(2, 5.205, [0, 0, 0]), 5.205)
+    assert mb2.counters["restart_pending"] == 2 and mb2.latest().seq == 1000
+    assert mb2.feed(v.encode_pose(3, 5.21, [0, 0, 0]), 5.21)
+    assert mb2.counters["restarts"] == 1 and mb2.latest().seq == 3
 
 
 def test_mailbox_clock_offset_for_another_host():

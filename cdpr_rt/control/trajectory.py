@@ -151,9 +151,15 @@ class TrajectoryReport:
         return f"trajectory refused at sample {self.first_bad} (t = {self.t_bad:.3f} s): {self.reason}"
 
 
+# the most samples check_trajectory looks at for a request (the command channel's uploads): at dt = 0.01 s a
+# trajectory of up to 2000 s; each sample is one tension solve (~50 us), so a check is bounded by ~10 s
+MAX_SAMPLES = 200_000
+
+
 def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
-                     theta=None) -> TrajectoryReport:
-    """Check every sample (every dt seconds over [0, duration]) and name the first bad one."""
+                     theta=None, max_samples: int | None = None) -> TrajectoryReport:
+    """Check every sample (every dt seconds over [0, duration]) and name the first bad one. With
+    ``max_samples``, a trajectory that would need more samples is refused unchecked (bounded work)."""
     from cdpr_rt.control.tension import make_solver
     from cdpr_rt.model.dynamics import friction, regressor
 
@@ -165,7 +171,13 @@ def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
     q, qd, qdd = np.zeros(rig.dof), np.zeros(rig.dof), np.zeros(rig.dof)
     lim_v, lim_a = rig.trajectory["max_speed"], rig.trajectory["max_accel"]
     lo, hi = math.inf, -math.inf
+    if not (math.isfinite(duration) and duration >= 0 and math.isfinite(dt) and dt > 0):
+        return TrajectoryReport(False, 0, 0, 0.0, f"duration {duration} s / step {dt} s cannot be checked")
     n_samples = int(math.floor(duration / dt + 1e-9)) + 1
+    if max_samples is not None and n_samples > max_samples:
+        return TrajectoryReport(False, n_samples, 0, 0.0,
+                                f"{duration:.6g} s needs {n_samples} samples at {dt} s, more than the cap of "
+                                f"{max_samples} ({max_samples * dt:.0f} s): not checked")
     for k in range(n_samples):
         t = k * dt
         traj.sample(t, q, qd, qdd)

@@ -252,14 +252,15 @@ class CycleStats:
 def validate_trajectory(rig: Rig, t, q):
     """(ok, message) for time-stamped poses, checked like the rig's trajectory; pure (no buses), so the telemetry
     process can run it for the command channel."""
-    from cdpr_rt.control.trajectory import SplineTrajectory, TrajectoryError
+    from cdpr_rt.control.trajectory import MAX_SAMPLES, SplineTrajectory, TrajectoryError
     try:
         tr = SplineTrajectory(t, q)
     except TrajectoryError as exc:
         return False, str(exc)
     if tr.dof != rig.dof:
         return False, f"poses have {tr.dof} coordinates, the rig has {rig.dof}"
-    rep = check_trajectory(rig, tr, duration=tr.duration, dt=0.01)
+    # bounded work: at most MAX_SAMPLES tension solves, whatever the request's times say
+    rep = check_trajectory(rig, tr, duration=tr.duration, dt=0.01, max_samples=MAX_SAMPLES)
     return rep.ok, str(rep)
 
 
@@ -589,23 +590,21 @@ class Runtime:
                          f"safe action: {safety.fault_action}")
                 phase_t0 = t
                 ramp_from[:] = tau_hold
-                if f.trigger == "nmt_state":
-                    # a drive in NMT STOPPED ignores the torque frames: start it, so the hold, the ramp and the
-                    # disable reach it
-                    try:
-                        started = drives.start_stopped_nodes(self.buses)
-                        if started:
-                            self.log("NMT start sent to the drive(s) of cable(s) "
-                                     + ", ".join(str(i + 1) for i in started) + " (their heartbeat was not "
-                                     "OPERATIONAL): the hold and the disable reach them")
-                    except Exception:  # noqa: BLE001
-                        pass
                 if safety.fault_action == "zero":
                     ramp_from[:] = 0.0
                     try:
                         drives.quick_stop(self.buses)
                     except Exception:  # noqa: BLE001
                         pass
+            # a drive whose heartbeat says NMT STOPPED (or PRE-OPERATIONAL, boot-up) ignores the torque frames:
+            # NMT start, so that the hold, the ramp and the disable reach it (once per such heartbeat)
+            try:
+                started = drives.start_stopped_nodes(self.buses)
+            except Exception:  # noqa: BLE001
+                started = None
+            if started:
+                self.log("NMT start sent to the drive(s) of cable(s) " + ", ".join(str(i + 1) for i in started)
+                         + " (heartbeat not OPERATIONAL): the hold and the disable reach them")
             if self._fast_stop:
                 tau_cmd[:] = 0.0
                 return True
@@ -704,6 +703,9 @@ class Runtime:
                 lc_frames_seen = self._lc.frames
                 tau_meas = lc.tension
                 # ---- 6. command by state -------------------------------------------------------------------
+                if state == State.ARMING and self._fast_stop:
+                    tau_cmd[:] = 0.0
+                    break
                 if state == State.ARMING:
                     if tau_pre is None and est.initialised:
                         # bumpless start: pretension = the tensions the controller will ask for at t = 0

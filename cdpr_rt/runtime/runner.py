@@ -316,7 +316,8 @@ def run_main(args) -> int:
         if args.telemetry_port is not None or rig.raw.get("telemetry"):
             # the publisher process on the stand-in core(s), off the loop's core
             tele = _start_telemetry(rig, rt, args, cpus=SimRig.cpu_plan()[1] if sim else None)
-        result = rt.run(args.duration)
+        with _stop_signals(rt) as interrupted:
+            result = rt.run(args.duration)
         if not args.quiet:
             print("", file=sys.stderr)
         if simrig is not None:
@@ -346,6 +347,7 @@ def run_main(args) -> int:
         if simrig is not None:
             simrig.stop()
     _summary(result)
+    sig_rc = 130 if interrupted.get("signal") == signal.SIGINT else None
     if sim and not lockstep and result["faults"]:
         robot = (result.get("sim_robot") or {}).get("counters", {})
         behind = robot.get("sync_coalesced", 0)
@@ -367,7 +369,41 @@ def run_main(args) -> int:
         keys = ("rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us", "bus_load",
                 "faults")
         print(json.dumps({k: result.get(k) for k in keys}, default=_json_default))
+    if sig_rc is not None:
+        return sig_rc
     return 0 if not result["faults"] else 3
+
+
+@contextlib.contextmanager
+def _stop_signals(rt, fast_within: float = 1.0):
+    """While the loop runs: SIGINT and SIGTERM take the graceful stop (hold, ramp down, disable); a second signal
+    within ``fast_within`` s of the first skips what is left of the hold and the ramp, but the drives are still
+    disabled. Yields a dict whose "signal" is the first signal received (or absent)."""
+    seen: dict = {}
+
+    def handler(signum, frame):
+        now = time.monotonic()
+        name = signal.Signals(signum).name
+        if "signal" not in seen:
+            seen["signal"], seen["t"] = signum, now
+            rt.request_stop(f"{name}: graceful stop")
+            _log(f"{name}: stopping (hold, ramp down, disable); again within {fast_within:.0f} s skips the ramp")
+        elif now - seen["t"] <= fast_within:
+            rt.request_stop(f"{name} twice: fast stop", fast=True)
+            _log(f"{name} again: skipping the ramp, disabling the drives")
+        else:
+            seen["t"] = now
+    old = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, handler)
+    except ValueError:          # not the main thread: the caller's handlers stay
+        pass
+    try:
+        yield seen
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def _json_default(o):

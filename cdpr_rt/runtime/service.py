@@ -69,6 +69,10 @@ class ServiceRuntime:
         if self.rt is not None:
             self.rt.request_stop("service stop (SIGTERM/SIGINT)")
 
+    def request_fast_stop(self):
+        if self.rt is not None:
+            self.rt.request_stop("service stop (second signal): fast", fast=True)
+
     def wait(self, timeout):
         if self._thread is None:
             return True

@@ -25,11 +25,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cdpr_rt.control.trajectory import MAX_SAMPLES as _MAX_SAMPLES
+
 from .schema import key, validate_rig_name
 
 COMMANDS = ("start", "stop", "trajectory")
 MAX_PAYLOAD = 4 << 20
 MAX_POSES = 200_000
+MAX_DURATION = _MAX_SAMPLES * 0.01 - 0.01   # s: what check_trajectory checks at dt = 0.01 within its cap
 
 
 @dataclass
@@ -189,6 +192,9 @@ class CommandChannel:
             t, q = p["t"], p["q"]
             if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
                 return None, None, f"pose {i}: t must be a finite number >= 0"
+            if t > MAX_DURATION:
+                return None, None, (f"pose {i}: t={t} s is beyond the longest trajectory the validator checks "
+                                    f"({MAX_DURATION:.0f} s)")
             if ts and t <= ts[-1]:
                 return None, None, f"pose {i}: t={t} is not after the previous t={ts[-1]}"
             if (not isinstance(q, list) or not q
