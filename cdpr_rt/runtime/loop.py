@@ -738,6 +738,7 @@ class Runtime:
                 elif state == State.STOPPING:
                     if self._fast_stop:
                         tau_cmd[:] = 0.0
+                        sup.transition(State.STOPPED, t, "fast stop: the rest of the hold and the ramp skipped")
                         break
                     if stop_phase == "hold":
                         tm = ctrl.finish(tau_meas, omega, T)
