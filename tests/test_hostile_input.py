@@ -66,15 +66,37 @@ def _assert_ignored(run):
 # ---- 1. a capture time 100 s ahead with an absurd position: used to hang the loop ----------------------------
 def test_future_absurd_pose_is_refused_and_never_hangs(tmp_path):
     def step(inj, tr):
+        # (at 1e200 m the velocity solve through J raises: "singular J J^T")
         if 500 <= _ms(tr) < 550:
-            inj.vision(encode_pose(inj.seq + 1, inj.now + 100.0, [5.0, 5.0, 0.0], 3))
+            inj.vision(encode_pose(inj.seq + 1, inj.now + 100.0, [1e200, 1e200, 0.0], 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     assert not run.hung, "the loop did not end"
-    _assert_ignored(run)
     c = run.result["counters"]
-    assert c["rejected"]["vision_future"] == 50
     assert c["vision"]["out_of_order"] == 0        # the real feed went on being fused
+    _assert_ignored(run)
+    assert c["rejected"]["vision_future"] == 50
     assert c["estimator"]["frames"] >= 0.19 * 200 * 3.0
+
+
+def test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends(tmp_path):
+    """The velocity solve (or anything in a cycle) raising every cycle: logged once with its traceback, then the
+    safe sequence to its end, never a loop that re-sends the held torques."""
+    def raising(*a, **kw):
+        raise np.linalg.LinAlgError("singular J J^T: the pose has no wrench closure")
+
+    def step(inj, tr):
+        if _ms(tr) == 500:
+            inj.rt.estimator.predict = raising
+            inj.mark()
+    run = run_injected(step, 2.0, tmp_path=tmp_path)
+    assert not run.hung, "the loop did not end"
+    _assert_safe_stop(run, "exception", within=T)
+    assert "LinAlgError" in run.result["faults"][0]["reason"]
+    tracebacks = [line for line in run.logs if "Traceback" in line]
+    assert len(tracebacks) == 1 and "raising" in tracebacks[0] and "LinAlgError" in tracebacks[0]
+    # the hold was the last checked command, then the ramp: never above it
+    held = np.array(run.sent[2][1])
+    assert all(np.all(np.abs(tq) <= np.abs(held) + 1e-9) for _, tq in run.sent[2:])
 
 
 # ---- 2. capture times 2 s ahead: used to silence the vision feed without a fault ------------------------------
@@ -84,10 +106,10 @@ def test_future_capture_times_do_not_silence_the_feed(tmp_path):
             pose = inj.latest_pose()
             inj.vision(encode_pose(inj.seq + 1, inj.now + 2.0, pose, 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
-    _assert_ignored(run)
     c = run.result["counters"]
-    assert c["rejected"]["vision_future"] == 100
     assert c["vision"]["out_of_order"] == 0        # the real feed went on being fused
+    _assert_ignored(run)
+    assert c["rejected"]["vision_future"] == 100
     assert c["estimator"]["frames"] >= 0.19 * 200 * 3.0
 
 
@@ -99,9 +121,10 @@ def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
             pose[0] += 0.05
             inj.vision(encode_pose(inj.seq - 50, inj.now, pose, 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
-    _assert_ignored(run)
     v = run.result["counters"]["vision"]
-    assert v["restart_pending"] == 1 and v["restarts"] == 0
+    assert v["restarts"] == 0, v
+    _assert_ignored(run)
+    assert v["restart_pending"] == 1
 
 
 # ---- 4. SWITCH ON DISABLED without the fault bit: used to get zero torque and no fault ------------------------
@@ -165,16 +188,16 @@ def test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them(tmp_path)
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     assert not run.hung and run.error is None
     res = run.result
+    # after the controller exited: every simulated drive out of OPERATION ENABLED, NMT operational, no torque
+    drives = run.robot_after["drives"]
+    assert all("OPERATION ENABLED" not in d and "nmt=0x05" in d for d in drives), drives
+    assert np.allclose(run.robot_after["tau_m"], 0.0)
     # the stopped drives' heartbeats (100 ms) or their silence (drive_timeout, 100 ms) trip first
     assert res["state"] == "fault" and run.trigger in ("nmt_state", "drive_timeout"), res["faults"]
     assert run.t_fault - run.t_inject <= 0.1 + 3 * T
     assert res["safe_stop"]["nmt_started"] == [1, 2, 3, 4]
     assert res["safe_stop"]["unconfirmed"] == []
     assert any("NMT start" in line for line in run.logs)
-    # after the controller exited: every simulated drive out of OPERATION ENABLED, NMT operational, no torque
-    drives = run.robot_after["drives"]
-    assert all("OPERATION ENABLED" not in d and "nmt=0x05" in d for d in drives), drives
-    assert np.allclose(run.robot_after["tau_m"], 0.0)
 
 
 @pytest.mark.parametrize("what", ["bootup", "emcy"])
@@ -196,19 +219,15 @@ def test_bootup_heartbeat_and_emcy_are_faults_with_a_log_line(what, tmp_path):
 
 # ---- 8. the hold after a fault: the last command that passed every check, not the tripping cycle's -------------
 def test_hold_is_the_last_command_that_passed_every_check(tmp_path):
-    def mutate(rig):
-        rig.raw["safety"]["max_error"] = 0.01
-
     def step(inj, tr):
-        # five consecutive poses 1.5 cm off, each a plausible step: the estimator re-initialises on the fifth,
-        # |e| jumps above max_error and that cycle's command is computed from the corrupted pose
-        if 500 <= _ms(tr) < 505:
+        # poses that walk away 2 cm per cycle, each a plausible step from the one before: the estimator
+        # re-initialises on every fifth, |e| jumps, and the cycle it passes max_error computes its command from
+        # the corrupted pose
+        if 500 <= _ms(tr) < 560 and inj.rt.supervisor.fault is None:
             pose = inj.latest_pose()
-            if inj.rt.mailbox.counters["accepted"] and not getattr(inj, "_off", False):
-                pose[0] += 0.015
-                inj._off = True
+            pose[0] += 0.02
             inj.vision(encode_pose(inj.seq + 1, inj.now, pose, 3))
-    run = run_injected(step, 2.0, mutate=mutate, tmp_path=tmp_path)
+    run = run_injected(step, 2.0, tmp_path=tmp_path)
     assert not run.hung and run.error is None
     assert run.trigger == "tracking_error", run.result["faults"]
     sent = {round(t / T): tq for t, tq in run.sent}
@@ -285,6 +304,10 @@ def test_trajectory_of_1e300_seconds_is_refused_quickly():
     ch = CommandChannel(enabled=True, trajectory_validator=lambda t, q: validate_trajectory(rig, t, q), dof=3)
     ok, reply = ch.handle("trajectory", json.dumps({"poses": [{"t": 0, "q": q0}, {"t": 1e300, "q": q0}]}).encode())
     assert not ok and "longest trajectory" in reply["error"], reply
+    # a short request is sampled inside its intervals: 30 cm in 10 ms is refused for its speed (a check at
+    # 10 ms steps saw only the two ends, where the spline is at rest)
+    ok, msg = validate_trajectory(rig, [0.0, 0.01], [q0, [q0[0] + 0.3, q0[1], q0[2]]])
+    assert not ok and "speed" in msg, msg
     # one within the cap is still checked to the end
     ok, msg = validate_trajectory(rig, [0.0, 5.0], [q0, [0.12, 0.55, 0.0]])
     assert ok and "501 samples" in msg, msg

@@ -259,8 +259,12 @@ def validate_trajectory(rig: Rig, t, q):
         return False, str(exc)
     if tr.dof != rig.dof:
         return False, f"poses have {tr.dof} coordinates, the rig has {rig.dof}"
-    # bounded work: at most MAX_SAMPLES tension solves, whatever the request's times say
-    rep = check_trajectory(rig, tr, duration=tr.duration, dt=0.01, max_samples=MAX_SAMPLES)
+    # samples every 10 ms, and at least 4 per interval between two poses: a spline's speed and acceleration
+    # peak inside an interval, and one sample at each end (where a clamped spline is at rest) would miss them.
+    # Bounded work: at most MAX_SAMPLES tension solves, whatever the request's times say.
+    gaps = np.diff(np.asarray(t, float))
+    dt = min(0.01, float(gaps.min()) / 4) if gaps.size else 0.01
+    rep = check_trajectory(rig, tr, duration=tr.duration, dt=dt, max_samples=MAX_SAMPLES)
     return rep.ok, str(rep)
 
 
@@ -927,7 +931,7 @@ class Runtime:
             "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale, "router": self.router.counters, "drives": dict(drives.counters),
                          "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
                          "estimator": {"frames": est.frames, "rejected": est.rejected,
-                                       "out_of_order": est.out_of_order},
+                                       "out_of_order": est.out_of_order, "implausible": est.implausible},
                          "telemetry_ring": self.ring.stats()},
             "events": [(round(a, 4), b, c) for a, b, c in sup.events],
             "safe_stop": safe_stop,
