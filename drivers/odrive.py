@@ -142,6 +142,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         else:
             err, state = struct.unpack_from("<IB", data)
             proc = 0
+        prev = int(self.status[i]) if math.isfinite(self.last_heartbeat[i]) else None
         self.error[i] = err
         self.status[i] = state
         self.procedure_result[i] = proc
@@ -153,6 +154,9 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         if state != AXIS_STATE_CLOSED_LOOP and self.armed:
             self._device_event(i, "drive_state", state, t, f"left CLOSED_LOOP_CONTROL: "
                                                            f"{AXIS_STATES.get(state, f'state {state}')}")
+        elif state != prev:
+            self._notice(i, t, f"heartbeat: axis state {AXIS_STATES.get(state, f'state {state}')}"
+                               + (f", axis_error 0x{err:08X}" if err else ""))
 
     def _on_encoder(self, i: int, data, t: float) -> None:
         if len(data) != 8:

@@ -311,3 +311,41 @@ def test_trajectory_of_1e300_seconds_is_refused_quickly():
     # one within the cap is still checked to the end
     ok, msg = validate_trajectory(rig, [0.0, 5.0], [q0, [0.12, 0.55, 0.0]])
     assert ok and "501 samples" in msg, msg
+
+
+# ---- the drivers' own checks, without a bus (both protocols) --------------------------------------------------
+@pytest.mark.parametrize("protocol", ["cia402", "odrive"])
+def test_drivers_refuse_impossible_speeds_and_report_state_changes_once_armed(protocol):
+    from drivers.drive import make_drives
+    from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
+    from tests.test_drivers import make_rig
+    rig = make_rig(protocol)
+    d = make_drives(rig)
+    d.max_omega = 50.0
+    gear = d.axes[0].gear_ratio
+    if protocol == "cia402":
+        k = 2 * math.pi / 1000.0 / gear                      # pulley rad/s per velocity count
+        feedback = lambda vel: ("drives_a", 0x181, struct.pack("<Hi", SW_ENABLED, round(vel / k)))  # noqa: E731
+        leave = ("drives_a", 0x181, struct.pack("<Hi", 0x0240, 0))
+        before = ("drives_a", 0x701, b"\x00")                # boot-up heartbeat, before arming: a notice only
+    else:
+        feedback = lambda vel: ("drives_a", can_id(1, CMD_GET_ENCODER_ESTIMATES),  # noqa: E731
+                                struct.pack("<ff", 0.0, vel * gear / (2 * math.pi)))
+        leave = ("drives_a", can_id(1, CMD_HEARTBEAT), struct.pack("<IBBBx", 0, 1, 0, 0))   # IDLE, no error
+        before = leave
+    import can
+
+    def give(f):
+        assert d.handle(f[0], can.Message(arbitration_id=f[1], data=f[2], is_extended_id=False), 1.0)
+    give(feedback(40.0))
+    assert d.omega[0] == pytest.approx(40.0, rel=1e-6) and d.last_rx[0] == 1.0
+    d.last_rx[0] = 0.5
+    give(feedback(60.0))                                      # beyond the winch: not a reading
+    assert d.counters["implausible"] == 1 and d.omega[0] == pytest.approx(40.0, rel=1e-6) and d.last_rx[0] == 0.5
+    give(before)
+    assert d.device_fault is None and len(d.notices) == 1 and "node 1" in d.notices[0]
+    d.armed = True
+    give(leave)
+    trig, text = d.device_fault
+    assert trig == "drive_state" and "node 1" in text
+    assert ("SWITCH ON DISABLED" in text) if protocol == "cia402" else ("IDLE" in text)
