@@ -70,6 +70,7 @@ def test_future_absurd_pose_is_refused_and_never_hangs(tmp_path):
         if 500 <= _ms(tr) < 550:
             inj.vision(encode_pose(inj.seq + 1, inj.now + 100.0, [1e200, 1e200, 0.0], 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_future_absurd_pose_is_refused_and_never_hangs", T_MIN))
     assert not run.hung, "the loop did not end"
     c = run.result["counters"]
     assert c["vision"]["out_of_order"] == 0        # the real feed went on being fused
@@ -89,6 +90,7 @@ def test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends(tmp_path)
             inj.rt.estimator.predict = raising
             inj.mark()
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends", T_MIN))
     assert not run.hung, "the loop did not end"
     _assert_safe_stop(run, "exception", within=T)
     assert "LinAlgError" in run.result["faults"][0]["reason"]
@@ -106,6 +108,7 @@ def test_future_capture_times_do_not_silence_the_feed(tmp_path):
             pose = inj.latest_pose()
             inj.vision(encode_pose(inj.seq + 1, inj.now + 2.0, pose, 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_future_capture_times_do_not_silence_the_feed", T_MIN))
     c = run.result["counters"]
     assert c["vision"]["out_of_order"] == 0        # the real feed went on being fused
     _assert_ignored(run)
@@ -121,6 +124,7 @@ def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
             pose[0] += 0.05
             inj.vision(encode_pose(inj.seq - 50, inj.now, pose, 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_old_sequence_with_fresh_time_is_not_a_restart", T_MIN))
     v = run.result["counters"]["vision"]
     assert v["restarts"] == 0, v
     _assert_ignored(run)
@@ -133,6 +137,7 @@ def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
         if 500 <= _ms(tr) < 520:
             inj.frame("drives_a", 0x182, _tpdo1(0x0240, 0))     # node 2: SWITCH ON DISABLED, fault bit clear
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_drive_leaving_operation_enabled_is_a_fault", T_MIN))
     _assert_safe_stop(run, "drive_state", within=T)
     f = run.result["faults"][0]
     assert "node 2" in f["reason"] and "SWITCH ON DISABLED" in f["reason"] and "0x0240" in f["reason"]
@@ -147,6 +152,7 @@ def test_winch_speed_beyond_the_drive_is_not_a_reading(tmp_path):
                                    ("drives_b", 3, 2**31 - 1), ("drives_b", 4, -2**31)):
                 inj.frame(bus, 0x180 + node, _tpdo1(SW_ENABLED, vel))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_winch_speed_beyond_the_drive_is_not_a_reading", T_MIN))
     _assert_ignored(run)
     assert run.result["counters"]["rejected"]["drive_speed"] == 200
     assert run.max_abs_torque() < 0.9 * 20.0          # never near the drive limit
@@ -158,6 +164,7 @@ def test_saturated_load_cells_are_missing_not_measured(tmp_path):
         if 500 <= _ms(tr) < 1050:
             inj.frame("sensors", 0x050, struct.pack("<4h", 32767, -32768, 32767, -32768))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_saturated_load_cells_are_missing_not_measured", T_MIN))
     _assert_ignored(run)
     assert run.result["counters"]["rejected"]["loadcell_saturated"] == 4 * 550
     assert run.max_abs_torque() < 0.9 * 20.0
@@ -186,6 +193,7 @@ def test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them(tmp_path)
             inj.wire("drives_a", 0x000, bytes([0x02, 0x00]))     # NMT stop, all nodes
             inj.wire("drives_b", 0x000, bytes([0x02, 0x00]))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them", T_MIN))
     assert not run.hung and run.error is None
     res = run.result
     # after the controller exited: every simulated drive out of OPERATION ENABLED, NMT operational, no torque
@@ -209,6 +217,7 @@ def test_bootup_heartbeat_and_emcy_are_faults_with_a_log_line(what, tmp_path):
             else:
                 inj.frame("drives_b", 0x083, struct.pack("<HB5x", 0x5113, 0x04))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row(f"test_bootup_heartbeat_and_emcy_are_faults_with_a_log_line[{what}]", T_MIN))
     trigger = {"bootup": "nmt_state", "emcy": "emcy"}[what]
     _assert_safe_stop(run, trigger, within=T)
     text = {"bootup": "BOOTUP", "emcy": "0x5113"}[what]
@@ -228,6 +237,7 @@ def test_hold_is_the_last_command_that_passed_every_check(tmp_path):
             pose[0] += 0.02
             inj.vision(encode_pose(inj.seq + 1, inj.now, pose, 3))
     run = run_injected(step, 2.0, tmp_path=tmp_path)
+    print("\n" + run.row("test_hold_is_the_last_command_that_passed_every_check", T_MIN))
     assert not run.hung and run.error is None
     assert run.trigger == "tracking_error", run.result["faults"]
     sent = {round(t / T): tq for t, tq in run.sent}

@@ -178,6 +178,14 @@ class SimRig:
         raise RuntimeError(f"the simulated robot was not ready within {timeout:.0f} s")
 
     def robot_status(self) -> dict:
+        """The simulated robot's status: asked over its control channel while it runs (the status file is
+        rewritten only once a second, so right after a run it may predate the drives' disable), else the file."""
+        from sim_bus.sim_robot import SimRobotControl
+        try:
+            with SimRobotControl(self.socket, timeout=2.0) as ctl:
+                return ctl.status()
+        except (OSError, ValueError, RuntimeError):
+            pass
         try:
             return json.loads(Path(self.status_file).read_text())
         except (OSError, ValueError):
