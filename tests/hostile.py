@@ -186,7 +186,18 @@ class Injector:
 
 
 def run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands=None) -> Run:
-    """A lockstep run of ``duration`` s (run time) on the simulated default rig with ``step`` injecting."""
+    """A lockstep run of ``duration`` s (run time) on the simulated default rig with ``step`` injecting.
+
+    Arming is retried once if the drives' SDO set-up timed out before anything was injected (canopen's SDO
+    timeout is wall-clock; on a loaded 2-core machine an answer can miss it): that is the machine, not the
+    input under test."""
+    run = _run_injected(step, duration, mutate=mutate, tmp_path=tmp_path, commands=commands)
+    if run.error is not None and run.t_inject is None and "did not arm" in str(run.error):
+        run = _run_injected(step, duration, mutate=mutate, tmp_path=None, commands=commands)
+    return run
+
+
+def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands=None) -> Run:
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     if mutate:
