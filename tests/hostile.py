@@ -21,7 +21,6 @@ import contextlib
 import math
 import socket
 import threading
-import time
 from dataclasses import dataclass, field
 
 import can
