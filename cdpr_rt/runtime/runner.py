@@ -222,6 +222,14 @@ class SimRig:
         return [p.pid for p in (self.hub, self.robot) if p is not None]
 
     def robot_status(self) -> dict:
+        """The simulated robot's status: asked over its control channel while it runs (the status file is
+        rewritten only once a second, so right after a run it may predate the drives' disable), else the file."""
+        from sim_bus.sim_robot import SimRobotControl
+        try:
+            with SimRobotControl(self.socket, timeout=2.0) as ctl:
+                return ctl.status()
+        except (OSError, ValueError, RuntimeError):
+            pass
         try:
             return json.loads(Path(self.status_file).read_text())
         except (OSError, ValueError):
@@ -369,7 +377,8 @@ def run_main(args) -> int:
             _log(f"using the simulated rig at {connect} (cdpr-rt sim-rig)")
         rt = Runtime(rig, lockstep=lockstep, bus_overrides=overrides, vision_port=vision_port,
                      status=None if args.quiet else status_line)
-        _install_stop_signals(rt, getattr(args, "inject_freeze", False))
+        if getattr(args, "inject_freeze", False):
+            _install_freeze_injection()
         try:
             rt.configure()
         except (ConfigError, RigError, ValueError, OSError) as exc:
@@ -385,7 +394,8 @@ def run_main(args) -> int:
         if want_telemetry:
             # the publisher process on the stand-in core(s), off the loop's core
             tele = _start_telemetry(rig, rt, args, cpus=SimRig.cpu_plan()[1] if sim else None)
-        result = rt.run(args.duration)
+        with _stop_signals(rt) as interrupted:
+            result = rt.run(args.duration)
         if not args.quiet:
             print("", file=sys.stderr)
         if simrig is not None:
@@ -423,6 +433,7 @@ def run_main(args) -> int:
         if rt is not None:
             rt._shutdown_io()       # idempotent: the buses and the vision socket, also when run() never ran
     _summary(result)
+    sig_rc = 130 if interrupted.get("signal") == signal.SIGINT else None
     if sim and not lockstep and result["faults"]:
         robot = (result.get("sim_robot") or {}).get("counters", {})
         behind = robot.get("sync_coalesced", 0)
@@ -444,30 +455,22 @@ def run_main(args) -> int:
         keys = ("rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us", "bus_load",
                 "faults")
         print(json.dumps({k: result.get(k) for k in keys}, default=_json_default))
+    if sig_rc is not None:
+        return sig_rc
     return 0 if not result["faults"] else 3
 
 
-def _install_stop_signals(rt, inject_freeze: bool = False) -> None:
-    """SIGTERM: a graceful stop (hold, ramp down, disable); a second one: out at once, as Ctrl-C. With ``inject_freeze`` (the test aid of
-    ``cdpr-rt run --inject-freeze``, used by bench/failsafe.py): SIGUSR2 blocks the loop inside its cycle for
-    good, as a controller hung in a cycle would (its process alive, its sockets open, no frame sent again)."""
+def _install_freeze_injection() -> None:
+    """The test aid of ``cdpr-rt run --inject-freeze`` (bench/failsafe.py): SIGUSR2 blocks the loop inside its cycle
+    for good, as a controller hung in a cycle would (its process alive, its sockets open, no frame sent again)."""
     if threading.current_thread() is not threading.main_thread():
         return
-    seen = []
 
-    def _term(signum, frame):
-        if seen:                         # a second SIGTERM: stop now (the children are stopped on the way out)
-            raise KeyboardInterrupt
-        seen.append(signum)
-        rt.request_stop("SIGTERM")
-
-    signal.signal(signal.SIGTERM, _term)
-    if inject_freeze:
-        def _freeze(signum, frame):
-            _log("--inject-freeze: SIGUSR2, the loop is blocked inside its cycle from now on")
-            while True:
-                time.sleep(3600)
-        signal.signal(signal.SIGUSR2, _freeze)
+    def _freeze(signum, frame):
+        _log("--inject-freeze: SIGUSR2, the loop is blocked inside its cycle from now on")
+        while True:
+            time.sleep(3600)
+    signal.signal(signal.SIGUSR2, _freeze)
 
 
 def _start_connected_robot(socket_path, vision_port: int) -> None:
@@ -532,6 +535,38 @@ def sim_rig_main(args) -> int:
     finally:
         sim.stop()
     return 0
+
+
+@contextlib.contextmanager
+def _stop_signals(rt, fast_within: float = 1.0):
+    """While the loop runs: SIGINT and SIGTERM take the graceful stop (hold, ramp down, disable); a second signal
+    within ``fast_within`` s of the first skips what is left of the hold and the ramp, but the drives are still
+    disabled. Yields a dict whose "signal" is the first signal received (or absent)."""
+    seen: dict = {}
+
+    def handler(signum, frame):
+        now = time.monotonic()
+        name = signal.Signals(signum).name
+        if "signal" not in seen:
+            seen["signal"], seen["t"] = signum, now
+            rt.request_stop(f"{name}: graceful stop")
+            _log(f"{name}: stopping (hold, ramp down, disable); again within {fast_within:.0f} s skips the ramp")
+        elif now - seen["t"] <= fast_within:
+            rt.request_stop(f"{name} twice: fast stop", fast=True)
+            _log(f"{name} again: skipping the ramp, disabling the drives")
+        else:
+            seen["t"] = now
+    old = {}
+    try:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old[sig] = signal.signal(sig, handler)
+    except ValueError:          # not the main thread: the caller's handlers stay
+        pass
+    try:
+        yield seen
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def _json_default(o):
