@@ -231,6 +231,11 @@ def _get(data, dotted, default=None):
     return cur
 
 
+def _max_radius(data) -> float:
+    r = _get(data, "actuator.pulley_radius", math.nan)
+    return float(max(r)) if isinstance(r, list) else float(r)
+
+
 def _d(dotted, fallback):
     """Derived default: the value of another key (``table.key``), or ``fallback`` where that is not set."""
     return lambda data: _get(data, dotted, fallback)
@@ -426,12 +431,22 @@ KEYS: list[K] = [
     K("vision", "accel_std", NUM, 0.3, gt=0, doc="m/s^2, estimator"),
     K("vision", "velocity", STR, "encoders", choices=("encoders", "vision"), doc="qdot of the control law"),
     K("vision", "rate_hz", NUM, 200.0, gt=0, doc="Hz, the simulated robot's default vision rate"),
+    K("vision", "max_future", NUM, 0.01, ge=0.0, doc="s a capture time may lie ahead of the loop's clock"),
+    K("vision", "max_speed", NUM, Derived("2 x [trajectory] max_speed", lambda d: 2.0 * _get(
+        d, "trajectory.max_speed", 1.0)), gt=0, doc="m/s and rad/s, a pose step's limit"),
+    K("vision", "step_tol", NUM, 0.02, ge=0.0, doc="m and rad added to the allowed step"),
+    K("vision", "max_angle", NUM, math.pi / 2, gt=0, doc="rad, bound on the pose's angles"),
+    K("vision", "restart_packets", INT, 3, ge=1, le=1000, doc="consecutive packets that make a sender restart"),
     K("safety", "vision_timeout", NUM, 0.05, gt=0, doc="s"),
     K("safety", "loadcell_timeout", NUM, 0.01, gt=0, doc="s"),
     K("safety", "drive_timeout", NUM, 0.01, gt=0, doc="s"),
     K("safety", "tension_floor", NUM, 0.5, ge=0.0, doc="N"),
-    K("safety", "tension_ceiling", NUM, Derived("1.3 x [tension] t_max",
-                                                lambda d: 1.3 * _get(d, "tension.t_max", math.nan)), gt=0),
+    K("safety", "tension_ceiling", NUM, Derived("1.3 x [tension] t_max, at most 0.95 x the load cells' range",
+                                                lambda d: 1.3 * _get(d, "tension.t_max", math.nan)), gt=0,
+      doc="N; below the load cells' range (refused at configure otherwise)"),
+    K("safety", "max_winch_speed", NUM, Derived("4 x [trajectory] max_speed / [actuator] pulley_radius", lambda d: (
+        4.0 * _get(d, "trajectory.max_speed", 1.0) / _max_radius(d))), gt=0,
+      doc="rad/s at the pulley: drive feedback beyond it is not a reading"),
     K("safety", "tension_cycles", INT, 20, ge=1),
     K("safety", "saturation_time", NUM, 0.2, gt=0, doc="s"),
     K("safety", "max_error", NUM, 0.3, gt=0, doc="m/rad"),

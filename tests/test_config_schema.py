@@ -1,6 +1,7 @@
 """The one schema of every rig key (cdpr_rt/rig_schema.py): bad keys refused with one line naming file, table and
 key before any process starts; `cdpr-rt check`; resources in use; errors of the stand-in processes relayed."""
 import json
+import math
 import os
 import socket
 import subprocess
@@ -178,9 +179,12 @@ def test_schema_defaults_are_the_ones_the_code_uses():
     checked = 0
     d = SafetyConfig()
     for f in d.__dataclass_fields__:
-        if f != "tension_ceiling":
+        if f not in ("tension_ceiling", "max_winch_speed"):     # both derived from the rig: checked below
             assert _schema_default("safety", f) == getattr(d, f), f
             checked += 1
+    rig = read_rig_dict(SIM)
+    assert _schema_default("safety", "max_winch_speed").fn(rig) == pytest.approx(
+        4.0 * rig["trajectory"]["max_speed"] / rig["actuator"]["pulley_radius"])
     for key, v in cia402_options({}).items():
         assert _schema_default("can.drives", key, rig_schema.CIA) == v, key
         checked += 1
@@ -241,7 +245,14 @@ def test_schema_defaults_are_the_ones_the_code_uses():
     found = re.findall(r'vis\.(?:number|integer|string)\("(\w+)", ([^,)]+)', src)
     assert {k for k, _ in found} >= {"transport", "max_age", "port", "pose_std", "accel_std", "velocity"}
     for key, default in found:
-        assert _schema_default("vision", key) == ast.literal_eval(default), key
+        sd = _schema_default("vision", key)
+        if isinstance(sd, rig_schema.Derived):      # e.g. max_speed = 2 x [trajectory] max_speed
+            rig = read_rig_dict(SIM)
+            assert sd.fn(rig) == pytest.approx(eval(default, {"math": math, "rig": load_rig(SIM)})), key
+        elif default.startswith("math."):
+            assert sd == pytest.approx(eval(default, {"math": math})), key
+        else:
+            assert sd == ast.literal_eval(default), key
         checked += 1
     # [sim_robot] literal defaults (sr.get("vision_latency", 0.0)), read by the simulated robot
     src = (ROOT / "sim_bus" / "sim_robot.py").read_text()
@@ -293,7 +304,8 @@ def test_check_cli_shows_the_extends_chain_and_exits_2_on_a_bad_rig(tmp_path):
     assert keys[("can.buses.drives_a", "bitrate")]["source"] == "config/sim_planar4.toml"
     assert keys[("tension", "t_max")]["source"] == "config/paper_planar4.toml"
     assert keys[("safety", "tension_ceiling")]["value"] == pytest.approx(390.0)
-    assert keys[("safety", "tension_ceiling")]["source"] == "default (1.3 x [tension] t_max)"
+    assert keys[("safety", "tension_ceiling")]["source"] == ("default (1.3 x [tension] t_max, at most 0.95 x the "
+                                                             "load cells' range)")
     assert res["budget"]["drives_a"]["load"] == pytest.approx(0.506, abs=0.002)
     bad = _bad(tmp_path, "[tension]\nt_mni = 10.0")
     p, _ = _run_cli(["check", "--rig", bad], tmp_path)
