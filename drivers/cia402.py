@@ -303,6 +303,8 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         return self._frames
 
     # ---- arming --------------------------------------------------------------------------------------------
+    POWERED_STATES = frozenset({"OPERATION ENABLED", "QUICK STOP ACTIVE"})
+
     def axis_state_names(self) -> list[str]:
         return [state_name(int(sw)) if math.isfinite(self.last_rx[i]) else "NO FEEDBACK"
                 for i, sw in enumerate(self.status)]

@@ -366,6 +366,14 @@ class DriveGroup:
     def axis_state_names(self) -> list[str]:
         raise NotImplementedError
 
+    #: the states, as axis_state_names() gives them, in which a drive's power stage is on (its brake released)
+    POWERED_STATES: frozenset = frozenset()
+
+    def powered(self) -> list[bool]:
+        """Per axis: its last feedback shows the power stage on (the torque applied, the brake released), or no
+        feedback was ever heard. A stop is complete when none is."""
+        return [s in self.POWERED_STATES or s.startswith("NO ") for s in self.axis_state_names()]
+
     def enable(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0, period: float | None = None) -> None:
         """Blocking: run the enable state machine (zero torque commanded) until every axis is enabled.
 

@@ -286,6 +286,11 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         msg = can.Message(arbitration_id=can_id(a.node, cmd), is_extended_id=False, data=data)
         return self._send(buses[a.bus], msg)
 
+    def powered(self) -> list[bool]:
+        """Per axis: the last heartbeat says CLOSED_LOOP_CONTROL, or none was heard."""
+        return [not math.isfinite(self.last_heartbeat[i]) or int(self.status[i]) == AXIS_STATE_CLOSED_LOOP
+                for i in range(self.n)]
+
     def axis_state_names(self) -> list[str]:
         out = []
         for i in range(self.n):

@@ -167,7 +167,7 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
 
 def _robot_final(sim, t_min=None, timeout: float = 30.0):
     """The robot's status once it has applied the loop's last frames: its clock at ``t_min`` (sim s) or later,
-    if given, and its round count unchanged over three polls 0.1 s apart (a robot whose rounds stopped early,
+    if given, every brake locked where it has brakes, and its round count unchanged over three polls 0.1 s apart (a robot whose rounds stopped early,
     e.g. a drive bus bus-off, is returned as it is then). None if it does not answer."""
     try:
         with SimRobotControl(sim.socket, timeout=5.0) as ctl:
@@ -178,7 +178,11 @@ def _robot_final(sim, t_min=None, timeout: float = 30.0):
                 st = ctl.status()
                 same = same + 1 if st["counters"]["rounds"] == last["counters"]["rounds"] else 0
                 last = st
-                if same >= 3 and (t_min is None or st["t"] >= t_min - 1e-9 or same >= 20):
+                # (with brakes: also until every brake has locked, which the robot's free run after the
+                # controller has left brings about in sim time)
+                brakes = st.get("brakes", {})
+                locked = not brakes.get("enabled") or all(brakes.get("locked", ()))
+                if same >= 3 and ((t_min is None or st["t"] >= t_min - 1e-9) and locked or same >= 20):
                     break
             return last
     except (OSError, ValueError, RuntimeError):

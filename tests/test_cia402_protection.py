@@ -272,7 +272,7 @@ def last_heartbeat_cycle(k_dead, every=10):
 
 
 @pytest.mark.parametrize("stall_rpdo", [True, False], ids=["controller_dead", "heartbeat_only_lost"])
-def test_heartbeat_loss_quick_stops_within_timeout_plus_one_step(emulated, stall_rpdo):
+def test_heartbeat_loss_disables_within_timeout_plus_one_step(emulated, stall_rpdo):
     drives, buses, side, devs = emulated()
     tau = np.full(4, 2.0)
     k_dead = 1005
@@ -287,7 +287,7 @@ def test_heartbeat_loss_quick_stops_within_timeout_plus_one_step(emulated, stall
     for d in devs:
         assert len(d.comm_errors) == 1
         t_react, code, reaction = d.comm_errors[0]
-        assert code == EMCY_HEARTBEAT and reaction == "quick stop"
+        assert code == EMCY_HEARTBEAT and reaction == "disable voltage"
         assert TIMEOUT < t_react - hb_t <= TIMEOUT + T + 1e-9
         assert d.state == "SWITCH ON DISABLED" and d.brake_engaged and d.torque == 0.0
         assert d.nmt == 0x7F                                    # 0x1029:1 = 0: pre-operational, PDOs off
@@ -295,10 +295,12 @@ def test_heartbeat_loss_quick_stops_within_timeout_plus_one_step(emulated, stall
 
 
 def test_the_quick_stop_ramps_the_torque_to_zero_then_the_brake_engages(emulated):
+    """0x6007 = 3 (not what set-up writes: docs/protocols.md says why) runs the drive's quick stop (0x605A = 2)."""
     drives, buses, side, devs = emulated()
     tau = np.full(4, 2.0)
-    run(drives, buses, side, 0, 500, tau)
     d = devs[0]
+    d._set(0x6007, 0, 3)
+    run(drives, buses, side, 0, 500, tau)
     k_react = 500
     while not d.comm_errors and k_react < 700:
         run(drives, buses, side, k_react, k_react + 1, tau, rpdo=False, heartbeat=False)
@@ -322,7 +324,7 @@ def test_rpdo_deadline_stops_a_drive_whose_torques_stop(emulated):
     run(drives, buses, side, 0, 300, tau)
     run(drives, buses, side, 300, 450, tau, rpdo=False)          # heartbeat still there, no RPDO (no SYNC)
     for d in devs:
-        assert [(c, r) for _, c, r in d.comm_errors] == [(EMCY_RPDO_TIMEOUT, "quick stop")]
+        assert [(c, r) for _, c, r in d.comm_errors] == [(EMCY_RPDO_TIMEOUT, "disable voltage")]
         # the last RPDO came in cycle 299 (t = 0.299 on the device's clock)
         assert TIMEOUT < d.comm_errors[0][0] - 0.299 <= TIMEOUT + T + 1e-9
         assert d.state == "SWITCH ON DISABLED" and d.torque == 0.0
@@ -359,6 +361,7 @@ def test_abort_connection_and_quick_stop_options(emulated, abort, qs, state, bra
 def test_slow_down_ramp_follows_the_torque_slope(emulated):
     drives, buses, side, devs = emulated()
     d = devs[0]
+    d._set(0x6007, 0, 3)                     # abort connection: the quick stop of 0x605A
     d._set(0x605A, 0, 1)
     d._set(0x6087, 0, 2000)                  # 2 x rated per s: 0.2 N m motor side = 200 per mille -> 0.1 s
     run(drives, buses, side, 0, 200, np.full(4, 2.0))
@@ -418,7 +421,7 @@ def test_readback_mismatch_and_missing_objects_on_the_emulated_drive(emulated):
                                          r"= 8323222 after writing 8323172"):
         emulated(RoundsTheTimeout)
     with pytest.raises(DriveError, match=r"drive of cable 1, axis 0 \(node 1 on drives_a\) has no 0x6007:0 "
-                                         r"\(abort connection option code = 3 \(quick stop\)\)"):
+                                         r"\(abort connection option code = 2 \(disable voltage\)\)"):
         emulated(NoAbortOption)
     drives, buses, side, devs = emulated(NoAbortOption, safety={"drive_watchdog": "off"})
     assert len(drives.warnings) == 5 and all("has no 0x6007:0" in w for w in drives.warnings[1:])

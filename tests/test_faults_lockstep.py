@@ -38,6 +38,9 @@ CASES = {
     "drive_fault": ([(T_INJECT, "drive_fault", {"axis": 1})], "drive_fault", (0.0, 2 * T), {}),
     "drive_fault_zero_action": ([(T_INJECT, "drive_fault", {"axis": 1})], "drive_fault", (0.0, 2 * T),
                                 {"safety": {"fault_action": "zero"}}),
+    # winches without brakes: the held torque ramps down before the disable
+    "drive_fault_no_brakes": ([(T_INJECT, "drive_fault", {"axis": 1})], "drive_fault", (0.0, 2 * T),
+                              {"actuator": {"brake": False}}),
     "bus_off": ([(T_INJECT, "hub", {"request": "bus_off", "channel": "drives_b"})], "bus_off", (0.0, 2 * T), {}),
     # the sensor bus bus-off: the load cells' frames are lost, the drive buses carry the safe sequence
     "bus_off_sensor_bus": ([(T_INJECT, "hub", {"request": "bus_off", "channel": "sensors"})], "bus_off",
@@ -97,27 +100,38 @@ def _check_safe_sequence(run, trigger, window, fault_action):
     t, tau = run.samples["t"], run.samples["tau_m"]
     i_trip = int(np.argmax(st == State.FAULT))
     assert t[i_trip] == pytest.approx(f["t"])
-    hold = tau[i_trip]                      # the trip cycle's command (its last running one) is held
+    # the last command that passed every check (the cycle before the trip) is the one held
+    hold = tau[i_trip - 1]
     assert np.abs(hold).max() > 0.1         # a real pretension, not an idle drive
     after = slice(i_trip + 1, None)
     ta, tau_a = t[after], tau[after]
     if fault_action == "zero":
-        # zero at once: the quick stop, no hold, no ramp; the loop ends on the next cycle
-        assert ta.size == 0, ta
-        assert res["t_end"] == pytest.approx(f["t"] + T)
+        # the quick stop, then zero torque (no hold, no ramp of ours) until the drives report their power
+        # stage off (their own quick-stop ramp), at most ramp_time
+        assert np.all(tau_a == 0.0), tau_a
+        assert 0 < ta.size < round(sf.ramp_time / T), ta.size
+        assert not any(rt.drives.powered()), rt.drives.axis_state_names()
+        assert np.all(rt.last_command == 0.0)
     else:
         el = ta - ta[0]
-        held = el < sf.hold_time - 1e-9
-        assert held.sum() == round(sf.hold_time / T)
-        np.testing.assert_array_equal(tau_a[held], np.broadcast_to(hold, tau_a[held].shape))
-        s = 1.0 - (el[~held] - sf.hold_time) / sf.ramp_time
-        np.testing.assert_allclose(tau_a[~held], s[:, None] * hold[None, :], atol=1e-12)
-        assert s.min() > 0.0 and s.min() <= T / sf.ramp_time + 1e-9   # ramped down to the last step
+        if rt.brakes:
+            # winches with brakes: every cycle holds the command, then the drives are disabled from it (no
+            # ramp to slack cables); hold_time of cycles, give or take the one at el == hold_time (rounding)
+            np.testing.assert_array_equal(tau_a, np.broadcast_to(hold, tau_a.shape))
+            assert abs(ta.size - round(sf.hold_time / T)) <= 1, ta.size
+            assert res["t_end"] == pytest.approx(ta[0] + sf.hold_time, abs=1.5 * T)
+            np.testing.assert_array_equal(rt.last_command, hold)
+        else:
+            held = el < sf.hold_time - 1e-9
+            assert held.sum() == round(sf.hold_time / T)
+            np.testing.assert_array_equal(tau_a[held], np.broadcast_to(hold, tau_a[held].shape))
+            s = 1.0 - (el[~held] - sf.hold_time) / sf.ramp_time
+            np.testing.assert_allclose(tau_a[~held], s[:, None] * hold[None, :], atol=1e-12)
+            assert s.min() > 0.0 and s.min() <= T / sf.ramp_time + 1e-9   # ramped down to the last step
+            assert res["t_end"] == pytest.approx(ta[0] + sf.hold_time + sf.ramp_time, abs=1.5 * T)
+            assert np.all(rt.last_command == 0.0)     # what the loop sent last: zero torque
         # the whole sequence ran on the loop's own clock, cycle by cycle
-        assert res["t_end"] == pytest.approx(ta[0] + sf.hold_time + sf.ramp_time, abs=1.5 * T)
         assert np.all(np.diff(ta) == pytest.approx(T))
-    # what the loop sent last: zero torque
-    assert np.all(rt.last_command == 0.0)
 
 
 def _check_bus_and_drives(run, dead_nodes=(), faulted_axis=None, robot_alive=True, quick_stop=False):

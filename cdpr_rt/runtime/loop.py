@@ -380,6 +380,9 @@ class Runtime:
         # 4x the speed the trajectory limit asks of a cable; the load cells' range caps the tension ceiling
         v_max = rig.trajectory["max_speed"]
         rp = float(np.max(np.atleast_1d(rig.actuator["pulley_radius"])))
+        # winches with holding brakes ([actuator] brake): every stop ends disabled from a held torque, and the
+        # brakes take the load (docs/protocols.md, "Drive-side protection"); without, the torques ramp to zero
+        self.brakes = rig.section("actuator").boolean("brake", False)
         self.safety = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"],
                                                 winch_speed=4.0 * v_max / rp,
                                                 tension_range=self.loadcells.range_max)
@@ -636,10 +639,20 @@ class Runtime:
                 tau_cmd[:] = 0.0
                 return True
             el = t - phase_t0
-            if safety.fault_action == "hold" and el < safety.hold_time:
+            if safety.fault_action == "zero":
+                # the drives run their own quick stop: zero torque (and SYNC) until none reports its power
+                # stage on any more, at most ramp_time
+                tau_cmd[:] = 0.0
+                return el >= safety.ramp_time or not any(drives.powered())
+            if el < safety.hold_time:
                 tau_cmd[:] = ramp_from
                 return False
-            s = 0.0 if safety.fault_action == "zero" else max(0.0, 1.0 - (el - safety.hold_time) / safety.ramp_time)
+            if self.brakes:
+                # the winches' brakes take the load: disabled while the held torque is still applied (the
+                # drives' brake control keeps it for the brake's closing time), never ramped to slack first
+                tau_cmd[:] = ramp_from
+                return True
+            s = max(0.0, 1.0 - (el - safety.hold_time) / safety.ramp_time)
             tau_cmd[:] = s * ramp_from
             return s <= 0.0
 
@@ -781,6 +794,8 @@ class Runtime:
                         if t - phase_t0 >= self.safety.stop_hold_time:
                             ramp_from[:] = tm
                             stop_phase, phase_t0 = "ramp", t
+                            if self.brakes:      # disabled holding the pose: the brakes take the load
+                                sup.transition(State.STOPPED, t, "held, the brakes take the load")
                     else:
                         s = max(0.0, 1.0 - (t - phase_t0) / self.safety.ramp_time)
                         tau_cmd[:] = s * ramp_from
@@ -993,7 +1008,10 @@ class Runtime:
         drives = self.drives
         out = {"nmt_started": [], "unconfirmed": []}
         try:
-            drives.send(self.buses, np.zeros(self.rig.n))
+            if not self.brakes:
+                # (with brakes the drives are disabled from the held torque: their brake control keeps it
+                # while the brakes close; a zero-torque frame first would let the cables go slack)
+                drives.send(self.buses, np.zeros(self.rig.n))
             drives.disable(self.buses)
         except Exception as exc:  # noqa: BLE001
             self.log(f"safe stop: the disable could not be sent: {type(exc).__name__}: {exc}")
