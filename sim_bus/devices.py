@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import deque
 from typing import Iterable, Sequence
 
 import can
@@ -73,6 +74,8 @@ class Cia402Device:
     :meth:`inject_fault` goes to FAULT and emits an EMCY.
     """
 
+    SDO_LOG_MAX = 1024
+
     def __init__(self, node: int, gear_ratio: float = 1.0, winding_sign: int = 1, rated_torque: float = 1.0,
                  vel_counts_per_rev_s: float = 1000.0, pos_counts_per_rev: float = 65536.0):
         self.node = node
@@ -86,7 +89,9 @@ class Cia402Device:
         self.angle = 0.0   # pulley rad (plant)
         self.sync_count = 0
         self.rpdo_count = 0
-        self.sdo_log: list[tuple[str, int, int, int]] = []  # ("w"/"r", index, sub, value)
+        # ("w"/"r", index, sub, value): the last SDO_LOG_MAX transfers (a master polling SDOs for hours is
+        # still bounded)
+        self.sdo_log: deque[tuple[str, int, int, int]] = deque(maxlen=self.SDO_LOG_MAX)
         self._rated0 = rated_torque
         self._last_hb = -math.inf
         self._reset_od()

@@ -274,6 +274,9 @@ class _Channel:
         for cl in self.clients:
             if cl.local:
                 if cl is not sender or cl.own:
+                    if len(cl.inbox) >= self.hub.rx_queue_len:
+                        self.rx_overflow += 1      # a node that does not take its frames: bounded, as a socket's
+                        continue
                     cl.inbox.append((flags if cl is not sender else flags | F_ECHO, aid, dlc, data, ts))
                     self.hub._local_ready.add(cl)
                 continue
@@ -643,7 +646,10 @@ class Hub:
             self._local_ready.clear()
             for c in ready:
                 q = c.inbox
-                if not q or c.handler is None:
+                if not q:
+                    continue
+                if c.handler is None:      # no node takes this bus' frames: dropped (kept, they would pile up)
+                    q.clear()
                     continue
                 name = c.channel.name
                 frames = [LocalFrame(fl, aid, dlc, data, ts, name) for fl, aid, dlc, data, ts in q]

@@ -38,6 +38,7 @@ from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
 from cdpr_rt.rtsched import freeze_heap, set_timer_slack, wait_until
 from cdpr_rt.runtime.estimator import PoseEstimator
+from cdpr_rt.runtime.record import DecimatingRecord
 from cdpr_rt.runtime.ring import Ring, make_sample_dtype
 from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
 
@@ -191,11 +192,13 @@ class CycleStats:
     PHASES = ("lc_wait", "drain", "sensors_control", "send", "supervise")
 
     def __post_init__(self):
-        self.compute_us = np.zeros(self.capacity, np.float32)
-        self.late_us = np.zeros(self.capacity, np.float32)
+        # np.full writes every page now: np.zeros leaves them to be faulted in over the first capacity cycles
+        # (6.4 MB of RSS growing for 200 s)
+        self.compute_us = np.full(self.capacity, 0.0, np.float32)
+        self.late_us = np.full(self.capacity, 0.0, np.float32)
         self.s2c_us = np.full(self.capacity, np.nan, np.float32)
         # per-cycle phase times (us), so that a p99 can be attributed to a phase
-        self.phase = np.zeros((self.capacity, len(self.PHASES)), np.float32)
+        self.phase = np.full((self.capacity, len(self.PHASES)), 0.0, np.float32)
 
     def add(self, compute, late, s2c, wait=0.0, drain=0.0, control=0.0, send=0.0, supervise=0.0):
         i = self.n % self.capacity
@@ -274,7 +277,7 @@ class Runtime:
 
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
                  vision_port: int | None = None, zenoh_session=None, log=None, status=None,
-                 record_every: int = 10, trajectory=None, commands=None):
+                 record_every: int = 10, record_capacity: int = 16384, trajectory=None, commands=None):
         self.rig = rig
         self.lockstep = lockstep
         self.T = rig.control["period"]
@@ -283,7 +286,12 @@ class Runtime:
         self.zenoh_session = zenoh_session
         self.log = log or (lambda msg: print(f"cdpr-rt: {msg}", file=sys.stderr, flush=True))
         self.status_cb = status
+        # the figures' record (Runtime.series): a sample every record_every running cycles, at most
+        # record_capacity of them, the step doubling each time it fills (cdpr_rt/runtime/record.py)
         self.record_every = record_every
+        self.record_capacity = record_capacity
+        self.record = None
+        self.series = {}
         self._trajectory = trajectory
         # command channel (telemetry.command.CommandChannel), off unless the rig enables it: with it on, the
         # robot holds its pose after arming until a "start" command, and "trajectory" uploads replace the next run
@@ -402,6 +410,10 @@ class Runtime:
         n_params = self.controller.outer.n_params
         self.ring = Ring(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
         self.stats = CycleStats(200_000)
+        dof, nc = rig.dof, rig.n
+        self.record = DecimatingRecord({"t": (), "q": (dof,), "q_des": (dof,), "e_norm": (), "tau_meas": (nc,),
+                                        "tau_des": (nc,), "theta_hat": (n_params,), "delta_hat": ()},
+                                       self.record_capacity, self.record_every)
         # accumulated seconds per phase: drain buses, sensors+control, send, supervisor+telemetry
         if not self.lockstep:
             freeze_heap()          # start-up's objects out of the collector's way (a full collection: 19 ms)
@@ -522,8 +534,11 @@ class Runtime:
         q = np.zeros(dof)
         qdot = np.zeros(dof)
         e = np.zeros(dof)
-        err_log = []           # (t_run, e_norm) decimated
-        series = {k: [] for k in ("t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", "delta_hat")}
+        record = self.record
+        record.reset()
+        rs = record.arrays
+        rs_t, rs_q, rs_qd, rs_e = rs["t"], rs["q"], rs["q_des"], rs["e_norm"]
+        rs_tm, rs_td, rs_th, rs_dh = rs["tau_meas"], rs["tau_des"], rs["theta_hat"], rs["delta_hat"]
         tmin_seen, tmax_seen = math.inf, -math.inf
         en = 0.0               # |e|, recomputed wherever e changes (the RUNNING branch)
         e2_sum, e2_n = 0.0, 0
@@ -713,15 +728,16 @@ class Runtime:
                     tl = tau_meas.tolist()     # list reductions: ~1 us against ~4 us per numpy call here
                     tmin_seen = min(tmin_seen, min(tl))
                     tmax_seen = max(tmax_seen, max(tl))
-                    if self._k % self.record_every == 0:
-                        series["t"].append(tr)
-                        series["q"].append(q.copy())
-                        series["q_des"].append(ctrl.qd.copy())
-                        series["e_norm"].append(en)
-                        series["tau_meas"].append(tau_meas.copy())
-                        series["tau_des"].append(ctrl.tau_d.copy())
-                        series["theta_hat"].append(ctrl.outer.theta_hat.copy())
-                        series["delta_hat"].append(ctrl.outer.delta_hat)
+                    if self._k % record.every == 0:
+                        i = record.slot(self._k)          # preallocated rows: no allocation per sample
+                        rs_t[i] = tr
+                        rs_q[i] = q
+                        rs_qd[i] = ctrl.qd
+                        rs_e[i] = en
+                        rs_tm[i] = tau_meas
+                        rs_td[i] = ctrl.tau_d
+                        rs_th[i] = ctrl.outer.theta_hat
+                        rs_dh[i] = ctrl.outer.delta_hat
                     if (tr >= self.duration and not self.holding) or self._stop_requested:
                         why = self._stop_reason or f"trajectory done ({self.duration:.0f} s)"
                         sup.transition(State.STOPPING, t, why)
@@ -789,10 +805,10 @@ class Runtime:
             rec["misses"] = misses
             rec["faults"] = 1 if sup.fault else 0
             self.ring.commit()
-            if self.events is not None and len(sup.events) > ev_seen:
-                for ev in sup.events[ev_seen:]:
+            if self.events is not None and sup.events.total > ev_seen:
+                for ev in sup.events.since(ev_seen):
                     self.events.push(ev[1], ev[2], t=ev[0])
-                ev_seen = len(sup.events)
+                ev_seen = sup.events.total
             # the compute time is the one the telemetry record carries (up to c4, before the record is written)
             self.stats.add(compute_us, late_us, s2c, wait_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6 - wait_us,
                            (c3 - c2) * 1e6, (c4 - c3) * 1e6)
@@ -856,8 +872,10 @@ class Runtime:
                                        "out_of_order": est.out_of_order},
                          "telemetry_ring": self.ring.stats()},
             "events": [(round(a, 4), b, c) for a, b, c in sup.events],
+            "events_dropped": sup.events.dropped,
+            "record": record.info(),
         }
-        self.series = {k: np.array(v) for k, v in series.items()}
+        self.series = record.series()
         return result
 
     def wait_limit(self) -> float:

@@ -362,7 +362,10 @@ def run_main(args) -> int:
             from cdpr_rt.sim.plots import make_figures
             files = make_figures(rt.series, out, prefix="run_", title=rig.name)
             np.savez_compressed(out / "series.npz", **rt.series)
-            _log(f"wrote {out / 'result.json'} and {len(files)} figures in {out}")
+            rec = result.get("record") or {}
+            step = f", a sample every {rec['every_cycles'] * rt.T * 1e3:g} ms" if rec.get("every_cycles") else ""
+            _log(f"wrote {out / 'result.json'} and {len(files)} figures in {out} ({len(rt.series['t'])} samples"
+                 f"{step})")
     if args.json:
         keys = ("rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us", "bus_load",
                 "faults")

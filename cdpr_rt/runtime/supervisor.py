@@ -26,6 +26,8 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+from cdpr_rt.runtime.record import EventLog
+
 
 class State(enum.IntEnum):
     CONFIGURED = 0
@@ -95,6 +97,8 @@ class Fault:
 
 
 class Supervisor:
+    EVENTS_MAX = 256     # events kept (state changes and faults: a handful a run); older ones are counted
+
     def __init__(self, cfg: SafetyConfig, period: float):
         self.cfg = cfg
         self.T = period
@@ -103,7 +107,8 @@ class Supervisor:
     def reset(self):
         self.state = State.CONFIGURED
         self.fault: Fault | None = None
-        self.events: list[tuple[float, str, str]] = []  # (t, kind, text), for telemetry / logs
+        # (t, kind, text), for telemetry / logs: the last EVENTS_MAX, with .total and .dropped counts
+        self.events = EventLog(self.EVENTS_MAX)
         self._low = 0
         self._high = 0
         self._infeasible = 0
