@@ -131,6 +131,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
             "phases": res.get("phases"), "sync_lead_us": res.get("sync_lead_us"),
             "loadcell_rtt_median_us": res.get("loadcell_rtt_median_us"),
             "ready_median_us": res.get("ready_median_us"),
+            "sensor_wait_timeouts": res["counters"]["sensor_wait_timeouts"],
             "sim_robot": {k: sim_counters.get(k) for k in ("sync_coalesced", "overruns", "frames_rx")}}
 
 
@@ -154,7 +155,7 @@ def show(name, r):
     sr = r.get("sim_robot") or {}
     print(f"{'':22s} load-cell SYNC lead {r.get('sync_lead_us')} us (measured round trip median "
           f"{r.get('loadcell_rtt_median_us')} us, cycle ready for it {r.get('ready_median_us')} us after its "
-          f"deadline); simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
+          f"deadline; {r.get('sensor_wait_timeouts')} cycles ran on the previous answer); simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
           f"skipped, {sr.get('overruns')} late rounds", flush=True)
     if r.get("phases"):
         print(f"{'':22s} phases median/p99/max us: " + ", ".join(

@@ -228,15 +228,17 @@ def test_pinger_thread_stops_pinging_on_stall(nsock):
         s.wait_for(lambda m: m == "WATCHDOG=1")
         s.wait_for(lambda m: m == "WATCHDOG=1")
         stalled.set()
-        # wait for 2 stalled checks, then for 3 more: no ping may appear in between
+        # wait for 2 stalled checks after the stall, then for 3 more: no ping may appear in between (counted
+        # from the stall: a loaded machine may have held the loop thread past a check before it)
+        s0 = p.stalls
         end = time.monotonic() + 30
-        while p.stalls < 2 and time.monotonic() < end:
+        while p.stalls < s0 + 2 and time.monotonic() < end:
             time.sleep(0.005)
         before = len(s.drain())
-        while p.stalls < 5 and time.monotonic() < end:
+        while p.stalls < s0 + 5 and time.monotonic() < end:
             time.sleep(0.005)
         after = len(s.drain())
-        assert p.stalls >= 5 and after == before
+        assert p.stalls >= s0 + 5 and after == before
         stalled.clear()                               # loop recovers -> pings resume
         s.wait_for(lambda m: m == "WATCHDOG=1")
     finally:
@@ -420,15 +422,27 @@ def test_service_process_stalled_heartbeat_stops_watchdog(nsock, tmp_path, procs
     def read_err():
         for line in p.stderr:
             with lines_seen:
-                stalls.append(line) if "heartbeat stalled" in line else None
+                m = re.search(r"heartbeat stalled at (\d+)", line)
+                if m:
+                    stalls.append(int(m.group(1)))
                 lines_seen.notify_all()
 
     th = threading.Thread(target=read_err, daemon=True)
     th.start()
 
+    def stuck():
+        # stalled checks in a row at the same heartbeat: the stall of SIGUSR1 (a loaded machine may delay the
+        # fake loop past a check before it, at a smaller heartbeat that then advances again)
+        n = 0
+        for v in reversed(stalls):
+            if v != stalls[-1]:
+                break
+            n += 1
+        return n
+
     def wait_stalls(n):
         with lines_seen:
-            assert lines_seen.wait_for(lambda: len(stalls) >= n, timeout=30), stalls
+            assert lines_seen.wait_for(lambda: stuck() >= n, timeout=30), stalls
 
     wait_stalls(2)
     before = s.drain().count("WATCHDOG=1")

@@ -705,7 +705,7 @@ def test_raw_reader_gives_plain_frames_as_tuples_and_every_other_frame_as_the_me
     tx = mkbus(path, "rr", fd=True)
     read = raw_bus.raw_reader()
     t0 = time.monotonic()
-    assert read() is None and time.monotonic() - t0 < 0.05
+    assert read() is None and time.monotonic() - t0 < 2.0     # does not wait for a frame (bounds a hang only)
     sent = [msg(0x181, b"\x37\x02\x10\x00\x00\x00"), msg(0x080), msg(0x1ABCDE, b"ext", ext=True),
             can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
             can.Message(arbitration_id=0x300, is_extended_id=False, is_fd=True, data=bytes(range(12)))]

@@ -37,7 +37,7 @@ from sim_bus.sim_robot import SimRobot, SimRobotControl, _PlanarStepper
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RIG = os.path.join(ROOT, "config", "sim_planar4.toml")
 BUSES = ["drives_a:1000000", "drives_b:1000000", "sensors:1000000"]
-WAIT = 2.0   # s, wall-clock bound on any single wait (only reached when something is broken or silenced)
+WAIT = 10.0  # s, bound on any single wait: only reached when something is broken (a hang), never a timing check
 
 
 @pytest.fixture(scope="module")
@@ -376,25 +376,24 @@ def test_lockstep_odrive(rig, hub):
 
 
 def _exercise_realtime_robot(ctl, simctl) -> dict:
-    """A real-time robot through the real drivers: blocking set-up + enable, then 0.3 s of torque commands and
-    load-cell SYNCs; the frozen plant reports tau_m / r_p on every cell, vision poses arrive on the monotonic
-    clock. Returns the robot's status."""
+    """A real-time robot through the real drivers: blocking set-up + enable, then 60 torque commands and
+    load-cell SYNCs, each answered before the next (a count, not a rate: a loaded machine only slows it down);
+    the frozen plant reports tau_m / r_p on every cell, vision poses arrive on the monotonic clock. Returns the
+    robot's status."""
     simctl.wait_ready(10.0)
     ctl.drives.setup(ctl.buses, timeout=WAIT)
     ctl.drives.enable(ctl.buses, timeout=WAIT)
     assert ctl.drives.enabled.all()
     ctl.t = time.monotonic()
     n0 = ctl.lc.counters["rx"]
-    end = time.monotonic() + 0.3
     sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
-    while time.monotonic() < end:
+    for _ in range(60):
         ctl.drives.send(ctl.buses, np.full(4, 0.2))
         ctl.buses["sensors"].send(sync)   # the rig's amplifier is SYNC-triggered ([can.loadcells] trigger)
-        time.sleep(0.002)
         ctl.t = time.monotonic()
-        ctl.router.drain(ctl.t)
-        ctl.drain_vision()
-    assert ctl.lc.counters["rx"] - n0 > 50
+        assert ctl.wait_loadcells(), "a load-cell SYNC was not answered"
+        time.sleep(0.002)
+    assert ctl.lc.counters["rx"] - n0 >= 60
     assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
     assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
     st = simctl.status()

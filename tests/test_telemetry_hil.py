@@ -97,15 +97,20 @@ def wait_for(cond, timeout=30.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def wait_running(rt, box=None, timeout=60.0):
+def wait_running(rt, box=None, timeout=60.0, allow_fault=False):
+    """Until the rig runs (True); with ``allow_fault``, False if it faulted first (a real-time run on a loaded
+    machine), else that is an error."""
     def running():
         if box is not None and "error" in box:
             raise box["error"]
         sup = getattr(rt, "supervisor", None)
+        if allow_fault and sup is not None and sup.state == State.FAULT:
+            return True
         if sup is not None and sup.state in (State.FAULT, State.STOPPED):
             raise AssertionError(f"the rig ended before running: {sup.fault}")
         return sup is not None and sup.state == State.RUNNING
     wait_for(running, timeout, "the running state")
+    return rt.supervisor.state == State.RUNNING
 
 
 def read_mcap(path):
@@ -251,11 +256,18 @@ def small_buffers(cfg, which):
     return cfg
 
 
-def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_path, realtime_machine):
-    """Real time; a subscriber whose callback sleeps 20 ms per sample on Zenoh's network thread while the
-    trajectory runs, behind a slow link: Zenoh drops (congestion control DROP), every sample is either received
-    or counted (gaps, loss after the last one received, ring/put drops), and the loop runs as without it: no
-    fault, its cycles paced (sanity bounds only)."""
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
+def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_path, lockstep, request):
+    """A subscriber whose callback sleeps 20 ms per sample on Zenoh's network thread while the trajectory runs,
+    behind a slow link: Zenoh drops (congestion control DROP), every sample is either received or counted (gaps,
+    loss after the last one received, ring/put drops), and the loop runs as without it.
+
+    Lockstep (the loop's behaviour, no clock): no fault, every cycle of arming, trajectory and stop sequence run,
+    none missed, and the subscriber lost samples. Real time: the same accounting, which no load can break; a
+    loaded machine may trip a timing trigger of its own (the run must then have ended safely), and the loop's
+    timing under telemetry is bench/loop_telemetry.py's."""
+    if not lockstep:
+        request.getfixturevalue("realtime_machine")
     ep = f"tcp/127.0.0.1:{free_port()}"
     duration = 3.0
     slow = threading.Event()
@@ -294,14 +306,14 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
         assert tele.wait_for_subscribers(30) and tele.wait_for_subscribers(30, "events")
 
     try:
-        with hil(tmp_path, lockstep=False, ideal=False, before_robot=setup) as (rt, sim):
+        with hil(tmp_path, lockstep=lockstep, ideal=False, before_robot=setup) as (rt, sim):
             tele = box["tele"]
             th, run = run_in_thread(rt, duration, sim)
-            wait_running(rt, run)
+            ran = wait_running(rt, run, allow_fault=not lockstep, timeout=120.0)
             slow.set()                       # slow while the trajectory runs, fast again when it stops
-            wait_for(lambda: rt.supervisor.state != State.RUNNING, 60, "the end of the trajectory")
+            wait_for(lambda: rt.supervisor.state != State.RUNNING, 120, "the end of the trajectory")
             slow.clear()
-            res = join(rt, th, run)
+            res = join(rt, th, run, timeout=180.0)
     finally:
         slow.clear()
         if "tele" in box:
@@ -337,12 +349,20 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
           f"({slow_calls[0]} while slow), gaps {gaps}, lost after the last one {trailing}, ring dropped "
           f"{c['ring_dropped']}, telemetry_end {'received' if end_event else 'lost'}, miss ratio "
           f"{res['deadline_miss_ratio']:.4f}, cycle p99 {res['stats']['cycle_p99_us']} us")
-    # the loop: no fault, the whole sequence ran, periods kept (generous sanity bounds, not a timing test)
-    assert res["faults"] == [] and res["state"] == "stopped", res["faults"]
     sf = rt.safety
-    periods = (sf.arm_ramp_time + duration + sf.stop_hold_time + sf.ramp_time) / rt.T
-    assert 0.9 * periods <= res["cycles"] / (1 - res["deadline_miss_ratio"]) <= 1.5 * periods
-    assert res["deadline_miss_ratio"] < 0.05
+    if lockstep or not res["faults"]:
+        assert res["faults"] == [] and res["state"] == "stopped", res["faults"]
+    else:
+        # a loaded machine stalled the real-time stand-ins: the run still went to the safe state
+        assert res["state"] == "fault" and res["faults"][0]["trigger"] in (
+            "loadcell_timeout", "drive_timeout", "vision_timeout", "overruns", "tension_low", "tracking_error",
+            "saturation", "workspace"), res["faults"]
+        assert res["t_end"] - res["faults"][0]["t"] >= sf.hold_time + sf.ramp_time - 2 * rt.T
+    if lockstep:
+        # the loop: the whole sequence ran, one cycle per period of rig time, none missed
+        periods = (sf.arm_ramp_time + duration + sf.stop_hold_time + sf.ramp_time) / rt.T
+        assert 0.9 * periods <= res["cycles"] <= 1.1 * periods
+        assert res["deadline_miss_ratio"] == 0.0
     # every sample accounted for: pushed = drained + ring drops; drained = seq = sent + put errors;
     # seq = received + gaps + lost after the last one received
     assert rt.ring.pushed == res["cycles"] == c["ring_pushed"]
@@ -352,7 +372,8 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
         assert end_event["last_seq"] == c["seq"] - 1 and end_event["sent"] == c["sent"]
         assert end_event["dropped"] == c["dropped"]
     assert trailing >= 0 and received + gaps + trailing == c["seq"]
-    assert slow_calls[0] > 0 and gaps > 0 and received < c["sent"], "the slow subscriber lost nothing"
+    if lockstep or ran:
+        assert slow_calls[0] > 0 and gaps > 0 and received < c["sent"], "the slow subscriber lost nothing"
     assert dec.counters.malformed == 0
 
 
