@@ -34,7 +34,9 @@ def realtime_machine():
     fixed workload is more than REALTIME_SLOWDOWN_LIMIT x slower than on the machines the rig was tuned on, the
     test is skipped with the figures (CDPR_REALTIME_REQUIRED=1 fails it instead). A machine 5.6x slower made
     every real-time run end in a sensor timeout within seconds; the lockstep HIL tests, which cover the same
-    paths without wall-clock timing, run everywhere."""
+    paths without wall-clock timing, run everywhere. A real-time test that runs asserts nothing another process
+    can break (no time, rate, latency, miss ratio, or "no fault"): a machine that becomes loaded during it makes
+    it slower, not red."""
     from cdpr_rt.rtsched import realtime_capable
     ok, msg = realtime_capable()
     if not ok:

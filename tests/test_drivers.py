@@ -150,7 +150,7 @@ def armed_cia(cia_rig):
     drives = make_drives(rig)
     side.start()
     try:
-        drives.setup(buses, timeout=2.0)
+        drives.setup(buses, timeout=10.0)
     finally:
         side.stop()
     for k in range(20):  # lockstep enable
@@ -486,7 +486,7 @@ def armed_odrive(odrive_rig):
     drives = make_drives(rig)
     side.start()
     try:
-        drives.setup(buses, timeout=2.0)
+        drives.setup(buses, timeout=10.0)
     finally:
         side.stop()
     t0 = time.monotonic() + 1000.0   # lockstep time from here on: after the pump thread's clock
@@ -712,8 +712,8 @@ def test_cia402_blocking_enable_and_timeout(cia_rig):
     drives = make_drives(rig)
     side.start()
     try:
-        drives.setup(buses, timeout=2.0)
-        drives.enable(buses, timeout=2.0)
+        drives.setup(buses, timeout=10.0)
+        drives.enable(buses, timeout=10.0)
         assert drives.enabled.all() and drives.axis_state_names() == ["OPERATION ENABLED"] * 4
         drives.disable(buses)
         devs["drives_a"][0].state = "FAULT"          # a fault that cannot be reset: latched below

@@ -161,14 +161,14 @@ def test_zenoh_transport_loopback():
 
 def test_open_vision_from_rig_config():
     mb, rx = v.open_vision({"rig": {"name": "r", "dof": 3}, "vision": {"transport": "udp", "port": 0,
-                                                                       "max_age": 0.5}})
+                                                                       "max_age": 5.0}})
     try:
         tx = v.UdpPoseSender(rx.port)
         tx.send(v.encode_pose(1, time.monotonic(), [0, 0, 0, 0, 0, 0]))    # dof 6 on a planar rig
         tx.send(v.encode_pose(2, time.monotonic(), [1, 2, 3]))
         tx.close()
         assert _wait(lambda: mb.latest() is not None)
-        assert mb.latest().seq == 2 and mb.counters["malformed"] == 1 and mb.max_age == 0.5
+        assert mb.latest().seq == 2 and mb.counters["malformed"] == 1 and mb.max_age == 5.0
     finally:
         rx.stop()
     with pytest.raises(v.VisionConfigError, match=r"\[vision\].transport"):

@@ -211,7 +211,11 @@ def test_process_publishes_every_sample_and_events(tproc):
             tp.ring.commit()
             if k == 100:
                 tp.events.push("fault", "tension 2 above t_max", cable=2)
-            time.sleep(0.001)                  # paced like the loop (a burst may be dropped by Zenoh: DROP)
+            # paced by the child: the next sample only once it has taken this one, so that it never drains a
+            # burst (which Zenoh, congestion control DROP, may drop in part) however the machine schedules it
+            end = time.monotonic() + 20
+            while tp.ring.consumed <= k and time.monotonic() < end:
+                time.sleep(0.0002)
         c = tp.counters()
         assert c["error"] is None and c["alive"] and c["ring_pushed"] == 300
         tp.stop()
@@ -224,8 +228,8 @@ def test_process_publishes_every_sample_and_events(tproc):
                 qs += item[2]["q"].tolist()
             elif item and item[0] == "events":
                 events.append(item[1])
-        # every sample the child sent is intact and in order; Zenoh (congestion control DROP) may drop some of a
-        # burst when the child was descheduled and drained many at once: those are seq gaps, never corruption
+        # every sample the child sent is intact and in order; what Zenoh (congestion control DROP) drops shows as
+        # seq gaps, never as corruption
         end_ev = events[-1]
         assert end_ev["kind"] == "telemetry_end" and end_ev["sent"] == 300 and end_ev["last_seq"] == 299
         assert cycles == sorted(set(cycles)) and set(cycles) <= set(range(300)) and len(cycles) >= 200, cycles
