@@ -285,6 +285,9 @@ class Cia402Drives(DriveGroup):
             nodes = {}
             for a in self.axes:
                 node = canopen.RemoteNode(a.node, canopen.ObjectDictionary())
+                # each SDO answer may take a third of the set-up timeout (canopen's default, 0.3 s, failed the
+                # set-up of the real-time simulated rig on a loaded machine), at most 1 s
+                node.sdo.RESPONSE_TIMEOUT = min(1.0, max(0.3, timeout / 3))
                 self._networks[a.bus].add_node(node)
                 nodes[a.index] = node
                 node.nmt.send_command(0x80)  # enter pre-operational: PDO mapping may be changed
