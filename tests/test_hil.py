@@ -293,7 +293,8 @@ def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machi
     # 0: no fault; 3: a supervisor fault, which a loaded machine can cause in real time (the stand-ins stalled
     # past the sensor limits): the command still ends cleanly with its summary, JSON line and files
     assert proc.returncode in (0, 3), proc.stderr[-3000:]
-    assert json.loads((tmp_path / "result.json").read_text())["mode"] == "realtime"
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["mode"] == "realtime"
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(last) == {"rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us",
                          "bus_load", "faults"}
@@ -301,9 +302,12 @@ def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machi
     if last["faults"]:
         assert last["faults"][0]["trigger"] in LOAD_TRIGGERS, last["faults"]
     assert set(last["bus_load"]) == {"drives_a", "drives_b", "sensors"}
-    assert all(0.0 < v <= 0.7 for v in last["bus_load"].values())      # measured by the hub, within budget
+    # measured by the hub, within budget (over its last window: ~0 where a fault ended the run early)
+    assert all(v is not None and 0.0 <= v <= 0.7 for v in last["bus_load"].values()), last
     assert last["cycles"] > 0
-    assert (tmp_path / "run_xy_path.png").exists() and (tmp_path / "result.json").exists()
+    # the figures of the trajectory, where it ran (a fault while arming leaves an empty record: no figures)
+    assert (tmp_path / "run_xy_path.png").exists() == (result["record"]["samples"] > 0), result["faults"]
+    assert not last["faults"] or result["state"] == "fault"
     assert "summary:" in proc.stderr
 
 
