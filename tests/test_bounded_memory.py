@@ -67,6 +67,14 @@ def test_the_record_keeps_the_whole_run_at_a_coarser_step_when_it_fills():
     assert s["x"].shape == (rec.n,) and s["v"].shape == (rec.n, 2)
     # the arrays are the ones allocated at the start: nothing was reallocated
     assert rec.arrays["x"].shape == (100,) and rec.arrays["v"].shape == (100, 2)
+    # a run whose first sample is on an odd step (the loop's first running cycle is any multiple of 10): the
+    # record holds exactly the due cycles on multiples of its final step
+    rec = DecimatingRecord({"x": (), "v": (2,)}, capacity=64, every=10)
+    _feed(rec, range(1010, 50_000))
+    k = rec.cycle[:rec.n]
+    assert np.array_equal(k, [c for c in range(1010, 50_000) if c % rec.every == 0])
+    assert np.array_equal(rec.arrays["x"][:rec.n], 2.0 * k) and rec.n <= 64
+    assert rec._regular                                # every decimation took the strided path
 
 
 def test_the_record_decimates_by_cycle_number_when_cycles_were_skipped():
@@ -77,6 +85,7 @@ def test_the_record_decimates_by_cycle_number_when_cycles_were_skipped():
     _feed(rec, cycles)
     k = rec.cycle[:rec.n]
     assert rec.n <= 8 and np.all(k % rec.every == 0) and np.all(np.diff(k) > 0)
+    assert rec.decimations >= 2
     assert np.array_equal(rec.arrays["x"][:rec.n], 2.0 * k)
     rec.reset()
     assert rec.n == 0 and rec.every == 1 and rec.series()["x"].shape == (0,)

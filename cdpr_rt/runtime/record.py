@@ -37,6 +37,8 @@ class DecimatingRecord:
         self.n = 0
         self.every = self.every0
         self.decimations = 0
+        self._last = None
+        self._regular = True      # every sample exactly `every` cycles after the one before (no skipped cycle)
 
     def due(self, k: int) -> bool:
         return k % self.every == 0
@@ -46,23 +48,38 @@ class DecimatingRecord:
         every field of that row."""
         if self.n >= self.capacity:
             self._decimate()
+        if self._last is not None and k != self._last + self.every:
+            self._regular = False
+        self._last = k
         i = self.n
         self.cycle[i] = k
         self.n = i + 1
         return i
 
     def _decimate(self) -> None:
-        # keep the samples on multiples of 2 every (a real-time overrun may have skipped some cycles, so the
-        # kept ones are chosen by cycle number, not by position); repeat in the unlikely case nothing went
+        # keep the samples on multiples of 2 every. Evenly spaced samples: every other one, a strided copy
+        # (~0.4 ms for the default record); after a real-time overrun skipped some cycles, the kept ones are
+        # chosen by cycle number (~0.9 ms). Repeated in the unlikely case that nothing went.
         while self.n >= self.capacity:
             self.every *= 2
             self.decimations += 1
-            keep = np.flatnonzero(self.cycle[:self.n] % self.every == 0)
-            m = keep.size
-            for a in self.arrays.values():
-                a[:m] = a[keep]
-            self.cycle[:m] = self.cycle[keep]
+            n = self.n
+            if self._regular:
+                s = 0 if self.cycle[0] % self.every == 0 else 1
+                m = (n - s + 1) // 2
+                for a in self.arrays.values():
+                    a[:m] = a[s:n:2]
+                self.cycle[:m] = self.cycle[s:n:2]
+            else:
+                keep = np.flatnonzero(self.cycle[:n] % self.every == 0)
+                m = keep.size
+                for a in self.arrays.values():
+                    a[:m] = a[keep]
+                self.cycle[:m] = self.cycle[keep]
+                self._regular = bool(m < 2 or np.all(np.diff(self.cycle[:m]) == self.every))
             self.n = m
+            # the next sample is due one (new) step after the last one kept
+            self._last = int(self.cycle[m - 1]) if m else None
 
     def series(self) -> dict[str, np.ndarray]:
         """Copies of the samples taken, in order: ``{name: (n, *shape)}``."""
