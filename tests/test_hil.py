@@ -87,7 +87,7 @@ def _check_safe_end(rt, res):
     assert rt.supervisor.state == State.FAULT
 
 
-def _wait_running(rt, timeout=120.0, allow_fault=False):
+def _wait_running(rt, timeout=300.0, allow_fault=False):
     """True once the rig runs; with ``allow_fault`` False if it faulted before (a real-time run on a loaded
     machine), else that is an error. The timeout only bounds a hang."""
     deadline = time.monotonic() + timeout
@@ -202,7 +202,7 @@ def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path, lockstep, request)
         if running:
             _garbage(sim, "drives_a", [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)] * 5
                      + [can.Message(arbitration_id=0x6F0, data=b"", is_extended_id=False)] * 5)
-        th.join(120.0)
+        th.join(600.0)             # bounds a hang: lockstep on a loaded machine waits for the scheduler
         assert not th.is_alive(), "the loop did not finish"
     assert "error" not in box, box.get("error")
     res = box["result"]

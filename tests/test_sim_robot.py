@@ -380,7 +380,7 @@ def _exercise_realtime_robot(ctl, simctl) -> dict:
     load-cell SYNCs, each answered before the next (a count, not a rate: a loaded machine only slows it down);
     the frozen plant reports tau_m / r_p on every cell, vision poses arrive on the monotonic clock. Returns the
     robot's status."""
-    simctl.wait_ready(10.0)
+    simctl.wait_ready(120.0)       # start-up (imports) on a loaded machine: bounds a hang only
     ctl.drives.setup(ctl.buses, timeout=WAIT)
     ctl.drives.enable(ctl.buses, timeout=WAIT)
     assert ctl.drives.enabled.all()

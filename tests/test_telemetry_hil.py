@@ -77,7 +77,7 @@ def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extr
                          robot_extra=robot_extra, vision_port=vision_port, **runtime_kw)
 
 
-def join(rt, th, box, timeout=90.0):
+def join(rt, th, box, timeout=600.0):
     th.join(timeout)
     if th.is_alive():
         rt.request_stop("test: loop did not finish")
@@ -309,11 +309,12 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
         with hil(tmp_path, lockstep=lockstep, ideal=False, before_robot=setup) as (rt, sim):
             tele = box["tele"]
             th, run = run_in_thread(rt, duration, sim)
-            ran = wait_running(rt, run, allow_fault=not lockstep, timeout=120.0)
+            # (the timeouts bound a hang only: lockstep on a loaded machine waits for the scheduler every cycle)
+            ran = wait_running(rt, run, allow_fault=not lockstep, timeout=300.0)
             slow.set()                       # slow while the trajectory runs, fast again when it stops
-            wait_for(lambda: rt.supervisor.state != State.RUNNING, 120, "the end of the trajectory")
+            wait_for(lambda: rt.supervisor.state != State.RUNNING, 600, "the end of the trajectory")
             slow.clear()
-            res = join(rt, th, run, timeout=180.0)
+            res = join(rt, th, run)
     finally:
         slow.clear()
         if "tele" in box:
