@@ -191,12 +191,15 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
     out = tmp_path / "rec.mcap"
     rec = procs.start("record", "--connect", ep, "--rig", RIG, "--out", str(out), "--until-end")
     assert tt.wait_for_subscribers(30) and tt.wait_for_subscribers(30, key="events"), "recorder not matched"
-    mon = procs.start("monitor", "--connect", ep, "--json", "--count", "100", "--timeout", "60")
+    mon = procs.start("monitor", "--connect", ep, "--json", "--count", "100", "--timeout", "120")
+    # both subscribed before the stream starts (a loaded machine may take many seconds to start a CLI)
+    rec.wait_subscribed(120)
+    mon.wait_subscribed(120)
     events.push("fault", "tension 2 above t_max", cable=2)
     worst = produce(ring, 0, n)
     tt.stop()
-    rec_out, rec_err = rec.communicate(timeout=60)
-    mon_out, mon_err = mon.communicate(timeout=60)
+    rec_out, rec_err = rec.communicate(timeout=180)
+    mon_out, mon_err = mon.communicate(timeout=180)
     assert rec.returncode == 0, rec_err
     assert mon.returncode == 0, mon_err
     summary = json.loads(rec_out.strip().splitlines()[-1])
