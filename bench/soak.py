@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -142,8 +143,10 @@ def main(argv=None) -> int:
     if args.robot_process:
         env["CDPR_ROBOT_IN_HUB"] = "0"
     rig = args.rig
+    tmpdir = None
     if args.relaxed_safety:
-        tmp = Path(tempfile.mkdtemp(prefix="cdpr-soak-")) / "soak_rig.toml"
+        tmpdir = tempfile.mkdtemp(prefix="cdpr-soak-")
+        tmp = Path(tmpdir) / "soak_rig.toml"
         tmp.write_text(f"extends = {json.dumps(str(Path(rig).resolve()))}\n\n[safety]\n"
                        + "".join(f"{k} = {v}\n" for k, v in RELAXED_SAFETY.items()))
         rig = str(tmp)
@@ -206,6 +209,8 @@ def main(argv=None) -> int:
             proc.wait(10)
         for th in threads:
             th.join(5)
+        if tmpdir is not None:
+            shutil.rmtree(tmpdir, ignore_errors=True)
     run = {}
     for line in reversed(lines_out):
         try:
