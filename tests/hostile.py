@@ -34,6 +34,7 @@ from tests.conftest import CONFIG
 
 RIG = CONFIG / "sim_planar4.toml"
 WALL_LIMIT = 120.0          # s: a run that has not ended by then is a hang
+T_PERIOD = 0.001            # s, the rig's control period
 
 
 @dataclass
@@ -49,6 +50,19 @@ class Run:
     robot_after: dict | None = None
     hung: bool = False
     last_command: np.ndarray | None = None
+    brakes: bool = False                # the rig's winches have holding brakes ([actuator] brake)
+    hold_time: float = 0.5
+    ramp_time: float = 1.0
+
+    def assert_safe_end(self):
+        """After a fault: the hold ran for hold_time, then (with brakes) the drives were disabled from the held
+        torque, never zero first, or (without) the torques ramped to zero over ramp_time."""
+        seq = self.hold_time + (0.0 if self.brakes else self.ramp_time)
+        assert self.t_end - self.t_fault >= seq - 2 * T_PERIOD, (self.t_end, self.t_fault, seq)
+        if self.brakes:
+            assert np.any(self.last_command != 0.0), self.last_command
+        else:
+            assert np.all(self.last_command == 0.0), self.last_command
 
     @property
     def trigger(self):
@@ -232,4 +246,5 @@ def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands
     f = (res or {}).get("faults") or []
     return Run(result=res, error=box.get("error"), t_inject=inj.t_inject,
                t_fault=f[0]["t"] if f else None, t_end=(res or {}).get("t_end"), truth=inj.truth, sent=inj.sent,
-               logs=logs, robot_after=robot_after, hung=hung, last_command=getattr(rt, "last_command", None))
+               logs=logs, robot_after=robot_after, hung=hung, last_command=getattr(rt, "last_command", None),
+               brakes=getattr(rt, "brakes", False), hold_time=rt.safety.hold_time, ramp_time=rt.safety.ramp_time)

@@ -231,8 +231,7 @@ def test_fuzz_campaign(name, tmp_path):
     # counted and ignored, or a fault and the whole safe sequence
     if res["faults"]:
         assert res["state"] == "fault"
-        assert run.t_end - run.t_fault >= 1.5 - 2 * T
-        assert np.all(run.last_command == 0.0)
+        run.assert_safe_end()
     else:
         assert res["state"] == "stopped"
     c = res["counters"]

@@ -77,13 +77,17 @@ LOAD_TRIGGERS = {"loadcell_timeout", "drive_timeout", "vision_timeout", "overrun
 
 
 def _check_safe_end(rt, res):
-    """A real-time run that ended in a fault: latched once, the whole safe sequence (hold, ramp) run on the loop's
-    own clock, zero torque sent last, the drives disabled from the fault state."""
+    """A real-time run that ended in a fault: latched once, the whole safe sequence run on the loop's own clock
+    (hold, then with brakes the disable from the held torque, without them the ramp to zero torque), the drives
+    disabled from the fault state."""
     assert res["state"] == "fault" and len(res["faults"]) == 1, res["faults"]
     f = res["faults"][0]
-    seq = rt.safety.hold_time + rt.safety.ramp_time
+    seq = rt.safety.hold_time + (0.0 if rt.brakes else rt.safety.ramp_time)
     assert res["t_end"] - f["t"] >= seq - 2 * rt.T
-    assert np.all(rt.last_command == 0.0)
+    if rt.brakes:
+        assert np.any(rt.last_command != 0.0)      # the held torque: the brakes take it, never zero first
+    else:
+        assert np.all(rt.last_command == 0.0)
     assert rt.supervisor.state == State.FAULT
 
 

@@ -44,14 +44,13 @@ def _tpdo1(sw: int, vel: int) -> bytes:
 
 def _assert_safe_stop(run, trigger, within: float):
     """The loop faulted on ``trigger`` within ``within`` s of the first injection and ran the safe sequence to
-    its end (hold, ramp, disable)."""
+    its end (hold, then the disable: from the held torque on a braked rig, after a ramp without brakes)."""
     assert not run.hung and run.error is None, run.error
     res = run.result
     assert res["state"] == "fault" and run.trigger == trigger, res["faults"]
     assert -1e-9 <= run.t_fault - run.t_inject <= within + 1e-9, (run.t_fault, run.t_inject)
-    # hold 0.5 s + ramp 1 s, then the drives were disabled
-    assert run.t_end - run.t_fault >= 1.5 - 2 * T
-    assert np.all(run.last_command == 0.0)
+    # the hold, then the disable (from the held torque with brakes, after the ramp without)
+    run.assert_safe_end()
 
 
 def _assert_ignored(run):
@@ -283,7 +282,8 @@ def test_sigint_takes_the_safe_stop(tmp_path):
     res = json.loads((out / "result.json").read_text())
     assert res["state"] == "stopped" and res["faults"] == []
     kinds = [e[2] for e in res["events"]]
-    assert any("SIGINT" in k for k in kinds) and any("ramped down" in k for k in kinds), kinds
+    # the graceful stop to its end: the simulated rig's winches have brakes, so the pose is held, then disabled
+    assert any("SIGINT" in k for k in kinds) and any("brakes take the load" in k for k in kinds), kinds
     drives = res["sim_robot"]["drives"]
     assert all("OPERATION ENABLED" not in d for d in drives), drives
 
@@ -293,7 +293,8 @@ def test_second_sigint_skips_the_ramp_but_disables(tmp_path):
     assert rc == 130, err
     res = json.loads((out / "result.json").read_text())
     kinds = [e[2] for e in res["events"]]
-    assert not any("ramped down" in k for k in kinds), kinds
+    assert not any("ramped down" in k or "brakes take the load" in k for k in kinds), kinds
+    assert any("fast stop" in k for k in kinds), kinds
     assert "skipping the ramp" in err
     drives = res["sim_robot"]["drives"]
     assert all("OPERATION ENABLED" not in d for d in drives), drives
