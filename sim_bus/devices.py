@@ -355,7 +355,9 @@ class Cia402Device:
         out = [] if self.nmt == NMT_STOPPED else [_msg(0x080 + self.node, struct.pack("<HB5x", code, reg))]
         option = self._get(0x6007)
         reaction = {0: "none", 1: "fault", 2: "disable voltage", 3: "quick stop"}.get(option, "none")
-        if option == 1:
+        if self.state in ("FAULT", "FAULT REACTION ACTIVE"):
+            pass                                       # already off: FAULT is left only by a fault reset
+        elif option == 1:
             self.state = "FAULT"
             self._qs = None
             self._set(0x603F, 0, code)

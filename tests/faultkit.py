@@ -153,8 +153,9 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
             if "error" in box:
                 raise box["error"]
             if kill_robot_at is None:
-                # the zero-torque and the disable frames after the last cycle are one robot round each
-                final = _robot_final(sim, rt.t_end + 2 * rt.T)
+                # the disable frames after the last cycle are one robot round, and without brakes the
+                # zero-torque frames before them one more
+                final = _robot_final(sim, rt.t_end + (1 if rt.brakes else 2) * rt.T)
         finally:
             if tap is not None:
                 time.sleep(0.2)          # the hub delivers the last frames to the tap's socket
@@ -167,7 +168,8 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
 
 def _robot_final(sim, t_min=None, timeout: float = 30.0):
     """The robot's status once it has applied the loop's last frames: its clock at ``t_min`` (sim s) or later,
-    if given, every brake locked where it has brakes, and its round count unchanged over three polls 0.1 s apart (a robot whose rounds stopped early,
+    if given, and its round count unchanged over three polls 0.1 s apart; where brakes are still closing, after
+    0.2 s more of sim time on its own (a robot whose rounds stopped early,
     e.g. a drive bus bus-off, is returned as it is then). None if it does not answer."""
     try:
         with SimRobotControl(sim.socket, timeout=5.0) as ctl:
@@ -178,12 +180,15 @@ def _robot_final(sim, t_min=None, timeout: float = 30.0):
                 st = ctl.status()
                 same = same + 1 if st["counters"]["rounds"] == last["counters"]["rounds"] else 0
                 last = st
-                # (with brakes: also until every brake has locked, which the robot's free run after the
-                # controller has left brings about in sim time)
-                brakes = st.get("brakes", {})
-                locked = not brakes.get("enabled") or all(brakes.get("locked", ()))
-                if same >= 3 and ((t_min is None or st["t"] >= t_min - 1e-9) and locked or same >= 20):
+                if same >= 3 and (t_min is None or st["t"] >= t_min - 1e-9 or same >= 20):
                     break
+            brakes = last.get("brakes", {})
+            if brakes.get("enabled") and not all(brakes.get("locked", ())):
+                # the brakes close in sim time, which in lockstep stops with the loop's rounds: the robot runs on
+                # alone for a moment, as it does once the controller has left the bus (this test's bus tap
+                # is still on it)
+                ctl.free_run(0.2)
+                last = ctl.status()
             return last
     except (OSError, ValueError, RuntimeError):
         return None
