@@ -236,6 +236,10 @@ def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands
         if not hung:
             with contextlib.suppress(Exception):
                 robot_after = inj._ctl.status()
+                if robot_after["brakes"]["enabled"] and not all(robot_after["brakes"]["locked"]):
+                    # lockstep time stops with the loop: the robot runs on alone while its brakes close
+                    inj._ctl.free_run(0.2)
+                    robot_after = inj._ctl.status()
         inj.close()
         if inj.errors:
             raise inj.errors[0]

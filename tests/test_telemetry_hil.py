@@ -358,10 +358,11 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
         assert res["state"] == "fault" and res["faults"][0]["trigger"] in (
             "loadcell_timeout", "drive_timeout", "vision_timeout", "overruns", "tension_low", "tracking_error",
             "saturation", "workspace"), res["faults"]
-        assert res["t_end"] - res["faults"][0]["t"] >= sf.hold_time + sf.ramp_time - 2 * rt.T
+        assert res["t_end"] - res["faults"][0]["t"] >= sf.hold_time + (0.0 if rt.brakes else sf.ramp_time) - 2 * rt.T
     if lockstep:
         # the loop: the whole sequence ran, one cycle per period of rig time, none missed
-        periods = (sf.arm_ramp_time + duration + sf.stop_hold_time + sf.ramp_time) / rt.T
+        # (winches with brakes: disabled at the end of the hold, no ramp)
+        periods = (sf.arm_ramp_time + duration + sf.stop_hold_time + (0.0 if rt.brakes else sf.ramp_time)) / rt.T
         assert 0.9 * periods <= res["cycles"] <= 1.1 * periods
         assert res["deadline_miss_ratio"] == 0.0
     # every sample accounted for: pushed = drained + ring drops; drained = seq = sent + put errors;

@@ -236,7 +236,7 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
 SCENARIO = REPO / "tests" / "vm_scenarios" / "vcan_closed_loop.py"
 CL_RIG = REPO / "config" / "vcan_planar4.toml"
 # 3 s of trajectory: the error peaks (0.205 m at ~1.45 s from the initial 0.158 m off the circle) and has fallen to a
-# third by the end, so "bounded and not diverging" is visible. 3603 lockstep cycles, measured ~90 s inside the VM
+# third by the end, so "bounded and not diverging" is visible. 3402 lockstep cycles, measured ~90 s inside the VM
 # (~24 ms per cycle under TCG), ~150 s for the whole VM run at host load ~2 (docs/vcan_vm.md).
 CL_DURATION = 3.0
 CL_VM_TIMEOUT = 600.0
@@ -247,10 +247,12 @@ def expected_cycles(rig, duration: float) -> int:
 
     Lockstep: t_k = k T. Cycle 0 already has the t = 0 pose (ideal sensors: no latency), so the pretension ramp
     starts at t = 0 and RUNNING begins on the first cycle with (t - 0) / arm_ramp_time >= 1 (run_t0 = that t); the
-    stop starts on the first RUNNING cycle with t - run_t0 >= duration; then stop_hold_time of hold, then the
-    ramp-down over ramp_time, and the cycle on which the ramp reaches 0 (STOPPED) is the last one counted."""
+    stop starts on the first RUNNING cycle with t - run_t0 >= duration; then stop_hold_time of hold, then (winches
+    with brakes) STOPPED on the cycle that ends the hold, or the ramp-down over ramp_time and the cycle on which
+    the ramp reaches 0 (STOPPED); that cycle is the last one counted."""
     from cdpr_rt.runtime.supervisor import SafetyConfig
     sc = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
+    brakes = rig.section("actuator").boolean("brake", False)
     T = rig.control["period"]
     state, phase, phase_t0, run_t0 = "arming", None, 0.0, None
     k = 0
@@ -264,6 +266,8 @@ def expected_cycles(rig, duration: float) -> int:
                 state, phase, phase_t0 = "stopping", "hold", t
         elif phase == "hold":
             if t - phase_t0 >= sc.stop_hold_time:
+                if brakes:
+                    return k + 1
                 phase, phase_t0 = "ramp", t
         elif max(0.0, 1.0 - (t - phase_t0) / sc.ramp_time) <= 0.0:
             return k + 1
@@ -341,14 +345,14 @@ def _check_closed_loop(res: dict, rig) -> None:
     assert r["state"] == "stopped"
     n = expected_cycles(rig, CL_DURATION)
     # k = 0..300 arming (RUNNING from t = 0.3), 301..3300 running, 3301..3401 hold (3.401 - 3.3 is the first
-    # difference >= 0.1 in floats), 3402..3602 ramp (1 - (3.601 - 3.401) / 0.2 = 1.3e-15 > 0): 3603 cycles
-    assert n == 3603
+    # difference >= 0.1 in floats), then disabled from the held torque (the rig's winches have brakes): 3402 cycles
+    assert n == 3402
     assert r["cycles"] == n
     assert r["run_t0"] == pytest.approx(0.3)
     assert [e[2] for e in r["events"]] == ["configured -> arming: enable drives",
                                            "arming -> running: pretension reached",
                                            f"running -> stopping: trajectory done ({CL_DURATION:.0f} s)",
-                                           "stopping -> stopped: ramped down"]
+                                           "stopping -> stopped: held, the brakes take the load"]
     assert [e[0] for e in r["events"]] == pytest.approx([0.0, 0.3, 0.3 + CL_DURATION, (n - 1) * 0.001])
     assert res["robot_thread_stopped"] is True
     assert res["ctl_status_before"]["rig"] == rig.name and res["ctl_status_before"]["ideal"] is True
