@@ -166,10 +166,16 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
                     inject[0][0] if inject else kill_robot_at)
 
 
+#: sim s the robot runs alone after the loop's last round where its brakes are still closing: the brakes' delay and
+#: rise (20 + 20 ms on the simulated rig), shorter than the drives' heartbeat timeout (0.1 s), so that what the
+#: test reads is the loop's safe stop, not the drives' own reaction to its silence
+BRAKE_SETTLE = 0.06
+
+
 def _robot_final(sim, t_min=None, timeout: float = 30.0):
     """The robot's status once it has applied the loop's last frames: its clock at ``t_min`` (sim s) or later,
     if given, and its round count unchanged over three polls 0.1 s apart; where brakes are still closing, after
-    0.2 s more of sim time on its own (a robot whose rounds stopped early,
+    BRAKE_SETTLE more of sim time on its own (a robot whose rounds stopped early,
     e.g. a drive bus bus-off, is returned as it is then). None if it does not answer."""
     try:
         with SimRobotControl(sim.socket, timeout=5.0) as ctl:
@@ -187,8 +193,9 @@ def _robot_final(sim, t_min=None, timeout: float = 30.0):
                 # the brakes close in sim time, which in lockstep stops with the loop's rounds: the robot runs on
                 # alone for a moment, as it does once the controller has left the bus (this test's bus tap
                 # is still on it)
-                ctl.free_run(0.2)
+                ctl.free_run(BRAKE_SETTLE)
                 last = ctl.status()
+                last["free_run_s"] = BRAKE_SETTLE
             return last
     except (OSError, ValueError, RuntimeError):
         return None

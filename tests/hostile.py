@@ -31,6 +31,7 @@ from cdpr_rt.runtime.runner import simulated_rig
 from cdpr_rt.runtime.supervisor import State
 from sim_bus.sim_robot import SimRobotControl
 from tests.conftest import CONFIG
+from tests.faultkit import BRAKE_SETTLE
 
 RIG = CONFIG / "sim_planar4.toml"
 WALL_LIMIT = 120.0          # s: a run that has not ended by then is a hang
@@ -238,7 +239,7 @@ def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands
                 robot_after = inj._ctl.status()
                 if robot_after["brakes"]["enabled"] and not all(robot_after["brakes"]["locked"]):
                     # lockstep time stops with the loop: the robot runs on alone while its brakes close
-                    inj._ctl.free_run(0.2)
+                    inj._ctl.free_run(BRAKE_SETTLE)
                     robot_after = inj._ctl.status()
         inj.close()
         if inj.errors:

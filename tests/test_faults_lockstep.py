@@ -71,10 +71,11 @@ CASES = {
     "saturation": ([(T_INJECT, "push", {"force": [0.0, 120.0, 0.0], "duration": 1.0})], "saturation",
                    (0.2, 1.0), {"safety": {"max_error": 5.0, "infeasible_cycles": 100000, "tension_floor": 0.0},
                                 "actuator": {"max_torque": 7.0}}),
-    # 600 N down: no tensions within [t_min, t_max] balance it (the wrench is infeasible)
+    # 600 N down: no tensions within [t_min, t_max] balance it (the wrench is infeasible); the load cells saturate
+    # on the way (their readings then count as missing), so their timeout is moved out of the way too
     "workspace": ([(T_INJECT, "push", {"force": [0.0, -600.0, 0.0], "duration": 1.0})], "workspace",
-                  (50 * T, 1.0), {"safety": {"max_error": 50.0, "saturation_time": 50.0,
-                                             "tension_ceiling": 5000.0, "tension_floor": 0.0}}),
+                  (50 * T, 1.0), {"safety": {"max_error": 50.0, "saturation_time": 50.0, "loadcell_timeout": 5.0,
+                                             "tension_cycles": 100000, "tension_floor": 0.0}}),
 }
 
 
@@ -238,7 +239,10 @@ def test_overruns_go_safe_in_lockstep(tmp_path):
     assert np.count_nonzero(gaps == 2) == c["overruns"]
     _check_bus_and_drives(run)
     # the robot advanced one period per round: its clock is the loop's (stalled rounds included)
-    assert run.robot_final["t"] == pytest.approx(run.result["t_end"] + 2 * T, abs=1e-9)
+    # (then the disable, one round more with brakes, two without; and the robot's own run while its brakes close)
+    rounds_after = 1 if run.runtime.brakes else 2
+    assert run.robot_final["t"] == pytest.approx(run.result["t_end"] + rounds_after * T
+                                                 + run.robot_final.get("free_run_s", 0.0), abs=1e-9)
 
 
 def test_fault_injection_commands_act_on_the_plant_and_refuse_bad_input():

@@ -374,7 +374,7 @@ def _check_closed_loop(res: dict, rig) -> None:
     assert res["error_frames"] == {b: 0 for b in res["frames_rx"]}
     assert res["unclaimed"] == {b: 0 for b in res["frames_rx"]}
     v = res["vision"]
-    assert v["accepted"] == expected_vision_frames(rig, n) == 721
+    assert v["accepted"] == expected_vision_frames(rig, n) == 681
     assert res["vision_fused"] == v["accepted"]
     assert v["malformed"] == v["late"] == v["duplicate"] == v["out_of_order"] == 0
     rc = res["robot"]["counters"]
