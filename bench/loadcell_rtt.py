@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 ECHO = r"""
 import os, select, sys
 import can
-from cdpr_rt.rtsched import set_timer_slack
+from cdpr_rt.system.rtsched import set_timer_slack
 set_timer_slack(1)
 bus = can.Bus(interface="sim_bus", channel="sensors", socket_path=sys.argv[1], bitrate=1000000)
 reply = can.Message(arbitration_id=0x300, is_extended_id=False, data=bytes(8))
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
         ap.error("--cycles must be >= 10")
     import can
     from cdpr_rt.config import load_rig
-    from cdpr_rt.rtsched import set_timer_slack
+    from cdpr_rt.system.rtsched import set_timer_slack
     from cdpr_rt.runtime.runner import SimRig
 
     out = {}

@@ -43,7 +43,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
     import time
 
     import numpy as np
-    from cdpr_rt.rtsched import fixed_work, wait_until
+    from cdpr_rt.system.rtsched import fixed_work, wait_until
     from cdpr_rt.runtime.runner import SimRig
 
     ctrl, _ = SimRig.cpu_plan()
@@ -177,7 +177,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
-    from cdpr_rt.rtsched import FIXED_WORK_REFERENCE_US, machine_speed, slowdown_limit
+    from cdpr_rt.system.rtsched import FIXED_WORK_REFERENCE_US, machine_speed, slowdown_limit
     speed = machine_speed(0.5)
     print(f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
           f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)", flush=True)

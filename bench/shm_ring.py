@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from cdpr_rt.runtime.ring import Ring, make_sample_dtype  # noqa: E402
-from cdpr_rt.runtime.shm_ring import ShmRing  # noqa: E402
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype  # noqa: E402
+from cdpr_rt.ipc.shm_ring import ShmRing  # noqa: E402
 
 
 def bench(r, n):

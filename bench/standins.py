@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     from cdpr_rt.config import load_rig
-    from cdpr_rt.rtsched import machine_speed
+    from cdpr_rt.system.rtsched import machine_speed
     from cdpr_rt.sim.plant import Plant
     from drivers.cia402 import RPDO1, TPDO1_MAP
     from sim_bus.sim_robot import SYNC_ID, SimRobot, _PlanarStepper

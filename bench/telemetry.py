@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from cdpr_rt.runtime.ring import Ring, make_sample_dtype  # noqa: E402
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype  # noqa: E402
 
 
 def free_port():

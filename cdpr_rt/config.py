@@ -18,22 +18,11 @@ from typing import Any
 import numpy as np
 
 from cdpr_rt import rig_schema
+from cdpr_rt.errors import ConfigError
 from cdpr_rt.model.dynamics import RigidBody
 from cdpr_rt.model.kinematics import Geometry
 
 _MISSING = object()
-
-
-class ConfigError(ValueError):
-    """A rig file is wrong; the message (one line) names the file and the key.
-
-    ``key``: the dotted key path (``"tension.t_min"``, ``"can.buses.drives_a.bitrate"``) or table where known;
-    ``source``: the file. The drivers' own config errors (bus, drive, load cell, vision, budget) are subclasses."""
-
-    def __init__(self, message: str = "", *, key: str | None = None, source: str | None = None):
-        super().__init__(message)
-        self.key = key
-        self.source = source
 
 
 class Section:

@@ -36,6 +36,8 @@ import re
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from cdpr_rt.errors import ConfigError
+
 
 class _Marker:
     def __init__(self, name):
@@ -519,7 +521,6 @@ class _Ctx:
         return self.origins.get(path) or self.origins.get(table) or self.source
 
     def error(self, table, key, msg):
-        from cdpr_rt.config import ConfigError
         src = self.where(table, key)
         text = f"{src}: [{table}] {key}: {msg}" if key else f"{src}: [{table}]: {msg}"
         return ConfigError(text, key=f"{table}.{key}" if key else table, source=src)
@@ -644,7 +645,6 @@ def validate(data: dict, source: str = "<rig>", origins: dict | None = None, *, 
     when ``strict_kinds`` and it was set in the file that chose the kind or a file extending it; one set in a
     file that the kind's file extends is unused. Returns every key as ``(table, key, value, origin, note, K)``
     (origin "default ..." for defaults; K None for a key passed to can.Bus)."""
-    from cdpr_rt.config import ConfigError
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: a rig file must be a TOML table")
     ctx = _Ctx(data, source, origins, strict_kinds, files)

@@ -20,6 +20,9 @@ import can
 from cdpr_rt.config import ConfigError
 
 #: keys of ``[can.buses.NAME]`` that are ours and never reach python-can
+# CiA 301 SYNC COB-ID: the drives' PDO trigger and the load cells' sample trigger
+SYNC_ID = 0x080
+
 OWN_KEYS = ("budget_limit",)
 #: keys passed only when ``fd = true``
 FD_KEYS = ("data_bitrate",)

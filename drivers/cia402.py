@@ -43,9 +43,9 @@ from canopen.profiles.p402 import State402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate, watchdog_options
+from drivers.bus import SYNC_ID
 from drivers.monitor import DeviceMonitor
 
-SYNC_ID = 0x080
 MODE_CST = 10
 
 # object dictionary entries we map or write

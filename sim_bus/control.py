@@ -6,15 +6,13 @@ import select
 import socket
 import time
 
+from cdpr_rt.errors import HubError
+
 from .wire import MAX_DATAGRAM, T_CMD, T_HELLO, T_HELLO_REPLY, T_REPLY, pack_json, unpack_json
 
 __all__ = ["HubControl", "HubError", "default_socket_path", "ENV_SOCKET"]
 
 ENV_SOCKET = "CDPR_SIM_BUS_SOCKET"
-
-
-class HubError(RuntimeError):
-    """The hub refused a command (the message is the hub's reason)."""
 
 
 def default_socket_path(socket_path=None) -> str:

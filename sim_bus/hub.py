@@ -26,7 +26,7 @@ import threading
 import time
 from collections import deque
 
-from cdpr_rt.runtime.lifeline import child_env, die_with_parent
+from cdpr_rt.system.lifeline import child_env, die_with_parent
 
 from . import timing
 from .wire import (
@@ -554,8 +554,8 @@ class Hub:
         self._running = True
         self.bind()
         _reduce_timer_slack()  # per thread: affects only the thread running the loop
-        from cdpr_rt.rtsched import freeze_heap_if_main
-        freeze_heap_if_main()  # start-up's objects out of the collector's way (cdpr_rt.rtsched.freeze_heap)
+        from cdpr_rt.system.rtsched import freeze_heap_if_main
+        freeze_heap_if_main()  # start-up's objects out of the collector's way (cdpr_rt.system.rtsched.freeze_heap)
         listener = self._listener
         lfd = listener.fileno()
         wake = self._wake_r
@@ -1090,7 +1090,7 @@ def start_hub_process(socket_path, buses=(), mode: str = "realtime", timeout: fl
         args += list(extra_args)
     popen_kwargs.setdefault("stdout", subprocess.DEVNULL)
     popen_kwargs.setdefault("stderr", subprocess.PIPE)
-    popen_kwargs.setdefault("env", child_env())      # the hub ends when its starter dies (cdpr_rt.runtime.lifeline)
+    popen_kwargs.setdefault("env", child_env())      # the hub ends when its starter dies (cdpr_rt.system.lifeline)
     proc = subprocess.Popen(args, **popen_kwargs)
     deadline = time.monotonic() + timeout
     try:
@@ -1135,7 +1135,7 @@ def stop_hub_process(proc: subprocess.Popen, timeout: float = 5.0) -> int:
 def _reduce_timer_slack(ns: int = 1000) -> None:
     """Linux wakes a sleeping select() up to 50 us late by default (timer slack); the hub sleeps until the end of
     each frame's bit time, so ask for 1 us. Best effort: ignored where prctl is unavailable."""
-    from cdpr_rt.rtsched import set_timer_slack
+    from cdpr_rt.system.rtsched import set_timer_slack
     set_timer_slack(ns)
 
 

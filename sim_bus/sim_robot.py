@@ -33,15 +33,15 @@ import can
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
-from cdpr_rt.runtime.lifeline import die_with_parent
+from cdpr_rt.system.lifeline import die_with_parent
 from cdpr_rt.sim.plant import Plant
+from drivers.bus import SYNC_ID
 from drivers.vision import encode_pose
 from sim_bus.control import HubControl
 from sim_bus.devices import _FMT, Cia402Device, LoadCellAmp, ODriveAxisDevice, _msg
 
 log = logging.getLogger("sim_robot")
 
-SYNC_ID = 0x080
 CTL_SUFFIX = ".simctl"
 ODRIVE_STATE_CMDS = (0x02, 0x07, 0x0B, 0x18)   # Estop, Set_Axis_State, Set_Controller_Mode, Clear_Errors
 DEFAULT_CIA_FAULT = 0x2310                      # CiA 402: continuous over-current
@@ -1602,7 +1602,7 @@ class SimRobot(_FaultInjection):
 
     def run(self, duration: float | None = None, stop_event: threading.Event | None = None,
             status_file=None) -> dict:
-        from cdpr_rt.rtsched import freeze_heap_if_main
+        from cdpr_rt.system.rtsched import freeze_heap_if_main
         freeze_heap_if_main()
         try:
             if self.lockstep:
@@ -1693,7 +1693,7 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
             robot.write_status(status_file)
         hub.attach_node(robot)
         state["started"] = True
-        from cdpr_rt.rtsched import freeze_heap_if_main
+        from cdpr_rt.system.rtsched import freeze_heap_if_main
         freeze_heap_if_main(collect=False)   # the robot's set-up objects, too (no collection: in the hub's loop)
         return {"ok": True}
 
@@ -1927,7 +1927,7 @@ def run_from_args(args) -> int:
         signal.signal(signal.SIGINT, _term)
     bus_config = getattr(args, "bus_config", "sim_bus")
     if args.mode == "realtime":
-        from cdpr_rt.rtsched import set_timer_slack
+        from cdpr_rt.system.rtsched import set_timer_slack
         set_timer_slack(1)     # the 1 kHz rounds start on time, not up to 50 us late
     if bus_config == "sim_bus" and not args.socket:
         return _refuse(args, "--socket is required with --bus-config sim_bus")

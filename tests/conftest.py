@@ -37,7 +37,7 @@ def realtime_machine():
     paths without wall-clock timing, run everywhere. A real-time test that runs asserts nothing another process
     can break (no time, rate, latency, miss ratio, or "no fault"): a machine that becomes loaded during it makes
     it slower, not red."""
-    from cdpr_rt.rtsched import realtime_capable
+    from cdpr_rt.system.rtsched import realtime_capable
     ok, msg = realtime_capable()
     if not ok:
         why = f"machine too slow for the real-time simulated rig: {msg}"

@@ -28,7 +28,7 @@ import numpy as np
 
 from cdpr_rt.config import load_rig
 from cdpr_rt.runtime.runner import simulated_rig
-from cdpr_rt.runtime.supervisor import State
+from cdpr_rt.safety.supervisor import State
 from sim_bus.sim_robot import SimRobotControl
 from tests.conftest import CONFIG
 from tests.faultkit import BRAKE_SETTLE

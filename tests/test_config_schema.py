@@ -168,7 +168,7 @@ def _schema_default(table, key, when=None):
 
 
 def test_schema_defaults_are_the_ones_the_code_uses():
-    from cdpr_rt.runtime.supervisor import SafetyConfig
+    from cdpr_rt.safety.supervisor import SafetyConfig
     from cdpr_rt.telemetry.publisher import DEFAULT_RATES, settings_from_rig
     from cdpr_rt.telemetry.zenoh_session import DEFAULT_LISTEN
     from drivers.budget import DEFAULT_LIMIT

@@ -3,7 +3,7 @@ import math
 
 import numpy as np
 
-from cdpr_rt.runtime.estimator import PoseEstimator
+from cdpr_rt.estimation.estimator import PoseEstimator
 
 
 def circle(t):

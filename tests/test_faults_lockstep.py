@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cdpr_rt.runtime.supervisor import State
+from cdpr_rt.safety.supervisor import State
 from tests.faultkit import LOCKSTEP_SAFETY, run_fault
 
 pytestmark = pytest.mark.slow

@@ -25,7 +25,7 @@ import pytest
 from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
 from cdpr_rt.runtime.loop import RigError, Runtime
 from cdpr_rt.runtime.runner import simulated_rig
-from cdpr_rt.runtime.supervisor import State
+from cdpr_rt.safety.supervisor import State
 from drivers.bus import FrameRouter
 from tests.conftest import CONFIG, ROOT, run_in_thread
 

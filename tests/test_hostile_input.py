@@ -172,7 +172,7 @@ def test_saturated_load_cells_are_missing_not_measured(tmp_path):
 def test_default_tension_ceiling_lies_within_the_load_cell_range(tmp_path):
     """tension_high must be able to trip on the default rig: its ceiling below what the load cells can report."""
     from cdpr_rt.config import ConfigError
-    from cdpr_rt.runtime.supervisor import SafetyConfig
+    from cdpr_rt.safety.supervisor import SafetyConfig
     from drivers.loadcell import LoadCells
     rig = load_rig(RIG)
     lc = LoadCells(rig.raw)

@@ -1,4 +1,4 @@
-"""cdpr_rt/rtsched.py: the machine-speed precondition of the real-time simulated rig (no timing assertions)."""
+"""cdpr_rt/system/rtsched.py: the machine-speed precondition of the real-time simulated rig (no timing assertions)."""
 from __future__ import annotations
 
 import os
@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from cdpr_rt import rtsched
+from cdpr_rt.system import rtsched
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -48,7 +48,7 @@ def test_freeze_heap_moves_start_up_objects_out_of_the_collectors_way():
     permanent generation (and garbage made before was collected first)."""
     import gc
 
-    from cdpr_rt.rtsched import freeze_heap
+    from cdpr_rt.system.rtsched import freeze_heap
 
     import weakref
 
@@ -76,7 +76,7 @@ def test_freeze_heap_only_in_the_main_thread_of_a_process():
     import gc
     import threading
 
-    from cdpr_rt.rtsched import freeze_heap_if_main
+    from cdpr_rt.system.rtsched import freeze_heap_if_main
 
     box = {}
     n0 = gc.get_freeze_count()                  # (an earlier test's real-time runtime may have frozen some)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
+from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 
 T = 1e-3
 NOMINAL = dict(vision_age=0.002, loadcell_age=0.001, drive_age=0.001, tension_min=20.0, tension_max=60.0,

@@ -5,7 +5,7 @@ import struct
 import numpy as np
 import pytest
 
-from cdpr_rt.runtime.ring import make_sample_dtype
+from cdpr_rt.ipc.ring import make_sample_dtype
 from cdpr_rt.telemetry import schema as wire
 from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
 from cdpr_rt.telemetry.decode import Decoder, SchemaError, decode_json, parse_schema, record_to_dict

@@ -28,7 +28,7 @@ from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.control.trajectory import SplineTrajectory, check_trajectory  # noqa: E402
 from cdpr_rt.runtime.loop import HoldTrajectory  # noqa: E402
 from cdpr_rt.runtime.runner import _start_telemetry, simulated_rig  # noqa: E402
-from cdpr_rt.runtime.supervisor import State  # noqa: E402
+from cdpr_rt.safety.supervisor import State  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402
 from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
 from cdpr_rt.telemetry.decode import Decoder  # noqa: E402

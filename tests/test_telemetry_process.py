@@ -13,8 +13,8 @@ import time
 import numpy as np
 import pytest
 
-from cdpr_rt.runtime.ring import Ring, make_sample_dtype
-from cdpr_rt.runtime.shm_ring import ShmEventQueue, ShmRing
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
 
 RIG = "testrig"
 

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from cdpr_rt.runtime.ring import Ring, make_sample_dtype
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype
 
 
 def test_dtype_fields_and_shapes():

@@ -14,7 +14,7 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from cdpr_rt.runtime.ring import Ring, make_sample_dtype  # noqa: E402
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402
 from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
 from cdpr_rt.telemetry.decode import Decoder  # noqa: E402

@@ -250,7 +250,7 @@ def expected_cycles(rig, duration: float) -> int:
     stop starts on the first RUNNING cycle with t - run_t0 >= duration; then stop_hold_time of hold, then (winches
     with brakes) STOPPED on the cycle that ends the hold, or the ramp-down over ramp_time and the cycle on which
     the ramp reaches 0 (STOPPED); that cycle is the last one counted."""
-    from cdpr_rt.runtime.supervisor import SafetyConfig
+    from cdpr_rt.safety.supervisor import SafetyConfig
     sc = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
     brakes = rig.section("actuator").boolean("brake", False)
     T = rig.control["period"]

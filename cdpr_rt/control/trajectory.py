@@ -22,9 +22,7 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-
-class TrajectoryError(ValueError):
-    pass
+from cdpr_rt.errors import TrajectoryError
 
 
 class CircleTrajectory:

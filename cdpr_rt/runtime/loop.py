@@ -35,21 +35,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cdpr_rt.config import ConfigError, Rig
+from cdpr_rt.errors import RigError
 from cdpr_rt.control.controller import Controller
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
-from cdpr_rt.rtsched import freeze_heap, set_timer_slack, wait_until
-from cdpr_rt.runtime.estimator import PoseEstimator
+from cdpr_rt.system.rtsched import freeze_heap, set_timer_slack, wait_until
+from cdpr_rt.estimation.estimator import PoseEstimator
 from cdpr_rt.runtime.record import DecimatingRecord
-from cdpr_rt.runtime.ring import Ring, make_sample_dtype
-from cdpr_rt.runtime.supervisor import SafetyConfig, State, Supervisor
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
+from drivers.bus import SYNC_ID
 
-SYNC_ID = 0x080
 _wall = time.time
-
-
-class RigError(RuntimeError):
-    """The rig cannot start (bad bus plan, trajectory refused, drives not answering); the message says why."""
 
 
 class HoldTrajectory:

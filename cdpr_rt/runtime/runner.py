@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_rt.config import ConfigError, load_rig
-from cdpr_rt.runtime.lifeline import child_env
+from cdpr_rt.system.lifeline import child_env
 from cdpr_rt.runtime.preflight import check_ports, listen_remedy, preflight, telemetry_start_message
 
 
@@ -341,7 +341,7 @@ def run_main(args) -> int:
         lockstep = bool(args.lockstep)
         fallback = None
         if sim and not lockstep:
-            from cdpr_rt.rtsched import realtime_capable
+            from cdpr_rt.system.rtsched import realtime_capable
             try:
                 ok, msg = realtime_capable(0.2)
             except ValueError as exc:          # a bad $CDPR_REALTIME_LIMIT
@@ -632,7 +632,7 @@ def start_publisher(rig, rt, session_cfg, rates, *, process: bool = True, comman
     relay the loop polls. ``cpus``: the child's cores (None: those of the calling thread).
     ``process=False``: the TelemetryThread in this process, on ``rt.ring``, as before.
     """
-    from cdpr_rt.runtime.supervisor import State
+    from cdpr_rt.safety.supervisor import State
     names = [s.name.lower() for s in State]   # the loop writes int(State) per sample
     config = {"rig": rig.name, "source": rig.source}
     if process:

@@ -1,6 +1,6 @@
 """Telemetry publisher in its own process: the loop's process keeps its GIL and core to itself.
 
-:class:`TelemetryProcess` creates the shared-memory sample ring and event ring (:mod:`cdpr_rt.runtime.shm_ring`)
+:class:`TelemetryProcess` creates the shared-memory sample ring and event ring (:mod:`cdpr_rt.ipc.shm_ring`)
 and starts a child (``spawn`` context: the parent has threads, so no ``fork``) that attaches to them and runs the
 unchanged :class:`~cdpr_rt.telemetry.publisher.TelemetryThread` on them, with its Zenoh session. The loop only
 writes to shared memory (``ring.push()/commit()``, ``events.push()``), never blocks, never touches Zenoh.
@@ -106,7 +106,7 @@ def _child_main(spec, ctrl, cmd_conn, consumed):
     try:
         if spec["cpus"]:
             os.sched_setaffinity(0, spec["cpus"])     # before Zenoh starts its threads: they inherit it
-        from cdpr_rt.runtime.shm_ring import ShmEventQueue, ShmRing
+        from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
         from .command import CommandChannel
         from .publisher import TelemetryThread
         ring = ShmRing.attach(**spec["ring"])
@@ -190,7 +190,7 @@ class TelemetryProcess:
     def __init__(self, dtype, capacity: int, rig_name: str, session_cfg=None, rates: dict | None = None, *,
                  config: dict | None = None, state_names=wire.DEFAULT_STATE_NAMES, command_rig=None,
                  cpus=None, events_maxlen: int = 256, start_timeout: float = 60.0):
-        from cdpr_rt.runtime.shm_ring import ShmEventQueue, ShmRing
+        from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
         self.rig = wire.validate_rig_name(rig_name)
         self.cpus = sorted(int(c) for c in cpus) if cpus else None
         self.start_timeout = start_timeout

@@ -1,4 +1,4 @@
-"""Codec cost on this machine: ``python -m drivers.bench``.  Prints microseconds, asserts nothing.
+"""Codec cost on this machine: ``python bench/driver_codecs.py``.  Prints microseconds, asserts nothing.
 
 Measures the hot path only: encode (clamp + scale + ``pack_into`` into the reused Messages) and decode
 (``handle``: dict lookup + ``unpack_from`` + scaling), per cycle and per axis; no bus I/O.
