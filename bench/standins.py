@@ -1,15 +1,16 @@
 """What the simulated robot costs per event, in this process with stub buses (no hub, no sockets): the numbers
-that decide whether the stand-ins keep up with a 1 kHz controller on their one core (docs/realtime.md,
-"A slow machine"). Also the machine's speed against the reference the real-time rig was tuned on, so that the
-figures of different days can be compared.
+that decide whether the stand-ins keep up with a 1 kHz controller on their one core (docs/realtime.md). Also
+the machine's speed against a fixed reference workload (cdpr_rt.system.rtsched.machine_speed), so that figures
+taken on different machines or days can be compared.
 
     python bench/standins.py [--rig config/sim_planar4.toml] [--n 2000] [--json]
 
 Prints median and p99 (us) per event: the plant step of one period with numpy (Plant.advance) and with the
 scalar stepper, at [simulation] plant_dt and at [sim_robot] realtime_plant_dt; an RPDO; a drive-bus SYNC that
 steps the plant and answers with TPDOs; the second drive bus's SYNC (step reused); a load-cell SYNC; and the
-per-millisecond sum the controller's frames cost the robot (compute only: receiving and sending add ~10 us per
-frame each on sim_bus). With --json the last line is a JSON object of the same figures.
+per-millisecond sum the controller's frames cost the robot (compute only: receiving and sending each frame on
+sim_bus come on top, see bench/sim_bus_throughput.py). With --json the last line is a JSON object of the same
+figures.
 """
 from __future__ import annotations
 
@@ -22,9 +23,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import can  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cdpr_rt.config import load_rig  # noqa: E402
+from cdpr_rt.sim.plant import PlanarStepper, Plant  # noqa: E402
+from cdpr_rt.system.rtsched import machine_speed  # noqa: E402
+from drivers.bus import SYNC_ID  # noqa: E402
+from drivers.cia402 import RPDO1, TPDO1_MAP  # noqa: E402
+from sim_bus.sim_robot import SimRobot  # noqa: E402
+
 
 def _stats(fn, n):
-    import numpy as np
     ts = np.empty(n)
     for i in range(n):
         c = time.perf_counter()
@@ -47,15 +57,6 @@ def main(argv=None) -> int:
     if args.n < 10:
         ap.error("--n must be >= 10")
 
-    import can
-    import numpy as np
-
-    from cdpr_rt.config import load_rig
-    from cdpr_rt.system.rtsched import machine_speed
-    from cdpr_rt.sim.plant import Plant
-    from drivers.cia402 import RPDO1, TPDO1_MAP
-    from sim_bus.sim_robot import SYNC_ID, SimRobot, _PlanarStepper
-
     rig = load_rig(args.rig)
     T = rig.control["period"]
     out = {"machine_speed": machine_speed(0.5)}
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
         out[f"plant_numpy_{name}"] = _stats(lambda: p.advance(tau, T), max(10, args.n // 4))
         if rig.dof == 3:
             p2 = Plant(rig, plant_dt=dt)
-            st = _PlanarStepper(p2)
+            st = PlanarStepper(p2)
             out[f"plant_scalar_{name}"] = _stats(lambda: st.advance(p2, tau, T), args.n)
 
     r = SimRobot(rig, socket_path="/nonexistent/hub.sock", mode="realtime")

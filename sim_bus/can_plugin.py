@@ -59,7 +59,7 @@ def _datagrams(recs):
 
 def received_message(ts: float, aid: int, flags: int, dlc: int, datagram: bytes, channel) -> Message:
     """The python-can Message of a FRAME datagram, as ``Message(timestamp=ts, ..., data=payload)`` makes it, with
-    every slot set directly: its keyword call was ~1/5 of a received frame's cost in the loop's drain.
+    every slot set directly, which is cheaper than the keyword call in the loop's drain.
     (tests/test_sim_bus.py checks the result slot by slot against the constructor, so a python-can release
     that adds a slot fails there, not in the field.)"""
     m = _new_message(Message)

@@ -19,9 +19,12 @@ from collections import deque
 from typing import Iterable, Sequence
 
 import can
+import cantools
 
 
-def _msg(can_id: int, data: bytes | bytearray = b"", remote: bool = False, dlc: int | None = None) -> can.Message:
+def classic_frame(can_id: int, data: bytes | bytearray = b"", remote: bool = False,
+                  dlc: int | None = None) -> can.Message:
+    """A classic 11-bit frame (a remote frame of ``dlc`` with ``remote``)."""
     if remote:
         return can.Message(arbitration_id=can_id, is_extended_id=False, is_remote_frame=True,
                            dlc=dlc if dlc is not None else 0)
@@ -271,7 +274,7 @@ class Cia402Device:
         self._reset_od()
         self.state = "SWITCH ON DISABLED"
         self.nmt = NMT_PREOP
-        return [_msg(0x700 + self.node, b"\x00")]
+        return [classic_frame(0x700 + self.node, b"\x00")]
 
     def inject_fault(self, code: int = 0x2310) -> list[can.Message]:
         """Enter FAULT (e.g. 0x2310 continuous over-current) and emit the EMCY frame."""
@@ -279,7 +282,7 @@ class Cia402Device:
         self._set(0x603F, 0, code)
         self._set(0x1001, 0, 0x01)
         self._update_actuals()
-        return [_msg(0x080 + self.node, struct.pack("<HB5x", code, 0x01))]
+        return [classic_frame(0x080 + self.node, struct.pack("<HB5x", code, 0x01))]
 
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         if msg.is_error_frame or msg.is_extended_id:
@@ -344,7 +347,7 @@ class Cia402Device:
         ms = self._e_hb_producer[1]
         if ms > 0 and self.nmt != NMT_BOOT and t - self._last_hb >= ms * 1e-3 - 1e-9:
             self._last_hb = t
-            out = (out or []) + [_msg(0x700 + self.node, bytes([self.nmt]))]
+            out = (out or []) + [classic_frame(0x700 + self.node, bytes([self.nmt]))]
         return out or []
 
     # ---- communication errors (heartbeat consumer, RPDO deadline) ------------------------------------------
@@ -352,7 +355,7 @@ class Cia402Device:
         """A communication error: EMCY ``code``, the 0x6007 reaction, then the 0x1029:1 NMT behaviour."""
         reg = self._get(0x1001) | ERR_REG_GENERIC | ERR_REG_COMM
         self._set(0x1001, 0, reg)
-        out = [] if self.nmt == NMT_STOPPED else [_msg(0x080 + self.node, struct.pack("<HB5x", code, reg))]
+        out = [] if self.nmt == NMT_STOPPED else [classic_frame(0x080 + self.node, struct.pack("<HB5x", code, reg))]
         option = self._get(0x6007)
         reaction = {0: "none", 1: "fault", 2: "disable voltage", 3: "quick stop"}.get(option, "none")
         if self.state in ("FAULT", "FAULT REACTION ACTIVE"):
@@ -432,7 +435,7 @@ class Cia402Device:
 
     # ---- SDO (expedited only; all objects here are <= 4 bytes) ---------------------------------------------
     def _abort(self, index: int, sub: int, code: int) -> list[can.Message]:
-        return [_msg(0x580 + self.node, struct.pack("<BHBI", 0x80, index, sub, code))]
+        return [classic_frame(0x580 + self.node, struct.pack("<BHBI", 0x80, index, sub, code))]
 
     def _on_sdo(self, data: bytes) -> list[can.Message]:
         if len(data) != 8:
@@ -454,7 +457,7 @@ class Cia402Device:
                 self._update_actuals()
                 value = entry[1]
             payload = struct.pack(fmt, value).ljust(4, b"\x00")
-            return [_msg(0x580 + self.node, struct.pack("<BHB", 0x43 | ((4 - size) << 2), index, sub) + payload)]
+            return [classic_frame(0x580 + self.node, struct.pack("<BHB", 0x43 | ((4 - size) << 2), index, sub) + payload)]
         if ccs == 1:   # initiate download
             if not data[0] & 0x02:                     # not expedited: we do not do segmented transfers
                 return self._abort(index, sub, ABORT_COMMAND)
@@ -480,7 +483,7 @@ class Cia402Device:
             if 0x1400 <= index <= 0x1403 and sub == 5:
                 self._rpdo_last.pop(index - 0x1400, None)   # the deadline restarts with the next RPDO
                 self._rpdo_seen.discard(index - 0x1400)
-            return [_msg(0x580 + self.node, struct.pack("<BHB4x", 0x60, index, sub))]
+            return [classic_frame(0x580 + self.node, struct.pack("<BHB4x", 0x60, index, sub))]
         return self._abort(index, sub, ABORT_COMMAND)
 
     def _consumer_config(self) -> None:
@@ -576,7 +579,7 @@ class Cia402Device:
             if cob & 0x80000000 or not 1 <= ttype <= 240 or self.sync_count % ttype:
                 continue
             st, keys = self._compiled(0x1A00 + k)
-            out.append(_msg(cob & 0x7FF, st.pack(*[od[key][1] for key in keys])))
+            out.append(classic_frame(cob & 0x7FF, st.pack(*[od[key][1] for key in keys])))
         return out
 
     # ---- 402 state machine ---------------------------------------------------------------------------------
@@ -704,13 +707,13 @@ class ODriveAxisDevice:
 
     def _heartbeat(self) -> can.Message:
         if self.fw05:
-            return _msg(self._id(0x01), struct.pack("<IBBBB", self.axis_error, self.axis_state, 0, 0, 0))
-        return _msg(self._id(0x01), struct.pack("<IBBBx", self.axis_error, self.axis_state, 0, 0))
+            return classic_frame(self._id(0x01), struct.pack("<IBBBB", self.axis_error, self.axis_state, 0, 0, 0))
+        return classic_frame(self._id(0x01), struct.pack("<IBBBx", self.axis_error, self.axis_state, 0, 0))
 
     def _encoder(self) -> can.Message:
         pos = self.winding_sign * self.angle * self.gear_ratio / (2 * math.pi)
         vel = self.winding_sign * self.omega * self.gear_ratio / (2 * math.pi)
-        return _msg(self._id(0x09), struct.pack("<ff", pos, vel))
+        return classic_frame(self._id(0x09), struct.pack("<ff", pos, vel))
 
     def _on_sdo(self, data: bytes) -> list[can.Message]:
         if self.fw05 or self.endpoints is None or len(data) < 8:
@@ -730,7 +733,7 @@ class ODriveAxisDevice:
             out = bytes([1 if self.enable_watchdog else 0, 0, 0, 0])
         else:
             out = struct.pack("<f", self.watchdog_timeout)
-        return [_msg(self._id(0x05), struct.pack("<BHB4s", 0, ep, 0, out))]
+        return [classic_frame(self._id(0x05), struct.pack("<BHB4s", 0, ep, 0, out))]
 
     def on_frame(self, msg: can.Message) -> list[can.Message]:
         if msg.is_error_frame or msg.is_extended_id or msg.arbitration_id >> 5 != self.node:
@@ -739,13 +742,13 @@ class ODriveAxisDevice:
         data = bytes(msg.data)
         if msg.is_remote_frame:
             if cmd == 0x00 and not self.fw05:
-                return [_msg(self._id(0x00), bytes([2, 3, 6, 0, *self.firmware[:3], 0]))]
+                return [classic_frame(self._id(0x00), bytes([2, 3, 6, 0, *self.firmware[:3], 0]))]
             if cmd == 0x01:
                 return [self._heartbeat()]
             if cmd == 0x03:
                 if self.fw05:
-                    return [_msg(self._id(0x03), struct.pack("<Q", 0))]
-                return [_msg(self._id(0x03), struct.pack("<II", self.axis_error, self.disarm_reason))]
+                    return [classic_frame(self._id(0x03), struct.pack("<Q", 0))]
+                return [classic_frame(self._id(0x03), struct.pack("<II", self.axis_error, self.disarm_reason))]
             if cmd == 0x09:
                 return [self._encoder()]
             return []
@@ -807,7 +810,6 @@ class LoadCellAmp:
 
     def __init__(self, dbc_path: str, messages: Sequence[str], offset: Sequence[float], gain: Sequence[float],
                  rate_hz: float = 1000.0):
-        import cantools   # construction only
         db = cantools.database.load_file(str(dbc_path))
         self.layout = []   # (can_id, dlc, Struct, [(cell index, lo, hi)])
         self._order = []
@@ -850,7 +852,7 @@ class LoadCellAmp:
                     self.saturated += 1
                     raw = lo if raw < lo else hi
                 vals.append(raw)
-            out.append(_msg(can_id, st.pack(*vals)))
+            out.append(classic_frame(can_id, st.pack(*vals)))
         return out
 
     def on_frame(self, msg: can.Message) -> list[can.Message]:

@@ -27,6 +27,8 @@ from __future__ import annotations
 import json
 import struct
 
+PROTOCOL_VERSION = 1      # of the HELLO / CMD exchange, reported in every HELLO_REPLY and ping
+
 T_FRAME = 0x01
 T_FRAMES = 0x02
 MAX_BATCH = 32

@@ -255,7 +255,7 @@ def test_schema_defaults_are_the_ones_the_code_uses():
             assert sd == ast.literal_eval(default), key
         checked += 1
     # [sim_robot] literal defaults (sr.get("vision_latency", 0.0)), read by the simulated robot
-    src = (ROOT / "sim_bus" / "sim_robot.py").read_text()
+    src = (ROOT / "sim_bus" / "sim_robot" / "robot.py").read_text()
     found = [(k, d) for k, d in re.findall(r'sr\.get\("(\w+)", ([^,()\[]+)\)', src)]   # literals only
     assert {k for k, _ in found} >= {"ideal", "vision_latency", "vision_noise", "loadcell_noise", "step_on_sync"}
     for key, default in found:

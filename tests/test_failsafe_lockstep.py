@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from cdpr_rt.config import load_rig, parse_rig
-from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, _PlanarStepper, brake_options, failsafe_figures,
+from cdpr_rt.sim.plant import PlanarStepper
+from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, brake_options, failsafe_figures,
                                read_trace)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -166,7 +167,7 @@ def test_braked_stepper_matches_braked_plant():
     driven)."""
     rig = _rig()
     a, b = BrakedPlant(rig), BrakedPlant(rig)
-    st = _PlanarStepper(a)
+    st = PlanarStepper(a)
     tm = _balancing_torques(a, a.q)
     for p in (a, b):
         p.qd = np.array([0.03, -0.02, 0.05])

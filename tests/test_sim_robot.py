@@ -1,4 +1,4 @@
-"""sim_bus/sim_robot.py: the simulated robot, driven by a minimal controller made of the real drivers.
+"""sim_bus.sim_robot: the simulated robot, driven by a minimal controller made of the real drivers.
 
 A hub process (instant mode) serves the rig's buses; the sim robot runs in a thread of the test (so the test can
 read its true plant state) or, for the CLI test, as a subprocess.  The controller side is drivers.drive
@@ -25,14 +25,14 @@ import pytest
 
 from cdpr_rt.config import load_rig
 from cdpr_rt.control.tension import make_solver
-from cdpr_rt.sim.plant import Plant
+from cdpr_rt.sim.plant import PlanarStepper, Plant
 from drivers.bus import FrameRouter, close_buses, open_buses
 from drivers.drive import make_drives
 from drivers.loadcell import LoadCells
 from drivers.vision import PoseMailbox
 from sim_bus.control import HubControl, HubError
 from sim_bus.hub import start_hub_process, stop_hub_process
-from sim_bus.sim_robot import SimRobot, SimRobotControl, _PlanarStepper
+from sim_bus.sim_robot import SimRobot, SimRobotControl, run_hosted
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RIG = os.path.join(ROOT, "config", "sim_planar4.toml")
@@ -187,7 +187,7 @@ def test_planar_stepper_matches_plant_advance(rig):
     a, b = Plant(rig), Plant(rig)
     a.qd[:] = [0.05, -0.02, 0.1]
     b.qd[:] = a.qd
-    st = _PlanarStepper(b)
+    st = PlanarStepper(b)
     rng = np.random.default_rng(3)
     for k in range(30):
         tau = 0.04 * (30 + 20 * rng.random(4))
@@ -204,6 +204,53 @@ def test_planar_stepper_matches_plant_advance(rig):
     tau_m = np.array([0.9, -0.2, 1.3, 1.1])           # one slack cable: no push
     expect = np.linalg.norm(J @ np.maximum(tau_m / b.rp, 0.0) - G)
     assert st.wrench_error(b, tau_m.tolist()) == pytest.approx(expect, rel=1e-12)
+
+
+def test_planar_stepper_equals_plant_over_seconds_of_random_torques(rig):
+    """PlanarStepper (the fast kernel) against Plant (the reference) over 2 s of periods with random torques:
+    a PD wrench towards a 5 cm circle plus a random wrench, distributed by the closed-form tension solver from the
+    reference's state, each torque then scaled by a random factor in [0.8, 1.2], one cable now and then pushed
+    slack; both plants get the same torques. The two integrate the same equations with the same RK4 steps, so
+    they differ only by the order of floating-point operations (numpy products against scalar sums): a few ulp
+    per evaluation, and the loop is stable, so the differences do not grow exponentially. Summed without any
+    cancellation over the n = 8000 RK4 steps they stay below n * eps * scale: 8000 * 2.2e-16 * 1 m = 2e-12 m
+    for the pose, * 1 m/s for the velocity, * the largest tension of the run for the tensions. The bounds are
+    these; any difference of equations (a friction term, a stage time, the slack rule) is orders
+    above them."""
+    a, b = Plant(rig), Plant(rig)
+    st = PlanarStepper(b)
+    q0 = a.q.copy()
+    solver = make_solver("closed_form", 3, rig.n, rig.tension["t_min"], rig.tension["t_max"])
+    G = np.array([0.0, a.body.mass * a.body.gravity, 0.0])
+    kp, kd = np.array([2000.0, 2000.0, 50.0]), np.array([150.0, 150.0, 5.0])
+    rng = np.random.default_rng(11)
+    T = rig.control["period"]
+    n = int(round(2.0 / T))
+    dq = dqd = dtau = domega = tmax = 0.0
+    for k in range(n):
+        w = 2 * np.pi * 0.5 * k * T
+        ref = q0 + np.array([0.05 * np.sin(w), 0.05 * (1 - np.cos(w)), 0.0])
+        wrench = G + kp * (ref - a.q) - kd * a.qd + rng.normal(0.0, [5.0, 5.0, 0.5])
+        res = solver.solve(a.geometry.structure_matrix(a.q), wrench)
+        assert res.feasible, k
+        tau_m = a.rp * res.tau * (1.0 + 0.2 * rng.uniform(-1.0, 1.0, rig.n))
+        if k % 97 == 0:
+            tau_m[k % rig.n] = -0.1                       # a slack cable now and then
+        a.advance(tau_m, T)
+        st.advance(b, tau_m, T)
+        dq = max(dq, float(np.abs(a.q - b.q).max()))
+        dqd = max(dqd, float(np.abs(a.qd - b.qd).max()))
+        dtau = max(dtau, float(np.abs(a.tau - b.tau).max()))
+        domega = max(domega, float(np.abs(a.omega - b.omega).max()))
+        tmax = max(tmax, float(a.tau.max()))
+    steps = n * int(round(T / a.dt))
+    eps = np.finfo(float).eps
+    assert steps == 8000 and a.t == b.t
+    assert dq <= steps * eps * 1.0 and dqd <= steps * eps * 1.0, (dq, dqd)
+    assert dtau <= steps * eps * tmax and domega <= steps * eps * 1.0 / a.rp, (dtau, domega)
+    assert a.slack_events == b.slack_events > 0
+    # the run moved the platform (a test of a robot at rest would prove little): centimetres, cm/s
+    assert np.linalg.norm(a.q[:2] - q0[:2]) > 0.01 or np.abs(a.qd[:2]).max() > 0.01
 
 
 def test_lockstep_ideal_pretension_hold(rig, hub):
@@ -527,7 +574,7 @@ def test_late_syncs_reach_the_plant_at_their_own_times_with_their_own_torques(ri
     """Three stamped cycles waiting on drives_a (SYNCs 3, 2 and 1 ms ago): the plant is advanced to each SYNC's
     time with the torque applied until then (the one from before the stretch, then the first and second
     command), the newest torque is applied at the last SYNC, and only the last SYNC is answered. Integrating the
-    stretch in one step with the old torque (session 4) delayed the actuation by the stretch."""
+    stretch in one step with the old torque would delay the actuation by the stretch."""
     r = _enabled_realtime_robot(rig)
     bus = r.buses["drives_a"]
     idx = r.devs_on["drives_a"]
@@ -646,7 +693,6 @@ def test_odrive_robot_inside_a_hub_thread(rig, tmp_path):
     raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
     from cdpr_rt.config import parse_rig
-    from sim_bus.sim_robot import run_hosted
     orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
     path = str(tmp_path / "hub.sock")
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
