@@ -7,6 +7,7 @@ hub), never on how fast something happened.
 from __future__ import annotations
 
 import importlib.metadata
+import itertools
 import os
 import random
 import select
@@ -18,16 +19,22 @@ import sys
 import time
 
 import can
+import numpy as np
 import pytest
+from can import BusState
 
-from sim_bus import timing
-from sim_bus.can_plugin import SimBus
+from drivers.bus import FrameRouter
+from drivers.cia402 import Cia402Drives
+from drivers.loadcell import LoadCells
+from sim_bus import timing, wire
+from sim_bus.can_plugin import SimBus, received_message
 from sim_bus.control import HubControl, HubError
 from sim_bus.hub import Hub, start_hub_process, stop_hub_process
 from sim_bus.wire import (
     CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_ECHO, F_FD, HDR, MAX_BATCH, T_CMD, T_FRAME,
     T_FRAMES, T_HELLO, T_HELLO_REPLY, pack_json,
 )
+from tests.test_drivers import make_rig
 
 
 # --------------------------------------------------------------------------- fixtures
@@ -626,7 +633,6 @@ def test_send_batch_is_one_datagram_queued_like_separate_sends(hub, mkbus, ctl_f
 
 def _recording_bus(fd=False):
     """A SimBus with no hub behind it whose datagrams are recorded instead of sent."""
-    from can import BusState
     b = SimBus.__new__(SimBus)
     b.fd, b._cid, b._closed, b._state, b.channel = fd, 7, False, BusState.ACTIVE, "rec"
     b.sent = []
@@ -740,12 +746,7 @@ def test_router_raw_path_leaves_the_consumers_as_the_message_path_does(hub, mkbu
     """The same frames, drained by FrameRouter from sim_bus (raw tuples) and handed one by one as Messages to
     the consumers' handle(): the same drive and load-cell state and counters, including wrong-DLC, unknown-id
     and garbage frames."""
-    import numpy as np
 
-    from drivers.bus import FrameRouter
-    from drivers.cia402 import Cia402Drives
-    from drivers.loadcell import LoadCells
-    from tests.test_drivers import make_rig
     rig = make_rig("cia402", plan="single", lc_bus="drives_a")
     path = hub("drives_a:1000000")
     bus, tx = mkbus(path, "drives_a"), mkbus(path, "drives_a")
@@ -779,7 +780,6 @@ def test_router_polls_the_buses_with_a_descriptor_and_reads_the_others_every_tim
     """FrameRouter.drain asks every bus with a file descriptor (sim_bus) "anything waiting?" with one poll and
     reads only those; a bus without one (python-can's virtual) is read every time; a hub that went away shows
     as a receive failure on its buses, counted each drain, not as silence."""
-    from drivers.bus import FrameRouter
 
     class Sink:
         def __init__(self):
@@ -977,10 +977,7 @@ def test_a_failing_node_is_detached_and_the_hub_goes_on(tmp_path, mkbus, capfd):
 def test_received_message_equals_python_cans_constructor_slot_by_slot():
     """The plugin builds received Messages slot by slot (cheaper than the keyword call); for every flag
     combination and payload it is the Message the constructor makes, and it sets every slot python-can has."""
-    import itertools
 
-    from sim_bus import wire
-    from sim_bus.can_plugin import received_message
 
     slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
     names = ("F_EXT", "F_RTR", "F_ERR", "F_FD", "F_ECHO", "F_BRS", "F_ESI")

@@ -13,6 +13,7 @@ import os
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -23,10 +24,11 @@ import can
 import numpy as np
 import pytest
 
-from cdpr_rt.config import load_rig
+from cdpr_rt.config import load_rig, parse_rig
 from cdpr_rt.control.tension import make_solver
 from cdpr_rt.sim.plant import PlanarStepper, Plant
 from drivers.bus import FrameRouter, close_buses, open_buses
+from drivers.cia402 import RPDO1, RPDO1_MAP, TPDO1_MAP
 from drivers.drive import make_drives
 from drivers.loadcell import LoadCells
 from drivers.vision import PoseMailbox
@@ -83,7 +85,6 @@ class MiniController:
         self.mailbox = PoseMailbox(max_age=0.05, dof=3, clock=lambda: self.t)
         self.poses = []
         self.drive_buses = sorted({a.bus for a in self.drives.axes})
-        import can
         self._sync = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
 
     def close(self):
@@ -400,7 +401,6 @@ def test_lockstep_odrive(rig, hub):
     raw["can"]["drives"]["protocol"] = "odrive"
     raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
-    from cdpr_rt.config import parse_rig
     orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
     ctl = MiniController(raw, hub)
     try:
@@ -491,8 +491,6 @@ class _StubBus:
 def _enabled_realtime_robot(rig):
     """A realtime SimRobot on stub buses whose four drives are mapped and enabled by SDO, as the drivers set them
     up (CiA 301 expedited downloads through the device's own object dictionary)."""
-    import struct
-    from drivers.cia402 import RPDO1_MAP, TPDO1_MAP
     r = SimRobot(rig, socket_path="/nonexistent/hub.sock", mode="realtime")
     r.buses = {b: _StubBus() for b in ("drives_a", "drives_b", "sensors")}
 
@@ -524,7 +522,6 @@ def _enabled_realtime_robot(rig):
 
 
 def _rpdo(node, raw_torque):
-    from drivers.cia402 import RPDO1
     return can.Message(arbitration_id=0x200 + node, is_extended_id=False, data=RPDO1.pack(0x0F, raw_torque))
 
 
@@ -613,7 +610,6 @@ def test_late_syncs_reach_the_plant_at_their_own_times_with_their_own_torques(ri
 
 def test_pdo_mapping_cache_follows_sdo_writes(rig):
     """The compiled TPDO1 layout is rebuilt after the mapping is changed by SDO: statusword only -> 2 bytes."""
-    import struct
     r = _enabled_realtime_robot(rig)
     d = r.drives[0]
     assert len(d._sync_tpdos()[0].data) == 6                       # statusword + velocity actual
@@ -692,7 +688,6 @@ def test_odrive_robot_inside_a_hub_thread(rig, tmp_path):
     raw["can"]["drives"]["protocol"] = "odrive"
     raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
-    from cdpr_rt.config import parse_rig
     orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
     path = str(tmp_path / "hub.sock")
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

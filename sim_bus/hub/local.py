@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import time
 
-import can
-
 from sim_bus.wire import F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR
 
 from .channel import Client
@@ -13,7 +11,7 @@ from .channel import Client
 
 class LocalFrame:
     """A frame delivered to an in-process node: the attributes of python-can's Message that the emulated
-    devices read (a Message costs ~1 us to build, and a simulated rig receives thousands a second)."""
+    devices read (cheaper to build than a Message, and a simulated rig receives thousands a second)."""
     __slots__ = ("arbitration_id", "data", "dlc", "timestamp", "channel", "is_extended_id", "is_remote_frame",
                  "is_error_frame", "is_fd", "bitrate_switch", "error_state_indicator", "is_rx")
 
@@ -60,6 +58,10 @@ class LocalBus:
         self.send_batch((msg,), timeout)
 
     def send_batch(self, msgs, timeout=None) -> None:
+        # python-can is imported here, not at the top: the hub's command line (python -m sim_bus.hub) serves
+        # socket clients only and starts without it; the in-process nodes that send through a LocalBus have it
+        # loaded already, so this is a lookup in sys.modules
+        import can
         if self._c.channel is None or self._c not in self._c.channel.clients:
             raise can.CanOperationError("sim_bus: local bus is shut down")
         now = time.monotonic()
