@@ -4,11 +4,6 @@ Run it as ``python -m sim_bus.hub --socket PATH [--bus NAME:BITRATE[:DATA_BITRAT
 in-process with ``Hub(...).start()`` / ``.stop()`` (a thread, for tests), or as a child process with
 ``start_hub_process()`` / ``stop_hub_process()``. See docs/sim_bus.md for the timing model and the faults.
 
-One select() loop, no threads: every client connection is a socket; a bus client is bound to one channel by its
-HELLO. Frames of each client wait in a FIFO (its TX queue); when the bus is idle the heads of the FIFOs arbitrate
-(lowest identifier wins), the winner occupies the bus for its exact bit time and is then delivered to every other
-client of the channel (and echoed to the sender if it asked for receive_own_messages).
-
 Modules: ``channel`` (bus timing: arbitration, bit time, delivery, faults, statistics of one bus), ``local``
 (the in-process bus of a node in the hub's loop), ``server`` (Hub: the loop, clients, HELLO), ``commands`` (the
 control commands), ``process`` (start/stop as a child process), ``cli`` (``python -m sim_bus.hub``).
