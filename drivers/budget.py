@@ -19,14 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-from cdpr_rt.config import ConfigError
+from cdpr_rt.errors import ConfigError
+from drivers import backends, loadcell
 
 FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 DEFAULT_LIMIT = 0.7
 
-
-class BudgetError(ConfigError):
-    """A bus is over its budget (or two frames share an id); the message lists what each frame costs."""
 
 
 def classic_bits(dlc: int, extended: bool = False) -> int:
@@ -87,19 +85,9 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     """Every cyclic frame of the rig: ``[(bus, name, can_id, dlc, rate_hz)]`` (drives, SYNC, load cells)."""
     can_cfg = rig_cfg.get("can", {})
     plan = []
-    drives = can_cfg.get("drives")
-    if drives is not None:
-        proto = drives.get("protocol")
-        if proto == "cia402":
-            from drivers import cia402
-            plan += cia402.frame_plan(rig_cfg)
-        elif proto == "odrive":
-            from drivers import odrive
-            plan += odrive.frame_plan(rig_cfg)
-        else:
-            raise BudgetError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {proto!r}")
+    if can_cfg.get("drives") is not None:
+        plan += backends.drive_frame_plan(rig_cfg)
     if can_cfg.get("loadcells") is not None:
-        from drivers import loadcell
         plan += loadcell.frame_plan(rig_cfg)
     return plan
 
@@ -108,21 +96,21 @@ def compute_budget(rig_cfg: Mapping) -> dict[str, BusBudget]:
     """Worst-case load of every ``[can.buses.NAME]`` from the rig's frame plan."""
     buses = rig_cfg.get("can", {}).get("buses")
     if not isinstance(buses, Mapping) or not buses:
-        raise BudgetError("[can.buses] is missing or empty")
+        raise ConfigError("[can.buses] is missing or empty", key="can.buses")
     out: dict[str, BusBudget] = {}
     for name, cfg in buses.items():
         bitrate = cfg.get("bitrate")
         if not isinstance(bitrate, int) or isinstance(bitrate, bool) or bitrate <= 0:
-            raise BudgetError(f"[can.buses.{name}].bitrate must be a positive integer (bit/s) for the bus "
-                              f"budget, got {bitrate!r}")
+            raise ConfigError(f"[can.buses.{name}].bitrate must be a positive integer (bit/s) for the bus "
+                              f"budget, got {bitrate!r}", key=f"can.buses.{name}.bitrate")
         fd = bool(cfg.get("fd", False))
         limit = cfg.get("budget_limit", DEFAULT_LIMIT)
         if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
-            raise BudgetError(f"[can.buses.{name}].budget_limit must be a fraction in (0, 1], got {limit!r}")
+            raise ConfigError(f"[can.buses.{name}].budget_limit must be a fraction in (0, 1], got {limit!r}", key=f"can.buses.{name}.budget_limit")
         out[name] = BusBudget(name, bitrate, fd, float(limit))
     for bus, fname, cid, dlc, rate in frame_plan(rig_cfg):
         if bus not in out:
-            raise BudgetError(f"frame {fname} is planned on bus {bus!r}, which is not a [can.buses.NAME] table")
+            raise ConfigError(f"frame {fname} is planned on bus {bus!r}, which is not a [can.buses.NAME] table", key="can.buses")
         b = out[bus]
         if b.fd:
             data_bitrate = buses[bus].get("data_bitrate")
@@ -156,7 +144,7 @@ def id_conflicts(rig_cfg: Mapping) -> list[str]:
 
 
 def check_budget(rig_cfg: Mapping, budgets: Mapping[str, BusBudget] | None = None) -> dict[str, BusBudget]:
-    """:func:`compute_budget`, then raise :class:`BudgetError` if any bus exceeds its ``budget_limit`` or two
+    """:func:`compute_budget`, then raise :class:`ConfigError` if any bus exceeds its ``budget_limit`` or two
     frames collide; the message has the per-frame table of every offending bus."""
     budgets = compute_budget(rig_cfg) if budgets is None else budgets
     over = [b for b in budgets.values() if not b.ok]
@@ -170,7 +158,7 @@ def check_budget(rig_cfg: Mapping, budgets: Mapping[str, BusBudget] | None = Non
         if conflicts:
             parts.append("CAN id conflicts:")
             parts += ["  " + c for c in conflicts]
-        raise BudgetError("\n".join(parts))
+        raise ConfigError("\n".join(parts), key=f"can.buses.{over[0].name}" if over else "can.buses")
     return budgets
 
 

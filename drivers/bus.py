@@ -17,7 +17,8 @@ from typing import Callable, Iterable, Mapping
 
 import can
 
-from cdpr_rt.config import ConfigError
+from cdpr_rt.errors import ConfigError
+from drivers import socketcan_fast
 
 #: keys of ``[can.buses.NAME]`` that are ours and never reach python-can
 # CiA 301 SYNC COB-ID: the drives' PDO trigger and the load cells' sample trigger
@@ -35,30 +36,27 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 
 
-class BusConfigError(ConfigError):
-    """A ``[can.buses.*]`` table is wrong; the message names the key."""
-
 
 def bus_kwargs(name: str, cfg: Mapping) -> dict:
     """The keyword arguments ``can.Bus`` gets for bus ``name`` (validated, our own keys stripped)."""
     where = f"[can.buses.{name}]"
     if not isinstance(cfg, Mapping):
-        raise BusConfigError(f"{where} must be a table, got {type(cfg).__name__}")
+        raise ConfigError(f"{where} must be a table, got {type(cfg).__name__}", key=f"can.buses.{name}")
     if "interface" not in cfg:
-        raise BusConfigError(f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')")
+        raise ConfigError(f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')", key=f"can.buses.{name}.interface")
     if not isinstance(cfg["interface"], str):
-        raise BusConfigError(f"{where}.interface must be a string, got {cfg['interface']!r}")
+        raise ConfigError(f"{where}.interface must be a string, got {cfg['interface']!r}", key=f"can.buses.{name}.interface")
     if "bustype" in cfg:
-        raise BusConfigError(f"{where}.bustype is deprecated in python-can; use 'interface'")
+        raise ConfigError(f"{where}.bustype is deprecated in python-can; use 'interface'", key=f"can.buses.{name}.bustype")
     fd = cfg.get("fd", False)
     if not isinstance(fd, bool):
-        raise BusConfigError(f"{where}.fd must be true or false, got {fd!r}")
+        raise ConfigError(f"{where}.fd must be true or false, got {fd!r}", key=f"can.buses.{name}.fd")
     for key in ("bitrate", "data_bitrate"):
         if key in cfg and (not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] <= 0):
-            raise BusConfigError(f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}")
+            raise ConfigError(f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}", key=f"can.buses.{name}.{key}")
     limit = cfg.get("budget_limit", 0.7)
     if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
-        raise BusConfigError(f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}")
+        raise ConfigError(f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}", key=f"can.buses.{name}.budget_limit")
     kw = {k: v for k, v in cfg.items() if k not in OWN_KEYS and k not in FD_KEYS and k != "fd"}
     if fd:
         kw["fd"] = True
@@ -71,10 +69,10 @@ def bus_kwargs(name: str, cfg: Mapping) -> dict:
 def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
     """Open every ``[can.buses.NAME]`` of the rig's ``[can]`` table; returns ``{NAME: bus}``.
 
-    On a failure the buses already opened are shut down and a :class:`BusConfigError` names the bus.
+    On a failure the buses already opened are shut down and a :class:`ConfigError` names the bus.
     """
     if not isinstance(can_cfg, Mapping) or not isinstance(can_cfg.get("buses"), Mapping) or not can_cfg["buses"]:
-        raise BusConfigError("[can.buses] is missing or empty: define at least one [can.buses.NAME] table")
+        raise ConfigError("[can.buses] is missing or empty: define at least one [can.buses.NAME] table", key="can.buses")
     kwargs = {name: bus_kwargs(name, cfg) for name, cfg in can_cfg["buses"].items()}
     buses: dict[str, can.BusABC] = {}
     try:
@@ -82,7 +80,7 @@ def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
             try:
                 buses[name] = can.Bus(**kw)
             except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
-                raise BusConfigError(f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}") from exc
+                raise ConfigError(f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}", key=f"can.buses.{name}") from exc
     except BaseException:
         close_buses(buses)
         raise
@@ -137,10 +135,9 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
         if batch is not None:
             out.append((batch.send, j - i))
         else:
-            sc = _socketcan()
-            fast = sc is not None and sc.is_socketcan(bus)
+            fast = socketcan_fast.is_socketcan(bus)
             for _, m in frames[i:j]:
-                out.append((sc.frame_sender(bus, m) if fast else
+                out.append((socketcan_fast.frame_sender(bus, m) if fast else
                             (lambda timeout, _send=bus.send, _m=m: _send(_m, timeout)), 1))
         i = j
     return out
@@ -161,9 +158,8 @@ def _direct_reader(bus) -> Callable | None:
     make = getattr(bus, "raw_reader", None)
     if make is not None:
         return make()
-    sc = _socketcan()
-    if sc is not None and sc.is_socketcan(bus):
-        return sc.raw_reader(bus)
+    if socketcan_fast.is_socketcan(bus):
+        return socketcan_fast.raw_reader(bus)
     return None
 
 
@@ -191,14 +187,14 @@ class FrameRouter:
             raw = consumer.raw_handlers() if hasattr(consumer, "raw_handlers") else {}
             for bus_name, ids in consumer.rx_ids().items():
                 if bus_name not in self._routes:
-                    raise BusConfigError(f"{type(consumer).__name__} listens on bus {bus_name!r}, "
-                                         f"which is not in [can.buses] ({sorted(self.buses)})")
+                    raise ConfigError(f"{type(consumer).__name__} listens on bus {bus_name!r}, "
+                                         f"which is not in [can.buses] ({sorted(self.buses)})", key="can.buses")
                 table = self._routes[bus_name]
                 raw_table = raw.get(bus_name, {})
                 for i in ids:
                     if i in table and table[i] != consumer.handle:
-                        raise BusConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
-                                             f"({type(consumer).__name__} and another consumer)")
+                        raise ConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
+                                             f"({type(consumer).__name__} and another consumer)", key=f"can.buses.{bus_name}")
                     table[i] = consumer.handle
                     self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
         direct = {name: _direct_reader(bus) for name, bus in self.buses.items()}
@@ -294,11 +290,3 @@ def _fileno(bus) -> int | None:
         return None
     return fd if isinstance(fd, int) and fd >= 0 else None
 
-
-def _socketcan():
-    """drivers.socketcan_fast, or None where python-can's socketcan interface does not import."""
-    try:
-        from drivers import socketcan_fast
-    except ImportError:
-        return None
-    return socketcan_fast

@@ -42,7 +42,8 @@ import numpy as np
 from canopen.profiles.p402 import State402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
-from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate, watchdog_options
+from cdpr_rt.errors import ConfigError, RigError
+from drivers.drive import DriveGroup, axis_configs, control_rate, watchdog_options
 from drivers.bus import SYNC_ID
 from drivers.monitor import DeviceMonitor
 
@@ -111,14 +112,14 @@ def state_name(statusword: int) -> str:
 def _opt_int(cfg: Mapping, key: str, default: int, lo: int, hi: int) -> int:
     v = cfg.get(key, default)
     if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
-        raise DriveConfigError(f"[can.drives].{key} must be an integer in {lo}..{hi}, got {v!r}")
+        raise ConfigError(f"[can.drives].{key} must be an integer in {lo}..{hi}, got {v!r}", key=f"can.drives.{key}")
     return v
 
 
 def _opt_pos(cfg: Mapping, key: str, default: float) -> float:
     v = cfg.get(key, default)
     if not isinstance(v, (int, float)) or isinstance(v, bool) or not (v > 0 and math.isfinite(v)):
-        raise DriveConfigError(f"[can.drives].{key} must be a positive number, got {v!r}")
+        raise ConfigError(f"[can.drives].{key} must be a positive number, got {v!r}", key=f"can.drives.{key}")
     return float(v)
 
 
@@ -134,7 +135,7 @@ def cia402_options(drives_cfg: Mapping) -> dict:
 def _check_nodes(axes) -> None:
     for a in axes:
         if not 1 <= a.node <= 127:
-            raise DriveConfigError(f"[can.drives].nodes: CANopen node ids are 1..127, got {a.node}")
+            raise ConfigError(f"[can.drives].nodes: CANopen node ids are 1..127, got {a.node}", key="can.drives.nodes")
 
 
 def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
@@ -224,8 +225,8 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         ctrl = self.watchdog["controller_node"]
         for a in self.axes:
             if a.node == ctrl:
-                raise DriveConfigError(f"[can] controller_node = {ctrl} is also the node of the drive of cable "
-                                       f"{a.index + 1} ([can.drives].nodes)")
+                raise ConfigError(f"[can] controller_node = {ctrl} is also the node of the drive of cable "
+                                       f"{a.index + 1} ([can.drives].nodes)", key="can.controller_node")
         self._hb_frames = [(b, can.Message(arbitration_id=0x700 + ctrl, is_extended_id=False,
                                            data=bytes([NMT_OPERATIONAL]))) for b in self.bus_names]
         # per axis after set-up: {(index, sub): value read back} of the protection objects the drive has
@@ -384,7 +385,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         protection written and read back (:meth:`_protection_plan`), read-back of the mode; NMT start, then SYNC
         until every axis has sent TPDO1.
 
-        Raises :class:`DriveError` naming the axis and object on an SDO abort or a silent drive, and, with
+        Raises :class:`RigError` naming the axis and object on an SDO abort or a silent drive, and, with
         ``[safety] drive_watchdog = "required"``, naming the drive, object and setting when a drive cannot be
         given its protection. With "off" that becomes a line in :attr:`warnings`."""
         notifiers = []
@@ -409,13 +410,13 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
                 where = f"axis {a.index} (node {a.node} on {a.bus})"
                 dtype = self._upload(node, where, OD_DEVICE_TYPE, 0, "<I", "device type")
                 if dtype & 0xFFFF != DEVICE_PROFILE_402:
-                    raise DriveError(f"cia402: {where} reports device type 0x{dtype:08X} in 0x1000, not a CiA 402 "
+                    raise RigError(f"cia402: {where} reports device type 0x{dtype:08X} in 0x1000, not a CiA 402 "
                                      f"drive (low 16 bits 0x{DEVICE_PROFILE_402:04X})")
                 flags = {}
                 for comm in (0x1400, 0x1800, 0x1801):
                     cob = self._upload(node, where, comm, 1, "<I", f"0x{comm:04X} COB-ID")
                     if cob & COB_EXTENDED:
-                        raise DriveError(f"cia402: {where} reports 0x{comm:04X}:1 = 0x{cob:08X}: a 29-bit COB-ID; "
+                        raise RigError(f"cia402: {where} reports 0x{comm:04X}:1 = 0x{cob:08X}: a 29-bit COB-ID; "
                                          f"this driver uses the 11-bit pre-defined connection set")
                     flags[comm] = cob & COB_NO_RTR
                 for index, sub, fmt, value, what in self._sdo_plan(a, flags):
@@ -423,7 +424,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
                 self._protect(node, a)
                 mode = self._upload(node, where, OD_MODES_DISPLAY, 0, "<b", "modes of operation display")
                 if mode != MODE_CST:
-                    raise DriveError(f"cia402: {where} reports mode {mode} in 0x6061, expected {MODE_CST}")
+                    raise RigError(f"cia402: {where} reports mode {mode} in 0x6061, expected {MODE_CST}")
             for a in self.axes:
                 nodes[a.index].nmt.send_command(0x01)  # start: operational, PDOs active
             self.last_rx[:] = -math.inf
@@ -450,21 +451,21 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         try:
             node.sdo.download(index, sub, struct.pack(fmt, value))
         except SdoAbortedError as exc:
-            raise DriveError(f"cia402: {where} refused 0x{index:04X}:{sub} ({what}): {exc}") from exc
+            raise RigError(f"cia402: {where} refused 0x{index:04X}:{sub} ({what}): {exc}") from exc
         except SdoCommunicationError as exc:
-            raise DriveError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
+            raise RigError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
 
     @staticmethod
     def _upload(node, where, index, sub, fmt, what) -> int:
         try:
             data = node.sdo.upload(index, sub)
         except SdoAbortedError as exc:
-            raise DriveError(f"cia402: {where}: reading {what} 0x{index:04X}:{sub} failed: {exc}") from exc
+            raise RigError(f"cia402: {where}: reading {what} 0x{index:04X}:{sub} failed: {exc}") from exc
         except SdoCommunicationError as exc:
-            raise DriveError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
+            raise RigError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
         size = struct.calcsize(fmt)
         if len(data) < size:
-            raise DriveError(f"cia402: {where}: {what} 0x{index:04X}:{sub} came back with {len(data)} bytes, "
+            raise RigError(f"cia402: {where}: {what} 0x{index:04X}:{sub} came back with {len(data)} bytes, "
                              f"expected {size}")
         return struct.unpack(fmt, data[:size])[0]
 
@@ -488,7 +489,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
                 else:
                     problem = f"refused {obj}: {exc}"
             except SdoCommunicationError as exc:
-                raise DriveError(f"cia402: {where} did not answer SDO {obj} ({what}): {exc}") from exc
+                raise RigError(f"cia402: {where} did not answer SDO {obj} ({what}): {exc}") from exc
             else:
                 size = struct.calcsize(fmt)
                 v = struct.unpack(fmt, back[:size])[0] if len(back) >= size else None
@@ -502,7 +503,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             msg = (f"{who} {problem} ({what}): it cannot be given its drive-side protection against a dead "
                    f"controller; [safety] drive_watchdog = \"off\" runs without it")
             if required:
-                raise DriveError(msg)
+                raise RigError(msg)
             self.warnings.append(msg)
 
     def poll_enable(self, buses: Mapping[str, can.BusABC], t: float) -> bool:

@@ -32,15 +32,8 @@ from typing import Mapping, Sequence
 import can
 import numpy as np
 
-from cdpr_rt.config import ConfigError
-
-
-class DriveConfigError(ConfigError):
-    """The rig's ``[can.drives]``/``[actuator]`` tables are wrong; the message names the key."""
-
-
-class DriveError(RuntimeError):
-    """Arming failed (a drive did not answer, refused a setting, or did not enable in time)."""
+from cdpr_rt.errors import ConfigError, RigError
+from drivers.bus import cyclic_senders
 
 
 @dataclass(frozen=True)
@@ -56,15 +49,16 @@ class AxisConfig:
 
 
 def _per_winch(value, n: int, key: str, positive: bool = True) -> list[float]:
+    dotted = key.replace("[", "").replace("]", "")
     vals = list(value) if isinstance(value, (list, tuple)) else [value] * n
     if len(vals) != n:
-        raise DriveConfigError(f"{key} has {len(vals)} entries, the rig has {n} winches")
+        raise ConfigError(f"{key} has {len(vals)} entries, the rig has {n} winches", key=dotted)
     out = []
     for v in vals:
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            raise DriveConfigError(f"{key} must be a number (or one per winch), got {v!r}")
+            raise ConfigError(f"{key} must be a number (or one per winch), got {v!r}", key=dotted)
         if positive and v <= 0:
-            raise DriveConfigError(f"{key} must be > 0, got {v!r}")
+            raise ConfigError(f"{key} must be > 0, got {v!r}", key=dotted)
         out.append(float(v))
     return out
 
@@ -73,39 +67,39 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
     """Per-winch drive settings from ``[can.drives]`` and ``[actuator]`` (scalars or one value per winch)."""
     drives = rig_cfg.get("can", {}).get("drives")
     if not isinstance(drives, Mapping):
-        raise DriveConfigError("[can.drives] is missing")
+        raise ConfigError("[can.drives] is missing", key="can.drives")
     act = rig_cfg.get("actuator")
     if not isinstance(act, Mapping):
-        raise DriveConfigError("[actuator] is missing")
+        raise ConfigError("[actuator] is missing", key="actuator")
     for key in ("buses", "nodes"):
         if not isinstance(drives.get(key), (list, tuple)) or not drives[key]:
-            raise DriveConfigError(f"[can.drives].{key} must be a non-empty list, one entry per winch")
+            raise ConfigError(f"[can.drives].{key} must be a non-empty list, one entry per winch", key=f"can.drives.{key}")
     n = len(drives["nodes"])
     anchors = rig_cfg.get("geometry", {}).get("anchors")
     if anchors is not None and len(anchors) != n:
-        raise DriveConfigError(f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}")
+        raise ConfigError(f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}", key="can.drives.nodes")
     buses = list(drives["buses"])
     if len(buses) != n:
-        raise DriveConfigError(f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}")
+        raise ConfigError(f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}", key="can.drives.buses")
     known = rig_cfg.get("can", {}).get("buses", {})
     for b in buses:
         if not isinstance(b, str) or (known and b not in known):
-            raise DriveConfigError(f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table")
+            raise ConfigError(f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table", key="can.drives.buses")
     nodes = list(drives["nodes"])
     for nd in nodes:
         if not isinstance(nd, int) or isinstance(nd, bool) or not 0 <= nd <= 127:
-            raise DriveConfigError(f"[can.drives].nodes entries must be integers 0..127, got {nd!r}")
+            raise ConfigError(f"[can.drives].nodes entries must be integers 0..127, got {nd!r}", key="can.drives.nodes")
     seen = set()
     for b, nd in zip(buses, nodes):
         if (b, nd) in seen:
-            raise DriveConfigError(f"[can.drives].nodes: node {nd} appears twice on bus {b!r}")
+            raise ConfigError(f"[can.drives].nodes: node {nd} appears twice on bus {b!r}", key="can.drives.nodes")
         seen.add((b, nd))
     signs = drives.get("winding_sign", [1] * n)
     if not isinstance(signs, (list, tuple)) or len(signs) != n or any(s not in (1, -1) for s in signs):
-        raise DriveConfigError(f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}")
+        raise ConfigError(f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}", key="can.drives.winding_sign")
     for key in ("gear_ratio", "pulley_radius", "rated_torque", "max_torque"):
         if key not in act:
-            raise DriveConfigError(f"[actuator].{key} is missing")
+            raise ConfigError(f"[actuator].{key} is missing", key=f"actuator.{key}")
     gear = _per_winch(act["gear_ratio"], n, "[actuator].gear_ratio")
     rp = _per_winch(act["pulley_radius"], n, "[actuator].pulley_radius")
     rated = _per_winch(act["rated_torque"], n, "[actuator].rated_torque")
@@ -116,7 +110,7 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
 def _number(table: Mapping, where: str, key: str, default: float, lo: float, hi: float) -> float:
     v = table.get(key, default)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
-        raise DriveConfigError(f"[{where}] {key} must be a number in {lo:g}..{hi:g}, got {v!r}")
+        raise ConfigError(f"[{where}] {key} must be a number in {lo:g}..{hi:g}, got {v!r}", key=f"{where}.{key}")
     return float(v)
 
 
@@ -134,18 +128,18 @@ def watchdog_options(rig_cfg: Mapping) -> dict:
     can_cfg = rig_cfg.get("can", {}) or {}
     safety = rig_cfg.get("safety", {}) or {}
     if not isinstance(safety, Mapping):
-        raise DriveConfigError("[safety] must be a table")
+        raise ConfigError("[safety] must be a table", key="safety")
     node = can_cfg.get("controller_node", 127)
     if not isinstance(node, int) or isinstance(node, bool) or not 1 <= node <= 127:
-        raise DriveConfigError(f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}")
+        raise ConfigError(f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}", key="can.controller_node")
     period = _number(can_cfg, "can", "heartbeat_period", 0.01, 1e-4, 65.535)
     mode = safety.get("drive_watchdog", "required")
     if mode not in ("required", "off"):
-        raise DriveConfigError(f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}")
+        raise ConfigError(f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}", key="safety.drive_watchdog")
     timeout = _number(safety, "safety", "drive_watchdog_timeout", 0.1, 0.001, 65.535)
     if timeout < 2 * period:
-        raise DriveConfigError(f"[safety] drive_watchdog_timeout ({timeout:g} s) must be at least two "
-                               f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives")
+        raise ConfigError(f"[safety] drive_watchdog_timeout ({timeout:g} s) must be at least two "
+                               f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives", key="safety.drive_watchdog_timeout")
     return {"controller_node": node, "heartbeat_period": period, "drive_watchdog": mode,
             "drive_watchdog_timeout": timeout}
 
@@ -153,7 +147,7 @@ def watchdog_options(rig_cfg: Mapping) -> dict:
 def control_rate(rig_cfg: Mapping) -> float:
     period = rig_cfg.get("control", {}).get("period", 0.001)
     if not isinstance(period, (int, float)) or isinstance(period, bool) or not period > 0:
-        raise DriveConfigError(f"[control].period must be > 0 s, got {period!r}")
+        raise ConfigError(f"[control].period must be > 0 s, got {period!r}", key="control.period")
     return 1.0 / float(period)
 
 
@@ -304,7 +298,6 @@ class DriveGroup:
         frames = self.command_frames(tau_m)
         plan = self._send_plan
         if plan is None or plan[0] is not buses or plan[1] is not frames:
-            from drivers.bus import cyclic_senders
             plan = self._send_plan = (buses, frames, cyclic_senders(buses, frames))
         fails = 0
         timeout = self.send_timeout
@@ -335,7 +328,6 @@ class DriveGroup:
         self._hb_next = k + self.heartbeat_every
         plan = self._hb_plan
         if plan is None or plan[0] is not buses:
-            from drivers.bus import cyclic_senders
             plan = self._hb_plan = (buses, cyclic_senders(buses, self._hb_frames))
         fails = 0
         c = self.counters
@@ -377,7 +369,7 @@ class DriveGroup:
     def enable(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0, period: float | None = None) -> None:
         """Blocking: run the enable state machine (zero torque commanded) until every axis is enabled.
 
-        Raises :class:`DriveError` listing each axis' state on timeout."""
+        Raises :class:`RigError` listing each axis' state on timeout."""
         period = 1.0 / self.rate_hz if period is None else period
         zeros = np.zeros(self.n)
         self._stale[:] = True
@@ -390,7 +382,7 @@ class DriveGroup:
             if now > deadline:
                 states = ", ".join(f"axis {a.index} (node {a.node} on {a.bus}): {s}"
                                    for a, s in zip(self.axes, self.axis_state_names()))
-                raise DriveError(f"{self.protocol}: drives not enabled after {timeout:.3g} s: {states}")
+                raise RigError(f"{self.protocol}: drives not enabled after {timeout:.3g} s: {states}")
             self.send(buses, zeros)
             time.sleep(period)
 
@@ -398,7 +390,7 @@ class DriveGroup:
                   drain: bool = True) -> None:
         """Blocking: until ``ready()`` (bool per axis) is all true; drains the buses unless a notifier does.
 
-        Raises :class:`DriveError` naming the axes still not ready."""
+        Raises :class:`RigError` naming the axes still not ready."""
         deadline = time.monotonic() + timeout
         while True:
             now = time.monotonic()
@@ -409,19 +401,8 @@ class DriveGroup:
                 return
             if now > deadline:
                 missing = [f"axis {a.index} (node {a.node} on {a.bus})" for a in self.axes if not ok[a.index]]
-                raise DriveError(f"{self.protocol}: no {what} within {timeout:.3g} s from " + ", ".join(missing))
+                raise RigError(f"{self.protocol}: no {what} within {timeout:.3g} s from " + ", ".join(missing))
             if poke is not None:
                 poke()
             time.sleep(period)
 
-
-def make_drives(rig_cfg: Mapping) -> DriveGroup:
-    """The rig's drive group, by ``[can.drives].protocol``."""
-    proto = rig_cfg.get("can", {}).get("drives", {}).get("protocol")
-    if proto == "cia402":
-        from drivers.cia402 import Cia402Drives
-        return Cia402Drives(rig_cfg)
-    if proto == "odrive":
-        from drivers.odrive import ODriveDrives
-        return ODriveDrives(rig_cfg)
-    raise DriveConfigError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {proto!r}")

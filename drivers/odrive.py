@@ -52,7 +52,8 @@ from typing import Mapping, Sequence
 import can
 import numpy as np
 
-from drivers.drive import DriveConfigError, DriveError, DriveGroup, axis_configs, control_rate
+from cdpr_rt.errors import ConfigError, RigError
+from drivers.drive import DriveGroup, axis_configs, control_rate
 from drivers.monitor import DeviceMonitor
 
 log = logging.getLogger("drivers.odrive")
@@ -104,21 +105,21 @@ def odrive_options(drives_cfg: Mapping) -> dict:
     for key, default in (("encoder_ms", 1), ("heartbeat_ms", 100)):
         v = drives_cfg.get(key, default)
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 10000:
-            raise DriveConfigError(f"[can.drives].{key} must be an integer number of ms in 1..10000, got {v!r}")
+            raise ConfigError(f"[can.drives].{key} must be an integer number of ms in 1..10000, got {v!r}", key=f"can.drives.{key}")
         out[key] = v
     r = drives_cfg.get("retry_s", 0.05)
     if not isinstance(r, (int, float)) or isinstance(r, bool) or not r > 0:
-        raise DriveConfigError(f"[can.drives].retry_s must be > 0, got {r!r}")
+        raise ConfigError(f"[can.drives].retry_s must be > 0, got {r!r}", key="can.drives.retry_s")
     out["retry_s"] = float(r)
     fw = drives_cfg.get("firmware", "auto")
     if fw not in ("auto", "0.5", "0.6"):
-        raise DriveConfigError(f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}")
+        raise ConfigError(f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}", key="can.drives.firmware")
     out["firmware"] = fw
     ep = drives_cfg.get("watchdog_endpoints")
     if ep is not None and (not isinstance(ep, list) or len(ep) != 2 or not all(
             isinstance(v, int) and not isinstance(v, bool) and 0 < v < 0x10000 for v in ep)):
-        raise DriveConfigError(f"[can.drives].watchdog_endpoints must be [enable_watchdog id, watchdog_timeout id] "
-                               f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}")
+        raise ConfigError(f"[can.drives].watchdog_endpoints must be [enable_watchdog id, watchdog_timeout id] "
+                               f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}", key="can.drives.watchdog_endpoints")
     out["watchdog_endpoints"] = None if ep is None else (int(ep[0]), int(ep[1]))
     return out
 
@@ -129,17 +130,17 @@ def watchdog_policy(rig_cfg: Mapping) -> tuple[str, float]:
     sec = rig_cfg.get("safety", {}) or {}
     pol = sec.get("drive_watchdog", "required")
     if pol not in ("required", "off"):
-        raise DriveConfigError(f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}")
+        raise ConfigError(f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}", key="safety.drive_watchdog")
     t = sec.get("drive_watchdog_timeout", 0.1)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 10:
-        raise DriveConfigError(f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}")
+        raise ConfigError(f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}", key="safety.drive_watchdog_timeout")
     return pol, float(t)
 
 
 def _check_nodes(axes) -> None:
     for a in axes:
         if a.node > 63:
-            raise DriveConfigError(f"[can.drives].nodes: ODrive node ids are 0..63 (6 bits), got {a.node}")
+            raise ConfigError(f"[can.drives].nodes: ODrive node ids are 0..63 (6 bits), got {a.node}", key="can.drives.nodes")
 
 
 def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
@@ -305,7 +306,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
 
     def setup(self, buses: Mapping[str, can.BusABC], timeout: float = 2.0) -> None:
         """Blocking: torque control + passthrough on every axis, then wait for a heartbeat and an encoder
-        estimate from each; raises :class:`~drivers.drive.DriveError` naming the silent axes."""
+        estimate from each; raises :class:`~cdpr_rt.errors.RigError` naming the silent axes."""
         for a in self.axes:
             self._cmd(buses, a, CMD_SET_CONTROLLER_MODE,
                       CONTROLLER_MODE.pack(CONTROL_MODE_TORQUE, INPUT_MODE_PASSTHROUGH))
@@ -338,7 +339,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         try:
             self._wait_for(buses, timeout, "Get_Version (0x00)",
                            lambda: np.array([f is not None for f in self.firmware]), poke=ask)
-        except DriveError:
+        except RigError:
             pass
         for i, f in enumerate(self.firmware):
             self._fw05[i] = f is None or f[:2] < (0, 6)
@@ -350,7 +351,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
     def check_watchdog(self, buses, timeout: float = 1.0) -> None:
         """``[safety] drive_watchdog = "required"``: every axis' watchdog on, with a timeout that fits the loop
         (more than 2 control periods, at most ``drive_watchdog_timeout``), read over RxSdo/TxSdo; raises
-        :class:`~drivers.drive.DriveError` naming the axis and the odrivetool settings otherwise. ``"off"``:
+        :class:`~cdpr_rt.errors.RigError` naming the axis and the odrivetool settings otherwise. ``"off"``:
         a warning."""
         lim = self.watchdog_timeout
         fix = ODRIVETOOL_WATCHDOG.format(t=lim)
@@ -362,11 +363,11 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         ep = self.opt["watchdog_endpoints"]
         old = [f"axis {a.index} (node {a.node})" for a in self.axes if self._fw05[a.index]]
         if old:
-            raise DriveError(f"odrive: cannot check the axis watchdog of {', '.join(old)}: firmware 0.5 has no "
+            raise RigError(f"odrive: cannot check the axis watchdog of {', '.join(old)}: firmware 0.5 has no "
                              f"parameter access over CAN. Set it with odrivetool ({fix}) and say so with "
                              f"[safety] drive_watchdog = \"off\", or update to firmware 0.6")
         if ep is None:
-            raise DriveError(f"odrive: [can.drives].watchdog_endpoints is not set: the endpoint ids of "
+            raise RigError(f"odrive: [can.drives].watchdog_endpoints is not set: the endpoint ids of "
                              f"axis0.config.enable_watchdog and axis0.config.watchdog_timeout in the firmware's "
                              f"flat_endpoints.json are needed to check the axis watchdog over CAN (odrivetool: "
                              f"{fix}); [safety] drive_watchdog = \"off\" skips the check")
@@ -386,7 +387,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
                 bad.append(f"axis {a.index} (node {a.node}): watchdog_timeout {wt:g} s, needs > {2 * period:g} s "
                            f"(2 control periods) and <= {lim:g} s ([safety] drive_watchdog_timeout)")
         if bad:
-            raise DriveError("odrive: axis watchdog not fit for the loop: " + "; ".join(bad) + f". odrivetool: {fix}")
+            raise RigError("odrive: axis watchdog not fit for the loop: " + "; ".join(bad) + f". odrivetool: {fix}")
 
     def poll_enable(self, buses: Mapping[str, can.BusABC], t: float) -> bool:
         """Non-blocking: per axis not yet in CLOSED_LOOP_CONTROL, send Clear_Errors once if it has an error,

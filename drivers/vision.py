@@ -43,7 +43,9 @@ import time
 import zlib
 from typing import Callable, NamedTuple, Sequence
 
-from cdpr_rt.config import ConfigError
+import zenoh
+
+from cdpr_rt.errors import ConfigError, DecodeError
 
 MAGIC = b"CDPV"
 VERSION = 1
@@ -52,10 +54,6 @@ FLAG_PREDICTED = 0x2
 PACKET = struct.Struct("<4sBBHId6dI")
 BODY = struct.Struct("<4sBBHId6d")
 SIZE = PACKET.size   # 72
-
-
-class PoseDecodeError(ValueError):
-    """A vision packet is malformed; the message says how."""
 
 
 class Pose(NamedTuple):
@@ -85,24 +83,24 @@ def encode_pose(seq: int, capture_time: float, pose: Sequence[float], dof: int |
 
 
 def decode_pose(buf: bytes | bytearray | memoryview, recv_time: float = math.nan) -> Pose:
-    """Unpack and validate one packet; raises :class:`PoseDecodeError` saying what is wrong."""
+    """Unpack and validate one packet; raises :class:`DecodeError` saying what is wrong."""
     if len(buf) != SIZE:
-        raise PoseDecodeError(f"vision packet has {len(buf)} bytes, expected {SIZE}")
+        raise DecodeError(f"vision packet has {len(buf)} bytes, expected {SIZE}")
     magic, version, dof, flags, seq, tcap, *rest = PACKET.unpack(buf)
     if magic != MAGIC:
-        raise PoseDecodeError(f"vision packet magic {magic!r}, expected {MAGIC!r}")
+        raise DecodeError(f"vision packet magic {magic!r}, expected {MAGIC!r}")
     if version != VERSION:
-        raise PoseDecodeError(f"vision packet version {version}, this receiver speaks {VERSION}")
+        raise DecodeError(f"vision packet version {version}, this receiver speaks {VERSION}")
     crc = rest[6]
     if zlib.crc32(memoryview(buf)[:BODY.size]) != crc:
-        raise PoseDecodeError("vision packet crc32 mismatch")
+        raise DecodeError("vision packet crc32 mismatch")
     if dof not in (3, 6):
-        raise PoseDecodeError(f"vision packet dof {dof}, expected 3 or 6")
+        raise DecodeError(f"vision packet dof {dof}, expected 3 or 6")
     pose = tuple(rest[:6])
     # (a sum of finite numbers is finite unless it overflows, which no pose or time in seconds comes near)
     s = tcap + sum(pose)
     if s - s != 0.0:
-        raise PoseDecodeError("vision packet has a non-finite capture time or pose")
+        raise DecodeError("vision packet has a non-finite capture time or pose")
     return Pose(seq, tcap, pose, dof, flags, recv_time)
 
 
@@ -160,7 +158,7 @@ class PoseMailbox:
         now = self.clock() if now is None else now
         try:
             p = decode_pose(buf, now)
-        except PoseDecodeError as exc:
+        except DecodeError as exc:
             self.counters["malformed"] += 1
             self.last_error = str(exc)
             return False
@@ -313,7 +311,6 @@ class UdpPoseSender:
 def zenoh_config(listen: Sequence[str] = (), connect: Sequence[str] = ()):
     """A Zenoh peer config with multicast and gossip scouting off and only the explicit endpoints given
     (e.g. ``["tcp/127.0.0.1:7447"]``)."""
-    import zenoh
     cfg = {
         "mode": "peer",
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
@@ -343,30 +340,26 @@ class ZenohPoseReceiver:
         self._sub.undeclare()
 
 
-class VisionConfigError(ConfigError):
-    """``[vision]`` is wrong; the message names the key."""
-
-
 def open_vision(rig_cfg, session=None):
     """Mailbox + started receiver from ``[vision]``: ``transport = "udp"`` (``port``, loopback) or ``"zenoh"``
     (needs an open ``session``; key ``cdpr/<[rig].name>/vision/pose``); ``max_age`` (s, default 0.05).
     Returns ``(mailbox, receiver)``; call ``receiver.stop()`` / ``receiver.close()`` at shutdown."""
     vis = rig_cfg.get("vision")
     if not isinstance(vis, dict):
-        raise VisionConfigError("[vision] is missing")
+        raise ConfigError("[vision] is missing", key="vision")
     max_age = vis.get("max_age", 0.05)
     if not isinstance(max_age, (int, float)) or isinstance(max_age, bool) or not max_age > 0:
-        raise VisionConfigError(f"[vision].max_age must be > 0 s, got {max_age!r}")
+        raise ConfigError(f"[vision].max_age must be > 0 s, got {max_age!r}", key="vision.max_age")
     dof = rig_cfg.get("rig", {}).get("dof")
     mailbox = PoseMailbox(max_age=max_age, dof=dof if dof in (3, 6) else None)
     transport = vis.get("transport", "udp")
     if transport == "udp":
         port = vis.get("port")
         if not isinstance(port, int) or isinstance(port, bool) or not 0 <= port <= 65535:
-            raise VisionConfigError(f"[vision].port must be a UDP port number, got {port!r}")
+            raise ConfigError(f"[vision].port must be a UDP port number, got {port!r}", key="vision.port")
         return mailbox, UdpPoseReceiver(mailbox, port=port).start()
     if transport == "zenoh":
         if session is None:
-            raise VisionConfigError("[vision].transport = 'zenoh' needs an open Zenoh session")
+            raise ConfigError("[vision].transport = 'zenoh' needs an open Zenoh session", key="vision.transport")
         return mailbox, ZenohPoseReceiver(session, rig_cfg.get("rig", {}).get("name", "rig"), mailbox)
-    raise VisionConfigError(f"[vision].transport must be 'udp' or 'zenoh', got {transport!r}")
+    raise ConfigError(f"[vision].transport must be 'udp' or 'zenoh', got {transport!r}", key="vision.transport")

@@ -18,11 +18,12 @@ import can
 import numpy as np
 import pytest
 
+from cdpr_rt.errors import ConfigError, RigError
 from drivers import budget as bud
-from drivers.bus import BusConfigError, FrameRouter, bus_kwargs, close_buses, open_buses
+from drivers.backends import make_drives
+from drivers.bus import FrameRouter, bus_kwargs, close_buses, open_buses
 from drivers.cia402 import Cia402Drives, state_name
-from drivers.drive import DriveConfigError, DriveError, make_drives
-from drivers.loadcell import LoadCellConfigError, LoadCells, compile_layout
+from drivers.loadcell import LoadCells, compile_layout
 from drivers.odrive import ODriveDrives
 from sim_bus.devices import Cia402Device, LoadCellAmp, ODriveAxisDevice
 
@@ -179,7 +180,7 @@ def test_bus_kwargs_strip_own_keys_and_fd_only_keys():
     ({"interface": "virtual", "bustype": "x"}, "[can.buses.a].bustype"),
 ])
 def test_bus_config_errors_name_the_key(cfg, key):
-    with pytest.raises(BusConfigError, match=key.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
+    with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
         bus_kwargs("a", cfg)
 
 
@@ -194,10 +195,10 @@ def test_open_buses_opens_virtual_and_reports_failures():
         peer.shutdown()
     finally:
         close_buses(buses)
-    with pytest.raises(BusConfigError, match=r"\[can.buses.bad\]"):
+    with pytest.raises(ConfigError, match=r"\[can.buses.bad\]"):
         open_buses({"buses": {"ok": {"interface": "virtual", "channel": "z"},
                               "bad": {"interface": "no_such_interface_xyz"}}})
-    with pytest.raises(BusConfigError, match=r"\[can.buses\]"):
+    with pytest.raises(ConfigError, match=r"\[can.buses\]"):
         open_buses({})
 
 
@@ -221,7 +222,7 @@ def test_budget_four_cia402_axes_on_one_bus_refused():
     expected = (4 * (95 + 115) + 55 + 4 * 115 * 0.1 + 4 * 65 * 0.01 + 65 * 0.1) / 1000
     assert b.load == pytest.approx(expected)
     assert 0.81 <= b.load <= 0.98
-    with pytest.raises(bud.BudgetError) as ei:
+    with pytest.raises(ConfigError) as ei:
         bud.check_budget(rig)
     msg = str(ei.value)
     assert "drives_a" in msg and "95.0 %" in msg
@@ -245,7 +246,7 @@ def test_budget_split_plan_accepted_with_computed_loads():
 def test_budget_limit_per_bus_and_fd():
     rig = make_rig("cia402", plan="split")
     rig["can"]["buses"]["drives_a"]["budget_limit"] = 0.4
-    with pytest.raises(bud.BudgetError, match="drives_a"):
+    with pytest.raises(ConfigError, match="drives_a"):
         bud.check_budget(rig)
     single_fd = make_rig("cia402", plan="single", fd=True)
     b = bud.compute_budget(single_fd)["drives_a"]
@@ -262,7 +263,7 @@ def test_budget_odrive_and_id_conflicts():
     assert bud.compute_budget(make_rig("odrive", plan="single"))["drives_a"].load > 1.0
     # load cells (id 0x050 = ODrive node 2, command 0x10) on an ODrive bus with node 2: refused
     bad = make_rig("odrive", plan="split", lc_bus="drives_a")
-    with pytest.raises(bud.BudgetError, match="node 2"):
+    with pytest.raises(ConfigError, match="node 2"):
         bud.check_budget(bad)
 
 
@@ -271,27 +272,27 @@ def test_drive_config_errors_name_the_key():
     rig = make_rig()
     r = copy.deepcopy(rig)
     r["can"]["drives"]["winding_sign"] = [1, 1, 1]
-    with pytest.raises(DriveConfigError, match=r"winding_sign"):
+    with pytest.raises(ConfigError, match=r"winding_sign"):
         make_drives(r)
     r = copy.deepcopy(rig)
     r["can"]["drives"]["buses"][0] = "nope"
-    with pytest.raises(DriveConfigError, match=r"\[can.drives\].buses names 'nope'"):
+    with pytest.raises(ConfigError, match=r"\[can.drives\].buses names 'nope'"):
         make_drives(r)
     r = copy.deepcopy(rig)
     r["can"]["drives"]["protocol"] = "ethercat"
-    with pytest.raises(DriveConfigError, match=r"protocol"):
+    with pytest.raises(ConfigError, match=r"protocol"):
         make_drives(r)
     r = copy.deepcopy(rig)
     del r["actuator"]["rated_torque"]
-    with pytest.raises(DriveConfigError, match=r"\[actuator\].rated_torque"):
+    with pytest.raises(ConfigError, match=r"\[actuator\].rated_torque"):
         make_drives(r)
     r = copy.deepcopy(rig)
     r["can"]["drives"]["nodes"] = [1, 1, 3, 4]
-    with pytest.raises(DriveConfigError, match="node 1 appears twice"):
+    with pytest.raises(ConfigError, match="node 1 appears twice"):
         make_drives(r)
     r = copy.deepcopy(rig)
     r["actuator"]["gear_ratio"] = [10.0, 10.0, 12.0]
-    with pytest.raises(DriveConfigError, match=r"gear_ratio has 3 entries"):
+    with pytest.raises(ConfigError, match=r"gear_ratio has 3 entries"):
         make_drives(r)
 
 
@@ -435,14 +436,14 @@ def test_cia402_sdo_abort_and_silent_drive_raise_drive_error():
     side.boot()
     side.start()
     try:
-        with pytest.raises(DriveError, match=r"axis 2 \(node 3 on drives_b\) refused 0x6060:0"):
+        with pytest.raises(RigError, match=r"axis 2 \(node 3 on drives_b\) refused 0x6060:0"):
             make_drives(rig).setup(buses, timeout=1.0)
         side.stop()
         del devs["drives_b"][1]         # node 4 gone
         devs["drives_b"][0] = Cia402Device(3, gear_ratio=GEAR)
         side.boot()
         side.start()
-        with pytest.raises(DriveError, match=r"node 4 on drives_b\) did not answer SDO"):
+        with pytest.raises(RigError, match=r"node 4 on drives_b\) did not answer SDO"):
             make_drives(rig).setup(buses, timeout=1.0)
     finally:
         side.close()
@@ -588,7 +589,7 @@ def test_odrive_silent_axis_raises_naming_it(odrive_rig):
     del devs["drives_b"][1]
     side.start()
     try:
-        with pytest.raises(DriveError, match=r"axis 3 \(node 3 on drives_b\)"):
+        with pytest.raises(RigError, match=r"axis 3 \(node 3 on drives_b\)"):
             make_drives(rig).setup(buses, timeout=0.3)
     finally:
         side.stop()
@@ -642,11 +643,11 @@ def test_loadcells_bad_frames_and_config():
     assert lc.counters["unknown_id"] == 2
     r = copy.deepcopy(rig)
     r["can"]["loadcells"]["gain"] = [0.01] * 3
-    with pytest.raises(LoadCellConfigError, match=r"\[can.loadcells\].gain must be a list of 4"):
+    with pytest.raises(ConfigError, match=r"\[can.loadcells\].gain must be a list of 4"):
         LoadCells(r)
     r = copy.deepcopy(rig)
     r["can"]["loadcells"]["message"] = "Nope"
-    with pytest.raises(LoadCellConfigError, match="'Nope' is not in"):
+    with pytest.raises(ConfigError, match="'Nope' is not in"):
         LoadCells(r)
     r = copy.deepcopy(rig)   # 8 cables: two frames
     r["can"]["loadcells"].update(message=["LoadCells", "LoadCells2"], offset=[0.0] * 8, gain=[0.1] * 8)
@@ -680,7 +681,7 @@ def test_frame_router_dispatch_unclaimed_and_bus_off():
         peer.send(can.Message(arbitration_id=0x100, is_error_frame=True, data=bytes(8)))
         router.drain(6.0)
         assert not router.bus_off["drives_a"]
-        with pytest.raises(BusConfigError, match="claimed twice"):
+        with pytest.raises(ConfigError, match="claimed twice"):
             FrameRouter(buses, [drives, Cia402Drives(rig)])
     finally:
         peer.shutdown()
@@ -733,7 +734,7 @@ def test_cia402_blocking_enable_and_timeout(cia_rig):
         drives.disable(buses)
         devs["drives_a"][0].state = "FAULT"          # a fault that cannot be reset: latched below
         devs["drives_a"][0]._controlword = lambda cw: None
-        with pytest.raises(DriveError, match=r"axis 0 \(node 1 on drives_a\): FAULT"):
+        with pytest.raises(RigError, match=r"axis 0 \(node 1 on drives_a\): FAULT"):
             drives.enable(buses, timeout=0.2)
     finally:
         side.stop()

@@ -9,6 +9,7 @@ import zlib
 
 import pytest
 
+from cdpr_rt.errors import ConfigError, DecodeError
 from drivers import vision as v
 
 
@@ -51,7 +52,7 @@ def _corrupt(pkt: bytes, offset: int, value: bytes, fix_crc: bool = True) -> byt
     (lambda p: _corrupt(p, 20, struct.pack("<2d", 1e308, 1e308)), "non-finite"),
 ])
 def test_decode_errors_are_clear(make, match):
-    with pytest.raises(v.PoseDecodeError, match=match):
+    with pytest.raises(DecodeError, match=match):
         v.decode_pose(make(v.encode_pose(1, 1.0, [0, 0, 0])))
 
 
@@ -177,9 +178,9 @@ def test_open_vision_from_rig_config():
         assert mb.latest().seq == 2 and mb.counters["malformed"] == 1 and mb.max_age == 5.0
     finally:
         rx.stop()
-    with pytest.raises(v.VisionConfigError, match=r"\[vision\].transport"):
+    with pytest.raises(ConfigError, match=r"\[vision\].transport"):
         v.open_vision({"vision": {"transport": "tcp"}})
-    with pytest.raises(v.VisionConfigError, match=r"\[vision\].port"):
+    with pytest.raises(ConfigError, match=r"\[vision\].port"):
         v.open_vision({"vision": {"transport": "udp"}})
-    with pytest.raises(v.VisionConfigError, match="session"):
+    with pytest.raises(ConfigError, match="session"):
         v.open_vision({"vision": {"transport": "zenoh"}})
