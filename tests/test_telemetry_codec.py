@@ -8,7 +8,8 @@ import pytest
 from cdpr_rt.ipc.ring import make_sample_dtype
 from cdpr_rt.telemetry import schema as wire
 from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
-from cdpr_rt.telemetry.decode import Decoder, SchemaError, decode_json, parse_schema, record_to_dict
+from cdpr_rt.errors import DecodeError
+from cdpr_rt.telemetry.decode import Decoder, decode_json, parse_schema, record_to_dict
 from cdpr_rt.telemetry.publisher import EventQueue, settings_from_rig
 
 DT = make_sample_dtype(3, 4, 5)
@@ -92,7 +93,7 @@ def test_malformed_state_messages_are_counted_never_raised():
 def test_bad_schemas_rejected(mutate):
     doc = json.loads(json.dumps(wire.build_schema(DT, "rigA")))
     mutate(doc)
-    with pytest.raises(SchemaError):
+    with pytest.raises(DecodeError):
         parse_schema(json.dumps(doc))
     dec = Decoder()
     assert dec.set_schema(json.dumps(doc)) is False and dec.counters["malformed.schema"] == 1
@@ -100,7 +101,7 @@ def test_bad_schemas_rejected(mutate):
 
 def test_schema_garbage_bytes():
     for junk in (b"\xff\xfe", b"not json", b"[1,2]", b""):
-        with pytest.raises(SchemaError):
+        with pytest.raises(DecodeError):
             parse_schema(junk)
 
 

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype
 from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
 
 RIG = "testrig"
@@ -41,7 +41,7 @@ def rings():
 # ---- the ring ----------------------------------------------------------------------------------------------
 def test_shm_ring_order_wrap_and_drops_like_ring(rings):
     dt = make_sample_dtype(2, 2, 0)
-    for r in (Ring(dt, 3), rings(dt, 3)):
+    for r in (LocalRing(dt, 3), rings(dt, 3)):
         out = []
         results = [r.push_from(cycle=k, q=[k, -k]) for k in range(5)]
         assert results == [True, True, True, False, False]

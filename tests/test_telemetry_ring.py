@@ -1,11 +1,39 @@
-"""Ring: layout, wrap-around, drop-newest when full, pop_batch into a buffer, SPSC under threads."""
+"""Ring: layout, wrap-around, drop-newest when full, pop_batch into a buffer, SPSC under threads.
+
+Every behaviour check runs over both implementations of the :class:`Ring` protocol: the in-process
+:class:`LocalRing` and the shared-memory :class:`ShmRing` (both ends in this process)."""
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.ipc.ring import LocalRing, Ring, make_sample_dtype
+from cdpr_rt.ipc.shm_ring import ShmRing
+
+
+@pytest.fixture(params=["local", "shm"])
+def make_ring(request):
+    """``make_ring(dtype, capacity)`` for each implementation; shared-memory blocks are unlinked afterwards."""
+    made = []
+
+    def make(dtype, capacity):
+        r = LocalRing(dtype, capacity) if request.param == "local" else ShmRing(dtype, capacity)
+        made.append(r)
+        return r
+    try:
+        yield make
+    finally:
+        for r in made:
+            if isinstance(r, ShmRing):
+                r.unlink()
+
+
+def test_both_rings_implement_the_protocol(make_ring):
+    r = make_ring(make_sample_dtype(1, 1, 0), 4)
+    assert isinstance(r, Ring)
+    assert r.capacity == 4 and r.dtype == make_sample_dtype(1, 1, 0)
+    assert (r.pushed, r.dropped, r.consumed, len(r)) == (0, 0, 0, 0)
 
 
 def test_dtype_fields_and_shapes():
@@ -28,8 +56,8 @@ def test_dtype_rejects_bad_sizes(bad):
         make_sample_dtype(*bad)
 
 
-def test_push_commit_pop_in_order_with_wrap():
-    r = Ring(make_sample_dtype(2, 2, 0), 4)
+def test_push_commit_pop_in_order_with_wrap(make_ring):
+    r = make_ring(make_sample_dtype(2, 2, 0), 4)
     out = []
     for k in range(10):
         rec = r.push()
@@ -43,8 +71,8 @@ def test_push_commit_pop_in_order_with_wrap():
     assert r.dropped == 0 and r.pushed == 10 and len(r) == 0
 
 
-def test_uncommitted_record_is_invisible():
-    r = Ring(make_sample_dtype(1, 1, 0), 4)
+def test_uncommitted_record_is_invisible(make_ring):
+    r = make_ring(make_sample_dtype(1, 1, 0), 4)
     rec = r.push()
     rec["cycle"] = 7
     assert len(r.pop_batch()) == 0
@@ -54,8 +82,8 @@ def test_uncommitted_record_is_invisible():
         r.commit()
 
 
-def test_full_ring_drops_newest_and_counts():
-    r = Ring(make_sample_dtype(1, 1, 0), 3)
+def test_full_ring_drops_newest_and_counts(make_ring):
+    r = make_ring(make_sample_dtype(1, 1, 0), 3)
     results = [r.push_from(cycle=k) for k in range(5)]
     assert results == [True, True, True, False, False]
     assert r.dropped == 2 and r.pushed == 5
@@ -64,9 +92,9 @@ def test_full_ring_drops_newest_and_counts():
     assert r.pop_batch()["cycle"].tolist() == [9]
 
 
-def test_push_from_record_and_kwargs():
+def test_push_from_record_and_kwargs(make_ring):
     dt = make_sample_dtype(3, 4, 2)
-    r = Ring(dt, 8)
+    r = make_ring(dt, 8)
     src = np.zeros((), dt)
     src["t"] = 1.25
     src["tau_des"] = [1, 2, 3, 4]
@@ -81,9 +109,9 @@ def test_push_from_record_and_kwargs():
     assert len(r) == 0          # the failed push published nothing
 
 
-def test_pop_batch_max_and_out_buffer():
+def test_pop_batch_max_and_out_buffer(make_ring):
     dt = make_sample_dtype(1, 1, 0)
-    r = Ring(dt, 8)
+    r = make_ring(dt, 8)
     for k in range(6):
         r.push_from(cycle=k)
     buf = np.empty(4, dt)
@@ -94,8 +122,8 @@ def test_pop_batch_max_and_out_buffer():
     assert r.pop_batch(10)["cycle"].tolist() == [5]
 
 
-def test_push_returns_preallocated_views():
-    r = Ring(make_sample_dtype(1, 1, 0), 4)
+def test_push_returns_preallocated_views(make_ring):
+    r = make_ring(make_sample_dtype(1, 1, 0), 4)
     ids = set()
     for _ in range(12):
         ids.add(id(r.push()))
@@ -104,11 +132,11 @@ def test_push_returns_preallocated_views():
     assert len(ids) == 4          # the same 4 slot views are reused, nothing new is created
 
 
-def test_spsc_threads_every_record_intact_or_counted():
+def test_spsc_threads_every_record_intact_or_counted(make_ring):
     """Producer and consumer threads: every committed record arrives once, in order, with consistent content;
     pushed == received + dropped."""
     dt = make_sample_dtype(3, 4, 8)
-    r = Ring(dt, 64)
+    r = make_ring(dt, 64)
     n = 50_000
     received = []
     bad = []

@@ -14,13 +14,14 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from cdpr_rt.ipc.ring import Ring, make_sample_dtype  # noqa: E402
+from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402
 from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
 from cdpr_rt.telemetry.decode import Decoder  # noqa: E402
 from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread  # noqa: E402
 from cdpr_rt.telemetry.receiver import Receiver  # noqa: E402
-from cdpr_rt.telemetry.zenoh_session import ZenohConfigError, config_dict, make_config, open_session  # noqa: E402
+from cdpr_rt.errors import ConfigError  # noqa: E402
+from cdpr_rt.telemetry.zenoh_session import config_dict, make_config, open_session  # noqa: E402
 from tests.conftest import CliProc  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -143,7 +144,7 @@ def test_config_defaults_are_loopback_without_scouting():
     {"mode": "client"},
 ])
 def test_config_rejects_bad_endpoints(kw):
-    with pytest.raises(ZenohConfigError):
+    with pytest.raises(ConfigError):
         config_dict(**kw)
 
 
@@ -185,7 +186,7 @@ def _read_mcap(path):
 
 def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_path):
     n = 2000
-    ring = Ring(make_sample_dtype(3, 4, 6), 1024)
+    ring = LocalRing(make_sample_dtype(3, 4, 6), 1024)
     events = EventQueue()
     tt, ep = telemetry(ring, {"state_hz": 0}, events=events, config={"rig": {"name": RIG}})
     out = tmp_path / "rec.mcap"
@@ -254,7 +255,7 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
 
 
 def test_state_decimated_to_100hz_with_consecutive_seq(telemetry):
-    ring = Ring(make_sample_dtype(3, 4, 2), 4096)
+    ring = LocalRing(make_sample_dtype(3, 4, 2), 4096)
     tt, ep = telemetry(ring)      # default rates: state 100 Hz
     rx = Receiver([ep], RIG)
     try:
@@ -278,7 +279,7 @@ def test_state_decimated_to_100hz_with_consecutive_seq(telemetry):
 
 
 def test_status_and_schema_queryables(telemetry, sessions):
-    ring = Ring(make_sample_dtype(3, 4, 2), 64)
+    ring = LocalRing(make_sample_dtype(3, 4, 2), 64)
     tt, ep = telemetry(ring, config={"control": {"period": 0.001}})
     s = sessions(ep)
     st = [json.loads(r.ok.payload.to_bytes()) for r in s.get(f"cdpr/{RIG}/status", timeout=5) if r.ok]
@@ -294,7 +295,7 @@ def test_status_and_schema_queryables(telemetry, sessions):
 def test_slow_subscriber_loses_samples_counted_producer_never_blocks(telemetry, sessions):
     """A subscriber that stalls: Zenoh (congestion control DROP) drops, the receiver counts the gap, the ring
     never overflows and push() stays cheap."""
-    ring = Ring(make_sample_dtype(3, 4, 2000), 4096)          # 16 kB records: 16 MB/s at 1 kHz
+    ring = LocalRing(make_sample_dtype(3, 4, 2000), 4096)          # 16 kB records: 16 MB/s at 1 kHz
     tt, ep = telemetry(ring, {"state_hz": 0})
     s = sessions(ep)
     dec = Decoder()
@@ -339,7 +340,7 @@ def test_slow_subscriber_loses_samples_counted_producer_never_blocks(telemetry, 
 def test_malformed_messages_on_every_subscribed_key(telemetry, procs, tmp_path):
     """Garbage on state/stats/events/schema (published from the rig's own session, so it reaches every
     subscriber in order): monitor and recorder count it, keep running, and decode the real samples."""
-    ring = Ring(make_sample_dtype(3, 4, 6), 1024)
+    ring = LocalRing(make_sample_dtype(3, 4, 6), 1024)
     tt, ep = telemetry(ring, {"state_hz": 0})
     out = tmp_path / "m.mcap"
     rec = procs.start("record", "--connect", ep, "--out", str(out), "--until-end")
@@ -387,7 +388,7 @@ def test_malformed_messages_on_every_subscribed_key(telemetry, procs, tmp_path):
 
 
 def test_monitor_live_view(telemetry, procs):
-    ring = Ring(make_sample_dtype(3, 4, 2), 1024)
+    ring = LocalRing(make_sample_dtype(3, 4, 2), 1024)
     tt, ep = telemetry(ring, {"state_hz": 50})
     mon = procs.start("monitor", "--connect", ep, "--timeout", "4", "--refresh", "0.1")
     # the monitor declares its subscribers one by one: the event is pushed only once the events one matched too
@@ -413,7 +414,7 @@ def _get(s, key, payload, timeout=1.5):
 
 
 def test_command_channel_off_declares_nothing(telemetry, sessions):
-    ring = Ring(make_sample_dtype(3, 4, 2), 64)
+    ring = LocalRing(make_sample_dtype(3, 4, 2), 64)
     commands = CommandChannel(enabled=False)
     tt, ep = telemetry(ring, commands=commands)
     s = sessions(ep)
@@ -428,7 +429,7 @@ def test_command_channel_off_declares_nothing(telemetry, sessions):
 
 
 def test_command_channel_on_validates_and_queues(telemetry, sessions):
-    ring = Ring(make_sample_dtype(3, 4, 2), 64)
+    ring = LocalRing(make_sample_dtype(3, 4, 2), 64)
 
     def validator(t, q):
         return (t[-1] <= 10.0, f"trajectory too long: ends at {t[-1]} s" if t[-1] > 10 else "ok")

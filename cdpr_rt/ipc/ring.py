@@ -1,5 +1,8 @@
 """Preallocated single-producer single-consumer ring of fixed-layout telemetry records.
 
+:class:`Ring` is the protocol every ring implements: :class:`LocalRing` here (both ends in one process, the
+telemetry thread) and :class:`cdpr_rt.ipc.shm_ring.ShmRing` (in shared memory, the telemetry process).
+
 The control loop (producer) copies one sample per cycle into the ring; the telemetry thread (consumer) drains it
 in batches. The producer never blocks and never allocates: every slot and its record view are created up front.
 
@@ -11,7 +14,7 @@ Usage from the loop (zero-copy)::
 
 or, with one call that copies from keyword arguments / another record: ``ring.push_from(t=t, q=q, ...)``.
 
-Concurrency model: exactly one producer thread and one consumer thread, relying on the GIL for atomic integer
+Concurrency model of :class:`LocalRing`: exactly one producer thread and one consumer thread, relying on the GIL for atomic integer
 stores. ``_head`` (count of committed records) is written only by the producer, ``_tail`` (count of consumed
 records) only by the consumer; each side reads the other's counter. A record is written completely before
 ``_head`` is advanced, so the consumer never sees a half-written record.
@@ -21,6 +24,8 @@ require the producer to move the consumer's index while the consumer may be copy
 downstream as gaps in the ``cycle`` field.
 """
 from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -62,7 +67,7 @@ def make_sample_dtype(dof: int, n_cables: int, n_params: int) -> np.dtype:
 
 def copy_batch(buf: np.ndarray, capacity: int, head: int, tail: int, max_n, out):
     """Copy records tail..head (at most max_n, at most len(out)) out of the ring buffer `buf`, oldest first.
-    Returns (view of the copied records, count); shared by Ring and ShmRing (the caller stores the new tail)."""
+    Returns (view of the copied records, count); shared by LocalRing and ShmRing (the caller stores the new tail)."""
     n = head - tail
     if max_n is not None:
         n = min(n, int(max_n))
@@ -80,8 +85,41 @@ def copy_batch(buf: np.ndarray, capacity: int, head: int, tail: int, max_n, out)
     return out[:n], n
 
 
-class Ring:
-    """SPSC ring of ``capacity`` records of ``dtype``; see the module docstring."""
+@runtime_checkable
+class Ring(Protocol):
+    """A single-producer single-consumer ring of ``capacity`` records of ``dtype`` (see the module docstring).
+
+    Producer: :meth:`push` then :meth:`commit`, or :meth:`push_from`; never blocks, never allocates, drops the
+    newest record when full. Consumer: :meth:`pop_batch`. Counters: ``pushed``, ``dropped``, ``consumed``,
+    ``len()``, :meth:`stats`."""
+
+    dtype: np.dtype
+    capacity: int
+
+    def push(self): ...
+
+    def commit(self) -> bool: ...
+
+    def push_from(self, record=None, **fields) -> bool: ...
+
+    def pop_batch(self, max_n: int | None = None, out: np.ndarray | None = None) -> np.ndarray: ...
+
+    def __len__(self) -> int: ...
+
+    @property
+    def pushed(self) -> int: ...
+
+    @property
+    def dropped(self) -> int: ...
+
+    @property
+    def consumed(self) -> int: ...
+
+    def stats(self) -> dict: ...
+
+
+class LocalRing:
+    """The :class:`Ring` with both ends in one process (GIL-atomic counters); see the module docstring."""
 
     def __init__(self, dtype: np.dtype, capacity: int):
         capacity = int(capacity)

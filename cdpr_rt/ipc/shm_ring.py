@@ -1,6 +1,6 @@
 """The telemetry ring in shared memory, so the publisher can run in another process (no GIL shared with the loop).
 
-:class:`ShmRing` has :class:`cdpr_rt.ipc.ring.Ring`'s API: ``push()`` / ``commit()`` / ``push_from()`` for
+:class:`ShmRing` implements :class:`cdpr_rt.ipc.ring.Ring`: ``push()`` / ``commit()`` / ``push_from()`` for
 the producer (the control loop), ``pop_batch(max_n, out)`` for the consumer (the telemetry process), ``pushed``,
 ``dropped``, ``len()``, ``stats()``. The creator (``ShmRing(dtype, capacity)``) owns the block and unlinks it in
 :meth:`ShmRing.unlink`; the other process attaches with ``ShmRing.attach(name, dtype, capacity)``.

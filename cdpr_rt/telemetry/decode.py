@@ -11,13 +11,11 @@ from collections import Counter
 
 import numpy as np
 
+from cdpr_rt.errors import DecodeError
+
 from .schema import ALLOWED_BASE, HEADER, HEADER_SIZE, KIND_STATE, MAGIC, WIRE_VERSION, schema_id
 
 MAX_JSON_BYTES = 1 << 20
-
-
-class SchemaError(ValueError):
-    pass
 
 
 class Schema:
@@ -25,44 +23,44 @@ class Schema:
 
     def __init__(self, doc: dict):
         if not isinstance(doc, dict):
-            raise SchemaError("schema is not a JSON object")
+            raise DecodeError("schema is not a JSON object")
         if doc.get("format") != "cdpr-rt-telemetry":
-            raise SchemaError(f"unknown schema format {doc.get('format')!r}")
+            raise DecodeError(f"unknown schema format {doc.get('format')!r}")
         if doc.get("version") != WIRE_VERSION:
-            raise SchemaError(f"unsupported schema version {doc.get('version')!r} (want {WIRE_VERSION})")
+            raise DecodeError(f"unsupported schema version {doc.get('version')!r} (want {WIRE_VERSION})")
         rec = doc.get("record")
         if not isinstance(rec, dict) or not isinstance(rec.get("fields"), list) or not rec["fields"]:
-            raise SchemaError("schema.record.fields missing")
+            raise DecodeError("schema.record.fields missing")
         names, formats, offsets = [], [], []
         for f in rec["fields"]:
             if not isinstance(f, dict):
-                raise SchemaError("schema field is not an object")
+                raise DecodeError("schema field is not an object")
             name, base, shape, off = f.get("name"), f.get("dtype"), f.get("shape"), f.get("offset")
             if not isinstance(name, str) or not name or name in names:
-                raise SchemaError(f"bad or duplicate field name {name!r}")
+                raise DecodeError(f"bad or duplicate field name {name!r}")
             if base not in ALLOWED_BASE:
-                raise SchemaError(f"field {name}: dtype {base!r} not allowed")
+                raise DecodeError(f"field {name}: dtype {base!r} not allowed")
             if (not isinstance(shape, list) or len(shape) > 2
                     or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 4096 for s in shape)):
-                raise SchemaError(f"field {name}: bad shape {shape!r}")
+                raise DecodeError(f"field {name}: bad shape {shape!r}")
             if not isinstance(off, int) or isinstance(off, bool) or off < 0:
-                raise SchemaError(f"field {name}: bad offset {off!r}")
+                raise DecodeError(f"field {name}: bad offset {off!r}")
             names.append(name)
             formats.append((base, tuple(shape)) if shape else base)
             offsets.append(off)
         itemsize = rec.get("itemsize")
         if not isinstance(itemsize, int) or isinstance(itemsize, bool) or not (0 < itemsize <= 1 << 20):
-            raise SchemaError(f"bad itemsize {itemsize!r}")
+            raise DecodeError(f"bad itemsize {itemsize!r}")
         try:
             self.dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": itemsize})
         except (TypeError, ValueError) as exc:
-            raise SchemaError(f"inconsistent record layout: {exc}") from None
+            raise DecodeError(f"inconsistent record layout: {exc}") from None
         states = doc.get("state_names", [])
         if not isinstance(states, list) or not all(isinstance(s, str) for s in states):
-            raise SchemaError("state_names must be a list of strings")
+            raise DecodeError("state_names must be a list of strings")
         sid = schema_id(rec["fields"], itemsize, states)
         if doc.get("schema_id") != sid:
-            raise SchemaError(f"schema_id {doc.get('schema_id')!r} does not match its content ({sid})")
+            raise DecodeError(f"schema_id {doc.get('schema_id')!r} does not match its content ({sid})")
         self.id = sid
         self.doc = doc
         self.rig = doc.get("rig")
@@ -75,19 +73,19 @@ class Schema:
 
 
 def parse_schema(payload) -> Schema:
-    """Parse schema bytes/str/dict; raises SchemaError (callers that loop use :meth:`Decoder.set_schema`)."""
+    """Parse schema bytes/str/dict; raises DecodeError (callers that loop use :meth:`Decoder.set_schema`)."""
     if isinstance(payload, (bytes, bytearray, memoryview)):
         if len(payload) > MAX_JSON_BYTES:
-            raise SchemaError("schema too large")
+            raise DecodeError("schema too large")
         try:
             payload = bytes(payload).decode("utf-8")
         except UnicodeDecodeError:
-            raise SchemaError("schema is not UTF-8") from None
+            raise DecodeError("schema is not UTF-8") from None
     if isinstance(payload, str):
         try:
             payload = json.loads(payload)
         except ValueError as exc:
-            raise SchemaError(f"schema is not JSON: {exc}") from None
+            raise DecodeError(f"schema is not JSON: {exc}") from None
     return Schema(payload)
 
 
@@ -118,7 +116,7 @@ class Decoder:
     def set_schema(self, payload) -> bool:
         try:
             s = payload if isinstance(payload, Schema) else parse_schema(payload)
-        except SchemaError:
+        except DecodeError:
             self.counters.bad("schema")
             return False
         if self.schema is None or s.id != self.schema.id:

@@ -5,7 +5,7 @@ and starts a child (``spawn`` context: the parent has threads, so no ``fork``) t
 unchanged :class:`~cdpr_rt.telemetry.publisher.TelemetryThread` on them, with its Zenoh session. The loop only
 writes to shared memory (``ring.push()/commit()``, ``events.push()``), never blocks, never touches Zenoh.
 
-Command channel (when enabled): the queryables and the validation (``validate_trajectory(rig, t, q)``, tens of ms)
+Command channel (when enabled): the queryables and the validation (``validate_trajectory(rig, t, q)``, the slow part)
 run in the child; an accepted command is pickled over a one-way pipe to a relay thread of the parent, which only
 wakes when a command arrives and puts it in a ``queue.Queue``; the loop's ``commands.poll()`` is a
 ``get_nowait`` on that queue. The child refuses with "busy" once 16 accepted commands are not yet polled
@@ -28,7 +28,13 @@ import threading
 import time
 import traceback
 
+from cdpr_rt.control.trajectory import validate_trajectory
+from cdpr_rt.errors import TelemetryError
+from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
+
 from . import schema as wire
+from .command import CommandChannel
+from .publisher import TelemetryThread
 
 COMMAND_QUEUE = 16
 
@@ -106,14 +112,10 @@ def _child_main(spec, ctrl, cmd_conn, consumed):
     try:
         if spec["cpus"]:
             os.sched_setaffinity(0, spec["cpus"])     # before Zenoh starts its threads: they inherit it
-        from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
-        from .command import CommandChannel
-        from .publisher import TelemetryThread
         ring = ShmRing.attach(**spec["ring"])
         events = ShmEventQueue.attach(**spec["events"])
         commands = None
         if spec["command_rig"] is not None:
-            from cdpr_rt.runtime.loop import validate_trajectory
             rig = spec["command_rig"]
             commands = CommandChannel(enabled=True, dof=rig.dof,
                                       trajectory_validator=lambda t, q: validate_trajectory(rig, t, q))
@@ -168,15 +170,6 @@ def _counters(th) -> dict:
     return c
 
 
-class TelemetryStartError(RuntimeError):
-    """The telemetry child could not open its session: the message is the child's one-line error, ``detail``
-    its traceback."""
-
-    def __init__(self, message: str, detail: str = ""):
-        super().__init__(message)
-        self.detail = detail
-
-
 class TelemetryProcess:
     """Publish the loop's samples from a child process; the loop writes ``ring`` / ``events`` (shared memory).
 
@@ -190,7 +183,6 @@ class TelemetryProcess:
     def __init__(self, dtype, capacity: int, rig_name: str, session_cfg=None, rates: dict | None = None, *,
                  config: dict | None = None, state_names=wire.DEFAULT_STATE_NAMES, command_rig=None,
                  cpus=None, events_maxlen: int = 256, start_timeout: float = 60.0):
-        from cdpr_rt.ipc.shm_ring import ShmEventQueue, ShmRing
         self.rig = wire.validate_rig_name(rig_name)
         self.cpus = sorted(int(c) for c in cpus) if cpus else None
         self.start_timeout = start_timeout
@@ -247,7 +239,9 @@ class TelemetryProcess:
                                    "(is the main module guarded by `if __name__ == '__main__':`?)") from None
             if kind != "ready":
                 first, _, detail = str(info).partition("\n")
-                raise TelemetryStartError(f"telemetry process failed to start: {first}", detail=detail)
+                err = TelemetryError(f"telemetry process failed to start: {first}")
+                err.detail = detail   # the child's traceback
+                raise err
         except BaseException:
             self.stop()
             raise

@@ -22,6 +22,7 @@ import threading
 import time
 
 import numpy as np
+import zenoh
 
 from . import schema as wire
 from .command import CommandChannel
@@ -137,8 +138,6 @@ class TelemetryThread(threading.Thread):
         """Open the session and declare everything (called by start(); errors raise to the caller)."""
         if self._opened:
             return
-        import zenoh
-
         if self._session is None:
             self._session = session_from(self.session_cfg)
         s = self._session

@@ -8,13 +8,11 @@ from __future__ import annotations
 import queue
 import time
 
-from .decode import Counters, Decoder, decode_json, parse_schema, SchemaError
+from cdpr_rt.errors import DecodeError, TelemetryError
+
+from .decode import Counters, Decoder, decode_json, parse_schema
 from .schema import key, validate_rig_name
 from .zenoh_session import open_session
-
-
-class NoRigError(RuntimeError):
-    pass
 
 
 def _rig_of(keyexpr: str):
@@ -57,9 +55,9 @@ class Receiver:
             if len(rigs) == 1:
                 self.rig = rigs[0]
             elif len(rigs) > 1:
-                raise NoRigError(f"several rigs answer: {', '.join(sorted(rigs))}; choose one with --rig")
+                raise TelemetryError(f"several rigs answer: {', '.join(sorted(rigs))}; choose one with --rig")
             elif time.monotonic() >= end:
-                raise NoRigError("no rig answered cdpr/*/schema (is the controller running and reachable?)")
+                raise TelemetryError("no rig answered cdpr/*/schema (is the controller running and reachable?)")
         return self.rig
 
     def subscribe(self):
@@ -108,7 +106,7 @@ class Receiver:
         if leaf == "schema":
             try:
                 s = parse_schema(data)
-            except SchemaError:
+            except DecodeError:
                 self.counters.bad("schema")
                 return None
             self.decoder.set_schema(s)

@@ -8,6 +8,10 @@ from __future__ import annotations
 import json
 import re
 
+import zenoh
+
+from cdpr_rt.errors import ConfigError
+
 DEFAULT_PORT = 7447
 DEFAULT_LISTEN = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 MODES = ("peer", "client", "router")
@@ -15,8 +19,9 @@ MODES = ("peer", "client", "router")
 _ENDPOINT_RE = re.compile(r"^(tcp|tls|quic|udp|unixsock-stream)/(\S+)$")
 
 
-class ZenohConfigError(ValueError):
-    pass
+def _key(name: str) -> str:
+    """The key path of a session setting: a command-line option as given, else its ``[telemetry]`` key."""
+    return name if name.startswith("-") else f"telemetry.{name}"
 
 
 def _endpoints(name, value):
@@ -25,16 +30,16 @@ def _endpoints(name, value):
     if isinstance(value, str):
         value = [value]
     if not isinstance(value, (list, tuple)):
-        raise ZenohConfigError(f"{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}")
+        raise ConfigError(f"{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}", key=_key(name))
     out = []
     for ep in value:
         if not isinstance(ep, str) or not _ENDPOINT_RE.match(ep):
-            raise ZenohConfigError(f"{name}: bad endpoint {ep!r} (expected e.g. 'tcp/127.0.0.1:7447')")
+            raise ConfigError(f"{name}: bad endpoint {ep!r} (expected e.g. 'tcp/127.0.0.1:7447')", key=_key(name))
         if ep.startswith(("tcp/", "tls/", "quic/", "udp/")):
             hostport = ep.split("/", 1)[1].split("#", 1)[0]
             host, sep, port = hostport.rpartition(":")
             if not sep or not port.isdigit() or not (0 <= int(port) <= 65535) or not host:
-                raise ZenohConfigError(f"{name}: bad endpoint {ep!r}: needs host:port")
+                raise ConfigError(f"{name}: bad endpoint {ep!r}: needs host:port", key=_key(name))
         out.append(ep)
     return out
 
@@ -46,15 +51,15 @@ def config_dict(listen=None, connect=None, mode: str = "peer") -> dict:
     monitor that only connects). ``connect=None`` means no outgoing connection.
     """
     if mode not in MODES:
-        raise ZenohConfigError(f"mode must be one of {MODES}, got {mode!r}")
+        raise ConfigError(f"mode must be one of {MODES}, got {mode!r}", key="telemetry.mode")
     connect = _endpoints("connect", connect) or []
     listen = _endpoints("listen", listen)
     if listen is None:
         listen = [] if connect else [DEFAULT_LISTEN]
     if mode == "client" and listen:
-        raise ZenohConfigError("a client does not listen: pass listen=[] with mode='client'")
+        raise ConfigError("a client does not listen: pass listen=[] with mode='client'", key="telemetry.listen")
     if mode == "client" and not connect:
-        raise ZenohConfigError("mode='client' needs a connect endpoint")
+        raise ConfigError("mode='client' needs a connect endpoint", key="telemetry.connect")
     return {
         "mode": mode,
         "listen": {"endpoints": listen},
@@ -65,8 +70,6 @@ def config_dict(listen=None, connect=None, mode: str = "peer") -> dict:
 
 def make_config(listen=None, connect=None, mode: str = "peer"):
     """Build a ``zenoh.Config`` with multicast scouting and gossip off and explicit endpoints."""
-    import zenoh
-
     d = config_dict(listen, connect, mode)
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(d["mode"]))
@@ -83,8 +86,6 @@ def load_config_file(path):
     The file may open endpoints to other hosts (that is the point of a file); multicast scouting and gossip stay
     off regardless, so a rig never announces itself on a LAN by accident.
     """
-    import zenoh
-
     cfg = zenoh.Config.from_file(str(path))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/gossip/enabled", "false")
@@ -93,16 +94,12 @@ def load_config_file(path):
 
 def open_session(listen=None, connect=None, mode: str = "peer", config=None):
     """Open a Zenoh session. ``config`` (a ready ``zenoh.Config``) overrides the other arguments."""
-    import zenoh
-
     cfg = config if config is not None else make_config(listen, connect, mode)
     return zenoh.open(cfg)
 
 
 def session_from(spec):
     """Open a session from a ``zenoh.Config``, a dict of :func:`make_config` kwargs, or None (defaults)."""
-    import zenoh
-
     if spec is None:
         return open_session()
     if isinstance(spec, zenoh.Config):
@@ -110,6 +107,7 @@ def session_from(spec):
     if isinstance(spec, dict):
         unknown = set(spec) - {"listen", "connect", "mode"}
         if unknown:
-            raise ZenohConfigError(f"unknown zenoh session keys: {sorted(unknown)}")
+            raise ConfigError(f"unknown zenoh session keys: {sorted(unknown)}", key="telemetry")
         return open_session(**spec)
-    raise ZenohConfigError(f"session config must be a zenoh.Config, a dict or None, got {type(spec).__name__}")
+    raise ConfigError(f"session config must be a zenoh.Config, a dict or None, got {type(spec).__name__}",
+                      key="telemetry")
