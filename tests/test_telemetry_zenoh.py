@@ -14,13 +14,15 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
+from cdpr_rt.errors import ConfigError  # noqa: E402
 from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype  # noqa: E402
+from cdpr_rt.sim.plots import make_figures  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402
 from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
 from cdpr_rt.telemetry.decode import Decoder  # noqa: E402
 from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread  # noqa: E402
 from cdpr_rt.telemetry.receiver import Receiver  # noqa: E402
-from cdpr_rt.errors import ConfigError  # noqa: E402
+from cdpr_rt.telemetry.recorder import load_series  # noqa: E402
 from cdpr_rt.telemetry.zenoh_session import config_dict, make_config, open_session  # noqa: E402
 from tests.conftest import CliProc  # noqa: E402
 
@@ -241,16 +243,16 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
         assert x["cycle"] == x["seq"] and x["t"] == pytest.approx(x["cycle"] * 1e-3)
         assert x["tau_meas"] == [49.0 + x["cycle"] % 7] * 4
 
-    # figures from the recording: the CLI (sim.plots if present) and the built-in fallback
+    # figures from the recording: the CLI, and cdpr_rt.sim.plots on the series read back
     from cdpr_rt.cli import main
     figdir = tmp_path / "figs"
     assert main(["plot", str(out), "--out", str(figdir)]) == 0
     assert list(figdir.glob("*.png"))
-    from cdpr_rt.telemetry.cli import fallback_figures, load_series
     series = load_series(out)
     assert series["q"].shape == (n, 3) and series["e_norm"].shape == (n,)
-    files = fallback_figures(series, tmp_path / "fallback")
-    assert sorted(f.name for f in files) == ["adaptation.png", "error_norm.png", "tensions.png", "tracking.png"]
+    files = make_figures(series, tmp_path / "direct")
+    assert sorted(f.name for f in files) == ["error_norm.png", "estimates.png", "tensions.png", "xy_path.png"]
+    assert sorted(f.name for f in files) == sorted(f.name for f in figdir.glob("*.png"))
     assert all(f.stat().st_size > 1000 for f in files)
 
 

@@ -24,7 +24,9 @@ def _key(name: str) -> str:
     return name if name.startswith("-") else f"telemetry.{name}"
 
 
-def _endpoints(name, value):
+def check_endpoints(name, value):
+    """``value`` (one endpoint or a list, None for none) as a list of valid endpoints; a :class:`ConfigError`
+    naming ``name`` (a ``[telemetry]`` key or a command-line option) otherwise."""
     if value is None:
         return None
     if isinstance(value, str):
@@ -52,8 +54,8 @@ def config_dict(listen=None, connect=None, mode: str = "peer") -> dict:
     """
     if mode not in MODES:
         raise ConfigError(f"mode must be one of {MODES}, got {mode!r}", key="telemetry.mode")
-    connect = _endpoints("connect", connect) or []
-    listen = _endpoints("listen", listen)
+    connect = check_endpoints("connect", connect) or []
+    listen = check_endpoints("listen", listen)
     if listen is None:
         listen = [] if connect else [DEFAULT_LISTEN]
     if mode == "client" and listen:
