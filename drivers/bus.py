@@ -202,8 +202,9 @@ class FrameRouter:
                        for name, bus in self.buses.items()}
         # buses read straight from their socket (sim_bus, socketcan) are asked "anything waiting?" with one poll
         # for all of them, and only those with frames are read: a read that finds nothing costs a raised
-        # BlockingIOError (~3 us at 3x), the poll ~2 us for all. Every other bus is read every time (python-can
-        # may hold frames of its own there, e.g. slcan's serial buffer, that no poll of its descriptor shows)
+        # BlockingIOError, and one poll covers every bus (bench/loop.py measures the cycle). Every other bus is
+        # read every time (python-can may hold frames of its own there, e.g. slcan's serial buffer, that no poll
+        # of its descriptor shows)
         self._poller = select.poll()
         self._by_fd = {}
         self._unpolled = []

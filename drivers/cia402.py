@@ -21,8 +21,9 @@ factor, e.g. the encoder counts per revolution when the drive reports inc/s); po
 ``1/pos_counts_per_rev`` motor revolutions (default 65536).
 
 Set-up (blocking, before the loop) uses the ``canopen`` package's SDO client and NMT; the 402 state tables
-(statusword masks, transitions) are canopen's ``State402``.  The cyclic path is our own precompiled frames:
-canopen's SYNC producer thread has been measured at 1.2 ms jitter.
+(statusword masks, transitions) are canopen's ``State402``.  The cyclic path is our own precompiled frames, sent
+by the control cycle itself: canopen's SYNC producer is a thread of its own, whose timing jitters with the
+interpreter's scheduling.
 
 Drive-side protection (docs/protocols.md, "Drive-side protection"): set-up makes every drive consume the
 controller's heartbeat (0x1016) and stop on its loss (0x6007 = 2 disable voltage: straight to SWITCH ON DISABLED,

@@ -1,4 +1,7 @@
-"""One drive interface over two wire protocols (CiA 402 and ODrive CANSimple), chosen per rig.
+"""The drive interface: :class:`DriveGroup`, the base every wire protocol's backend implements.
+
+The backends (:mod:`drivers.cia402`, :mod:`drivers.odrive`) subclass it; :mod:`drivers.backends` maps the rig's
+``[can.drives].protocol`` to one (``drivers.backends.make_drives(rig_cfg)``). This module imports no backend.
 
 Conventions (docs/architecture.md):
 

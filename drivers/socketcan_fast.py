@@ -2,8 +2,8 @@
 per-frame wrapper.
 
 python-can's ``SocketcanBus`` pays, for every frame: a ``select`` before each receive and each send (a system
-call), a debug log call, the Message object, and on send ``build_can_frame``. The loop receives ~5 and sends ~6
-frames a cycle, so that is a large part of a cycle on a rig PC. Here:
+call), a debug log call, the Message object, and on send ``build_can_frame``. The loop receives and sends
+several frames a cycle, so that is a large part of a cycle on a rig PC (bench/loop.py measures the cycle). Here:
 
 * :func:`raw_reader` gives the drain loop (drivers.bus.FrameRouter, which has already polled the socket) a
   ``recvmsg(MSG_DONTWAIT)`` per frame: ``(arbitration_id, data, timestamp)`` for a plain frame (classic, standard

@@ -10,7 +10,13 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
+import os
 import sys
+import threading
+import time
+
+import numpy as np
 
 PR_SET_TIMERSLACK = 29
 PR_GET_TIMERSLACK = 30
@@ -50,7 +56,6 @@ def timer_slack() -> int | None:
 def freeze_heap_if_main(collect: bool = True) -> float | None:
     """freeze_heap where the caller runs its process's main thread (a hub or robot process of its own); in a
     thread (tests, an in-process hub) the process is someone else's: its collection would stall their threads."""
-    import threading
     if threading.current_thread() is not threading.main_thread():
         return None
     return freeze_heap(collect)
@@ -59,12 +64,10 @@ def freeze_heap_if_main(collect: bool = True) -> float | None:
 def freeze_heap(collect: bool = True) -> float:
     """Move every object alive now (modules, numpy, scipy, the configuration, the buses) to the garbage
     collector's permanent generation, after collecting what is already garbage (``collect``). A full collection
-    during a run then scans only the objects the run made: in the controller at 3x, 19 ms before against 19 us
-    after. (Full collections are rare, CPython runs one only when the survivors since the last reach a quarter
-    of the long-lived objects, but one is a 10-20 ms stall of a 1 kHz loop or of the stand-ins.) Returns the
-    seconds it took. Called once set-up is done, before the timed loop, in each process."""
-    import gc
-    import time
+    during a run then scans only the objects the run made, not the whole set-up. (Full collections are rare,
+    CPython runs one only when the survivors since the last reach a quarter of the long-lived objects, but over
+    the whole heap one stalls a 1 kHz loop or the stand-ins for several periods.) Returns the seconds it took.
+    Called once set-up is done, before the timed loop, in each process."""
     t = time.perf_counter()
     if collect:
         gc.collect()
@@ -76,8 +79,6 @@ def wait_until(deadline: float, spin: float = 50e-6) -> float:
     """Sleep until ``spin`` s before ``deadline`` (time.monotonic), spin the rest; returns the wake-up time.
 
     The 1 kHz loop's wait, and bench/loop.py's machine floor measures this same wait with nothing else."""
-    import time
-
     now = time.monotonic()
     if now < deadline:
         time.sleep(max(0.0, deadline - now - spin))
@@ -88,22 +89,20 @@ def wait_until(deadline: float, spin: float = 50e-6) -> float:
 
 
 # ---- machine speed ----------------------------------------------------------------------------------------------
-#: median of fixed_work() in a tight loop on the machines the real-time simulated rig was tuned on. Sessions 1-3
-#: of this project measured it inside bench/loop.py's 1 kHz floor loop at 61-87 us, which reads 1.2-2.3x the tight
-#: loop's figure (420 vs 350 and 388 vs 172 us, back to back on a slow day): <= ~60 us. There the hub, the robot
-#: and the controller together used ~1.3 of the 2 cores at 1 kHz, the stand-ins ~90 % of their own core.
+#: median of fixed_work() in a tight loop, in us, on the machines the real-time simulated rig is tuned for
+#: (2 cores: the hub, the robot and the controller together use most of both at 1 kHz). This is a calibration
+#: constant, not a measurement of this machine: this machine's figure is :func:`machine_speed`, which
+#: ``bench/loop.py`` prints with the loop's machine floor.
 FIXED_WORK_REFERENCE_US = 60.0
-#: a machine slower than this factor times the reference cannot run the real-time simulated rig: on a day when
-#: this machine ran it 2.2-4.7x slower (165-360 us, changing minute to minute and from core to core), the
-#: stand-ins needed more than their core and every real-time run ended in a sensor timeout, a slack cable or a
-#: tracking fault within seconds (docs/realtime.md, "A slow machine").
+#: a machine slower than this factor times the reference cannot run the real-time simulated rig: the stand-ins
+#: then need more than their core, and a real-time run ends in a sensor timeout, a slack cable or a tracking
+#: fault within seconds (docs/realtime.md, "A slow machine").
 REALTIME_SLOWDOWN_LIMIT = 2.0
 
 
 def fixed_work(iters: int = 100, _a=None) -> float:
     """The fixed, allocation-free workload of bench/loop.py's machine floor: ``iters`` small numpy dot products,
     the kind of call the control loop is made of."""
-    import numpy as np
     a = np.ones(4) if _a is None else _a
     x = 0.0
     for _ in range(iters):
@@ -114,9 +113,6 @@ def fixed_work(iters: int = 100, _a=None) -> float:
 def machine_speed(duration: float = 0.3) -> dict:
     """Median time of fixed_work() (us) over ``duration`` s on this thread, and its ratio to the reference:
     ``{"fixed_work_median_us", "slowdown"}``. Takes about ``duration`` s; no I/O."""
-    import time
-
-    import numpy as np
     a = np.ones(4)
     ts = []
     end = time.perf_counter() + duration
@@ -131,7 +127,6 @@ def machine_speed(duration: float = 0.3) -> dict:
 def slowdown_limit() -> float:
     """REALTIME_SLOWDOWN_LIMIT, or $CDPR_REALTIME_LIMIT where set (a number > 0; to try the real-time rig and
     its tests on a slower machine on purpose). ValueError naming the variable for anything else."""
-    import os
     raw = os.environ.get("CDPR_REALTIME_LIMIT", "").strip()
     if not raw:
         return REALTIME_SLOWDOWN_LIMIT
