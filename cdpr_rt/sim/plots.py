@@ -13,11 +13,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _xy_axes(q):
-    return (0, 1)
-
-
 def make_figures(series: dict, out_dir, prefix: str = "", title: str = "") -> list[Path]:
+    """The PNGs of one run into ``out_dir`` (``<prefix>error_norm``, ``estimates``, ``xy_path``, ``tensions``;
+    each where ``series`` has its arrays); returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = np.asarray(series["t"])
@@ -78,6 +76,7 @@ def make_figures(series: dict, out_dir, prefix: str = "", title: str = "") -> li
 
 
 def make_scenario_figures(rig, logs: dict, out_dir) -> list[Path]:
+    """:func:`make_figures` of every scenario's log, and each variant against the nominal run (Sims 2-4)."""
     out = Path(out_dir)
     written = []
     for name, log in logs.items():
