@@ -189,7 +189,6 @@ class TelemetryProcess:
         self._spec = {"rig_name": self.rig, "session_cfg": session_cfg, "rates": rates, "config": config or {},
                       "state_names": list(state_names), "command_rig": command_rig, "cpus": self.cpus}
         self._dtype, self._capacity, self._events_maxlen = dtype, capacity, events_maxlen
-        self._ShmRing, self._ShmEventQueue = ShmRing, ShmEventQueue
         self.ring = None
         self.events = None
         self.commands = None
@@ -209,8 +208,8 @@ class TelemetryProcess:
     def start(self):
         ctx = mp.get_context("spawn")
         try:
-            self.ring = self._ShmRing(self._dtype, self._capacity)
-            self.events = self._ShmEventQueue(self._events_maxlen)
+            self.ring = ShmRing(self._dtype, self._capacity)
+            self.events = ShmEventQueue(self._events_maxlen)
             spec = dict(self._spec, ring=self.ring.spec(),
                         events={"name": self.events.ring.name, "maxlen": self.events.maxlen})
             self._ctrl, child_ctrl = ctx.Pipe()
