@@ -158,7 +158,7 @@ def check_budget(rig_cfg: Mapping, budgets: Mapping[str, BusBudget] | None = Non
         if conflicts:
             parts.append("CAN id conflicts:")
             parts += ["  " + c for c in conflicts]
-        raise ConfigError("\n".join(parts), key=f"can.buses.{over[0].name}" if over else "can.buses")
+        raise ConfigError("\n".join(parts), key=f"can.buses.{over[0].bus}" if over else "can.buses")
     return budgets
 
 
