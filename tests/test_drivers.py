@@ -296,6 +296,40 @@ def test_drive_config_errors_name_the_key():
         make_drives(r)
 
 
+def test_config_errors_carry_the_dotted_key():
+    """Every driver config error is the one ConfigError; ``key`` is the dotted key path its message names."""
+    rig = make_rig()
+
+    def key_of(fn, r):
+        with pytest.raises(ConfigError) as ei:
+            fn(r)
+        return ei.value.key
+
+    cases = []
+    r = copy.deepcopy(rig)
+    r["can"]["drives"]["winding_sign"] = [1, 1, 1]
+    cases.append((make_drives, r, "can.drives.winding_sign"))
+    r = copy.deepcopy(rig)
+    r["can"]["drives"]["protocol"] = "ethercat"
+    cases.append((make_drives, r, "can.drives.protocol"))
+    cases.append((bud.frame_plan, r, "can.drives.protocol"))
+    r = copy.deepcopy(rig)
+    r["actuator"]["gear_ratio"] = [10.0, 10.0, 12.0]
+    cases.append((make_drives, r, "actuator.gear_ratio"))
+    r = copy.deepcopy(rig)
+    r["safety"] = {"drive_watchdog": "maybe"}
+    cases.append((make_drives, r, "safety.drive_watchdog"))
+    cases.append((lambda r: bus_kwargs("drives_a", {"interface": "virtual", "bitrate": -1}), rig,
+                  "can.buses.drives_a.bitrate"))
+    cases.append((lambda r: bus_kwargs("drives_a", {"bitrate": 500_000}), rig, "can.buses.drives_a.interface"))
+    r = copy.deepcopy(rig)
+    r["can"]["loadcells"]["trigger"] = "sometimes"
+    cases.append((LoadCells, r, "can.loadcells.trigger"))
+    cases.append((bud.check_budget, make_rig("cia402", plan="single"), "can.buses.drives_a"))
+    for fn, r, key in cases:
+        assert key_of(fn, r) == key
+
+
 # ================================================================================================= CiA 402
 def test_cia402_setup_over_sdo_and_enable(cia_rig):
     rig, buses, side, devs = cia_rig

@@ -146,8 +146,9 @@ def test_config_defaults_are_loopback_without_scouting():
     {"mode": "client"},
 ])
 def test_config_rejects_bad_endpoints(kw):
-    with pytest.raises(ConfigError):
+    with pytest.raises(ConfigError) as ei:
         config_dict(**kw)
+    assert ei.value.key in ("telemetry.listen", "telemetry.connect", "telemetry.mode")
 
 
 def _listening_addrs(port):
