@@ -106,11 +106,13 @@ def compute_budget(rig_cfg: Mapping) -> dict[str, BusBudget]:
         fd = bool(cfg.get("fd", False))
         limit = cfg.get("budget_limit", DEFAULT_LIMIT)
         if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
-            raise ConfigError(f"[can.buses.{name}].budget_limit must be a fraction in (0, 1], got {limit!r}", key=f"can.buses.{name}.budget_limit")
+            raise ConfigError(f"[can.buses.{name}].budget_limit must be a fraction in (0, 1], got {limit!r}",
+                              key=f"can.buses.{name}.budget_limit")
         out[name] = BusBudget(name, bitrate, fd, float(limit))
     for bus, fname, cid, dlc, rate in frame_plan(rig_cfg):
         if bus not in out:
-            raise ConfigError(f"frame {fname} is planned on bus {bus!r}, which is not a [can.buses.NAME] table", key="can.buses")
+            raise ConfigError(f"frame {fname} is planned on bus {bus!r}, which is not a [can.buses.NAME] table",
+                              key="can.buses")
         b = out[bus]
         if b.fd:
             data_bitrate = buses[bus].get("data_bitrate")

@@ -43,20 +43,25 @@ def bus_kwargs(name: str, cfg: Mapping) -> dict:
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{where} must be a table, got {type(cfg).__name__}", key=f"can.buses.{name}")
     if "interface" not in cfg:
-        raise ConfigError(f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')", key=f"can.buses.{name}.interface")
+        raise ConfigError(f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')",
+                          key=f"can.buses.{name}.interface")
     if not isinstance(cfg["interface"], str):
-        raise ConfigError(f"{where}.interface must be a string, got {cfg['interface']!r}", key=f"can.buses.{name}.interface")
+        raise ConfigError(f"{where}.interface must be a string, got {cfg['interface']!r}",
+                          key=f"can.buses.{name}.interface")
     if "bustype" in cfg:
-        raise ConfigError(f"{where}.bustype is deprecated in python-can; use 'interface'", key=f"can.buses.{name}.bustype")
+        raise ConfigError(f"{where}.bustype is deprecated in python-can; use 'interface'",
+                          key=f"can.buses.{name}.bustype")
     fd = cfg.get("fd", False)
     if not isinstance(fd, bool):
         raise ConfigError(f"{where}.fd must be true or false, got {fd!r}", key=f"can.buses.{name}.fd")
     for key in ("bitrate", "data_bitrate"):
         if key in cfg and (not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] <= 0):
-            raise ConfigError(f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}", key=f"can.buses.{name}.{key}")
+            raise ConfigError(f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}",
+                              key=f"can.buses.{name}.{key}")
     limit = cfg.get("budget_limit", 0.7)
     if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
-        raise ConfigError(f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}", key=f"can.buses.{name}.budget_limit")
+        raise ConfigError(f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}",
+                          key=f"can.buses.{name}.budget_limit")
     kw = {k: v for k, v in cfg.items() if k not in OWN_KEYS and k not in FD_KEYS and k != "fd"}
     if fd:
         kw["fd"] = True
@@ -72,7 +77,8 @@ def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
     On a failure the buses already opened are shut down and a :class:`ConfigError` names the bus.
     """
     if not isinstance(can_cfg, Mapping) or not isinstance(can_cfg.get("buses"), Mapping) or not can_cfg["buses"]:
-        raise ConfigError("[can.buses] is missing or empty: define at least one [can.buses.NAME] table", key="can.buses")
+        raise ConfigError("[can.buses] is missing or empty: define at least one [can.buses.NAME] table",
+                          key="can.buses")
     kwargs = {name: bus_kwargs(name, cfg) for name, cfg in can_cfg["buses"].items()}
     buses: dict[str, can.BusABC] = {}
     try:
@@ -80,7 +86,8 @@ def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
             try:
                 buses[name] = can.Bus(**kw)
             except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
-                raise ConfigError(f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}", key=f"can.buses.{name}") from exc
+                raise ConfigError(f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}",
+                                  key=f"can.buses.{name}") from exc
     except BaseException:
         close_buses(buses)
         raise
@@ -188,13 +195,14 @@ class FrameRouter:
             for bus_name, ids in consumer.rx_ids().items():
                 if bus_name not in self._routes:
                     raise ConfigError(f"{type(consumer).__name__} listens on bus {bus_name!r}, "
-                                         f"which is not in [can.buses] ({sorted(self.buses)})", key="can.buses")
+                                      f"which is not in [can.buses] ({sorted(self.buses)})", key="can.buses")
                 table = self._routes[bus_name]
                 raw_table = raw.get(bus_name, {})
                 for i in ids:
                     if i in table and table[i] != consumer.handle:
                         raise ConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
-                                             f"({type(consumer).__name__} and another consumer)", key=f"can.buses.{bus_name}")
+                                          f"({type(consumer).__name__} and another consumer)",
+                                          key=f"can.buses.{bus_name}")
                     table[i] = consumer.handle
                     self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
         direct = {name: _direct_reader(bus) for name, bus in self.buses.items()}

@@ -227,7 +227,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         for a in self.axes:
             if a.node == ctrl:
                 raise ConfigError(f"[can] controller_node = {ctrl} is also the node of the drive of cable "
-                                       f"{a.index + 1} ([can.drives].nodes)", key="can.controller_node")
+                                  f"{a.index + 1} ([can.drives].nodes)", key="can.controller_node")
         self._hb_frames = [(b, can.Message(arbitration_id=0x700 + ctrl, is_extended_id=False,
                                            data=bytes([NMT_OPERATIONAL]))) for b in self.bus_names]
         # per axis after set-up: {(index, sub): value read back} of the protection objects the drive has
@@ -412,13 +412,13 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
                 dtype = self._upload(node, where, OD_DEVICE_TYPE, 0, "<I", "device type")
                 if dtype & 0xFFFF != DEVICE_PROFILE_402:
                     raise RigError(f"cia402: {where} reports device type 0x{dtype:08X} in 0x1000, not a CiA 402 "
-                                     f"drive (low 16 bits 0x{DEVICE_PROFILE_402:04X})")
+                                   f"drive (low 16 bits 0x{DEVICE_PROFILE_402:04X})")
                 flags = {}
                 for comm in (0x1400, 0x1800, 0x1801):
                     cob = self._upload(node, where, comm, 1, "<I", f"0x{comm:04X} COB-ID")
                     if cob & COB_EXTENDED:
                         raise RigError(f"cia402: {where} reports 0x{comm:04X}:1 = 0x{cob:08X}: a 29-bit COB-ID; "
-                                         f"this driver uses the 11-bit pre-defined connection set")
+                                       f"this driver uses the 11-bit pre-defined connection set")
                     flags[comm] = cob & COB_NO_RTR
                 for index, sub, fmt, value, what in self._sdo_plan(a, flags):
                     self._download(node, where, index, sub, fmt, value, what)
@@ -467,7 +467,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         size = struct.calcsize(fmt)
         if len(data) < size:
             raise RigError(f"cia402: {where}: {what} 0x{index:04X}:{sub} came back with {len(data)} bytes, "
-                             f"expected {size}")
+                           f"expected {size}")
         return struct.unpack(fmt, data[:size])[0]
 
     def _protect(self, node, a) -> None:

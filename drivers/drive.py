@@ -76,18 +76,22 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
         raise ConfigError("[actuator] is missing", key="actuator")
     for key in ("buses", "nodes"):
         if not isinstance(drives.get(key), (list, tuple)) or not drives[key]:
-            raise ConfigError(f"[can.drives].{key} must be a non-empty list, one entry per winch", key=f"can.drives.{key}")
+            raise ConfigError(f"[can.drives].{key} must be a non-empty list, one entry per winch",
+                              key=f"can.drives.{key}")
     n = len(drives["nodes"])
     anchors = rig_cfg.get("geometry", {}).get("anchors")
     if anchors is not None and len(anchors) != n:
-        raise ConfigError(f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}", key="can.drives.nodes")
+        raise ConfigError(f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}",
+                          key="can.drives.nodes")
     buses = list(drives["buses"])
     if len(buses) != n:
-        raise ConfigError(f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}", key="can.drives.buses")
+        raise ConfigError(f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}",
+                          key="can.drives.buses")
     known = rig_cfg.get("can", {}).get("buses", {})
     for b in buses:
         if not isinstance(b, str) or (known and b not in known):
-            raise ConfigError(f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table", key="can.drives.buses")
+            raise ConfigError(f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table",
+                              key="can.drives.buses")
     nodes = list(drives["nodes"])
     for nd in nodes:
         if not isinstance(nd, int) or isinstance(nd, bool) or not 0 <= nd <= 127:
@@ -99,7 +103,8 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
         seen.add((b, nd))
     signs = drives.get("winding_sign", [1] * n)
     if not isinstance(signs, (list, tuple)) or len(signs) != n or any(s not in (1, -1) for s in signs):
-        raise ConfigError(f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}", key="can.drives.winding_sign")
+        raise ConfigError(f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}",
+                          key="can.drives.winding_sign")
     for key in ("gear_ratio", "pulley_radius", "rated_torque", "max_torque"):
         if key not in act:
             raise ConfigError(f"[actuator].{key} is missing", key=f"actuator.{key}")
@@ -134,15 +139,18 @@ def watchdog_options(rig_cfg: Mapping) -> dict:
         raise ConfigError("[safety] must be a table", key="safety")
     node = can_cfg.get("controller_node", 127)
     if not isinstance(node, int) or isinstance(node, bool) or not 1 <= node <= 127:
-        raise ConfigError(f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}", key="can.controller_node")
+        raise ConfigError(f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}",
+                          key="can.controller_node")
     period = _number(can_cfg, "can", "heartbeat_period", 0.01, 1e-4, 65.535)
     mode = safety.get("drive_watchdog", "required")
     if mode not in ("required", "off"):
-        raise ConfigError(f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}", key="safety.drive_watchdog")
+        raise ConfigError(f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}",
+                          key="safety.drive_watchdog")
     timeout = _number(safety, "safety", "drive_watchdog_timeout", 0.1, 0.001, 65.535)
     if timeout < 2 * period:
         raise ConfigError(f"[safety] drive_watchdog_timeout ({timeout:g} s) must be at least two "
-                               f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives", key="safety.drive_watchdog_timeout")
+                          f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives",
+                          key="safety.drive_watchdog_timeout")
     return {"controller_node": node, "heartbeat_period": period, "drive_watchdog": mode,
             "drive_watchdog_timeout": timeout}
 

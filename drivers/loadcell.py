@@ -49,14 +49,17 @@ def compile_layout(dbc_path, messages) -> list[tuple[str, int, int, struct.Struc
             m = db.get_message_by_name(name)
         except KeyError:
             raise ConfigError(f"[can.loadcells].message: {name!r} is not in {path} "
-                                      f"(it has {[x.name for x in db.messages]})", key="can.loadcells.message") from None
+                              f"(it has {[x.name for x in db.messages]})",
+                              key="can.loadcells.message") from None
         if m.is_extended_frame:
-            raise ConfigError(f"{path}: {name} uses an extended id; only 11-bit ids are supported", key="can.loadcells.message")
+            raise ConfigError(f"{path}: {name} uses an extended id; only 11-bit ids are supported",
+                              key="can.loadcells.message")
         fmt, pos, names = "<", 0, []
         for s in sorted(m.signals, key=lambda s: s.start):
             if s.start % 8 or s.length not in (8, 16, 32) or s.byte_order != "little_endian" or s.is_float:
                 raise ConfigError(f"{path}: {name}.{s.name} must be a byte-aligned little-endian "
-                                          f"8/16/32-bit integer (start {s.start}, length {s.length})", key="can.loadcells.message")
+                                  f"8/16/32-bit integer (start {s.start}, length {s.length})",
+                                  key="can.loadcells.message")
             if s.start // 8 < pos:
                 raise ConfigError(f"{path}: {name}.{s.name} overlaps the previous signal", key="can.loadcells.message")
             fmt += "x" * (s.start // 8 - pos)
@@ -77,21 +80,24 @@ def loadcell_options(rig_cfg: Mapping) -> dict:
         raise ConfigError("[can.loadcells].bus must name a [can.buses.NAME] table", key="can.loadcells.bus")
     known = rig_cfg.get("can", {}).get("buses", {})
     if known and lc["bus"] not in known:
-        raise ConfigError(f"[can.loadcells].bus names {lc['bus']!r}, which is not a [can.buses.NAME] table", key="can.loadcells.bus")
+        raise ConfigError(f"[can.loadcells].bus names {lc['bus']!r}, which is not a [can.buses.NAME] table",
+                          key="can.loadcells.bus")
     msgs = lc.get("message", "LoadCells")
     msgs = [msgs] if isinstance(msgs, str) else list(msgs)
     if not msgs or not all(isinstance(m, str) for m in msgs):
-        raise ConfigError(f"[can.loadcells].message must be a message name or a list of names, got {msgs!r}", key="can.loadcells.message")
+        raise ConfigError(f"[can.loadcells].message must be a message name or a list of names, got {msgs!r}",
+                          key="can.loadcells.message")
     trigger = lc.get("trigger", "timer")
     if trigger not in ("timer", "sync"):
         raise ConfigError(f"[can.loadcells].trigger must be 'timer' (the amplifier's own clock) or 'sync' "
-                                  f"(sample and send on the controller's SYNC), got {trigger!r}", key="can.loadcells.trigger")
+                          f"(sample and send on the controller's SYNC), got {trigger!r}",
+                          key="can.loadcells.trigger")
     lead = lc.get("sync_lead", "auto")
     if not (lead == "auto" or (isinstance(lead, (int, float)) and not isinstance(lead, bool)
                                and math.isfinite(lead) and 0.0 <= lead < 1.0)):
         raise ConfigError(f"[can.loadcells].sync_lead must be \"auto\" (send the SYNC so that its answer "
-                                  f"arrives when the cycle needs it, from the measured round trip) or seconds "
-                                  f"before the cycle in [0, 1), got {lead!r}", key="can.loadcells.sync_lead")
+                          f"arrives when the cycle needs it, from the measured round trip) or seconds "
+                          f"before the cycle in [0, 1), got {lead!r}", key="can.loadcells.sync_lead")
     return {"bus": lc["bus"], "dbc": lc.get("dbc", "config/can/loadcells.dbc"), "messages": msgs,
             "offset": lc.get("offset"), "gain": lc.get("gain"), "rate_hz": lc.get("rate_hz"), "trigger": trigger,
             "sync_lead": lead}
@@ -131,9 +137,10 @@ class LoadCells:
         for key, v in (("offset", offset), ("gain", gain)):
             if not isinstance(v, (list, tuple)) or len(v) != n:
                 raise ConfigError(f"[can.loadcells].{key} must be a list of {n} numbers "
-                                          f"(one per cell {self.signal_names}), got {v!r}", key=f"can.loadcells.{key}")
+                                  f"(one per cell {self.signal_names}), got {v!r}", key=f"can.loadcells.{key}")
             if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
-                raise ConfigError(f"[can.loadcells].{key} entries must be finite numbers, got {v!r}", key=f"can.loadcells.{key}")
+                raise ConfigError(f"[can.loadcells].{key} entries must be finite numbers, got {v!r}",
+                                  key=f"can.loadcells.{key}")
         if any(g == 0 for g in gain):
             raise ConfigError("[can.loadcells].gain entries must be non-zero (N per count)", key="can.loadcells.gain")
         self.offset = [float(x) for x in offset]

@@ -105,7 +105,8 @@ def odrive_options(drives_cfg: Mapping) -> dict:
     for key, default in (("encoder_ms", 1), ("heartbeat_ms", 100)):
         v = drives_cfg.get(key, default)
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 10000:
-            raise ConfigError(f"[can.drives].{key} must be an integer number of ms in 1..10000, got {v!r}", key=f"can.drives.{key}")
+            raise ConfigError(f"[can.drives].{key} must be an integer number of ms in 1..10000, got {v!r}",
+                              key=f"can.drives.{key}")
         out[key] = v
     r = drives_cfg.get("retry_s", 0.05)
     if not isinstance(r, (int, float)) or isinstance(r, bool) or not r > 0:
@@ -113,13 +114,15 @@ def odrive_options(drives_cfg: Mapping) -> dict:
     out["retry_s"] = float(r)
     fw = drives_cfg.get("firmware", "auto")
     if fw not in ("auto", "0.5", "0.6"):
-        raise ConfigError(f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}", key="can.drives.firmware")
+        raise ConfigError(f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}",
+                          key="can.drives.firmware")
     out["firmware"] = fw
     ep = drives_cfg.get("watchdog_endpoints")
     if ep is not None and (not isinstance(ep, list) or len(ep) != 2 or not all(
             isinstance(v, int) and not isinstance(v, bool) and 0 < v < 0x10000 for v in ep)):
         raise ConfigError(f"[can.drives].watchdog_endpoints must be [enable_watchdog id, watchdog_timeout id] "
-                               f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}", key="can.drives.watchdog_endpoints")
+                          f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}",
+                          key="can.drives.watchdog_endpoints")
     out["watchdog_endpoints"] = None if ep is None else (int(ep[0]), int(ep[1]))
     return out
 
@@ -130,17 +133,20 @@ def watchdog_policy(rig_cfg: Mapping) -> tuple[str, float]:
     sec = rig_cfg.get("safety", {}) or {}
     pol = sec.get("drive_watchdog", "required")
     if pol not in ("required", "off"):
-        raise ConfigError(f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}", key="safety.drive_watchdog")
+        raise ConfigError(f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}",
+                          key="safety.drive_watchdog")
     t = sec.get("drive_watchdog_timeout", 0.1)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 10:
-        raise ConfigError(f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}", key="safety.drive_watchdog_timeout")
+        raise ConfigError(f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}",
+                          key="safety.drive_watchdog_timeout")
     return pol, float(t)
 
 
 def _check_nodes(axes) -> None:
     for a in axes:
         if a.node > 63:
-            raise ConfigError(f"[can.drives].nodes: ODrive node ids are 0..63 (6 bits), got {a.node}", key="can.drives.nodes")
+            raise ConfigError(f"[can.drives].nodes: ODrive node ids are 0..63 (6 bits), got {a.node}",
+                              key="can.drives.nodes")
 
 
 def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
@@ -364,13 +370,13 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         old = [f"axis {a.index} (node {a.node})" for a in self.axes if self._fw05[a.index]]
         if old:
             raise RigError(f"odrive: cannot check the axis watchdog of {', '.join(old)}: firmware 0.5 has no "
-                             f"parameter access over CAN. Set it with odrivetool ({fix}) and say so with "
-                             f"[safety] drive_watchdog = \"off\", or update to firmware 0.6")
+                           f"parameter access over CAN. Set it with odrivetool ({fix}) and say so with "
+                           f"[safety] drive_watchdog = \"off\", or update to firmware 0.6")
         if ep is None:
             raise RigError(f"odrive: [can.drives].watchdog_endpoints is not set: the endpoint ids of "
-                             f"axis0.config.enable_watchdog and axis0.config.watchdog_timeout in the firmware's "
-                             f"flat_endpoints.json are needed to check the axis watchdog over CAN (odrivetool: "
-                             f"{fix}); [safety] drive_watchdog = \"off\" skips the check")
+                           f"axis0.config.enable_watchdog and axis0.config.watchdog_timeout in the firmware's "
+                           f"flat_endpoints.json are needed to check the axis watchdog over CAN (odrivetool: "
+                           f"{fix}); [safety] drive_watchdog = \"off\" skips the check")
         for a in self.axes:
             self._sdo_read(buses, a, ep[0])
             self._sdo_read(buses, a, ep[1])

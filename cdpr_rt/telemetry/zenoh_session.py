@@ -32,7 +32,8 @@ def check_endpoints(name, value):
     if isinstance(value, str):
         value = [value]
     if not isinstance(value, (list, tuple)):
-        raise ConfigError(f"{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}", key=_key(name))
+        raise ConfigError(f"{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}",
+                          key=_key(name))
     out = []
     for ep in value:
         if not isinstance(ep, str) or not _ENDPOINT_RE.match(ep):
