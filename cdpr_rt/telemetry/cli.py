@@ -10,9 +10,20 @@ from pathlib import Path
 from cdpr_rt.errors import ConfigError
 
 from .monitor import monitor_main
-from .recorder import plot_main, record_main
 from .schema import validate_rig_name
 from .zenoh_session import check_endpoints
+
+
+# The recorder brings MCAP and matplotlib (cdpr_rt.sim.plots), most of a second to import: every command's
+# parser is built at start, so record and plot import it when they run (a heavy dependency of two entry points).
+def _record_main(args) -> int:
+    from .recorder import record_main
+    return record_main(args)
+
+
+def _plot_main(args) -> int:
+    from .recorder import plot_main
+    return plot_main(args)
 
 
 def _endpoint(value: str) -> str:
@@ -69,9 +80,9 @@ def register(subparsers) -> None:
                    help="stop when the controller publishes telemetry_end and every sample has arrived")
     p.add_argument("--wait", type=_positive_float, default=10.0,
                    help="how long to wait for the rig to answer, s (default 10)")
-    p.set_defaults(func=record_main)
+    p.set_defaults(func=_record_main)
 
     p = subparsers.add_parser("plot", help="figures from an MCAP recording")
     p.add_argument("file", type=Path, metavar="FILE.mcap")
     p.add_argument("--out", required=True, type=Path, metavar="DIR")
-    p.set_defaults(func=plot_main)
+    p.set_defaults(func=_plot_main)
