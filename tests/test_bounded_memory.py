@@ -10,34 +10,23 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from cdpr_rt.config import load_rig
-from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.runtime.record import DecimatingRecord, EventLog
-from cdpr_rt.runtime.runner import SimRig
+from cdpr_rt.runtime.runner import simulated_rig
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
-from tests.conftest import CONFIG
+from tests.lockstep_rig import RIG, lockstep_rig, on_cycle
 
-RIG = CONFIG / "sim_planar4.toml"
 SERIES_KEYS = {"t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", "delta_hat"}
 
 
-def _lockstep(duration, runtime_cls=Runtime, **kw):
-    """A lockstep run of the simulated rig (hub and robot: child processes, stopped by PID in every case)."""
-    rig = load_rig(RIG)
-    rig.raw.pop("telemetry", None)
-    sim = SimRig(RIG, rig, lockstep=True, ideal=True)
-    rt = None
-    try:
-        sim.start_hub()
-        rt = runtime_cls(rig, lockstep=True, bus_overrides=sim.bus_overrides(), log=lambda m: None, **kw)
-        rt.configure()
-        sim.start_robot(rt.vision_port)
-        sim.wait_ready()
+def _lockstep(duration, probe=None, **kw):
+    """A lockstep run of the simulated rig (hub and robot: child processes, stopped by PID in every case), its
+    own safety limits, the ideal plant; ``probe(rt, t)`` runs in every cycle after the bus drain."""
+    with simulated_rig(RIG, lockstep_rig(lockstep_safety=False), lockstep=True, ideal=True, **kw) as (rt, sim):
+        if probe is not None:
+            errors = on_cycle(rt, lambda t: probe(rt, t))
         res = rt.run(duration)
-    finally:
-        sim.stop()
-        if rt is not None:
-            rt._shutdown_io()
+    if probe is not None and errors:
+        raise errors[0]
     return rt, res
 
 
@@ -149,35 +138,46 @@ def test_a_long_lockstep_run_keeps_its_record_within_capacity_and_its_summary():
     assert rt_small.record.arrays["t"].shape == (48,)   # allocated once, never grown
 
 
-class _MemoryProbe(Runtime):
-    """Samples the traced memory of this process at fixed cycles of the loop (deterministic in lockstep)."""
+class _MemoryProbe:
+    """Samples the traced memory of this process at fixed cycles of the loop (deterministic in lockstep). Tracing
+    covers only the probed window (from START to the last probe): the loop's allocations there are what is
+    measured, and the cycles outside it run at full speed."""
 
-    AT = (1500, 2500, 3500)       # running from cycle ~1000 (1 s arming ramp); 1000 cycles apart
+    AT = (1500, 2000, 2500)       # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
+    START = 1400
 
-    def _send_cycle(self, tau):
-        if self._k in self.AT and self._k not in self.mem:
-            self.mem[self._k] = tracemalloc.get_traced_memory()[0]
-        return super()._send_cycle(tau)
+    def __init__(self):
+        self.mem = {}
+        self.started = None       # the cycle tracing started at
+
+    def __call__(self, rt, t):
+        k = round(rt.now() / rt.T)
+        if k >= self.START and self.started is None:
+            tracemalloc.start()
+            self.started = k
+        if k in self.AT and k not in self.mem:
+            self.mem[k] = tracemalloc.get_traced_memory()[0]
+            if k == self.AT[-1]:
+                tracemalloc.stop()
 
 
 @pytest.mark.slow
 def test_the_controller_allocates_nothing_per_cycle_in_a_lockstep_run():
-    """tracemalloc over the running loop: the memory held at cycle 2500 and at 3500 is that at cycle 1500 within
-    a few kB: no growth per cycle (a record kept in growing lists adds ~90 bytes a cycle, 90 kB per 1000
-    cycles)."""
-    _MemoryProbe.mem = {}
-    tracemalloc.start()
+    """tracemalloc over the running loop: the memory held N and 2N cycles after a first probe is that at the
+    first probe within 4 bytes a cycle: no growth per cycle (a record kept in growing lists adds ~90 bytes a
+    cycle, 45 kB per 500 cycles)."""
+    probe = _MemoryProbe()
     try:
-        rt, res = _lockstep(3.0, runtime_cls=_MemoryProbe)
+        rt, res = _lockstep(3.0, probe=probe)
     finally:
         tracemalloc.stop()
     assert res["faults"] == [] and res["state"] == "stopped"
-    mem = _MemoryProbe.mem
-    assert sorted(mem) == list(_MemoryProbe.AT), mem
+    mem = probe.mem
+    assert probe.started == _MemoryProbe.START and sorted(mem) == list(_MemoryProbe.AT), (probe.started, mem)
     a, b, c = (mem[k] for k in _MemoryProbe.AT)
     n = _MemoryProbe.AT[1] - _MemoryProbe.AT[0]
-    # N and 2N cycles after the first probe: neither grew by more than 4 kB, i.e. 4 bytes a cycle over N
-    # (measured: ~0.2 kB either way; one 3-float array kept every 10th cycle adds 15 kB per 1000 cycles)
+    # N and 2N cycles after the first probe: neither grew by more than 4 bytes a cycle over N
+    # (one 3-float array kept every 10th cycle adds 7.5 kB per 500 cycles)
     assert abs(b - a) < 4 * n, (a, b, c)
     assert abs(c - a) < 4 * n, (a, b, c)
     assert res["record"]["samples"] == 300

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import copy
 import os
+import re
+import select
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -15,6 +18,7 @@ import numpy as np
 import pytest
 
 from cdpr_rt.config import load_rig, parse_rig
+from cdpr_rt.model.dynamics import gravity
 from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, _PlanarStepper, brake_options, failsafe_figures,
                                read_trace)
 
@@ -49,7 +53,6 @@ def _robot(rig, fast=True):
 
 def _balancing_torques(plant, q, t_min=20.0):
     """Pulley torques whose tensions hold the plant at rest at q (J tau = G), every tension >= t_min."""
-    from cdpr_rt.model.dynamics import gravity
     J = plant.geometry.structure_matrix(q)
     G = gravity(plant.body, q)
     tau0 = np.linalg.lstsq(J, G, rcond=None)[0]
@@ -200,7 +203,6 @@ def test_brake_options_defaults_and_overrides():
 # =============================================================================================================
 
 def _free_port() -> int:
-    import socket
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -217,7 +219,6 @@ def _alive(pid: int) -> bool:
 
 def _read_until(proc, pattern, lines, timeout=120.0):
     """stderr lines of proc until one contains pattern (or it exits / timeout); returns that line or None."""
-    import select
     deadline = time.monotonic() + timeout
     buf = b""
     while time.monotonic() < deadline:
@@ -251,7 +252,6 @@ def _kill_all(pids):
 def test_children_end_when_run_is_killed():
     """SIGKILL of `cdpr-rt run --lockstep` (hub, simulated robot and telemetry process as children): every child
     is gone within a generous bound (PR_SET_PDEATHSIG + the getppid watch; the telemetry child's pipe)."""
-    import re
     cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--rig", str(RIG), "--duration", "30",
            "--quiet", "--telemetry-port", str(_free_port())]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
@@ -357,7 +357,6 @@ class LockstepRig:
 
 
 def _free_udp_port() -> int:
-    import socket
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]

@@ -8,15 +8,17 @@ Lockstep is deterministic and independent of the machine's speed: these tests ne
     ramp to zero over ramp_time (fault_action = "hold"), or zero at once after a quick stop ("zero");
   - the last command on the bus (a listening client): zero torque with controlword "shutdown" (0x06) to every
     drive that can still be reached, and what the emulated drives ended in (not OPERATION ENABLED, zero torque).
-The harness is tests/faultkit.py; the injection commands are documented in docs/sim_robot.md.
+The harness is tests/lockstep_rig.py; the injection commands are documented in docs/sim_robot.md.
 """
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from cdpr_rt.config import load_rig
 from cdpr_rt.safety.supervisor import State
-from tests.faultkit import LOCKSTEP_SAFETY, run_fault
+from sim_bus.sim_robot import SimRobot
+from tests.lockstep_rig import LOCKSTEP_SAFETY, RIG, run_fault
 
 pytestmark = pytest.mark.slow
 
@@ -87,7 +89,7 @@ def _check_safe_sequence(run, trigger, window, fault_action):
     assert [f["trigger"] for f in res["faults"]] == [trigger], res["faults"]
     f = run.fault
     lo, hi = window
-    assert run.inject_t + lo - 1e-9 <= f["t"] <= run.inject_t + hi + 1e-9, (f, run.inject_t, window)
+    assert run.t_inject + lo - 1e-9 <= f["t"] <= run.t_inject + hi + 1e-9, (f, run.t_inject, window)
     # the supervisor's transitions, in order, and nothing after the fault
     assert [s.split(":")[0] for s in run.states] == ["configured -> arming", "arming -> running",
                                                      "running -> fault"], run.states
@@ -227,7 +229,7 @@ def test_overruns_go_safe_in_lockstep(tmp_path):
         return 1 if k0 <= k < k0 + 2 * n else 0     # cycles k0, k0 + 2, ..., k0 + 2 (n - 1)
     run = run_fault(tmp_path, stall=stall, duration=4.0)
     # cycle k0 overruns into k0 + 2, ...: the n-th late cycle in a row is at k0 + 2 n (2 periods per cycle)
-    run.inject_t = k0 * T
+    run.t_inject = k0 * T
     _check_safe_sequence(run, "overruns", (2 * n * T, 2 * n * T + 2 * T), "hold")
     assert f"{n} deadline misses in a row" in run.fault["reason"]
     c = run.result["counters"]
@@ -247,10 +249,6 @@ def test_overruns_go_safe_in_lockstep(tmp_path):
 
 def test_fault_injection_commands_act_on_the_plant_and_refuse_bad_input():
     """The robot's fault-injection part alone (no hub: the robot is not opened)."""
-    from cdpr_rt.config import load_rig
-    from sim_bus.sim_robot import SimRobot
-    from tests.faultkit import RIG
-
     def fresh():
         r = SimRobot(load_rig(RIG), socket_path="/nonexistent/hub.sock", mode="lockstep", ideal=True)
         r.frozen = False                    # off the fixture: slack cables (no torque), the platform falls

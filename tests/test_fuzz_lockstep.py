@@ -23,7 +23,7 @@ import pytest
 from cdpr_rt.runtime.loop import validate_trajectory
 from cdpr_rt.telemetry.command import CommandChannel
 from drivers.vision import BODY, MAGIC, VERSION, encode_pose
-from tests.hostile import run_injected
+from tests.lockstep_rig import run_injected
 
 pytestmark = pytest.mark.slow
 

@@ -1,6 +1,6 @@
 """Well-formed but wrong input injected into a running loop (lockstep against the simulated robot, except the two
 that are about a process or a pure function): every case is counted and ignored, or the loop faults and reaches
-the safe state; never a hang. The harness (tests/hostile.py) reads the simulated robot's true tensions every
+the safe state; never a hang. The harness (tests/lockstep_rig.py) reads the simulated robot's true tensions every
 cycle from the first injection on.
 """
 from __future__ import annotations
@@ -16,15 +16,21 @@ import sys
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
 
-from cdpr_rt.config import load_rig
+from cdpr_rt.config import ConfigError, load_rig
 from cdpr_rt.runtime.loop import validate_trajectory
+from cdpr_rt.safety.supervisor import SafetyConfig
 from cdpr_rt.telemetry.command import CommandChannel
+from drivers.drive import make_drives
+from drivers.loadcell import LoadCells
+from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
 from drivers.vision import encode_pose
 from tests.conftest import ROOT
-from tests.hostile import RIG, run_injected
+from tests.lockstep_rig import RIG, run_injected
+from tests.test_drivers import make_rig
 
 pytestmark = pytest.mark.slow
 
@@ -171,9 +177,6 @@ def test_saturated_load_cells_are_missing_not_measured(tmp_path):
 
 def test_default_tension_ceiling_lies_within_the_load_cell_range(tmp_path):
     """tension_high must be able to trip on the default rig: its ceiling below what the load cells can report."""
-    from cdpr_rt.config import ConfigError
-    from cdpr_rt.safety.supervisor import SafetyConfig
-    from drivers.loadcell import LoadCells
     rig = load_rig(RIG)
     lc = LoadCells(rig.raw)
     assert lc.range_max == pytest.approx(327.66)       # int16 counts of 0.01 N, one below saturation
@@ -196,9 +199,9 @@ def test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them(tmp_path)
     assert not run.hung and run.error is None
     res = run.result
     # after the controller exited: every simulated drive out of OPERATION ENABLED, NMT operational, no torque
-    drives = run.robot_after["drives"]
+    drives = run.robot_final["drives"]
     assert all("OPERATION ENABLED" not in d and "nmt=0x05" in d for d in drives), drives
-    assert np.allclose(run.robot_after["tau_m"], 0.0)
+    assert np.allclose(run.robot_final["tau_m"], 0.0)
     # the stopped drives' heartbeats (100 ms) or their silence (drive_timeout, 100 ms) trip first
     assert res["state"] == "fault" and run.trigger in ("nmt_state", "drive_timeout"), res["faults"]
     assert run.t_fault - run.t_inject <= 0.1 + 3 * T
@@ -327,9 +330,6 @@ def test_trajectory_of_1e300_seconds_is_refused_quickly():
 # ---- the drivers' own checks, without a bus (both protocols) --------------------------------------------------
 @pytest.mark.parametrize("protocol", ["cia402", "odrive"])
 def test_drivers_refuse_impossible_speeds_and_report_state_changes_once_armed(protocol):
-    from drivers.drive import make_drives
-    from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
-    from tests.test_drivers import make_rig
     rig = make_rig(protocol)
     d = make_drives(rig)
     d.max_omega = 50.0
@@ -344,7 +344,6 @@ def test_drivers_refuse_impossible_speeds_and_report_state_changes_once_armed(pr
                                 struct.pack("<ff", 0.0, vel * gear / (2 * math.pi)))
         leave = ("drives_a", can_id(1, CMD_HEARTBEAT), struct.pack("<IBBBx", 0, 1, 0, 0))   # IDLE, no error
         before = leave
-    import can
 
     def give(f):
         assert d.handle(f[0], can.Message(arbitration_id=f[1], data=f[2], is_extended_id=False), 1.0)
