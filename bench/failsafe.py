@@ -25,19 +25,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import select
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from rigkit import ROOT, cli_command, drain_lines, free_port, free_udp_port, stop_process, wait_line
 
-from sim_bus.sim_robot import SimRobotControl, failsafe_figures, read_trace  # noqa: E402
+from sim_bus.sim_robot import SimRobotControl, failsafe_figures, read_trace
 
 RIGS = {"cia402": ROOT / "config" / "sim_planar4.toml", "odrive": ROOT / "config" / "sim_planar4_odrive.toml"}
 CASES = ("kill", "stop", "freeze", "graceful", "fault")
@@ -45,52 +42,6 @@ CASES = ("kill", "stop", "freeze", "graceful", "fault")
 
 def _log(msg):
     print(f"failsafe: {msg}", file=sys.stderr, flush=True)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_line(proc, pattern: str, timeout: float, keep: list) -> bool:
-    """Read proc's stderr until a line contains pattern; False on exit or timeout."""
-    deadline = time.monotonic() + timeout
-    buf = b""
-    while time.monotonic() < deadline:
-        r, _, _ = select.select([proc.stderr], [], [], 0.2)
-        if not r:
-            if proc.poll() is not None:
-                return False
-            continue
-        chunk = os.read(proc.stderr.fileno(), 65536)
-        if not chunk:
-            return False
-        buf += chunk
-        while b"\n" in buf:
-            line, buf = buf.split(b"\n", 1)
-            text = line.decode(errors="replace")
-            keep.append(text)
-            if pattern in text:
-                return True
-    return False
-
-
-def _drain(proc, keep: list) -> None:
-    while True:
-        r, _, _ = select.select([proc.stderr], [], [], 0)
-        if not r:
-            return
-        chunk = os.read(proc.stderr.fileno(), 65536)
-        if not chunk:
-            return
-        keep.extend(chunk.decode(errors="replace").splitlines())
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _until(cond, timeout: float, what: str) -> None:
@@ -105,12 +56,11 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
     d = Path(tempfile.mkdtemp(prefix=f"failsafe-{case}-"))
     sock, trace = str(d / "hub.sock"), str(d / "trace.jsonl")
     rig_log = open(d / "sim_rig.log", "wb")
-    ls = ["--lockstep", "--vision-port", str(_free_udp_port())] if lockstep else []
-    rig = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", "sim-rig", "--rig", str(rig_path), "--socket", sock,
-                            "--trace", trace, *ls], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                           stderr=rig_log)
-    ctl_cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(rig_path), "--connect-sim", sock,
-               "--duration", str(at + after + 10.0), "--quiet", "--telemetry-port", str(_free_port()), *ls]
+    ls = ["--lockstep", "--vision-port", str(free_udp_port())] if lockstep else []
+    rig = subprocess.Popen(cli_command("sim-rig", "--rig", rig_path, "--socket", sock, "--trace", trace, *ls),
+                           cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=rig_log)
+    ctl_cmd = cli_command("run", "--rig", rig_path, "--connect-sim", sock, "--duration", at + after + 10.0,
+                          "--quiet", "--telemetry-port", free_port(), *ls)
     if case == "freeze":
         ctl_cmd.append("--inject-freeze")
     ctl = None
@@ -123,16 +73,16 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
             time.sleep(0.05)
         ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                stderr=subprocess.PIPE)
-        if not _wait_line(ctl, "pretension reached", 120, lines):
+        if not wait_line(ctl, "pretension reached", 120, lines):
             raise RuntimeError("the controller did not reach its trajectory: " + "\n".join(lines[-20:]))
         robot = SimRobotControl(sock, timeout=5.0)
         if lockstep:                         # the circle's time is the robot's sim time
             t_run = robot.status()["t"]
-            _until(lambda: _drain(ctl, lines) or robot.status()["t"] >= t_run + at, 600, f"sim time {at} s")
+            _until(lambda: drain_lines(ctl, lines) or robot.status()["t"] >= t_run + at, 600, f"sim time {at} s")
         else:
             t_run = time.monotonic()
             while time.monotonic() < t_run + at:
-                _drain(ctl, lines)
+                drain_lines(ctl, lines)
                 time.sleep(0.05)
         t_ev = robot.status()["t"]
         if case == "kill":
@@ -161,7 +111,7 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
         elif case in ("stop", "freeze"):     # alive, silent: the robot is told to run on its own
             robot.free_run(after)
         else:                                # the controller keeps the time going, then exits: free run
-            _until(lambda: _drain(ctl, lines) or robot.status()["t"] >= t_ev + after
+            _until(lambda: drain_lines(ctl, lines) or robot.status()["t"] >= t_ev + after
                    or (ctl.poll() is not None and robot.status()["free_runs"] >= 1), 600, "the stop's outcome")
         st = robot.status()
         robot.close()
@@ -174,15 +124,9 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
                 pass
         if ctl is not None:
             ctl.wait(20)
-            _drain(ctl, lines)
+            drain_lines(ctl, lines)
             ctl.stderr.close()
-        if rig.poll() is None:
-            rig.terminate()
-            try:
-                rig.wait(30)
-            except subprocess.TimeoutExpired:
-                rig.kill()
-                rig.wait(5)
+        stop_process(rig, timeout=30)
         rig_log.close()
     events, samples = read_trace(trace)
     fig = failsafe_figures(events, samples, t_ev, n=len(st["drive_states"]))

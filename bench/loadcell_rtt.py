@@ -17,10 +17,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import can
+import numpy as np
+from rigkit import DEFAULT_RIG, ROOT, SimRig, pin_standin, stop_process
+
+from cdpr_rt.config import load_rig
+from cdpr_rt.system.rtsched import set_timer_slack
+from sim_bus.hub import start_hub_process
 
 ECHO = r"""
 import os, select, sys
@@ -43,8 +47,6 @@ while True:
 
 
 def measure(bus, cycles: int, T: float = 1e-3):
-    import can
-    import numpy as np
     sync = can.Message(arbitration_id=0x80, is_extended_id=False, data=b"")
     rtt, unanswered = [], 0
     nxt = time.monotonic() + 0.01
@@ -71,18 +73,13 @@ def measure(bus, cycles: int, T: float = 1e-3):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rig", default=str(ROOT / "config" / "sim_planar4.toml"))
+    ap.add_argument("--rig", default=str(DEFAULT_RIG))
     ap.add_argument("--cycles", type=int, default=3000)
     ap.add_argument("--standin-sched", choices=("mixed", "nice", "fifo", "none"), default=None)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.cycles < 10:
         ap.error("--cycles must be >= 10")
-    import can
-    from cdpr_rt.config import load_rig
-    from cdpr_rt.system.rtsched import set_timer_slack
-    from cdpr_rt.runtime.runner import SimRig
-
     out = {}
     rig = load_rig(args.rig)
     # 1. the simulated robot's load cells
@@ -104,18 +101,17 @@ def main(argv=None) -> int:
         sim.stop()
         vis.close()
     # 2. a trivial echo node on a hub of its own
-    from sim_bus.hub import start_hub_process
     d = tempfile.mkdtemp(prefix="cdpr-rtt-")
     sock = os.path.join(d, "hub.sock")
     hub = start_hub_process(sock, ["sensors:1000000"], mode="realtime")
     echo = None
     bus = None
     try:
-        sim._pin(hub.pid)
+        pin_standin(sim, hub.pid)
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         echo = subprocess.Popen([sys.executable, "-c", ECHO, sock], stdout=subprocess.PIPE, text=True, env=env)
         echo.stdout.readline()
-        sim._pin(echo.pid)
+        pin_standin(sim, echo.pid)
         bus = can.Bus(interface="sim_bus", channel="sensors", socket_path=sock, bitrate=1000000)
         out["echo"] = measure(bus, args.cycles)
         bus.send(can.Message(arbitration_id=0x7FF, is_extended_id=False, data=b""))
@@ -123,12 +119,7 @@ def main(argv=None) -> int:
         if bus is not None:
             bus.shutdown()
         for p in (echo, hub):
-            if p is not None and p.poll() is None:
-                p.terminate()
-                try:
-                    p.wait(5)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+            stop_process(p, timeout=5)
     out["standin_sched"] = args.standin_sched or SimRig.STANDIN_SCHED
     for k in ("sim_robot", "echo"):
         r = out[k]

@@ -16,22 +16,17 @@ With --json the last line is {"deadline_miss_ratio", "wake_late_p99_us", "cycle_
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
-import socket
 import sys
-from pathlib import Path
+import time
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import numpy as np
+from rigkit import DEFAULT_RIG, cpu_plan, free_port, simulated_rig, start_telemetry
 
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
+from cdpr_rt.config import load_rig
+from cdpr_rt.system.rtsched import FIXED_WORK_REFERENCE_US, fixed_work, machine_speed, slowdown_limit, wait_until
 
 
 def machine_floor(duration: float, work_iters: int = 100) -> dict:
@@ -39,14 +34,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
     ours running: the same absolute-deadline timing as the runtime (sleep, then spin the last 50 us) around
     (a) nothing: deadline misses and wake-up lateness; (b) a fixed, allocation-free workload: its compute
     time's median and p99 (the spread is the machine's, since the work is identical every cycle)."""
-    import gc
-    import time
-
-    import numpy as np
-    from cdpr_rt.system.rtsched import fixed_work, wait_until
-    from cdpr_rt.runtime.runner import SimRig
-
-    ctrl, _ = SimRig.cpu_plan()
+    ctrl, _ = cpu_plan()
     old_aff = os.sched_getaffinity(0)
     if ctrl:
         os.sched_setaffinity(0, ctrl)
@@ -95,9 +83,6 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
 
 
 def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standin_sched: str = "nice") -> dict:
-    from cdpr_rt.config import load_rig
-    from cdpr_rt.runtime.runner import _start_telemetry, simulated_rig
-
     rig = load_rig(rig_path)
     if not telemetry:
         rig.raw.pop("telemetry", None)
@@ -108,8 +93,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
         try:
             sim.pin_controller()
             if telemetry:
-                args = argparse.Namespace(telemetry_port=free_port())
-                tele = _start_telemetry(rig, rt, args)
+                tele = start_telemetry(rig, rt, port=free_port())
             if fifo:
                 old = os.sched_getscheduler(0), os.sched_getparam(0)
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
@@ -164,7 +148,7 @@ def show(name, r):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rig", default=str(ROOT / "config" / "sim_planar4.toml"))
+    ap.add_argument("--rig", default=str(DEFAULT_RIG))
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-fifo", action="store_true")
@@ -177,7 +161,6 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
-    from cdpr_rt.system.rtsched import FIXED_WORK_REFERENCE_US, machine_speed, slowdown_limit
     speed = machine_speed(0.5)
     print(f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
           f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)", flush=True)
@@ -213,7 +196,7 @@ def main(argv=None) -> int:
     print("targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, "
           "every bus <= 70 %")
     # the cycle against the machine's fixed workload, measured in this run: a figure to compare runs on machines
-    # of different speed (Python code scales about as the fixed work does; docs/realtime.md, "A slow machine")
+    # of different speed (Python code scales about as the fixed work does)
     fw_med = (floor or {}).get("fixed_work", {}).get("work_median_us") or speed["fixed_work_median_us"]
     if out.get("cycle_p99_us") and fw_med:
         r99, r50 = out["cycle_p99_us"] / fw_med, (out.get("cycle_median_us") or 0.0) / fw_med

@@ -17,9 +17,9 @@ With --json the last line is ``{"modes": {mode: {...}}, "ratio_p99_on_off": {mod
 
 The hub and the simulated robot are pinned to the first core and the controller to the others (SimRig's CPU
 plan). With ``--publisher thread`` the telemetry thread and Zenoh's threads are threads of the controller process
-(they share the GIL); started after the pinning (as `cdpr-rt run` did) they also share the loop's core. With the
+(they share the GIL); started after the pinning they also share the loop's core. With the
 publisher process (default) only the shared-memory ring is in the loop's process; ``--telemetry-cpus auto``
-(default) puts the child on the stand-in core as `cdpr-rt run` does, and threads on the loop's core as before;
+(default) puts the child on the stand-in core as `cdpr-rt run` does, and threads on the loop's core;
 ``loop`` / ``other`` force the loop's core / the stand-in core. The recorder runs on the stand-in core.
 ``--switch-interval S`` sets Python's GIL switch interval for every mode.
 """
@@ -29,16 +29,15 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from rigkit import DEFAULT_RIG, ROOT, cli_command, cpu_plan, free_port, pin_controller, simulated_rig, start_telemetry
+
+from cdpr_rt.config import load_rig
 
 MODES = {"off": None, "100hz": 100.0, "1khz": 0.0}
 try:
@@ -47,18 +46,8 @@ except (AttributeError, OSError):
     ALL_CPUS = None
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir: Path,
              telemetry_cpus: str = "loop", publisher: str = "process") -> dict:
-    from cdpr_rt.config import load_rig
-    from cdpr_rt.runtime.loop import Runtime
-    from cdpr_rt.runtime.runner import SimRig, _start_telemetry
-
     rig = load_rig(rig_path)
     rig.raw.pop("telemetry", None)
     port = free_port()
@@ -71,28 +60,28 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
     # SimRig plans from the current affinity (one core left = no plan: hub and robot would join the loop's core)
     if ALL_CPUS:
         os.sched_setaffinity(0, ALL_CPUS)
-    sim = SimRig(rig_path, rig, lockstep=False, workdir=workdir).start_hub()
     tele = None
+    tele_stopped = False
     rec = None
     rec_out = None
-    try:
-        rt = Runtime(rig, bus_overrides=sim.bus_overrides(), log=lambda m: None)
-        rt.configure()
+
+    def before_robot(rt):
         # the controller's core first, so the telemetry and Zenoh threads started next share it (as in
         # `cdpr-rt run`); telemetry and recorder before the robot, so run() starts right after the robot is up
         # (in real time the loop trips "no vision pose while arming" at its first cycle if the UDP buffer holds
         # only stale poses)
-        ctrl_cpus, standin = SimRig.cpu_plan()
+        nonlocal tele, rec, rec_out
+        _, standin = cpu_plan()
         if telemetry_cpus == "other" and standin:
             os.sched_setaffinity(0, standin)     # threads started now inherit the stand-in core
         else:
-            sim.pin_controller()
+            pin_controller()
         if state_hz is not None:
-            tele = _start_telemetry(rig, rt, argparse.Namespace(telemetry_port=None))
+            tele = start_telemetry(rig, rt)
             if subscriber:
                 rec_out = open(workdir / "record.out", "w+")
-                rec = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", "record", "--connect", ep, "--out",
-                                        str(workdir / "bench.mcap"), "--until-end", "--wait", "60"],
+                rec = subprocess.Popen(cli_command("record", "--connect", ep, "--out", workdir / "bench.mcap",
+                                                   "--until-end", "--wait", "60"),
                                        cwd=ROOT, stdout=rec_out, stderr=subprocess.DEVNULL,
                                        stdin=subprocess.DEVNULL)
                 if standin:
@@ -104,14 +93,19 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
                     raise RuntimeError("the recorder did not subscribe")
         if ALL_CPUS:
             os.sched_setaffinity(0, ALL_CPUS)
-        sim.pin_controller()                     # the loop's thread (this one) on the controller core
-        sim.start_robot(rt.vision_port)
-        sim.wait_ready()
-        res = rt.run(duration)
+        pin_controller()                         # the loop's thread (this one) on the controller core
+
+    try:
+        with simulated_rig(rig_path, rig, lockstep=False, workdir=workdir, before_robot=before_robot) as (rt, sim):
+            try:
+                res = rt.run(duration)
+            finally:
+                if tele is not None:
+                    tele.stop()              # before the stand-ins stop
+                    tele_stopped = True
     finally:
-        if tele is not None:
+        if tele is not None and not tele_stopped:    # the set-up before the robot failed
             tele.stop()
-        sim.stop()
         if rec is not None:
             try:
                 rec.wait(60)
@@ -167,7 +161,7 @@ def machine() -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rig", default=str(ROOT / "config" / "sim_planar4.toml"))
+    ap.add_argument("--rig", default=str(DEFAULT_RIG))
     ap.add_argument("--duration", type=float, default=25.0, help="trajectory seconds per mode (default 25)")
     ap.add_argument("--modes", default="off,100hz,1khz", help=f"comma-separated, from {', '.join(MODES)}")
     ap.add_argument("--rounds", type=int, default=1)

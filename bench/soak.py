@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,19 +35,12 @@ import threading
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+from rigkit import DEFAULT_RIG, ROOT, cli_command, free_port, stop_process
+
 # --relaxed-safety: the triggers a stalled stand-in on a busy machine sets off (sensor silence, overruns, and the
 # slack cables and tracking error that stale tensions make), out of the way of a memory soak
 RELAXED_SAFETY = {"loadcell_timeout": 1.0, "drive_timeout": 1.0, "vision_timeout": 1.5, "overrun_limit": 1000000,
                   "max_error": 10.0, "tension_cycles": 1000000, "saturation_time": 1e6, "infeasible_cycles": 1000000}
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def rss_kb(pid: int) -> int | None:
@@ -130,7 +122,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0, help="trajectory minutes (default 10)")
     ap.add_argument("--interval", type=float, default=5.0, help="seconds between RSS samples (default 5)")
-    ap.add_argument("--rig", default=str(ROOT / "config" / "sim_planar4.toml"))
+    ap.add_argument("--rig", default=str(DEFAULT_RIG))
     ap.add_argument("--robot-process", action="store_true",
                     help="the simulated robot in its own process (CDPR_ROBOT_IN_HUB=0), so that its RSS is its own")
     ap.add_argument("--relaxed-safety", action="store_true",
@@ -150,8 +142,8 @@ def main(argv=None) -> int:
         tmp.write_text(f"extends = {json.dumps(str(Path(rig).resolve()))}\n\n[safety]\n"
                        + "".join(f"{k} = {v}\n" for k, v in RELAXED_SAFETY.items()))
         rig = str(tmp)
-    cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", rig, "--realtime",
-           "--duration", f"{args.minutes * 60:g}", "--json", "--quiet", "--telemetry-port", str(free_port())]
+    cmd = cli_command("run", "--rig", rig, "--realtime", "--duration", f"{args.minutes * 60:g}", "--json", "--quiet",
+                      "--telemetry-port", free_port())
     print(f"soak: {' '.join(cmd)}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -200,13 +192,7 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         proc.terminate()
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+        stop_process(proc, timeout=60, kill_wait=10)
         for th in threads:
             th.join(5)
         if tmpdir is not None:

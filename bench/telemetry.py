@@ -11,23 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
+from rigkit import free_port
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from cdpr_rt.ipc.ring import Ring, make_sample_dtype  # noqa: E402
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.telemetry.publisher import TelemetryThread
+from cdpr_rt.telemetry.receiver import Receiver
 
 
 def loop(ring, cycles, inline_drain, period=1e-3):
@@ -74,9 +67,6 @@ def summary(x):
 
 
 def run(cycles):
-    from cdpr_rt.telemetry.publisher import TelemetryThread
-    from cdpr_rt.telemetry.receiver import Receiver
-
     dt = make_sample_dtype(3, 4, 6)
     results = {}
     ring = Ring(dt, 4096)
