@@ -32,9 +32,9 @@ def realtime_machine():
     """Real-time HIL tests need a machine that can run the hub, the simulated robot and the controller in real
     time at 1 kHz. Measured right before the test (this machine's speed changes minute to minute): where a
     fixed workload is more than REALTIME_SLOWDOWN_LIMIT x slower than on the machines the rig was tuned on, the
-    test is skipped with the figures (CDPR_REALTIME_REQUIRED=1 fails it instead). A machine 5.6x slower made
-    every real-time run end in a sensor timeout within seconds; the lockstep HIL tests, which cover the same
-    paths without wall-clock timing, run everywhere. A real-time test that runs asserts nothing another process
+    test is skipped with the figures (CDPR_REALTIME_REQUIRED=1 fails it instead): on a much slower machine every
+    real-time run ends in a sensor timeout within seconds. The lockstep HIL tests, which cover the same paths
+    without wall-clock timing, run everywhere. A real-time test that runs asserts nothing another process
     can break (no time, rate, latency, miss ratio, or "no fault"): a machine that becomes loaded during it makes
     it slower, not red."""
     from cdpr_rt.system.rtsched import realtime_capable
@@ -50,8 +50,8 @@ def realtime_machine():
 def run_in_thread(rt, duration, sim=None):
     """rt.run(duration) on its own thread: (thread, box), box["result"] or box["error"] once it ends. With ``sim``
     (a SimRig) the thread is pinned to the controller's cores as `cdpr-rt run` pins its loop: unpinned, the
-    scheduler may put it on the core of the SCHED_FIFO hub and robot, which keep it waiting (a CI run tripped
-    `overruns`, 10 late cycles in a row, while arming)."""
+    scheduler may put it on the core of the SCHED_FIFO hub and robot, which keep it waiting long enough to trip
+    `overruns` (late cycles in a row) while arming."""
     box = {}
 
     def main():

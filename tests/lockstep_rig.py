@@ -69,8 +69,8 @@ LOCKSTEP_SAFETY = {
     "loadcell_timeout": 0.02, "drive_timeout": 0.02, "vision_timeout": 0.06, "overrun_limit": 10,
     "arm_ramp_time": 0.5, "hold_time": 0.2, "ramp_time": 0.3, "fault_action": "hold",
 }
-# lockstep timeouts (wall s): a round of a running robot takes ~1 ms; these only end the waits of a robot
-# that does not answer (silenced load cells, bus-off, killed)
+# lockstep timeouts (wall s), far above a running robot's round: they only end the waits of a robot that does not
+# answer (silenced load cells, bus-off, killed)
 LOCKSTEP_TIMEOUT = 3.0
 MISS_WAIT = 0.01
 WALL_LIMIT = 120.0          # s: an injected run that has not ended by then is a hang

@@ -54,7 +54,7 @@ def test_out_of_order_and_outliers_are_ignored_and_counted():
 
 # ---- the scalar estimator against its vectorised form -----------------------------------------------------
 class _VectorisedEstimator(PoseEstimator):
-    """The numpy form of the estimator (before the scalar rewrite), kept as the reference; it shares only the
+    """The numpy form of the estimator, kept as the reference for the scalar one; it shares only the
     parameters of PoseEstimator.__init__ (its q, qdot, P are plain arrays here)."""
 
     P = None                 # an attribute here, not PoseEstimator's read-only view

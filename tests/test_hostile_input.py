@@ -68,7 +68,7 @@ def _assert_ignored(run):
     assert lo > T_MIN - 5.0 and hi < T_MAX, (lo, hi)
 
 
-# ---- 1. a capture time 100 s ahead with an absurd position: used to hang the loop ----------------------------
+# ---- 1. a capture time 100 s ahead with an absurd position: refused, the loop never hangs ------------------------
 def test_future_absurd_pose_is_refused_and_never_hangs(tmp_path):
     def step(inj, tr):
         # (at 1e200 m the velocity solve through J raises: "singular J J^T")
@@ -106,7 +106,7 @@ def test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends(tmp_path)
     assert all(np.all(np.abs(tq) <= np.abs(held) + 1e-9) for _, tq in run.sent[2:])
 
 
-# ---- 2. capture times 2 s ahead: used to silence the vision feed without a fault ------------------------------
+# ---- 2. capture times 2 s ahead: dropped, the real feed goes on --------------------------------------------------
 def test_future_capture_times_do_not_silence_the_feed(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 600:
@@ -121,7 +121,7 @@ def test_future_capture_times_do_not_silence_the_feed(tmp_path):
     assert c["estimator"]["frames"] >= 0.19 * 200 * 3.0
 
 
-# ---- 3. an old sequence number with a fresh capture time: used to pass as a sender restart -------------------
+# ---- 3. an old sequence number with a fresh capture time: not a sender restart -----------------------------------
 def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
     def step(inj, tr):
         if _ms(tr) == 500:
@@ -136,7 +136,7 @@ def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
     assert v["restart_pending"] == 1
 
 
-# ---- 4. SWITCH ON DISABLED without the fault bit: used to get zero torque and no fault ------------------------
+# ---- 4. SWITCH ON DISABLED without the fault bit: a fault, not a silent zero torque ------------------------------
 def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 520:
@@ -149,7 +149,7 @@ def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
     assert any("node 2" in line and "SWITCH ON DISABLED" in line for line in run.logs)
 
 
-# ---- 5. a velocity at the int32 extremes: used to drive every winch to its torque limit -----------------------
+# ---- 5. a velocity at the int32 extremes: not a reading, no winch driven to its limit ----------------------------
 def test_winch_speed_beyond_the_drive_is_not_a_reading(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 550:
@@ -163,7 +163,7 @@ def test_winch_speed_beyond_the_drive_is_not_a_reading(tmp_path):
     assert run.max_abs_torque() < 0.9 * 20.0          # never near the drive limit
 
 
-# ---- 6. load-cell frames flagged saturated: used to reach the law ---------------------------------------------
+# ---- 6. load-cell frames flagged saturated: missing, kept from the law -------------------------------------------
 def test_saturated_load_cells_are_missing_not_measured(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 1050:

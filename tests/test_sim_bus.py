@@ -538,8 +538,8 @@ def test_hub_process_stops_cleanly(hub_proc, tmp_path):
     path, proc = hub_proc("c:125000", name="clean.sock")
     assert os.path.exists(path)
     t0 = time.monotonic()
-    # SIGTERM -> exit 0; a generous bound before SIGKILL: one CI run (session 6) saw the 5 s default run out
-    # on this shared machine, which 28 local runs (12 with both cores loaded) did not reproduce
+    # SIGTERM -> exit 0; a generous bound before SIGKILL: on a loaded shared machine the hub's exit can take
+    # longer than the 5 s default
     rc = stop_hub_process(proc, timeout=15.0)
     assert rc == 0, f"hub exit code {rc} after {time.monotonic() - t0:.1f} s (-9: killed, SIGTERM not honoured)"
     assert not os.path.exists(path)

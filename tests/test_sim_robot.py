@@ -486,8 +486,8 @@ SYNC = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
 
 def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
     """Three cycles waiting on drives_a (RPDOs + SYNC each, the SYNCs stamped at one instant): one plant step,
-    one TPDO per drive, the newest torques applied, two SYNCs counted as coalesced; one cycle alone is handled
-    as before. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the older
+    one TPDO per drive, the newest torques applied, two SYNCs counted as coalesced; one cycle alone is one
+    plant step as usual. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the older
     ones could step the plant too; SYNCs stamped 1 ms apart are the next test.)"""
     r = _enabled_realtime_robot(rig)
     bus = r.buses["drives_a"]
@@ -527,7 +527,7 @@ def test_late_syncs_reach_the_plant_at_their_own_times_with_their_own_torques(ri
     """Three stamped cycles waiting on drives_a (SYNCs 3, 2 and 1 ms ago): the plant is advanced to each SYNC's
     time with the torque applied until then (the one from before the stretch, then the first and second
     command), the newest torque is applied at the last SYNC, and only the last SYNC is answered. Integrating the
-    stretch in one step with the old torque (session 4) delayed the actuation by the stretch."""
+    stretch in one step with the old torque would delay the actuation by the stretch."""
     r = _enabled_realtime_robot(rig)
     bus = r.buses["drives_a"]
     idx = r.devs_on["drives_a"]

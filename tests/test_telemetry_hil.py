@@ -158,7 +158,7 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
         tele = _start_telemetry(rt.rig, rt, argparse.Namespace(telemetry_port=None))
         try:
             # both subscribed before the run: the publisher's matching status says only that *some* subscriber
-            # matched (a CI run started with the monitor matched and the recorder not yet: 6 samples missing)
+            # matched (the run could start with the monitor matched and the recorder not yet, samples missing)
             rec = procs("record", "--connect", ep, "--out", out, "--until-end", "--wait", 60)
             mon = procs("monitor", "--connect", ep, "--json", "--count", 2000, "--timeout", 120)
             rec.wait_subscribed()
@@ -247,7 +247,7 @@ def small_buffers(cfg, which):
     """A slow link that holds little: 16 kB TCP socket buffers (no autotuning; loopback TCP otherwise buffers
     megabytes), 4 kB Zenoh batches, one batch in the data-priority transmit queue (default 4 x 64 kB).
 
-    With Zenoh's default queue a CI run lost nothing: 3 s of samples (3000 x 309 B) fit, just, in what the queue
+    With Zenoh's default queue nothing need be lost: 3 s of samples (3000 x 309 B) fit, just, in what the queue
     and the socket buffers hold while the consumer sleeps. Here they hold ~70 kB, about 230 samples, so a
     consumer that takes 20 ms per message during the 3 s of trajectory must lose most of them."""
     cfg.insert_json5(f"transport/link/tcp/{which}", "16384")
@@ -416,7 +416,7 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
             try:
                 rec = procs("record", "--connect", ep, "--out", out, "--until-end", "--wait", 60)
                 mon = procs("monitor", "--connect", ep, "--rig", name, "--json")
-                rec.wait_subscribed()     # both, not just one of them (a CI run missed the first 51 samples)
+                rec.wait_subscribed()     # both, not just one of them (else the other misses the first samples)
                 mon.wait_subscribed()
                 assert tele.wait_for_subscribers(60) and tele.wait_for_subscribers(60, "events")
                 attacker = open_session(connect=[ep])

@@ -236,8 +236,8 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
 SCENARIO = REPO / "tests" / "vm_scenarios" / "vcan_closed_loop.py"
 CL_RIG = REPO / "config" / "vcan_planar4.toml"
 # 3 s of trajectory: the error peaks (0.205 m at ~1.45 s from the initial 0.158 m off the circle) and has fallen to a
-# third by the end, so "bounded and not diverging" is visible. 3402 lockstep cycles, measured ~90 s inside the VM
-# (~24 ms per cycle under TCG), ~150 s for the whole VM run at host load ~2 (docs/vcan_vm.md).
+# third by the end, so "bounded and not diverging" is visible: 3402 lockstep cycles (the VM's run time:
+# docs/vcan_vm.md).
 CL_DURATION = 3.0
 CL_VM_TIMEOUT = 600.0
 
