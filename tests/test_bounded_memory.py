@@ -106,12 +106,48 @@ def test_the_supervisors_events_are_bounded():
 
 # ---- the loop (lockstep) --------------------------------------------------------------------------------------
 
+class _MemoryProbe:
+    """Samples the traced memory of this process at fixed cycles of the loop (deterministic in lockstep). Tracing
+    covers only the probed window (from START to the last probe): the loop's allocations there are what is
+    measured, and the cycles outside it run at full speed."""
+
+    AT = (1500, 2000, 2500)       # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
+    START = 1400
+
+    def __init__(self):
+        self.mem = {}
+        self.started = None       # the cycle tracing started at
+
+    def __call__(self, rt, t):
+        k = round(rt.now() / rt.T)
+        if k >= self.START and self.started is None:
+            tracemalloc.start()
+            self.started = k
+        if k in self.AT and k not in self.mem:
+            self.mem[k] = tracemalloc.get_traced_memory()[0]
+            if k == self.AT[-1]:
+                tracemalloc.stop()
+
+
+@pytest.fixture(scope="module")
+def default_run():
+    """One lockstep run of 3 s with the default record and the memory probe: (runtime, result, probe). The two
+    tests below read it (lockstep is deterministic: tracing, which slows the probed cycles, changes nothing of
+    the run)."""
+    probe = _MemoryProbe()
+    try:
+        rt, res = _lockstep(3.0, probe=probe)
+    finally:
+        tracemalloc.stop()
+    return rt, res, probe
+
+
 @pytest.mark.slow
-def test_a_long_lockstep_run_keeps_its_record_within_capacity_and_its_summary():
+def test_a_long_lockstep_run_keeps_its_record_within_capacity_and_its_summary(default_run):
     """The same lockstep run with the default record (no decimation in 3 s) and with a 48-sample one (filled and
     decimated several times): the same summary, and the small record holds exactly the large one's samples
     on the cycles it kept, covering the whole run."""
-    rt_big, res_big = _lockstep(3.0)
+    rt_big, res_big, _ = default_run
     rt_small, res_small = _lockstep(3.0, record_capacity=48)
     for r in (res_big, res_small):
         assert r["faults"] == [] and r["state"] == "stopped"
@@ -138,39 +174,12 @@ def test_a_long_lockstep_run_keeps_its_record_within_capacity_and_its_summary():
     assert rt_small.record.arrays["t"].shape == (48,)   # allocated once, never grown
 
 
-class _MemoryProbe:
-    """Samples the traced memory of this process at fixed cycles of the loop (deterministic in lockstep). Tracing
-    covers only the probed window (from START to the last probe): the loop's allocations there are what is
-    measured, and the cycles outside it run at full speed."""
-
-    AT = (1500, 2000, 2500)       # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
-    START = 1400
-
-    def __init__(self):
-        self.mem = {}
-        self.started = None       # the cycle tracing started at
-
-    def __call__(self, rt, t):
-        k = round(rt.now() / rt.T)
-        if k >= self.START and self.started is None:
-            tracemalloc.start()
-            self.started = k
-        if k in self.AT and k not in self.mem:
-            self.mem[k] = tracemalloc.get_traced_memory()[0]
-            if k == self.AT[-1]:
-                tracemalloc.stop()
-
-
 @pytest.mark.slow
-def test_the_controller_allocates_nothing_per_cycle_in_a_lockstep_run():
+def test_the_controller_allocates_nothing_per_cycle_in_a_lockstep_run(default_run):
     """tracemalloc over the running loop: the memory held N and 2N cycles after a first probe is that at the
     first probe within 4 bytes a cycle: no growth per cycle (a record kept in growing lists adds ~90 bytes a
     cycle, 45 kB per 500 cycles)."""
-    probe = _MemoryProbe()
-    try:
-        rt, res = _lockstep(3.0, probe=probe)
-    finally:
-        tracemalloc.stop()
+    rt, res, probe = default_run
     assert res["faults"] == [] and res["state"] == "stopped"
     mem = probe.mem
     assert probe.started == _MemoryProbe.START and sorted(mem) == list(_MemoryProbe.AT), (probe.started, mem)
