@@ -1,5 +1,6 @@
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -45,6 +46,13 @@ def realtime_machine():
             pytest.fail(f"CDPR_REALTIME_REQUIRED: {why}", pytrace=False)
         pytest.skip(why)
     return msg
+
+
+def free_port() -> int:
+    """A free TCP port on loopback (a Zenoh endpoint of a test's own)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def run_in_thread(rt, duration, sim=None):

@@ -21,6 +21,7 @@ from cdpr_rt.config import load_rig, parse_rig
 from cdpr_rt.model.dynamics import gravity
 from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, _PlanarStepper, brake_options, failsafe_figures,
                                read_trace)
+from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
 RIG = ROOT / "config" / "sim_planar4.toml"
@@ -202,12 +203,6 @@ def test_brake_options_defaults_and_overrides():
 # children of `cdpr-rt run` end with it
 # =============================================================================================================
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _alive(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -253,7 +248,7 @@ def test_children_end_when_run_is_killed():
     """SIGKILL of `cdpr-rt run --lockstep` (hub, simulated robot and telemetry process as children): every child
     is gone within a generous bound (PR_SET_PDEATHSIG + the getppid watch; the telemetry child's pipe)."""
     cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--rig", str(RIG), "--duration", "30",
-           "--quiet", "--telemetry-port", str(_free_port())]
+           "--quiet", "--telemetry-port", str(free_port())]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     pids, lines = [], []
@@ -308,7 +303,7 @@ class LockstepRig:
         self.ctl_proc = subprocess.Popen(
             [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", self.rig_path, "--lockstep", "--connect-sim",
              self.sock, "--vision-port", str(self.vport), "--duration", str(duration), "--quiet",
-             "--telemetry-port", str(_free_port())],
+             "--telemetry-port", str(free_port())],
             cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self.ctl_err)
         return self
 

@@ -28,7 +28,7 @@ from drivers.drive import make_drives
 from drivers.loadcell import LoadCells
 from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
 from drivers.vision import encode_pose
-from tests.conftest import ROOT
+from tests.conftest import ROOT, free_port
 from tests.lockstep_rig import RIG, run_injected
 from tests.test_drivers import make_rig
 
@@ -256,7 +256,7 @@ def _run_cli(tmp_path, signals):
     out = tmp_path / "out"
     err = tmp_path / "stderr.txt"
     cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--lockstep", "--duration", "30",
-           "--quiet", "--out", str(out)]
+           "--quiet", "--out", str(out), "--telemetry-port", str(free_port())]
     with open(err, "wb") as ef:
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=ef, stdin=subprocess.DEVNULL,
                              start_new_session=True)
