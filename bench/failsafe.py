@@ -18,7 +18,7 @@ Figures, from the simulated robot's log (sim_bus.sim_robot.failsafe_figures): st
 drive leaving OPERATION ENABLED / CLOSED_LOOP_CONTROL (null: some drive never did), excursion_mm how far the
 end-effector moved in the 2 s after the event, min_tension the lowest true cable tension in those 2 s,
 drives_after the drives' last states. Progress on stderr; with --json the last line is
-{"cases": {NAME: {"stop_ms", "excursion_mm", "min_tension", "drives_after"}}}. About 25 s a case.
+{"cases": {NAME: {"stop_ms", "excursion_mm", "min_tension", "drives_after"}}}.
 """
 from __future__ import annotations
 
