@@ -1,6 +1,6 @@
 """Well-formed but wrong input injected into a running loop (lockstep against the simulated robot, except the two
 that are about a process or a pure function): every case is counted and ignored, or the loop faults and reaches
-the safe state; never a hang. The harness (tests/hostile.py) reads the simulated robot's true tensions every
+the safe state; never a hang. The harness (tests/lockstep_rig.py) reads the simulated robot's true tensions every
 cycle from the first injection on.
 """
 from __future__ import annotations
@@ -16,15 +16,21 @@ import sys
 import threading
 import time
 
+import can
 import numpy as np
 import pytest
 
-from cdpr_rt.config import load_rig
+from cdpr_rt.config import ConfigError, load_rig
 from cdpr_rt.runtime.loop import validate_trajectory
+from cdpr_rt.safety.supervisor import SafetyConfig
 from cdpr_rt.telemetry.command import CommandChannel
+from drivers.drive import make_drives
+from drivers.loadcell import LoadCells
+from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
 from drivers.vision import encode_pose
-from tests.conftest import ROOT
-from tests.hostile import RIG, run_injected
+from tests.conftest import ROOT, free_port
+from tests.lockstep_rig import RIG, run_injected
+from tests.test_drivers import make_rig
 
 pytestmark = pytest.mark.slow
 
@@ -62,7 +68,7 @@ def _assert_ignored(run):
     assert lo > T_MIN - 5.0 and hi < T_MAX, (lo, hi)
 
 
-# ---- 1. a capture time 100 s ahead with an absurd position: used to hang the loop ----------------------------
+# ---- 1. a capture time 100 s ahead with an absurd position: refused, the loop never hangs ------------------------
 def test_future_absurd_pose_is_refused_and_never_hangs(tmp_path):
     def step(inj, tr):
         # (at 1e200 m the velocity solve through J raises: "singular J J^T")
@@ -100,7 +106,7 @@ def test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends(tmp_path)
     assert all(np.all(np.abs(tq) <= np.abs(held) + 1e-9) for _, tq in run.sent[2:])
 
 
-# ---- 2. capture times 2 s ahead: used to silence the vision feed without a fault ------------------------------
+# ---- 2. capture times 2 s ahead: dropped, the real feed goes on --------------------------------------------------
 def test_future_capture_times_do_not_silence_the_feed(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 600:
@@ -115,7 +121,7 @@ def test_future_capture_times_do_not_silence_the_feed(tmp_path):
     assert c["estimator"]["frames"] >= 0.19 * 200 * 3.0
 
 
-# ---- 3. an old sequence number with a fresh capture time: used to pass as a sender restart -------------------
+# ---- 3. an old sequence number with a fresh capture time: not a sender restart -----------------------------------
 def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
     def step(inj, tr):
         if _ms(tr) == 500:
@@ -130,7 +136,7 @@ def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
     assert v["restart_pending"] == 1
 
 
-# ---- 4. SWITCH ON DISABLED without the fault bit: used to get zero torque and no fault ------------------------
+# ---- 4. SWITCH ON DISABLED without the fault bit: a fault, not a silent zero torque ------------------------------
 def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 520:
@@ -143,7 +149,7 @@ def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
     assert any("node 2" in line and "SWITCH ON DISABLED" in line for line in run.logs)
 
 
-# ---- 5. a velocity at the int32 extremes: used to drive every winch to its torque limit -----------------------
+# ---- 5. a velocity at the int32 extremes: not a reading, no winch driven to its limit ----------------------------
 def test_winch_speed_beyond_the_drive_is_not_a_reading(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 550:
@@ -157,7 +163,7 @@ def test_winch_speed_beyond_the_drive_is_not_a_reading(tmp_path):
     assert run.max_abs_torque() < 0.9 * 20.0          # never near the drive limit
 
 
-# ---- 6. load-cell frames flagged saturated: used to reach the law ---------------------------------------------
+# ---- 6. load-cell frames flagged saturated: missing, kept from the law -------------------------------------------
 def test_saturated_load_cells_are_missing_not_measured(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 1050:
@@ -171,9 +177,6 @@ def test_saturated_load_cells_are_missing_not_measured(tmp_path):
 
 def test_default_tension_ceiling_lies_within_the_load_cell_range(tmp_path):
     """tension_high must be able to trip on the default rig: its ceiling below what the load cells can report."""
-    from cdpr_rt.config import ConfigError
-    from cdpr_rt.safety.supervisor import SafetyConfig
-    from drivers.loadcell import LoadCells
     rig = load_rig(RIG)
     lc = LoadCells(rig.raw)
     assert lc.range_max == pytest.approx(327.66)       # int16 counts of 0.01 N, one below saturation
@@ -196,9 +199,9 @@ def test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them(tmp_path)
     assert not run.hung and run.error is None
     res = run.result
     # after the controller exited: every simulated drive out of OPERATION ENABLED, NMT operational, no torque
-    drives = run.robot_after["drives"]
+    drives = run.robot_final["drives"]
     assert all("OPERATION ENABLED" not in d and "nmt=0x05" in d for d in drives), drives
-    assert np.allclose(run.robot_after["tau_m"], 0.0)
+    assert np.allclose(run.robot_final["tau_m"], 0.0)
     # the stopped drives' heartbeats (100 ms) or their silence (drive_timeout, 100 ms) trip first
     assert res["state"] == "fault" and run.trigger in ("nmt_state", "drive_timeout"), res["faults"]
     assert run.t_fault - run.t_inject <= 0.1 + 3 * T
@@ -253,7 +256,7 @@ def _run_cli(tmp_path, signals):
     out = tmp_path / "out"
     err = tmp_path / "stderr.txt"
     cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--lockstep", "--duration", "30",
-           "--quiet", "--out", str(out)]
+           "--quiet", "--out", str(out), "--telemetry-port", str(free_port())]
     with open(err, "wb") as ef:
         p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=ef, stdin=subprocess.DEVNULL,
                              start_new_session=True)
@@ -327,9 +330,6 @@ def test_trajectory_of_1e300_seconds_is_refused_quickly():
 # ---- the drivers' own checks, without a bus (both protocols) --------------------------------------------------
 @pytest.mark.parametrize("protocol", ["cia402", "odrive"])
 def test_drivers_refuse_impossible_speeds_and_report_state_changes_once_armed(protocol):
-    from drivers.drive import make_drives
-    from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
-    from tests.test_drivers import make_rig
     rig = make_rig(protocol)
     d = make_drives(rig)
     d.max_omega = 50.0
@@ -344,7 +344,6 @@ def test_drivers_refuse_impossible_speeds_and_report_state_changes_once_armed(pr
                                 struct.pack("<ff", 0.0, vel * gear / (2 * math.pi)))
         leave = ("drives_a", can_id(1, CMD_HEARTBEAT), struct.pack("<IBBBx", 0, 1, 0, 0))   # IDLE, no error
         before = leave
-    import can
 
     def give(f):
         assert d.handle(f[0], can.Message(arbitration_id=f[1], data=f[2], is_extended_id=False), 1.0)

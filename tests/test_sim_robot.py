@@ -530,8 +530,8 @@ SYNC = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
 
 def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
     """Three cycles waiting on drives_a (RPDOs + SYNC each, the SYNCs stamped at one instant): one plant step,
-    one TPDO per drive, the newest torques applied, two SYNCs counted as coalesced; one cycle alone is handled
-    as before. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the older
+    one TPDO per drive, the newest torques applied, two SYNCs counted as coalesced; one cycle alone is one
+    plant step as usual. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the older
     ones could step the plant too; SYNCs stamped 1 ms apart are the next test.)"""
     r = _enabled_realtime_robot(rig)
     bus = r.buses["drives_a"]
