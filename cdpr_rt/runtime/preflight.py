@@ -24,10 +24,6 @@ from drivers.drive import make_drives
 from drivers.loadcell import LoadCells
 
 
-class ResourceInUseError(ConfigError):
-    """A port or socket the rig needs is taken; the message names it and the key or option that changes it."""
-
-
 @dataclass
 class Preflight:
     budgets: dict = field(default_factory=dict)    # bus name -> drivers.budget.BusBudget ({} without [can])
@@ -141,8 +137,8 @@ def check_telemetry_ports(rig, endpoints, telemetry_port: int | None = None, por
             continue
         host, _, port = ep.split("/", 1)[1].split("#", 1)[0].rpartition(":")
         if port.isdigit() and port_in_use(socket.SOCK_STREAM, host, int(port)):
-            raise ResourceInUseError(listen_in_use(ep, listen_remedy(rig.source, telemetry_port, port_option)),
-                                     key="telemetry.listen", source=rig.source)
+            raise ConfigError(listen_in_use(ep, listen_remedy(rig.source, telemetry_port, port_option)),
+                              key="telemetry.listen", source=rig.source)
 
 
 def check_vision_port(rig, override: int | None = None) -> None:
@@ -150,17 +146,17 @@ def check_vision_port(rig, override: int | None = None) -> None:
     port = override if override is not None else vis.get("port", 0)
     if vis.get("transport", "udp") == "udp" and isinstance(port, int) and port > 0 \
             and port_in_use(socket.SOCK_DGRAM, "127.0.0.1", port):
-        raise ResourceInUseError(f"vision: UDP port {port} on 127.0.0.1 is in use (another cdpr-rt run?): change "
-                                 f"[vision] port in {rig.source} (0 picks a free port)", key="vision.port",
-                                 source=rig.source)
+        raise ConfigError(f"vision: UDP port {port} on 127.0.0.1 is in use (another cdpr-rt run?): change "
+                          f"[vision] port in {rig.source} (0 picks a free port)", key="vision.port",
+                          source=rig.source)
 
 
 def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None, ports: bool = True,
               vision_port: int | None = None, port_option: bool = True) -> Preflight:
     """Everything `cdpr-rt run` / `service` check before starting anything: [can] and the budget, the
     trajectory, [telemetry] (when ``telemetry``), and with ``ports`` that the telemetry and vision ports are
-    free (``port_option``: the command has --telemetry-port). Raises ConfigError (ResourceInUseError for a port
-    in use)."""
+    free (``port_option``: the command has --telemetry-port). Raises ConfigError (for a port in use, ``key`` is
+    the key that changes it)."""
     out = Preflight()
     out.budgets = check_can(rig)
     out.trajectory = check_rig_trajectory(rig)
@@ -175,6 +171,6 @@ def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None
 
 def check_ports(rig, pre: Preflight, telemetry_port: int | None = None, vision_port: int | None = None,
                 port_option: bool = True) -> None:
-    """The telemetry listen endpoints of ``pre`` and the rig's vision UDP port are free (ResourceInUseError)."""
+    """The telemetry listen endpoints of ``pre`` and the rig's vision UDP port are free (else ConfigError)."""
     check_telemetry_ports(rig, pre.telemetry_listen, telemetry_port, port_option)
     check_vision_port(rig, vision_port)
