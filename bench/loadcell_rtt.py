@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     import can
     from cdpr_rt.config import load_rig
     from cdpr_rt.system.rtsched import set_timer_slack
-    from cdpr_rt.runtime.runner import SimRig
+    from sim_bus.rig import SimRig
 
     out = {}
     rig = load_rig(args.rig)

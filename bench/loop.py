@@ -44,7 +44,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
 
     import numpy as np
     from cdpr_rt.system.rtsched import fixed_work, wait_until
-    from cdpr_rt.runtime.runner import SimRig
+    from sim_bus.rig import SimRig
 
     ctrl, _ = SimRig.cpu_plan()
     old_aff = os.sched_getaffinity(0)
@@ -96,14 +96,16 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
 
 def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standin_sched: str = "nice") -> dict:
     from cdpr_rt.config import load_rig
-    from cdpr_rt.runtime.runner import _start_telemetry, simulated_rig
+    from cdpr_rt.runtime.loop import Runtime
+    from cdpr_rt.runtime.runner import _start_telemetry
+    from sim_bus.rig import simulated_rig
 
     rig = load_rig(rig_path)
     if not telemetry:
         rig.raw.pop("telemetry", None)
     tele = None
     old = None
-    with simulated_rig(rig_path, rig, lockstep=False, standin_sched=standin_sched,
+    with simulated_rig(rig_path, rig, make_runtime=Runtime, lockstep=False, standin_sched=standin_sched,
                        log=lambda m: print(f"  {m}", file=sys.stderr)) as (rt, sim):
         try:
             sim.pin_controller()

@@ -57,7 +57,8 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
              telemetry_cpus: str = "loop", publisher: str = "process") -> dict:
     from cdpr_rt.config import load_rig
     from cdpr_rt.runtime.loop import Runtime
-    from cdpr_rt.runtime.runner import SimRig, _start_telemetry
+    from cdpr_rt.runtime.runner import _start_telemetry
+    from sim_bus.rig import SimRig
 
     rig = load_rig(rig_path)
     rig.raw.pop("telemetry", None)

@@ -26,7 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from cdpr_rt.config import load_rig  # noqa: E402
-from cdpr_rt.runtime.runner import simulated_rig  # noqa: E402
+from cdpr_rt.runtime.loop import Runtime  # noqa: E402
+from sim_bus.rig import simulated_rig  # noqa: E402
 
 RIG = ROOT / "config" / "sim_planar4.toml"
 
@@ -37,7 +38,7 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
     rig.raw.pop("telemetry", None)
     rig.raw.setdefault("vision", {})["velocity"] = velocity
     box = {}
-    with simulated_rig(RIG, rig, lockstep=lock, ideal=False,
+    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=lock, ideal=False,
                        workdir=tempfile.mkdtemp(prefix="cdpr-chatter-")) as (rt, sim):
 
         def main():

@@ -5,7 +5,7 @@
 #     initramfs from it), kmod (modprobe in the guest), iproute2 (ip link add ... type vcan).
 #   - virtme-ng, pinned below, into the project's .venv (so the version lives in one place with
 #     the rest of the Python tooling; vm_run.sh runs .venv/bin/vng).
-# A second run with everything present does nothing (no apt-get update, no pip): < 1 s.
+# A second run with everything present does nothing (no apt-get update, no pip).
 # Needs root for apt (CI and the dev machines run as root). Exit 0 when the VM can be started.
 set -euo pipefail
 cd "$(dirname "$0")/.."

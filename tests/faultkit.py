@@ -33,7 +33,8 @@ import can
 import numpy as np
 
 from cdpr_rt.config import load_rig
-from cdpr_rt.runtime.runner import simulated_rig
+from cdpr_rt.runtime.loop import Runtime
+from sim_bus.rig import simulated_rig
 from sim_bus.sim_robot import SimRobotControl
 from tests.conftest import CONFIG, run_in_thread
 
@@ -131,7 +132,7 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
     rig = lockstep_rig(safety, actuator)
     tap = None
     final = None
-    with simulated_rig(RIG, rig, lockstep=True, ideal=ideal, workdir=tmp_path,
+    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=True, ideal=ideal, workdir=tmp_path,
                        lockstep_timeout=LOCKSTEP_TIMEOUT, lockstep_miss_wait=MISS_WAIT,
                        lockstep_stall=stall) as (rt, sim):
         try:

@@ -27,8 +27,9 @@ import can
 import numpy as np
 
 from cdpr_rt.config import load_rig
-from cdpr_rt.runtime.runner import simulated_rig
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.safety.supervisor import State
+from sim_bus.rig import simulated_rig
 from sim_bus.sim_robot import SimRobotControl
 from tests.conftest import CONFIG
 from tests.faultkit import BRAKE_SETTLE
@@ -220,7 +221,7 @@ def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands
     kw = {"log": logs.append}
     if commands is not None:
         kw["commands"] = commands(rig)
-    with simulated_rig(RIG, rig, lockstep=True, ideal=False, workdir=tmp_path, **kw) as (rt, sim):
+    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=True, ideal=False, workdir=tmp_path, **kw) as (rt, sim):
         inj = Injector(rt, sim, step)
         box = {}
 

@@ -435,7 +435,8 @@ def test_lockstep_rig_the_emulated_drives_watch_the_loops_heartbeat_and_off_is_w
     the loop's heartbeat reaches every drive throughout (no false trip), and ``drive_watchdog = "off"`` is a
     warning line at start."""
     from cdpr_rt.config import load_rig
-    from cdpr_rt.runtime.runner import simulated_rig
+    from cdpr_rt.runtime.loop import Runtime
+    from sim_bus.rig import simulated_rig
     from tests.conftest import CONFIG
     path = CONFIG / "sim_planar4.toml"
     for mode in ("required", "off"):
@@ -443,8 +444,8 @@ def test_lockstep_rig_the_emulated_drives_watch_the_loops_heartbeat_and_off_is_w
         rig.raw.pop("telemetry", None)
         rig.raw.setdefault("safety", {})["drive_watchdog"] = mode
         logs = []
-        with simulated_rig(path, rig, lockstep=True, ideal=True, workdir=tmp_path / mode, log=logs.append) \
-                as (rt, sim):
+        with simulated_rig(path, rig, make_runtime=Runtime, lockstep=True, ideal=True, workdir=tmp_path / mode,
+                           log=logs.append) as (rt, sim):
             res = rt.run(1.0)
         status = sim.robot_status()
         assert res["faults"] == [] and res["state"] == "stopped"

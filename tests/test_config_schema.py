@@ -435,12 +435,13 @@ def test_sim_robot_refuses_a_bad_rig_in_one_line(tmp_path):
 def test_a_child_that_refuses_its_rig_is_relayed_as_its_one_line_with_code_2(tmp_path, lockstep):
     """The parent checks the rig before starting a child; where a child still refuses it (here: the child is
     given another file than the parent checked), its one line comes back as the parent's error, code 2."""
-    from cdpr_rt.runtime.runner import SimRig, StandinError
+    from cdpr_rt.errors import RigError
+    from sim_bus.rig import SimRig
     good = load_rig(SIM)
     bad = _bad(tmp_path, "[plant]\nmas = 8.0")
     sim = SimRig(bad, good, lockstep=lockstep, workdir=tmp_path / "sim", robot_in_hub=not lockstep)
     try:
-        with pytest.raises(StandinError) as ei:
+        with pytest.raises(RigError) as ei:
             sim.start_hub()
             sim.start_robot(_free_port(socket.SOCK_DGRAM))
             sim.wait_ready(timeout=60)
@@ -451,11 +452,11 @@ def test_a_child_that_refuses_its_rig_is_relayed_as_its_one_line_with_code_2(tmp
 
 
 def test_service_refuses_a_bad_rig_with_exit_2(tmp_path, caplog):
-    from cdpr_rt import service as svc
+    from cdpr_rt.runtime import systemd as svc
     from cdpr_rt.runtime.service import make_runtime
     bad = _bad(tmp_path, "[safety]\nloadcel_timeout = 5")
     stop = threading.Event()
-    with caplog.at_level("ERROR", logger="cdpr_rt.service"):
+    with caplog.at_level("ERROR", logger="cdpr_rt.runtime.systemd"):
         rc = svc.run_service(bad, make_runtime, notifier=svc.Notifier(None), stop_event=stop)
     assert rc == svc.EXIT_CONFIG == 2
     msgs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
@@ -468,6 +469,7 @@ def test_a_telemetry_port_taken_after_the_check_is_still_one_line_and_exit_2(tmp
     Zenoh error comes back as one line naming the endpoint and the option, exit 2, and everything is stopped."""
     import argparse
 
+    from cdpr_rt.cli.run import cmd_run
     from cdpr_rt.runtime import runner
     port = _free_port()
     monkeypatch.setattr(runner, "check_ports", lambda *a, **k: None)    # the check saw it free
@@ -479,7 +481,7 @@ def test_a_telemetry_port_taken_after_the_check_is_still_one_line_and_exit_2(tmp
     args = argparse.Namespace(rig=str(SIM), duration=1.0, json=False, lockstep=True, realtime=False, ideal=True,
                               sim=None, out=None, telemetry_port=port, quiet=True)
     try:
-        rc = runner.run_main(args)
+        rc = cmd_run(args)
     finally:
         holder.close()
     err = capsys.readouterr().err.strip().splitlines()
@@ -490,7 +492,7 @@ def test_a_telemetry_port_taken_after_the_check_is_still_one_line_and_exit_2(tmp
 
 
 def test_service_refuses_a_telemetry_port_in_use_with_exit_2(tmp_path, caplog):
-    from cdpr_rt import service as svc
+    from cdpr_rt.runtime import systemd as svc
     from cdpr_rt.runtime.service import make_runtime
     port = _free_port()
     holder = socket.socket()
@@ -499,7 +501,7 @@ def test_service_refuses_a_telemetry_port_in_use_with_exit_2(tmp_path, caplog):
     holder.listen()
     try:
         rig = _bad(tmp_path, f'[telemetry]\nlisten = "tcp/127.0.0.1:{port}"')
-        with caplog.at_level("ERROR", logger="cdpr_rt.service"):
+        with caplog.at_level("ERROR", logger="cdpr_rt.runtime.systemd"):
             rc = svc.run_service(rig, make_runtime, notifier=svc.Notifier(None), stop_event=threading.Event())
     finally:
         holder.close()

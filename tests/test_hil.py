@@ -24,8 +24,8 @@ import pytest
 
 from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
 from cdpr_rt.runtime.loop import RigError, Runtime
-from cdpr_rt.runtime.runner import simulated_rig
 from cdpr_rt.safety.supervisor import State
+from sim_bus.rig import simulated_rig
 from drivers.bus import FrameRouter
 from tests.conftest import CONFIG, ROOT, run_in_thread
 
@@ -38,7 +38,8 @@ def sim_runtime(*, lockstep: bool, ideal: bool = True, mutate=None, tmp_path=Non
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path, robot_in_hub=robot_in_hub)
+    return simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=lockstep, ideal=ideal, workdir=tmp_path,
+                         robot_in_hub=robot_in_hub)
 
 
 def rms(t, e, a, b):

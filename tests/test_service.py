@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from cdpr_rt import service as svc
+from cdpr_rt.runtime import systemd as svc
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "config" / "systemd" / "cdpr-rt.service"
@@ -405,7 +405,7 @@ def test_service_process_ready_watchdog_sigterm(nsock, tmp_path, procs):
     assert s.count("READY=1") == 1 and s.count("STOPPING=1") == 1
     assert any(m == f"READY=1\nMAINPID={p.pid}" for m in s.messages)
     assert s.messages.index("STOPPING=1") > [i for i, m in enumerate(s.messages) if m.startswith("READY")][0]
-    assert "<6>cdpr_rt.service: stop requested" in err
+    assert "<6>cdpr_rt.runtime.systemd: stop requested" in err
     assert all(re.match(r"^(<\d>|    )", line) for line in err.splitlines()), err
 
 

@@ -1,4 +1,4 @@
-"""`cdpr-rt service` end to end on the simulated rig: the real service adapter (cdpr_rt/service.py +
+"""`cdpr-rt service` end to end on the simulated rig: the real service adapter (cdpr_rt/runtime/systemd.py +
 cdpr_rt/runtime/service.py) as a subprocess, in lockstep (`--lockstep`) with the sim_bus hub and the simulated
 robot that the test starts, its sd_notify messages read from a Unix datagram socket the test binds.
 

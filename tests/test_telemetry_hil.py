@@ -26,14 +26,15 @@ zenoh = pytest.importorskip("zenoh")
 
 from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.control.trajectory import SplineTrajectory, check_trajectory  # noqa: E402
-from cdpr_rt.runtime.loop import HoldTrajectory  # noqa: E402
-from cdpr_rt.runtime.runner import _start_telemetry, simulated_rig  # noqa: E402
+from cdpr_rt.runtime.loop import HoldTrajectory, Runtime  # noqa: E402
+from cdpr_rt.runtime.runner import _start_telemetry  # noqa: E402
 from cdpr_rt.safety.supervisor import State  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402
 from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
 from cdpr_rt.telemetry.decode import Decoder  # noqa: E402
 from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread, _matching  # noqa: E402
 from cdpr_rt.telemetry.zenoh_session import make_config, open_session  # noqa: E402
+from sim_bus.rig import simulated_rig  # noqa: E402
 from drivers.vision import BODY, MAGIC, encode_pose, zenoh_key  # noqa: E402
 from tests.conftest import CONFIG, ROOT, CliProc, run_in_thread  # noqa: E402
 
@@ -68,13 +69,13 @@ def procs(tmp_path):
 def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extra=(), vision_port=None,
         before_robot=None, **runtime_kw):
     """Hub + simulated robot (child processes) + a configured Runtime on them; everything stopped on exit
-    (cdpr_rt.runtime.runner.simulated_rig, whose docstring says what ``before_robot`` is for)."""
+    (sim_bus.rig.simulated_rig, whose docstring says what ``before_robot`` is for)."""
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    return simulated_rig(RIG, rig, lockstep=lockstep, ideal=ideal, workdir=tmp_path, before_robot=before_robot,
-                         robot_extra=robot_extra, vision_port=vision_port, **runtime_kw)
+    return simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=lockstep, ideal=ideal, workdir=tmp_path,
+                         before_robot=before_robot, robot_extra=robot_extra, vision_port=vision_port, **runtime_kw)
 
 
 def join(rt, th, box, timeout=600.0):

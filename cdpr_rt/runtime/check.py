@@ -1,11 +1,10 @@
-"""`cdpr-rt check --rig FILE`: the resolved rig, every key with its value and where it came from (a file of the
-extends chain, or the default), the CAN bus budget and the trajectory check. Starts nothing, opens nothing.
-Exit code 0 when the rig is good, 2 when it is refused (the first error, one line naming file, table and key)."""
+"""The check of `cdpr-rt check --rig FILE` (cdpr_rt.cli.check): the resolved rig, every key with its value and
+where it came from (a file of the extends chain, or the default), the CAN bus budget and the trajectory check.
+Starts nothing, opens nothing."""
 from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 from cdpr_rt import rig_schema
@@ -79,14 +78,3 @@ def render(res: dict) -> str:
         lines.append(res["trajectory"]["text"])
     lines.append("check: ok" if res["ok"] else f"check: refused: {res['error']}")
     return "\n".join(lines)
-
-
-def check_main(args) -> int:
-    res = check_rig(args.rig)
-    if args.json:
-        print(json.dumps(res, default=str))
-    else:
-        print(render(res))
-        if not res["ok"]:
-            print(f"cdpr-rt check: {res['error'].splitlines()[0]}", file=sys.stderr)
-    return 0 if res["ok"] else 2

@@ -10,7 +10,11 @@ from __future__ import annotations
 import threading
 
 from cdpr_rt.config import ConfigError, parse_rig
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.runtime.preflight import listen_remedy, preflight, telemetry_start_message
+from cdpr_rt.runtime.runner import start_publisher
+from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
+from cdpr_rt.telemetry.publisher import settings_from_rig
 
 
 class ServiceRuntime:
@@ -37,8 +41,6 @@ class ServiceRuntime:
         return self.rt.supervisor.state.name.lower()
 
     def configure(self):
-        from cdpr_rt.runtime.loop import Runtime
-        from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
         raw = self.rig.raw
         # the budget, trajectory, telemetry settings and free ports, before any bus or process is opened
         preflight(self.rig, telemetry=raw.get("telemetry") is not None, port_option=False)
@@ -48,8 +50,6 @@ class ServiceRuntime:
         self.rt.configure()
         commands.validator = self.rt.validate_trajectory
         if raw.get("telemetry") is not None:
-            from cdpr_rt.runtime.runner import start_publisher
-            from cdpr_rt.telemetry.publisher import settings_from_rig
             st = settings_from_rig(raw)
             # [telemetry] process = true (default): the publisher, the command queryables and the trajectory
             # validation run in a child process; the loop polls the relayed commands

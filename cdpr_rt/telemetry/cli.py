@@ -1,7 +1,6 @@
 """Subcommands ``monitor``, ``record``, ``plot`` (telemetry over Zenoh; recordings in MCAP)."""
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -12,74 +11,9 @@ import time
 from collections import deque
 from pathlib import Path
 
-from .zenoh_session import ZenohConfigError, _endpoints
-
 # MCAP: one JSON channel per key, each with a JSON schema (Foxglove plots these directly).
 STATE_SCHEMA_NAME = "cdpr_rt.State"
 MCAP_PROFILE = ""
-
-
-def _endpoint(value: str) -> str:
-    try:
-        return _endpoints("--connect", [value])[0]
-    except ZenohConfigError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def _positive_int(value: str) -> int:
-    try:
-        v = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _positive_float(value: str) -> float:
-    try:
-        v = float(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {value!r}")
-    return v
-
-
-def _rig_name(value: str) -> str:
-    from .schema import validate_rig_name
-    try:
-        return validate_rig_name(value)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("monitor", help="live view of a rig's telemetry (or JSON lines)")
-    p.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the controller, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--rig", type=_rig_name, help="rig name (default: the only rig answering)")
-    p.add_argument("--json", action="store_true", help="print state samples as JSON lines instead of a view")
-    p.add_argument("--count", type=_positive_int, help="with --json: exit after N samples")
-    p.add_argument("--timeout", type=_positive_float, help="give up (exit 1) after S seconds")
-    p.add_argument("--refresh", type=_positive_float, default=0.2, help="view refresh period, s (default 0.2)")
-    p.set_defaults(func=cmd_monitor)
-
-    p = subparsers.add_parser("record", help="record a rig's telemetry to an MCAP file")
-    p.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT")
-    p.add_argument("--rig", type=_rig_name)
-    p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap")
-    p.add_argument("--duration", type=_positive_float, help="stop after S seconds (default: until SIGINT)")
-    p.add_argument("--until-end", action="store_true",
-                   help="stop when the controller publishes telemetry_end and every sample has arrived")
-    p.add_argument("--wait", type=_positive_float, default=10.0,
-                   help="how long to wait for the rig to answer, s (default 10)")
-    p.set_defaults(func=cmd_record)
-
-    p = subparsers.add_parser("plot", help="figures from an MCAP recording")
-    p.add_argument("file", type=Path, metavar="FILE.mcap")
-    p.add_argument("--out", required=True, type=Path, metavar="DIR")
-    p.set_defaults(func=cmd_plot)
 
 
 def _err(msg: str) -> int:

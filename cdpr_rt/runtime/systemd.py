@@ -1,4 +1,4 @@
-"""``cdpr-rt service``: the controller as a systemd ``Type=notify`` daemon.
+"""The controller as a systemd ``Type=notify`` daemon (``cdpr-rt service``, cdpr_rt.cli.service).
 
 - sd_notify without dependencies: one AF_UNIX datagram per message to ``$NOTIFY_SOCKET`` (``@`` = abstract).
 - READY=1 once, after the runtime is configured; STATUS= on every state change; STOPPING=1 on SIGTERM/SIGINT.
@@ -15,7 +15,6 @@ a ``heartbeat`` int the loop increments every cycle and a ``state`` str.
 """
 from __future__ import annotations
 
-import functools
 import importlib
 import logging
 import os
@@ -27,10 +26,10 @@ import time
 import tomllib
 from typing import Protocol
 
-log = logging.getLogger("cdpr_rt.service")
+from cdpr_rt.config import ConfigError, read_rig_dict
 
-DEFAULT_RIG = "/etc/cdpr-rt/rig.toml"
-DEFAULT_RUNTIME = "cdpr_rt.runtime.service:make_runtime"
+log = logging.getLogger("cdpr_rt.runtime.systemd")
+
 EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_FAULT = 0, 1, 2, 3
 
 
@@ -229,7 +228,7 @@ class RateLimitFilter(logging.Filter):
 
     def flush(self, logger: logging.Logger | None = None):
         logger = logger or log
-        for (name, level, text), st in list(self._state.items()):
+        for (_name, level, text), st in list(self._state.items()):
             if st[2]:
                 logger.log(level, "%s (%d similar messages suppressed)", text, st[2],
                            extra={"_ratelimit_report": True})
@@ -267,6 +266,8 @@ def install_signal_handlers(stop: threading.Event):
 
 
 def load_factory(spec: str):
+    """The runtime factory named by ``spec`` ("module:callable", ``cdpr-rt service --runtime``): a plug-in
+    resolved by name, the one import of this module made at run time."""
     mod, sep, attr = spec.partition(":")
     if not sep or not mod or not attr:
         raise ValueError(f"runtime factory must be 'module:callable', got {spec!r}")
@@ -278,9 +279,9 @@ def load_factory(spec: str):
     return obj
 
 
-def load_rig(path) -> dict:
-    """The rig file as a dict (with `extends` merged, cdpr_rt.config.read_rig_dict); its path under __source__."""
-    from cdpr_rt.config import ConfigError, read_rig_dict
+def read_service_rig(path) -> dict:
+    """The rig file as a dict for the runtime factory (with `extends` merged, cdpr_rt.config.read_rig_dict); its
+    path under ``__source__``. A file that cannot be read or refused is an OSError (exit code 2)."""
     try:
         d = read_rig_dict(path)
     except ConfigError as exc:
@@ -295,7 +296,7 @@ def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, 
     notifier = notifier or Notifier()
     stop = stop_event or threading.Event()
     try:
-        rig_cfg = load_rig(rig_path)
+        rig_cfg = read_service_rig(rig_path)
     except (OSError, tomllib.TOMLDecodeError) as exc:
         log.error("cannot read rig file %s: %s", rig_path, exc)
         notifier.status(f"bad rig file: {exc}")
@@ -389,41 +390,3 @@ def _wait_stopped(runtime, stop, timeout: float, poll: float = 0.05) -> bool:
             fast_sent = True
         if time.monotonic() >= deadline:
             return False
-
-
-def cmd_service(args) -> int:
-    flt = setup_logging(logging.DEBUG if args.verbose else logging.INFO)
-    try:
-        factory = load_factory(args.runtime)
-    except (ImportError, AttributeError, ValueError) as exc:
-        log.error("cannot load runtime factory %s: %s", args.runtime, exc)
-        return EXIT_CONFIG
-    if args.lockstep:
-        # the loop paced by a simulated robot (sim_bus/sim_robot.py --mode lockstep) instead of the wall clock:
-        # for tests of the service itself on a simulated rig; the factory must take lockstep=True
-        factory = functools.partial(factory, lockstep=True)
-    stop = threading.Event()
-    old = install_signal_handlers(stop)
-    notifier = Notifier()
-    try:
-        return run_service(args.rig, factory, notifier=notifier, stop_event=stop,
-                           stop_timeout=args.stop_timeout)
-    finally:
-        flt.flush()
-        notifier.close()
-        for sig, h in old.items():
-            signal.signal(sig, h)
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("service", help="run the controller as a systemd service (sd_notify, watchdog)")
-    p.add_argument("--rig", default=DEFAULT_RIG, metavar="PATH", help=f"rig file (default {DEFAULT_RIG})")
-    p.add_argument("--runtime", default=DEFAULT_RUNTIME, metavar="MODULE:FACTORY",
-                   help=f"runtime factory, called with the rig dict (default {DEFAULT_RUNTIME})")
-    p.add_argument("--stop-timeout", type=float, default=10.0,
-                   help="seconds to wait for the graceful stop (keep below TimeoutStopSec)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="simulated rig only: the loop runs in lockstep with a simulated robot started in lockstep "
-                        "on the rig's sim_bus hub (tests; docs/service.md)")
-    p.add_argument("-v", "--verbose", action="store_true")
-    p.set_defaults(func=cmd_service)
