@@ -25,6 +25,7 @@ import time
 import numpy as np
 from rigkit import DEFAULT_RIG, cpu_plan, free_port, simulated_rig, start_telemetry
 
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.config import load_rig
 from cdpr_rt.system.rtsched import FIXED_WORK_REFERENCE_US, fixed_work, machine_speed, slowdown_limit, wait_until
 
@@ -88,7 +89,7 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
         rig.raw.pop("telemetry", None)
     tele = None
     old = None
-    with simulated_rig(rig_path, rig, lockstep=False, standin_sched=standin_sched,
+    with simulated_rig(rig_path, rig, make_runtime=Runtime, lockstep=False, standin_sched=standin_sched,
                        log=lambda m: print(f"  {m}", file=sys.stderr)) as (rt, sim):
         try:
             sim.pin_controller()

@@ -37,6 +37,7 @@ from pathlib import Path
 
 from rigkit import DEFAULT_RIG, ROOT, cli_command, cpu_plan, free_port, pin_controller, simulated_rig, start_telemetry
 
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.config import load_rig
 
 MODES = {"off": None, "100hz": 100.0, "1khz": 0.0}
@@ -96,7 +97,7 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
         pin_controller()                         # the loop's thread (this one) on the controller core
 
     try:
-        with simulated_rig(rig_path, rig, lockstep=False, workdir=workdir, before_robot=before_robot) as (rt, sim):
+        with simulated_rig(rig_path, rig, make_runtime=Runtime, lockstep=False, workdir=workdir, before_robot=before_robot) as (rt, sim):
             try:
                 res = rt.run(duration)
             finally:

@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from cdpr_rt.runtime.runner import SimRig, simulated_rig, start_publisher  # noqa: E402
+from cdpr_rt.runtime.runner import start_publisher  # noqa: E402
+from sim_bus.rig import SimRig, simulated_rig  # noqa: E402
 from cdpr_rt.telemetry.publisher import settings_from_rig  # noqa: E402
 
 __all__ = ["ROOT", "DEFAULT_RIG", "SimRig", "simulated_rig", "start_telemetry", "pin_controller", "pin_standin",

@@ -52,8 +52,9 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.config import load_rig
-from cdpr_rt.runtime.runner import simulated_rig
+from sim_bus.rig import simulated_rig
 from cdpr_rt.safety.supervisor import State
 from sim_bus.sim_robot import SimRobotControl
 from tests.conftest import CONFIG, run_in_thread
@@ -315,7 +316,7 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
     rig = lockstep_rig(safety, actuator)
     tap = None
     final = None
-    with simulated_rig(RIG, rig, lockstep=True, ideal=ideal, workdir=tmp_path,
+    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=True, ideal=ideal, workdir=tmp_path,
                        lockstep_timeout=LOCKSTEP_TIMEOUT, lockstep_miss_wait=MISS_WAIT,
                        lockstep_stall=stall) as (rt, sim):
         try:
@@ -441,7 +442,7 @@ def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands
     kw = {"log": logs.append}
     if commands is not None:
         kw["commands"] = commands(rig)
-    with simulated_rig(RIG, rig, lockstep=True, ideal=False, workdir=tmp_path, **kw) as (rt, sim):
+    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=True, ideal=False, workdir=tmp_path, **kw) as (rt, sim):
         inj = Injector(rt, sim, step)
         th, box = run_in_thread(rt, duration)
         th.join(WALL_LIMIT)

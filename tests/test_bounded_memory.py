@@ -10,8 +10,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.runtime.record import DecimatingRecord, EventLog
-from cdpr_rt.runtime.runner import simulated_rig
+from sim_bus.rig import simulated_rig
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 from tests.lockstep_rig import RIG, lockstep_rig, on_cycle
 
@@ -21,7 +22,7 @@ SERIES_KEYS = {"t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", 
 def _lockstep(duration, probe=None, **kw):
     """A lockstep run of the simulated rig (hub and robot: child processes, stopped by PID in every case), its
     own safety limits, the ideal plant; ``probe(rt, t)`` runs in every cycle after the bus drain."""
-    with simulated_rig(RIG, lockstep_rig(lockstep_safety=False), lockstep=True, ideal=True, **kw) as (rt, sim):
+    with simulated_rig(RIG, lockstep_rig(lockstep_safety=False), make_runtime=Runtime, lockstep=True, ideal=True, **kw) as (rt, sim):
         if probe is not None:
             errors = on_cycle(rt, lambda t: probe(rt, t))
         res = rt.run(duration)
