@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from cdpr_rt.ipc.ring import Ring, make_sample_dtype  # noqa: E402
+from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype  # noqa: E402
 from cdpr_rt.ipc.shm_ring import ShmRing  # noqa: E402
 
 
@@ -53,7 +53,7 @@ def main(argv=None):
     dt = make_sample_dtype(3, 4, 2)
     shm = ShmRing(dt, 8192)
     try:
-        for name, r in (("Ring", Ring(dt, 8192)), ("ShmRing", shm)):
+        for name, r in (("LocalRing", LocalRing(dt, 8192)), ("ShmRing", shm)):
             b, f = bench(r, args.n)
             print(f"{name:8s} push+commit {b:6.0f} ns   push + 4 fields + commit {f:6.0f} ns")
     finally:

@@ -69,11 +69,11 @@ def summary(x):
 def run(cycles):
     dt = make_sample_dtype(3, 4, 6)
     results = {}
-    ring = Ring(dt, 4096)
+    ring = LocalRing(dt, 4096)
     cost, late = loop(ring, cycles, inline_drain=True)
     results["off"] = {"push_us": summary(cost), "wake_late_us": summary(late), "ring_dropped": ring.dropped}
     for label, hz in (("on 100 Hz", 100.0), ("on 1 kHz", 0.0)):
-        ring = Ring(dt, 4096)
+        ring = LocalRing(dt, 4096)
         port = free_port()
         tt = TelemetryThread(ring, "bench", {"listen": [f"tcp/127.0.0.1:{port}"]}, {"state_hz": hz})
         tt.start()

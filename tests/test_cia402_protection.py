@@ -26,7 +26,7 @@ import pytest
 from drivers.bus import close_buses, open_buses
 from drivers.budget import compute_budget
 from drivers.cia402 import Cia402Drives
-from drivers.drive import DriveConfigError, DriveError
+from cdpr_rt.errors import ConfigError, RigError
 from sim_bus.devices import EMCY_HEARTBEAT, EMCY_RPDO_TIMEOUT, Cia402Device
 from tests.test_drivers import DeviceSide, all_devices, cia_devices, lockstep, make_rig
 
@@ -146,7 +146,7 @@ def test_setup_writes_the_protection_into_an_independent_canopen_drive(local_sid
 def test_a_drive_without_0x1016_and_0x6007_is_refused_naming_drive_object_and_setting(local_side):
     rig = local_rig([5, 6])
     side, buses = local_side(rig, {5: PROTECTED, 6: UNPROTECTED})
-    with pytest.raises(DriveError) as ei:
+    with pytest.raises(RigError) as ei:
         Cia402Drives(rig).setup(buses, timeout=2.0)
     msg = str(ei.value)
     assert "drive of cable 2, axis 1 (node 6 on drives)" in msg and "has no 0x1016:1" in msg
@@ -173,7 +173,7 @@ def test_a_drive_that_keeps_another_value_is_refused(local_side):
     def keeps_six(index, subindex, od):          # a drive that stores 0x605A but reports its own 6
         return 6 if index == 0x605A else None
     side, buses = local_side(rig, {5: PROTECTED}, read_override=keeps_six)
-    with pytest.raises(DriveError, match=r"node 5 on drives\) reads back 0x605A:0 = 6 after writing 2"):
+    with pytest.raises(RigError, match=r"node 5 on drives\) reads back 0x605A:0 = 6 after writing 2"):
         Cia402Drives(rig).setup(buses, timeout=2.0)
 
 
@@ -218,7 +218,7 @@ def test_heartbeat_and_watchdog_keys_are_checked_and_counted_in_the_budget():
                                ({"heartbeat_period": -1}, {}, r"\[can\] heartbeat_period"),
                                ({}, {"drive_watchdog": "maybe"}, r"\[safety\] drive_watchdog must be"),
                                ({}, {"drive_watchdog_timeout": 0.015}, r"at least two \[can\] heartbeat_period")):
-        with pytest.raises(DriveConfigError, match=key):
+        with pytest.raises(ConfigError, match=key):
             Cia402Drives(local_rig([1, 2], safety=safety, can_extra=extra))
 
 
@@ -417,10 +417,10 @@ def test_readback_mismatch_and_missing_objects_on_the_emulated_drive(emulated):
             super()._reset_od()
             del self.od[(0x6007, 0)]
 
-    with pytest.raises(DriveError, match=r"drive of cable 1, axis 0 \(node 1 on drives_a\) reads back 0x1016:1 "
+    with pytest.raises(RigError, match=r"drive of cable 1, axis 0 \(node 1 on drives_a\) reads back 0x1016:1 "
                                          r"= 8323222 after writing 8323172"):
         emulated(RoundsTheTimeout)
-    with pytest.raises(DriveError, match=r"drive of cable 1, axis 0 \(node 1 on drives_a\) has no 0x6007:0 "
+    with pytest.raises(RigError, match=r"drive of cable 1, axis 0 \(node 1 on drives_a\) has no 0x6007:0 "
                                          r"\(abort connection option code = 2 \(disable voltage\)\)"):
         emulated(NoAbortOption)
     drives, buses, side, devs = emulated(NoAbortOption, safety={"drive_watchdog": "off"})

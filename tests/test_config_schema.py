@@ -148,13 +148,7 @@ def test_unknown_bus_keys_still_reach_python_can(tmp_path):
 
 
 def test_config_error_classes_are_one_family():
-    from cdpr_rt.telemetry.zenoh_session import ZenohConfigError  # noqa: F401 - stays a ValueError
-    from drivers.budget import BudgetError
-    from drivers.bus import BusConfigError
-    from drivers.drive import DriveConfigError
-    from drivers.loadcell import LoadCellConfigError
-    from drivers.vision import VisionConfigError
-    for cls in (BudgetError, BusConfigError, DriveConfigError, LoadCellConfigError, VisionConfigError):
+    for cls in (ConfigError,):
         assert issubclass(cls, ConfigError) and issubclass(cls, ValueError)
         assert cls("x").key is None
 
@@ -375,10 +369,11 @@ def test_telemetry_port_in_use_is_one_line_naming_the_key_and_the_option(tmp_pat
 def test_telemetry_start_failure_of_the_child_is_one_line():
     """Where the port is taken between the check and the start (a race), the child's error becomes one line."""
     from cdpr_rt.runtime.preflight import listen_remedy, telemetry_start_message
-    from cdpr_rt.telemetry.process import TelemetryStartError
-    exc = TelemetryStartError("telemetry process failed to start: ZError: Can not create a new TCP listener bound "
-                              "to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98) at "
-                              "tcp.rs:61.]", detail="Traceback (most recent call last): ...")
+    from cdpr_rt.errors import TelemetryError
+    exc = TelemetryError("telemetry process failed to start: ZError: Can not create a new TCP listener bound "
+                         "to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use (os error 98) at "
+                         "tcp.rs:61.]")
+    exc.detail = "Traceback (most recent call last): ..."
     msg = telemetry_start_message(exc, ["tcp/127.0.0.1:7447"], listen_remedy("r.toml"))
     assert msg == ("telemetry: tcp/127.0.0.1:7447 is in use (another cdpr-rt run, service or Zenoh router listens "
                    "there): change [telemetry] listen in r.toml or pass --telemetry-port PORT")

@@ -24,7 +24,7 @@ from cdpr_rt.config import ConfigError, load_rig
 from cdpr_rt.runtime.loop import validate_trajectory
 from cdpr_rt.safety.supervisor import SafetyConfig
 from cdpr_rt.telemetry.command import CommandChannel
-from drivers.drive import make_drives
+from drivers.backends import make_drives
 from drivers.loadcell import LoadCells
 from drivers.odrive import CMD_GET_ENCODER_ESTIMATES, CMD_HEARTBEAT, can_id
 from drivers.vision import encode_pose

@@ -10,7 +10,7 @@ import uuid
 import can
 import pytest
 
-from drivers.drive import DriveError
+from cdpr_rt.errors import RigError
 from drivers.odrive import (AXIS_ERROR_WATCHDOG_TIMER_EXPIRED, CMD_HEARTBEAT, ODriveDrives, can_id,
                             watchdog_policy)
 from sim_bus.devices import ODriveAxisDevice
@@ -92,14 +92,14 @@ def test_setup_reads_version_and_accepts_a_fitting_watchdog():
                                          (True, 0.5, "watchdog_timeout 0.5 s"),
                                          (True, 0.001, "watchdog_timeout 0.001 s")])
 def test_setup_refuses_a_watchdog_that_does_not_fit(wd, wdt, what):
-    with pytest.raises(DriveError) as e:
+    with pytest.raises(RigError) as e:
         _setup(_rig(), _devs(wd=wd, wdt=wdt))
     msg = str(e.value)
     assert what in msg and "odrv0.axis0.config.enable_watchdog = True" in msg and "axis 0 (node 1)" in msg
 
 
 def test_firmware_05_is_refused_naming_odrivetool_and_decoded_in_its_layout():
-    with pytest.raises(DriveError, match="firmware 0.5 has no parameter access.*odrivetool.*drive_watchdog"):
+    with pytest.raises(RigError, match="firmware 0.5 has no parameter access.*odrivetool.*drive_watchdog"):
         _setup(_rig(), _devs(firmware=(0, 5, 6)))
     drives = _setup(_rig(watchdog="off"), _devs(firmware=(0, 5, 6)))
     assert drives._fw05 == [True] * 4 and drives.firmware == [None] * 4
@@ -115,7 +115,7 @@ def test_firmware_05_is_refused_naming_odrivetool_and_decoded_in_its_layout():
 
 
 def test_missing_endpoints_refused_off_warns(caplog):
-    with pytest.raises(DriveError, match="watchdog_endpoints"):
+    with pytest.raises(RigError, match="watchdog_endpoints"):
         _setup(_rig(endpoints=None), _devs())
     with caplog.at_level("WARNING", logger="drivers.odrive"):
         _setup(_rig(watchdog="off", endpoints=None), _devs())

@@ -29,7 +29,7 @@ from cdpr_rt.control.tension import make_solver
 from cdpr_rt.sim.plant import PlanarStepper, Plant
 from drivers.bus import FrameRouter, close_buses, open_buses
 from drivers.cia402 import RPDO1, RPDO1_MAP, TPDO1_MAP
-from drivers.drive import make_drives
+from drivers.backends import make_drives
 from drivers.loadcell import LoadCells
 from drivers.vision import PoseMailbox
 from sim_bus.control import HubControl, HubError

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from cdpr_rt.config import ConfigError
 from cdpr_rt.control.trajectory import TrajectoryError, TrajectoryReport, check_trajectory, make_trajectory
 from cdpr_rt.telemetry.publisher import settings_from_rig
-from cdpr_rt.telemetry.zenoh_session import ZenohConfigError, config_dict
-from drivers.budget import BudgetError, check_budget, compute_budget
+from cdpr_rt.telemetry.zenoh_session import config_dict
+from drivers.budget import check_budget, compute_budget
 from drivers.bus import bus_kwargs
-from drivers.drive import make_drives
+from drivers.backends import make_drives
 from drivers.loadcell import LoadCells
 
 
@@ -48,7 +48,7 @@ def check_can(rig) -> dict:
         raise ConfigError(f"{src}: {exc}", source=src) from None
     try:
         check_budget(raw, budgets)
-    except BudgetError as exc:
+    except ConfigError as exc:
         raise ConfigError(f"{src}: CAN bus budget exceeded:\n{exc}", key="can.buses", source=src) from None
     return budgets
 
@@ -76,7 +76,7 @@ def telemetry_listen(rig, telemetry_port: int | None = None) -> list[str]:
         sess["listen"] = [f"tcp/127.0.0.1:{telemetry_port}"]
     try:
         d = config_dict(sess.get("listen"), sess.get("connect"), sess.get("mode", "peer"))
-    except ZenohConfigError as exc:
+    except ConfigError as exc:
         raise ConfigError(f"{src}: [telemetry] {exc}", key="telemetry", source=src) from None
     return d["listen"]["endpoints"]
 
