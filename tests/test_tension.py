@@ -170,7 +170,7 @@ def test_closed_form_r1_fast_path_equals_numpy_path():
         J = random_planar(rng)
         w = feasible_wrench(J, rng)
         a = s.solve(J, w).copy()
-        b = s._solve_numpy(J, w, None)
+        b = s.solve_reference(J, w, None)
         assert a.status == b.status == "ok"
         np.testing.assert_allclose(a.tau, b.tau, atol=1e-9 * T_MAX)
 

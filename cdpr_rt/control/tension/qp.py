@@ -1,0 +1,208 @@
+"""Tension distribution by OSQP: minimise |tau - tau_ref|^2 s.t. J tau = w, lo <= tau <= hi.
+
+lo/hi are [t_min, t_max] intersected, when ``max_step`` > 0, with [tau_prev - max_step, tau_prev + max_step]
+(tau_prev first clipped into [t_min, t_max] so the box is never empty; tau_prev=None, or a non-finite one, uses
+the solver's previous output; on the first solve after construction/reset there is no step limit). tau_ref
+defaults to the mid tension (t_min + t_max) / 2. The problem is set up once with A = [J; I] (fixed CSC pattern: a
+dense dof x n block plus the identity rows); each cycle only updates A's values and l/u, warm-started from the
+previous solution, with eps 1e-7 and solution polishing. OSQP's status is checked and so are the residual and
+the bounds, independently of OSQP.
+
+Each solve talks to OSQP's extension object (``OSQP._solver``) directly; the public ``update``/``solve`` API,
+used when that attribute is missing, is its reference (tests/test_kernels.py checks they agree).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from cdpr_rt.control.tension.base import TensionSolverBase
+from cdpr_rt.control.tension.result import TensionResult
+
+
+class QPSolver(TensionSolverBase):
+    """OSQP: minimise |tau - tau_ref|^2 s.t. J tau = w, lo <= tau <= hi (bounds and optional per-cycle step).
+
+    Options: ``fallback``, ``residual_tol``, ``active_tol``, ``tau_ref`` (scalar or (n,), default mid tension),
+    ``max_step`` (N per cycle, 0/None = off), ``eps`` (OSQP eps_abs = eps_rel, default 1e-7), ``polish``
+    (default True), ``max_iter`` (default 4000), ``rho``.
+    """
+
+    kind = "qp"
+
+    def __init__(self, dof: int, n_cables: int, t_min: float, t_max: float, *, fallback: str = "last_feasible",
+                 residual_tol: float = 1e-6, active_tol: float = 1e-6, tau_ref=None, max_step: float | None = 0.0,
+                 eps: float = 1e-7, polish: bool = True, max_iter: int = 4000, rho: float = 0.1):
+        super().__init__(dof, n_cables, t_min, t_max, fallback=fallback, residual_tol=residual_tol,
+                         active_tol=active_tol)
+        dof, n = self.dof, self.n_cables
+        ms = 0.0 if max_step is None else float(max_step)
+        if not (ms >= 0.0 and math.isfinite(ms)):
+            raise ValueError(f"max_step must be >= 0 (0 = off), got {max_step!r}")
+        self.max_step = ms
+        self.tau_ref = np.zeros(n)
+        self._set_ref_array(tau_ref)
+        self._m = dof + n
+        # A = [J; I] in CSC with a fixed pattern: column j holds J[:, j] (rows 0..dof-1) then 1 at row dof + j
+        nnz_col = dof + 1
+        indptr = np.arange(0, n * nnz_col + 1, nnz_col, dtype=np.int64)
+        indices = np.empty(n * nnz_col, dtype=np.int64)
+        for j in range(n):
+            indices[j * nnz_col: j * nnz_col + dof] = np.arange(dof)
+            indices[j * nnz_col + dof] = dof + j
+        self._Ax = np.ones(n * nnz_col)
+        self._Ax_J = self._Ax.reshape(n, nnz_col)[:, :dof]      # view: Ax_J[j, i] = J[i, j]
+        self._Ax_J[:] = 1.0                                      # a harmless non-singular placeholder
+        A = sp.csc_matrix((self._Ax.copy(), indices, indptr), shape=(self._m, n))
+        P = sp.csc_matrix(sp.identity(n, format="csc"))
+        self._q = -self.tau_ref
+        self._l = np.empty(self._m)
+        self._u = np.empty(self._m)
+        self._l[:dof] = 0.0
+        self._u[:dof] = 0.0
+        self._l[dof:] = self.t_min
+        self._u[dof:] = self.t_max
+        self._lo = self._l[dof:]                                 # views: the effective per-cable box
+        self._hi = self._u[dof:]
+        self._prob = osqp.OSQP()
+        self._prob.setup(P, self._q.copy(), A, self._l.copy(), self._u.copy(), verbose=False,
+                         eps_abs=float(eps), eps_rel=float(eps), polishing=bool(polish), max_iter=int(max_iter),
+                         rho=float(rho), warm_starting=True)
+        self._S = self._prob._solver if hasattr(self._prob, "_solver") else None
+        SS = osqp.SolverStatus
+        self._ok_status = (int(SS.OSQP_SOLVED), int(SS.OSQP_SOLVED_INACCURATE))
+        self._y0 = np.zeros(self._m)
+        self._box_default = True                # lo/hi currently hold [t_min, t_max]
+        self._tmin_list = [self.t_min] * n
+        self._tmax_list = [self.t_max] * n
+        self.last_osqp_status = 0           # diagnostics of the last solve
+        self.last_iterations = 0
+
+    # -- public ------------------------------------------------------------------------------------------------
+    def set_tau_ref(self, tau_ref) -> None:
+        """Change the reference tension (not for the hot path: one OSQP vector update)."""
+        self._set_ref_array(tau_ref)
+        np.negative(self.tau_ref, out=self._q)
+        self._prob.update(q=self._q)
+
+    def reset(self) -> None:
+        super().reset()
+        self._warm_start_ref()
+
+    def solve(self, J, w, tau_prev=None) -> TensionResult:
+        """Distribute w over the cables. Returns ``self.result`` (overwritten by the next call)."""
+        J, w = self._inputs(J, w)
+        dof = self.dof
+        jsum = float(J.sum()) + float(w.sum())
+        if jsum - jsum != 0.0:
+            return self._finish_infeasible(J, w, False, False, tau_prev)
+        # per-cable box: [t_min, t_max] intersected with the step limit around tau_prev
+        lo, hi = self._lo, self._hi
+        box_step = False
+        if self.max_step > 0.0:
+            tp = None
+            if tau_prev is not None:
+                tp = tau_prev if type(tau_prev) is np.ndarray else np.asarray(tau_prev, dtype=float)
+                if tp.shape != (self.n_cables,):
+                    raise ValueError(f"tau_prev must have shape ({self.n_cables},), got {tp.shape}")
+                s = float(tp.sum())
+                if s - s != 0.0:                 # non-finite tau_prev: ignored, as if None
+                    tp = self._last_out if self._have_out else None
+            elif self._have_out:
+                tp = self._last_out
+            if tp is not None:
+                tmp = self._tmp
+                np.clip(tp, self.t_min, self.t_max, out=tmp)
+                np.subtract(tmp, self.max_step, out=lo)
+                np.maximum(lo, self.t_min, out=lo)
+                np.add(tmp, self.max_step, out=hi)
+                np.minimum(hi, self.t_max, out=hi)
+                box_step = True
+        if box_step:
+            self._box_default = False
+        elif not self._box_default:
+            lo.fill(self.t_min)
+            hi.fill(self.t_max)
+            self._box_default = True
+        self._Ax_J[:] = J.T
+        self._l[:dof] = w
+        self._u[:dof] = w
+        S = self._S
+        if S is not None:
+            e1 = S.update_data_mat(None, None, self._Ax, None)
+            e2 = S.update_data_vec(None, self._l, self._u)
+            if e1 or e2:
+                return self._qp_failed(J, w, tau_prev, box_step, None)
+            S.solve()
+            info = S.info
+            status = info.status_val
+            self.last_iterations = info.iter
+            x = S.solution.x
+        else:                                    # public API (builds a namespace per solve)
+            self._prob.update(Ax=self._Ax, l=self._l, u=self._u)
+            out = self._prob.solve(raise_error=False)
+            status = out.info.status_val
+            self.last_iterations = out.info.iter
+            x = out.x
+        self.last_osqp_status = int(status)
+        if status not in self._ok_status:
+            return self._qp_failed(J, w, tau_prev, box_step, None)
+        # own checks, in plain floats (n is small): bounds (violations <= 1e-9 relative are clipped), residual
+        bt = self._bound_tol
+        xl = x.tolist()
+        if box_step:
+            lol, hil = lo.tolist(), hi.tolist()
+        else:
+            lol, hil = self._tmin_list, self._tmax_list
+        for i in range(self.n_cables):
+            xi, a, b = xl[i], lol[i], hil[i]
+            if xi < a:
+                if not xi >= a - bt:               # also catches NaN
+                    return self._qp_failed(J, w, tau_prev, box_step, x)
+                xl[i] = a
+            elif xi > b:
+                if not xi <= b + bt:
+                    return self._qp_failed(J, w, tau_prev, box_step, x)
+                xl[i] = b
+        tau = self._tmp
+        tau[:] = xl
+        e = self._tmp_w
+        np.matmul(J, tau, out=e)
+        e -= w
+        r = math.sqrt(float(e @ e))
+        if not r <= self._res_limit(math.sqrt(float(w @ w))):
+            return self._qp_failed(J, w, tau_prev, box_step, x)
+        self.result.residual = r
+        return self._finish_ok_list(xl)
+
+    # -- internals ---------------------------------------------------------------------------------------------
+    def _set_ref_array(self, tau_ref):
+        if tau_ref is None:
+            tau_ref = 0.5 * (self.t_min + self.t_max)
+        ref = np.broadcast_to(np.asarray(tau_ref, dtype=float), (self.n_cables,))
+        if not np.isfinite(ref).all():
+            raise ValueError("tau_ref must be finite")
+        np.copyto(self.tau_ref, ref)
+
+    def _warm_start_ref(self):
+        x0 = np.clip(self.tau_ref, self.t_min, self.t_max)
+        if self._S is not None:
+            self._S.warm_start(x0, self._y0)
+        else:
+            self._prob.warm_start(x=x0, y=self._y0)
+
+    def _qp_failed(self, J, w, tau_prev, box_step, x):
+        res = self.result
+        if x is not None and np.isfinite(x).all():
+            np.copyto(res.tau, x)
+            have = True
+        else:
+            have = self._min_norm_candidate(J, w, self.tau_ref)
+        # the iterate after a failure is a poor warm start: restart the next solve from tau_ref
+        self._warm_start_ref()
+        lo, hi = (self._lo, self._hi) if box_step else (None, None)
+        return self._finish_infeasible(J, w, True, have, tau_prev, lo, hi)
