@@ -1,5 +1,7 @@
 """Time one full controller step (trajectory + outer loop + tension distribution + inner loop; estimation
-excluded) for the planar 4-cable and spatial 8-cable rigs, each with the closed form (eq. 25) and the QP.
+excluded) for the planar 4-cable and spatial 8-cable rigs, each with the closed form (eq. 25) and the QP, and
+each with the reference laws instead of the kernels (closed form): keys planar4_cf, planar4_qp, spatial8_cf,
+spatial8_qp, planar4_ref, spatial8_ref.
 
     python bench/step.py [--steps N] [--json]
 
@@ -23,14 +25,17 @@ from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.control.controller import Controller  # noqa: E402
 
 
-def _use_numpy_reference(ctrl):
-    """The straightforward vectorised laws (what the scalar fast paths replace), for the ratio."""
+def _use_reference_laws(ctrl):
+    """Swap every kernel of the step for the reference beside it (outer loop, structure matrix, closed-form
+    tension distribution, RISE): the vectorised law of the rig, timed against the kernels."""
     geo = ctrl.rig.geometry
     ctrl.outer.step = ctrl.outer.step_reference
     ctrl.inner.step = ctrl.inner.step_reference
+    if ctrl.solver_kind == "closed_form":
+        ctrl.solver.solve = ctrl.solver.solve_reference
 
     def structure(q, out=None):
-        out[:] = -(geo.jacobian_bar(q) @ geo.upsilon(q)).T
+        out[:] = geo.structure_matrix_reference(q)
         return out
     geo.structure_matrix = structure
 
@@ -39,7 +44,7 @@ def bench_case(rig_file: str, solver: str, steps: int, reference: bool = False) 
     rig = load_rig(ROOT / "config" / rig_file)
     ctrl = Controller(rig, solver=solver)
     if reference:
-        _use_numpy_reference(ctrl)
+        _use_reference_laws(ctrl)
     T = rig.control["period"]
     rng = np.random.default_rng(0)
     # realistic inputs: poses near the trajectory, tensions near a feasible distribution
@@ -86,10 +91,13 @@ def main(argv=None) -> int:
         out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
         print(f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
               f"   ({args.steps} steps)", flush=True)
-    ref = bench_case("paper_planar4.toml", "closed_form", args.steps, reference=True)
-    print(f"{'planar4_cf, vectorised numpy laws (reference)':12s}: median {ref['median_us']:.1f} us, p99 "
-          f"{ref['p99_us']:.1f} us; fast path is {ref['median_us'] / out['planar4_cf']['median_us']:.2f}x faster "
-          f"at the median, {ref['p99_us'] / out['planar4_cf']['p99_us']:.2f}x at p99 (same run)")
+    for name, rig in (("planar4_ref", "paper_planar4.toml"), ("spatial8_ref", "spatial8.toml")):
+        r = bench_case(rig, "closed_form", args.steps, reference=True)
+        out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
+        kern = out[name.replace("_ref", "_cf")]
+        print(f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
+              f"   (reference laws; the kernels are {r['median_us'] / kern['median_us']:.2f}x faster at the median,"
+              f" {r['p99_us'] / kern['p99_us']:.2f}x at p99)", flush=True)
     print("targets (planar4): closed form p99 <= 50 us, QP p99 <= 150 us")
     if args.json:
         print(json.dumps(out))

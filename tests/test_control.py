@@ -6,7 +6,6 @@ import pytest
 
 from cdpr_rt.control.inner import PidInnerLoop, RiseInnerLoop, gearbox_friction
 from cdpr_rt.control.outer import OuterLoop, projection
-from tests.conftest import CONFIG
 
 rng = np.random.default_rng(3)
 
@@ -130,49 +129,3 @@ def test_pid_tracks_the_same_step_and_both_loops_reject_a_friction_reversal():
     # (its sign-integral nu winds up at each reversal) that the integral-only PID does not have
     assert res["pid_tail"] < 0.1 < res["rise_tail"]
     assert res["rise"] < 10 and res["pid"] < 10
-
-
-def test_fast_paths_equal_the_vectorised_laws(planar_rig):
-    """The planar outer loop and the small-n RISE use scalar code for speed; they must match the numpy laws."""
-    g = planar_rig.control["outer"]
-    fast, ref = OuterLoop(3, g, 9.81), OuterLoop(3, g, 9.81)
-    ri_fast = RiseInnerLoop(4, 0.04, 5, 1, 3, 0.5, 0.5)
-    ri_ref = RiseInnerLoop(4, 0.04, 5, 1, 3, 0.5, 0.5)
-    worst = 0.0
-    for _ in range(2000):
-        q = np.array([0.2, 0.5, 0.0]) + rng.normal(size=3) * 0.05
-        v = rng.normal(size=3) * 0.1
-        qd, qdd, qddd = np.array([0.25, 0.5, 0.0]), rng.normal(size=3) * 0.01, rng.normal(size=3) * 0.01
-        wa = fast.step(q, v, qd, qdd, qddd, 1e-3).copy()
-        wb = ref.step_reference(q, v, qd, qdd, qddd, 1e-3).copy()
-        worst = max(worst, np.abs(wa - wb).max(), np.abs(fast.theta_hat - ref.theta_hat).max(),
-                    abs(fast.delta_hat - ref.delta_hat))
-        tm, td, om = rng.normal(40, 5, 4), rng.normal(40, 5, 4), rng.normal(0, 1, 4)
-        worst = max(worst, np.abs(ri_fast.step(tm, td, om, 1e-3) - ri_ref.step_reference(tm, td, om, 1e-3)).max())
-    assert worst < 1e-9
-    assert fast.theta_hat[0] != g["theta_hat0"][0]  # the estimates did move during the comparison
-
-
-def test_spatial_list_path_equals_the_vectorised_law():
-    """The spatial outer loop runs in Python lists; the same steps through the numpy law give the same wrench and
-    estimates, also where the projection acts (the estimates pushed against their bounds)."""
-    from cdpr_rt.config import load_rig
-    rig = load_rig(CONFIG / "spatial8.toml")
-    g = dict(rig.control["outer"])
-    fast, ref = OuterLoop(6, g, rig.body.gravity), OuterLoop(6, g, rig.body.gravity)
-    worst, hit_bound = 0.0, False
-    for k in range(2000):
-        q = np.array([0.0, 0.0, 0.5, 0.0, 0.0, 0.0]) + rng.normal(size=6) * 0.05
-        v = rng.normal(size=6) * (0.1 if k < 1000 else 3.0)       # large errors later drive theta_hat to bounds
-        qd = np.array([0.05, 0.0, 0.5, 0.02, -0.01, 0.03])
-        qdd, qddd = rng.normal(size=6) * 0.05, rng.normal(size=6) * (0.05 if k < 1000 else 20.0)
-        wa = fast.step(q, v, qd, qdd, qddd, 1e-2).copy()
-        wb = ref.step_reference(q, v, qd, qdd, qddd, 1e-2).copy()
-        worst = max(worst, np.abs(wa - wb).max(), np.abs(fast.theta_hat - ref.theta_hat).max(),
-                    abs(fast.delta_hat - ref.delta_hat), np.abs(fast.r - ref.r).max(), np.abs(fast.u - ref.u).max())
-        th = fast.theta_hat
-        hit_bound |= bool(np.any(th <= fast.theta_min + 0.05 * (fast.theta_max - fast.theta_min))
-                          or np.any(th >= fast.theta_max - 0.05 * (fast.theta_max - fast.theta_min)))
-    assert worst < 1e-9
-    assert np.any(fast.theta_hat != np.asarray(g["theta_hat0"]))
-    assert hit_bound, "the comparison never reached the projection band"

@@ -163,18 +163,6 @@ def test_closed_form_r1_min_is_t_min_and_matches_eq25():
         np.testing.assert_allclose(res.tau, ref, rtol=0, atol=1e-8 * T_MAX)
 
 
-def test_closed_form_r1_fast_path_equals_numpy_path():
-    rng = np.random.default_rng(5)
-    s = ClosedFormSolver(3, 4, T_MIN, T_MAX)
-    for _ in range(100):
-        J = random_planar(rng)
-        w = feasible_wrench(J, rng)
-        a = s.solve(J, w).copy()
-        b = s.solve_reference(J, w, None)
-        assert a.status == b.status == "ok"
-        np.testing.assert_allclose(a.tau, b.tau, atol=1e-9 * T_MAX)
-
-
 def test_closed_form_r1_general_shape():
     """r = 1 outside 3 x 4 (numpy path): 5 x 6 with a known positive null vector."""
     rng = np.random.default_rng(6)
@@ -515,20 +503,3 @@ def test_deterministic():
         b = make_solver(kind, 6, 8, T_MIN, T_MAX)
         for J, w in cases:
             np.testing.assert_array_equal(a.solve(J, w).tau, b.solve(J, w).tau)
-
-
-def test_qp_public_osqp_api_path_matches_fast_path():
-    """QPSolver talks to OSQP's extension object directly (no per-solve namespace); the public-API path it
-    falls back to when that attribute is missing must give the same tensions."""
-    rng = np.random.default_rng(21)
-    fast = QPSolver(3, 4, T_MIN, T_MAX, max_step=5.0)
-    slow = QPSolver(3, 4, T_MIN, T_MAX, max_step=5.0)
-    slow._S = None
-    for _ in range(30):
-        J = random_planar(rng)
-        w = feasible_wrench(J, rng)
-        a, b = fast.solve(J, w), slow.solve(J, w)
-        assert a.status == b.status
-        np.testing.assert_allclose(a.tau, b.tau, atol=1e-9)
-    w_big = _huge_wrench(J, rng)
-    assert fast.solve(J, w_big).status == slow.solve(J, w_big).status == "fallback_last"

@@ -73,9 +73,7 @@ class OuterLoop:
         self.r = np.zeros(dof)
         self.tau0 = np.zeros(dof)
         self.u = np.zeros(dof)
-        self._tanh_e = np.zeros(dof)
         self._Y = np.zeros((dof, self.n_params))
-        self._upd = np.zeros(self.n_params)
         self._kp_l = self.kp.tolist()
         self._kd_l = self.kd.tolist()
         self._gamma_l = self.gamma_theta.tolist()
@@ -98,52 +96,42 @@ class OuterLoop:
     def step(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
         """Wrench tau0 (eq. 26) for this cycle; updates the estimates (eqs. 27, 29) by one Euler step.
 
-        Returns an internal array, overwritten by the next call. The planar robot takes a scalar fast path
-        and the spatial one a list path (numpy call overhead dominates 3- and 6-vectors); `step_reference` is
-        the vectorised law, and the tests check that they give the same numbers.
-        """
+        Returns an internal array, overwritten by the next call. The planar robot runs the kernel
+        :meth:`_step_planar`, every other robot :meth:`step_reference`."""
         if self.dof == 3:
             return self._step_planar(q, qdot, qd, qd_dot, qd_ddot, dt)
-        return self._step_lists(q, qdot, qd, qd_dot, qd_ddot, dt)
+        return self.step_reference(q, qdot, qd, qd_dot, qd_ddot, dt)
 
-    def _step_lists(self, q, qdot, qd, qd_dot, qd_ddot, dt):
-        """The law for any DOF in Python lists (the spatial robot: 6 coordinates, 4 parameters): the same
-        arithmetic as `step_reference` without ~20 numpy calls on 6-vectors."""
-        tanh = math.tanh
-        al = self.alpha1
-        ql = q.tolist() if isinstance(q, np.ndarray) else list(q)
-        vl = qdot.tolist() if isinstance(qdot, np.ndarray) else list(qdot)
-        e = [a - b for a, b in zip(ql, qd.tolist())]
-        th = [tanh(x) for x in e]
-        r = [v - dv + al * t for v, dv, t in zip(vl, qd_dot.tolist(), th)]
-        Y = self.regressor(qd, qd_dot, qd_ddot).tolist()
-        theta = self.theta_hat.tolist()
-        rn = math.sqrt(sum(x * x for x in r))
+    # -- reference: the law in numpy, any DOF ---------------------------------------------------------------
+    def step_reference(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
+        """Eqs. 14, 17, 26-29 as written, in numpy, for any DOF (the spatial robot runs it)."""
+        e = q - qd                                                      # (14)
+        tanh_e = np.tanh(e)
+        r = qdot - qd_dot + self.alpha1 * tanh_e                        # (17)
+        Y = self.regressor(qd, qd_dot, qd_ddot)                         # Y_d (9)
+        theta = self.theta_hat
+        r_norm = math.sqrt(float(r @ r))
         dh = self.delta_hat
-        c = -(dh * dh) / (rn * dh + self.epsilon)
-        u = [c * x for x in r]
-        w = [sum(yij * tj for yij, tj in zip(Yi, theta)) - kp * t - kd * tanh(ri) + ui
-             for Yi, kp, kd, t, ri, ui in zip(Y, self._kp_l, self._kd_l, th, r, u)]
+        u = r * (-(dh * dh) / (r_norm * dh + self.epsilon))             # (28)
+        tau0 = Y @ theta - self.kp * tanh_e - self.kd * np.tanh(r) + u  # (26)
         self.e[:] = e
         self.r[:] = r
         self.u[:] = u
-        tau0 = self.tau0
-        tau0[:] = w
-        if self.adapt:
-            s1, band = self.sigma1, self.band
-            new = []
-            for j, (tj, gj, lo, hi) in enumerate(zip(theta, self._gamma_l, self._lo_l, self._hi_l)):
-                upd = -gj * (sum(ri * Yi[j] for ri, Yi in zip(r, Y)) + s1 * tj)     # -Gamma (Y^T r + s1 th)
-                x = tj + dt * _proj1(tj, upd, lo, hi, band * (hi - lo))
-                new.append(min(max(x, lo), hi))
-            self.theta_hat[:] = new
-        if self.adapt_delta:
-            dd = self.gamma_delta * (rn - self.sigma2 * dh)
+        self.tau0[:] = tau0
+        if self.adapt:                                                  # (27)
+            raw = -self.gamma_theta * (r @ Y + self.sigma1 * theta)
+            theta_dot = projection(theta, raw, self.theta_min, self.theta_max, self.band)
+            np.clip(theta + dt * theta_dot, self.theta_min, self.theta_max, out=self.theta_hat)
+        if self.adapt_delta:                                            # (29)
+            dd = self.gamma_delta * (r_norm - self.sigma2 * dh)
             dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
             self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
-        return tau0
+        return self.tau0
 
+    # -- kernel: the planar law in Python floats (reference: step_reference) --------------------------------
     def _step_planar(self, q, qdot, qd, qd_dot, qd_ddot, dt):
+        """:meth:`step_reference` for dof = 3, unrolled in Python floats with the sparse regressor of eq. 91
+        (numpy's per-call cost dominates on 3-vectors). tests/test_kernels.py ties the two."""
         tanh = math.tanh
         q0, q1, q2 = q.tolist() if isinstance(q, np.ndarray) else q
         v0, v1, v2 = qdot.tolist() if isinstance(qdot, np.ndarray) else qdot
@@ -182,41 +170,6 @@ class OuterLoop:
             th = self.theta_hat
             th[0] = min(max(m_new, lo0), hi0)
             th[1] = min(max(i_new, lo1), hi1)
-        if self.adapt_delta:
-            dd = self.gamma_delta * (rn - self.sigma2 * dh)
-            dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
-            self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
-        return tau0
-
-    def step_reference(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
-        """The vectorised law for any DOF (used for the spatial robot)."""
-        e, r = self.e, self.r
-        np.subtract(q, qd, out=e)
-        th = self._tanh_e
-        np.tanh(e, out=th)
-        # r = edot + alpha1 Tanh(e)
-        np.multiply(th, self.alpha1, out=r)
-        r += qdot
-        r -= qd_dot
-        Y = self.regressor(qd, qd_dot, qd_ddot)
-        rn = math.sqrt(float(r @ r))
-        dh = self.delta_hat
-        # u (28)
-        np.multiply(r, -(dh * dh) / (rn * dh + self.epsilon), out=self.u)
-        # tau0 (26)
-        tau0 = self.tau0
-        np.dot(Y, self.theta_hat, out=tau0)
-        tau0 -= self.kp * th
-        tau0 -= self.kd * np.tanh(r)
-        tau0 += self.u
-        if self.adapt:
-            upd = self._upd
-            np.dot(r, Y, out=upd)                    # Y^T r
-            upd += self.sigma1 * self.theta_hat
-            upd *= -self.gamma_theta                 # -Gamma (Y^T r + sigma1 theta_hat)
-            projection(self.theta_hat, upd, self.theta_min, self.theta_max, self.band, out=upd)
-            self.theta_hat += dt * upd
-            np.clip(self.theta_hat, self.theta_min, self.theta_max, out=self.theta_hat)
         if self.adapt_delta:
             dd = self.gamma_delta * (rn - self.sigma2 * dh)
             dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)

@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from cdpr_rt.control.tension import make_solver
 from cdpr_rt.errors import TrajectoryError
+from cdpr_rt.model.dynamics import friction, regressor
 
 
 class CircleTrajectory:
@@ -150,7 +152,7 @@ class TrajectoryReport:
 
 
 # the most samples check_trajectory looks at for a request (the command channel's uploads): at dt = 0.01 s a
-# trajectory of up to 2000 s; each sample is one tension solve (~50 us), so a check is bounded by ~10 s
+# trajectory of up to 2000 s; each sample is one tension solve, so the work of a check is bounded
 MAX_SAMPLES = 200_000
 
 
@@ -158,9 +160,6 @@ def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
                      theta=None, max_samples: int | None = None) -> TrajectoryReport:
     """Check every sample (every dt seconds over [0, duration]) and name the first bad one. With
     ``max_samples``, a trajectory that would need more samples is refused unchecked (bounded work)."""
-    from cdpr_rt.control.tension import make_solver
-    from cdpr_rt.model.dynamics import friction, regressor
-
     duration = duration if duration is not None else (traj.duration if math.isfinite(traj.duration)
                                                       else rig.simulation["duration"])
     theta = rig.body.theta if theta is None else np.asarray(theta, float)

@@ -10,6 +10,12 @@ re-initialised on (counted in `implausible`), nor is one captured after `t_now` 
 passes the present time: the filter's state then never leaves the rig's workspace, and its age never goes
 negative by more than `max_future`.
 
+Per coordinate, with frame interval dt, process noise intensity qa and measurement variance r:
+
+    predict   q <- q + dt v,   P <- F P F^T + qa [[dt^3/3, dt^2/2], [dt^2/2, dt]],   F = [[1, dt], [0, 1]]
+    gate      (z - q)^2 > gate^2 S,   S = P00 + r
+    update    K = [P00, P10] / S,   [q, v] <- [q, v] + K (z - q),   P <- (I - K [1, 0]) P
+
 Pure: no clock; times come in as arguments. Angles are not wrapped (the workspace of a CDPR keeps them small).
 """
 from __future__ import annotations
@@ -20,9 +26,9 @@ import numpy as np
 
 
 class PoseEstimator:
-    """The state is kept in Python floats, one list entry per coordinate: for 3-6 coordinates that is ~4x
-    cheaper than numpy's per-call overhead on 3-element arrays (a fused frame took ~95 us at the slow machine's
-    speed, 1 in 5 cycles at 200 Hz; tests/test_estimator.py checks it against the vectorised form)."""
+    """The kernel: the filter with its state in Python floats, one list entry per coordinate (numpy's per-call
+    cost dominates on 3- to 6-element arrays). :class:`PoseEstimatorReference` below is the same filter in
+    numpy; tests/test_kernels.py ties the two."""
 
     def __init__(self, dof: int, *, pose_std: float = 1e-3, accel_std: float = 2.0, gate: float = 8.0,
                  max_rejects: int = 5, bounds=None, max_future: float = 0.01):
@@ -153,3 +159,77 @@ class PoseEstimator:
 
     def age(self, t: float) -> float:
         return t - self.t
+
+
+class PoseEstimatorReference(PoseEstimator):
+    """The same filter in numpy arrays (q, qdot (dof,), P (dof, 2, 2)): the reference of :class:`PoseEstimator`.
+    It shares the parameters, the counters and the outlier rule (`_reject`) of the kernel."""
+
+    P = None                             # an array attribute here, not the kernel's read-only view
+
+    def reset(self):
+        self.initialised = False
+        self.t = -math.inf
+        self.q = np.zeros(self.dof)
+        self.qdot = np.zeros(self.dof)
+        self.P = np.zeros((self.dof, 2, 2))
+        self.frames = 0
+        self.rejected = 0
+        self.out_of_order = 0
+        self.implausible = 0
+        self._rejects_in_row = 0
+
+    def update(self, t_capture: float, pose, t_now: float | None = None) -> bool:
+        z = np.asarray(pose, float)[: self.dof]
+        if not (np.all(np.isfinite(z)) and math.isfinite(t_capture)):
+            self.rejected += 1
+            return False
+        if t_now is not None and t_capture - t_now > self.max_future:
+            self.implausible += 1
+            return False
+        if self.bounds is not None and not np.all((np.asarray(self.bounds[0]) <= z)
+                                                  & (z <= np.asarray(self.bounds[1]))):
+            self.implausible += 1
+            return False
+        if not self.initialised:
+            self.q[:] = z
+            self.qdot[:] = 0.0
+            self.P[:] = 0.0
+            self.P[:, 0, 0] = self.r
+            self.P[:, 1, 1] = 1.0
+            self.t = t_capture
+            self.initialised = True
+            self.frames += 1
+            return True
+        dt = t_capture - self.t
+        if dt <= 0:
+            self.out_of_order += 1
+            return False
+        P, qa = self.P, self.qa
+        self.q += dt * self.qdot                                        # predict
+        p00, p01, p11 = P[:, 0, 0].copy(), P[:, 0, 1].copy(), P[:, 1, 1].copy()
+        P[:, 0, 0] = p00 + dt * (2 * p01 + dt * p11) + qa * dt ** 3 / 3
+        P[:, 0, 1] = P[:, 1, 0] = p01 + dt * p11 + qa * dt ** 2 / 2
+        P[:, 1, 1] = p11 + qa * dt
+        innov = z - self.q
+        S = P[:, 0, 0] + self.r
+        if np.any(innov * innov > (self.gate ** 2) * S):                # gate
+            return self._reject(t_capture, z)
+        self._rejects_in_row = 0
+        K0 = P[:, 0, 0] / S                                             # update
+        K1 = P[:, 1, 0] / S
+        self.q += K0 * innov
+        self.qdot += K1 * innov
+        p00, p01, p11 = P[:, 0, 0].copy(), P[:, 0, 1].copy(), P[:, 1, 1].copy()
+        P[:, 0, 0] = (1 - K0) * p00
+        P[:, 0, 1] = P[:, 1, 0] = (1 - K0) * p01
+        P[:, 1, 1] = p11 - K1 * p01
+        self.t = t_capture
+        self.frames += 1
+        return True
+
+    def predict(self, t: float, q_out: np.ndarray | None = None):
+        q = self._out_q if q_out is None else q_out
+        q[:] = self.q + (t - self.t) * self.qdot
+        self._out_qd[:] = self.qdot
+        return q, self._out_qd

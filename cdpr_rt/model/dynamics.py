@@ -127,7 +127,8 @@ def spatial_regressor(q, qd, qdd, g: float) -> np.ndarray:
     Y[0, 0] = qdd[0]
     Y[1, 0] = qdd[1]
     Y[2, 0] = qdd[2] + g
-    # in Python floats: np.cross on 3-vectors was a third of the spatial controller step
+    # the rotational columns in Python floats (numpy's per-call cost dominates 3-vectors); the reference is
+    # M qdd + C qd + G of spatial_mass_matrix, spatial_coriolis, spatial_gravity (tests/test_kernels.py)
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
     (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = E.tolist()
     w0, w1, w2 = w.tolist()

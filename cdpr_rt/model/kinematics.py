@@ -134,14 +134,19 @@ class Geometry:
         U[3:, 3:] = euler_rate_matrix(q[3], q[4], q[5])
         return U
 
+    def structure_matrix_reference(self, q) -> np.ndarray:
+        """Eq. 6 as written: J = -(J-bar Upsilon)^T, the reference of the kernels of :meth:`structure_matrix`."""
+        return -(self.jacobian_bar(q) @ self.upsilon(q)).T
+
     def structure_matrix(self, q, out: np.ndarray | None = None) -> np.ndarray:
-        """J (dof x n) of eq. 6: J tau is the generalized wrench of the cable tensions."""
+        """J (dof x n) of eq. 6: J tau is the generalized wrench of the cable tensions. Kernels for the loop and
+        the plant, one per robot kind (tests/test_kernels.py ties both to :meth:`structure_matrix_reference`)."""
         if self.planar:
             return self._structure_planar(q, out)
         return self._structure_spatial(q, out)
 
     def _structure_spatial(self, q, out):
-        # J = -[u; E^T (b x u)] with few numpy calls (the plant calls this 8-16 times per millisecond)
+        # J = -[u; E^T (b x u)] with few numpy calls: the cross products by columns, no jacobian_bar/upsilon
         R = rotation(q[3], q[4], q[5])
         b = self.B @ R.T
         s = b + (np.asarray(q[:3], dtype=float) - self.A)
@@ -159,7 +164,7 @@ class Geometry:
         return out
 
     def _structure_planar(self, q, out):
-        # hot path for the planar robot: scalar math (numpy call overhead dominates 3 x n arrays)
+        # the planar robot in Python floats (numpy's per-call cost dominates 3 x n arrays)
         x, y, phi = q.tolist() if isinstance(q, np.ndarray) else q
         c, s_ = math.cos(phi), math.sin(phi)
         r0, r1, r2 = self._rows
@@ -192,10 +197,12 @@ class Geometry:
         the others instead of passing through). ``J``: the structure matrix at q if the caller already has it."""
         if J is None:
             J = self.structure_matrix(q)
-        if self.planar:
-            # in Python scalars: np.linalg.solve's call overhead is ~8 us of the ~10; and the result is the same
-            # bit for bit on every CPU (numpy's matmul sums in an order that depends on its SIMD path, so the
-            # TCG guest of the vcan test and the host would differ in the last bit, and qdot is fed back)
+        if not self.planar:
+            sol = self.velocity_from_length_rates_reference(ldot, J)
+        else:
+            # the kernel, in Python floats: cheaper than np.linalg.solve on 3 x 3, and the same bit for bit on
+            # every CPU (numpy's matmul sums in an order that depends on its SIMD path, so a TCG guest and the
+            # host would differ in the last bit, and qdot is fed back)
             j0, j1, j2 = J.tolist()
             ld = ldot.tolist() if isinstance(ldot, np.ndarray) else ldot     # (a sequence of floats)
             r0 = r1 = r2 = a = b = c = e = f = i = 0.0
@@ -218,9 +225,13 @@ class Geometry:
             sol = ((r0 * c0 + b * (f * r2 - r1 * i) + c * (r1 * h - e * r2)) / det,
                    (a * (r1 * i - f * r2) + r0 * c1 + c * (d * r2 - r1 * g)) / det,
                    (a * (e * r2 - r1 * h) + b * (r1 * g - d * r2) + r0 * c2) / det)
-        else:
-            sol = np.linalg.solve(J @ J.T, -(J @ np.asarray(ldot, dtype=float)))
         if out is None:
             return sol
         out[:] = sol
         return out
+
+    @staticmethod
+    def velocity_from_length_rates_reference(ldot, J: np.ndarray) -> np.ndarray:
+        """The least-squares qdot of -J^T qdot = ldot by the normal equations, J J^T qdot = -J ldot (the
+        reference of the planar kernel of :meth:`velocity_from_length_rates`, the solver of the spatial one)."""
+        return np.linalg.solve(J @ J.T, -(J @ np.asarray(ldot, dtype=float)))

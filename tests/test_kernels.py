@@ -1,0 +1,246 @@
+"""One equivalence test per fast kernel: the kernel that runs in the loop against the reference beside it.
+
+Inputs are random over the workspace of the real rig files (poses around the trajectory centre, wrenches that
+need tensions across the whole box), on both rigs where the law has a kernel for both, plus the corner cases each
+kernel has (infeasible tension, no wrench closure, a saturated projection, leakage, outliers and out-of-order
+frames). Tolerances are stated per test: a kernel and its reference do the same arithmetic in another order
+(unrolled sums, Cramer's rule instead of an SVD), so they agree to rounding, amplified only by the conditioning
+of the problem or by the number of recursive steps.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from cdpr_rt.config import load_rig
+from cdpr_rt.control.inner import RiseInnerLoop
+from cdpr_rt.control.outer import OuterLoop
+from cdpr_rt.control.tension import ClosedFormSolver, QPSolver
+from cdpr_rt.estimation.estimator import PoseEstimator, PoseEstimatorReference
+from cdpr_rt.model.dynamics import RigidBody, inverse_dynamics, spatial_regressor
+from tests.conftest import CONFIG
+
+PLANAR_RIGS = ("paper_planar4.toml", "sim_planar4.toml")
+ALL_RIGS = PLANAR_RIGS + ("spatial8.toml",)
+
+
+def _rig(name):
+    return load_rig(CONFIG / name)
+
+
+def _poses(rig, rng, k, spread=0.1):
+    """k poses around the trajectory centre: positions within +-spread m, angles within +-spread/2 rad."""
+    c = np.asarray(rig.trajectory["center"], float)
+    s = np.full(rig.dof, spread)
+    s[2 if rig.dof == 3 else slice(3, 6)] = spread / 2
+    return c + rng.uniform(-1.0, 1.0, (k, rig.dof)) * s
+
+
+# ---- outer loop (eqs. 17, 26-29): planar kernel _step_planar vs step_reference -------------------------------
+@pytest.mark.parametrize("rig_name", PLANAR_RIGS)
+def test_outer_planar_kernel_equals_reference(rig_name):
+    """2000 steps fed the same random states; the estimates move, reach the projection band (saturated
+    projection: errors large enough to push theta_hat against its bounds) and then leak back with zero error.
+    Tolerance 1e-9 (N, kg, kg m^2): the two forms differ only in the order of 2-term sums; their rounding
+    (1e-16 relative) accumulates over the Euler steps of the estimates, still 1e-9 after 3000 steps."""
+    rig = _rig(rig_name)
+    g = dict(rig.control["outer"])
+    kern, ref = OuterLoop(3, g, rig.body.gravity), OuterLoop(3, g, rig.body.gravity)
+    rng = np.random.default_rng(11)
+    lo, hi = kern.theta_min, kern.theta_max
+    worst, hit_bound = 0.0, False
+    qd = np.asarray(rig.trajectory["center"], float)
+    for k in range(3000):
+        big = 1000 <= k < 2000                          # large errors: the projection saturates
+        leak = k >= 2000                                # zero error: only the leakage terms act
+        q = qd + (0.0 if leak else rng.normal(size=3) * (0.5 if big else 0.02))
+        v = np.zeros(3) if leak else rng.normal(size=3) * (5.0 if big else 0.1)
+        qdd = np.zeros(3) if leak else rng.normal(size=3) * (20.0 if big else 0.05)
+        zero = np.zeros(3)
+        wa = kern.step(q, v, qd, zero, qdd, 1e-3).copy()
+        wb = ref.step_reference(q, v, qd, zero, qdd, 1e-3).copy()
+        worst = max(worst, np.abs(wa - wb).max(), np.abs(kern.theta_hat - ref.theta_hat).max(),
+                    abs(kern.delta_hat - ref.delta_hat), np.abs(kern.r - ref.r).max(),
+                    np.abs(kern.u - ref.u).max(), np.abs(kern.e - ref.e).max())
+        band = kern.band * (hi - lo)
+        hit_bound |= bool(np.any(kern.theta_hat <= lo + band) or np.any(kern.theta_hat >= hi - band))
+    assert worst < 1e-9
+    assert hit_bound, "the comparison never reached the projection band"
+    assert np.any(kern.theta_hat != np.asarray(g["theta_hat0"]))
+
+
+# ---- tension distribution (eq. 25): 3 x 4 kernel _solve_3x4 vs solve_reference (SVD) -------------------------
+@pytest.mark.parametrize("rig_name", PLANAR_RIGS)
+def test_closed_form_3x4_kernel_equals_svd_reference(rig_name):
+    """Random poses of the rig; wrenches of random tensions across [t_min, t_max] (feasible), far outside it
+    (infeasible: both fallbacks), at a pose with no wrench closure and with a singular J. Tolerance 1e-9 t_max
+    on tau: both compute the same line p + kappa nbar, one by Cramer's rule on 3x3 minors, one by an SVD; the
+    structure matrices of the workspace have condition numbers below 1e2, so they agree to ~1e-13 t_max."""
+    rig = _rig(rig_name)
+    ts = rig.tension
+    rng = np.random.default_rng(12)
+    statuses = set()
+    for fallback in ("last_feasible", "clamp"):
+        kern = ClosedFormSolver(3, 4, ts["t_min"], ts["t_max"], fallback=fallback)
+        ref = ClosedFormSolver(3, 4, ts["t_min"], ts["t_max"], fallback=fallback)
+        for q in _poses(rig, rng, 300):
+            J = rig.geometry.structure_matrix(q)
+            cases = [J @ rng.uniform(ts["t_min"], ts["t_max"], 4),      # feasible, or just outside the box
+                     J @ rng.uniform(ts["t_min"], ts["t_max"], 4) * 10.0]  # infeasible
+            for w in cases:
+                a = kern.solve(J, w).copy()
+                b = ref.solve_reference(J, w).copy()
+                statuses.add(a.status)
+                assert a.status == b.status and a.feasible == b.feasible
+                np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=1e-9 * ts["t_max"])
+                assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=1e-9 * ts["t_max"])
+                np.testing.assert_array_equal(a.active_lower, b.active_lower)
+                np.testing.assert_array_equal(a.active_upper, b.active_upper)
+        # no wrench closure (all cables on one side) and a singular J (two equal columns and a zero row)
+        J_open = np.array([[-1.0, -0.9, -0.8, -0.7], [0.1, 0.2, 0.3, 0.4], [0.01, -0.02, 0.03, -0.01]])
+        J_sing = np.array([[-1.0, -1.0, 1.0, 1.0], [0.5, 0.5, -0.5, -0.5], [0.0, 0.0, 0.0, 0.0]])
+        for J in (J_open, J_sing):
+            w = np.array([1.0, 2.0, 0.1])
+            a = kern.solve(J, w).copy()
+            b = ref.solve_reference(J, w).copy()
+            statuses.add(a.status)
+            assert a.status == b.status and not a.feasible
+            np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=1e-9 * ts["t_max"])
+    assert {"ok", "fallback_last", "clamped"} <= statuses, statuses
+
+
+# ---- QP (OSQP): the extension object called directly vs the public update/solve API --------------------------
+@pytest.mark.parametrize("rig_name", ALL_RIGS)
+def test_qp_direct_osqp_calls_equal_public_api(rig_name):
+    """Same OSQP problem through both call paths, with the per-cycle step limit; then an infeasible wrench.
+    Tolerance 1e-9 N: the same solver iterates on the same data; only the call path differs."""
+    rig = _rig(rig_name)
+    ts = rig.tension
+    rng = np.random.default_rng(13)
+    fast = QPSolver(rig.dof, rig.n, ts["t_min"], ts["t_max"], max_step=5.0)
+    slow = QPSolver(rig.dof, rig.n, ts["t_min"], ts["t_max"], max_step=5.0)
+    slow._S = None                                       # the public-API path
+    for q in _poses(rig, rng, 30):
+        J = rig.geometry.structure_matrix(q)
+        w = J @ rng.uniform(ts["t_min"] + 20.0, 0.5 * ts["t_max"], rig.n)
+        a, b = fast.solve(J, w), slow.solve(J, w)
+        assert a.status == b.status
+        np.testing.assert_allclose(a.tau, b.tau, atol=1e-9)
+    w_big = 1e3 * J @ np.full(rig.n, ts["t_max"])
+    assert fast.solve(J, w_big).status == slow.solve(J, w_big).status == "fallback_last"
+    np.testing.assert_allclose(fast.result.tau, slow.result.tau, atol=1e-9)
+
+
+# ---- structure matrix (eq. 6): structure_matrix vs structure_matrix_reference --------------------------------
+@pytest.mark.parametrize("rig_name", ALL_RIGS)
+def test_structure_matrix_kernel_equals_reference(rig_name):
+    """J = -(J-bar Upsilon)^T. Tolerance 1e-12 (J is dimensionless/metres of order 1): the same unit vectors and
+    cross products, formed in another order."""
+    rig = _rig(rig_name)
+    geo = rig.geometry
+    rng = np.random.default_rng(14)
+    out = np.zeros((rig.dof, rig.n))
+    for q in _poses(rig, rng, 500, spread=0.2):
+        np.testing.assert_allclose(geo.structure_matrix(q, out=out), geo.structure_matrix_reference(q),
+                                   rtol=0, atol=1e-12)
+
+
+# ---- winch-encoder velocity: planar Cramer kernel vs the least-squares solve ---------------------------------
+@pytest.mark.parametrize("rig_name", PLANAR_RIGS)
+def test_velocity_from_length_rates_kernel_equals_reference(rig_name):
+    """qdot from the cable length rates, least squares -J^T qdot = ldot. Tolerance 1e-10 relative to |qdot|:
+    Cramer's rule on J J^T vs numpy's LU solve; J J^T of the workspace is well conditioned (< 1e3)."""
+    rig = _rig(rig_name)
+    geo = rig.geometry
+    rng = np.random.default_rng(15)
+    for q in _poses(rig, rng, 500, spread=0.2):
+        J = geo.structure_matrix(q)
+        qdot = rng.normal(size=3)
+        ldot = -J.T @ qdot + rng.normal(0.0, 1e-3, rig.n)       # with encoder noise: a least-squares problem
+        a = geo.velocity_from_length_rates(q, ldot, J=J)
+        b = geo.velocity_from_length_rates_reference(ldot, J)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+
+
+# ---- spatial regressor (eq. 9): spatial_regressor vs M qdd + C qd + G ----------------------------------------
+def test_spatial_regressor_kernel_equals_inverse_dynamics():
+    """Y(q, qd, qdd) theta = M qdd + C qd + G for random theta and states over the spatial workspace.
+    Tolerance 1e-10 relative to the wrench: the same products of R, E, Edot summed in another order."""
+    rig = _rig("spatial8.toml")
+    rng = np.random.default_rng(16)
+    for q in _poses(rig, rng, 300, spread=0.3):
+        qd, qdd = rng.normal(size=6), rng.normal(size=6) * 3.0
+        theta = rng.uniform([1.0, 0.01, 0.01, 0.01], [20.0, 2.0, 2.0, 2.0])
+        body = RigidBody(6, theta[0], theta[1:], rig.body.gravity)
+        a = spatial_regressor(q, qd, qdd, body.gravity) @ theta
+        b = inverse_dynamics(body, q, qd, qdd)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+
+
+# ---- RISE inner loop (eq. 81): scalar step vs step_reference -------------------------------------------------
+@pytest.mark.parametrize("rig_name", ALL_RIGS)
+def test_rise_kernel_equals_reference(rig_name):
+    """The rig's RISE gains and friction compensation, random tensions and shaft speeds, and a drive limit that
+    clamps some steps. Tolerance 1e-9 N m: the integrals are the same Euler sums in another order, over 3000
+    steps."""
+    rig = _rig(rig_name)
+    a, c = rig.actuator, rig.control["rise"]
+    mk = lambda: RiseInnerLoop(rig.n, a["pulley_radius"], c["ks"], c["kr"], c["alpha2"], a["comp_viscous"],
+                               a["comp_coulomb"], a["friction_tanh"])
+    kern, ref = mk(), mk()
+    kern.limit = ref.limit = 2.5
+    rng = np.random.default_rng(17)
+    worst, saturated = 0.0, 0
+    for _ in range(3000):
+        tm, td, om = rng.normal(40, 5, rig.n), rng.normal(40, 5, rig.n), rng.normal(0, 1, rig.n)
+        ta = kern.step(tm, td, om, 1e-3).copy()
+        tb = ref.step_reference(tm, td, om, 1e-3).copy()
+        assert kern.n_saturated == ref.n_saturated
+        saturated += kern.n_saturated
+        worst = max(worst, float(np.abs(ta - tb).max()))
+    assert worst < 1e-9
+    assert saturated > 0
+
+
+# ---- pose estimator: PoseEstimator (floats) vs PoseEstimatorReference (numpy) --------------------------------
+@pytest.mark.parametrize("dof", (3, 6))
+def test_estimator_kernel_equals_reference(dof):
+    """The same frames through both: outliers, out-of-order frames, a NaN frame, frames outside the bounds or
+    from the future, and a re-initialisation on a real jump. Tolerance 1e-12 m on the predictions and 1e-9
+    relative on P: the same per-coordinate Kalman arithmetic, elementwise in both."""
+    rng = np.random.default_rng(7)
+    bounds = (np.full(6, -1.0), np.full(6, 1.0))
+    a = PoseEstimator(dof, pose_std=5e-4, accel_std=0.3, bounds=bounds)
+    b = PoseEstimatorReference(dof, pose_std=5e-4, accel_std=0.3, bounds=bounds)
+    t, worst = 0.0, 0.0
+    events = {"ok": 0, "rejected": 0}
+    for k in range(3000):
+        t += 0.005
+        z = 0.1 * np.sin(0.3 * t + np.arange(dof)) + rng.normal(0.0, 5e-4, dof)
+        tc, t_now = t, None
+        if k % 97 == 13:
+            z[k % dof] += 0.05                          # an outlier
+        if k % 211 == 50:
+            tc = t - 0.02                               # out of order
+        if k % 503 == 7:
+            z[0] = np.nan
+        if k % 307 == 11:
+            z[1] = 5.0                                  # outside the bounds
+        if k % 401 == 3:
+            t_now = t - 1.0                             # captured in the future
+        if 1500 <= k < 1507:
+            z += 0.2                                    # a real jump: re-initialised after max_rejects
+        ra, rb = a.update(tc, z, t_now), b.update(tc, z, t_now)
+        assert ra == rb
+        events["ok" if ra else "rejected"] += 1
+        for tp in (t + 1e-3, t + 3e-3):
+            qa, va = a.predict(tp)
+            qb, vb = b.predict(tp)
+            worst = max(worst, float(np.abs(qa - qb).max()), float(np.abs(va - vb).max()))
+        assert (a.frames, a.rejected, a.out_of_order, a.implausible) == \
+            (b.frames, b.rejected, b.out_of_order, b.implausible)
+    np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-15)
+    assert worst < 1e-12
+    assert events["rejected"] > 30 and a.out_of_order > 5 and a.rejected > 30 and a.implausible > 10
+    assert math.isfinite(a.t)
