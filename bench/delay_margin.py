@@ -7,9 +7,9 @@ with the controller's measurements held back by d control periods.
 Each row delays one group of measurements by d periods (pose and velocity q, qdot; cable tensions; winch speeds
 omega; or all of them, which is what a stand-in or a rig that lags behind by d periods gives) and reports the
 smallest true cable tension after the first second, the plant's slack events (a cable at zero tension) and the
-rms tracking error over the run. Why: on a slow machine the simulated robot lagged behind the controller by
-several milliseconds, and the simulated rig then went slack (docs/realtime.md, "Session 5"). The figures here
-are from the model only, so they say what the controller tolerates, separate from any machine.
+rms tracking error over the run. A simulated robot that lags behind the controller by several periods (a slow
+machine) can go slack; the figures here are from the model only, so they say what the controller tolerates,
+separate from any machine.
 """
 from __future__ import annotations
 
@@ -22,9 +22,16 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
+
+from cdpr_rt.config import load_rig  # noqa: E402
+from cdpr_rt.control.controller import Controller  # noqa: E402
+from cdpr_rt.sim.offline import initial_motor_torque  # noqa: E402
+from cdpr_rt.sim.plant import Plant  # noqa: E402
 
 GROUPS = {
     "pose": ("q",),
@@ -36,13 +43,6 @@ GROUPS = {
 
 
 def run_one(rig_path: str, duration: float, group: str, d: int) -> dict:
-    import numpy as np
-
-    from cdpr_rt.config import load_rig
-    from cdpr_rt.control.controller import Controller
-    from cdpr_rt.sim.offline import initial_motor_torque
-    from cdpr_rt.sim.plant import Plant
-
     rig = load_rig(rig_path)
     T = float(rig.control["period"])
     ctrl = Controller(rig)

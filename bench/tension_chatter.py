@@ -8,7 +8,7 @@ per window (a machine stall shows there).
     python bench/tension_chatter.py [--mode lockstep|realtime] [--velocity vision encoders] [--duration 30]
                                     [--repeat 1] [--json]
 
-docs/realtime.md ("Velocity from the winch encoders") has the figures of one session.
+docs/realtime.md ("Velocity from the winch encoders") has its figures.
 """
 from __future__ import annotations
 

@@ -79,7 +79,7 @@ class RiseInnerLoop:
 
     def step(self, tau_meas, tau_d, omega, dt: float) -> np.ndarray:
         """One period of eq. 81. Scalar loop for small n (numpy call overhead dominates 4-vectors);
-        `step_reference` is the vectorised form and the tests check both agree."""
+        `step_reference` is the vectorised form; tests/test_kernels.py ties the two."""
         if self.n > 8:
             return self.step_reference(tau_meas, tau_d, omega, dt)
         tm = tau_meas.tolist() if isinstance(tau_meas, np.ndarray) else list(tau_meas)
