@@ -22,6 +22,9 @@ update is continuous in theta_hat and in the raw update. A discrete Euler step c
 so the estimate is finally clipped to the box (never active in the tests' runs unless the step is huge).
 
 Discrete time: explicit Euler of (27), (29) with the controller period; e, r use the measured q, qdot.
+
+Reference and kernel: `OuterLoop.step_reference` is the law in numpy for any DOF (the spatial robot runs it);
+`OuterLoop._step_planar` is the planar kernel in Python floats; tests/test_kernels.py ties the two.
 """
 from __future__ import annotations
 

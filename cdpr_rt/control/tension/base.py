@@ -85,22 +85,6 @@ class TensionSolverBase:
         res.status = "ok"
         return res
 
-    def _finish_ok_list(self, xl: list) -> TensionResult:
-        """Like _finish_ok for a feasible tau given as a list (cheaper than numpy ufuncs for small n);
-        res.residual must be set."""
-        res = self.result
-        res.tau[:] = xl
-        self._last_feasible[:] = xl
-        self._have_last = True
-        self._last_out[:] = xl
-        self._have_out = True
-        lo_a, hi_a = self._lo_act, self._hi_act
-        res.active_lower[:] = [v <= lo_a for v in xl]
-        res.active_upper[:] = [v >= hi_a for v in xl]
-        res.feasible = True
-        res.status = "ok"
-        return res
-
     def _finish_infeasible(self, J, w, finite_inputs: bool, have_candidate: bool, tau_prev,
                            lo=None, hi=None) -> TensionResult:
         """Apply the fallback. If ``have_candidate``, res.tau holds a finite unclipped candidate."""

@@ -122,7 +122,8 @@ class ClosedFormSolver(TensionSolverBase):
                 np.copyto(tau, tmp)
                 return self._finish_infeasible(J, w, True, True, tau_prev)
             res.residual = r
-            return self._finish_ok_list(xl)
+            res.tau[:] = xl
+            return self._finish_ok()
         e = J @ tau
         e -= w
         r = math.sqrt(float(e @ e))

@@ -177,7 +177,8 @@ class QPSolver(TensionSolverBase):
         if not r <= self._res_limit(math.sqrt(float(w @ w))):
             return self._qp_failed(J, w, tau_prev, box_step, x)
         self.result.residual = r
-        return self._finish_ok_list(xl)
+        self.result.tau[:] = xl
+        return self._finish_ok()
 
     # -- internals ---------------------------------------------------------------------------------------------
     def _set_ref_array(self, tau_ref):
