@@ -12,7 +12,8 @@ import pytest
 
 from cdpr_rt.config import load_rig
 from cdpr_rt.runtime.loop import Runtime
-from cdpr_rt.runtime.record import DecimatingRecord, EventLog
+from cdpr_rt.runtime.record import DecimatingRecord
+from cdpr_rt.safety.events import EventLog
 from cdpr_rt.runtime.runner import SimRig
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 from tests.conftest import CONFIG

@@ -260,7 +260,7 @@ def test_a_rig_with_an_over_budget_bus_is_refused_listing_frame_costs():
     def all_on_one_bus(d):
         d["can"]["drives"]["buses"] = ["drives_a"] * 4
     rig = _rig(all_on_one_bus)
-    with pytest.raises(RigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         Runtime(rig).configure()
     msg = str(ei.value)
     assert "budget" in msg and "drives_a" in msg and "RPDO1" in msg and "%" in msg

@@ -200,3 +200,21 @@ def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
         if bad:
             return TrajectoryReport(False, n_samples, k, t, bad)
     return TrajectoryReport(True, n_samples, tau_min=lo, tau_max=hi)
+
+
+def validate_trajectory(rig, t, q):
+    """(ok, message) for time-stamped poses, checked like the rig's trajectory; pure (no buses), so the telemetry
+    process can run it for the command channel."""
+    try:
+        tr = SplineTrajectory(t, q)
+    except TrajectoryError as exc:
+        return False, str(exc)
+    if tr.dof != rig.dof:
+        return False, f"poses have {tr.dof} coordinates, the rig has {rig.dof}"
+    # samples every 10 ms, and at least 4 per interval between two poses: a spline's speed and acceleration
+    # peak inside an interval, and one sample at each end (where a clamped spline is at rest) would miss them.
+    # Bounded work: at most MAX_SAMPLES tension solves, whatever the request's times say.
+    gaps = np.diff(np.asarray(t, float))
+    dt = min(0.01, float(gaps.min()) / 4) if gaps.size else 0.01
+    rep = check_trajectory(rig, tr, duration=tr.duration, dt=dt, max_samples=MAX_SAMPLES)
+    return rep.ok, str(rep)

@@ -1,65 +1,38 @@
-"""The timed control loop (design.md section 2) with the arming sequence and the safety supervisor.
-
-One cycle, period T:
-  1. wait: real time — sleep to the absolute deadline t0 + k T (monotonic); an overrun is counted and the
-     loop skips to the next deadline, never running two cycles back to back. Lockstep — block until the
-     simulated robot's load-cell frame of this cycle has arrived (sim_robot protocol, docs/sim_robot.md), at
-     most lockstep_timeout; a cycle whose frame does not come runs on without it (the supervisor then sees the
-     silence on the simulated clock, docs/sim_robot.md "Faults in lockstep").
-  2. drain every bus without blocking (FrameRouter): load cells, drive feedback, error frames;
-  3. drain the vision socket (our own non-blocking UDP socket, or the Zenoh callback's mailbox) and fuse the
-     newest pose in the estimator, predict q, qdot to this cycle's time;
-  4.-5. the part of the law that needs no tension (Controller.prepare: trajectory, outer loop, tension
-     distribution); then, with a SYNC-triggered amplifier in real time, wait (bounded) for the answer to this
-     cycle's SYNC, sent ahead at the end of the previous cycle;
-  6. the inner loop on the measured tensions (Controller.finish) and clamp, by lifecycle state: only this and
-     the send lie between the load-cell frame and the torque frames (the sensor-to-command latency);
-  7. send torque frames (+ SYNC);
-  8. supervisor checks; on a fault the safe command starts on the next cycle;
-  9. copy one telemetry sample into the preallocated ring (the telemetry thread publishes it).
-The loop never lets an exception out of a cycle: an unexpected exception is a fault ("exception") and the
-safe sequence runs; every command passes the drivers' clamp to the drive limit.
+"""The rig program: `Runtime` configures the buses, drives, load cells, vision and estimator from a rig
+(configure), arms the drives (activate), runs the control cycle until the stop (run), and disables the drives
+(deactivate). The cycle itself, phase by phase, is cdpr_rt/runtime/cycle.py; what it commands in each state is
+the safe-action state machine, cdpr_rt/safety/safe_action.py.
 """
 from __future__ import annotations
 
-import json
 import math
-import os
 import select
 import socket
 import sys
 import time
-import traceback
-from dataclasses import dataclass, field
 
+import can
 import numpy as np
 
 from cdpr_rt.config import ConfigError, Rig
-from cdpr_rt.errors import RigError
 from cdpr_rt.control.controller import Controller
-from cdpr_rt.control.inner import gearbox_friction
-from cdpr_rt.control.trajectory import check_trajectory, make_trajectory
-from cdpr_rt.system.rtsched import freeze_heap, set_timer_slack, wait_until
+from cdpr_rt.control.trajectory import SplineTrajectory, check_trajectory, make_trajectory, validate_trajectory
+from cdpr_rt.errors import RigError
 from cdpr_rt.estimation.estimator import PoseEstimator
-from cdpr_rt.runtime.record import DecimatingRecord
 from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.runtime.cycle import Cycle, CycleStats, HoldTrajectory
+from cdpr_rt.runtime.preflight import Preflight, check_can, check_rig_trajectory
+from cdpr_rt.runtime.record import DecimatingRecord
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
-from drivers.bus import SYNC_ID
+from cdpr_rt.system.rtsched import freeze_heap, set_timer_slack
+from drivers.bus import SYNC_ID, FrameRouter, close_buses, open_buses
+from drivers.drive import make_drives
+from drivers.loadcell import LoadCells, loadcell_options
+from drivers.vision import PoseMailbox, ZenohPoseReceiver
+
+__all__ = ["ConfigError", "CycleStats", "HoldTrajectory", "RigError", "Runtime", "validate_trajectory"]
 
 _wall = time.time
-
-
-class HoldTrajectory:
-    """Constant pose (graceful stop and hold)."""
-
-    def __init__(self, q):
-        self.q = np.array(q, float)
-        self.duration = math.inf
-
-    def sample(self, t, q, qd, qdd):
-        q[:] = self.q
-        qd[:] = 0.0
-        qdd[:] = 0.0
 
 
 class _Window:
@@ -180,96 +153,6 @@ class UdpVisionPoller:
         self.sock.close()
 
 
-@dataclass
-class CycleStats:
-    capacity: int
-    compute_us: np.ndarray = field(init=False)
-    late_us: np.ndarray = field(init=False)
-    s2c_us: np.ndarray = field(init=False)
-    n: int = 0
-
-    PHASES = ("lc_wait", "drain", "sensors_control", "send", "supervise")
-
-    def __post_init__(self):
-        # np.full writes every page now: np.zeros leaves them to be faulted in over the first capacity cycles
-        # (6.4 MB of RSS growing for 200 s)
-        self.compute_us = np.full(self.capacity, 0.0, np.float32)
-        self.late_us = np.full(self.capacity, 0.0, np.float32)
-        self.s2c_us = np.full(self.capacity, np.nan, np.float32)
-        # per-cycle phase times (us), so that a p99 can be attributed to a phase
-        self.phase = np.full((self.capacity, len(self.PHASES)), 0.0, np.float32)
-
-    def add(self, compute, late, s2c, wait=0.0, drain=0.0, control=0.0, send=0.0, supervise=0.0):
-        i = self.n % self.capacity
-        self.compute_us[i] = compute
-        self.late_us[i] = late
-        self.s2c_us[i] = s2c
-        ph = self.phase[i]
-        ph[0] = wait
-        ph[1] = drain
-        ph[2] = control
-        ph[3] = send
-        ph[4] = supervise
-        self.n += 1
-
-    def phase_summary(self) -> dict:
-        """{phase: {"median_us", "p99_us", "max_us"}} over the recorded cycles."""
-        m = min(self.n, self.capacity)
-        if m == 0:
-            return {}
-        pc = np.percentile(self.phase[:m], [50, 99, 100], axis=0)
-        return {name: {"median_us": round(float(pc[0, j]), 1), "p99_us": round(float(pc[1, j]), 1),
-                       "max_us": round(float(pc[2, j]), 1)} for j, name in enumerate(self.PHASES)}
-
-    def phase_means(self) -> dict:
-        """Mean time per compute phase (us) over the recorded cycles (the load-cell wait is not compute)."""
-        m = min(self.n, self.capacity)
-        mean = self.phase[:m].mean(axis=0) if m else np.zeros(len(self.PHASES))
-        return {name: round(float(mean[j]), 1) for j, name in enumerate(self.PHASES) if name != "lc_wait"}
-
-    def recent_p99(self, n: int = 1000) -> float:
-        """p99 of the last n cycles' compute time: cheap enough for a status line called from the loop."""
-        m = min(self.n, self.capacity, n)
-        if m == 0:
-            return 0.0
-        i = self.n % self.capacity
-        a = self.compute_us[i - m:i] if i >= m else np.concatenate((self.compute_us[i - m:], self.compute_us[:i]))
-        return float(np.percentile(a, 99))
-
-    def summary(self) -> dict:
-        m = min(self.n, self.capacity)
-        if m == 0:
-            return {}
-        c, la, s = self.compute_us[:m], self.late_us[:m], self.s2c_us[:m]
-        s = s[np.isfinite(s)]
-
-        def pct(a, p):
-            return round(float(np.percentile(a, p)), 1) if a.size else None
-        return {"cycle_median_us": pct(c, 50), "cycle_p99_us": pct(c, 99), "cycle_max_us": pct(c, 100),
-                "wake_late_median_us": pct(la, 50), "wake_late_p99_us": pct(la, 99), "wake_late_max_us": pct(la, 100),
-                "sensor_to_cmd_median_us": pct(s, 50), "sensor_to_cmd_p99_us": pct(s, 99),
-                "sensor_to_cmd_max_us": pct(s, 100)}
-
-
-def validate_trajectory(rig: Rig, t, q):
-    """(ok, message) for time-stamped poses, checked like the rig's trajectory; pure (no buses), so the telemetry
-    process can run it for the command channel."""
-    from cdpr_rt.control.trajectory import MAX_SAMPLES, SplineTrajectory, TrajectoryError
-    try:
-        tr = SplineTrajectory(t, q)
-    except TrajectoryError as exc:
-        return False, str(exc)
-    if tr.dof != rig.dof:
-        return False, f"poses have {tr.dof} coordinates, the rig has {rig.dof}"
-    # samples every 10 ms, and at least 4 per interval between two poses: a spline's speed and acceleration
-    # peak inside an interval, and one sample at each end (where a clamped spline is at rest) would miss them.
-    # Bounded work: at most MAX_SAMPLES tension solves, whatever the request's times say.
-    gaps = np.diff(np.asarray(t, float))
-    dt = min(0.01, float(gaps.min()) / 4) if gaps.size else 0.01
-    rep = check_trajectory(rig, tr, duration=tr.duration, dt=dt, max_samples=MAX_SAMPLES)
-    return rep.ok, str(rep)
-
-
 class Runtime:
     """The rig program: configure(), arm+run via run(duration), request_stop(); `heartbeat` advances per cycle."""
 
@@ -282,8 +165,12 @@ class Runtime:
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
                  vision_port: int | None = None, zenoh_session=None, log=None, status=None,
                  record_every: int = 10, record_capacity: int = 16384, trajectory=None, commands=None,
-                 lockstep_timeout: float = 30.0, lockstep_miss_wait: float = 0.01, lockstep_stall=None):
+                 lockstep_timeout: float = 30.0, lockstep_miss_wait: float = 0.01, lockstep_stall=None,
+                 preflight: Preflight | None = None):
         self.rig = rig
+        # the result of cdpr_rt.runtime.preflight.preflight(rig) when the caller ran it: configure() then does
+        # not repeat its checks (without it, configure runs them itself)
+        self.preflight = preflight
         self.lockstep = lockstep
         # lockstep: how long (wall s) a cycle waits for the simulated robot's load-cell frame of its round; a
         # cycle that waited in vain runs on without it (counted: lockstep_misses), so the supervisor sees the
@@ -327,16 +214,11 @@ class Runtime:
 
     # ---- configure -----------------------------------------------------------------------------------------
     def configure(self):
-        from drivers.budget import BudgetError, check_budget, compute_budget
-        from drivers.bus import FrameRouter, open_buses
-        from drivers.drive import make_drives
-        from drivers.loadcell import LoadCells
-        from drivers.vision import PoseMailbox
-
         rig = self.rig
         raw = rig.raw
         if "can" not in raw:
-            raise ConfigError(f"{rig.source}: [can]: missing required table (buses, drives, load cells)")
+            raise ConfigError(f"{rig.source}: [can]: missing required table (buses, drives, load cells)", key="can",
+                              source=rig.source)
         vis = rig.section("vision")
         self.vision_transport = vis.string("transport", "udp", choices={"udp", "zenoh"})
         max_age = vis.number("max_age", 0.05, positive=True)
@@ -368,14 +250,17 @@ class Runtime:
         lo = list(anchors.min(axis=0)) + [-max_angle] * (rig.dof - npos)
         hi = list(anchors.max(axis=0)) + [max_angle] * (rig.dof - npos)
         self.pose_bounds = (lo, hi)
-        try:
-            self.budget = compute_budget(raw)
-            check_budget(raw, self.budget)
-        except BudgetError as exc:
-            raise RigError(f"{rig.source}: CAN bus budget exceeded:\n{exc}") from None
-        self.trajectory = self._trajectory or make_trajectory(rig)
-        dur = self.trajectory.duration if math.isfinite(self.trajectory.duration) else rig.simulation["duration"]
-        rep = check_trajectory(rig, self.trajectory, duration=dur, dt=0.02)
+        # the CAN tables, the bus budget and the rig's trajectory: checked by the preflight functions (the
+        # command line runs them before any process starts and hands their result in: not checked twice)
+        pre = self.preflight
+        self.budget = pre.budgets if pre is not None else check_can(rig)
+        if self._trajectory is not None:
+            self.trajectory = self._trajectory
+            dur = self.trajectory.duration if math.isfinite(self.trajectory.duration) else rig.simulation["duration"]
+            rep = check_trajectory(rig, self.trajectory, duration=dur, dt=0.02)
+        else:
+            self.trajectory = make_trajectory(rig)
+            rep = pre.trajectory if pre is not None and pre.trajectory is not None else check_rig_trajectory(rig)
         if not rep.ok:
             raise RigError(f"{rig.source}: {rep}")
         self.controller = Controller(rig, trajectory=self.trajectory)
@@ -409,7 +294,6 @@ class Runtime:
         self.loadcell_stale = 0        # cycles that found no load-cell frame newer than the previous cycle's
         self._sensor_sync = None
         if self.lc_trigger == "sync" and self.sensor_bus not in self.drive_bus_names:
-            import can
             self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
         self.sensor_wait = self.safety.sensor_wait
         # SYNC phasing (real time): the SYNC for cycle k goes out `lead` seconds before its deadline, so that the
@@ -418,7 +302,6 @@ class Runtime:
         # it did not fit the sensor_wait, running on the previous answer). "auto": the LEAD_QUANTILE of the
         # measured round trips minus the median ready time (re-estimated every 64 cycles; 0 until 16 are
         # measured); a number: fixed; 0: at the cycle start.
-        from drivers.loadcell import loadcell_options
         lead = loadcell_options(raw)["sync_lead"]
         self.sync_lead_auto = lead == "auto"
         self.sync_lead = 0.0 if self.sync_lead_auto else min(float(lead), 0.95 * self.T)
@@ -433,7 +316,6 @@ class Runtime:
         self._wait_limit = self.sensor_wait * self.T
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
-            import can
             self._sync_msgs = [(b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b""))
                                for b in self.drive_bus_names]
         self.mailbox = PoseMailbox(max_age=max_age, clock=self.now, dof=rig.dof, max_future=max_future,
@@ -448,7 +330,6 @@ class Runtime:
         else:
             if self.zenoh_session is None:
                 raise RigError(f"{rig.source}: [vision] transport = 'zenoh' needs a Zenoh session (telemetry)")
-            from drivers.vision import ZenohPoseReceiver
             self.zenoh_vision = ZenohPoseReceiver(self.zenoh_session, rig.name, self.mailbox)
         self.estimator = PoseEstimator(rig.dof, pose_std=pose_std, accel_std=accel_std, bounds=self.pose_bounds,
                                        max_future=max_future)
@@ -478,7 +359,6 @@ class Runtime:
         return validate_trajectory(self.rig, t, q)
 
     def _handle_command(self, cmd, t, q):
-        from cdpr_rt.control.trajectory import SplineTrajectory
         ctrl = self.controller
         if cmd.kind == "stop":
             self.request_stop(cmd.args.get("reason") or "stop command")
@@ -574,438 +454,15 @@ class Runtime:
         if not self.lockstep:
             set_timer_slack(1)   # this thread's sleeps end on time (SCHED_OTHER's default slack is 50 us)
             freeze_heap(collect=False)   # what arming made, too (cheap: no collection)
-        rig, T = self.rig, self.T
-        n, dof = rig.n, rig.dof
-        sup = self.supervisor
-        ctrl = self.controller
-        rp = rig.actuator["pulley_radius"]
-        cv, cc, ck = rig.actuator["comp_viscous"], rig.actuator["comp_coulomb"], rig.actuator["friction_tanh"]
-        lc, drives, router, est = self.loadcells, self.drives, self.router, self.estimator
-        enc_velocity = self.velocity_source == "encoders"
-        geom = rig.geometry
-        tau_cmd = np.zeros(n)
-        tau_hold = np.zeros(n)     # the last command that passed every check of its cycle: what a fault holds
-        tau_pre = None
-        phase_t0 = 0.0
-        run_t0 = None
-        q = np.zeros(dof)
-        qdot = np.zeros(dof)
-        e = np.zeros(dof)
-        record = self.record
-        record.reset()
-        rs = record.arrays
-        rs_t, rs_q, rs_qd, rs_e = rs["t"], rs["q"], rs["q_des"], rs["e_norm"]
-        rs_tm, rs_td, rs_th, rs_dh = rs["tau_meas"], rs["tau_des"], rs["theta_hat"], rs["delta_hat"]
-        tmin_seen, tmax_seen = math.inf, -math.inf
-        en = 0.0               # |e|, recomputed wherever e changes (the RUNNING branch)
-        e2_sum, e2_n = 0.0, 0
-        misses = 0
-        overruns_total = 0
-        state = State.ARMING
-        t_start_wall = time.monotonic()
-        next_deadline = time.monotonic() + T
-        lc_frames_seen = self._lc.frames
-        last_status = time.monotonic()
-        stop_phase = None      # None | "hold" | "ramp"
-        fault_reported = False
-        ramp_from = np.zeros(n)
-        rounds = 1             # lockstep: robot rounds the last cycle's command was sent for (lockstep_stall)
-        lc_missing = False     # lockstep: the last cycle's wait found no load-cell frame
-        lc_per_round = max(1, len(next(iter(lc.rx_ids().values()), ())))
-        clock = time.perf_counter
-        ev_seen = 0
-        t_first = None
-        sync_seen = None       # answered-SYNC count when this cycle's SYNC was sent ahead (None: not yet sent)
-        exc_logged = False
-        notices_seen = 0
-        safety = self.safety
-
-        def safe_command(t) -> bool:
-            """The fault state's command into tau_cmd (hold, then ramp down, or zero); True when it is done
-            and the drives are to be disabled. Reads nothing the cycle measured, so it runs even when the rest
-            of the cycle raises."""
-            nonlocal fault_reported, phase_t0
-            if not fault_reported:
-                fault_reported = True
-                f = sup.fault
-                self.log(f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
-                         f"safe action: {safety.fault_action}")
-                phase_t0 = t
-                ramp_from[:] = tau_hold
-                if safety.fault_action == "zero":
-                    ramp_from[:] = 0.0
-                    try:
-                        drives.quick_stop(self.buses)
-                    except Exception:  # noqa: BLE001
-                        pass
-            # a drive whose heartbeat says NMT STOPPED (or PRE-OPERATIONAL, boot-up) ignores the torque frames:
-            # NMT start, so that the hold, the ramp and the disable reach it (once per such heartbeat)
-            try:
-                started = drives.start_stopped_nodes(self.buses)
-            except Exception:  # noqa: BLE001
-                started = None
-            if started:
-                self.log("NMT start sent to the drive(s) of cable(s) " + ", ".join(str(i + 1) for i in started)
-                         + " (heartbeat not OPERATIONAL): the hold and the disable reach them")
-            if self._fast_stop:
-                tau_cmd[:] = 0.0
-                return True
-            el = t - phase_t0
-            if safety.fault_action == "zero":
-                # the drives run their own quick stop: zero torque (and SYNC) until none reports its power
-                # stage on any more, at most ramp_time
-                tau_cmd[:] = 0.0
-                return el >= safety.ramp_time or not any(drives.powered())
-            if el < safety.hold_time:
-                tau_cmd[:] = ramp_from
-                return False
-            if self.brakes:
-                # the winches' brakes take the load: disabled while the held torque is still applied (the
-                # drives' brake control keeps it for the brake's closing time), never ramped to slack first
-                tau_cmd[:] = ramp_from
-                return True
-            s = max(0.0, 1.0 - (el - safety.hold_time) / safety.ramp_time)
-            tau_cmd[:] = s * ramp_from
-            return s <= 0.0
-
-        while True:
-            # ---- 1. wait --------------------------------------------------------------------------------------
-            late_us = 0.0
-            wait_us = 0.0
-            overrun = False
-            if self.lockstep:
-                # cycle 0 uses the t = 0 round's reply, received while enabling; a later cycle waits for the
-                # load-cell frame of the last of its command's rounds (each round ends with one sample)
-                if self._k > 0:
-                    wait = self.lockstep_miss_wait if lc_missing else self.lockstep_timeout
-                    lc_missing = not self._wait_loadcells(lc_frames_seen, wait, n=(rounds - 1) * lc_per_round + 1)
-                    if lc_missing:
-                        self.lockstep_misses += 1
-                if rounds > 1:
-                    # a stalled cycle (lockstep_stall): the rounds it held its command for are missed cycles
-                    skipped = rounds - 1
-                    misses += skipped
-                    overrun = True
-                    self._k += skipped
-                rounds = 1
-            else:
-                now = wait_until(next_deadline)
-                late_us = (now - next_deadline) * 1e6
-                if now - next_deadline > T:
-                    skipped = int((now - next_deadline) // T)
-                    misses += skipped
-                    overrun = True
-                    next_deadline += skipped * T
-                    self._k += skipped
-                next_deadline += T
-                if self._sensor_sync is not None and sync_seen is None:
-                    # this cycle's SYNC normally went out `sync_lead` before the deadline at the end of the
-                    # previous cycle; with no lead (or on the first cycle) it goes now. Its answer is waited for
-                    # below, after the part of the cycle that needs no tensions.
-                    sync_seen = self._send_sensor_sync()
-            c0 = clock()
-            c1 = c2 = c3 = cw = cw_end = c0
-            t = self.now()
-            if t_first is None:
-                t_first = t
-            try:
-                # ---- 2.-3. sensors -------------------------------------------------------------------------
-                router.drain(t)
-                c1 = clock()
-                if self.vision_poller is not None:
-                    self.vision_poller.poll(t)
-                p = self.mailbox.take()
-                if p is not None:
-                    est.update(p.capture_time, p.pose, t)
-                omega = drives.omega
-                j_ready = False        # ctrl.J holds J at this cycle's q
-                if est.initialised:
-                    _, qde = est.predict(t, q)
-                    if enc_velocity:
-                        # ldot = -r_p omega (omega > 0 winds the cable in), as a list: a numpy call costs more
-                        ldot = [-rp * w for w in omega.tolist()]
-                        # J at q into the controller's own array: its step() this cycle reuses it (J_ready)
-                        geom.velocity_from_length_rates(q, ldot, J=geom.structure_matrix(q, out=ctrl.J), out=qdot)
-                        j_ready = True
-                    else:
-                        qdot[:] = qde
-                # ---- 4.-5. the part of the law that needs no tension: trajectory, outer loop, distribution --
-                state = sup.state
-                if state == State.RUNNING:
-                    if self.commands is not None:
-                        cmd = self.commands.poll()
-                        if cmd is not None and self._handle_command(cmd, t, q):
-                            # the trajectory starts now; the loops keep the state they built while holding
-                            # (a reset would re-seed RISE's e_tau(0) and theta_hat mid-run: a torque step)
-                            run_t0 = t
-                    tr = t - run_t0
-                    ctrl.prepare(tr, q, qdot, T, J_ready=j_ready)
-                elif state == State.STOPPING and stop_phase == "hold":
-                    ctrl.prepare(t - run_t0, q, qdot, T, J_ready=j_ready)
-                # ---- the load cells: this cycle's SYNC answer (real time), waited for only now, so that
-                # between that frame and the torque frames lie just the inner loop and the send -------------
-                cw = clock()
-                if sync_seen is not None:
-                    # how far past its deadline this cycle is ready for the tensions: the SYNC lead aims the
-                    # answer at this point (step 10)
-                    self._ready.push(time.monotonic() - (next_deadline - T))
-                    budget = next_deadline - T + self.wait_limit() - time.monotonic()
-                    if self._lc.answers == sync_seen and (budget <= 0 or
-                                                          not self._wait_loadcells(sync_seen, budget, True)):
-                        # (an answer that comes later is used by the next cycle: its sensor-to-command time
-                        # shows the age)
-                        self.sensor_wait_timeouts += 1
-                    sync_seen = None
-                    cw_end = clock()
-                    wait_us = (cw_end - cw) * 1e6
-                if self._lc.frames == lc_frames_seen and self._k > 0:
-                    self.loadcell_stale += 1
-                lc_frames_seen = self._lc.frames
-                tau_meas = lc.tension
-                # ---- 6. command by state -------------------------------------------------------------------
-                if state == State.ARMING and self._fast_stop:
-                    tau_cmd[:] = 0.0
-                    break
-                if state == State.ARMING:
-                    if tau_pre is None and est.initialised:
-                        # bumpless start: pretension = the tensions the controller will ask for at t = 0
-                        # (holding the present pose when a command channel decides when to start)
-                        if self.commands is not None:
-                            ctrl.trajectory = HoldTrajectory(q)
-                        ctrl.step(0.0, q, qdot, tau_meas, omega, T, J_ready=j_ready)
-                        tau_pre = ctrl.tau_d.copy()
-                        ctrl.reset()
-                        phase_t0 = t
-                    if tau_pre is not None:
-                        s = min(1.0, (t - phase_t0) / self.safety.arm_ramp_time)
-                        tau_cmd[:] = rp * s * tau_pre + gearbox_friction(omega, cv, cc, ck)
-                        if s >= 1.0:
-                            ctrl.reset()
-                            run_t0 = t
-                            if self.commands is not None:
-                                self.holding = True
-                            sup.transition(State.RUNNING, t, "pretension reached")
-                            self.log(f"pretension reached (tensions {np.array2string(tau_meas, precision=1)} N); "
-                                     f"running {self.duration:.0f} s")
-                    else:
-                        tau_cmd[:] = 0.0
-                        if t - t_first > 2.0:
-                            sup.trip("vision_timeout", "no vision pose within 2 s of arming", self._k, t)
-                elif state == State.RUNNING:
-                    tm = ctrl.finish(tau_meas, omega, T)
-                    tau_cmd[:] = tm
-                    # (the error, the records and the end of the trajectory are looked at after the send)
-                elif state == State.STOPPING:
-                    if self._fast_stop:
-                        tau_cmd[:] = 0.0
-                        sup.transition(State.STOPPED, t, "fast stop: the rest of the hold and the ramp skipped")
-                        break
-                    if stop_phase == "hold":
-                        tm = ctrl.finish(tau_meas, omega, T)
-                        tau_cmd[:] = tm
-                        if t - phase_t0 >= self.safety.stop_hold_time:
-                            ramp_from[:] = tm
-                            stop_phase, phase_t0 = "ramp", t
-                            if self.brakes:      # disabled holding the pose: the brakes take the load
-                                sup.transition(State.STOPPED, t, "held, the brakes take the load")
-                    else:
-                        s = max(0.0, 1.0 - (t - phase_t0) / self.safety.ramp_time)
-                        tau_cmd[:] = s * ramp_from
-                        if s <= 0.0:
-                            sup.transition(State.STOPPED, t, "ramped down")
-                elif state == State.FAULT:
-                    if safe_command(t):
-                        break
-                # ---- 7. send ---------------------------------------------------------------------------------
-                if not all(map(math.isfinite, tau_cmd.tolist())):
-                    tau_cmd[:] = 0.0
-                    sup.trip("exception", "non-finite torque command", self._k, t)
-                c2 = clock()
-                self._send_cycle(tau_cmd)
-                if self.lockstep_stall is not None and self.lockstep:
-                    stall = int(self.lockstep_stall(self._k))
-                    for _ in range(max(0, stall)):
-                        self._send_cycle(tau_cmd)     # the drives hold it: one more period per round
-                    rounds = 1 + max(0, stall)
-                c3 = clock()
-                sent_wall = time.time()
-                s2c = (sent_wall - self._lc.stamp) * 1e6 if self._lc.stamp else math.nan
-                if state == State.RUNNING:
-                    # ---- what of a running cycle can wait until its torques are out --------------------------
-                    np.subtract(q, ctrl.qd, out=e)
-                    en = math.hypot(*e.tolist())       # (e @ e: a numpy matmul call, ~2x the time)
-                    if 10.0 <= tr <= 30.0:
-                        e2_sum += en * en
-                        e2_n += 1
-                    tl = tau_meas.tolist()     # list reductions: ~1 us against ~4 us per numpy call here
-                    tmin_seen = min(tmin_seen, min(tl))
-                    tmax_seen = max(tmax_seen, max(tl))
-                    if self._k % record.every == 0:
-                        i = record.slot(self._k)          # preallocated rows: no allocation per sample
-                        rs_t[i] = tr
-                        rs_q[i] = q
-                        rs_qd[i] = ctrl.qd
-                        rs_e[i] = en
-                        rs_tm[i] = tau_meas
-                        rs_td[i] = ctrl.tau_d
-                        rs_th[i] = ctrl.outer.theta_hat
-                        rs_dh[i] = ctrl.outer.delta_hat
-                    if (tr >= self.duration and not self.holding) or self._stop_requested:
-                        why = self._stop_reason or f"trajectory done ({self.duration:.0f} s)"
-                        sup.transition(State.STOPPING, t, why)
-                        ctrl.trajectory = HoldTrajectory(ctrl.qd)
-                        stop_phase, phase_t0 = "hold", t
-                # ---- 8. supervisor ---------------------------------------------------------------------------
-                sst = sup.state
-                if sst in (State.RUNNING, State.ARMING, State.STOPPING):
-                    # (plain-list reductions of the 4-element arrays: each numpy call costs more than the check)
-                    bus_off = None
-                    if True in router.bus_off.values():
-                        bus_off = next(b for b, v in router.bus_off.items() if v)
-                    dfault = None
-                    fl = drives.fault.tolist()
-                    if True in fl:
-                        i = fl.index(True)
-                        dfault = f"drive of cable {i + 1} reports a fault (status 0x{int(drives.status[i]):04X})"
-                    running = sst == State.RUNNING
-                    ctrl_ok = not running or ctrl.tension is None or ctrl.tension.feasible
-                    if state != State.RUNNING:
-                        tl = tau_meas.tolist()     # (a cycle that began running made it after the send)
-                    if len(drives.notices) != notices_seen:
-                        for line in drives.notices[notices_seen:]:
-                            self.log(line)
-                        notices_seen = len(drives.notices)
-                    checked = sup.check(cycle=self._k, t=t,
-                              vision_age=est.age(t) if est.initialised else None,
-                              # a sensor never heard from counts from the first cycle
-                              loadcell_age=t - max(min(lc.last_rx.tolist()), t_first),
-                              drive_age=t - max(min(drives.last_rx.tolist()), t_first),
-                              tension_min=min(tl) if running else 1e9,
-                              tension_max=max(tl),
-                              n_saturated=ctrl.n_saturated if running else 0,
-                              error_norm=en if running else None,
-                              feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=overrun,
-                              bad_frames=self.bad_frame_count(), device_fault=drives.device_fault)
-                    if checked is None:
-                        tau_hold[:] = tau_cmd      # this command passed every check: a fault holds it
-            except Exception as exc:  # noqa: BLE001 - the loop never lets an exception out
-                # a fault: logged with its traceback once, then the safe sequence (which reads no sensor, so
-                # it runs to its end even if every cycle raises)
-                if not exc_logged:
-                    exc_logged = True
-                    self.log(f"exception in cycle {self._k}: {type(exc).__name__}: {exc}\n"
-                             + traceback.format_exc().rstrip())
-                tb = traceback.format_exc(limit=3).strip().splitlines()[-1]
-                sup.trip("exception", f"{type(exc).__name__}: {exc} ({tb})", self._k, t)
-                done = True
-                try:
-                    if sup.state == State.FAULT:
-                        done = safe_command(t)
-                        self._send_cycle(tau_cmd)
-                except Exception:  # noqa: BLE001 - the send itself fails: nothing more to do here
-                    done = True
-                s2c = math.nan
-                if done:
-                    break
-            c4 = clock()
-            compute_us = (c4 - c0) * 1e6 - wait_us     # the load-cell wait is not compute
-            if cw_end > c0:
-                self._post.push(c4 - cw_end)
-            if overrun:
-                overruns_total += 1
-            # ---- 9. telemetry sample -----------------------------------------------------------------------
-            rec = self.ring.push()
-            rec["t"] = t
-            rec["cycle"] = self._k
-            rec["state"] = int(sup.state)
-            rec["q"] = q
-            rec["qdot"] = qdot
-            rec["q_des"] = ctrl.qd
-            rec["e"] = e
-            rec["tau_des"] = ctrl.tau_d
-            rec["tau_meas"] = lc.tension
-            rec["tau_m"] = tau_cmd
-            rec["omega"] = drives.omega
-            rec["theta_hat"] = ctrl.outer.theta_hat
-            rec["delta_hat"] = ctrl.outer.delta_hat
-            rec["cycle_us"] = compute_us
-            rec["wake_late_us"] = late_us
-            rec["overruns"] = overruns_total
-            rec["misses"] = misses
-            rec["faults"] = 1 if sup.fault else 0
-            self.ring.commit()
-            if self.events is not None and sup.events.total > ev_seen:
-                for ev in sup.events.since(ev_seen):
-                    self.events.push(ev[1], ev[2], t=ev[0])
-                ev_seen = sup.events.total
-            # the compute time is the one the telemetry record carries (up to c4, before the record is written)
-            self.stats.add(compute_us, late_us, s2c, wait_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6 - wait_us,
-                           (c3 - c2) * 1e6, (c4 - c3) * 1e6)
-            self.heartbeat += 1
-            self._k += 1
-            if sup.state == State.STOPPED:
-                break
-            if self.status_cb is not None and time.monotonic() - last_status > 1.0:
-                last_status = time.monotonic()
-                self.status_cb(self, t - (run_t0 or t), float(np.sqrt(e @ e)), tau_meas)
-            if self._sensor_sync is not None and not self.lockstep:
-                # ---- 10. the next cycle's load-cell SYNC, ahead of its deadline by the round trip less the ---
-                # ---- time the cycle takes to be ready for the tensions --------------------------------------
-                if self.sync_lead_auto and self._k % 64 == 0:
-                    m = self._lc.rtt.quantile(self.LEAD_QUANTILE)
-                    if m is not None:
-                        self.sync_lead = min(max(0.0, m - self.ready_median()), 0.95 * T)
-                if self._k % 64 == 0:
-                    self._update_wait_limit()
-                if self.sync_lead > 0.0:
-                    ts = next_deadline - self.sync_lead
-                    if time.monotonic() < ts:
-                        wait_until(ts)
-                    sync_seen = self._send_sensor_sync()
-        self.last_command = tau_cmd.copy()   # what the loop last sent before disabling the drives
+        cycle = self.cycle = Cycle(self)
+        cycle.run()
+        self.last_command = cycle.d.tau_cmd.copy()   # what the loop last sent before disabling the drives
         self.t_end = self.now()
-        # drives off: every drive that can be reached (a drive whose heartbeat said it is not OPERATIONAL is
+        # deactivate: every drive that can be reached (a drive whose heartbeat said it is not OPERATIONAL is
         # sent NMT start first: in STOPPED it ignores the disable), and a report of those that could not
         safe_stop = self._disable_all()
-        wall = time.monotonic() - t_start_wall
-        cycles = self.stats.n
-        summ = self.stats.summary()
-        rtt_med, rtt_p10 = self._lc.rtt_median(), self._lc.rtt.quantile(0.1)
-        result = {
-            "rms_e_10_30": math.sqrt(e2_sum / e2_n) if e2_n else None,
-            "tau_min": tmin_seen if math.isfinite(tmin_seen) else None,
-            "tau_max": tmax_seen if math.isfinite(tmax_seen) else None,
-            "cycles": cycles,
-            "deadline_miss_ratio": misses / max(1, cycles + misses),
-            "cycle_p99_us": summ.get("cycle_p99_us"),
-            "bus_load": {},
-            "faults": [sup.fault.as_dict()] if sup.fault else [],
-            "state": sup.state.name.lower(),
-            "run_t0": run_t0,
-            "t_end": self.t_end,
-            "wall_s": round(wall, 2),
-            "stats": summ,
-            "phases": self.stats.phase_summary(),
-            "phase_mean_us": self.stats.phase_means(),
-            "sync_lead_us": round(self.sync_lead * 1e6, 1) if self._sensor_sync is not None else None,
-            "loadcell_rtt_median_us": None if rtt_med is None else round(rtt_med * 1e6, 1),
-            "loadcell_rtt_p10_us": None if rtt_p10 is None else round(rtt_p10 * 1e6, 1),
-            "ready_median_us": round(self.ready_median() * 1e6, 1) if self._ready.n else None,
-            "wait_limit_us": round(self._wait_limit * 1e6, 1) if self._sensor_sync is not None else None,
-            "counters": {"sensor_wait_timeouts": self.sensor_wait_timeouts, "loadcell_stale": self.loadcell_stale,
-                         "lockstep_misses": self.lockstep_misses, "overruns": overruns_total,
-                         "router": self.router.counters, "drives": dict(drives.counters),
-                         "loadcells": dict(lc.counters), "vision": dict(self.mailbox.counters),
-                         "estimator": {"frames": est.frames, "rejected": est.rejected,
-                                       "out_of_order": est.out_of_order, "implausible": est.implausible},
-                         "telemetry_ring": self.ring.stats()},
-            "events": [(round(a, 4), b, c) for a, b, c in sup.events],
-            "safe_stop": safe_stop,
-            "events_dropped": sup.events.dropped,
-            "record": record.info(),
-        }
-        result["counters"]["rejected"] = self.rejected_counts()
-        self.series = record.series()
+        result = cycle.result(safe_stop)
+        self.series = self.record.series()
         return result
 
     def rejected_counts(self) -> dict:
@@ -1129,7 +586,6 @@ class Runtime:
         return True
 
     def _shutdown_io(self):
-        from drivers.bus import close_buses
         try:
             close_buses(self.buses)
         except Exception:  # noqa: BLE001

@@ -7,13 +7,8 @@ then on: it always covers the whole run, at a step that doubles each time it fil
 samples a 30 s run keeps its 10 ms step (3000 samples); a 10 h run ends with a step of 2.56 s (7000-14000
 samples). Its memory is fixed from the start: about 200 bytes a sample (planar rig), 3.2 MB, written once when
 allocated so that the pages are resident from the start (RSS does not creep up as the record fills).
-
-:class:`EventLog` is the same idea for events: the last ``maxlen`` of them, with counts of those taken and
-dropped.
 """
 from __future__ import annotations
-
-import collections
 
 import numpy as np
 
@@ -57,9 +52,9 @@ class DecimatingRecord:
         return i
 
     def _decimate(self) -> None:
-        # keep the samples on multiples of 2 every. Evenly spaced samples: every other one, a strided copy
-        # (~0.4 ms for the default record); after a real-time overrun skipped some cycles, the kept ones are
-        # chosen by cycle number (~0.9 ms). Repeated in the unlikely case that nothing went.
+        # keep the samples on multiples of 2 every. Evenly spaced samples: every other one, a strided copy;
+        # after a real-time overrun skipped some cycles, the kept ones are chosen by cycle number. Repeated in
+        # the unlikely case that nothing went.
         while self.n >= self.capacity:
             self.every *= 2
             self.decimations += 1
@@ -89,36 +84,3 @@ class DecimatingRecord:
         return {"samples": self.n, "capacity": self.capacity, "every_cycles": self.every,
                 "decimations": self.decimations}
 
-
-class EventLog:
-    """The last ``maxlen`` events ``(t, kind, text)``; ``total`` counts every event appended, ``dropped``
-    those no longer kept."""
-
-    def __init__(self, maxlen: int = 256):
-        self._q = collections.deque(maxlen=maxlen)
-        self.maxlen = maxlen
-        self.total = 0
-
-    def append(self, ev) -> None:
-        self._q.append(ev)
-        self.total += 1
-
-    @property
-    def dropped(self) -> int:
-        return self.total - len(self._q)
-
-    def since(self, total_seen: int) -> list:
-        """The events appended after the first ``total_seen`` that are still kept, oldest first."""
-        new = min(self.total - total_seen, len(self._q))
-        if new <= 0:
-            return []
-        return list(self._q)[-new:]
-
-    def __iter__(self):
-        return iter(self._q)
-
-    def __len__(self):
-        return len(self._q)
-
-    def __getitem__(self, i):
-        return list(self._q)[i]

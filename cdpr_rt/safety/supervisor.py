@@ -36,7 +36,7 @@ import enum
 import math
 from dataclasses import dataclass
 
-from cdpr_rt.runtime.record import EventLog
+from cdpr_rt.safety.events import EventLog
 
 
 class State(enum.IntEnum):
