@@ -1,6 +1,9 @@
 """The safety supervisor's triggers, one cycle at a time (pure: plain numbers in, a latched fault out)."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
@@ -112,3 +115,14 @@ def test_safety_section_from_config_names_bad_keys():
     from cdpr_rt.config import ConfigError, Section
     with pytest.raises(ConfigError, match=r"rig.toml: \[safety\] overrun_limit"):
         SafetyConfig.from_section(Section({"overrun_limit": 0}, "safety", "rig.toml"), t_max=300.0)
+
+
+def test_the_safety_package_imports_nothing_of_runtime_drivers_telemetry_or_sim_bus():
+    """The supervisor, its event log and the safe-action machine are core: importing them alone pulls in no
+    module of the layers above."""
+    code = ("import sys; import cdpr_rt.safety.supervisor, cdpr_rt.safety.events, cdpr_rt.safety.safe_action; "
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('drivers', 'sim_bus') or "
+            "m.startswith(('cdpr_rt.runtime', 'cdpr_rt.telemetry', 'cdpr_rt.system', 'cdpr_rt.ipc'))); "
+            "print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

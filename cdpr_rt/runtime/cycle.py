@@ -278,7 +278,7 @@ class Cycle:
             q = d.q
             _, qde = est.predict(t, q)
             if self.enc_velocity:
-                # ldot = -r_p omega (omega > 0 winds the cable in), as a list: a numpy call costs more
+                # ldot = -r_p omega (omega > 0 winds the cable in), as a list: cheaper than a numpy call here
                 rp = self.rp
                 ldot = [-rp * w for w in omega.tolist()]
                 # J at q into the controller's own array: its step() this cycle reuses it (J_ready)

@@ -126,8 +126,8 @@ class UdpVisionPoller:
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
-        # "anything waiting?" first: poll(0) costs ~1/2 of a receive that raises BlockingIOError, and 4 cycles
-        # in 5 find nothing (a 200 Hz feed at 1 kHz)
+        # "anything waiting?" first: poll(0) is cheaper than a receive that raises BlockingIOError, and most
+        # cycles find nothing (a vision feed slower than the loop)
         self._poller = select.poll()
         self._poller.register(self.sock, select.POLLIN)
 
@@ -159,7 +159,7 @@ class Runtime:
     # "auto" SYNC lead = this quantile of the measured round trips - the median "ready" time. A low quantile:
     # most answers then come just after the cycle is ready for them (a short wait), and where the round trip
     # grows with the lead (the stand-ins: an early SYNC meets the hub still busy with the drive SYNC) the lead
-    # is drawn back to the short fixed point instead of settling at the long one (docs/realtime.md, session 6)
+    # is drawn back to the short fixed point rather than settling at the long one
     LEAD_QUANTILE = 0.1
 
     def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
@@ -224,17 +224,16 @@ class Runtime:
         max_age = vis.number("max_age", 0.05, positive=True)
         vis_port = vis.integer("port", 0, min=0, max=65535)
         pose_std = vis.number("pose_std", 5e-4, positive=True)
-        # the estimator's white-acceleration intensity (m/s^2): what it assumes the platform can do between frames.
-        # 2.0 passed a 0.2 mm vision noise through as 4 cm/s of velocity noise (the trajectory itself is 5 cm/s),
-        # which the PD term turned into +-20 N of tension chatter and, in real time, slack cables; 0.3 gives
-        # 1 cm/s (docs/protocols.md, "Vision feed")
+        # the estimator's white-acceleration intensity (m/s^2): what it assumes the platform can do between
+        # frames; a larger one passes more of the vision noise through to the velocity, which the PD term turns
+        # into tension chatter (docs/protocols.md, "Vision feed")
         accel_std = vis.number("accel_std", 0.3, positive=True)
         # qdot for the control law: "encoders" (default: the least-squares qdot of the winch speeds every drive
         # reports every cycle, through J at the estimated pose; the vision feed still gives the pose) or "vision"
-        # (the estimator's, from the pose feed). With "vision", 0.2 mm of vision noise reaches r of eq. 17 as
-        # ~1 cm/s, the robust term (28) multiplies it by delta_hat^2 / epsilon, which grows as delta_hat adapts,
-        # and the tensions chatter by 5 -> 13 N (lockstep) / 6 -> 18 N (real time) over 30 s; with encoders
-        # 0.8 N, the load cells' own noise (docs/realtime.md, "Velocity from the winch encoders").
+        # (the estimator's, from the pose feed). With "vision", the vision noise reaches r of eq. 17, the robust
+        # term (28) multiplies it by delta_hat^2 / epsilon, which grows as delta_hat adapts, and the tension
+        # chatter grows over a run; with encoders it stays at the load cells' own noise (docs/realtime.md,
+        # "Velocity from the winch encoders").
         self.velocity_source = vis.string("velocity", "encoders", choices={"vision", "encoders"})
         # plausibility of a pose (docs/architecture.md, "Input checks"): captured at most max_future ahead of
         # the loop's clock; inside the anchors' box and within max_angle; a step from the last accepted pose of
@@ -297,9 +296,9 @@ class Runtime:
             self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
         self.sensor_wait = self.safety.sensor_wait
         # SYNC phasing (real time): the SYNC for cycle k goes out `lead` seconds before its deadline, so that the
-        # answer arrives about when the cycle is ready for it and the law runs on tensions ~100 us old instead
-        # of ~1 ms (sending it at the cycle start meant waiting the whole round trip inside the cycle, or, when
-        # it did not fit the sensor_wait, running on the previous answer). "auto": the LEAD_QUANTILE of the
+        # answer arrives about when the cycle is ready for it and the law runs on fresh tensions (a SYNC at the
+        # cycle start waits the whole round trip inside the cycle, or, when that does not fit the sensor_wait,
+        # runs on the previous answer). "auto": the LEAD_QUANTILE of the
         # measured round trips minus the median ready time (re-estimated every 64 cycles; 0 until 16 are
         # measured); a number: fixed; 0: at the cycle start.
         lead = loadcell_options(raw)["sync_lead"]
@@ -341,9 +340,8 @@ class Runtime:
         self.record = DecimatingRecord({"t": (), "q": (dof,), "q_des": (dof,), "e_norm": (), "tau_meas": (nc,),
                                         "tau_des": (nc,), "theta_hat": (n_params,), "delta_hat": ()},
                                        self.record_capacity, self.record_every)
-        # accumulated seconds per phase: drain buses, sensors+control, send, supervisor+telemetry
         if not self.lockstep:
-            freeze_heap()          # start-up's objects out of the collector's way (a full collection: 19 ms)
+            freeze_heap()          # start-up's objects out of the collector's way (a full collection is long)
         self.configured = True
         self.state = State.CONFIGURED
         return self
@@ -452,7 +450,7 @@ class Runtime:
 
     def _cycles(self) -> dict:
         if not self.lockstep:
-            set_timer_slack(1)   # this thread's sleeps end on time (SCHED_OTHER's default slack is 50 us)
+            set_timer_slack(1)   # this thread's sleeps end on time (not SCHED_OTHER's default slack)
             freeze_heap(collect=False)   # what arming made, too (cheap: no collection)
         cycle = self.cycle = Cycle(self)
         cycle.run()
@@ -566,8 +564,8 @@ class Runtime:
         deadline = time.monotonic() + timeout
         lc = self._lc
         # waiting for a SYNC answer (at most sensor_wait T, on the loop's own core): spin on a non-blocking
-        # receive, as wait_until spins its last 50 us; sleeping in select added its wake-up to every answer's
-        # sensor-to-command time. The lockstep wait (seconds, for the robot's round) blocks.
+        # receive, as wait_until spins its last stretch; sleeping in select would add its wake-up to every
+        # answer's sensor-to-command time. The lockstep wait (seconds, for the robot's round) blocks.
         router, name = self.router, self.sensor_bus
         target = seen + (1 if answers else n)
         while (lc.answers if answers else lc.frames) < target:

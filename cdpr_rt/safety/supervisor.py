@@ -1,8 +1,8 @@
-"""Safety supervisor (design.md section 7): lifecycle states and the fault triggers.
+"""Safety supervisor: lifecycle states and the fault triggers.
 
 States: configured -> arming (drives enabled, ramp to pretension) -> running -> stopping -> stopped; any fault ->
 fault (motor torques to a safe hold or zero, per [safety] fault_action, then the drives are disabled; the loop's
-sequence per stop: docs/architecture.md, "How every stop ends").
+sequence per stop: cdpr_rt/safety/safe_action.py and docs/architecture.md, "How every stop ends").
 
 Triggers, each checked every cycle from plain numbers the loop hands in (pure: no clock, no I/O):
   vision_timeout     no valid vision frame for this long (s)
