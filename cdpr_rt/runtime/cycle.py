@@ -179,6 +179,10 @@ class CycleData:
         self.c0 = self.c1 = self.c2 = self.c3 = self.cw = self.cw_end = 0.0
 
 
+# enum members as module constants: a member lookup on an Enum class costs more than the comparison
+_ARMING, _RUNNING, _STOPPING, _STOPPED, _FAULT = State.ARMING, State.RUNNING, State.STOPPING, State.STOPPED, State.FAULT
+_LAW, _HELD, _PRETENSION = Mode.LAW, Mode.HELD, Mode.PRETENSION
+_HOLDING, _QUICK_STOP, _DISABLED = Phase.HOLDING, Phase.QUICK_STOP, Phase.DISABLED
 _clock = time.perf_counter
 _isfinite = math.isfinite
 
@@ -293,7 +297,7 @@ class Cycle:
         rt, d, ctrl = self.rt, self.d, self.ctrl
         t = d.t
         d.state = state = self.sup.state
-        if state == State.RUNNING:
+        if state is _RUNNING:
             if rt.commands is not None:
                 cmd = rt.commands.poll()
                 if cmd is not None and rt._handle_command(cmd, t, d.q):
@@ -302,7 +306,7 @@ class Cycle:
                     d.run_t0 = t
             d.tr = tr = t - d.run_t0
             ctrl.prepare(tr, d.q, d.qdot, self.T, J_ready=d.j_ready)
-        elif state == State.STOPPING and self.safe.phase == Phase.HOLDING:
+        elif state is _STOPPING and self.safe.phase is _HOLDING:
             ctrl.prepare(t - d.run_t0, d.q, d.qdot, self.T, J_ready=d.j_ready)
         # the load cells: this cycle's SYNC answer (real time), waited for only now, so that between that frame
         # and the torque frames lie just the inner loop and the send
@@ -333,11 +337,11 @@ class Cycle:
         rt, d, sup, safe = self.rt, self.d, self.sup, self.safe
         t, state, tau_cmd = d.t, d.state, d.tau_cmd
         fast = rt._fast_stop
-        if state == State.FAULT:
+        if state is _FAULT:
             if self.fault_command(t):
                 return True
         else:
-            if (state == State.ARMING and d.tau_pre is None and self.est.initialised and not fast):
+            if (state is _ARMING and d.tau_pre is None and self.est.initialised and not fast):
                 # bumpless start: pretension = the tensions the controller will ask for at t = 0 (holding the
                 # present pose when a command channel decides when to start)
                 ctrl = self.ctrl
@@ -348,11 +352,11 @@ class Cycle:
                 ctrl.reset()
                 safe.pose_known(t)
             mode = safe.step(t, fast)
-            if mode == Mode.LAW:
+            if mode is _LAW:
                 tau_cmd[:] = self.ctrl.finish(d.tau_meas, d.omega, self.T)
-            elif mode == Mode.HELD:
+            elif mode is _HELD:
                 np.multiply(safe.held, safe.scale, out=tau_cmd)
-            elif mode == Mode.PRETENSION:
+            elif mode is _PRETENSION:
                 tau_cmd[:] = self.rp * safe.scale * d.tau_pre + gearbox_friction(d.omega, self.cv, self.cc, self.ck)
             else:
                 tau_cmd[:] = 0.0
@@ -396,7 +400,7 @@ class Cycle:
         elif tr == sa_mod.RAMPED_DOWN:
             sup.transition(State.STOPPED, t, "ramped down")
         elif tr == sa_mod.FAST_STOP:
-            if d.state == State.STOPPING:
+            if d.state is _STOPPING:
                 sup.transition(State.STOPPED, t, "fast stop: the rest of the hold and the ramp skipped")
             return True
         return False
@@ -411,7 +415,7 @@ class Cycle:
             rt.log(f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
                    f"safe action: {self.safety.fault_action}")
             safe.fault(t, d.tau_hold)
-            if safe.phase == Phase.QUICK_STOP:
+            if safe.phase is _QUICK_STOP:
                 try:
                     drives.quick_stop(rt.buses)
                 except Exception:  # noqa: BLE001
@@ -426,19 +430,19 @@ class Cycle:
             rt.log("NMT start sent to the drive(s) of cable(s) " + ", ".join(str(i + 1) for i in started)
                    + " (heartbeat not OPERATIONAL): the hold and the disable reach them")
         # the drives run their own quick stop: zero torque (and SYNC) until none reports its power stage on
-        powered = any(drives.powered()) if safe.phase == Phase.QUICK_STOP else True
+        powered = any(drives.powered()) if safe.phase is _QUICK_STOP else True
         mode = safe.step(t, rt._fast_stop, powered)
-        if mode == Mode.HELD:
+        if mode is _HELD:
             np.multiply(safe.held, safe.scale, out=d.tau_cmd)
         else:
             d.tau_cmd[:] = 0.0
-        return safe.phase == Phase.DISABLED
+        return safe.phase is _DISABLED
 
     # ---- error ---------------------------------------------------------------------------------------------
     def supervise(self) -> None:
         rt, d, sup, ctrl = self.rt, self.d, self.sup, self.ctrl
         t, state, tau_meas = d.t, d.state, d.tau_meas
-        if state == State.RUNNING:
+        if state is _RUNNING:
             # what of a running cycle can wait until its torques are out
             tr = d.tr
             e = d.e
@@ -469,7 +473,7 @@ class Cycle:
                 ctrl.trajectory = HoldTrajectory(ctrl.qd)
                 self.safe.stop(t)
         sst = sup.state
-        if sst in (State.RUNNING, State.ARMING, State.STOPPING):
+        if sst is _RUNNING or sst is _ARMING or sst is _STOPPING:
             # (plain-list reductions of the 4-element arrays: each numpy call costs more than the check)
             router, drives = self.router, self.drives
             bus_off = None
@@ -480,9 +484,9 @@ class Cycle:
             if True in fl:
                 i = fl.index(True)
                 dfault = f"drive of cable {i + 1} reports a fault (status 0x{int(drives.status[i]):04X})"
-            running = sst == State.RUNNING
+            running = sst is _RUNNING
             ctrl_ok = not running or ctrl.tension is None or ctrl.tension.feasible
-            if state != State.RUNNING:
+            if state is not _RUNNING:
                 d.tl = tau_meas.tolist()     # (a cycle that began running made it after the send)
             tl = d.tl
             if len(drives.notices) != d.notices_seen:
@@ -517,7 +521,7 @@ class Cycle:
         sup.trip("exception", f"{type(exc).__name__}: {exc} ({tb})", rt._k, t)
         done = True
         try:
-            if sup.state == State.FAULT:
+            if sup.state is _FAULT:
                 done = self.fault_command(t)
                 rt._send_cycle(d.tau_cmd)
         except Exception:  # noqa: BLE001 - the send itself fails: nothing more to do here
@@ -567,7 +571,7 @@ class Cycle:
                      (c3 - c2) * 1e6, (c4 - c3) * 1e6)
         rt.heartbeat += 1
         rt._k += 1
-        if sup.state == State.STOPPED:
+        if sup.state is _STOPPED:
             return True
         if rt.status_cb is not None and time.monotonic() - d.last_status > 1.0:
             d.last_status = time.monotonic()

@@ -154,7 +154,10 @@ class UdpVisionPoller:
 
 
 class Runtime:
-    """The rig program: configure(), arm+run via run(duration), request_stop(); `heartbeat` advances per cycle."""
+    """The rig program. Lifecycle: configure() (buses, drives, sensors, checks), then run(duration), which
+    activates (arms the drives), runs the cycle (cdpr_rt/runtime/cycle.py) until the stop and deactivates
+    (disables the drives); request_stop() from a signal handler or the command channel; `heartbeat` advances
+    per cycle."""
 
     # "auto" SYNC lead = this quantile of the measured round trips - the median "ready" time. A low quantile:
     # most answers then come just after the cycle is ready for them (a short wait), and where the round trip
@@ -394,6 +397,14 @@ class Runtime:
         self.duration = float(dur)
         self.log(f"rig {rig.name}: {rig.dof}-DOF, {rig.n} cables, {'lockstep' if self.lockstep else 'real time'} "
                  f"at {1 / self.T:.0f} Hz, buses {', '.join(self.buses)}")
+        self.activate()
+        try:
+            return self._cycles()
+        finally:
+            self._shutdown_io()
+
+    def activate(self) -> None:
+        """Arming: set up and enable the drives (RigError, the buses closed, if they do not answer)."""
         self.supervisor.transition(State.ARMING, 0.0, "enable drives")
         self.state = State.ARMING
         try:
@@ -409,10 +420,6 @@ class Runtime:
             raise RigError(f"drives did not arm: {exc}") from None
         self.drives.armed = True      # from now on a drive's own state change is a fault (drivers/monitor.py)
         self.log("drives enabled; ramping to pretension")
-        try:
-            return self._cycles()
-        finally:
-            self._shutdown_io()
 
     def _send_cycle(self, tau):
         fails = self.drives.send(self.buses, tau)
@@ -458,7 +465,7 @@ class Runtime:
         self.t_end = self.now()
         # deactivate: every drive that can be reached (a drive whose heartbeat said it is not OPERATIONAL is
         # sent NMT start first: in STOPPED it ignores the disable), and a report of those that could not
-        safe_stop = self._disable_all()
+        safe_stop = self.deactivate()
         result = cycle.result(safe_stop)
         self.series = self.record.series()
         return result
@@ -471,7 +478,7 @@ class Runtime:
                 "estimator_implausible": est.implausible, "drive_speed": d.get("implausible", 0),
                 "loadcell_saturated": lc["saturated"]}
 
-    def _disable_all(self) -> dict:
+    def deactivate(self) -> dict:
         """Zero torque and the disable to every drive. Where a drive's state was in doubt (a device-state fault,
         a drive sent NMT start), up to three more rounds of zero-torque frames are sent and the drives' answers
         read, and every drive still enabled, or silent, is named in the log and the result."""

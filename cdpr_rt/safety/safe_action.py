@@ -50,6 +50,10 @@ class Mode(enum.IntEnum):
     HELD = 3          # scale x the held torque (1 while holding, 1 -> 0 while ramping)
 
 
+# the members as module constants: a member lookup on an Enum class costs more than the rest of a step
+_ARMING, _RUNNING, _HOLDING, _RAMPING, _QUICK_STOP, _DISABLED = Phase
+_ZERO, _PRETENSION, _LAW, _HELD = Mode
+
 # transitions (SafeAction.transition names the one the last call made; None: none)
 POSE_KNOWN = "pose_known"                   # ARMING: the first pose, the pretension ramp starts
 PRETENSION_REACHED = "pretension_reached"   # ARMING -> RUNNING
@@ -98,7 +102,7 @@ class SafeAction:
     def reset(self) -> None:
         """ARMING, nothing held, no pose yet."""
         self.held[:] = 0.0
-        self.phase = Phase.ARMING
+        self.phase = _ARMING
         self.faulted = False
         self.pretensioned = False
         self.scale = 0.0
@@ -110,31 +114,31 @@ class SafeAction:
     # ---- transitions the loop makes ----------------------------------------------------------------------
     def pose_known(self, t: float) -> None:
         """ARMING: the pretension is known (the first pose came); its ramp starts at ``t``."""
-        if self.phase == Phase.ARMING and not self.pretensioned:
+        if self.phase is _ARMING and not self.pretensioned:
             self.pretensioned = True
             self.t0 = t
             self.transition = POSE_KNOWN
 
     def stop(self, t: float) -> None:
         """RUNNING -> HOLDING: a graceful stop (trajectory done, a signal, a stop command); the law holds."""
-        if self.phase == Phase.RUNNING:
-            self.phase = Phase.HOLDING
+        if self.phase is _RUNNING:
+            self.phase = _HOLDING
             self.t0 = t
             self.transition = STOP
 
     def fault(self, t: float, held) -> None:
         """Any state but DISABLED -> HOLDING at ``held`` (fault_action "hold") or QUICK_STOP ("zero"); once."""
-        if self.faulted or self.phase == Phase.DISABLED:
+        if self.faulted or self.phase is _DISABLED:
             return
         self.faulted = True
         self.t0 = t
         if self.zero_on_fault:
             self.held[:] = 0.0
-            self.phase = Phase.QUICK_STOP
+            self.phase = _QUICK_STOP
             self.transition = FAULT_ZERO
         else:
             self.held[:] = held
-            self.phase = Phase.HOLDING
+            self.phase = _HOLDING
             self.transition = FAULT_HOLD
 
     def hold_from(self, tau) -> None:
@@ -151,59 +155,59 @@ class SafeAction:
         if self.t_first is None:
             self.t_first = t
         ph = self.phase
-        if ph == Phase.RUNNING:
-            return Mode.LAW
-        if ph == Phase.DISABLED:
-            return Mode.ZERO
+        if ph is _RUNNING:
+            return _LAW
+        if ph is _DISABLED:
+            return _ZERO
         if fast:
-            return self._end(FAST_STOP, Mode.ZERO, True)
-        if ph == Phase.ARMING:
+            return self._end(FAST_STOP, _ZERO, True)
+        if ph is _ARMING:
             if not self.pretensioned:
                 if t - self.t_first > self.arm_timeout:
                     self.transition = ARM_TIMEOUT
-                return Mode.ZERO
+                return _ZERO
             s = min(1.0, (t - self.t0) / self.arm_ramp_time)
             self.scale = s
             if s >= 1.0:
-                self.phase = Phase.RUNNING
+                self.phase = _RUNNING
                 self.transition = PRETENSION_REACHED
-            return Mode.PRETENSION
+            return _PRETENSION
         el = t - self.t0
         if self.faulted:
-            if ph == Phase.QUICK_STOP:
+            if ph is _QUICK_STOP:
                 if el >= self.ramp_time or not powered:
-                    return self._end(UNPOWERED, Mode.ZERO, True)
-                return Mode.ZERO
+                    return self._end(UNPOWERED, _ZERO, True)
+                return _ZERO
             if el < self.hold_time:
                 self.scale = 1.0
-                return Mode.HELD
+                return _HELD
             if self.brakes:
                 self.scale = 1.0
-                return self._end(BRAKES_TAKE, Mode.HELD, True)
-            self.phase = Phase.RAMPING
+                return self._end(BRAKES_TAKE, _HELD, True)
+            self.phase = _RAMPING
             s = max(0.0, 1.0 - (el - self.hold_time) / self.ramp_time)
             self.scale = s
             if s <= 0.0:
-                return self._end(RAMPED_DOWN, Mode.HELD, True)
-            return Mode.HELD
+                return self._end(RAMPED_DOWN, _HELD, True)
+            return _HELD
         # graceful stop
-        if ph == Phase.HOLDING:
+        if ph is _HOLDING:
             if el >= self.stop_hold_time:
                 # the law's command of this cycle is the held torque (the loop calls hold_from)
                 if self.brakes:
-                    return self._end(BRAKES_TAKE, Mode.LAW, False)
-                self.phase = Phase.RAMPING
+                    return self._end(BRAKES_TAKE, _LAW, False)
+                self.phase = _RAMPING
                 self.t0 = t
                 self.transition = HOLD_DONE
-            return Mode.LAW
+            return _LAW
         s = max(0.0, 1.0 - el / self.ramp_time)
         self.scale = s
         if s <= 0.0:
-            return self._end(RAMPED_DOWN, Mode.HELD, False)
-        return Mode.HELD
+            return self._end(RAMPED_DOWN, _HELD, False)
+        return _HELD
 
     def _end(self, transition: str, mode: Mode, now: bool) -> Mode:
-        self.phase = Phase.DISABLED
+        self.phase = _DISABLED
         self.transition = transition
         self.end_now = now
         return mode
@@ -211,4 +215,4 @@ class SafeAction:
     @property
     def holds_pose(self) -> bool:
         """The control law runs this cycle (RUNNING, or the graceful hold)."""
-        return self.phase == Phase.RUNNING or (self.phase == Phase.HOLDING and not self.faulted)
+        return self.phase is _RUNNING or (self.phase is _HOLDING and not self.faulted)
