@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from cdpr_rt.runtime.loop import Runtime
-from cdpr_rt.runtime.record import DecimatingRecord, EventLog
+from cdpr_rt.runtime.record import DecimatingRecord
+from cdpr_rt.safety.events import EventLog
 from sim_bus.rig import simulated_rig
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 from tests.lockstep_rig import RIG, lockstep_rig, on_cycle

@@ -20,7 +20,7 @@ import zlib
 import numpy as np
 import pytest
 
-from cdpr_rt.runtime.loop import validate_trajectory
+from cdpr_rt.control.trajectory import validate_trajectory
 from cdpr_rt.telemetry.command import CommandChannel
 from drivers.vision import BODY, MAGIC, VERSION, encode_pose
 from tests.lockstep_rig import run_injected

@@ -23,7 +23,8 @@ import numpy as np
 import pytest
 
 from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
-from cdpr_rt.runtime.loop import RigError, Runtime
+from cdpr_rt.errors import RigError
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.safety.supervisor import State
 from sim_bus.rig import simulated_rig
 from drivers.bus import FrameRouter
@@ -261,7 +262,7 @@ def test_a_rig_with_an_over_budget_bus_is_refused_listing_frame_costs():
     def all_on_one_bus(d):
         d["can"]["drives"]["buses"] = ["drives_a"] * 4
     rig = _rig(all_on_one_bus)
-    with pytest.raises(RigError) as ei:
+    with pytest.raises(ConfigError) as ei:
         Runtime(rig).configure()
     msg = str(ei.value)
     assert "budget" in msg and "drives_a" in msg and "RPDO1" in msg and "%" in msg

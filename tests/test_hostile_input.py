@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from cdpr_rt.config import ConfigError, load_rig
-from cdpr_rt.runtime.loop import validate_trajectory
+from cdpr_rt.control.trajectory import validate_trajectory
 from cdpr_rt.safety.supervisor import SafetyConfig
 from cdpr_rt.telemetry.command import CommandChannel
 from drivers.backends import make_drives

@@ -26,7 +26,8 @@ zenoh = pytest.importorskip("zenoh")
 
 from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.control.trajectory import SplineTrajectory, check_trajectory  # noqa: E402
-from cdpr_rt.runtime.loop import HoldTrajectory, Runtime  # noqa: E402
+from cdpr_rt.runtime.cycle import HoldTrajectory  # noqa: E402
+from cdpr_rt.runtime.loop import Runtime  # noqa: E402
 from cdpr_rt.runtime.runner import _start_telemetry  # noqa: E402
 from cdpr_rt.safety.supervisor import State  # noqa: E402
 from cdpr_rt.telemetry import schema as wire  # noqa: E402

@@ -45,7 +45,7 @@ def check_can(rig) -> dict:
         make_drives(raw)
         LoadCells(raw)
     except ConfigError as exc:
-        raise ConfigError(f"{src}: {exc}", source=src) from None
+        raise ConfigError(f"{src}: {exc}", key=exc.key, source=src) from None
     try:
         check_budget(raw, budgets)
     except ConfigError as exc:
