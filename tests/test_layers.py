@@ -24,6 +24,8 @@ FUNCTION_IMPORTS_ALLOWED = {
         "the --runtime MODULE:FACTORY plug-in is named on the command line",
     ("cdpr_rt.runtime.runner", "run_main"):
         "matplotlib only for `cdpr-rt run --out` (the figures)",
+    ("sim_bus.hub.local", "LocalBus.send_batch"):
+        "python-can only for in-process nodes, which have it loaded: `python -m sim_bus.hub` starts without it",
 }
 
 
