@@ -11,6 +11,7 @@ rms tracking error over the run. A simulated robot that lags behind the controll
 machine) can go slack; the figures here are from the model only, so they say what the controller tolerates,
 separate from any machine.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,9 +73,15 @@ def run_one(rig_path: str, duration: float, group: str, d: int) -> dict:
         e = plant.q - ctrl.qd
         e2 += float(e @ e)
         ne += 1
-    return {"group": group, "delay_periods": d, "delay_ms": d * T * 1e3, "tau_min": tmin if finite else None,
-            "slack_events": int(plant.slack_events), "rms_e_mm": 1e3 * math.sqrt(e2 / max(ne, 1)),
-            "diverged": not finite}
+    return {
+        "group": group,
+        "delay_periods": d,
+        "delay_ms": d * T * 1e3,
+        "tau_min": tmin if finite else None,
+        "slack_events": int(plant.slack_events),
+        "rms_e_mm": 1e3 * math.sqrt(e2 / max(ne, 1)),
+        "diverged": not finite,
+    }
 
 
 def main(argv=None) -> int:
@@ -99,16 +106,22 @@ def main(argv=None) -> int:
     if a.duration <= 1.0:
         p.error("--duration must be more than 1 s (the first second is not scored)")
     jobs = [(g, d) for g in groups for d in delays]
-    print(f"delay margin of {os.path.relpath(a.rig, ROOT)}: {len(jobs)} offline runs of {a.duration:g} s "
-          f"on {a.jobs} process(es)", flush=True)
+    print(
+        f"delay margin of {os.path.relpath(a.rig, ROOT)}: {len(jobs)} offline runs of {a.duration:g} s "
+        f"on {a.jobs} process(es)",
+        flush=True,
+    )
     t0 = time.monotonic()
     rows = []
     with ProcessPoolExecutor(max_workers=max(1, a.jobs)) as ex:
         futs = [ex.submit(run_one, a.rig, a.duration, g, d) for g, d in jobs]
         for i, f in enumerate(futs):
             rows.append(f.result())
-            print(f"  [{i + 1}/{len(jobs)}] {rows[-1]['group']:>12} delayed {rows[-1]['delay_ms']:4.1f} ms done "
-                  f"({time.monotonic() - t0:.0f} s)", flush=True)
+            print(
+                f"  [{i + 1}/{len(jobs)}] {rows[-1]['group']:>12} delayed {rows[-1]['delay_ms']:4.1f} ms done "
+                f"({time.monotonic() - t0:.0f} s)",
+                flush=True,
+            )
     print(f"\n{'delayed':>12} | " + " | ".join(f"{d:>2} periods" for d in delays))
     for g in groups:
         cells = []

@@ -3,6 +3,7 @@
 Measures the hot path only: encode (clamp + scale + ``pack_into`` into the reused Messages) and decode
 (``handle``: dict lookup + ``unpack_from`` + scaling), per cycle and per axis; no bus I/O.
 """
+
 from __future__ import annotations
 
 import struct
@@ -21,10 +22,16 @@ def _rig(protocol: str) -> dict:
     return {
         "control": {"period": 0.001},
         "actuator": {"pulley_radius": 0.05, "gear_ratio": 10.0, "rated_torque": 1.0, "max_torque": 8.0},
-        "can": {"buses": {n: {"interface": "virtual", "bitrate": 1_000_000} for n in ("a", "b", "s")},
-                "drives": {"protocol": protocol, "buses": ["a", "a", "b", "b"], "nodes": [1, 2, 3, 4],
-                           "winding_sign": [1, -1, 1, -1]},
-                "loadcells": {"bus": "s", "offset": [0.0] * 4, "gain": [0.01] * 4}},
+        "can": {
+            "buses": {n: {"interface": "virtual", "bitrate": 1_000_000} for n in ("a", "b", "s")},
+            "drives": {
+                "protocol": protocol,
+                "buses": ["a", "a", "b", "b"],
+                "nodes": [1, 2, 3, 4],
+                "winding_sign": [1, -1, 1, -1],
+            },
+            "loadcells": {"bus": "s", "offset": [0.0] * 4, "gain": [0.01] * 4},
+        },
     }
 
 
@@ -42,15 +49,19 @@ def _time(fn, n: int = 20000) -> float:
 
 def main() -> None:
     tau = np.array([1.0, -2.0, 3.0, 4.0])
-    for cls, fb in ((Cia402Drives, (0x181, struct.pack("<Hi", 0x0237, 1234))),
-                    (ODriveDrives, ((1 << 5) | 0x09, struct.pack("<ff", 1.5, 2.5)))):
+    for cls, fb in (
+        (Cia402Drives, (0x181, struct.pack("<Hi", 0x0237, 1234))),
+        (ODriveDrives, ((1 << 5) | 0x09, struct.pack("<ff", 1.5, 2.5))),
+    ):
         d = cls(_rig(cls.protocol))
         d.enabled[:] = True
         enc = _time(lambda: d.command_frames(tau))
         msg = can.Message(arbitration_id=fb[0], data=fb[1], is_extended_id=False)
         dec = _time(lambda: d.handle("a", msg, 1.0))
-        print(f"{cls.protocol:7s} encode 4 axes {enc:6.2f} us ({enc / 4:5.2f} us/axis); "
-              f"decode feedback frame {dec:5.2f} us")
+        print(
+            f"{cls.protocol:7s} encode 4 axes {enc:6.2f} us ({enc / 4:5.2f} us/axis); "
+            f"decode feedback frame {dec:5.2f} us"
+        )
     lc = LoadCells(_rig("cia402"))
     m = can.Message(arbitration_id=0x50, data=struct.pack("<4h", 1, 2, 3, 4), is_extended_id=False)
     print(f"loadcells decode 4-cell frame {_time(lambda: lc.handle('s', m, 1.0)):5.2f} us")
@@ -62,6 +73,7 @@ def main() -> None:
     def feed():
         seq[0] += 1
         mb.feed(encode_pose(seq[0], 1.0, [0.1, 0.2, 0.3]), 1.0)
+
     print(f"vision encode + feed {_time(feed, 5000):5.2f} us")
     bus = can.Bus(interface="virtual", channel="bench")
     peer = can.Bus(interface="virtual", channel="bench")
@@ -73,6 +85,7 @@ def main() -> None:
             bus.send(f)
         while peer.recv(0) is not None:
             pass
+
     print(f"(context) virtual-bus send of the 6 CiA frames + drain: {_time(send, 2000):6.2f} us")
     bus.shutdown()
     peer.shutdown()

@@ -20,6 +20,7 @@ end-effector moved in the 2 s after the event, min_tension the lowest true cable
 drives_after the drives' last states. Progress on stderr; with --json the last line is
 {"cases": {NAME: {"stop_ms", "excursion_mm", "min_tension", "drives_after"}}}.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,10 +58,26 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
     sock, trace = str(d / "hub.sock"), str(d / "trace.jsonl")
     rig_log = open(d / "sim_rig.log", "wb")
     ls = ["--lockstep", "--vision-port", str(free_udp_port())] if lockstep else []
-    rig = subprocess.Popen(cli_command("sim-rig", "--rig", rig_path, "--socket", sock, "--trace", trace, *ls),
-                           cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=rig_log)
-    ctl_cmd = cli_command("run", "--rig", rig_path, "--connect-sim", sock, "--duration", at + after + 10.0,
-                          "--quiet", "--telemetry-port", free_port(), *ls)
+    rig = subprocess.Popen(
+        cli_command("sim-rig", "--rig", rig_path, "--socket", sock, "--trace", trace, *ls),
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=rig_log,
+    )
+    ctl_cmd = cli_command(
+        "run",
+        "--rig",
+        rig_path,
+        "--connect-sim",
+        sock,
+        "--duration",
+        at + after + 10.0,
+        "--quiet",
+        "--telemetry-port",
+        free_port(),
+        *ls,
+    )
     if case == "freeze":
         ctl_cmd.append("--inject-freeze")
     ctl = None
@@ -71,12 +88,13 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
             if rig.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"sim-rig did not start: {(d / 'sim_rig.log').read_text()[-2000:]}")
             time.sleep(0.05)
-        ctl = subprocess.Popen(ctl_cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.PIPE)
+        ctl = subprocess.Popen(
+            ctl_cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         if not wait_line(ctl, "pretension reached", 120, lines):
             raise RuntimeError("the controller did not reach its trajectory: " + "\n".join(lines[-20:]))
         robot = SimRobotControl(sock, timeout=5.0)
-        if lockstep:                         # the circle's time is the robot's sim time
+        if lockstep:  # the circle's time is the robot's sim time
             t_run = robot.status()["t"]
             _until(lambda: drain_lines(ctl, lines) or robot.status()["t"] >= t_run + at, 600, f"sim time {at} s")
         else:
@@ -100,19 +118,26 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
         elif case == "fault":
             robot.silence_loadcells(True)
         if lockstep and case in ("stop", "freeze"):
-            time.sleep(0.5)                  # a cycle in flight completes; then the robot's time stands still
+            time.sleep(0.5)  # a cycle in flight completes; then the robot's time stands still
             t_ev = robot.status()["t"]
         _log(f"{case}: event at robot t = {t_ev:.3f} s")
         if not lockstep:
             time.sleep(after)
-        elif case == "kill":                 # the robot free-runs once the controller's hub clients are gone
+        elif case == "kill":  # the robot free-runs once the controller's hub clients are gone
             _until(lambda: robot.status()["free_runs"] >= 1, 120, "free run after the controller's death")
-            t_ev = [e for e in robot.status()["events"] if "free_run" in e][0]["t"]   # where its time stood
-        elif case in ("stop", "freeze"):     # alive, silent: the robot is told to run on its own
+            t_ev = [e for e in robot.status()["events"] if "free_run" in e][0]["t"]  # where its time stood
+        elif case in ("stop", "freeze"):  # alive, silent: the robot is told to run on its own
             robot.free_run(after)
-        else:                                # the controller keeps the time going, then exits: free run
-            _until(lambda: drain_lines(ctl, lines) or robot.status()["t"] >= t_ev + after
-                   or (ctl.poll() is not None and robot.status()["free_runs"] >= 1), 600, "the stop's outcome")
+        else:  # the controller keeps the time going, then exits: free run
+            _until(
+                lambda: (
+                    drain_lines(ctl, lines)
+                    or robot.status()["t"] >= t_ev + after
+                    or (ctl.poll() is not None and robot.status()["free_runs"] >= 1)
+                ),
+                600,
+                "the stop's outcome",
+            )
         st = robot.status()
         robot.close()
     finally:
@@ -138,9 +163,12 @@ def run_case(case: str, rig_path: Path, at: float, after: float = 3.0, lockstep:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--protocol", choices=sorted(RIGS), default="cia402")
-    p.add_argument("--lockstep", action="store_true",
-                   help="the simulated rig in lockstep (events in sim time; the robot free-runs after a kill, "
-                        "a SIGSTOP or a freeze: sim_bus.sim_robot.SimRobot.free_run)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the simulated rig in lockstep (events in sim time; the robot free-runs after a kill, "
+        "a SIGSTOP or a freeze: sim_bus.sim_robot.SimRobot.free_run)",
+    )
     p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated subset of {','.join(CASES)}")
     p.add_argument("--at", type=float, default=8.0, help="event time, s of the circle")
     p.add_argument("--json", action="store_true")
@@ -158,14 +186,15 @@ def main(argv=None) -> int:
             _log(f"{c}: {type(exc).__name__}: {exc}")
             out[c] = {"error": f"{type(exc).__name__}: {exc}"}
             continue
-        _log(f"{c}: stop {fig['stop_ms']} ms, excursion {fig['excursion_mm']} mm, min tension "
-             f"{fig['min_tension']} N, drives {fig['drives_after']} ({fig['dir']})")
+        _log(
+            f"{c}: stop {fig['stop_ms']} ms, excursion {fig['excursion_mm']} mm, min tension "
+            f"{fig['min_tension']} N, drives {fig['drives_after']} ({fig['dir']})"
+        )
         out[c] = {k: fig[k] for k in ("stop_ms", "excursion_mm", "min_tension", "drives_after")}
         if fig["enabled_at_event"] < len(fig["drives_after"]):
             # the controller had stopped (a sensor timeout on a loaded machine) before the event: no figure
             out[c]["invalid"] = f"only {fig['enabled_at_event']} drives enabled at the event"
-            _log(f"{c}: INVALID, the drives were not all enabled at the event (controller: "
-                 f"{fig['controller_tail']})")
+            _log(f"{c}: INVALID, the drives were not all enabled at the event (controller: {fig['controller_tail']})")
     if a.json:
         print(json.dumps({"protocol": a.protocol, "mode": "lockstep" if a.lockstep else "realtime", "cases": out}))
     return 0

@@ -7,6 +7,7 @@ The controller's `[safety] sensor_wait` (fraction of the period) has to cover th
 SYNC (47 bits) and one 8-byte load-cell frame (~130 bits) are ~180 us of bus time; the rest is the hops through
 the Python processes. Prints median, p90, p99 and the share of SYNCs unanswered within 0.5 T and 0.6 T.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,7 +55,7 @@ def measure(bus, cycles: int, T: float = 1e-3):
         while time.monotonic() < nxt:
             pass
         nxt += T
-        while bus.recv(0) is not None:     # answers that came after the previous cycle gave up
+        while bus.recv(0) is not None:  # answers that came after the previous cycle gave up
             pass
         t0 = time.perf_counter()
         bus.send(sync, 0.0)
@@ -65,10 +66,14 @@ def measure(bus, cycles: int, T: float = 1e-3):
             rtt.append((time.perf_counter() - t0) * 1e6)
     r = np.array(rtt) if rtt else np.array([np.inf])
     pc = np.percentile(r, [50, 90, 99])
-    return {"median_us": round(float(pc[0]), 1), "p90_us": round(float(pc[1]), 1), "p99_us": round(float(pc[2]), 1),
-            "late_0.5T": round(float((np.sum(r > 0.5 * T * 1e6) + unanswered) / cycles), 4),
-            "late_0.6T": round(float((np.sum(r > 0.6 * T * 1e6) + unanswered) / cycles), 4),
-            "unanswered": unanswered}
+    return {
+        "median_us": round(float(pc[0]), 1),
+        "p90_us": round(float(pc[1]), 1),
+        "p99_us": round(float(pc[2]), 1),
+        "late_0.5T": round(float((np.sum(r > 0.5 * T * 1e6) + unanswered) / cycles), 4),
+        "late_0.6T": round(float((np.sum(r > 0.6 * T * 1e6) + unanswered) / cycles), 4),
+        "unanswered": unanswered,
+    }
 
 
 def main(argv=None) -> int:
@@ -123,8 +128,11 @@ def main(argv=None) -> int:
     out["standin_sched"] = args.standin_sched or SimRig.STANDIN_SCHED
     for k in ("sim_robot", "echo"):
         r = out[k]
-        print(f"{k:10s} SYNC -> answer median/p90/p99 {r['median_us']}/{r['p90_us']}/{r['p99_us']} us, "
-              f"later than 0.5 T: {r['late_0.5T'] * 100:.1f} %, than 0.6 T: {r['late_0.6T'] * 100:.1f} %", flush=True)
+        print(
+            f"{k:10s} SYNC -> answer median/p90/p99 {r['median_us']}/{r['p90_us']}/{r['p99_us']} us, "
+            f"later than 0.5 T: {r['late_0.5T'] * 100:.1f} %, than 0.6 T: {r['late_0.6T'] * 100:.1f} %",
+            flush=True,
+        )
     if args.json:
         print(json.dumps(out))
     return 0

@@ -13,6 +13,7 @@ With --json the last line is {"deadline_miss_ratio", "wake_late_p99_us", "cycle_
 "bus_load"} for the default scheduling; the line before it ("details: {...}") has medians, maxima, faults and the
 "fifo" / "telemetry" runs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,8 +26,8 @@ import time
 import numpy as np
 from rigkit import DEFAULT_RIG, cpu_plan, free_port, simulated_rig, start_telemetry
 
-from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.config import load_rig
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.system.rtsched import FIXED_WORK_REFERENCE_US, fixed_work, machine_speed, slowdown_limit, wait_until
 
 
@@ -54,7 +55,7 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
             end = nxt + duration / 2
             lates, comp, misses, cycles = [], [], 0, 0
             while nxt < end:
-                now = wait_until(nxt)           # the loop's own wait
+                now = wait_until(nxt)  # the loop's own wait
                 lates.append((now - nxt) * 1e6)
                 if now - nxt > T:
                     sk = int((now - nxt) // T)
@@ -67,14 +68,19 @@ def machine_floor(duration: float, work_iters: int = 100) -> dict:
                     fn()
                     comp.append((time.perf_counter() - c0) * 1e6)
             la = np.array(lates)
-            r = {"deadline_miss_ratio": misses / max(1, cycles + misses),
-                 "wake_late_median_us": round(float(np.median(la)), 1),
-                 "wake_late_p99_us": round(float(np.percentile(la, 99)), 1),
-                 "wake_late_max_us": round(float(la.max()), 1)}
+            r = {
+                "deadline_miss_ratio": misses / max(1, cycles + misses),
+                "wake_late_median_us": round(float(np.median(la)), 1),
+                "wake_late_p99_us": round(float(np.percentile(la, 99)), 1),
+                "wake_late_max_us": round(float(la.max()), 1),
+            }
             if comp:
                 ca = np.array(comp)
-                r.update(work_median_us=round(float(np.median(ca)), 1), work_p99_us=round(float(np.percentile(ca, 99)), 1),
-                         work_p99_over_median=round(float(np.percentile(ca, 99) / np.median(ca)), 2))
+                r.update(
+                    work_median_us=round(float(np.median(ca)), 1),
+                    work_p99_us=round(float(np.percentile(ca, 99)), 1),
+                    work_p99_over_median=round(float(np.percentile(ca, 99) / np.median(ca)), 2),
+                )
             out[name] = r
     finally:
         if was:
@@ -89,8 +95,14 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
         rig.raw.pop("telemetry", None)
     tele = None
     old = None
-    with simulated_rig(rig_path, rig, make_runtime=Runtime, lockstep=False, standin_sched=standin_sched,
-                       log=lambda m: print(f"  {m}", file=sys.stderr)) as (rt, sim):
+    with simulated_rig(
+        rig_path,
+        rig,
+        make_runtime=Runtime,
+        lockstep=False,
+        standin_sched=standin_sched,
+        log=lambda m: print(f"  {m}", file=sys.stderr),
+    ) as (rt, sim):
         try:
             sim.pin_controller()
             if telemetry:
@@ -107,17 +119,27 @@ def run_once(rig_path: str, duration: float, fifo: bool, telemetry: bool, standi
             loads = sim.bus_load()
             sim_counters = sim.robot_status().get("counters", {})
     s = res["stats"]
-    return {"deadline_miss_ratio": res["deadline_miss_ratio"], "wake_late_p99_us": s.get("wake_late_p99_us"),
-            "cycle_p99_us": s.get("cycle_p99_us"), "sensor_to_cmd_p99_us": s.get("sensor_to_cmd_p99_us"),
-            "bus_load": loads, "cycle_median_us": s.get("cycle_median_us"),
-            "wake_late_median_us": s.get("wake_late_median_us"), "wake_late_max_us": s.get("wake_late_max_us"),
-            "cycle_max_us": s.get("cycle_max_us"), "sensor_to_cmd_median_us": s.get("sensor_to_cmd_median_us"),
-            "cycles": res["cycles"], "faults": res["faults"], "rms_e_10_30": res["rms_e_10_30"],
-            "phases": res.get("phases"), "sync_lead_us": res.get("sync_lead_us"),
-            "loadcell_rtt_median_us": res.get("loadcell_rtt_median_us"),
-            "ready_median_us": res.get("ready_median_us"),
-            "sensor_wait_timeouts": res["counters"]["sensor_wait_timeouts"],
-            "sim_robot": {k: sim_counters.get(k) for k in ("sync_coalesced", "overruns", "frames_rx")}}
+    return {
+        "deadline_miss_ratio": res["deadline_miss_ratio"],
+        "wake_late_p99_us": s.get("wake_late_p99_us"),
+        "cycle_p99_us": s.get("cycle_p99_us"),
+        "sensor_to_cmd_p99_us": s.get("sensor_to_cmd_p99_us"),
+        "bus_load": loads,
+        "cycle_median_us": s.get("cycle_median_us"),
+        "wake_late_median_us": s.get("wake_late_median_us"),
+        "wake_late_max_us": s.get("wake_late_max_us"),
+        "cycle_max_us": s.get("cycle_max_us"),
+        "sensor_to_cmd_median_us": s.get("sensor_to_cmd_median_us"),
+        "cycles": res["cycles"],
+        "faults": res["faults"],
+        "rms_e_10_30": res["rms_e_10_30"],
+        "phases": res.get("phases"),
+        "sync_lead_us": res.get("sync_lead_us"),
+        "loadcell_rtt_median_us": res.get("loadcell_rtt_median_us"),
+        "ready_median_us": res.get("ready_median_us"),
+        "sensor_wait_timeouts": res["counters"]["sensor_wait_timeouts"],
+        "sim_robot": {k: sim_counters.get(k) for k in ("sync_coalesced", "overruns", "frames_rx")},
+    }
 
 
 def fifo_allowed() -> tuple[bool, str]:
@@ -131,20 +153,30 @@ def fifo_allowed() -> tuple[bool, str]:
 
 
 def show(name, r):
-    print(f"{name:22s} misses {r['deadline_miss_ratio'] * 100:7.3f} %  wake-late median/p99/max "
-          f"{r['wake_late_median_us']}/{r['wake_late_p99_us']}/{r['wake_late_max_us']} us  cycle median/p99/max "
-          f"{r['cycle_median_us']}/{r['cycle_p99_us']}/{r['cycle_max_us']} us  sensor->cmd median/p99 "
-          f"{r['sensor_to_cmd_median_us']}/{r['sensor_to_cmd_p99_us']} us  bus load "
-          + ", ".join(f"{k} {v * 100:.1f} %" for k, v in r["bus_load"].items() if v is not None)
-          + (f"  FAULTS {r['faults']}" if r["faults"] else ""), flush=True)
+    print(
+        f"{name:22s} misses {r['deadline_miss_ratio'] * 100:7.3f} %  wake-late median/p99/max "
+        f"{r['wake_late_median_us']}/{r['wake_late_p99_us']}/{r['wake_late_max_us']} us  cycle median/p99/max "
+        f"{r['cycle_median_us']}/{r['cycle_p99_us']}/{r['cycle_max_us']} us  sensor->cmd median/p99 "
+        f"{r['sensor_to_cmd_median_us']}/{r['sensor_to_cmd_p99_us']} us  bus load "
+        + ", ".join(f"{k} {v * 100:.1f} %" for k, v in r["bus_load"].items() if v is not None)
+        + (f"  FAULTS {r['faults']}" if r["faults"] else ""),
+        flush=True,
+    )
     sr = r.get("sim_robot") or {}
-    print(f"{'':22s} load-cell SYNC lead {r.get('sync_lead_us')} us (measured round trip median "
-          f"{r.get('loadcell_rtt_median_us')} us, cycle ready for it {r.get('ready_median_us')} us after its "
-          f"deadline; {r.get('sensor_wait_timeouts')} cycles ran on the previous answer); simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
-          f"skipped, {sr.get('overruns')} late rounds", flush=True)
+    print(
+        f"{'':22s} load-cell SYNC lead {r.get('sync_lead_us')} us (measured round trip median "
+        f"{r.get('loadcell_rtt_median_us')} us, cycle ready for it {r.get('ready_median_us')} us after its "
+        f"deadline; {r.get('sensor_wait_timeouts')} cycles ran on the previous answer); "
+        f"simulated robot: {sr.get('sync_coalesced')} stale SYNCs "
+        f"skipped, {sr.get('overruns')} late rounds",
+        flush=True,
+    )
     if r.get("phases"):
-        print(f"{'':22s} phases median/p99/max us: " + ", ".join(
-            f"{k} {v['median_us']}/{v['p99_us']}/{v['max_us']}" for k, v in r["phases"].items()), flush=True)
+        print(
+            f"{'':22s} phases median/p99/max us: "
+            + ", ".join(f"{k} {v['median_us']}/{v['p99_us']}/{v['max_us']}" for k, v in r["phases"].items()),
+            flush=True,
+        )
 
 
 def main(argv=None) -> int:
@@ -153,26 +185,41 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-fifo", action="store_true")
-    ap.add_argument("--standin-sched", choices=("mixed", "nice", "fifo", "none"), default="fifo",
-                    help="scheduling of the hub and simulated robot on their core (default SCHED_FIFO 40)")
-    ap.add_argument("--floor-duration", type=float, default=20.0,
-                    help="seconds of the machine-floor measurement (null loop, fixed work); 0 skips it")
-    ap.add_argument("--telemetry-compare", action="store_true",
-                    help="also run with telemetry on, to compare cycle p99 with it off")
+    ap.add_argument(
+        "--standin-sched",
+        choices=("mixed", "nice", "fifo", "none"),
+        default="fifo",
+        help="scheduling of the hub and simulated robot on their core (default SCHED_FIFO 40)",
+    )
+    ap.add_argument(
+        "--floor-duration",
+        type=float,
+        default=20.0,
+        help="seconds of the machine-floor measurement (null loop, fixed work); 0 skips it",
+    )
+    ap.add_argument(
+        "--telemetry-compare", action="store_true", help="also run with telemetry on, to compare cycle p99 with it off"
+    )
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
     speed = machine_speed(0.5)
-    print(f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
-          f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)", flush=True)
+    print(
+        f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
+        f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)",
+        flush=True,
+    )
     floor = None
     if args.floor_duration > 0:
         floor = machine_floor(args.floor_duration)
         nl, fw = floor["null"], floor["fixed_work"]
-        print(f"{'machine floor':22s} null 1 kHz loop: misses {nl['deadline_miss_ratio'] * 100:.3f} %, wake-late "
-              f"median/p99/max {nl['wake_late_median_us']}/{nl['wake_late_p99_us']}/{nl['wake_late_max_us']} us; "
-              f"fixed work median/p99 {fw['work_median_us']}/{fw['work_p99_us']} us "
-              f"(p99/median {fw['work_p99_over_median']})", flush=True)
+        print(
+            f"{'machine floor':22s} null 1 kHz loop: misses {nl['deadline_miss_ratio'] * 100:.3f} %, wake-late "
+            f"median/p99/max {nl['wake_late_median_us']}/{nl['wake_late_p99_us']}/{nl['wake_late_max_us']} us; "
+            f"fixed work median/p99 {fw['work_median_us']}/{fw['work_p99_us']} us "
+            f"(p99/median {fw['work_p99_over_median']})",
+            flush=True,
+        )
     out = run_once(args.rig, args.duration, fifo=False, telemetry=False, standin_sched=args.standin_sched)
     out["standin_sched"] = args.standin_sched
     out["machine_speed"] = speed
@@ -182,30 +229,32 @@ def main(argv=None) -> int:
     if not args.no_fifo:
         ok, why = fifo_allowed()
         if ok:
-            out["fifo"] = run_once(args.rig, args.duration, fifo=True, telemetry=False,
-                                   standin_sched=args.standin_sched)
+            out["fifo"] = run_once(
+                args.rig, args.duration, fifo=True, telemetry=False, standin_sched=args.standin_sched
+            )
             show("SCHED_FIFO 50", out["fifo"])
         else:
             print(f"SCHED_FIFO not allowed here: {why}")
     if args.telemetry_compare:
-        out["telemetry"] = run_once(args.rig, args.duration, fifo=False, telemetry=True,
-                                    standin_sched=args.standin_sched)
+        out["telemetry"] = run_once(
+            args.rig, args.duration, fifo=False, telemetry=True, standin_sched=args.standin_sched
+        )
         show("telemetry on", out["telemetry"])
         ratio = out["telemetry"]["cycle_p99_us"] / out["cycle_p99_us"]
         out["telemetry"]["cycle_p99_ratio_on_off"] = round(ratio, 3)
         print(f"cycle p99 telemetry on / off: {ratio:.3f}")
-    print("targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, "
-          "every bus <= 70 %")
+    print("targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, every bus <= 70 %")
     # the cycle against the machine's fixed workload, measured in this run: a figure to compare runs on machines
     # of different speed (Python code scales about as the fixed work does)
     fw_med = (floor or {}).get("fixed_work", {}).get("work_median_us") or speed["fixed_work_median_us"]
     if out.get("cycle_p99_us") and fw_med:
         r99, r50 = out["cycle_p99_us"] / fw_med, (out.get("cycle_median_us") or 0.0) / fw_med
-        out["cycle_over_fixed_work"] = {"median": round(r50, 3), "p99": round(r99, 3),
-                                        "fixed_work_median_us": fw_med}
-        print(f"cycle / fixed work of this run ({fw_med} us): median {r50:.2f}, p99 {r99:.2f} (the reference "
-              f"machine's fixed work is {FIXED_WORK_REFERENCE_US:.0f} us; the target p99 of 200 us is "
-              f"{200 / FIXED_WORK_REFERENCE_US:.2f} of it)")
+        out["cycle_over_fixed_work"] = {"median": round(r50, 3), "p99": round(r99, 3), "fixed_work_median_us": fw_med}
+        print(
+            f"cycle / fixed work of this run ({fw_med} us): median {r50:.2f}, p99 {r99:.2f} (the reference "
+            f"machine's fixed work is {FIXED_WORK_REFERENCE_US:.0f} us; the target p99 of 200 us is "
+            f"{200 / FIXED_WORK_REFERENCE_US:.2f} of it)"
+        )
     if args.json:
         print("details:", json.dumps(out))
         keys = ("deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us", "bus_load")

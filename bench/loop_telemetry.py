@@ -23,6 +23,7 @@ publisher process (default) only the shared-memory ring is in the loop's process
 ``loop`` / ``other`` force the loop's core / the stand-in core. The recorder runs on the stand-in core.
 ``--switch-interval S`` sets Python's GIL switch interval for every mode.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,8 +38,8 @@ from pathlib import Path
 
 from rigkit import DEFAULT_RIG, ROOT, cli_command, cpu_plan, free_port, pin_controller, simulated_rig, start_telemetry
 
-from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.config import load_rig
+from cdpr_rt.runtime.loop import Runtime
 
 MODES = {"off": None, "100hz": 100.0, "1khz": 0.0}
 try:
@@ -47,15 +48,26 @@ except (AttributeError, OSError):
     ALL_CPUS = None
 
 
-def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir: Path,
-             telemetry_cpus: str = "loop", publisher: str = "process") -> dict:
+def run_mode(
+    rig_path: str,
+    duration: float,
+    state_hz,
+    subscriber: bool,
+    workdir: Path,
+    telemetry_cpus: str = "loop",
+    publisher: str = "process",
+) -> dict:
     rig = load_rig(rig_path)
     rig.raw.pop("telemetry", None)
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     if state_hz is not None:
-        rig.raw["telemetry"] = {"listen": [ep], "state_hz": state_hz, "stats_hz": 10.0,
-                                "process": publisher == "process"}
+        rig.raw["telemetry"] = {
+            "listen": [ep],
+            "state_hz": state_hz,
+            "stats_hz": 10.0,
+            "process": publisher == "process",
+        }
     workdir.mkdir(parents=True, exist_ok=True)
     # every mode starts from the same CPU plan: the previous mode pinned this thread to the controller core, and
     # SimRig plans from the current affinity (one core left = no plan: hub and robot would join the loop's core)
@@ -74,17 +86,22 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
         nonlocal tele, rec, rec_out
         _, standin = cpu_plan()
         if telemetry_cpus == "other" and standin:
-            os.sched_setaffinity(0, standin)     # threads started now inherit the stand-in core
+            os.sched_setaffinity(0, standin)  # threads started now inherit the stand-in core
         else:
             pin_controller()
         if state_hz is not None:
             tele = start_telemetry(rig, rt)
             if subscriber:
                 rec_out = open(workdir / "record.out", "w+")
-                rec = subprocess.Popen(cli_command("record", "--connect", ep, "--out", workdir / "bench.mcap",
-                                                   "--until-end", "--wait", "60"),
-                                       cwd=ROOT, stdout=rec_out, stderr=subprocess.DEVNULL,
-                                       stdin=subprocess.DEVNULL)
+                rec = subprocess.Popen(
+                    cli_command(
+                        "record", "--connect", ep, "--out", workdir / "bench.mcap", "--until-end", "--wait", "60"
+                    ),
+                    cwd=ROOT,
+                    stdout=rec_out,
+                    stderr=subprocess.DEVNULL,
+                    stdin=subprocess.DEVNULL,
+                )
                 if standin:
                     try:
                         os.sched_setaffinity(rec.pid, standin)
@@ -94,18 +111,20 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
                     raise RuntimeError("the recorder did not subscribe")
         if ALL_CPUS:
             os.sched_setaffinity(0, ALL_CPUS)
-        pin_controller()                         # the loop's thread (this one) on the controller core
+        pin_controller()  # the loop's thread (this one) on the controller core
 
     try:
-        with simulated_rig(rig_path, rig, make_runtime=Runtime, lockstep=False, workdir=workdir, before_robot=before_robot) as (rt, sim):
+        with simulated_rig(
+            rig_path, rig, make_runtime=Runtime, lockstep=False, workdir=workdir, before_robot=before_robot
+        ) as (rt, sim):
             try:
                 res = rt.run(duration)
             finally:
                 if tele is not None:
-                    tele.stop()              # before the stand-ins stop
+                    tele.stop()  # before the stand-ins stop
                     tele_stopped = True
     finally:
-        if tele is not None and not tele_stopped:    # the set-up before the robot failed
+        if tele is not None and not tele_stopped:  # the set-up before the robot failed
             tele.stop()
         if rec is not None:
             try:
@@ -118,11 +137,18 @@ def run_mode(rig_path: str, duration: float, state_hz, subscriber: bool, workdir
                     os.kill(rec.pid, signal.SIGKILL)
                     rec.wait(10)
     s = res["stats"]
-    out = {"cycles": res["cycles"], "deadline_miss_ratio": res["deadline_miss_ratio"], "faults": res["faults"],
-           "cycle_median_us": s.get("cycle_median_us"), "cycle_p99_us": s.get("cycle_p99_us"),
-           "cycle_max_us": s.get("cycle_max_us"), "wake_late_median_us": s.get("wake_late_median_us"),
-           "wake_late_p99_us": s.get("wake_late_p99_us"), "sensor_to_cmd_p99_us": s.get("sensor_to_cmd_p99_us"),
-           "phase_mean_us": res.get("phase_mean_us")}
+    out = {
+        "cycles": res["cycles"],
+        "deadline_miss_ratio": res["deadline_miss_ratio"],
+        "faults": res["faults"],
+        "cycle_median_us": s.get("cycle_median_us"),
+        "cycle_p99_us": s.get("cycle_p99_us"),
+        "cycle_max_us": s.get("cycle_max_us"),
+        "wake_late_median_us": s.get("wake_late_median_us"),
+        "wake_late_p99_us": s.get("wake_late_p99_us"),
+        "sensor_to_cmd_p99_us": s.get("sensor_to_cmd_p99_us"),
+        "phase_mean_us": res.get("phase_mean_us"),
+    }
     if tele is not None:
         c = tele.counters()
         out["telemetry"] = {k: c[k] for k in ("sent", "dropped", "decimated", "ring_dropped", "events_sent")}
@@ -145,10 +171,14 @@ def show(name, r):
         extra = f"  sent {tel['sent']} dropped {tel['dropped']}"
         if r.get("recorder"):
             extra += f"  recorded {r['recorder']['samples']} gaps {r['recorder']['gaps']}"
-    print(f"{name:6s} cycle median/p99/max {r['cycle_median_us']}/{r['cycle_p99_us']}/{r['cycle_max_us']} us  "
-          f"wake-late median/p99 {r['wake_late_median_us']}/{r['wake_late_p99_us']} us  misses "
-          f"{r['deadline_miss_ratio'] * 100:.3f} %  sensor->cmd p99 {r['sensor_to_cmd_p99_us']} us" + extra
-          + (f"  FAULTS {r['faults']}" if r["faults"] else ""), flush=True)
+    print(
+        f"{name:6s} cycle median/p99/max {r['cycle_median_us']}/{r['cycle_p99_us']}/{r['cycle_max_us']} us  "
+        f"wake-late median/p99 {r['wake_late_median_us']}/{r['wake_late_p99_us']} us  misses "
+        f"{r['deadline_miss_ratio'] * 100:.3f} %  sensor->cmd p99 {r['sensor_to_cmd_p99_us']} us"
+        + extra
+        + (f"  FAULTS {r['faults']}" if r["faults"] else ""),
+        flush=True,
+    )
 
 
 def machine() -> dict:
@@ -167,14 +197,27 @@ def main(argv=None) -> int:
     ap.add_argument("--modes", default="off,100hz,1khz", help=f"comma-separated, from {', '.join(MODES)}")
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--no-subscriber", action="store_true", help="telemetry on without a recorder connected")
-    ap.add_argument("--switch-interval", type=float, default=None, metavar="S",
-                    help="sys.setswitchinterval(S) for every mode (Python's default is 0.005 s)")
-    ap.add_argument("--publisher", choices=("process", "thread"), default="process",
-                    help="telemetry publisher: a child process (default, [telemetry] process = true) or a thread "
-                         "of the loop's process")
-    ap.add_argument("--telemetry-cpus", choices=("auto", "loop", "other"), default="auto",
-                    help="where the publisher (and its Zenoh threads) runs: auto (default) = as cdpr-rt run places "
-                         "it (process: the stand-in core; thread: the loop's core), loop, or other (stand-in core)")
+    ap.add_argument(
+        "--switch-interval",
+        type=float,
+        default=None,
+        metavar="S",
+        help="sys.setswitchinterval(S) for every mode (Python's default is 0.005 s)",
+    )
+    ap.add_argument(
+        "--publisher",
+        choices=("process", "thread"),
+        default="process",
+        help="telemetry publisher: a child process (default, [telemetry] process = true) or a thread "
+        "of the loop's process",
+    )
+    ap.add_argument(
+        "--telemetry-cpus",
+        choices=("auto", "loop", "other"),
+        default="auto",
+        help="where the publisher (and its Zenoh threads) runs: auto (default) = as cdpr-rt run places "
+        "it (process: the stand-in core; thread: the loop's core), loop, or other (stand-in core)",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.switch_interval is not None:
@@ -200,8 +243,15 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="cdpr-bench-") as tmp:
         for rnd in range(args.rounds):
             for m in modes:
-                r = run_mode(args.rig, args.duration, MODES[m], not args.no_subscriber, Path(tmp) / f"{m}{rnd}",
-                             args.telemetry_cpus, args.publisher)
+                r = run_mode(
+                    args.rig,
+                    args.duration,
+                    MODES[m],
+                    not args.no_subscriber,
+                    Path(tmp) / f"{m}{rnd}",
+                    args.telemetry_cpus,
+                    args.publisher,
+                )
                 runs[m].append(r)
                 show(m, r)
     after = machine()
@@ -209,24 +259,40 @@ def main(argv=None) -> int:
     def med(m, key):
         vals = [r[key] for r in runs[m] if r[key] is not None]
         return round(statistics.median(vals), 1) if vals else None
+
     summary = {}
     for m in modes:
-        summary[m] = {"cycle_median_us": med(m, "cycle_median_us"), "cycle_p99_us": med(m, "cycle_p99_us"),
-                      "wake_late_p99_us": med(m, "wake_late_p99_us"),
-                      "deadline_miss_ratio": statistics.median(r["deadline_miss_ratio"] for r in runs[m]),
-                      "sensor_to_cmd_p99_us": med(m, "sensor_to_cmd_p99_us"),
-                      "faults": sum(len(r["faults"]) for r in runs[m]), "rounds": runs[m]}
+        summary[m] = {
+            "cycle_median_us": med(m, "cycle_median_us"),
+            "cycle_p99_us": med(m, "cycle_p99_us"),
+            "wake_late_p99_us": med(m, "wake_late_p99_us"),
+            "deadline_miss_ratio": statistics.median(r["deadline_miss_ratio"] for r in runs[m]),
+            "sensor_to_cmd_p99_us": med(m, "sensor_to_cmd_p99_us"),
+            "faults": sum(len(r["faults"]) for r in runs[m]),
+            "rounds": runs[m],
+        }
     ref = summary["off"]["cycle_p99_us"]
     ratios = {m: round(summary[m]["cycle_p99_us"] / ref, 3) for m in modes if m != "off" and ref}
     print(f"\n{'mode':6s} {'median':>8s} {'p99':>8s}  (cycle compute, us; median of {args.rounds} round(s))")
     for m in modes:
-        print(f"{m:6s} {summary[m]['cycle_median_us']:8.1f} {summary[m]['cycle_p99_us']:8.1f}"
-              + (f"   p99 on/off {ratios[m]:.3f}" if m in ratios else ""))
+        print(
+            f"{m:6s} {summary[m]['cycle_median_us']:8.1f} {summary[m]['cycle_p99_us']:8.1f}"
+            + (f"   p99 on/off {ratios[m]:.3f}" if m in ratios else "")
+        )
     print("target: telemetry on within 10 % of off (p99 ratio <= 1.10)")
     print(f"machine after: {after}")
     if args.json:
-        print(json.dumps({"modes": summary, "ratio_p99_on_off": ratios, "duration_s": args.duration,
-                          "subscriber": not args.no_subscriber, "machine": {"before": before, "after": after}}))
+        print(
+            json.dumps(
+                {
+                    "modes": summary,
+                    "ratio_p99_on_off": ratios,
+                    "duration_s": args.duration,
+                    "subscriber": not args.no_subscriber,
+                    "machine": {"before": before, "after": after},
+                }
+            )
+        )
     return 0
 
 

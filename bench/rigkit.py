@@ -7,6 +7,7 @@ A bench script runs as ``python bench/NAME.py``: its folder is sys.path[0], so `
 and importing it puts the repository root on sys.path before anything of cdpr_rt, drivers or sim_bus is imported.
 The launcher is imported here and nowhere else in bench/: where it lives is one import line below.
 """
+
 from __future__ import annotations
 
 import os
@@ -23,11 +24,25 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from cdpr_rt.runtime.runner import start_publisher  # noqa: E402
-from sim_bus.rig import SimRig, simulated_rig  # noqa: E402
 from cdpr_rt.telemetry.publisher import settings_from_rig  # noqa: E402
+from sim_bus.rig import SimRig, simulated_rig  # noqa: E402
 
-__all__ = ["ROOT", "DEFAULT_RIG", "SimRig", "simulated_rig", "start_telemetry", "pin_controller", "pin_standin",
-           "cpu_plan", "free_port", "free_udp_port", "cli_command", "stop_process", "wait_line", "drain_lines"]
+__all__ = [
+    "ROOT",
+    "DEFAULT_RIG",
+    "SimRig",
+    "simulated_rig",
+    "start_telemetry",
+    "pin_controller",
+    "pin_standin",
+    "cpu_plan",
+    "free_port",
+    "free_udp_port",
+    "cli_command",
+    "stop_process",
+    "wait_line",
+    "drain_lines",
+]
 
 DEFAULT_RIG = ROOT / "config" / "sim_planar4.toml"
 #: (controller cores, stand-in cores), or (None, None) on a single core: SimRig's plan
@@ -57,8 +72,11 @@ def start_telemetry(rig, rt, port: int | None = None, cpus=None):
     if port is not None:
         sess["listen"] = [f"tcp/127.0.0.1:{port}"]
     tele = start_publisher(rig, rt, sess, st["rates"] or None, process=st["process"], cpus=st["cpus"] or cpus)
-    print(f"cdpr-rt: telemetry on {sess.get('listen')}" + (f" (process {tele.pid})" if st["process"] else " (thread)"),
-          file=sys.stderr, flush=True)
+    print(
+        f"cdpr-rt: telemetry on {sess.get('listen')}" + (f" (process {tele.pid})" if st["process"] else " (thread)"),
+        file=sys.stderr,
+        flush=True,
+    )
     return tele
 
 

@@ -5,6 +5,7 @@
 Bare push()+commit(), and push + four field writes + commit as the loop does (the consumer drains every 1024
 records, inside the timed loop for both). Best of 5 repetitions, ns per record.
 """
+
 from __future__ import annotations
 
 import argparse

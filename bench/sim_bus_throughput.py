@@ -13,6 +13,7 @@ Three measurements, each with a fresh hub process, one sender process and one re
      the frame's own time on the bus (about 110-135 us for 8 bytes at 1 Mbit/s).
 Prints one line per measurement, and a JSON summary with --json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -87,8 +88,12 @@ def role_recv(a) -> int:
     out = {"received": n, "t_first_send_ns": t_first_send, "t_last_ns": t_last}
     if n:
         out["frames_per_s"] = n / ((t_last - t_first_send) / 1e9) if t_last > t_first_send else None
-        out["latency_us"] = {"median": lat[n // 2] / 1e3, "p99": lat[min(n - 1, int(n * 0.99))] / 1e3,
-                             "max": lat[-1] / 1e3, "min": lat[0] / 1e3}
+        out["latency_us"] = {
+            "median": lat[n // 2] / 1e3,
+            "p99": lat[min(n - 1, int(n * 0.99))] / 1e3,
+            "max": lat[-1] / 1e3,
+            "min": lat[0] / 1e3,
+        }
         out["after_frame_end_us"] = {"median": lag[n // 2] * 1e6, "p99": lag[min(n - 1, int(n * 0.99))] * 1e6}
     print(json.dumps(out), flush=True)
     return 0
@@ -103,15 +108,19 @@ def run_pair(sock: str, bitrate: int, frames: int, rate: float, burst: int, pair
         rxs = []
         for n in names:
             common = ["--socket", sock, "--channel", n, "--frames", str(frames)]
-            rx = subprocess.Popen([sys.executable, __file__, "--role", "recv"] + common, stdout=subprocess.PIPE,
-                                  text=True)
+            rx = subprocess.Popen(
+                [sys.executable, __file__, "--role", "recv"] + common, stdout=subprocess.PIPE, text=True
+            )
             procs.append(rx)
             rxs.append(rx)
             assert rx.stdout.readline().strip() == "ready"
         for n in names:
             common = ["--socket", sock, "--channel", n, "--frames", str(frames)]
-            procs.append(subprocess.Popen([sys.executable, __file__, "--role", "send", "--rate", str(rate),
-                                           "--burst", str(burst)] + common))
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, __file__, "--role", "send", "--rate", str(rate), "--burst", str(burst)] + common
+                )
+            )
         outs = [json.loads(rx.communicate(timeout=600)[0].strip().splitlines()[-1]) for rx in rxs]
         for p in procs:
             p.wait(timeout=60)
@@ -157,27 +166,35 @@ def main(argv=None) -> int:
         sock = os.path.join(d, "hub.sock")
         r = run_pair(sock, 1_000_000_000, a.frames, 0, 1)
         results["capacity"] = r
-        print(f"capacity (1 Gbit/s virtual bus): {r['frames_per_s']:.0f} frames/s, {r['received']}/{a.frames} "
-              f"received, hub rx_overflow {r['hub']['rx_overflow']}")
+        print(
+            f"capacity (1 Gbit/s virtual bus): {r['frames_per_s']:.0f} frames/s, {r['received']}/{a.frames} "
+            f"received, hub rx_overflow {r['hub']['rx_overflow']}"
+        )
         r = run_pair(sock, a.bitrate, a.frames // 2, 0, 1)
         results["saturated"] = r
         bits = r["bits_per_frame"]
-        print(f"saturated {a.bitrate} bit/s bus: {r['frames_per_s']:.0f} frames/s "
-              f"(bus limit {a.bitrate / bits:.0f} frames/s for the measured {bits:.1f} bits/frame)")
+        print(
+            f"saturated {a.bitrate} bit/s bus: {r['frames_per_s']:.0f} frames/s "
+            f"(bus limit {a.bitrate / bits:.0f} frames/s for the measured {bits:.1f} bits/frame)"
+        )
         if a.pairs > 1:
             r = run_pair(sock, a.bitrate, a.frames // 2, 0, 1, a.pairs)
             results["saturated_multi"] = r
-            print(f"{a.pairs} saturated {a.bitrate} bit/s buses at once: {r['frames_per_s']:.0f} frames/s total, "
-                  f"{r['received']}/{a.pairs * (a.frames // 2)} received")
+            print(
+                f"{a.pairs} saturated {a.bitrate} bit/s buses at once: {r['frames_per_s']:.0f} frames/s total, "
+                f"{r['received']}/{a.pairs * (a.frames // 2)} received"
+            )
         n = max(2000, int(a.rate * 5))
         r = run_pair(sock, a.bitrate, n, a.rate, a.burst)
         results["latency"] = r
         lat = r["latency_us"]
-        print(f"latency at {a.rate:.0f} frames/s (bursts of {a.burst}) on {a.bitrate} bit/s: median "
-              f"{lat['median']:.0f} us, p99 {lat['p99']:.0f} us, max {lat['max']:.0f} us "
-              f"(includes the frame's {bits / a.bitrate * 1e6:.0f} us on the bus), {r['received']}/{n} received; "
-              f"receive time - frame end on the bus clock: median {r['after_frame_end_us']['median']:.0f} us, "
-              f"p99 {r['after_frame_end_us']['p99']:.0f} us")
+        print(
+            f"latency at {a.rate:.0f} frames/s (bursts of {a.burst}) on {a.bitrate} bit/s: median "
+            f"{lat['median']:.0f} us, p99 {lat['p99']:.0f} us, max {lat['max']:.0f} us "
+            f"(includes the frame's {bits / a.bitrate * 1e6:.0f} us on the bus), {r['received']}/{n} received; "
+            f"receive time - frame end on the bus clock: median {r['after_frame_end_us']['median']:.0f} us, "
+            f"p99 {r['after_frame_end_us']['p99']:.0f} us"
+        )
     if a.json:
         print(json.dumps(results, indent=2))
     return 0

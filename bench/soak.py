@@ -22,6 +22,7 @@ is RSS(end) - RSS(1 min) per process, `rss_max_growth_mb` max(RSS after 1 min) -
 (--json) is {"minutes", "rss_growth_mb": {process: MB}, "rss_max_growth_mb", "rss_mb_at_1min", "cycles",
 "faults", "samples"}. Target: no process grows by more than 2 MB after its first minute in a 10-minute run.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,8 +40,16 @@ from rigkit import DEFAULT_RIG, ROOT, cli_command, free_port, stop_process
 
 # --relaxed-safety: the triggers a stalled stand-in on a busy machine sets off (sensor silence, overruns, and the
 # slack cables and tracking error that stale tensions make), out of the way of a memory soak
-RELAXED_SAFETY = {"loadcell_timeout": 1.0, "drive_timeout": 1.0, "vision_timeout": 1.5, "overrun_limit": 1000000,
-                  "max_error": 10.0, "tension_cycles": 1000000, "saturation_time": 1e6, "infeasible_cycles": 1000000}
+RELAXED_SAFETY = {
+    "loadcell_timeout": 1.0,
+    "drive_timeout": 1.0,
+    "vision_timeout": 1.5,
+    "overrun_limit": 1000000,
+    "max_error": 10.0,
+    "tension_cycles": 1000000,
+    "saturation_time": 1e6,
+    "infeasible_cycles": 1000000,
+}
 
 
 def rss_kb(pid: int) -> int | None:
@@ -64,7 +73,7 @@ def _ppid_and_cmd(pid: int):
     except OSError:
         return None, ""
     # the command name in (...) may hold spaces: the ppid is the second field after its closing parenthesis
-    return int(stat[stat.rindex(")") + 2:].split()[1]), cmd
+    return int(stat[stat.rindex(")") + 2 :].split()[1]), cmd
 
 
 def descendants(root: int) -> dict[int, str]:
@@ -123,10 +132,16 @@ def main(argv=None) -> int:
     ap.add_argument("--minutes", type=float, default=10.0, help="trajectory minutes (default 10)")
     ap.add_argument("--interval", type=float, default=5.0, help="seconds between RSS samples (default 5)")
     ap.add_argument("--rig", default=str(DEFAULT_RIG))
-    ap.add_argument("--robot-process", action="store_true",
-                    help="the simulated robot in its own process (CDPR_ROBOT_IN_HUB=0), so that its RSS is its own")
-    ap.add_argument("--relaxed-safety", action="store_true",
-                    help="sensor timeouts of 1-1.5 s and no overrun limit (a machine shared with other work)")
+    ap.add_argument(
+        "--robot-process",
+        action="store_true",
+        help="the simulated robot in its own process (CDPR_ROBOT_IN_HUB=0), so that its RSS is its own",
+    )
+    ap.add_argument(
+        "--relaxed-safety",
+        action="store_true",
+        help="sensor timeouts of 1-1.5 s and no overrun limit (a machine shared with other work)",
+    )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if not (0.0 < args.minutes <= 24 * 60):
@@ -139,15 +154,28 @@ def main(argv=None) -> int:
     if args.relaxed_safety:
         tmpdir = tempfile.mkdtemp(prefix="cdpr-soak-")
         tmp = Path(tmpdir) / "soak_rig.toml"
-        tmp.write_text(f"extends = {json.dumps(str(Path(rig).resolve()))}\n\n[safety]\n"
-                       + "".join(f"{k} = {v}\n" for k, v in RELAXED_SAFETY.items()))
+        tmp.write_text(
+            f"extends = {json.dumps(str(Path(rig).resolve()))}\n\n[safety]\n"
+            + "".join(f"{k} = {v}\n" for k, v in RELAXED_SAFETY.items())
+        )
         rig = str(tmp)
-    cmd = cli_command("run", "--rig", rig, "--realtime", "--duration", f"{args.minutes * 60:g}", "--json", "--quiet",
-                      "--telemetry-port", free_port())
+    cmd = cli_command(
+        "run",
+        "--rig",
+        rig,
+        "--realtime",
+        "--duration",
+        f"{args.minutes * 60:g}",
+        "--json",
+        "--quiet",
+        "--telemetry-port",
+        free_port(),
+    )
     print(f"soak: {' '.join(cmd)}", file=sys.stderr, flush=True)
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     marks = {}
     lines_out = []
 
@@ -184,10 +212,13 @@ def main(argv=None) -> int:
                     if r is not None:
                         row[name] = r
                 t = now - t0
-                if "end" not in marks:      # after the summary line the processes are being stopped
+                if "end" not in marks:  # after the summary line the processes are being stopped
                     samples.append((t, row))
-                print(f"soak: t = {t:7.1f} s  RSS MB " + "  ".join(f"{n} {v / 1024:.1f}" for n, v in sorted(row.items())),
-                      file=sys.stderr, flush=True)
+                print(
+                    f"soak: t = {t:7.1f} s  RSS MB " + "  ".join(f"{n} {v / 1024:.1f}" for n, v in sorted(row.items())),
+                    file=sys.stderr,
+                    flush=True,
+                )
             time.sleep(min(0.5, max(0.0, next_t - time.monotonic())))
     except KeyboardInterrupt:
         proc.terminate()
@@ -204,14 +235,25 @@ def main(argv=None) -> int:
             break
         except ValueError:
             continue
-    out = {"minutes": args.minutes, **analyse(samples, marks.get("run0"), marks.get("end")),
-           "cycles": run.get("cycles"), "faults": run.get("faults"), "samples": len(samples),
-           "returncode": proc.returncode, "rig": args.rig + (" (relaxed safety)" if args.relaxed_safety else "")}
+    out = {
+        "minutes": args.minutes,
+        **analyse(samples, marks.get("run0"), marks.get("end")),
+        "cycles": run.get("cycles"),
+        "faults": run.get("faults"),
+        "samples": len(samples),
+        "returncode": proc.returncode,
+        "rig": args.rig + (" (relaxed safety)" if args.relaxed_safety else ""),
+    }
     if marks.get("run0") is None:
         out["error"] = "the trajectory never started (no 'pretension reached' in the log)"
-    print("soak: growth after the first minute (MB): " + ", ".join(
-        f"{k} {v:+.2f} (max {out['rss_max_growth_mb'].get(k, 0):+.2f})" for k, v in out["rss_growth_mb"].items()),
-        file=sys.stderr, flush=True)
+    print(
+        "soak: growth after the first minute (MB): "
+        + ", ".join(
+            f"{k} {v:+.2f} (max {out['rss_max_growth_mb'].get(k, 0):+.2f})" for k, v in out["rss_growth_mb"].items()
+        ),
+        file=sys.stderr,
+        flush=True,
+    )
     if args.json:
         print(json.dumps(out))
     else:

@@ -12,6 +12,7 @@ per-millisecond sum the controller's frames cost the robot (compute only: receiv
 sim_bus come on top, see bench/sim_bus_throughput.py). With --json the last line is a JSON object of the same
 figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -78,7 +79,7 @@ def main(argv=None) -> int:
     r.buses = {b: _StubBus() for b in rig.raw["can"]["buses"]}
     cia = r.protocol == "cia402"
     if cia:
-        for d in r.drives:   # mapped and enabled as the drivers leave them (set directly: no SDO round trips)
+        for d in r.drives:  # mapped and enabled as the drivers leave them (set directly: no SDO round trips)
             d.nmt, d.state = 0x05, "OPERATION ENABLED"
             d._set(0x6061, 0, 10)
             d._set(0x1400, 2, 1)
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
     rpdo = can.Message(arbitration_id=0x200 + node0, is_extended_id=False, data=RPDO1.pack(0x0F, 150))
 
     def step_sync():
-        r._last_sync_step = -1.0      # force the plant step of a new cycle
+        r._last_sync_step = -1.0  # force the plant step of a new cycle
         r._on_frame(b0, sync)
 
     if cia:
@@ -108,27 +109,38 @@ def main(argv=None) -> int:
             out["drive_sync_step_reused"] = _stats(lambda: r._on_frame(b1, sync), args.n)
     out["loadcell_sync"] = _stats(lambda: r._on_frame(r.lc_bus, sync), args.n)
     if cia:
-        per_ms = (rig.n * out["rpdo"]["median_us"] + out["drive_sync_with_plant_step"]["median_us"]
-                  + (len(r.drive_buses) - 1) * out.get("drive_sync_step_reused", {"median_us": 0})["median_us"]
-                  + out["loadcell_sync"]["median_us"])
+        per_ms = (
+            rig.n * out["rpdo"]["median_us"]
+            + out["drive_sync_with_plant_step"]["median_us"]
+            + (len(r.drive_buses) - 1) * out.get("drive_sync_step_reused", {"median_us": 0})["median_us"]
+            + out["loadcell_sync"]["median_us"]
+        )
         out["controller_frames_per_period_us"] = round(per_ms, 1)
 
-    print(f"machine speed: fixed work {out['machine_speed']['fixed_work_median_us']} us, "
-          f"{out['machine_speed']['slowdown']}x the reference")
+    print(
+        f"machine speed: fixed work {out['machine_speed']['fixed_work_median_us']} us, "
+        f"{out['machine_speed']['slowdown']}x the reference"
+    )
     for k, v in out.items():
         if isinstance(v, dict) and "median_us" in v:
             print(f"{k:34s} median {v['median_us']:8.1f} us   p99 {v['p99_us']:8.1f} us")
     for name in dts:
         a, b = out.get(f"plant_numpy_{name}"), out.get(f"plant_scalar_{name}")
         if a and b:
-            print(f"plant step at {name} ({dts[name] * 1e3:g} ms): numpy / scalar = "
-                  f"{a['median_us'] / b['median_us']:.2f} (medians, same run)")
+            print(
+                f"plant step at {name} ({dts[name] * 1e3:g} ms): numpy / scalar = "
+                f"{a['median_us'] / b['median_us']:.2f} (medians, same run)"
+            )
     if "plant_scalar_realtime_plant_dt" in out:
-        print(f"scalar plant step, plant_dt / realtime_plant_dt = "
-              f"{out['plant_scalar_plant_dt']['median_us'] / out['plant_scalar_realtime_plant_dt']['median_us']:.2f}")
+        print(
+            f"scalar plant step, plant_dt / realtime_plant_dt = "
+            f"{out['plant_scalar_plant_dt']['median_us'] / out['plant_scalar_realtime_plant_dt']['median_us']:.2f}"
+        )
     if "controller_frames_per_period_us" in out:
-        print(f"robot compute for one controller period's frames: {out['controller_frames_per_period_us']} us "
-              f"of {T * 1e6:.0f} us")
+        print(
+            f"robot compute for one controller period's frames: {out['controller_frames_per_period_us']} us "
+            f"of {T * 1e6:.0f} us"
+        )
     if args.json:
         print(json.dumps(out))
     return 0

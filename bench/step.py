@@ -7,6 +7,7 @@ spatial8_qp, planar4_ref, spatial8_ref.
 
 Prints median and p99 in microseconds; with --json the last line is one JSON object.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,6 +38,7 @@ def _use_reference_laws(ctrl):
     def structure(q, out=None):
         out[:] = geo.structure_matrix_reference(q)
         return out
+
     geo.structure_matrix = structure
 
 
@@ -72,8 +74,12 @@ def bench_case(rig_file: str, solver: str, steps: int, reference: bool = False) 
                 times[k - 2000] = (t1 - t0) * 1e-3
     finally:
         gc.enable()
-    return {"median_us": round(float(np.median(times)), 2), "p99_us": round(float(np.percentile(times, 99)), 2),
-            "max_us": round(float(times.max()), 1), "feasible": bool(ctrl.tension.feasible)}
+    return {
+        "median_us": round(float(np.median(times)), 2),
+        "p99_us": round(float(np.percentile(times, 99)), 2),
+        "max_us": round(float(times.max()), 1),
+        "feasible": bool(ctrl.tension.feasible),
+    }
 
 
 def main(argv=None) -> int:
@@ -83,21 +89,31 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.steps < 1000:
         ap.error("--steps must be at least 1000")
-    cases = {"planar4_cf": ("paper_planar4.toml", "closed_form"), "planar4_qp": ("paper_planar4.toml", "qp"),
-             "spatial8_cf": ("spatial8.toml", "closed_form"), "spatial8_qp": ("spatial8.toml", "qp")}
+    cases = {
+        "planar4_cf": ("paper_planar4.toml", "closed_form"),
+        "planar4_qp": ("paper_planar4.toml", "qp"),
+        "spatial8_cf": ("spatial8.toml", "closed_form"),
+        "spatial8_qp": ("spatial8.toml", "qp"),
+    }
     out = {}
     for name, (rig, solver) in cases.items():
         r = bench_case(rig, solver, args.steps)
         out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
-        print(f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
-              f"   ({args.steps} steps)", flush=True)
+        print(
+            f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
+            f"   ({args.steps} steps)",
+            flush=True,
+        )
     for name, rig in (("planar4_ref", "paper_planar4.toml"), ("spatial8_ref", "spatial8.toml")):
         r = bench_case(rig, "closed_form", args.steps, reference=True)
         out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
         kern = out[name.replace("_ref", "_cf")]
-        print(f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
-              f"   (reference laws; the kernels are {r['median_us'] / kern['median_us']:.2f}x faster at the median,"
-              f" {r['p99_us'] / kern['p99_us']:.2f}x at p99)", flush=True)
+        print(
+            f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
+            f"   (reference laws; the kernels are {r['median_us'] / kern['median_us']:.2f}x faster at the median,"
+            f" {r['p99_us'] / kern['p99_us']:.2f}x at p99)",
+            flush=True,
+        )
     print("targets (planar4): closed form p99 <= 50 us, QP p99 <= 150 us")
     if args.json:
         print(json.dumps(out))

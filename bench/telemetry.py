@@ -7,6 +7,7 @@ with the telemetry thread off and on (publishing to a subscriber over loopback Z
 "on 100 Hz" / "on 1 kHz": a TelemetryThread drains and publishes (state_hz = 100 / 0 = every sample) and an
 in-process subscriber decodes everything. The loop sleeps to absolute 1 ms deadlines as the real loop does.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,7 +19,7 @@ import time
 import numpy as np
 from rigkit import free_port
 
-from cdpr_rt.ipc.ring import Ring, make_sample_dtype
+from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype
 from cdpr_rt.telemetry.publisher import TelemetryThread
 from cdpr_rt.telemetry.receiver import Receiver
 
@@ -94,8 +95,14 @@ def run(cycles):
             tt.stop()
             stop.set()
             rx.close()
-        results[label] = {"push_us": summary(cost), "wake_late_us": summary(late), "ring_dropped": ring.dropped,
-                          "sent": tt.sent, "received": rx.decoder.received, "rx_gaps": rx.decoder.gaps}
+        results[label] = {
+            "push_us": summary(cost),
+            "wake_late_us": summary(late),
+            "ring_dropped": ring.dropped,
+            "sent": tt.sent,
+            "received": rx.decoder.received,
+            "rx_gaps": rx.decoder.gaps,
+        }
     return results
 
 
@@ -110,14 +117,17 @@ def main(argv=None):
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    print(f"ring push + fill + commit per cycle, {args.cycles} cycles at 1 kHz (us); "
-          f"switchinterval {sys.getswitchinterval() * 1e3:.1f} ms")
+    print(
+        f"ring push + fill + commit per cycle, {args.cycles} cycles at 1 kHz (us); "
+        f"switchinterval {sys.getswitchinterval() * 1e3:.1f} ms"
+    )
     print(f"{'':12s} {'median':>8s} {'p99':>8s} {'max':>9s}   {'late p99':>9s} {'late max':>9s}   extra")
     for k, v in res.items():
         p, lt = v["push_us"], v["wake_late_us"]
         extra = {kk: vv for kk, vv in v.items() if kk not in ("push_us", "wake_late_us")}
-        print(f"{k:12s} {p['median']:8.2f} {p['p99']:8.2f} {p['max']:9.1f}   {lt['p99']:9.1f} {lt['max']:9.1f}   "
-              f"{extra}")
+        print(
+            f"{k:12s} {p['median']:8.2f} {p['p99']:8.2f} {p['max']:9.1f}   {lt['p99']:9.1f} {lt['max']:9.1f}   {extra}"
+        )
     return 0
 
 

@@ -79,8 +79,16 @@ def make_inputs(geom: str, count: int, random: bool, seed: int = 0):
             if random:
                 q = np.r_[rng.uniform(-0.15, 0.15, 3), rng.uniform(-0.15, 0.15, 3)]
             else:
-                q = np.array([0.1 * np.cos(t), 0.1 * np.sin(t), 0.05 * np.sin(0.7 * t),
-                              0.05 * np.sin(0.3 * t), 0.05 * np.cos(0.4 * t), 0.1 * np.sin(0.2 * t)])
+                q = np.array(
+                    [
+                        0.1 * np.cos(t),
+                        0.1 * np.sin(t),
+                        0.05 * np.sin(0.7 * t),
+                        0.05 * np.sin(0.3 * t),
+                        0.05 * np.cos(0.4 * t),
+                        0.1 * np.sin(0.2 * t),
+                    ]
+                )
             J = spatial_J(q)
             w_grav = np.r_[0.0, 0.0, 5.0 * 9.81, 0.0, 0.0, 0.0]
         if random:
@@ -96,7 +104,7 @@ def bench(kind: str, geom: str, count: int, random: bool, **opts):
     s = make_solver(kind, dof, n, T_MIN, T_MAX, **opts)
     inputs = make_inputs(geom, count, random)
     m = len(inputs)
-    for J, w in inputs[:200]:                 # warm up
+    for J, w in inputs[:200]:  # warm up
         s.solve(J, w)
     s.reset()
     times = np.empty(count)
@@ -116,8 +124,13 @@ def bench(kind: str, geom: str, count: int, random: bool, **opts):
         ok += r.feasible
     us = times * 1e-3
     cus = cpu * 1e-3
-    return (float(np.median(us)), float(np.percentile(us, 99)), float(us.max()), float(np.percentile(cus, 99)),
-            ok / count)
+    return (
+        float(np.median(us)),
+        float(np.percentile(us, 99)),
+        float(us.max()),
+        float(np.percentile(cus, 99)),
+        ok / count,
+    )
 
 
 def main(argv=None):
@@ -126,17 +139,23 @@ def main(argv=None):
     ap.add_argument("--random", action="store_true", help="independent random pose and wrench per solve")
     ap.add_argument("--max-step", type=float, default=0.0, help="QP per-cycle step limit (N), 0 = off")
     a = ap.parse_args(argv)
-    print(f"tension solvers, {a.n} solves per case, {'random' if a.random else 'trajectory'} inputs, "
-          f"t in [{T_MIN}, {T_MAX}] N")
-    print(f"{'solver':12s} {'robot':16s} {'median us':>10s} {'p99 us':>8s} {'max us':>8s} {'cpu p99':>8s} "
-          f"{'feasible':>9s}")
+    print(
+        f"tension solvers, {a.n} solves per case, {'random' if a.random else 'trajectory'} inputs, "
+        f"t in [{T_MIN}, {T_MAX}] N"
+    )
+    print(
+        f"{'solver':12s} {'robot':16s} {'median us':>10s} {'p99 us':>8s} {'max us':>8s} {'cpu p99':>8s} "
+        f"{'feasible':>9s}"
+    )
     for geom, label in (("planar", "planar 3x4 r=1"), ("spatial", "spatial 6x8 r=2")):
         for kind in ("closed_form", "qp"):
             opts = {"max_step": a.max_step} if kind == "qp" and a.max_step > 0 else {}
             med, p99, mx, cpu99, feas = bench(kind, geom, a.n, a.random, **opts)
             print(f"{kind:12s} {label:16s} {med:10.1f} {p99:8.1f} {mx:8.1f} {cpu99:8.1f} {feas:9.1%}")
-    print("(wall-clock us per solve; 'cpu p99' = p99 of this thread's CPU time, which excludes preemption by other "
-          "processes: a large gap to 'p99 us' means the machine was busy)")
+    print(
+        "(wall-clock us per solve; 'cpu p99' = p99 of this thread's CPU time, which excludes preemption by other "
+        "processes: a large gap to 'p99 us' means the machine was busy)"
+    )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ per window (a machine stall shows there).
 
 docs/realtime.md ("Velocity from the winch encoders") has its figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,15 +39,17 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
     rig.raw.pop("telemetry", None)
     rig.raw.setdefault("vision", {})["velocity"] = velocity
     box = {}
-    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=lock, ideal=False,
-                       workdir=tempfile.mkdtemp(prefix="cdpr-chatter-")) as (rt, sim):
+    with simulated_rig(
+        RIG, rig, make_runtime=Runtime, lockstep=lock, ideal=False, workdir=tempfile.mkdtemp(prefix="cdpr-chatter-")
+    ) as (rt, sim):
 
         def main():
             try:
-                sim.pin_controller()      # as `cdpr-rt run` pins its loop (this thread only)
+                sim.pin_controller()  # as `cdpr-rt run` pins its loop (this thread only)
                 box["r"] = rt.run(duration)
             except BaseException as exc:  # noqa: BLE001 - reported below
                 box["error"] = exc
+
         th = threading.Thread(target=main, daemon=True)
         th.start()
         th.join(duration * 20 + 120)
@@ -60,15 +63,22 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
     t = np.asarray(s["t"])
     tm = np.asarray(s["tau_meas"])
     td = np.asarray(s["tau_des"])
-    out = {"mode": mode, "velocity": velocity, "faults": [f["trigger"] for f in res["faults"]],
-           "rms_e_10_30_mm": round(1e3 * res["rms_e_10_30"], 2) if res["rms_e_10_30"] is not None else None,
-           "tau_min": res["tau_min"], "delta_hat_end": round(float(np.asarray(s["delta_hat"])[-1]), 3),
-           "windows": {}}
+    out = {
+        "mode": mode,
+        "velocity": velocity,
+        "faults": [f["trigger"] for f in res["faults"]],
+        "rms_e_10_30_mm": round(1e3 * res["rms_e_10_30"], 2) if res["rms_e_10_30"] is not None else None,
+        "tau_min": res["tau_min"],
+        "delta_hat_end": round(float(np.asarray(s["delta_hat"])[-1]), 3),
+        "windows": {},
+    }
     for a in range(0, int(duration), 10):
         m = (t >= a) & (t < a + 10)
         if m.sum() > 10:
-            out["windows"][f"{a}-{a + 10}"] = {"meas_N": round(float(np.std(np.diff(tm[m], axis=0))), 2),
-                                               "des_N": round(float(np.std(np.diff(td[m], axis=0))), 2)}
+            out["windows"][f"{a}-{a + 10}"] = {
+                "meas_N": round(float(np.std(np.diff(tm[m], axis=0))), 2),
+                "des_N": round(float(np.std(np.diff(td[m], axis=0))), 2),
+            }
     if len(t) > 2:
         d = np.max(np.abs(np.diff(tm, axis=0)), axis=1)
         i = int(np.argmax(d))
@@ -86,7 +96,7 @@ def run_once(mode: str, velocity: str, duration: float) -> dict:
             m = (t_cyc >= a) & (t_cyc < b)
             w["max_wake_late_ms"] = round(float(np.max(late[m])) * 1e3, 1) if m.any() else None
             w["overrun_cycles"] = int(np.sum(late[m] > rt.T))
-    out["_rt"] = rt        # for scripts that want the series; main() drops it
+    out["_rt"] = rt  # for scripts that want the series; main() drops it
     return out
 
 
@@ -104,21 +114,33 @@ def main(argv=None) -> int:
     results = []
     for r in range(args.repeat):
         for v in args.velocity:
-            print(f"[{r + 1}/{args.repeat}] {args.mode} run, qdot from {v}, {args.duration:.0f} s ...",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[{r + 1}/{args.repeat}] {args.mode} run, qdot from {v}, {args.duration:.0f} s ...",
+                file=sys.stderr,
+                flush=True,
+            )
             res = run_once(args.mode, v, args.duration)
             res.pop("_rt", None)
             results.append(res)
             if args.json:
                 print(json.dumps(res), flush=True)
             else:
-                w = "  ".join(f"{k} s: {x['meas_N']:5.2f} N" + (
-                    f" (late max {x['max_wake_late_ms']} ms, {x['overrun_cycles']} overruns)"
-                    if "max_wake_late_ms" in x else "") for k, x in res["windows"].items())
+                w = "  ".join(
+                    f"{k} s: {x['meas_N']:5.2f} N"
+                    + (
+                        f" (late max {x['max_wake_late_ms']} ms, {x['overrun_cycles']} overruns)"
+                        if "max_wake_late_ms" in x
+                        else ""
+                    )
+                    for k, x in res["windows"].items()
+                )
                 ls = res.get("largest_step", {})
-                print(f"{args.mode:8s} {v:8s}  chatter (measured) {w}  delta_hat {res['delta_hat_end']:.2f}  "
-                      f"rms e {res['rms_e_10_30_mm']} mm  faults {res['faults'] or 'none'}  largest step "
-                      f"{ls.get('N')} N at {ls.get('t')} s", flush=True)
+                print(
+                    f"{args.mode:8s} {v:8s}  chatter (measured) {w}  delta_hat {res['delta_hat_end']:.2f}  "
+                    f"rms e {res['rms_e_10_30_mm']} mm  faults {res['faults'] or 'none'}  largest step "
+                    f"{ls.get('N')} N at {ls.get('t')} s",
+                    flush=True,
+                )
     return 0
 
 

@@ -7,6 +7,7 @@ I/O layers ([can], [vision], [safety], [telemetry]) are kept as dicts and read b
 `ConfigError` and `Section` helpers, so every message reads like
 ``config/sim_planar4.toml: [control.outer] kp: expected 3 numbers, got 2``.
 """
+
 from __future__ import annotations
 
 import math
@@ -37,8 +38,7 @@ class Section:
     def _err(self, key: str, msg: str) -> ConfigError:
         if not self.path:
             return ConfigError(f"{self.source}: [{key}]: {msg}", key=key, source=self.source)
-        return ConfigError(f"{self.source}: [{self.path}] {key}: {msg}", key=f"{self.path}.{key}",
-                           source=self.source)
+        return ConfigError(f"{self.source}: [{self.path}] {key}: {msg}", key=f"{self.path}.{key}", source=self.source)
 
     def has(self, key: str) -> bool:
         return key in self.data
@@ -51,7 +51,7 @@ class Section:
             raise self._err(key, "missing required key")
         return default
 
-    def sub(self, key: str, default=_MISSING) -> "Section":
+    def sub(self, key: str, default=_MISSING) -> Section:
         v = self._get(key, {} if default is _MISSING else default)
         if key not in self.data and default is _MISSING:
             raise self._err(key, "missing required table")
@@ -95,7 +95,8 @@ class Section:
         if isinstance(v, (int, float)) and not isinstance(v, bool) and length is not None and default is not _MISSING:
             v = [v] * length  # a scalar default broadcast
         if not isinstance(v, (list, tuple)) or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+        ):
             raise self._err(key, f"expected a list of numbers, got {v!r}")
         if length is not None and len(v) != length:
             raise self._err(key, f"expected {length} numbers, got {len(v)}")
@@ -193,15 +194,24 @@ def _control(s: Section, dof: int, n_params: int, n: int) -> dict:
         if not oc["theta_min"][i] < oc["theta_max"][i]:
             raise ConfigError(f"{s.source}: [control.outer] theta_min/theta_max: element {i} needs min < max")
         if not oc["theta_min"][i] <= oc["theta_hat0"][i] <= oc["theta_max"][i]:
-            raise ConfigError(f"{s.source}: [control.outer] theta_hat0: element {i} ({oc['theta_hat0'][i]}) "
-                              f"outside [theta_min, theta_max]")
+            raise ConfigError(
+                f"{s.source}: [control.outer] theta_hat0: element {i} ({oc['theta_hat0'][i]}) "
+                f"outside [theta_min, theta_max]"
+            )
     r = s.sub("rise", {})
-    c["rise"] = {"ks": r.number("ks", 5.0, positive=True), "kr": r.number("kr", 1.0, min=0.0),
-                 "alpha2": r.number("alpha2", 3.0, positive=True)}
+    c["rise"] = {
+        "ks": r.number("ks", 5.0, positive=True),
+        "kr": r.number("kr", 1.0, min=0.0),
+        "alpha2": r.number("alpha2", 3.0, positive=True),
+    }
     p = s.sub("pid", {})
-    c["pid"] = {"kp": p.number("kp", 0.2, min=0.0), "ki": p.number("ki", 150.0, min=0.0),
-                "kd": p.number("kd", 0.0, min=0.0), "d_filter_hz": p.number("d_filter_hz", 100.0, positive=True),
-                "i_limit": p.number("i_limit", 200.0, positive=True)}
+    c["pid"] = {
+        "kp": p.number("kp", 0.2, min=0.0),
+        "ki": p.number("ki", 150.0, min=0.0),
+        "kd": p.number("kd", 0.0, min=0.0),
+        "d_filter_hz": p.number("d_filter_hz", 100.0, positive=True),
+        "i_limit": p.number("i_limit", 200.0, positive=True),
+    }
     return c
 
 
@@ -220,9 +230,12 @@ def _tension(s: Section) -> dict:
 
 def _trajectory(s: Section, dof: int, source_dir: Path) -> dict:
     kind = s.string("kind", "circle", choices={"circle", "csv"})
-    t = {"kind": kind, "q0": s.vector("q0", dof),
-         "max_speed": s.number("max_speed", 1.0, positive=True),
-         "max_accel": s.number("max_accel", 5.0, positive=True)}
+    t = {
+        "kind": kind,
+        "q0": s.vector("q0", dof),
+        "max_speed": s.number("max_speed", 1.0, positive=True),
+        "max_accel": s.number("max_accel", 5.0, positive=True),
+    }
     if kind == "circle":
         t["center"] = s.vector("center", dof)
         t["radius"] = s.number("radius", positive=True)
@@ -266,8 +279,15 @@ def _plant(s: Section, rig_body: RigidBody, actuator: dict, geometry: Geometry) 
     return p
 
 
-def parse_rig(data: dict, source: str = "<rig>", source_dir: Path | None = None, *, validate: bool = False,
-              origins: dict | None = None, files=()) -> Rig:
+def parse_rig(
+    data: dict,
+    source: str = "<rig>",
+    source_dir: Path | None = None,
+    *,
+    validate: bool = False,
+    origins: dict | None = None,
+    files=(),
+) -> Rig:
     """The typed rig from a merged rig dict. ``validate``: check it against the schema first (load_rig does, with
     ``origins``, the file of every key, and ``files``, the extends chain); without, only what the typed pieces
     read is checked."""
@@ -292,10 +312,19 @@ def parse_rig(data: dict, source: str = "<rig>", source_dir: Path | None = None,
         raise ConfigError(f"{source}: [geometry] anchors: a fully constrained robot needs more than {dof} cables")
     geometry = Geometry(A, B)
     d = root.sub("dynamics")
-    inertia = d.vector("inertia", 1 if dof == 3 else 3, positive=True) if isinstance(d.raw("inertia"), list) \
+    inertia = (
+        d.vector("inertia", 1 if dof == 3 else 3, positive=True)
+        if isinstance(d.raw("inertia"), list)
         else np.array([d.number("inertia", positive=True)])
-    body = RigidBody(dof, d.number("mass", positive=True), inertia, d.number("gravity", 9.81, min=0.0),
-                     d.vector("viscous", dof, 0.0, nonneg=True), d.vector("coulomb", dof, 0.0, nonneg=True))
+    )
+    body = RigidBody(
+        dof,
+        d.number("mass", positive=True),
+        inertia,
+        d.number("gravity", 9.81, min=0.0),
+        d.vector("viscous", dof, 0.0, nonneg=True),
+        d.vector("coulomb", dof, 0.0, nonneg=True),
+    )
     actuator = _actuator(root.sub("actuator"), geometry.n)
     tension = _tension(root.sub("tension"))
     control = _control(root.sub("control"), dof, body.n_params, geometry.n)
@@ -375,6 +404,7 @@ def key_origins(layers) -> dict[str, str]:
             out[path] = name
             if isinstance(v, dict):
                 walk(v, path, name)
+
     for name, d in layers:
         walk(d, "", name)
     return out
@@ -385,8 +415,14 @@ def load_rig(path) -> Rig:
     key) and parse a rig file."""
     path = Path(path)
     layers = read_rig_layers(path)
-    return parse_rig(merge_layers(layers), str(path), path.parent, validate=True, origins=key_origins(layers),
-                     files=[name for name, _ in layers])
+    return parse_rig(
+        merge_layers(layers),
+        str(path),
+        path.parent,
+        validate=True,
+        origins=key_origins(layers),
+        files=[name for name, _ in layers],
+    )
 
 
 def config_get(data: dict, dotted: str, default: Any = None) -> Any:

@@ -14,6 +14,7 @@ can catch the family in one clause and still tell the kinds apart, the way pytho
 - `TelemetryError` (also a ``RuntimeError``): telemetry could not start, or no rig is publishing.
 - `HubError` (also a ``RuntimeError``): the simulated bus (sim_bus) refused or failed a request.
 """
+
 from __future__ import annotations
 
 

@@ -28,13 +28,15 @@ Adding a key is one line in ``KEYS`` (and the reading code, as today)::
 - when=("protocol", "cia402"): the key belongs to one kind of its table (a key of another kind given in the same
   file as the kind is refused; one inherited through ``extends`` is unused, and ``check`` says so).
 """
+
 from __future__ import annotations
 
 import difflib
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from cdpr_rt.errors import ConfigError
 
@@ -54,6 +56,7 @@ NONE = _Marker("none")
 @dataclass(frozen=True)
 class Derived:
     """A default computed from other keys (``fn(data)``, data the merged rig dict); ``text`` says how."""
+
     text: str
     fn: Callable[[dict], Any]
 
@@ -70,7 +73,7 @@ def _desc(v) -> str:
 @dataclass(frozen=True)
 class _Type:
     name: str
-    check: Callable[[Any], str | None]   # None if v fits, else the error text
+    check: Callable[[Any], str | None]  # None if v fits, else the error text
     is_list: Callable[[Any], bool] = lambda v: False
 
 
@@ -107,6 +110,7 @@ def _list_of(elem, what):
         if not isinstance(v, list) or any(elem(x) is not None for x in v):
             return f"expected a list of {what}, got {v!r}"
         return None
+
     return check
 
 
@@ -116,12 +120,16 @@ def _one_or_list(elem, what):
             return _list_of(elem, what + "s")(v)
         e = elem(v)
         return None if e is None else f"expected a {what} or a list of {what}s, got {_desc(v)}"
+
     return check
 
 
 def _points(v):
-    if not isinstance(v, list) or not v or not all(isinstance(r, list) and r and all(_num(x) is None for x in r)
-                                                   for r in v):
+    if (
+        not isinstance(v, list)
+        or not v
+        or not all(isinstance(r, list) and r and all(_num(x) is None for x in r) for r in v)
+    ):
         return f"expected a list of points, e.g. [[x, y], ...], got {v!r}"
     return None
 
@@ -156,8 +164,11 @@ def _endpoints(v):
 
 
 def _channel(v):
-    return None if isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool)) else \
-        f"expected a channel name or number, got {_desc(v)}"
+    return (
+        None
+        if isinstance(v, str) or (isinstance(v, int) and not isinstance(v, bool))
+        else f"expected a channel name or number, got {_desc(v)}"
+    )
 
 
 def _auto_or_num(v):
@@ -195,7 +206,7 @@ class K:
     lt: float | None = None
     le: float | None = None
     choices: tuple | None = None
-    why: str = ""            # the rule in words, for a choices error
+    why: str = ""  # the rule in words, for a choices error
     length: str | int | None = None
     when: tuple | None = None
     ref: str | None = None
@@ -214,9 +225,16 @@ class K:
         if self.nonzero:
             parts.append("!= 0")
         if self.length is not None:
-            parts.append({"n": "one per cable", "dof": "one per DOF", "params": "one per inertial parameter",
-                          "inertia": "1 planar / 3 spatial"}.get(self.length, f"{self.length} values")
-                         if isinstance(self.length, str) else f"{self.length} values")
+            parts.append(
+                {
+                    "n": "one per cable",
+                    "dof": "one per DOF",
+                    "params": "one per inertial parameter",
+                    "inertia": "1 planar / 3 spatial",
+                }.get(self.length, f"{self.length} values")
+                if isinstance(self.length, str)
+                else f"{self.length} values"
+            )
         if self.ref:
             parts.append(f"names a [{self.ref}.NAME]")
         if self.when:
@@ -298,8 +316,14 @@ KEYS: list[K] = [
     K("actuator", "comp_coulomb", NUM_OR_NUMS, 0.5, ge=0.0, length=_N, doc="controller's estimate tau_g_hat"),
     K("actuator", "brake", BOOL, False, doc="winches with spring-applied holding brakes (engaged unless enabled)"),
     K("actuator", "brake_delay", NUM, 0.02, ge=0.0, le=1.0, doc="s from the drive leaving enabled to the lock"),
-    K("actuator", "brake_torque", NUM, Derived("2 x [actuator] max_torque", lambda d: 2.0 * _get(
-        d, "actuator.max_torque", 50.0)), gt=0, doc="N m at the pulley shaft, holding torque"),
+    K(
+        "actuator",
+        "brake_torque",
+        NUM,
+        Derived("2 x [actuator] max_torque", lambda d: 2.0 * _get(d, "actuator.max_torque", 50.0)),
+        gt=0,
+        doc="N m at the pulley shaft, holding torque",
+    ),
     K("actuator", "brake_hold", BOOL, True, doc="the drive keeps its last torque until the brake has locked"),
     K("actuator", "brake_rise", NUM, 0.02, ge=0.0, le=1.0, doc="s, pulley deceleration when the brake locks"),
     K("tension", "t_min", NUM, REQUIRED, ge=0.0, doc="N"),
@@ -352,46 +376,118 @@ KEYS: list[K] = [
     K("simulation", "nonadaptive_offset", NUM, 0.05),
     K("simulation", "seed", INT, 1),
     K("plant", "mass", NUM, Derived("[dynamics] mass", _d("dynamics.mass", None)), gt=0, doc="kg"),
-    K("plant", "inertia", NUM_OR_NUMS, Derived("[dynamics] inertia", _d("dynamics.inertia", None)), gt=0,
-      length="inertia"),
+    K(
+        "plant",
+        "inertia",
+        NUM_OR_NUMS,
+        Derived("[dynamics] inertia", _d("dynamics.inertia", None)),
+        gt=0,
+        length="inertia",
+    ),
     K("plant", "anchor_error", NUM, 0.0, ge=0.0, doc="m, uniform per coordinate"),
-    K("plant", "friction_viscous", NUM_OR_NUMS, Derived("[actuator] friction_viscous",
-                                                        _d("actuator.friction_viscous", 1.0)), ge=0.0, length=_N),
-    K("plant", "friction_coulomb", NUM_OR_NUMS, Derived("[actuator] friction_coulomb",
-                                                        _d("actuator.friction_coulomb", 1.0)), ge=0.0, length=_N),
+    K(
+        "plant",
+        "friction_viscous",
+        NUM_OR_NUMS,
+        Derived("[actuator] friction_viscous", _d("actuator.friction_viscous", 1.0)),
+        ge=0.0,
+        length=_N,
+    ),
+    K(
+        "plant",
+        "friction_coulomb",
+        NUM_OR_NUMS,
+        Derived("[actuator] friction_coulomb", _d("actuator.friction_coulomb", 1.0)),
+        ge=0.0,
+        length=_N,
+    ),
     K("plant", "loadcell_offset", NUM_OR_NUMS, 0.0, length=_N, doc="N"),
     K("plant", "seed", INT, 7),
     K("plant", "brake", BOOL, Derived("[actuator] brake", _d("actuator.brake", False)), doc="simulated truth"),
-    K("plant", "brake_delay", NUM, Derived("[actuator] brake_delay", _d("actuator.brake_delay", 0.02)),
-      ge=0.0, le=1.0, doc="s"),
-    K("plant", "brake_torque", NUM, Derived("[actuator] brake_torque", lambda d: _get(
-        d, "actuator.brake_torque", 2.0 * _get(d, "actuator.max_torque", 50.0))), gt=0, doc="N m"),
+    K(
+        "plant",
+        "brake_delay",
+        NUM,
+        Derived("[actuator] brake_delay", _d("actuator.brake_delay", 0.02)),
+        ge=0.0,
+        le=1.0,
+        doc="s",
+    ),
+    K(
+        "plant",
+        "brake_torque",
+        NUM,
+        Derived(
+            "[actuator] brake_torque",
+            lambda d: _get(d, "actuator.brake_torque", 2.0 * _get(d, "actuator.max_torque", 50.0)),
+        ),
+        gt=0,
+        doc="N m",
+    ),
     K("plant", "brake_hold", BOOL, Derived("[actuator] brake_hold", _d("actuator.brake_hold", True))),
-    K("plant", "brake_rise", NUM, Derived("[actuator] brake_rise", _d("actuator.brake_rise", 0.02)),
-      ge=0.0, le=1.0, doc="s"),
+    K(
+        "plant",
+        "brake_rise",
+        NUM,
+        Derived("[actuator] brake_rise", _d("actuator.brake_rise", 0.02)),
+        ge=0.0,
+        le=1.0,
+        doc="s",
+    ),
     K("plant", "cable_ea", NUM, 2.0e5, gt=0, doc="N, axial stiffness E*A of a locked cable"),
     K("plant", "cable_damping_ratio", NUM, 0.1, ge=0.0, le=2.0, doc="of the locked cable's spring-damper"),
     K("sim_robot", "ideal", BOOL, False, doc="no noise, no latency, no offsets"),
-    K("sim_robot", "vision_rate", NUM, Derived("[vision] rate_hz", _d("vision.rate_hz", 200.0)), gt=0,
-      doc="Hz"),
+    K("sim_robot", "vision_rate", NUM, Derived("[vision] rate_hz", _d("vision.rate_hz", 200.0)), gt=0, doc="Hz"),
     K("sim_robot", "vision_latency", NUM, 0.0, ge=0.0, doc="s, capture to send"),
     K("sim_robot", "vision_noise", NUM, 0.0, ge=0.0, doc="m / rad, standard deviation"),
     K("sim_robot", "loadcell_noise", NUM, 0.0, ge=0.0, doc="N, standard deviation"),
-    K("sim_robot", "loadcell_offset", NUM_OR_NUMS, Derived("[plant] loadcell_offset",
-                                                           _d("plant.loadcell_offset", 0.0)), length=_N, doc="N"),
+    K(
+        "sim_robot",
+        "loadcell_offset",
+        NUM_OR_NUMS,
+        Derived("[plant] loadcell_offset", _d("plant.loadcell_offset", 0.0)),
+        length=_N,
+        doc="N",
+    ),
     K("sim_robot", "seed", INT, Derived("[plant] seed + 1", lambda d: int(_get(d, "plant.seed", 7)) + 1)),
     K("sim_robot", "step_on_sync", BOOL, True, doc="real time: advance the plant on the drives' SYNC"),
-    K("sim_robot", "free_run", NUM, 5.0, ge=0.0, le=3600.0,
-      doc="s of lockstep free run after the controller leaves (0: never)"),
+    K(
+        "sim_robot",
+        "free_run",
+        NUM,
+        5.0,
+        ge=0.0,
+        le=3600.0,
+        doc="s of lockstep free run after the controller leaves (0: never)",
+    ),
     K("sim_robot", "trace_dt", NUM, 0.002, gt=0, le=1.0, doc="s, sampling of the fail-safe log"),
     K("sim_robot", "odrive_firmware", STR, "0.6.9", doc="emulated ODrive firmware, MAJOR.MINOR.REVISION"),
     K("sim_robot", "odrive_watchdog", BOOL, False, doc="the emulated ODrives' saved axis watchdog setting"),
-    K("sim_robot", "odrive_watchdog_timeout", NUM, Derived("[safety] drive_watchdog_timeout", _d(
-        "safety.drive_watchdog_timeout", 0.1)), ge=0.0, doc="s"),
-    K("sim_robot", "realtime_plant_dt", NUM, NONE, gt=0, le=0.01,
-      doc="s, real-time plant step (none: [simulation] plant_dt)"),
-    K("sim_robot", "winding_sign", SIGNS, Derived("[can.drives] winding_sign", lambda d: _get(
-        d, "can.drives.winding_sign", _ones(d))), length=_N, doc="the true wiring"),
+    K(
+        "sim_robot",
+        "odrive_watchdog_timeout",
+        NUM,
+        Derived("[safety] drive_watchdog_timeout", _d("safety.drive_watchdog_timeout", 0.1)),
+        ge=0.0,
+        doc="s",
+    ),
+    K(
+        "sim_robot",
+        "realtime_plant_dt",
+        NUM,
+        NONE,
+        gt=0,
+        le=0.01,
+        doc="s, real-time plant step (none: [simulation] plant_dt)",
+    ),
+    K(
+        "sim_robot",
+        "winding_sign",
+        SIGNS,
+        Derived("[can.drives] winding_sign", lambda d: _get(d, "can.drives.winding_sign", _ones(d))),
+        length=_N,
+        doc="the true wiring",
+    ),
     K("can", "controller_node", STRICT_INT, 127, ge=1, le=127, doc="the controller's CANopen node id"),
     K("can", "heartbeat_period", NUM, 0.01, gt=0, doc="s, the controller's heartbeat to the drives"),
     K("can.buses.*", "interface", STR, REQUIRED, doc="python-can interface: sim_bus, socketcan, virtual, ..."),
@@ -414,10 +510,26 @@ KEYS: list[K] = [
     K("can.drives", "heartbeat_ms", STRICT_INT, 100, ge=1, le=10000, when=ODR, doc="ODrive heartbeat period"),
     K("can.drives", "encoder_ms", STRICT_INT, 1, ge=1, le=10000, when=ODR, doc="encoder estimates period"),
     K("can.drives", "retry_s", NUM, 0.05, gt=0, when=ODR, doc="s between set-up retries"),
-    K("can.drives", "firmware", STR, "auto", choices=("auto", "0.5", "0.6"), when=ODR,
-      doc="CANSimple frame layouts (auto: Get_Version)"),
-    K("can.drives", "watchdog_endpoints", INTS, NONE, ge=1, le=65535, length=2, when=ODR,
-      doc="endpoint ids of axis0.config.enable_watchdog and watchdog_timeout (flat_endpoints.json)"),
+    K(
+        "can.drives",
+        "firmware",
+        STR,
+        "auto",
+        choices=("auto", "0.5", "0.6"),
+        when=ODR,
+        doc="CANSimple frame layouts (auto: Get_Version)",
+    ),
+    K(
+        "can.drives",
+        "watchdog_endpoints",
+        INTS,
+        NONE,
+        ge=1,
+        le=65535,
+        length=2,
+        when=ODR,
+        doc="endpoint ids of axis0.config.enable_watchdog and watchdog_timeout (flat_endpoints.json)",
+    ),
     K("can.loadcells", "bus", STR, REQUIRED, ref="can.buses"),
     K("can.loadcells", "dbc", STR, "config/can/loadcells.dbc", doc="relative to the rig file"),
     K("can.loadcells", "message", STR_OR_STRS, "LoadCells", doc="DBC message name(s)"),
@@ -434,8 +546,14 @@ KEYS: list[K] = [
     K("vision", "velocity", STR, "encoders", choices=("encoders", "vision"), doc="qdot of the control law"),
     K("vision", "rate_hz", NUM, 200.0, gt=0, doc="Hz, the simulated robot's default vision rate"),
     K("vision", "max_future", NUM, 0.01, ge=0.0, doc="s a capture time may lie ahead of the loop's clock"),
-    K("vision", "max_speed", NUM, Derived("2 x [trajectory] max_speed", lambda d: 2.0 * _get(
-        d, "trajectory.max_speed", 1.0)), gt=0, doc="m/s and rad/s, a pose step's limit"),
+    K(
+        "vision",
+        "max_speed",
+        NUM,
+        Derived("2 x [trajectory] max_speed", lambda d: 2.0 * _get(d, "trajectory.max_speed", 1.0)),
+        gt=0,
+        doc="m/s and rad/s, a pose step's limit",
+    ),
     K("vision", "step_tol", NUM, 0.02, ge=0.0, doc="m and rad added to the allowed step"),
     K("vision", "max_angle", NUM, math.pi / 2, gt=0, doc="rad, bound on the pose's angles"),
     K("vision", "restart_packets", INT, 3, ge=1, le=1000, doc="consecutive packets that make a sender restart"),
@@ -443,12 +561,28 @@ KEYS: list[K] = [
     K("safety", "loadcell_timeout", NUM, 0.01, gt=0, doc="s"),
     K("safety", "drive_timeout", NUM, 0.01, gt=0, doc="s"),
     K("safety", "tension_floor", NUM, 0.5, ge=0.0, doc="N"),
-    K("safety", "tension_ceiling", NUM, Derived("1.3 x [tension] t_max, at most 0.95 x the load cells' range",
-                                                lambda d: 1.3 * _get(d, "tension.t_max", math.nan)), gt=0,
-      doc="N; below the load cells' range (refused at configure otherwise)"),
-    K("safety", "max_winch_speed", NUM, Derived("4 x [trajectory] max_speed / [actuator] pulley_radius", lambda d: (
-        4.0 * _get(d, "trajectory.max_speed", 1.0) / _max_radius(d))), gt=0,
-      doc="rad/s at the pulley: drive feedback beyond it is not a reading"),
+    K(
+        "safety",
+        "tension_ceiling",
+        NUM,
+        Derived(
+            "1.3 x [tension] t_max, at most 0.95 x the load cells' range",
+            lambda d: 1.3 * _get(d, "tension.t_max", math.nan),
+        ),
+        gt=0,
+        doc="N; below the load cells' range (refused at configure otherwise)",
+    ),
+    K(
+        "safety",
+        "max_winch_speed",
+        NUM,
+        Derived(
+            "4 x [trajectory] max_speed / [actuator] pulley_radius",
+            lambda d: 4.0 * _get(d, "trajectory.max_speed", 1.0) / _max_radius(d),
+        ),
+        gt=0,
+        doc="rad/s at the pulley: drive feedback beyond it is not a reading",
+    ),
     K("safety", "tension_cycles", INT, 20, ge=1),
     K("safety", "saturation_time", NUM, 0.2, gt=0, doc="s"),
     K("safety", "max_error", NUM, 0.3, gt=0, doc="m/rad"),
@@ -462,11 +596,25 @@ KEYS: list[K] = [
     K("safety", "ramp_time", NUM, 1.0, gt=0, doc="s"),
     K("safety", "arm_ramp_time", NUM, 1.0, gt=0, doc="s"),
     K("safety", "sensor_wait", NUM, 0.8, ge=0.0, le=0.9, doc="fraction of the period"),
-    K("safety", "drive_watchdog", STR, "required", choices=("required", "off"),
-      doc="the drives stop on a dead controller (heartbeat consumer / axis watchdog)"),
+    K(
+        "safety",
+        "drive_watchdog",
+        STR,
+        "required",
+        choices=("required", "off"),
+        doc="the drives stop on a dead controller (heartbeat consumer / axis watchdog)",
+    ),
     K("safety", "drive_watchdog_timeout", NUM, 0.1, gt=0, doc="s"),
-    K("telemetry", "listen", ENDPOINTS, Derived("tcp/127.0.0.1:7447; none with connect", lambda d: [] if _get(
-        d, "telemetry.connect") else "tcp/127.0.0.1:7447"), doc="Zenoh endpoint(s) to listen on"),
+    K(
+        "telemetry",
+        "listen",
+        ENDPOINTS,
+        Derived(
+            "tcp/127.0.0.1:7447; none with connect",
+            lambda d: [] if _get(d, "telemetry.connect") else "tcp/127.0.0.1:7447",
+        ),
+        doc="Zenoh endpoint(s) to listen on",
+    ),
     K("telemetry", "connect", ENDPOINTS, NONE, doc="Zenoh endpoint(s) to connect to"),
     K("telemetry", "mode", STR, "peer", choices=("peer", "client", "router")),
     K("telemetry", "state_hz", NUM, 100.0, ge=0.0, doc="Hz"),
@@ -478,9 +626,25 @@ KEYS: list[K] = [
 ]
 
 #: python-can keys of a [can.buses.NAME] table that are not in KEYS: passed to can.Bus unchecked
-CAN_BUS_PASSTHROUGH = ("can_filters", "local_loopback", "preserve_timestamps", "timing", "sjw", "tseg1", "tseg2",
-                       "nof_samples", "app_name", "serial", "poll_interval", "rx_fifo_size", "tx_fifo_size",
-                       "ignore_config", "state", "single_handle", "bustype")
+CAN_BUS_PASSTHROUGH = (
+    "can_filters",
+    "local_loopback",
+    "preserve_timestamps",
+    "timing",
+    "sjw",
+    "tseg1",
+    "tseg2",
+    "nof_samples",
+    "app_name",
+    "serial",
+    "poll_interval",
+    "rx_fifo_size",
+    "tx_fifo_size",
+    "ignore_config",
+    "state",
+    "single_handle",
+    "bustype",
+)
 
 
 # ---- validation ---------------------------------------------------------------------------------------------
@@ -491,7 +655,7 @@ def keys_of(table: str) -> list[K]:
 
 def _subtables(table: str) -> list[str]:
     pre = table + "."
-    return [t for t in TABLES if t.startswith(pre) and "." not in t[len(pre):]]
+    return [t for t in TABLES if t.startswith(pre) and "." not in t[len(pre) :]]
 
 
 def _suggest(name: str, options) -> str:
@@ -508,9 +672,12 @@ class _Ctx:
         self.dof = int(dof) if _is_num(dof) and dof in (3, 6) else None
         anchors = _get(data, "geometry.anchors")
         self.n = len(anchors) if isinstance(anchors, list) and anchors else None
-        self.lengths = {"n": self.n, "dof": self.dof,
-                        "params": None if self.dof is None else (2 if self.dof == 3 else 4),
-                        "inertia": None if self.dof is None else (1 if self.dof == 3 else 3)}
+        self.lengths = {
+            "n": self.n,
+            "dof": self.dof,
+            "params": None if self.dof is None else (2 if self.dof == 3 else 4),
+            "inertia": None if self.dof is None else (1 if self.dof == 3 else 3),
+        }
 
     def rank(self, file) -> int:
         """Place of a file in the extends chain (0: the base); files not in it rank last."""
@@ -545,8 +712,13 @@ def _check_value(ctx, table, k: K, v):
         if want is not None and len(v) != want:
             if k.type is POINTS:
                 raise ctx.error(table, k.key, f"{len(v)} points for {want} anchors")
-            what = {"n": " (one per cable)", "dof": " (one per DOF)",
-                    "params": " (one per inertial parameter)"}.get(k.length, "") if isinstance(k.length, str) else ""
+            what = (
+                {"n": " (one per cable)", "dof": " (one per DOF)", "params": " (one per inertial parameter)"}.get(
+                    k.length, ""
+                )
+                if isinstance(k.length, str)
+                else ""
+            )
             noun = "numbers" if k.type in (NUMS, NUM_OR_NUMS) else "values"
             raise ctx.error(table, k.key, f"expected {want} {noun}{what}, got {len(v)}")
     if k.type is POINTS:
@@ -565,8 +737,12 @@ def _check_value(ctx, table, k: K, v):
                 if x not in known:
                     raise ctx.error(table, k.key, f"{x!r} is not a [{k.ref}.NAME] table" + _suggest(str(x), known))
     nums = [x for x in vals if _is_num(x)]
-    for op, bound, ok in (("> ", k.gt, lambda x, b: x > b), (">= ", k.ge, lambda x, b: x >= b),
-                          ("< ", k.lt, lambda x, b: x < b), ("<= ", k.le, lambda x, b: x <= b)):
+    for op, bound, ok in (
+        ("> ", k.gt, lambda x, b: x > b),
+        (">= ", k.ge, lambda x, b: x >= b),
+        ("< ", k.lt, lambda x, b: x < b),
+        ("<= ", k.le, lambda x, b: x <= b),
+    ):
         if bound is not None:
             for x in nums:
                 if not ok(x, bound):
@@ -596,8 +772,11 @@ def _check_table(ctx, table: str, td, resolved: list):
             # not ours: passed to can.Bus; but a near miss of one of ours is a misspelling
             close = difflib.get_close_matches(key, [k.key for k in specs], n=1, cutoff=0.8)
             if close and key not in CAN_BUS_PASSTHROUGH:
-                raise ctx.error(table, key, f"unknown key; did you mean {close[0]}? (keys that are not ours "
-                                            f"go to can.Bus unchecked)")
+                raise ctx.error(
+                    table,
+                    key,
+                    f"unknown key; did you mean {close[0]}? (keys that are not ours go to can.Bus unchecked)",
+                )
             resolved.append((table, key, td[key], ctx.where(table, key), "passed to can.Bus", None))
             continue
         raise ctx.error(table, key, "unknown key" + _suggest(key, known))
@@ -636,8 +815,9 @@ def _check_table(ctx, table: str, td, resolved: list):
             raise ctx.error(s, None, "missing required table")
 
 
-def validate(data: dict, source: str = "<rig>", origins: dict | None = None, *, files=(),
-             strict_kinds: bool = True) -> list[tuple]:
+def validate(
+    data: dict, source: str = "<rig>", origins: dict | None = None, *, files=(), strict_kinds: bool = True
+) -> list[tuple]:
     """Check a merged rig dict against the schema; raise ConfigError (file, table, key) at the first problem.
 
     ``origins``: dotted key or table -> the file that set it (cdpr_rt.config.key_origins); without it every

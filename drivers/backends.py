@@ -8,9 +8,11 @@ so neither ``drive.py`` nor a backend imports another backend.
 A backend module provides a :class:`~drivers.drive.DriveGroup` subclass (constructed from the rig's raw
 config) and a ``frame_plan(rig_cfg)`` listing its cyclic frames for :mod:`drivers.budget`.
 """
+
 from __future__ import annotations
 
-from typing import Callable, Mapping, NamedTuple
+from collections.abc import Callable, Mapping
+from typing import NamedTuple
 
 from cdpr_rt.errors import ConfigError
 from drivers import cia402, odrive
@@ -18,8 +20,8 @@ from drivers.drive import DriveGroup
 
 
 class Backend(NamedTuple):
-    drives: type[DriveGroup]                  # built with the rig's raw config
-    frame_plan: Callable[[Mapping], list]     # [(bus, name, can_id, dlc, rate_hz)] of its cyclic frames
+    drives: type[DriveGroup]  # built with the rig's raw config
+    frame_plan: Callable[[Mapping], list]  # [(bus, name, can_id, dlc, rate_hz)] of its cyclic frames
 
 
 #: ``[can.drives].protocol`` -> its backend
@@ -34,8 +36,9 @@ def backend(rig_cfg: Mapping) -> Backend:
     proto = rig_cfg.get("can", {}).get("drives", {}).get("protocol")
     found = BACKENDS.get(proto) if isinstance(proto, str) else None
     if found is None:
-        raise ConfigError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {proto!r}",
-                          key="can.drives.protocol")
+        raise ConfigError(
+            f"[can.drives].protocol must be 'cia402' or 'odrive', got {proto!r}", key="can.drives.protocol"
+        )
     return found
 
 

@@ -14,17 +14,17 @@ Bit counts (standard 11-bit identifier), with worst-case bit stuffing:
 load = sum over frames of ``rate_hz * time_per_frame``.  Sporadic traffic (SDO, EMCY, NMT) is not counted:
 it happens during set-up or once on a fault, and the limit's margin is for it and for retransmissions.
 """
+
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 from cdpr_rt.errors import ConfigError
 from drivers import backends, loadcell
 
 FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 DEFAULT_LIMIT = 0.7
-
 
 
 def classic_bits(dlc: int, extended: bool = False) -> int:
@@ -49,7 +49,7 @@ def fd_bits(nbytes: int, bitrate: float, data_bitrate: float | None = None) -> t
     data_bitrate = data_bitrate or bitrate
     arb = 17 + 4
     tail = 13
-    dyn = 5 + 8 * n                     # ESI + DLC + data, dynamically stuffed (continues from arbitration)
+    dyn = 5 + 8 * n  # ESI + DLC + data, dynamically stuffed (continues from arbitration)
     dyn_stuff = (17 + dyn - 1) // 4 - 4
     crc = 17 if n <= 16 else 21
     fixed = 6 if crc == 17 else 7
@@ -73,11 +73,14 @@ class BusBudget:
         return self.load <= self.limit
 
     def table(self) -> str:
-        lines = [f"bus {self.bus!r}: {self.load * 100:.1f} % of {self.bitrate / 1e6:g} Mbit/s"
-                 f"{' FD' if self.fd else ''} (limit {self.limit * 100:.0f} %)"]
+        lines = [
+            f"bus {self.bus!r}: {self.load * 100:.1f} % of {self.bitrate / 1e6:g} Mbit/s"
+            f"{' FD' if self.fd else ''} (limit {self.limit * 100:.0f} %)"
+        ]
         for name, cid, dlc, rate, bits, share in sorted(self.frames, key=lambda f: -f[5]):
-            lines.append(f"  {name:<32} id 0x{cid:03X} DLC {dlc:>2} {rate:>8.1f} Hz x {bits:6.1f} bits"
-                         f" = {share * 100:5.2f} %")
+            lines.append(
+                f"  {name:<32} id 0x{cid:03X} DLC {dlc:>2} {rate:>8.1f} Hz x {bits:6.1f} bits = {share * 100:5.2f} %"
+            )
         return "\n".join(lines)
 
 
@@ -101,18 +104,23 @@ def compute_budget(rig_cfg: Mapping) -> dict[str, BusBudget]:
     for name, cfg in buses.items():
         bitrate = cfg.get("bitrate")
         if not isinstance(bitrate, int) or isinstance(bitrate, bool) or bitrate <= 0:
-            raise ConfigError(f"[can.buses.{name}].bitrate must be a positive integer (bit/s) for the bus "
-                              f"budget, got {bitrate!r}", key=f"can.buses.{name}.bitrate")
+            raise ConfigError(
+                f"[can.buses.{name}].bitrate must be a positive integer (bit/s) for the bus budget, got {bitrate!r}",
+                key=f"can.buses.{name}.bitrate",
+            )
         fd = bool(cfg.get("fd", False))
         limit = cfg.get("budget_limit", DEFAULT_LIMIT)
         if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
-            raise ConfigError(f"[can.buses.{name}].budget_limit must be a fraction in (0, 1], got {limit!r}",
-                              key=f"can.buses.{name}.budget_limit")
+            raise ConfigError(
+                f"[can.buses.{name}].budget_limit must be a fraction in (0, 1], got {limit!r}",
+                key=f"can.buses.{name}.budget_limit",
+            )
         out[name] = BusBudget(name, bitrate, fd, float(limit))
     for bus, fname, cid, dlc, rate in frame_plan(rig_cfg):
         if bus not in out:
-            raise ConfigError(f"frame {fname} is planned on bus {bus!r}, which is not a [can.buses.NAME] table",
-                              key="can.buses")
+            raise ConfigError(
+                f"frame {fname} is planned on bus {bus!r}, which is not a [can.buses.NAME] table", key="can.buses"
+            )
         b = out[bus]
         if b.fd:
             data_bitrate = buses[bus].get("data_bitrate")
@@ -138,10 +146,14 @@ def id_conflicts(rig_cfg: Mapping) -> list[str]:
     if drives.get("protocol") == "odrive":
         nodes = {(b, n) for b, n in zip(drives.get("buses", []), drives.get("nodes", []))}
         for bus, fname, cid, _, _ in plan:
-            if (bus, cid >> 5) in nodes and not fname.split()[0] in ("Set_Input_Torque", "Get_Encoder_Estimates",
-                                                                     "Heartbeat"):
-                problems.append(f"bus {bus!r}: {fname} id 0x{cid:03X} is command 0x{cid & 31:02X} of ODrive "
-                                f"node {cid >> 5}")
+            if (bus, cid >> 5) in nodes and fname.split()[0] not in (
+                "Set_Input_Torque",
+                "Get_Encoder_Estimates",
+                "Heartbeat",
+            ):
+                problems.append(
+                    f"bus {bus!r}: {fname} id 0x{cid:03X} is command 0x{cid & 31:02X} of ODrive node {cid >> 5}"
+                )
     return problems
 
 
@@ -154,8 +166,10 @@ def check_budget(rig_cfg: Mapping, budgets: Mapping[str, BusBudget] | None = Non
     if over or conflicts:
         parts = []
         if over:
-            parts.append("CAN bus load over budget (worst-case stuffing). Move frames to another bus, lower "
-                         "rates (e.g. [can.drives].position_divider), pack frames, or use CAN FD:")
+            parts.append(
+                "CAN bus load over budget (worst-case stuffing). Move frames to another bus, lower "
+                "rates (e.g. [can.drives].position_divider), pack frames, or use CAN FD:"
+            )
             parts += [b.table() for b in over]
         if conflicts:
             parts.append("CAN id conflicts:")

@@ -10,10 +10,11 @@ Every other key goes to python-can unchanged.
 ``recv(0)`` until empty, offers every frame to the consumers in turn (drives, load cells), counts the frames no
 one claimed, and watches error frames for bus-off (``BusABC.state`` is not reliable on socketcan).
 """
+
 from __future__ import annotations
 
 import select
-from typing import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 
 import can
 
@@ -36,32 +37,37 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 
 
-
 def bus_kwargs(name: str, cfg: Mapping) -> dict:
     """The keyword arguments ``can.Bus`` gets for bus ``name`` (validated, our own keys stripped)."""
     where = f"[can.buses.{name}]"
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{where} must be a table, got {type(cfg).__name__}", key=f"can.buses.{name}")
     if "interface" not in cfg:
-        raise ConfigError(f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')",
-                          key=f"can.buses.{name}.interface")
+        raise ConfigError(
+            f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')",
+            key=f"can.buses.{name}.interface",
+        )
     if not isinstance(cfg["interface"], str):
-        raise ConfigError(f"{where}.interface must be a string, got {cfg['interface']!r}",
-                          key=f"can.buses.{name}.interface")
+        raise ConfigError(
+            f"{where}.interface must be a string, got {cfg['interface']!r}", key=f"can.buses.{name}.interface"
+        )
     if "bustype" in cfg:
-        raise ConfigError(f"{where}.bustype is deprecated in python-can; use 'interface'",
-                          key=f"can.buses.{name}.bustype")
+        raise ConfigError(
+            f"{where}.bustype is deprecated in python-can; use 'interface'", key=f"can.buses.{name}.bustype"
+        )
     fd = cfg.get("fd", False)
     if not isinstance(fd, bool):
         raise ConfigError(f"{where}.fd must be true or false, got {fd!r}", key=f"can.buses.{name}.fd")
     for key in ("bitrate", "data_bitrate"):
         if key in cfg and (not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] <= 0):
-            raise ConfigError(f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}",
-                              key=f"can.buses.{name}.{key}")
+            raise ConfigError(
+                f"{where}.{key} must be a positive integer (bit/s), got {cfg[key]!r}", key=f"can.buses.{name}.{key}"
+            )
     limit = cfg.get("budget_limit", 0.7)
     if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
-        raise ConfigError(f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}",
-                          key=f"can.buses.{name}.budget_limit")
+        raise ConfigError(
+            f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}", key=f"can.buses.{name}.budget_limit"
+        )
     kw = {k: v for k, v in cfg.items() if k not in OWN_KEYS and k not in FD_KEYS and k != "fd"}
     if fd:
         kw["fd"] = True
@@ -77,8 +83,9 @@ def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
     On a failure the buses already opened are shut down and a :class:`ConfigError` names the bus.
     """
     if not isinstance(can_cfg, Mapping) or not isinstance(can_cfg.get("buses"), Mapping) or not can_cfg["buses"]:
-        raise ConfigError("[can.buses] is missing or empty: define at least one [can.buses.NAME] table",
-                          key="can.buses")
+        raise ConfigError(
+            "[can.buses] is missing or empty: define at least one [can.buses.NAME] table", key="can.buses"
+        )
     kwargs = {name: bus_kwargs(name, cfg) for name, cfg in can_cfg["buses"].items()}
     buses: dict[str, can.BusABC] = {}
     try:
@@ -86,8 +93,9 @@ def open_buses(can_cfg: Mapping) -> dict[str, can.BusABC]:
             try:
                 buses[name] = can.Bus(**kw)
             except (can.CanError, OSError, ValueError, TypeError, ImportError, NotImplementedError) as exc:
-                raise ConfigError(f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}",
-                                  key=f"can.buses.{name}") from exc
+                raise ConfigError(
+                    f"[can.buses.{name}]: can.Bus({kw!r}) failed: {exc}", key=f"can.buses.{name}"
+                ) from exc
     except BaseException:
         close_buses(buses)
         raise
@@ -114,6 +122,7 @@ def fast_recv(bus) -> Callable:
     def recv():
         msg, _filtered = internal(0.0)
         return msg
+
     return recv
 
 
@@ -137,15 +146,21 @@ def cyclic_senders(buses: Mapping[str, can.BusABC], frames) -> list[tuple[Callab
         if make is not None and j - i > 1:
             try:
                 batch = make([m for _, m in frames[i:j]])
-            except can.CanError:      # a frame this bus refuses (e.g. FD on a classic bus): each send says so
+            except can.CanError:  # a frame this bus refuses (e.g. FD on a classic bus): each send says so
                 batch = None
         if batch is not None:
             out.append((batch.send, j - i))
         else:
             fast = socketcan_fast.is_socketcan(bus)
             for _, m in frames[i:j]:
-                out.append((socketcan_fast.frame_sender(bus, m) if fast else
-                            (lambda timeout, _send=bus.send, _m=m: _send(_m, timeout)), 1))
+                out.append(
+                    (
+                        socketcan_fast.frame_sender(bus, m)
+                        if fast
+                        else (lambda timeout, _send=bus.send, _m=m: _send(_m, timeout)),
+                        1,
+                    )
+                )
         i = j
     return out
 
@@ -194,20 +209,27 @@ class FrameRouter:
             raw = consumer.raw_handlers() if hasattr(consumer, "raw_handlers") else {}
             for bus_name, ids in consumer.rx_ids().items():
                 if bus_name not in self._routes:
-                    raise ConfigError(f"{type(consumer).__name__} listens on bus {bus_name!r}, "
-                                      f"which is not in [can.buses] ({sorted(self.buses)})", key="can.buses")
+                    raise ConfigError(
+                        f"{type(consumer).__name__} listens on bus {bus_name!r}, "
+                        f"which is not in [can.buses] ({sorted(self.buses)})",
+                        key="can.buses",
+                    )
                 table = self._routes[bus_name]
                 raw_table = raw.get(bus_name, {})
                 for i in ids:
                     if i in table and table[i] != consumer.handle:
-                        raise ConfigError(f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
-                                          f"({type(consumer).__name__} and another consumer)",
-                                          key=f"can.buses.{bus_name}")
+                        raise ConfigError(
+                            f"CAN id 0x{i:03X} on bus {bus_name!r} is claimed twice "
+                            f"({type(consumer).__name__} and another consumer)",
+                            key=f"can.buses.{bus_name}",
+                        )
                     table[i] = consumer.handle
                     self._raw[bus_name][i] = raw_table.get(i) or _as_message(bus_name, i, consumer.handle)
         direct = {name: _direct_reader(bus) for name, bus in self.buses.items()}
-        self._items = {name: (name, direct[name] or fast_recv(bus), self._raw[name], self.counters[name])
-                       for name, bus in self.buses.items()}
+        self._items = {
+            name: (name, direct[name] or fast_recv(bus), self._raw[name], self.counters[name])
+            for name, bus in self.buses.items()
+        }
         # buses read straight from their socket (sim_bus, socketcan) are asked "anything waiting?" with one poll
         # for all of them, and only those with frames are read: a read that finds nothing costs a raised
         # BlockingIOError, and one poll covers every bus (bench/loop.py measures the cycle). Every other bus is
@@ -285,9 +307,14 @@ class FrameRouter:
 
 def _as_message(bus_name: str, aid: int, handle: Callable) -> Callable:
     """A raw handler for a consumer that has none: the plain frame as the Message python-can would make."""
+
     def h(data, ts, t):
-        return handle(bus_name, can.Message(timestamp=ts, arbitration_id=aid, is_extended_id=False, data=data,
-                                            channel=bus_name), t)
+        return handle(
+            bus_name,
+            can.Message(timestamp=ts, arbitration_id=aid, is_extended_id=False, data=data, channel=bus_name),
+            t,
+        )
+
     return h
 
 
@@ -298,4 +325,3 @@ def _fileno(bus) -> int | None:
     except Exception:  # noqa: BLE001 - NotImplementedError, or an interface's own error: read it every time
         return None
     return fd if isinstance(fd, int) and fd >= 0 else None
-

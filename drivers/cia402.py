@@ -8,7 +8,7 @@ frame      COB-ID      DLC  layout (little endian)                              
 RPDO1      0x200+N     4    controlword 0x6040 u16, target torque 0x6071 i16 (0.1 %)    every cycle, before SYNC
 SYNC       0x080       0    -                                                           every cycle, per bus
 TPDO1      0x180+N     6    statusword 0x6041 u16, velocity actual 0x606C i32           every SYNC (type 1)
-TPDO2      0x280+N     6    position actual 0x6064 i32, torque actual 0x6077 i16        every ``position_divider``-th SYNC
+TPDO2      0x280+N     6    position actual 0x6064 i32, torque actual 0x6077 i16        each position_divider-th SYNC
 EMCY       0x080+N     8    error code u16, error register u8, 5 bytes vendor           on event
 heartbeat  0x700+N     1    NMT state u8                                                ``heartbeat_ms``
 ctrl hb    0x700+C     1    NMT state u8 = 0x05, C = [can] controller_node              [can] heartbeat_period
@@ -27,15 +27,17 @@ interpreter's scheduling.
 
 Drive-side protection (docs/protocols.md, "Drive-side protection"): set-up makes every drive consume the
 controller's heartbeat (0x1016) and stop on its loss (0x6007 = 2 disable voltage: straight to SWITCH ON DISABLED,
-where the holding brake engages while the drive's brake control holds the torque for the brake's closing time), with the RPDO deadline 0x1400:5 where the drive has it; each
-value is read back. ``[safety] drive_watchdog = "required"`` refuses a drive that cannot be given it.
+where the holding brake engages while the drive's brake control holds the torque for the brake's closing
+time), with the RPDO deadline 0x1400:5 where the drive has it; each value is read back.
+``[safety] drive_watchdog = "required"`` refuses a drive that cannot be given it.
 """
+
 from __future__ import annotations
 
 import math
 import struct
 import time
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import can
 import canopen
@@ -44,8 +46,8 @@ from canopen.profiles.p402 import State402
 from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 
 from cdpr_rt.errors import ConfigError, RigError
-from drivers.drive import DriveGroup, axis_configs, control_rate, watchdog_options
 from drivers.bus import SYNC_ID
+from drivers.drive import DriveGroup, axis_configs, control_rate, watchdog_options
 from drivers.monitor import DeviceMonitor
 
 MODE_CST = 10
@@ -70,7 +72,7 @@ OD_ABORT_CONNECTION = 0x6007
 OD_QUICK_STOP_OPTION = 0x605A
 OD_INTERPOLATION_PERIOD = 0x60C2
 
-DEVICE_PROFILE_402 = 0x0192       # 0x1000 low 16 bits of a CiA 402 drive
+DEVICE_PROFILE_402 = 0x0192  # 0x1000 low 16 bits of a CiA 402 drive
 NMT_OPERATIONAL = 0x05
 #: the reaction every drive gets to the loss of the controller's heartbeat or of its RPDO (docs/protocols.md):
 #: 0x6007 = 2 (disable voltage: SWITCH ON DISABLED at once, holding brake on; the torque of the moment is kept for
@@ -87,10 +89,10 @@ COB_INVALID = 0x80000000
 COB_NO_RTR = 0x40000000
 COB_EXTENDED = 0x20000000
 
-RPDO1 = struct.Struct("<Hh")     # controlword, target torque (0.1 % rated)
-TPDO1 = struct.Struct("<Hi")     # statusword, velocity actual
-TPDO2 = struct.Struct("<ih")     # position actual, torque actual (0.1 % rated)
-EMCY = struct.Struct("<HB5s")    # error code, error register, vendor bytes
+RPDO1 = struct.Struct("<Hh")  # controlword, target torque (0.1 % rated)
+TPDO1 = struct.Struct("<Hi")  # statusword, velocity actual
+TPDO2 = struct.Struct("<ih")  # position actual, torque actual (0.1 % rated)
+EMCY = struct.Struct("<HB5s")  # error code, error register, vendor bytes
 
 # PDO mapping entries: (index << 16) | (subindex << 8) | bit length
 RPDO1_MAP = (0x60400010, 0x60710010)
@@ -148,7 +150,7 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     f = control_rate(rig_cfg)
     opt = cia402_options(rig_cfg["can"]["drives"])
     wd = watchdog_options(rig_cfg)
-    hb_rate = f / max(1, round(wd["heartbeat_period"] * f))    # as DriveGroup.send_heartbeat sends it
+    hb_rate = f / max(1, round(wd["heartbeat_period"] * f))  # as DriveGroup.send_heartbeat sends it
     plan = []
     for bus in sorted({a.bus for a in axes}):
         plan.append((bus, "SYNC", SYNC_ID, 0, f))
@@ -167,7 +169,7 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
 class _SetupListener(can.Listener):
     """During the blocking set-up: feed canopen (SDO responses) and our own decoders from one notifier."""
 
-    def __init__(self, drives: "Cia402Drives", bus_name: str, network: canopen.Network):
+    def __init__(self, drives: Cia402Drives, bus_name: str, network: canopen.Network):
         self.drives, self.bus_name, self.network = drives, bus_name, network
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -192,10 +194,10 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         self.last_emcy: list[tuple[int, int, bytes, float] | None] = [None] * self.n
         self._init_monitor()
         self._cw = [0] * self.n
-        self._tx = []     # per axis: (bus_name, Message, k = raw units per pulley N m)
+        self._tx = []  # per axis: (bus_name, Message, k = raw units per pulley N m)
         self._k_vel = []  # pulley rad/s per velocity count
         self._k_pos = []
-        self._k_tq = []   # pulley N m per 0.1 % unit
+        self._k_tq = []  # pulley N m per 0.1 % unit
         for a in self.axes:
             k = a.sign * 1000.0 / (a.gear_ratio * a.rated_torque)
             msg = can.Message(arbitration_id=0x200 + a.node, is_extended_id=False, data=bytearray(RPDO1.size))
@@ -226,10 +228,15 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         ctrl = self.watchdog["controller_node"]
         for a in self.axes:
             if a.node == ctrl:
-                raise ConfigError(f"[can] controller_node = {ctrl} is also the node of the drive of cable "
-                                  f"{a.index + 1} ([can.drives].nodes)", key="can.controller_node")
-        self._hb_frames = [(b, can.Message(arbitration_id=0x700 + ctrl, is_extended_id=False,
-                                           data=bytes([NMT_OPERATIONAL]))) for b in self.bus_names]
+                raise ConfigError(
+                    f"[can] controller_node = {ctrl} is also the node of the drive of cable "
+                    f"{a.index + 1} ([can.drives].nodes)",
+                    key="can.controller_node",
+                )
+        self._hb_frames = [
+            (b, can.Message(arbitration_id=0x700 + ctrl, is_extended_id=False, data=bytes([NMT_OPERATIONAL])))
+            for b in self.bus_names
+        ]
         # per axis after set-up: {(index, sub): value read back} of the protection objects the drive has
         self.protection: list[dict[tuple[int, int], int]] = [{} for _ in range(self.n)]
 
@@ -252,10 +259,11 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         self.last_rx[i] = t
         self._stale[i] = False
         if self.nmt_state[i] == "START SENT":
-            self.nmt_state[i] = "OPERATIONAL"      # (PDOs flow only in OPERATIONAL)
+            self.nmt_state[i] = "OPERATIONAL"  # (PDOs flow only in OPERATIONAL)
         if not en and self.armed:
-            self._device_event(i, "drive_state", sw, t, f"left OPERATION ENABLED: {state_name(sw)} "
-                                                        f"(statusword 0x{sw:04X})")
+            self._device_event(
+                i, "drive_state", sw, t, f"left OPERATION ENABLED: {state_name(sw)} (statusword 0x{sw:04X})"
+            )
 
     def _on_tpdo2(self, i: int, data, t: float) -> None:
         if len(data) != 6:
@@ -274,7 +282,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         self.error[i] = code
         self.last_emcy[i] = (code, reg, bytes(vendor), t)
         text = f"EMCY error code 0x{code:04X}, error register 0x{reg:02X}"
-        if self.armed and code != 0:       # (code 0: "error reset or no error")
+        if self.armed and code != 0:  # (code 0: "error reset or no error")
             self._device_event(i, "emcy", code, t, text)
         else:
             self._notice(i, t, text)
@@ -308,8 +316,9 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
     POWERED_STATES = frozenset({"OPERATION ENABLED", "QUICK STOP ACTIVE"})
 
     def axis_state_names(self) -> list[str]:
-        return [state_name(int(sw)) if math.isfinite(self.last_rx[i]) else "NO FEEDBACK"
-                for i, sw in enumerate(self.status)]
+        return [
+            state_name(int(sw)) if math.isfinite(self.last_rx[i]) else "NO FEEDBACK" for i, sw in enumerate(self.status)
+        ]
 
     def _handle_setup(self, bus_name, msg, t):
         if msg.arbitration_id in self._rx.get(bus_name, ()):
@@ -333,9 +342,11 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
 
         def pdo(comm, mapidx, cob, ttype, entries, enabled=True):
             cob |= flags.get(comm, 0)
-            out = [(comm, 1, "<I", COB_INVALID | cob, f"0x{comm:04X} disable"),
-                   (comm, 2, "<B", ttype, f"0x{comm:04X} transmission type"),
-                   (mapidx, 0, "<B", 0, f"0x{mapidx:04X} clear mapping")]
+            out = [
+                (comm, 1, "<I", COB_INVALID | cob, f"0x{comm:04X} disable"),
+                (comm, 2, "<B", ttype, f"0x{comm:04X} transmission type"),
+                (mapidx, 0, "<B", 0, f"0x{mapidx:04X} clear mapping"),
+            ]
             out += [(mapidx, k + 1, "<I", e, f"0x{mapidx:04X} entry {k + 1}") for k, e in enumerate(entries)]
             out.append((mapidx, 0, "<B", len(entries), f"0x{mapidx:04X} number of entries"))
             if enabled:
@@ -366,14 +377,38 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             exp = next(e for e in range(-6, 1) if round(period_us / 10 ** (6 + e)) <= 255)
             ip_value = max(1, round(period_us / 10 ** (6 + exp)))
         return [
-            (OD_CONSUMER_HEARTBEAT, 1, "<I", (ctrl << 16) | ms,
-             f"consumer heartbeat time = node {ctrl}, {ms} ms", True),
-            (OD_ABORT_CONNECTION, 0, "<h", ABORT_OPTION, f"abort connection option code = {ABORT_OPTION} (disable voltage)",
-             True),
-            (OD_QUICK_STOP_OPTION, 0, "<h", QUICK_STOP_OPTION,
-             f"quick stop option code = {QUICK_STOP_OPTION} (quick-stop ramp, then SWITCH ON DISABLED)", True),
-            (OD_ERROR_BEHAVIOUR, 1, "<B", ERROR_BEHAVIOUR,
-             f"error behaviour, communication error = {ERROR_BEHAVIOUR} (to pre-operational)", True),
+            (
+                OD_CONSUMER_HEARTBEAT,
+                1,
+                "<I",
+                (ctrl << 16) | ms,
+                f"consumer heartbeat time = node {ctrl}, {ms} ms",
+                True,
+            ),
+            (
+                OD_ABORT_CONNECTION,
+                0,
+                "<h",
+                ABORT_OPTION,
+                f"abort connection option code = {ABORT_OPTION} (disable voltage)",
+                True,
+            ),
+            (
+                OD_QUICK_STOP_OPTION,
+                0,
+                "<h",
+                QUICK_STOP_OPTION,
+                f"quick stop option code = {QUICK_STOP_OPTION} (quick-stop ramp, then SWITCH ON DISABLED)",
+                True,
+            ),
+            (
+                OD_ERROR_BEHAVIOUR,
+                1,
+                "<B",
+                ERROR_BEHAVIOUR,
+                f"error behaviour, communication error = {ERROR_BEHAVIOUR} (to pre-operational)",
+                True,
+            ),
             (0x1400, 5, "<H", ms, f"RPDO1 event timer (deadline) = {ms} ms", False),
             (OD_CYCLE_PERIOD, 0, "<I", period_us, f"communication cycle period = {period_us} us", False),
             (OD_INTERPOLATION_PERIOD, 1, "<B", ip_value, f"interpolation time period value = {ip_value}", False),
@@ -411,14 +446,18 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
                 where = f"axis {a.index} (node {a.node} on {a.bus})"
                 dtype = self._upload(node, where, OD_DEVICE_TYPE, 0, "<I", "device type")
                 if dtype & 0xFFFF != DEVICE_PROFILE_402:
-                    raise RigError(f"cia402: {where} reports device type 0x{dtype:08X} in 0x1000, not a CiA 402 "
-                                   f"drive (low 16 bits 0x{DEVICE_PROFILE_402:04X})")
+                    raise RigError(
+                        f"cia402: {where} reports device type 0x{dtype:08X} in 0x1000, not a CiA 402 "
+                        f"drive (low 16 bits 0x{DEVICE_PROFILE_402:04X})"
+                    )
                 flags = {}
                 for comm in (0x1400, 0x1800, 0x1801):
                     cob = self._upload(node, where, comm, 1, "<I", f"0x{comm:04X} COB-ID")
                     if cob & COB_EXTENDED:
-                        raise RigError(f"cia402: {where} reports 0x{comm:04X}:1 = 0x{cob:08X}: a 29-bit COB-ID; "
-                                       f"this driver uses the 11-bit pre-defined connection set")
+                        raise RigError(
+                            f"cia402: {where} reports 0x{comm:04X}:1 = 0x{cob:08X}: a 29-bit COB-ID; "
+                            f"this driver uses the 11-bit pre-defined connection set"
+                        )
                     flags[comm] = cob & COB_NO_RTR
                 for index, sub, fmt, value, what in self._sdo_plan(a, flags):
                     self._download(node, where, index, sub, fmt, value, what)
@@ -433,19 +472,30 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             def poke():
                 for b in self.bus_names:
                     self._send(buses[b], self._sync[b])
-            self._wait_for(buses, timeout, "TPDO1 (statusword + velocity) after NMT start",
-                           lambda: np.isfinite(self.last_rx), poke=poke, period=1.0 / self.rate_hz, drain=False)
+
+            self._wait_for(
+                buses,
+                timeout,
+                "TPDO1 (statusword + velocity) after NMT start",
+                lambda: np.isfinite(self.last_rx),
+                poke=poke,
+                period=1.0 / self.rate_hz,
+                drain=False,
+            )
         finally:
             for nt in notifiers:
                 nt.stop(0.5)
-            for b, net in self._networks.items():
+            for net in self._networks.values():
                 for node_id in list(net.keys()):
                     del net[node_id]
             self._networks.clear()
         if self.watchdog["drive_watchdog"] == "off":
-            self.warnings.insert(0, "[safety] drive_watchdog = \"off\": a drive that cannot be given its protection "
-                                    "is not refused; such a drive keeps applying its last torque if this "
-                                    "controller dies")
+            self.warnings.insert(
+                0,
+                '[safety] drive_watchdog = "off": a drive that cannot be given its protection '
+                "is not refused; such a drive keeps applying its last torque if this "
+                "controller dies",
+            )
 
     @staticmethod
     def _download(node, where, index, sub, fmt, value, what) -> None:
@@ -466,8 +516,9 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             raise RigError(f"cia402: {where} did not answer SDO 0x{index:04X}:{sub} ({what}): {exc}") from exc
         size = struct.calcsize(fmt)
         if len(data) < size:
-            raise RigError(f"cia402: {where}: {what} 0x{index:04X}:{sub} came back with {len(data)} bytes, "
-                           f"expected {size}")
+            raise RigError(
+                f"cia402: {where}: {what} 0x{index:04X}:{sub} came back with {len(data)} bytes, expected {size}"
+            )
         return struct.unpack(fmt, data[:size])[0]
 
     def _protect(self, node, a) -> None:
@@ -485,7 +536,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             except SdoAbortedError as exc:
                 if exc.code in (SDO_NO_OBJECT, SDO_NO_SUBINDEX):
                     if not needed:
-                        continue           # "where the drive has them"
+                        continue  # "where the drive has them"
                     problem = f"has no {obj}"
                 else:
                     problem = f"refused {obj}: {exc}"
@@ -501,8 +552,10 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             if not needed:
                 self.warnings.append(f"{who} {problem} ({what}); running without it")
                 continue
-            msg = (f"{who} {problem} ({what}): it cannot be given its drive-side protection against a dead "
-                   f"controller; [safety] drive_watchdog = \"off\" runs without it")
+            msg = (
+                f"{who} {problem} ({what}): it cannot be given its drive-side protection against a dead "
+                f'controller; [safety] drive_watchdog = "off" runs without it'
+            )
             if required:
                 raise RigError(msg)
             self.warnings.append(msg)
@@ -515,7 +568,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         report OPERATION ENABLED."""
         ok = True
         for i in range(self.n):
-            if self._stale[i]:          # no statusword since the last state command: wait for one
+            if self._stale[i]:  # no statusword since the last state command: wait for one
                 ok = False
                 continue
             if not math.isfinite(self.last_rx[i]):
@@ -535,7 +588,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         return ok
 
     def _send_cw(self, buses, cw: int) -> None:
-        self.armed = False       # the state changes that follow are ours
+        self.armed = False  # the state changes that follow are ours
         self.start_stopped_nodes(buses)
         for i in range(self.n):
             self._cw[i] = cw

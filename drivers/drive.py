@@ -25,12 +25,13 @@ when due, every ``[can] heartbeat_period``), for a protocol whose drives consume
 by :meth:`setup`; :func:`watchdog_options` has the keys). What set-up could not do and the rig allows
 (``[safety] drive_watchdog = "off"``) is in :attr:`DriveGroup.warnings`, which the loop logs at every start.
 """
+
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import can
 import numpy as np
@@ -41,14 +42,14 @@ from drivers.bus import cyclic_senders
 
 @dataclass(frozen=True)
 class AxisConfig:
-    index: int             # winch index 0..n-1
-    bus: str               # [can.buses.NAME]
-    node: int              # CANopen node id / ODrive node id
-    sign: int              # winding_sign: +1 or -1
-    gear_ratio: float      # motor turns per pulley turn
-    pulley_radius: float   # m
-    rated_torque: float    # motor side, N m (CiA 402 0x6076 in mN m)
-    max_torque: float      # pulley side, N m (clamp)
+    index: int  # winch index 0..n-1
+    bus: str  # [can.buses.NAME]
+    node: int  # CANopen node id / ODrive node id
+    sign: int  # winding_sign: +1 or -1
+    gear_ratio: float  # motor turns per pulley turn
+    pulley_radius: float  # m
+    rated_torque: float  # motor side, N m (CiA 402 0x6076 in mN m)
+    max_torque: float  # pulley side, N m (clamp)
 
 
 def _per_winch(value, n: int, key: str, positive: bool = True) -> list[float]:
@@ -76,22 +77,26 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
         raise ConfigError("[actuator] is missing", key="actuator")
     for key in ("buses", "nodes"):
         if not isinstance(drives.get(key), (list, tuple)) or not drives[key]:
-            raise ConfigError(f"[can.drives].{key} must be a non-empty list, one entry per winch",
-                              key=f"can.drives.{key}")
+            raise ConfigError(
+                f"[can.drives].{key} must be a non-empty list, one entry per winch", key=f"can.drives.{key}"
+            )
     n = len(drives["nodes"])
     anchors = rig_cfg.get("geometry", {}).get("anchors")
     if anchors is not None and len(anchors) != n:
-        raise ConfigError(f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}",
-                          key="can.drives.nodes")
+        raise ConfigError(
+            f"[can.drives].nodes has {n} entries but [geometry].anchors has {len(anchors)}", key="can.drives.nodes"
+        )
     buses = list(drives["buses"])
     if len(buses) != n:
-        raise ConfigError(f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}",
-                          key="can.drives.buses")
+        raise ConfigError(
+            f"[can.drives].buses has {len(buses)} entries, [can.drives].nodes has {n}", key="can.drives.buses"
+        )
     known = rig_cfg.get("can", {}).get("buses", {})
     for b in buses:
         if not isinstance(b, str) or (known and b not in known):
-            raise ConfigError(f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table",
-                              key="can.drives.buses")
+            raise ConfigError(
+                f"[can.drives].buses names {b!r}, which is not a [can.buses.NAME] table", key="can.drives.buses"
+            )
     nodes = list(drives["nodes"])
     for nd in nodes:
         if not isinstance(nd, int) or isinstance(nd, bool) or not 0 <= nd <= 127:
@@ -103,8 +108,10 @@ def axis_configs(rig_cfg: Mapping) -> list[AxisConfig]:
         seen.add((b, nd))
     signs = drives.get("winding_sign", [1] * n)
     if not isinstance(signs, (list, tuple)) or len(signs) != n or any(s not in (1, -1) for s in signs):
-        raise ConfigError(f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}",
-                          key="can.drives.winding_sign")
+        raise ConfigError(
+            f"[can.drives].winding_sign must be a list of {n} values, each 1 or -1, got {signs!r}",
+            key="can.drives.winding_sign",
+        )
     for key in ("gear_ratio", "pulley_radius", "rated_torque", "max_torque"):
         if key not in act:
             raise ConfigError(f"[actuator].{key} is missing", key=f"actuator.{key}")
@@ -139,20 +146,29 @@ def watchdog_options(rig_cfg: Mapping) -> dict:
         raise ConfigError("[safety] must be a table", key="safety")
     node = can_cfg.get("controller_node", 127)
     if not isinstance(node, int) or isinstance(node, bool) or not 1 <= node <= 127:
-        raise ConfigError(f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}",
-                          key="can.controller_node")
+        raise ConfigError(
+            f"[can] controller_node must be a CANopen node id, an integer in 1..127, got {node!r}",
+            key="can.controller_node",
+        )
     period = _number(can_cfg, "can", "heartbeat_period", 0.01, 1e-4, 65.535)
     mode = safety.get("drive_watchdog", "required")
     if mode not in ("required", "off"):
-        raise ConfigError(f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}",
-                          key="safety.drive_watchdog")
+        raise ConfigError(
+            f"[safety] drive_watchdog must be 'required' or 'off', got {mode!r}", key="safety.drive_watchdog"
+        )
     timeout = _number(safety, "safety", "drive_watchdog_timeout", 0.1, 0.001, 65.535)
     if timeout < 2 * period:
-        raise ConfigError(f"[safety] drive_watchdog_timeout ({timeout:g} s) must be at least two "
-                          f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives",
-                          key="safety.drive_watchdog_timeout")
-    return {"controller_node": node, "heartbeat_period": period, "drive_watchdog": mode,
-            "drive_watchdog_timeout": timeout}
+        raise ConfigError(
+            f"[safety] drive_watchdog_timeout ({timeout:g} s) must be at least two "
+            f"[can] heartbeat_period ({period:g} s): one late heartbeat must not stop the drives",
+            key="safety.drive_watchdog_timeout",
+        )
+    return {
+        "controller_node": node,
+        "heartbeat_period": period,
+        "drive_watchdog": mode,
+        "drive_watchdog_timeout": timeout,
+    }
 
 
 def control_rate(rig_cfg: Mapping) -> float:
@@ -194,8 +210,18 @@ class DriveGroup:
         # True until a status frame arrives after a state command (disable, quick stop, blocking enable):
         # poll_enable() never reports success from a status that predates the command
         self._stale = np.zeros(n, dtype=bool)
-        self.counters = {"rx": 0, "unknown_id": 0, "bad_dlc": 0, "garbage": 0, "emcy": 0,
-                         "sent": 0, "send_fail": 0, "clamped": 0, "nan_cmd": 0, "heartbeat": 0}
+        self.counters = {
+            "rx": 0,
+            "unknown_id": 0,
+            "bad_dlc": 0,
+            "garbage": 0,
+            "emcy": 0,
+            "sent": 0,
+            "send_fail": 0,
+            "clamped": 0,
+            "nan_cmd": 0,
+            "heartbeat": 0,
+        }
         # pulley-side clamp and motor-side scale per axis, as plain floats (fast in the per-axis loop)
         self._limit = [a.max_torque for a in self.axes]
         self._rx: dict[str, dict[int, tuple]] = {b: {} for b in self.bus_names}
@@ -203,13 +229,13 @@ class DriveGroup:
         # stopped draining (hub stalled, no ACK on a real bus) costs a counted send_fail, never the loop's period
         # (python-can's timeout=None means "wait" on some interfaces)
         self.send_timeout = float(self.drives_cfg.get("send_timeout", 0.0))
-        self._send_plan = None    # (buses, frames, [(send(timeout), frames in it)]): DriveGroup.send
+        self._send_plan = None  # (buses, frames, [(send(timeout), frames in it)]): DriveGroup.send
         # the controller's heartbeat (a protocol that has one fills _hb_frames): send_heartbeat, every
         # heartbeat_every cycles of the loop
         self.watchdog = watchdog_options(rig_cfg)
         self.heartbeat_every = max(1, round(self.watchdog["heartbeat_period"] * self.rate_hz))
         self._hb_frames: list[tuple[str, can.Message]] = []
-        self._hb_plan = None      # (buses, [(send(timeout), frames in it)])
+        self._hb_plan = None  # (buses, [(send(timeout), frames in it)])
         self._hb_next = 0
         # what set-up could not do and the rig allowed ([safety] drive_watchdog = "off"): the loop logs each line
         # at every start
@@ -251,6 +277,7 @@ class DriveGroup:
             except Exception:  # noqa: BLE001 - as in handle()
                 counters["garbage"] += 1
             return True
+
         return handle
 
     def drain(self, buses: Mapping[str, can.BusABC], t: float | None = None, max_per_bus: int = 256) -> int:
@@ -391,14 +418,17 @@ class DriveGroup:
             if self.poll_enable(buses, now):
                 return
             if now > deadline:
-                states = ", ".join(f"axis {a.index} (node {a.node} on {a.bus}): {s}"
-                                   for a, s in zip(self.axes, self.axis_state_names()))
+                states = ", ".join(
+                    f"axis {a.index} (node {a.node} on {a.bus}): {s}"
+                    for a, s in zip(self.axes, self.axis_state_names())
+                )
                 raise RigError(f"{self.protocol}: drives not enabled after {timeout:.3g} s: {states}")
             self.send(buses, zeros)
             time.sleep(period)
 
-    def _wait_for(self, buses, timeout: float, what: str, ready, poke=None, period: float = 0.001,
-                  drain: bool = True) -> None:
+    def _wait_for(
+        self, buses, timeout: float, what: str, ready, poke=None, period: float = 0.001, drain: bool = True
+    ) -> None:
         """Blocking: until ``ready()`` (bool per axis) is all true; drains the buses unless a notifier does.
 
         Raises :class:`RigError` naming the axes still not ready."""
@@ -416,4 +446,3 @@ class DriveGroup:
             if poke is not None:
                 poke()
             time.sleep(period)
-

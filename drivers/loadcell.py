@@ -12,12 +12,13 @@ Rig keys, ``[can.loadcells]``: ``bus``; ``dbc``; ``message`` (a name or a list o
 ``["LoadCells", "LoadCells2"]`` for 8 cables); ``offset`` and ``gain`` (one per cell); ``rate_hz`` (optional,
 for the bus budget; default from the DBC's GenMsgCycleTime, else 1000).
 """
+
 from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import can
 import cantools
@@ -26,7 +27,6 @@ import numpy as np
 from cdpr_rt.errors import ConfigError
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
 
 
 def resolve_path(p: str) -> Path:
@@ -48,23 +48,28 @@ def compile_layout(dbc_path, messages) -> list[tuple[str, int, int, struct.Struc
         try:
             m = db.get_message_by_name(name)
         except KeyError:
-            raise ConfigError(f"[can.loadcells].message: {name!r} is not in {path} "
-                              f"(it has {[x.name for x in db.messages]})",
-                              key="can.loadcells.message") from None
+            raise ConfigError(
+                f"[can.loadcells].message: {name!r} is not in {path} (it has {[x.name for x in db.messages]})",
+                key="can.loadcells.message",
+            ) from None
         if m.is_extended_frame:
-            raise ConfigError(f"{path}: {name} uses an extended id; only 11-bit ids are supported",
-                              key="can.loadcells.message")
+            raise ConfigError(
+                f"{path}: {name} uses an extended id; only 11-bit ids are supported", key="can.loadcells.message"
+            )
         fmt, pos, names = "<", 0, []
         for s in sorted(m.signals, key=lambda s: s.start):
             if s.start % 8 or s.length not in (8, 16, 32) or s.byte_order != "little_endian" or s.is_float:
-                raise ConfigError(f"{path}: {name}.{s.name} must be a byte-aligned little-endian "
-                                  f"8/16/32-bit integer (start {s.start}, length {s.length})",
-                                  key="can.loadcells.message")
+                raise ConfigError(
+                    f"{path}: {name}.{s.name} must be a byte-aligned little-endian "
+                    f"8/16/32-bit integer (start {s.start}, length {s.length})",
+                    key="can.loadcells.message",
+                )
             if s.start // 8 < pos:
                 raise ConfigError(f"{path}: {name}.{s.name} overlaps the previous signal", key="can.loadcells.message")
             fmt += "x" * (s.start // 8 - pos)
-            fmt += ("b" if s.is_signed else "B", "h" if s.is_signed else "H", None,
-                    "i" if s.is_signed else "I")[s.length // 8 - 1]
+            fmt += ("b" if s.is_signed else "B", "h" if s.is_signed else "H", None, "i" if s.is_signed else "I")[
+                s.length // 8 - 1
+            ]
             pos = s.start // 8 + s.length // 8
             names.append(s.name)
         fmt += "x" * (m.length - pos)
@@ -80,27 +85,44 @@ def loadcell_options(rig_cfg: Mapping) -> dict:
         raise ConfigError("[can.loadcells].bus must name a [can.buses.NAME] table", key="can.loadcells.bus")
     known = rig_cfg.get("can", {}).get("buses", {})
     if known and lc["bus"] not in known:
-        raise ConfigError(f"[can.loadcells].bus names {lc['bus']!r}, which is not a [can.buses.NAME] table",
-                          key="can.loadcells.bus")
+        raise ConfigError(
+            f"[can.loadcells].bus names {lc['bus']!r}, which is not a [can.buses.NAME] table", key="can.loadcells.bus"
+        )
     msgs = lc.get("message", "LoadCells")
     msgs = [msgs] if isinstance(msgs, str) else list(msgs)
     if not msgs or not all(isinstance(m, str) for m in msgs):
-        raise ConfigError(f"[can.loadcells].message must be a message name or a list of names, got {msgs!r}",
-                          key="can.loadcells.message")
+        raise ConfigError(
+            f"[can.loadcells].message must be a message name or a list of names, got {msgs!r}",
+            key="can.loadcells.message",
+        )
     trigger = lc.get("trigger", "timer")
     if trigger not in ("timer", "sync"):
-        raise ConfigError(f"[can.loadcells].trigger must be 'timer' (the amplifier's own clock) or 'sync' "
-                          f"(sample and send on the controller's SYNC), got {trigger!r}",
-                          key="can.loadcells.trigger")
+        raise ConfigError(
+            f"[can.loadcells].trigger must be 'timer' (the amplifier's own clock) or 'sync' "
+            f"(sample and send on the controller's SYNC), got {trigger!r}",
+            key="can.loadcells.trigger",
+        )
     lead = lc.get("sync_lead", "auto")
-    if not (lead == "auto" or (isinstance(lead, (int, float)) and not isinstance(lead, bool)
-                               and math.isfinite(lead) and 0.0 <= lead < 1.0)):
-        raise ConfigError(f"[can.loadcells].sync_lead must be \"auto\" (send the SYNC so that its answer "
-                          f"arrives when the cycle needs it, from the measured round trip) or seconds "
-                          f"before the cycle in [0, 1), got {lead!r}", key="can.loadcells.sync_lead")
-    return {"bus": lc["bus"], "dbc": lc.get("dbc", "config/can/loadcells.dbc"), "messages": msgs,
-            "offset": lc.get("offset"), "gain": lc.get("gain"), "rate_hz": lc.get("rate_hz"), "trigger": trigger,
-            "sync_lead": lead}
+    if not (
+        lead == "auto"
+        or (isinstance(lead, (int, float)) and not isinstance(lead, bool) and math.isfinite(lead) and 0.0 <= lead < 1.0)
+    ):
+        raise ConfigError(
+            f'[can.loadcells].sync_lead must be "auto" (send the SYNC so that its answer '
+            f"arrives when the cycle needs it, from the measured round trip) or seconds "
+            f"before the cycle in [0, 1), got {lead!r}",
+            key="can.loadcells.sync_lead",
+        )
+    return {
+        "bus": lc["bus"],
+        "dbc": lc.get("dbc", "config/can/loadcells.dbc"),
+        "messages": msgs,
+        "offset": lc.get("offset"),
+        "gain": lc.get("gain"),
+        "rate_hz": lc.get("rate_hz"),
+        "trigger": trigger,
+        "sync_lead": lead,
+    }
 
 
 def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
@@ -136,11 +158,15 @@ class LoadCells:
         offset, gain = opt["offset"], opt["gain"]
         for key, v in (("offset", offset), ("gain", gain)):
             if not isinstance(v, (list, tuple)) or len(v) != n:
-                raise ConfigError(f"[can.loadcells].{key} must be a list of {n} numbers "
-                                  f"(one per cell {self.signal_names}), got {v!r}", key=f"can.loadcells.{key}")
+                raise ConfigError(
+                    f"[can.loadcells].{key} must be a list of {n} numbers "
+                    f"(one per cell {self.signal_names}), got {v!r}",
+                    key=f"can.loadcells.{key}",
+                )
             if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
-                raise ConfigError(f"[can.loadcells].{key} entries must be finite numbers, got {v!r}",
-                                  key=f"can.loadcells.{key}")
+                raise ConfigError(
+                    f"[can.loadcells].{key} entries must be finite numbers, got {v!r}", key=f"can.loadcells.{key}"
+                )
         if any(g == 0 for g in gain):
             raise ConfigError("[can.loadcells].gain entries must be non-zero (N per count)", key="can.loadcells.gain")
         self.offset = [float(x) for x in offset]
@@ -152,7 +178,7 @@ class LoadCells:
         self._table = {}
         first = 0
         self.range_max = math.inf
-        for name, cid, dlc, st, names, _ in self.layout:
+        for _name, cid, dlc, st, names, _ in self.layout:
             k = len(names)
             sizes = {"b": 8, "B": 8, "h": 16, "H": 16, "i": 32, "I": 32}
             codes = [c for c in st.format if c in sizes]
@@ -165,8 +191,14 @@ class LoadCells:
                 top = max(self.gain[i] * (lo_raw + 1), self.gain[i] * (hi_raw - 1)) + self.offset[i]
                 self.range_max = min(self.range_max, top)
             cells = list(range(first, first + k))
-            self._table[cid] = (dlc, st.unpack_from, cells, [self.gain[i] for i in cells],
-                                [self.offset[i] for i in cells], frozenset(extremes))
+            self._table[cid] = (
+                dlc,
+                st.unpack_from,
+                cells,
+                [self.gain[i] for i in cells],
+                [self.offset[i] for i in cells],
+                frozenset(extremes),
+            )
             first += k
 
     def rx_ids(self) -> dict[str, list[int]]:
@@ -183,7 +215,9 @@ class LoadCells:
         """``{bus: {id: fn(data, timestamp, t)}}`` for :class:`drivers.bus.FrameRouter`: :meth:`handle` for a
         plain frame (classic, standard id, data) that the bus delivers without a Message."""
         take = self._take
-        return {self.bus: {cid: (lambda data, ts, t, _e=entry: take(_e, data, t)) for cid, entry in self._table.items()}}
+        return {
+            self.bus: {cid: (lambda data, ts, t, _e=entry: take(_e, data, t)) for cid, entry in self._table.items()}
+        }
 
     def _take(self, entry, data, t: float) -> bool:
         dlc, unpack, cells, gains, offsets, extremes = entry

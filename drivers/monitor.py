@@ -8,6 +8,7 @@ an EMCY), is also a line in ``notices`` (the loop logs them; at most ``MAX_NOTIC
 in ``notices_dropped``). A feedback frame whose shaft speed exceeds ``max_omega`` (rad/s at the pulley) is not
 a reading: it is counted in ``counters["implausible"]`` and dropped, so the drive timeout acts if it persists.
 """
+
 from __future__ import annotations
 
 import math

@@ -19,7 +19,7 @@ RxSdo (0.6)            0x04  8    opcode u8 (0 read, 1 write), endpoint_id u16, 
                                   value (4 bytes)
 TxSdo (0.6)            0x05  8    reserved u8, endpoint_id u16, reserved u8, value (4 bytes)  device, read reply
 Set_Axis_State         0x07  8    requested_state u32 (1 idle, 8 closed loop), 4 x pad        controller, arming
-Get_Encoder_Estimates  0x09  8    pos_estimate f32 (rev), vel_estimate f32 (rev/s)            device, ``encoder_ms`` (1 ms)
+Get_Encoder_Estimates  0x09  8    pos_estimate f32 (rev), vel_estimate f32 (rev/s)            device, encoder_ms (1 ms)
 Set_Controller_Mode    0x0B  8    control_mode u32 (1 torque), input_mode u32 (1 passthrough) controller, set-up
 Set_Input_Torque       0x0E  8    input_torque f32 (N m, motor side), 4 x pad                 controller, every cycle
 Clear_Errors           0x18  1    identify u8 (0)                                             controller, arming
@@ -41,13 +41,14 @@ whose watchdog is off or whose timeout does not fit the loop (more than 2 period
 drive_watchdog_timeout``, default 0.1 s); on 0.5 (no parameter access over CAN) or without the endpoint ids it
 refuses, naming the odrivetool settings. ``"off"`` skips the check with a warning at every start.
 """
+
 from __future__ import annotations
 
 import logging
 import math
 import struct
 import time
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import can
 import numpy as np
@@ -75,20 +76,32 @@ AXIS_STATE_CLOSED_LOOP = 8
 CONTROL_MODE_TORQUE = 1
 INPUT_MODE_PASSTHROUGH = 1
 
-AXIS_STATES = {0: "UNDEFINED", 1: "IDLE", 2: "STARTUP_SEQUENCE", 3: "FULL_CALIBRATION_SEQUENCE",
-               4: "MOTOR_CALIBRATION", 6: "ENCODER_INDEX_SEARCH", 7: "ENCODER_OFFSET_CALIBRATION",
-               8: "CLOSED_LOOP_CONTROL", 9: "LOCKIN_SPIN", 10: "ENCODER_DIR_FIND", 11: "HOMING",
-               12: "ENCODER_HALL_POLARITY_CALIBRATION", 13: "ENCODER_HALL_PHASE_CALIBRATION"}
+AXIS_STATES = {
+    0: "UNDEFINED",
+    1: "IDLE",
+    2: "STARTUP_SEQUENCE",
+    3: "FULL_CALIBRATION_SEQUENCE",
+    4: "MOTOR_CALIBRATION",
+    6: "ENCODER_INDEX_SEARCH",
+    7: "ENCODER_OFFSET_CALIBRATION",
+    8: "CLOSED_LOOP_CONTROL",
+    9: "LOCKIN_SPIN",
+    10: "ENCODER_DIR_FIND",
+    11: "HOMING",
+    12: "ENCODER_HALL_POLARITY_CALIBRATION",
+    13: "ENCODER_HALL_PHASE_CALIBRATION",
+}
 
-HEARTBEAT = struct.Struct("<IBBBx")            # 0.6
-HEARTBEAT_05 = struct.Struct("<IBBBB")         # 0.5: axis_error, axis_state, motor/encoder/controller flags
+HEARTBEAT = struct.Struct("<IBBBx")  # 0.6
+HEARTBEAT_05 = struct.Struct("<IBBBB")  # 0.5: axis_error, axis_state, motor/encoder/controller flags
 VERSION = struct.Struct("<8B")
-SDO = struct.Struct("<BHB4s")                  # RxSdo: opcode, endpoint, reserved, value; TxSdo: reserved, ...
+SDO = struct.Struct("<BHB4s")  # RxSdo: opcode, endpoint, reserved, value; TxSdo: reserved, ...
 SDO_READ, SDO_WRITE = 0, 1
 GET_MOTOR_ERROR_05 = struct.Struct("<Q")
 AXIS_ERROR_WATCHDOG_TIMER_EXPIRED = 0x00000800  # 0.5 and 0.6
-ODRIVETOOL_WATCHDOG = ("odrv0.axis0.config.enable_watchdog = True; odrv0.axis0.config.watchdog_timeout = {t:g}; "
-                       "odrv0.save_configuration()")
+ODRIVETOOL_WATCHDOG = (
+    "odrv0.axis0.config.enable_watchdog = True; odrv0.axis0.config.watchdog_timeout = {t:g}; odrv0.save_configuration()"
+)
 ENCODER = struct.Struct("<ff")
 GET_ERROR = struct.Struct("<II")
 TORQUE = struct.Struct("<f4x")
@@ -105,8 +118,9 @@ def odrive_options(drives_cfg: Mapping) -> dict:
     for key, default in (("encoder_ms", 1), ("heartbeat_ms", 100)):
         v = drives_cfg.get(key, default)
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= 10000:
-            raise ConfigError(f"[can.drives].{key} must be an integer number of ms in 1..10000, got {v!r}",
-                              key=f"can.drives.{key}")
+            raise ConfigError(
+                f"[can.drives].{key} must be an integer number of ms in 1..10000, got {v!r}", key=f"can.drives.{key}"
+            )
         out[key] = v
     r = drives_cfg.get("retry_s", 0.05)
     if not isinstance(r, (int, float)) or isinstance(r, bool) or not r > 0:
@@ -114,15 +128,21 @@ def odrive_options(drives_cfg: Mapping) -> dict:
     out["retry_s"] = float(r)
     fw = drives_cfg.get("firmware", "auto")
     if fw not in ("auto", "0.5", "0.6"):
-        raise ConfigError(f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}",
-                          key="can.drives.firmware")
+        raise ConfigError(
+            f"[can.drives].firmware must be 'auto', '0.5' or '0.6', got {fw!r}", key="can.drives.firmware"
+        )
     out["firmware"] = fw
     ep = drives_cfg.get("watchdog_endpoints")
-    if ep is not None and (not isinstance(ep, list) or len(ep) != 2 or not all(
-            isinstance(v, int) and not isinstance(v, bool) and 0 < v < 0x10000 for v in ep)):
-        raise ConfigError(f"[can.drives].watchdog_endpoints must be [enable_watchdog id, watchdog_timeout id] "
-                          f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}",
-                          key="can.drives.watchdog_endpoints")
+    if ep is not None and (
+        not isinstance(ep, list)
+        or len(ep) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 0x10000 for v in ep)
+    ):
+        raise ConfigError(
+            f"[can.drives].watchdog_endpoints must be [enable_watchdog id, watchdog_timeout id] "
+            f"(endpoint ids 1..65535 of the firmware's flat_endpoints.json), got {ep!r}",
+            key="can.drives.watchdog_endpoints",
+        )
     out["watchdog_endpoints"] = None if ep is None else (int(ep[0]), int(ep[1]))
     return out
 
@@ -133,20 +153,23 @@ def watchdog_policy(rig_cfg: Mapping) -> tuple[str, float]:
     sec = rig_cfg.get("safety", {}) or {}
     pol = sec.get("drive_watchdog", "required")
     if pol not in ("required", "off"):
-        raise ConfigError(f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}",
-                          key="safety.drive_watchdog")
+        raise ConfigError(
+            f"[safety].drive_watchdog must be 'required' or 'off', got {pol!r}", key="safety.drive_watchdog"
+        )
     t = sec.get("drive_watchdog_timeout", 0.1)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not 0 < t <= 10:
-        raise ConfigError(f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}",
-                          key="safety.drive_watchdog_timeout")
+        raise ConfigError(
+            f"[safety].drive_watchdog_timeout must be in (0, 10] s, got {t!r}", key="safety.drive_watchdog_timeout"
+        )
     return pol, float(t)
 
 
 def _check_nodes(axes) -> None:
     for a in axes:
         if a.node > 63:
-            raise ConfigError(f"[can.drives].nodes: ODrive node ids are 0..63 (6 bits), got {a.node}",
-                              key="can.drives.nodes")
+            raise ConfigError(
+                f"[can.drives].nodes: ODrive node ids are 0..63 (6 bits), got {a.node}", key="can.drives.nodes"
+            )
 
 
 def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
@@ -158,10 +181,16 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     plan = []
     for a in axes:
         plan.append((a.bus, f"Set_Input_Torque axis{a.index}", can_id(a.node, CMD_SET_INPUT_TORQUE), 8, f))
-        plan.append((a.bus, f"Get_Encoder_Estimates axis{a.index}", can_id(a.node, CMD_GET_ENCODER_ESTIMATES), 8,
-                     1000.0 / opt["encoder_ms"]))
-        plan.append((a.bus, f"Heartbeat axis{a.index}", can_id(a.node, CMD_HEARTBEAT), 8,
-                     1000.0 / opt["heartbeat_ms"]))
+        plan.append(
+            (
+                a.bus,
+                f"Get_Encoder_Estimates axis{a.index}",
+                can_id(a.node, CMD_GET_ENCODER_ESTIMATES),
+                8,
+                1000.0 / opt["encoder_ms"],
+            )
+        )
+        plan.append((a.bus, f"Heartbeat axis{a.index}", can_id(a.node, CMD_HEARTBEAT), 8, 1000.0 / opt["heartbeat_ms"]))
     return plan
 
 
@@ -183,8 +212,9 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         self._k_pos = []
         for a in self.axes:
             k = a.sign / a.gear_ratio  # motor N m per pulley N m
-            msg = can.Message(arbitration_id=can_id(a.node, CMD_SET_INPUT_TORQUE), is_extended_id=False,
-                              data=bytearray(TORQUE.size))
+            msg = can.Message(
+                arbitration_id=can_id(a.node, CMD_SET_INPUT_TORQUE), is_extended_id=False, data=bytearray(TORQUE.size)
+            )
             self._tx.append((a.bus, msg, k))
             self._k_vel.append(a.sign * 2 * math.pi / a.gear_ratio)
             self._k_pos.append(a.sign * 2 * math.pi / a.gear_ratio)
@@ -195,9 +225,9 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
             r[can_id(a.node, CMD_GET_VERSION)] = (self._on_version, a.index)
             r[can_id(a.node, CMD_TX_SDO)] = (self._on_tx_sdo, a.index)
         self.watchdog, self.watchdog_timeout = watchdog_policy(rig_cfg)
-        self.firmware: list = [None] * self.n          # (major, minor, revision) per axis, once known
+        self.firmware: list = [None] * self.n  # (major, minor, revision) per axis, once known
         self._fw05 = [self.opt["firmware"] == "0.5"] * self.n
-        self._sdo: list[dict] = [{} for _ in range(self.n)]   # endpoint id -> raw 4 value bytes
+        self._sdo: list[dict] = [{} for _ in range(self.n)]  # endpoint id -> raw 4 value bytes
         self.trajectory_done = np.zeros(self.n, dtype=bool)
         self._frames = [(b, m) for b, m, _ in self._tx]
         self._pack = TORQUE.pack_into
@@ -243,11 +273,16 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         self.last_heartbeat[i] = t
         self._stale[i] = False
         if state != AXIS_STATE_CLOSED_LOOP and self.armed:
-            self._device_event(i, "drive_state", state, t, f"left CLOSED_LOOP_CONTROL: "
-                                                           f"{AXIS_STATES.get(state, f'state {state}')}")
+            self._device_event(
+                i, "drive_state", state, t, f"left CLOSED_LOOP_CONTROL: {AXIS_STATES.get(state, f'state {state}')}"
+            )
         elif state != prev:
-            self._notice(i, t, f"heartbeat: axis state {AXIS_STATES.get(state, f'state {state}')}"
-                               + (f", axis_error 0x{err:08X}" if err else ""))
+            self._notice(
+                i,
+                t,
+                f"heartbeat: axis state {AXIS_STATES.get(state, f'state {state}')}"
+                + (f", axis_error 0x{err:08X}" if err else ""),
+            )
 
     def _on_encoder(self, i: int, data, t: float) -> None:
         if len(data) != 8:
@@ -268,7 +303,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         if len(data) != 8:
             self.counters["bad_dlc"] += 1
             return
-        if self._fw05[i]:                       # 0.5: Get_Motor_Error, the motor's error bits (u64)
+        if self._fw05[i]:  # 0.5: Get_Motor_Error, the motor's error bits (u64)
             motor = GET_MOTOR_ERROR_05.unpack_from(data)[0]
             self.disarm_reason[i] = motor
             self.fault[i] = self.fault[i] or motor != 0
@@ -295,8 +330,10 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
 
     def powered(self) -> list[bool]:
         """Per axis: the last heartbeat says CLOSED_LOOP_CONTROL, or none was heard."""
-        return [not math.isfinite(self.last_heartbeat[i]) or int(self.status[i]) == AXIS_STATE_CLOSED_LOOP
-                for i in range(self.n)]
+        return [
+            not math.isfinite(self.last_heartbeat[i]) or int(self.status[i]) == AXIS_STATE_CLOSED_LOOP
+            for i in range(self.n)
+        ]
 
     def axis_state_names(self) -> list[str]:
         out = []
@@ -314,13 +351,18 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         """Blocking: torque control + passthrough on every axis, then wait for a heartbeat and an encoder
         estimate from each; raises :class:`~cdpr_rt.errors.RigError` naming the silent axes."""
         for a in self.axes:
-            self._cmd(buses, a, CMD_SET_CONTROLLER_MODE,
-                      CONTROLLER_MODE.pack(CONTROL_MODE_TORQUE, INPUT_MODE_PASSTHROUGH))
+            self._cmd(
+                buses, a, CMD_SET_CONTROLLER_MODE, CONTROLLER_MODE.pack(CONTROL_MODE_TORQUE, INPUT_MODE_PASSTHROUGH)
+            )
         self.last_rx[:] = -math.inf
         self.last_heartbeat[:] = -math.inf
         self._identify(buses, timeout)
-        self._wait_for(buses, timeout, "encoder estimates (0x09) and heartbeat (0x01)",
-                       lambda: np.isfinite(self.last_rx) & np.isfinite(self.last_heartbeat))
+        self._wait_for(
+            buses,
+            timeout,
+            "encoder estimates (0x09) and heartbeat (0x01)",
+            lambda: np.isfinite(self.last_rx) & np.isfinite(self.last_heartbeat),
+        )
         self.check_watchdog(buses, timeout)
 
     def _identify(self, buses, timeout: float) -> None:
@@ -333,18 +375,27 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         self.firmware = [None] * self.n
         last = [-math.inf]
 
-        def ask():                                   # again every 0.1 s: a request can be lost on a busy bus
+        def ask():  # again every 0.1 s: a request can be lost on a busy bus
             now = time.monotonic()
             if now - last[0] < 0.1:
                 return
             last[0] = now
             for a in self.axes:
                 if self.firmware[a.index] is None:
-                    self._send(buses[a.bus], can.Message(arbitration_id=can_id(a.node, CMD_GET_VERSION),
-                                                         is_extended_id=False, is_remote_frame=True, dlc=8))
+                    self._send(
+                        buses[a.bus],
+                        can.Message(
+                            arbitration_id=can_id(a.node, CMD_GET_VERSION),
+                            is_extended_id=False,
+                            is_remote_frame=True,
+                            dlc=8,
+                        ),
+                    )
+
         try:
-            self._wait_for(buses, timeout, "Get_Version (0x00)",
-                           lambda: np.array([f is not None for f in self.firmware]), poke=ask)
+            self._wait_for(
+                buses, timeout, "Get_Version (0x00)", lambda: np.array([f is not None for f in self.firmware]), poke=ask
+            )
         except RigError:
             pass
         for i, f in enumerate(self.firmware):
@@ -362,26 +413,37 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         lim = self.watchdog_timeout
         fix = ODRIVETOOL_WATCHDOG.format(t=lim)
         if self.watchdog == "off":
-            log.warning("[safety] drive_watchdog = \"off\": the ODrive axis watchdogs are not checked; a dead or "
-                        "frozen controller leaves the axes running its last torque unless each has (%s)", fix)
+            log.warning(
+                '[safety] drive_watchdog = "off": the ODrive axis watchdogs are not checked; a dead or '
+                "frozen controller leaves the axes running its last torque unless each has (%s)",
+                fix,
+            )
             return
         period = 1.0 / self.rate_hz
         ep = self.opt["watchdog_endpoints"]
         old = [f"axis {a.index} (node {a.node})" for a in self.axes if self._fw05[a.index]]
         if old:
-            raise RigError(f"odrive: cannot check the axis watchdog of {', '.join(old)}: firmware 0.5 has no "
-                           f"parameter access over CAN. Set it with odrivetool ({fix}) and say so with "
-                           f"[safety] drive_watchdog = \"off\", or update to firmware 0.6")
+            raise RigError(
+                f"odrive: cannot check the axis watchdog of {', '.join(old)}: firmware 0.5 has no "
+                f"parameter access over CAN. Set it with odrivetool ({fix}) and say so with "
+                f'[safety] drive_watchdog = "off", or update to firmware 0.6'
+            )
         if ep is None:
-            raise RigError(f"odrive: [can.drives].watchdog_endpoints is not set: the endpoint ids of "
-                           f"axis0.config.enable_watchdog and axis0.config.watchdog_timeout in the firmware's "
-                           f"flat_endpoints.json are needed to check the axis watchdog over CAN (odrivetool: "
-                           f"{fix}); [safety] drive_watchdog = \"off\" skips the check")
+            raise RigError(
+                f"odrive: [can.drives].watchdog_endpoints is not set: the endpoint ids of "
+                f"axis0.config.enable_watchdog and axis0.config.watchdog_timeout in the firmware's "
+                f"flat_endpoints.json are needed to check the axis watchdog over CAN (odrivetool: "
+                f'{fix}); [safety] drive_watchdog = "off" skips the check'
+            )
         for a in self.axes:
             self._sdo_read(buses, a, ep[0])
             self._sdo_read(buses, a, ep[1])
-        self._wait_for(buses, timeout, "TxSdo answer to the watchdog reads (RxSdo 0x04)",
-                       lambda: np.array([ep[0] in d and ep[1] in d for d in self._sdo]))
+        self._wait_for(
+            buses,
+            timeout,
+            "TxSdo answer to the watchdog reads (RxSdo 0x04)",
+            lambda: np.array([ep[0] in d and ep[1] in d for d in self._sdo]),
+        )
         bad = []
         for a in self.axes:
             d = self._sdo[a.index]
@@ -389,9 +451,11 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
             wt = struct.unpack("<f", d[ep[1]])[0]
             if not on:
                 bad.append(f"axis {a.index} (node {a.node}): watchdog off")
-            elif not (math.isfinite(wt) and 2 * period < wt <= lim * (1 + 1e-6)):    # float32 on the wire
-                bad.append(f"axis {a.index} (node {a.node}): watchdog_timeout {wt:g} s, needs > {2 * period:g} s "
-                           f"(2 control periods) and <= {lim:g} s ([safety] drive_watchdog_timeout)")
+            elif not (math.isfinite(wt) and 2 * period < wt <= lim * (1 + 1e-6)):  # float32 on the wire
+                bad.append(
+                    f"axis {a.index} (node {a.node}): watchdog_timeout {wt:g} s, needs > {2 * period:g} s "
+                    f"(2 control periods) and <= {lim:g} s ([safety] drive_watchdog_timeout)"
+                )
         if bad:
             raise RigError("odrive: axis watchdog not fit for the loop: " + "; ".join(bad) + f". odrivetool: {fix}")
 
@@ -422,8 +486,11 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
 
     def unreachable(self) -> list[str]:
         """Axes whose last heartbeat still says CLOSED_LOOP_CONTROL, each as a line."""
-        return [f"{self._node_name(i)}: {s}" for i, s in enumerate(self.axis_state_names())
-                if int(self.status[i]) == AXIS_STATE_CLOSED_LOOP or s == "NO HEARTBEAT"]
+        return [
+            f"{self._node_name(i)}: {s}"
+            for i, s in enumerate(self.axis_state_names())
+            if int(self.status[i]) == AXIS_STATE_CLOSED_LOOP or s == "NO HEARTBEAT"
+        ]
 
     def disable(self, buses: Mapping[str, can.BusABC]) -> None:
         """Torque 0, then Set_Axis_State(IDLE) on every axis."""

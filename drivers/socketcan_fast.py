@@ -15,23 +15,24 @@ several frames a cycle, so that is a large part of a cycle on a rig PC (bench/lo
 
 The timestamp is the kernel's receive time (SO_TIMESTAMPNS, which python-can enables on its socket).
 """
+
 from __future__ import annotations
 
 import socket
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import can
 from can.interfaces.socketcan import constants as C
 from can.interfaces.socketcan import socketcan as _sc
 
-_HDR = _sc.CAN_FRAME_HEADER_STRUCT          # "=IBB1xB": can_id, len, flags, len8_dlc
-_TS = _sc.RECEIVED_TIMESTAMP_STRUCT         # "@ll": struct timespec
+_HDR = _sc.CAN_FRAME_HEADER_STRUCT  # "=IBB1xB": can_id, len, flags, len8_dlc
+_TS = _sc.RECEIVED_TIMESTAMP_STRUCT  # "@ll": struct timespec
 _ANC = _sc.RECEIVED_ANCILLARY_BUFFER_SIZE
 _NOT_PLAIN = C.CAN_EFF_FLAG | C.CAN_RTR_FLAG | C.CAN_ERR_FLAG
-CAN_MTU = 16                                 # sizeof(struct can_frame) (python-can names only CANFD_MTU)
+CAN_MTU = 16  # sizeof(struct can_frame) (python-can names only CANFD_MTU)
 _DONTWAIT = socket.MSG_DONTWAIT
-_CONFIRM = getattr(socket, "MSG_CONFIRM", 0x800)   # set on a frame this socket sent itself (own echo)
+_CONFIRM = getattr(socket, "MSG_CONFIRM", 0x800)  # set on a frame this socket sent itself (own echo)
 
 
 def is_socketcan(bus) -> bool:
@@ -45,12 +46,19 @@ def _message(bus, cf: bytes, anc, msg_flags: int) -> can.Message:
     ts = _TS.unpack_from(anc[0][2]) if anc else None
     ext = bool(can_id & C.CAN_EFF_FLAG)
     return can.Message(
-        timestamp=ts[0] + ts[1] * 1e-9 if ts else time.time(), channel=bus.channel,
-        arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
-        is_remote_frame=bool(can_id & C.CAN_RTR_FLAG), is_error_frame=bool(can_id & C.CAN_ERR_FLAG),
-        is_fd=len(cf) == C.CANFD_MTU, is_rx=not bool(msg_flags & socket.MSG_DONTROUTE),
-        bitrate_switch=bool(flags & C.CANFD_BRS), error_state_indicator=bool(flags & C.CANFD_ESI),
-        dlc=dlc, data=data)
+        timestamp=ts[0] + ts[1] * 1e-9 if ts else time.time(),
+        channel=bus.channel,
+        arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+        is_extended_id=ext,
+        is_remote_frame=bool(can_id & C.CAN_RTR_FLAG),
+        is_error_frame=bool(can_id & C.CAN_ERR_FLAG),
+        is_fd=len(cf) == C.CANFD_MTU,
+        is_rx=not bool(msg_flags & socket.MSG_DONTROUTE),
+        bitrate_switch=bool(flags & C.CANFD_BRS),
+        error_state_indicator=bool(flags & C.CANFD_ESI),
+        dlc=dlc,
+        data=data,
+    )
 
 
 def raw_reader(bus) -> Callable:
@@ -66,13 +74,14 @@ def raw_reader(bus) -> Callable:
             return None
         except OSError as exc:
             raise can.CanOperationError(f"Error receiving: {exc.strerror}", exc.errno) from exc
-        if len(cf) < 8:                   # not a CAN frame (a raw socket never gives one; a closed socket does)
+        if len(cf) < 8:  # not a CAN frame (a raw socket never gives one; a closed socket does)
             raise can.CanOperationError(f"Error receiving: a {len(cf)}-byte read is no CAN frame")
         can_id, n, _, _ = unpack_hdr(cf)
         if len(cf) == mtu and not can_id & _NOT_PLAIN and n <= 8 and not msg_flags & _CONFIRM and anc:
             s, ns = unpack_ts(anc[0][2])
-            return can_id, cf[8:8 + n], s + ns * 1e-9
+            return can_id, cf[8 : 8 + n], s + ns * 1e-9
         return _message(bus, cf, anc, msg_flags)
+
     return read
 
 
@@ -84,13 +93,13 @@ def frame_sender(bus, msg: can.Message) -> Callable:
 
     def send_frame(timeout):
         nonlocal frame, n
-        if timeout:                       # a send that may wait: python-can's own
+        if timeout:  # a send that may wait: python-can's own
             return bus.send(msg, timeout)
         d = msg.data
-        if len(d) != n:                   # the payload changed length: build the frame afresh
+        if len(d) != n:  # the payload changed length: build the frame afresh
             frame, n = bytearray(_sc.build_can_frame(msg)), len(d)
         else:
-            frame[8:8 + n] = d
+            frame[8 : 8 + n] = d
         try:
             sent = send(frame, _DONTWAIT)
         except BlockingIOError:
@@ -99,4 +108,5 @@ def frame_sender(bus, msg: can.Message) -> Callable:
             raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
         if sent != len(frame):
             raise can.CanOperationError(f"Failed to transmit: {sent} of {len(frame)} bytes")
+
     return send_frame

@@ -32,6 +32,7 @@ one replayed packet cannot pass as a restart); plus ``accepted``, ``restarts`` (
 Transports: :class:`UdpPoseReceiver` (a thread on a loopback socket) and :class:`ZenohPoseReceiver` (a Zenoh
 subscriber callback).
 """
+
 from __future__ import annotations
 
 import json
@@ -41,7 +42,8 @@ import struct
 import threading
 import time
 import zlib
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import zenoh
 
@@ -53,13 +55,13 @@ FLAG_VALID = 0x1
 FLAG_PREDICTED = 0x2
 PACKET = struct.Struct("<4sBBHId6dI")
 BODY = struct.Struct("<4sBBHId6d")
-SIZE = PACKET.size   # 72
+SIZE = PACKET.size  # 72
 
 
 class Pose(NamedTuple):
     seq: int
     capture_time: float
-    pose: tuple          # 6 floats (planar: x, y, phi, 0, 0, 0)
+    pose: tuple  # 6 floats (planar: x, y, phi, 0, 0, 0)
     dof: int
     flags: int
     recv_time: float = math.nan
@@ -69,8 +71,9 @@ def zenoh_key(rig_name: str) -> str:
     return f"cdpr/{rig_name}/vision/pose"
 
 
-def encode_pose(seq: int, capture_time: float, pose: Sequence[float], dof: int | None = None,
-                flags: int = FLAG_VALID) -> bytes:
+def encode_pose(
+    seq: int, capture_time: float, pose: Sequence[float], dof: int | None = None, flags: int = FLAG_VALID
+) -> bytes:
     """Pack one pose packet; ``pose`` has 3 (planar) or 6 entries."""
     p = [float(v) for v in pose]
     if dof is None:
@@ -92,7 +95,7 @@ def decode_pose(buf: bytes | bytearray | memoryview, recv_time: float = math.nan
     if version != VERSION:
         raise DecodeError(f"vision packet version {version}, this receiver speaks {VERSION}")
     crc = rest[6]
-    if zlib.crc32(memoryview(buf)[:BODY.size]) != crc:
+    if zlib.crc32(memoryview(buf)[: BODY.size]) != crc:
         raise DecodeError("vision packet crc32 mismatch")
     if dof not in (3, 6):
         raise DecodeError(f"vision packet dof {dof}, expected 3 or 6")
@@ -126,27 +129,48 @@ class PoseMailbox:
     restart (default 3).
     """
 
-    def __init__(self, max_age: float = 0.05, clock: Callable[[], float] = time.monotonic,
-                 clock_offset: float = 0.0, dof: int | None = None, *, max_future: float | None = None,
-                 bounds=None, max_speed: float | None = None, step_tol: float = 0.01, restart_packets: int = 3):
+    def __init__(
+        self,
+        max_age: float = 0.05,
+        clock: Callable[[], float] = time.monotonic,
+        clock_offset: float = 0.0,
+        dof: int | None = None,
+        *,
+        max_future: float | None = None,
+        bounds=None,
+        max_speed: float | None = None,
+        step_tol: float = 0.01,
+        restart_packets: int = 3,
+    ):
         self.max_age = float(max_age)
         self.clock = clock
         self.clock_offset = float(clock_offset)
         self.dof = dof
         self.max_future = None if max_future is None else float(max_future)
-        self.bounds = None if bounds is None else (tuple(float(x) for x in bounds[0]),
-                                                    tuple(float(x) for x in bounds[1]))
+        self.bounds = (
+            None if bounds is None else (tuple(float(x) for x in bounds[0]), tuple(float(x) for x in bounds[1]))
+        )
         self.max_speed = None if max_speed is None else float(max_speed)
         self.step_tol = float(step_tol)
         self.restart_packets = max(1, int(restart_packets))
-        self.counters = {"accepted": 0, "malformed": 0, "late": 0, "future": 0, "duplicate": 0,
-                         "out_of_order": 0, "out_of_bounds": 0, "jump": 0, "restart_pending": 0,
-                         "restarts": 0, "not_tracking": 0}
+        self.counters = {
+            "accepted": 0,
+            "malformed": 0,
+            "late": 0,
+            "future": 0,
+            "duplicate": 0,
+            "out_of_order": 0,
+            "out_of_bounds": 0,
+            "jump": 0,
+            "restart_pending": 0,
+            "restarts": 0,
+            "not_tracking": 0,
+        }
         self.last_error = ""
         self.last_invalid: Pose | None = None
-        self._slot: Pose | None = None     # written by the receiver thread, read by the loop: one reference
+        self._slot: Pose | None = None  # written by the receiver thread, read by the loop: one reference
         self._taken_seq: int | None = None
-        self._restart: tuple[int, float, int] | None = None   # (seq, capture time, packets) of a new sequence
+        self._restart: tuple[int, float, int] | None = None  # (seq, capture time, packets) of a new sequence
 
     def rejected(self) -> int:
         """Well-formed packets refused as implausible (future, out of bounds, jump, pending restart)."""
@@ -211,7 +235,7 @@ class PoseMailbox:
                     self.counters["restart_pending"] += 1
                     return False
                 restart = True
-            elif tcap < cur.capture_time:   # seq forward but time backward: reordered or bogus, drop
+            elif tcap < cur.capture_time:  # seq forward but time backward: reordered or bogus, drop
                 self.counters["out_of_order"] += 1
                 return False
             if self.max_speed is not None and not restart:
@@ -221,8 +245,10 @@ class PoseMailbox:
                 for j in range(n):
                     if abs(a[j] - c[j]) > lim:
                         self.counters["jump"] += 1
-                        self.last_error = (f"vision pose coordinate {j} moved {a[j] - c[j]:.4g} in "
-                                           f"{tcap - cur.capture_time:.4g} s (limit {lim:.4g})")
+                        self.last_error = (
+                            f"vision pose coordinate {j} moved {a[j] - c[j]:.4g} in "
+                            f"{tcap - cur.capture_time:.4g} s (limit {lim:.4g})"
+                        )
                         return False
         if not p.flags & FLAG_VALID:
             self.counters["not_tracking"] += 1
@@ -264,7 +290,7 @@ class UdpPoseReceiver:
         self._thread = threading.Thread(target=self._run, name="vision-udp", daemon=True)
         self.errors = 0
 
-    def start(self) -> "UdpPoseReceiver":
+    def start(self) -> UdpPoseReceiver:
         self._thread.start()
         return self
 
@@ -273,7 +299,7 @@ class UdpPoseReceiver:
         while not self._stop.is_set():
             try:
                 n = self._sock.recv_into(buf)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 if self._stop.is_set():

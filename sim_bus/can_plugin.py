@@ -6,6 +6,7 @@
 are checked against the hub's channel (a mismatch is refused, as nodes at a different bitrate cannot talk) or used
 to create it when the hub auto-creates channels.
 """
+
 from __future__ import annotations
 
 import select
@@ -17,9 +18,30 @@ from can import BusState, CanInitializationError, CanOperationError, CanProtocol
 
 from .control import HubControl, default_socket_path
 from .wire import (
-    CAN_ERR_BUSOFF, CAN_ERR_CRTL, CAN_ERR_CRTL_ACTIVE, CAN_ERR_CRTL_RX_PASSIVE, CAN_ERR_CRTL_TX_PASSIVE,
-    CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR, HDR, HDR_SIZE, MAX_BATCH, MAX_DATAGRAM,
-    T_FRAME, T_FRAMES, T_HELLO, T_HELLO_REPLY, message_fields, pack_json, unpack_json,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_ACTIVE,
+    CAN_ERR_CRTL_RX_PASSIVE,
+    CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_RESTARTED,
+    F_BRS,
+    F_ECHO,
+    F_ERR,
+    F_ESI,
+    F_EXT,
+    F_FD,
+    F_RTR,
+    HDR,
+    HDR_SIZE,
+    MAX_BATCH,
+    MAX_DATAGRAM,
+    T_FRAME,
+    T_FRAMES,
+    T_HELLO,
+    T_HELLO_REPLY,
+    message_fields,
+    pack_json,
+    unpack_json,
 )
 
 __all__ = ["SimBus", "CyclicBatch"]
@@ -33,10 +55,11 @@ def _boolish(v) -> bool | None:
         return v.strip().lower() not in ("", "0", "false", "no", "off")
     return bool(v)
 
+
 _DONTWAIT = socket.MSG_DONTWAIT
 _SEND_FLAGS = socket.MSG_DONTWAIT | getattr(socket, "MSG_NOSIGNAL", 0)
 _pack = HDR.pack
-_BATCH_BYTES = 1024   # the hub reads a bus client's datagrams with recv(1024)
+_BATCH_BYTES = 1024  # the hub reads a bus client's datagrams with recv(1024)
 _unpack = HDR.unpack_from
 _new_message = Message.__new__
 
@@ -92,9 +115,19 @@ class SimBus(can.BusABC):
     Other keyword arguments (from rig/config files) are accepted and ignored.
     """
 
-    def __init__(self, channel=None, can_filters=None, socket_path=None, receive_own_messages: bool = False,
-                 bitrate: int | None = None, fd: bool | None = None, data_bitrate: int | None = None,
-                 connect_timeout: float = 2.0, send_timeout: float = 1.0, **kwargs):
+    def __init__(
+        self,
+        channel=None,
+        can_filters=None,
+        socket_path=None,
+        receive_own_messages: bool = False,
+        bitrate: int | None = None,
+        fd: bool | None = None,
+        data_bitrate: int | None = None,
+        connect_timeout: float = 2.0,
+        send_timeout: float = 1.0,
+        **kwargs,
+    ):
         if channel is None or channel == "":
             raise CanInitializationError("sim_bus: a channel name is required")
         self.channel = str(channel)
@@ -112,10 +145,19 @@ class SimBus(can.BusABC):
         try:
             sock.settimeout(connect_timeout)
             sock.connect(self.socket_path)
-            sock.send(pack_json(T_HELLO, {
-                "role": "bus", "channel": self.channel, "receive_own_messages": self.receive_own_messages,
-                "bitrate": int(bitrate) if bitrate else None, "fd": fd,
-                "data_bitrate": int(data_bitrate) if data_bitrate else None}))
+            sock.send(
+                pack_json(
+                    T_HELLO,
+                    {
+                        "role": "bus",
+                        "channel": self.channel,
+                        "receive_own_messages": self.receive_own_messages,
+                        "bitrate": int(bitrate) if bitrate else None,
+                        "fd": fd,
+                        "data_bitrate": int(data_bitrate) if data_bitrate else None,
+                    },
+                )
+            )
             deadline = time.monotonic() + connect_timeout
             while True:
                 left = deadline - time.monotonic()
@@ -179,7 +221,7 @@ class SimBus(can.BusABC):
         for _, pkt in _datagrams([self._record(m) for m in msgs]):
             self._send_pkt(pkt, timeout)
 
-    def cyclic_batch(self, msgs) -> "CyclicBatch":
+    def cyclic_batch(self, msgs) -> CyclicBatch:
         """A batch of frames sent together every cycle (a drive bus's RPDOs and SYNC), encoded once: each
         ``send()`` copies the messages' present data into the prepared datagram and sends it with one system
         call. The messages are the caller's reused ones: their identifiers and flags must stay as they were
@@ -221,7 +263,7 @@ class SimBus(can.BusABC):
             if msg is not None:
                 return msg, False
             if timeout == 0.0:
-                return None, False              # the loop's drain: nothing waiting
+                return None, False  # the loop's drain: nothing waiting
             if timeout is not None:
                 if deadline is None:
                     deadline = time.monotonic() + timeout
@@ -252,7 +294,7 @@ class SimBus(can.BusABC):
 
         def read():
             while True:
-                if self._closed:           # (its descriptor number may belong to another file by now)
+                if self._closed:  # (its descriptor number may belong to another file by now)
                     raise CanOperationError("sim_bus: bus is shut down")
                 try:
                     d = recv(1024, _DONTWAIT)
@@ -270,6 +312,7 @@ class SimBus(can.BusABC):
                 if flags & F_ERR:
                     self._track_error(aid, d[HDR_SIZE:])
                 return received_message(ts, aid, flags, dlc, d, channel)
+
         return read
 
     def _track_error(self, eclass: int, data: bytes):
@@ -348,8 +391,8 @@ class CyclicBatch:
     def _encode(self) -> None:
         bus = self.bus
         recs = [bus._record(m) for m in self.msgs]
-        self.pkts = []       # [bytearray datagram]
-        self._plan = []      # per message: (message, its datagram, payload start, end, length)
+        self.pkts = []  # [bytearray datagram]
+        self._plan = []  # per message: (message, its datagram, payload start, end, length)
         for chunk, pkt in _datagrams(recs):
             pkt = bytearray(pkt)
             off = 0 if len(chunk) == 1 else 2
@@ -365,7 +408,7 @@ class CyclicBatch:
         for m, pkt, a, b, n in self._plan:
             d = m.data
             if len(d) != n:
-                self._encode()          # a payload changed length: encode afresh (not the cyclic case)
+                self._encode()  # a payload changed length: encode afresh (not the cyclic case)
                 return self.send(timeout)
             pkt[a:b] = d
         for pkt in self.pkts:

@@ -1,4 +1,5 @@
 """HubControl: fault commands and bus-load statistics of a running sim_bus hub."""
+
 from __future__ import annotations
 
 import os
@@ -98,23 +99,32 @@ class HubControl:
     def add_bus(self, name: str, bitrate: int, data_bitrate: int | None = None) -> None:
         self.request("add_bus", name=name, bitrate=bitrate, data_bitrate=data_bitrate)
 
-    def drop(self, channel: str, count: int | None = None, probability: float | None = None,
-             arbitration_id: int | None = None, seed: int | None = None) -> None:
+    def drop(
+        self,
+        channel: str,
+        count: int | None = None,
+        probability: float | None = None,
+        arbitration_id: int | None = None,
+        seed: int | None = None,
+    ) -> None:
         """Drop the next ``count`` frames and/or each frame with ``probability`` (seeded RNG), optionally only
         frames of ``arbitration_id``. Dropped frames still use their bus time; nobody receives them."""
-        self.request("drop", channel=channel, count=count, probability=probability, arbitration_id=arbitration_id,
-                     seed=seed)
+        self.request(
+            "drop", channel=channel, count=count, probability=probability, arbitration_id=arbitration_id, seed=seed
+        )
 
     def delay(self, channel: str, ms: float, count: int | None = None, arbitration_id: int | None = None) -> None:
         """Deliver frames ``ms`` milliseconds after the end of their transmission (the next ``count``, or all
         until clear_faults), optionally only frames of ``arbitration_id``. Later frames overtake them."""
         self.request("delay", channel=channel, ms=ms, count=count, arbitration_id=arbitration_id)
 
-    def inject_error(self, channel: str, count: int = 1, error_class: int | None = None,
-                     data: bytes | list | None = None) -> None:
+    def inject_error(
+        self, channel: str, count: int = 1, error_class: int | None = None, data: bytes | list | None = None
+    ) -> None:
         """Put ``count`` error frames on the bus (default class CAN_ERR_PROT, stuff error)."""
-        self.request("error", channel=channel, count=count, error_class=error_class,
-                     data=None if data is None else list(data))
+        self.request(
+            "error", channel=channel, count=count, error_class=error_class, data=None if data is None else list(data)
+        )
 
     def bus_off(self, channel: str, recover_after_ms: float | None = None) -> None:
         """The channel goes bus-off: frames in flight and queued are lost, clients get an error frame with
@@ -137,7 +147,7 @@ class HubControl:
         self.request("clear_faults", channel=channel)
 
     def channel_state(self, channel: str) -> str:
-        """"active" or "bus_off"."""
+        """ "active" or "bus_off"."""
         return self.request("channel_state", channel=channel)["state"]
 
     def shutdown_hub(self) -> None:

@@ -11,23 +11,26 @@ Written independently of ``drivers/`` (from the same wire documentation, docs/pr
 tests between the two catch an error in either.  The gear ratio and winding sign given to a device are the
 plant's true ones, which is what makes a sign mistake in the controller's config visible.
 """
+
 from __future__ import annotations
 
 import math
 import struct
 from collections import deque
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import can
 import cantools
 
 
-def classic_frame(can_id: int, data: bytes | bytearray = b"", remote: bool = False,
-                  dlc: int | None = None) -> can.Message:
+def classic_frame(
+    can_id: int, data: bytes | bytearray = b"", remote: bool = False, dlc: int | None = None
+) -> can.Message:
     """A classic 11-bit frame (a remote frame of ``dlc`` with ``remote``)."""
     if remote:
-        return can.Message(arbitration_id=can_id, is_extended_id=False, is_remote_frame=True,
-                           dlc=dlc if dlc is not None else 0)
+        return can.Message(
+            arbitration_id=can_id, is_extended_id=False, is_remote_frame=True, dlc=dlc if dlc is not None else 0
+        )
     return can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(data))
 
 
@@ -53,14 +56,14 @@ ABORT_NO_OBJECT = 0x06020000
 ABORT_NO_SUBINDEX = 0x06090011
 ABORT_READ_ONLY = 0x06010002
 ABORT_LENGTH = 0x06070010
-ABORT_MAPPING = 0x06040041        # object cannot be mapped to the PDO
-ABORT_STATE = 0x08000022          # data cannot be transferred because of the present device state
+ABORT_MAPPING = 0x06040041  # object cannot be mapped to the PDO
+ABORT_STATE = 0x08000022  # data cannot be transferred because of the present device state
 ABORT_VALUE_RANGE = 0x06090030
-ABORT_COMMAND = 0x05040001        # client/server command specifier not valid (e.g. segmented transfers)
+ABORT_COMMAND = 0x05040001  # client/server command specifier not valid (e.g. segmented transfers)
 
-EMCY_HEARTBEAT = 0x8130           # life guard error or heartbeat error (CiA 301)
-EMCY_RPDO_TIMEOUT = 0x8250        # RPDO timeout (deadline of the event timer 0x1400:5)
-ERR_REG_GENERIC, ERR_REG_COMM = 0x01, 0x10   # error register 0x1001 bits
+EMCY_HEARTBEAT = 0x8130  # life guard error or heartbeat error (CiA 301)
+EMCY_RPDO_TIMEOUT = 0x8250  # RPDO timeout (deadline of the event timer 0x1400:5)
+ERR_REG_GENERIC, ERR_REG_COMM = 0x01, 0x10  # error register 0x1001 bits
 
 # the states in which the power stage is on (the drive controls the motor: the holding brake is released); in every
 # other state the brake is engaged (CiA 402 drives switch their brake output with the power stage)
@@ -108,9 +111,16 @@ class Cia402Device:
 
     SDO_LOG_MAX = 1024
 
-    def __init__(self, node: int, gear_ratio: float = 1.0, winding_sign: int = 1, rated_torque: float = 1.0,
-                 vel_counts_per_rev_s: float = 1000.0, pos_counts_per_rev: float = 65536.0,
-                 quick_stop_time: float = 0.01):
+    def __init__(
+        self,
+        node: int,
+        gear_ratio: float = 1.0,
+        winding_sign: int = 1,
+        rated_torque: float = 1.0,
+        vel_counts_per_rev_s: float = 1000.0,
+        pos_counts_per_rev: float = 65536.0,
+        quick_stop_time: float = 0.01,
+    ):
         self.node = node
         self.gear_ratio = float(gear_ratio)
         self.winding_sign = int(winding_sign)
@@ -118,8 +128,8 @@ class Cia402Device:
         self.pos_counts = float(pos_counts_per_rev)
         self.nmt = NMT_BOOT
         self.state = "SWITCH ON DISABLED"
-        self.omega = 0.0   # pulley rad/s (plant)
-        self.angle = 0.0   # pulley rad (plant)
+        self.omega = 0.0  # pulley rad/s (plant)
+        self.angle = 0.0  # pulley rad (plant)
         self.sync_count = 0
         self.rpdo_count = 0
         # ("w"/"r", index, sub, value): the last SDO_LOG_MAX transfers (a master polling SDOs for hours is
@@ -128,7 +138,7 @@ class Cia402Device:
         self._rated0 = rated_torque
         self._last_hb = -math.inf
         self.quick_stop_time = float(quick_stop_time)
-        self._now = 0.0            # the device's clock: t of the last tick
+        self._now = 0.0  # the device's clock: t of the last tick
         self._last_tick = None
         # (t, EMCY code, reaction) of every communication error (heartbeat / RPDO deadline) this device reacted to
         self.comm_errors: list[tuple[float, int, str]] = []
@@ -138,23 +148,24 @@ class Cia402Device:
     # ---- object dictionary ---------------------------------------------------------------------------------
     def _reset_od(self) -> None:
         n = self.node
-        od: dict[tuple[int, int], list] = {}   # (index, sub) -> [type, value, writable]
+        od: dict[tuple[int, int], list] = {}  # (index, sub) -> [type, value, writable]
 
         def add(index, sub, typ, value, rw=True):
             od[(index, sub)] = [typ, value, rw]
-        add(0x1000, 0, "u32", 0x00020192, False)              # device type: 402 drive
-        add(0x1001, 0, "u8", 0, False)                        # error register
-        add(0x1006, 0, "u32", 0)                              # communication cycle period, us (stored)
-        add(0x1016, 0, "u8", 1, False)                        # consumer heartbeat time: one entry
-        add(0x1016, 1, "u32", 0)                              # (producer node << 16) | ms; 0 = off
-        add(0x1017, 0, "u16", 0)                              # producer heartbeat time, ms
-        add(0x1029, 0, "u8", 1, False)                        # error behaviour
-        add(0x1029, 1, "u8", 0)                               # communication error: 0 pre-op, 1 none, 2 stopped
-        for k in range(4):                                    # RPDO1..4 / TPDO1..4, CiA 301 defaults
+
+        add(0x1000, 0, "u32", 0x00020192, False)  # device type: 402 drive
+        add(0x1001, 0, "u8", 0, False)  # error register
+        add(0x1006, 0, "u32", 0)  # communication cycle period, us (stored)
+        add(0x1016, 0, "u8", 1, False)  # consumer heartbeat time: one entry
+        add(0x1016, 1, "u32", 0)  # (producer node << 16) | ms; 0 = off
+        add(0x1017, 0, "u16", 0)  # producer heartbeat time, ms
+        add(0x1029, 0, "u8", 1, False)  # error behaviour
+        add(0x1029, 1, "u8", 0)  # communication error: 0 pre-op, 1 none, 2 stopped
+        for k in range(4):  # RPDO1..4 / TPDO1..4, CiA 301 defaults
             add(0x1400 + k, 0, "u8", 5, False)
             add(0x1400 + k, 1, "u32", (0x200 + 0x100 * k + n) | (0 if k == 0 else 0x80000000))
             add(0x1400 + k, 2, "u8", 0xFF)
-            add(0x1400 + k, 5, "u16", 0)                      # event timer = RPDO deadline, ms; 0 = off
+            add(0x1400 + k, 5, "u16", 0)  # event timer = RPDO deadline, ms; 0 = off
             add(0x1600 + k, 0, "u8", 0)
             add(0x1800 + k, 0, "u8", 5, False)
             # bit 30: no RTR on this PDO (as many drives report it; the controller keeps the bit)
@@ -165,44 +176,52 @@ class Cia402Device:
                 add(0x1600 + k, s, "u32", 0)
                 add(0x1A00 + k, s, "u32", 0)
         add(0x1600, 0, "u8", 1)
-        add(0x1600, 1, "u32", 0x60400010)                     # default RPDO1: controlword only
+        add(0x1600, 1, "u32", 0x60400010)  # default RPDO1: controlword only
         add(0x1A00, 0, "u8", 1)
-        add(0x1A00, 1, "u32", 0x60410010)                     # default TPDO1: statusword only
-        add(0x603F, 0, "u16", 0, False)                       # error code
-        add(0x6040, 0, "u16", 0)                              # controlword
-        add(0x6041, 0, "u16", SW[self.state], False)          # statusword
-        add(0x6007, 0, "i16", 1)                              # abort connection option code (402 default: fault)
-        add(0x605A, 0, "i16", 2)                              # quick stop option code
-        add(0x6060, 0, "i8", 0)                               # modes of operation
-        add(0x6061, 0, "i8", 0, False)                        # modes of operation display
-        add(0x6064, 0, "i32", 0, False)                       # position actual value
-        add(0x606C, 0, "i32", 0, False)                       # velocity actual value
-        add(0x6071, 0, "i16", 0)                              # target torque, 0.1 % rated
-        add(0x6072, 0, "u16", 3000)                           # max torque, 0.1 % rated
-        add(0x6076, 0, "u32", round(self._rated0 * 1000))     # motor rated torque, mN m
-        add(0x6077, 0, "i16", 0, False)                       # torque actual value
-        add(0x6087, 0, "u32", 10000)                          # torque slope, per mille of rated per s
-        add(0x60C2, 0, "u8", 2, False)                        # interpolation time period (stored)
-        add(0x60C2, 1, "u8", 1)                               # value
-        add(0x60C2, 2, "i8", -3)                              # index: value * 10^index s
+        add(0x1A00, 1, "u32", 0x60410010)  # default TPDO1: statusword only
+        add(0x603F, 0, "u16", 0, False)  # error code
+        add(0x6040, 0, "u16", 0)  # controlword
+        add(0x6041, 0, "u16", SW[self.state], False)  # statusword
+        add(0x6007, 0, "i16", 1)  # abort connection option code (402 default: fault)
+        add(0x605A, 0, "i16", 2)  # quick stop option code
+        add(0x6060, 0, "i8", 0)  # modes of operation
+        add(0x6061, 0, "i8", 0, False)  # modes of operation display
+        add(0x6064, 0, "i32", 0, False)  # position actual value
+        add(0x606C, 0, "i32", 0, False)  # velocity actual value
+        add(0x6071, 0, "i16", 0)  # target torque, 0.1 % rated
+        add(0x6072, 0, "u16", 3000)  # max torque, 0.1 % rated
+        add(0x6076, 0, "u32", round(self._rated0 * 1000))  # motor rated torque, mN m
+        add(0x6077, 0, "i16", 0, False)  # torque actual value
+        add(0x6087, 0, "u32", 10000)  # torque slope, per mille of rated per s
+        add(0x60C2, 0, "u8", 2, False)  # interpolation time period (stored)
+        add(0x60C2, 1, "u8", 1)  # value
+        add(0x60C2, 2, "i8", -3)  # index: value * 10^index s
         self.od = od
         # the entries the SYNC path reads and writes every cycle (SDO writes and _set change entry[1] in place,
         # so these stay the object dictionary's own until the next reset)
         self._e_mode_disp, self._e_target, self._e_max_tq, self._e_rated = (
-            od[(0x6061, 0)], od[(0x6071, 0)], od[(0x6072, 0)], od[(0x6076, 0)])
+            od[(0x6061, 0)],
+            od[(0x6071, 0)],
+            od[(0x6072, 0)],
+            od[(0x6076, 0)],
+        )
         self._e_vel, self._e_pos, self._e_tq, self._e_sw = (
-            od[(0x606C, 0)], od[(0x6064, 0)], od[(0x6077, 0)], od[(0x6041, 0)])
-        self._e_hb_producer = od[(0x1017, 0)]                 # and these every tick
+            od[(0x606C, 0)],
+            od[(0x6064, 0)],
+            od[(0x6077, 0)],
+            od[(0x6041, 0)],
+        )
+        self._e_hb_producer = od[(0x1017, 0)]  # and these every tick
         self._e_rpdo_timer = [od[(0x1400 + k, 5)] for k in range(4)]
         self._latched: dict[int, bytes] = {}
-        self._pdo_cache: dict[int, tuple] = {}   # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
+        self._pdo_cache: dict[int, tuple] = {}  # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
         # heartbeat consumer (0x1016:1): the producer's COB-ID (-1: off), timeout (s), time of the last heartbeat
         # on the device's clock (None: not monitoring)
         self._hbc_cob, self._hbc_time, self._hbc_last = -1, 0.0, None
-        self._hbc_seen = False                   # a heartbeat came since the last tick
-        self._rpdo_last: dict[int, float] = {}   # RPDO k -> time of its last frame (deadline monitoring)
-        self._rpdo_seen: set[int] = set()        # RPDOs that came since the last tick
-        self._qs = None                          # quick-stop ramp in progress: (raw torque at entry, t0, ramp s)
+        self._hbc_seen = False  # a heartbeat came since the last tick
+        self._rpdo_last: dict[int, float] = {}  # RPDO k -> time of its last frame (deadline monitoring)
+        self._rpdo_seen: set[int] = set()  # RPDOs that came since the last tick
+        self._qs = None  # quick-stop ramp in progress: (raw torque at entry, t0, ramp s)
 
     def _get(self, index: int, sub: int = 0) -> int:
         return self.od[(index, sub)][1]
@@ -292,7 +311,7 @@ class Cia402Device:
             return self._on_nmt(bytes(msg.data))
         if cid == self._hbc_cob:
             if not msg.is_remote_frame and len(msg.data) >= 1:
-                self._hbc_seen = True          # stamped by the next tick, on the device's clock
+                self._hbc_seen = True  # stamped by the next tick, on the device's clock
                 self.heartbeats_seen += 1
             return []
         if cid == 0x080 and self.nmt == NMT_OPERATIONAL:
@@ -305,8 +324,8 @@ class Cia402Device:
                 if not cob & 0x80000000 and cid == cob & 0x7FF:
                     self._latched[k] = bytes(msg.data)
                     self.rpdo_count += 1
-                    self._rpdo_seen.add(k)         # stamped by the next tick
-                    if self._get(0x1400 + k, 2) >= 0xFE:   # asynchronous RPDO: apply now
+                    self._rpdo_seen.add(k)  # stamped by the next tick
+                    if self._get(0x1400 + k, 2) >= 0xFE:  # asynchronous RPDO: apply now
                         self._apply_rpdo(k)
                     break
         return []
@@ -334,7 +353,7 @@ class Cia402Device:
         gap = math.inf if last is None else t - last
         hb = self._hbc_last
         if hb is not None and t - hb > self._hbc_time and gap <= 0.5 * self._hbc_time:
-            self._hbc_last = None                      # monitoring again from the next heartbeat
+            self._hbc_last = None  # monitoring again from the next heartbeat
             out = self._comm_error(EMCY_HEARTBEAT)
         if rpdo_last:
             timers = self._e_rpdo_timer
@@ -343,7 +362,7 @@ class Cia402Device:
                 if dl > 0.0 and t - last_rx > dl and gap <= 0.5 * dl:
                     del rpdo_last[k]
                     out = (out or []) + self._comm_error(EMCY_RPDO_TIMEOUT)
-                    break                              # (one per tick; the dict changed)
+                    break  # (one per tick; the dict changed)
         ms = self._e_hb_producer[1]
         if ms > 0 and self.nmt != NMT_BOOT and t - self._last_hb >= ms * 1e-3 - 1e-9:
             self._last_hb = t
@@ -359,7 +378,7 @@ class Cia402Device:
         option = self._get(0x6007)
         reaction = {0: "none", 1: "fault", 2: "disable voltage", 3: "quick stop"}.get(option, "none")
         if self.state in ("FAULT", "FAULT REACTION ACTIVE"):
-            pass                                       # already off: FAULT is left only by a fault reset
+            pass  # already off: FAULT is left only by a fault reset
         elif option == 1:
             self.state = "FAULT"
             self._qs = None
@@ -381,7 +400,7 @@ class Cia402Device:
     def _set_nmt(self, state: int) -> None:
         self.nmt = state
         if state != NMT_OPERATIONAL:
-            self._rpdo_last.clear()      # no PDOs outside operational: the deadlines restart with the next RPDO
+            self._rpdo_last.clear()  # no PDOs outside operational: the deadlines restart with the next RPDO
             self._rpdo_seen.clear()
             self._latched.clear()
 
@@ -396,14 +415,14 @@ class Cia402Device:
             self.state = "SWITCH ON DISABLED"
             return
         option = self._get(0x605A)
-        if option == 0:                                # disable drive function: power stage off at once
+        if option == 0:  # disable drive function: power stage off at once
             self.state = "SWITCH ON DISABLED"
             return
         raw0 = self._raw_torque()
-        if option in (1, 5):                           # slow-down ramp at the torque slope 0x6087
+        if option in (1, 5):  # slow-down ramp at the torque slope 0x6087
             slope = self._get(0x6087)
             ramp = abs(raw0) / slope if slope > 0 else 0.0
-        else:                                          # quick-stop ramp (2, 6; current/voltage limit 3, 4, 7, 8)
+        else:  # quick-stop ramp (2, 6; current/voltage limit 3, 4, 7, 8)
             ramp = self.quick_stop_time
         self._qs = (raw0, self._now, ramp)
         self.state = "QUICK STOP ACTIVE"
@@ -413,7 +432,7 @@ class Cia402Device:
     def _quick_stop_done(self) -> None:
         """End of the quick-stop ramp: options 1-4 switch the power stage off (SWITCH ON DISABLED, the brake
         engages), 5-8 stay in QUICK STOP ACTIVE at zero torque."""
-        self._qs = None                 # (zero torque from here on: _raw_torque)
+        self._qs = None  # (zero torque from here on: _raw_torque)
         if self._get(0x605A) <= 4:
             self.state = "SWITCH ON DISABLED"
         self._set(0x6041, 0, SW[self.state])
@@ -442,7 +461,7 @@ class Cia402Device:
             return []
         ccs = data[0] >> 5
         index, sub = struct.unpack_from("<HB", data, 1)
-        if ccs == 4:   # abort from the client
+        if ccs == 4:  # abort from the client
             return []
         entry = self.od.get((index, sub))
         if entry is None:
@@ -451,37 +470,39 @@ class Cia402Device:
         typ, value, rw = entry
         fmt = _FMT[typ]
         size = struct.calcsize(fmt)
-        if ccs == 2:   # initiate upload
+        if ccs == 2:  # initiate upload
             self.sdo_log.append(("r", index, sub, value))
             if index == 0x6041:
                 self._update_actuals()
                 value = entry[1]
             payload = struct.pack(fmt, value).ljust(4, b"\x00")
-            return [classic_frame(0x580 + self.node, struct.pack("<BHB", 0x43 | ((4 - size) << 2), index, sub) + payload)]
-        if ccs == 1:   # initiate download
-            if not data[0] & 0x02:                     # not expedited: we do not do segmented transfers
+            return [
+                classic_frame(0x580 + self.node, struct.pack("<BHB", 0x43 | ((4 - size) << 2), index, sub) + payload)
+            ]
+        if ccs == 1:  # initiate download
+            if not data[0] & 0x02:  # not expedited: we do not do segmented transfers
                 return self._abort(index, sub, ABORT_COMMAND)
             n = 4 - ((data[0] >> 2) & 0x3) if data[0] & 0x01 else 4
             if not rw:
                 return self._abort(index, sub, ABORT_READ_ONLY)
             if n != size:
                 return self._abort(index, sub, ABORT_LENGTH)
-            new = struct.unpack(fmt, data[4:4 + n])[0]
+            new = struct.unpack(fmt, data[4 : 4 + n])[0]
             code = self._check_write(index, sub, new)
             if code:
                 return self._abort(index, sub, code)
             entry[1] = new
             if 0x1400 <= index < 0x1C00:
-                self._pdo_cache.clear()   # a PDO's COB-ID, type or mapping changed: recompile on the next use
+                self._pdo_cache.clear()  # a PDO's COB-ID, type or mapping changed: recompile on the next use
             self.sdo_log.append(("w", index, sub, new))
             if index == 0x6060:
-                self._set(0x6061, 0, new)   # mode switch is immediate here
+                self._set(0x6061, 0, new)  # mode switch is immediate here
             if index == 0x6040:
                 self._controlword(new)
             if index == 0x1016:
                 self._consumer_config()
             if 0x1400 <= index <= 0x1403 and sub == 5:
-                self._rpdo_last.pop(index - 0x1400, None)   # the deadline restarts with the next RPDO
+                self._rpdo_last.pop(index - 0x1400, None)  # the deadline restarts with the next RPDO
                 self._rpdo_seen.discard(index - 0x1400)
             return [classic_frame(0x580 + self.node, struct.pack("<BHB4x", 0x60, index, sub))]
         return self._abort(index, sub, ABORT_COMMAND)
@@ -518,11 +539,14 @@ class Cia402Device:
                 if bits > 64:
                     return ABORT_MAPPING
         if (0x1400 <= index <= 0x1403 or 0x1800 <= index <= 0x1803) and sub == 1:
-            if not value & 0x80000000 and value & 0x7FF != self._get(index, 1) & 0x7FF \
-                    and not self._get(index, 1) & 0x80000000:
-                return ABORT_VALUE_RANGE   # change the COB-ID only while disabled
+            if (
+                not value & 0x80000000
+                and value & 0x7FF != self._get(index, 1) & 0x7FF
+                and not self._get(index, 1) & 0x80000000
+            ):
+                return ABORT_VALUE_RANGE  # change the COB-ID only while disabled
         if index == 0x6060 and value not in (0, 10):
-            return ABORT_VALUE_RANGE       # this drive does cyclic synchronous torque only
+            return ABORT_VALUE_RANGE  # this drive does cyclic synchronous torque only
         return 0
 
     # ---- PDO -----------------------------------------------------------------------------------------------
@@ -550,7 +574,7 @@ class Cia402Device:
             return
         st, keys = self._compiled(0x1600 + k)
         if st.size != len(data):
-            return   # a wrong-length RPDO is ignored (CiA 301 would emit EMCY 0x8210)
+            return  # a wrong-length RPDO is ignored (CiA 301 would emit EMCY 0x8210)
         od = self.od
         for key, v in zip(keys, st.unpack(data)):
             od[key][1] = v
@@ -588,42 +612,43 @@ class Cia402Device:
         prev = getattr(self, "_prev_cw", 0)
         self._prev_cw = cw
         if st == "FAULT":
-            if cw & 0x80 and not prev & 0x80:                      # rising edge of fault reset
+            if cw & 0x80 and not prev & 0x80:  # rising edge of fault reset
                 self.state = "SWITCH ON DISABLED"
                 self._set(0x603F, 0, 0)
                 self._set(0x1001, 0, 0)
             return
         if cw & 0x80:
             return
-        if cw & 0x02 == 0:                                           # disable voltage
+        if cw & 0x02 == 0:  # disable voltage
             self.state = "SWITCH ON DISABLED"
             self._qs = None
-        elif cw & 0x06 == 0x02:                                      # quick stop (bit 2 low)
+        elif cw & 0x06 == 0x02:  # quick stop (bit 2 low)
             self._quick_stop()
         elif st == "QUICK STOP ACTIVE":
             # only "enable operation" leaves it, and only with 0x605A = 5..8 (the drive stays in quick stop)
             if cw & 0x0F == 0x0F and self._get(0x605A) >= 5:
                 self.state = "OPERATION ENABLED"
                 self._qs = None
-        elif cw & 0x07 == 0x06:                                      # shutdown
+        elif cw & 0x07 == 0x06:  # shutdown
             if st in ("SWITCH ON DISABLED", "SWITCHED ON", "OPERATION ENABLED", "READY TO SWITCH ON"):
                 self.state = "READY TO SWITCH ON"
-        elif cw & 0x0F == 0x07:                                      # switch on / disable operation
+        elif cw & 0x0F == 0x07:  # switch on / disable operation
             if st in ("READY TO SWITCH ON", "OPERATION ENABLED", "SWITCHED ON"):
                 self.state = "SWITCHED ON"
-        elif cw & 0x0F == 0x0F:                                      # enable operation
+        elif cw & 0x0F == 0x0F:  # enable operation
             if st in ("SWITCHED ON", "OPERATION ENABLED"):
                 self.state = "OPERATION ENABLED"
         self._set(0x6041, 0, SW[self.state])
 
 
 def _wrap32(v: int) -> int:
-    return (v + 2 ** 31) % 2 ** 32 - 2 ** 31
+    return (v + 2**31) % 2**32 - 2**31
 
 
 # =============================================================================================================
 # ODrive axis (CANSimple)
 # =============================================================================================================
+
 
 class ODriveAxisDevice:
     """An emulated ODrive axis at ``node`` (CANSimple, ``can_id = node << 5 | cmd``), firmware ``firmware``
@@ -643,13 +668,23 @@ class ODriveAxisDevice:
     """
 
     ERROR_INVALID_STATE = 0x00000001
-    ERROR_WATCHDOG_TIMER_EXPIRED = 0x00000800   # 0.5 and 0.6
-    ESTOP_ERROR = 0x00004000    # firmware 0.5 AXIS_ERROR_ESTOP_REQUESTED (0.6 numbers differ; both are non-zero)
-    INPUT_CMDS = (0x0C, 0x0D, 0x0E)             # Set_Input_Pos, Set_Input_Vel, Set_Input_Torque
+    ERROR_WATCHDOG_TIMER_EXPIRED = 0x00000800  # 0.5 and 0.6
+    ESTOP_ERROR = 0x00004000  # firmware 0.5 AXIS_ERROR_ESTOP_REQUESTED (0.6 numbers differ; both are non-zero)
+    INPUT_CMDS = (0x0C, 0x0D, 0x0E)  # Set_Input_Pos, Set_Input_Vel, Set_Input_Torque
 
-    def __init__(self, node: int, gear_ratio: float = 1.0, winding_sign: int = 1, encoder_ms: int = 1,
-                 heartbeat_ms: int = 100, torque_limit: float = math.inf, firmware=(0, 6, 9),
-                 enable_watchdog: bool = False, watchdog_timeout: float = 0.0, endpoints=None):
+    def __init__(
+        self,
+        node: int,
+        gear_ratio: float = 1.0,
+        winding_sign: int = 1,
+        encoder_ms: int = 1,
+        heartbeat_ms: int = 100,
+        torque_limit: float = math.inf,
+        firmware=(0, 6, 9),
+        enable_watchdog: bool = False,
+        watchdog_timeout: float = 0.0,
+        endpoints=None,
+    ):
         self.node = node
         self.gear_ratio = float(gear_ratio)
         self.winding_sign = int(winding_sign)
@@ -664,14 +699,14 @@ class ODriveAxisDevice:
         self.axis_state = 1
         self.axis_error = 0
         self.disarm_reason = 0
-        self.control_mode = 3      # position control, as shipped
+        self.control_mode = 3  # position control, as shipped
         self.input_mode = 1
-        self.input_torque = 0.0    # motor side, N m
+        self.input_torque = 0.0  # motor side, N m
         self.omega = 0.0
         self.angle = 0.0
         self.torque_frames = 0
-        self.now = 0.0             # the tick clock (s)
-        self._fed = 0.0            # tick-clock time of the last watchdog feed
+        self.now = 0.0  # the tick clock (s)
+        self._fed = 0.0  # tick-clock time of the last watchdog feed
         self._last_enc = -math.inf
         self._last_hb = -math.inf
 
@@ -721,7 +756,7 @@ class ODriveAxisDevice:
         op, ep, _r, value = struct.unpack_from("<BHB4s", data)
         if ep not in self.endpoints:
             return []
-        if op == 1:                                   # write
+        if op == 1:  # write
             if ep == self.endpoints[0]:
                 self.enable_watchdog = value[0] != 0
             else:
@@ -764,7 +799,7 @@ class ODriveAxisDevice:
                     self.axis_error |= self.ERROR_INVALID_STATE
                 else:
                     if self.axis_state != 8:
-                        self._fed = self.now       # the watchdog starts counting in closed loop
+                        self._fed = self.now  # the watchdog starts counting in closed loop
                     self.axis_state = 8
             elif req == 1:
                 self.axis_state = 1
@@ -782,8 +817,12 @@ class ODriveAxisDevice:
     def tick(self, t: float) -> list[can.Message]:
         self.now = t
         out = []
-        if (self.enable_watchdog and self.axis_state == 8 and self.watchdog_timeout > 0
-                and t - self._fed > self.watchdog_timeout + 1e-9):
+        if (
+            self.enable_watchdog
+            and self.axis_state == 8
+            and self.watchdog_timeout > 0
+            and t - self._fed > self.watchdog_timeout + 1e-9
+        ):
             out.extend(self.inject_error(self.ERROR_WATCHDOG_TIMER_EXPIRED))
             self._last_hb = t
         if self.encoder_ms and t - self._last_enc >= self.encoder_ms / 1000.0 - 1e-9:
@@ -799,6 +838,7 @@ class ODriveAxisDevice:
 # Load-cell amplifier
 # =============================================================================================================
 
+
 class LoadCellAmp:
     """An emulated load-cell amplifier: tensions (N) -> raw counts -> the DBC's frames.
 
@@ -808,10 +848,16 @@ class LoadCellAmp:
     the tensions).  ``rate_hz`` sets the :meth:`tick` period.
     """
 
-    def __init__(self, dbc_path: str, messages: Sequence[str], offset: Sequence[float], gain: Sequence[float],
-                 rate_hz: float = 1000.0):
+    def __init__(
+        self,
+        dbc_path: str,
+        messages: Sequence[str],
+        offset: Sequence[float],
+        gain: Sequence[float],
+        rate_hz: float = 1000.0,
+    ):
         db = cantools.database.load_file(str(dbc_path))
-        self.layout = []   # (can_id, dlc, Struct, [(cell index, lo, hi)])
+        self.layout = []  # (can_id, dlc, Struct, [(cell index, lo, hi)])
         self._order = []
         cell = 0
         for name in messages:
@@ -824,14 +870,18 @@ class LoadCellAmp:
                 fmt += "x" * (s.start // 8 - pos)
                 fmt += {8: "b", 16: "h", 32: "i"}[s.length] if s.is_signed else {8: "B", 16: "H", 32: "I"}[s.length]
                 pos = s.start // 8 + s.length // 8
-                lo, hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+                lo, hi = (
+                    (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+                )
                 cells.append((cell, lo, hi))
                 cell += 1
             fmt += "x" * (m.length - pos)
             self.layout.append((m.frame_id, m.length, struct.Struct(fmt), cells))
         self.n = cell
         if len(offset) != self.n or len(gain) != self.n:
-            raise ValueError(f"LoadCellAmp: {self.n} cells in the DBC messages, {len(offset)} offsets, {len(gain)} gains")
+            raise ValueError(
+                f"LoadCellAmp: {self.n} cells in the DBC messages, {len(offset)} offsets, {len(gain)} gains"
+            )
         self.offset = [float(v) for v in offset]
         self.gain = [float(v) for v in gain]
         self.tension = [0.0] * self.n
@@ -844,7 +894,7 @@ class LoadCellAmp:
 
     def frames(self) -> list[can.Message]:
         out = []
-        for can_id, dlc, st, cells in self.layout:
+        for can_id, _dlc, st, cells in self.layout:
             vals = []
             for i, lo, hi in cells:
                 raw = round((self.tension[i] - self.offset[i]) / self.gain[i])

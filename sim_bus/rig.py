@@ -10,6 +10,7 @@
 Every failure to start is a :class:`cdpr_rt.errors.RigError` whose ``code`` is 2 when a child refused its
 configuration (its one-line message is the error's) and 1 otherwise.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -64,8 +65,19 @@ class SimRig:
 
     STANDIN_SCHED = "fifo"
 
-    def __init__(self, rig_path, rig, *, lockstep: bool, ideal: bool | None = None, workdir=None,
-                 standin_sched: str | None = None, robot_in_hub: bool | None = None, socket=None, trace=None):
+    def __init__(
+        self,
+        rig_path,
+        rig,
+        *,
+        lockstep: bool,
+        ideal: bool | None = None,
+        workdir=None,
+        standin_sched: str | None = None,
+        robot_in_hub: bool | None = None,
+        socket=None,
+        trace=None,
+    ):
         if standin_sched is not None and standin_sched not in ("mixed", "nice", "fifo", "none"):
             raise ValueError(f"standin_sched must be mixed, nice, fifo or none, not {standin_sched!r}")
         self.standin_sched = standin_sched or self.STANDIN_SCHED
@@ -83,10 +95,10 @@ class SimRig:
         self.lockstep = lockstep
         self.ideal = ideal
         self.dir = Path(workdir or tempfile.mkdtemp(prefix="cdpr-rt-"))
-        self.dir.mkdir(parents=True, exist_ok=True)    # the hub's socket and the robot's status file go here
+        self.dir.mkdir(parents=True, exist_ok=True)  # the hub's socket and the robot's status file go here
         self.socket = str(self.dir / "hub.sock") if socket is None else os.fspath(socket)
         self.status_file = str(self.dir / "sim_robot.json")
-        self.error_file = str(self.dir / "sim_robot.err")   # the robot's one-line start-up error, if any
+        self.error_file = str(self.dir / "sim_robot.err")  # the robot's one-line start-up error, if any
         self.trace = None if trace is None else os.fspath(trace)
         self.hub = None
         self.robot = None
@@ -95,12 +107,14 @@ class SimRig:
         try:
             if self.robot_in_hub:
                 # one process: hub + simulated robot, the robot waiting for robot_start (start_robot)
-                self.hub = start_hub_process(self.socket, argv=self._robot_cmd("--host-hub"), timeout=60.0,
-                                             stdout=None, stderr=None)
+                self.hub = start_hub_process(
+                    self.socket, argv=self._robot_cmd("--host-hub"), timeout=60.0, stdout=None, stderr=None
+                )
             else:
-                self.hub = start_hub_process(self.socket, rig_bus_specs(self.rig),
-                                             mode="instant" if self.lockstep else "realtime")
-        except RuntimeError as exc:     # the child's own message: its stderr (hub) or its error file (robot)
+                self.hub = start_hub_process(
+                    self.socket, rig_bus_specs(self.rig), mode="instant" if self.lockstep else "realtime"
+                )
+        except RuntimeError as exc:  # the child's own message: its stderr (hub) or its error file (robot)
             text = str(exc)
             m = re.match(r"sim_bus hub exited with (-?\d+): (.*)", text, re.S)
             code = 2 if m and m.group(1) == "2" else 1
@@ -143,7 +157,7 @@ class SimRig:
                 pass
         policy = os.environ.get("CDPR_STANDIN_SCHED", self.standin_sched)
         if policy == "mixed" and self.robot_in_hub:
-            policy = "fifo"         # one process: hub and robot share its scheduling
+            policy = "fifo"  # one process: hub and robot share its scheduling
         if policy == "mixed":
             policy = "fifo" if pid == getattr(self.hub, "pid", None) else "nice"
         if policy == "fifo":
@@ -170,9 +184,23 @@ class SimRig:
 
     def _robot_cmd(self, *args) -> list[str]:
         """`cdpr-rt sim-robot` for this rig, its hub socket, mode and status file, plus ``args``."""
-        cmd = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", self.rig_path, "--socket", self.socket,
-               "--mode", "lockstep" if self.lockstep else "realtime", "--status-file", self.status_file,
-               "--error-file", self.error_file, *args]
+        cmd = [
+            sys.executable,
+            "-m",
+            "cdpr_rt.cli",
+            "sim-robot",
+            "--rig",
+            self.rig_path,
+            "--socket",
+            self.socket,
+            "--mode",
+            "lockstep" if self.lockstep else "realtime",
+            "--status-file",
+            self.status_file,
+            "--error-file",
+            self.error_file,
+            *args,
+        ]
         if self.ideal:
             cmd.append("--ideal")
         if self.trace:
@@ -182,13 +210,13 @@ class SimRig:
     def start_robot(self, vision_port: int, extra=()):
         if self.robot_in_hub:
             if extra:
-                raise ValueError(f"robot options {list(extra)} need the robot in its own process "
-                                 "(robot_in_hub=False)")
+                raise ValueError(f"robot options {list(extra)} need the robot in its own process (robot_in_hub=False)")
             with HubControl(self.socket, timeout=10.0) as hc:
                 hc.request("robot_start", vision_port=int(vision_port))
             return self
-        self.robot = subprocess.Popen(self._robot_cmd("--vision-port", str(vision_port), *extra),
-                                      stdin=subprocess.DEVNULL, env=child_env())
+        self.robot = subprocess.Popen(
+            self._robot_cmd("--vision-port", str(vision_port), *extra), stdin=subprocess.DEVNULL, env=child_env()
+        )
         self._pin(self.robot.pid)
         return self
 
@@ -281,9 +309,21 @@ class AttachedSimRig:
 
 
 @contextlib.contextmanager
-def simulated_rig(rig_path, rig, *, make_runtime, lockstep: bool, ideal: bool | None = None, workdir=None,
-                  standin_sched: str | None = None, before_robot=None, robot_extra=(), vision_port=None,
-                  robot_in_hub: bool | None = None, **runtime_kw):
+def simulated_rig(
+    rig_path,
+    rig,
+    *,
+    make_runtime,
+    lockstep: bool,
+    ideal: bool | None = None,
+    workdir=None,
+    standin_sched: str | None = None,
+    before_robot=None,
+    robot_extra=(),
+    vision_port=None,
+    robot_in_hub: bool | None = None,
+    **runtime_kw,
+):
     """Hub + simulated robot (child processes) + a configured runtime on them, for tests and benchmarks:
     ``with simulated_rig(path, rig, make_runtime=Runtime, lockstep=False) as (rt, sim): rt.run(3.0)``.
 
@@ -296,9 +336,16 @@ def simulated_rig(rig_path, rig, *, make_runtime, lockstep: bool, ideal: bool | 
     by its first cycle. ``vision_port``: where the robot sends poses (default the runtime's own UDP port)."""
     runtime_kw.setdefault("log", lambda m: None)
     if robot_in_hub is None and robot_extra:
-        robot_in_hub = False            # the robot's command-line options need its own process
-    sim = SimRig(rig_path, rig, lockstep=lockstep, ideal=ideal, workdir=workdir, standin_sched=standin_sched,
-                 robot_in_hub=robot_in_hub)
+        robot_in_hub = False  # the robot's command-line options need its own process
+    sim = SimRig(
+        rig_path,
+        rig,
+        lockstep=lockstep,
+        ideal=ideal,
+        workdir=workdir,
+        standin_sched=standin_sched,
+        robot_in_hub=robot_in_hub,
+    )
     rt = None
     try:
         sim.start_hub()
@@ -314,7 +361,7 @@ def simulated_rig(rig_path, rig, *, make_runtime, lockstep: bool, ideal: bool | 
             rt.request_stop("simulated rig closed")
         sim.stop()
         if rt is not None:
-            rt._shutdown_io()       # idempotent: closes buses and the vision socket if run() never did
+            rt._shutdown_io()  # idempotent: closes buses and the vision socket if run() never did
 
 
 def sim_rig_main(args) -> int:
@@ -329,12 +376,13 @@ def sim_rig_main(args) -> int:
         print(f"cdpr-rt sim-rig: {exc}", file=sys.stderr)
         return 2
     if not uses_sim_bus(rig):
-        print(f"cdpr-rt sim-rig: {args.rig}: every [can.buses] table must use interface = \"sim_bus\"",
-              file=sys.stderr)
+        print(f'cdpr-rt sim-rig: {args.rig}: every [can.buses] table must use interface = "sim_bus"', file=sys.stderr)
         return 2
     if args.lockstep and args.vision_port is None:
-        print("cdpr-rt sim-rig: --lockstep needs --vision-port (the controller's, cdpr-rt run --vision-port)",
-              file=sys.stderr)
+        print(
+            "cdpr-rt sim-rig: --lockstep needs --vision-port (the controller's, cdpr-rt run --vision-port)",
+            file=sys.stderr,
+        )
         return 2
     sock = os.path.abspath(args.socket)
     stop = {"flag": False}
@@ -344,15 +392,24 @@ def sim_rig_main(args) -> int:
 
     signal.signal(signal.SIGTERM, _term)
     signal.signal(signal.SIGINT, _term)
-    sim = SimRig(args.rig, rig, lockstep=bool(args.lockstep), ideal=args.ideal, workdir=os.path.dirname(sock),
-                 socket=sock, trace=args.trace)
+    sim = SimRig(
+        args.rig,
+        rig,
+        lockstep=bool(args.lockstep),
+        ideal=args.ideal,
+        workdir=os.path.dirname(sock),
+        socket=sock,
+        trace=args.trace,
+    )
     try:
         sim.start_hub()
         if args.lockstep:
             sim.start_robot(int(args.vision_port))
             sim.wait_ready()
-        _log(f"simulated rig {rig.name} serving at {sock} ({'lockstep' if args.lockstep else 'real time'}; "
-             f"children: {' '.join(str(p) for p in sim.pids())}); status {sim.status_file}")
+        _log(
+            f"simulated rig {rig.name} serving at {sock} ({'lockstep' if args.lockstep else 'real time'}; "
+            f"children: {' '.join(str(p) for p in sim.pids())}); status {sim.status_file}"
+        )
         while not stop["flag"]:
             dead = sim.dead()
             if dead:

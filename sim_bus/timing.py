@@ -15,11 +15,20 @@ BRS is set; ACK(2) EOF(7) intermission(3) at the nominal bitrate. Dynamic stuffi
 the data field (the CRC field of FD uses fixed stuff bits, so no CRC has to be computed). Approximation: the BRS and
 CRC-delimiter bits, which change bitrate at their sample point, are counted entirely in the nominal / data phase.
 """
+
 from __future__ import annotations
 
 __all__ = [
-    "frame_bits", "fd_frame_bits", "frame_duration", "worst_case_bits", "crc15", "stuff_count",
-    "arbitration_key", "FD_LENGTHS", "fd_dlc_code", "ERROR_FRAME_BITS",
+    "frame_bits",
+    "fd_frame_bits",
+    "frame_duration",
+    "worst_case_bits",
+    "crc15",
+    "stuff_count",
+    "arbitration_key",
+    "FD_LENGTHS",
+    "fd_dlc_code",
+    "ERROR_FRAME_BITS",
 ]
 
 #: bits an error frame occupies: error flag (6) + superposed flags (up to 6) + delimiter (8) + intermission (3),
@@ -151,8 +160,14 @@ _cache: dict = {}
 _CACHE_MAX = 8192
 
 
-def frame_bits(arbitration_id: int, is_extended: bool, dlc: int, data: bytes = b"",
-               is_remote: bool = False, stuffing: str = "exact") -> int:
+def frame_bits(
+    arbitration_id: int,
+    is_extended: bool,
+    dlc: int,
+    data: bytes = b"",
+    is_remote: bool = False,
+    stuffing: str = "exact",
+) -> int:
     """Length in bits (intermission included) of a classic CAN data or remote frame."""
     n = 0 if is_remote else len(data)
     if stuffing == "worst":
@@ -179,8 +194,14 @@ def frame_bits(arbitration_id: int, is_extended: bool, dlc: int, data: bytes = b
     return bits
 
 
-def fd_frame_bits(arbitration_id: int, is_extended: bool, data: bytes, bitrate_switch: bool = True,
-                  error_state_indicator: bool = False, stuffing: str = "exact") -> tuple[int, int]:
+def fd_frame_bits(
+    arbitration_id: int,
+    is_extended: bool,
+    data: bytes,
+    bitrate_switch: bool = True,
+    error_state_indicator: bool = False,
+    stuffing: str = "exact",
+) -> tuple[int, int]:
     """(nominal-rate bits, data-rate bits) of a CAN FD frame. Without BRS all bits are nominal: (total, 0)."""
     n = len(data)
     code = fd_dlc_code(n)
@@ -195,7 +216,7 @@ def fd_frame_bits(arbitration_id: int, is_extended: bool, data: bytes, bitrate_s
         # SOF ID RRS IDE FDF res BRS
         hv = (((arbitration_id & 0x7FF) << 2 | 0) << 1 | 1) << 2 | brs
         hn = 1 + 11 + 1 + 1 + 1 + 1 + 1
-    dv = ((1 if error_state_indicator else 0) << 4 | code)
+    dv = (1 if error_state_indicator else 0) << 4 | code
     dn = 5
     if n:
         dv = (dv << (8 * n)) | int.from_bytes(data, "big")
@@ -220,14 +241,23 @@ def fd_frame_bits(arbitration_id: int, is_extended: bool, data: bytes, bitrate_s
     return nominal + fast, 0
 
 
-def frame_duration(arbitration_id: int, is_extended: bool, dlc: int, data: bytes, *, is_remote: bool = False,
-                   is_fd: bool = False, bitrate_switch: bool = False, error_state_indicator: bool = False,
-                   bitrate: int = 500_000, data_bitrate: int | None = None,
-                   stuffing: str = "exact") -> tuple[float, int]:
+def frame_duration(
+    arbitration_id: int,
+    is_extended: bool,
+    dlc: int,
+    data: bytes,
+    *,
+    is_remote: bool = False,
+    is_fd: bool = False,
+    bitrate_switch: bool = False,
+    error_state_indicator: bool = False,
+    bitrate: int = 500_000,
+    data_bitrate: int | None = None,
+    stuffing: str = "exact",
+) -> tuple[float, int]:
     """(duration in seconds, bits on the wire) of one frame."""
     if is_fd:
-        nom, fast = fd_frame_bits(arbitration_id, is_extended, data, bitrate_switch, error_state_indicator,
-                                  stuffing)
+        nom, fast = fd_frame_bits(arbitration_id, is_extended, data, bitrate_switch, error_state_indicator, stuffing)
         return nom / bitrate + (fast / (data_bitrate or bitrate) if fast else 0.0), nom + fast
     bits = frame_bits(arbitration_id, is_extended, dlc, data, is_remote, stuffing)
     return bits / bitrate, bits

@@ -22,12 +22,13 @@ object. The first datagram of a connection must be a HELLO: ``{"role": "bus", "c
 "receive_own_messages": bool, "bitrate": int|null, "data_bitrate": int|null, "fd": bool|null}`` or
 ``{"role": "control"}``.
 """
+
 from __future__ import annotations
 
 import json
 import struct
 
-PROTOCOL_VERSION = 1      # of the HELLO / CMD exchange, reported in every HELLO_REPLY and ping
+PROTOCOL_VERSION = 1  # of the HELLO / CMD exchange, reported in every HELLO_REPLY and ping
 
 T_FRAME = 0x01
 T_FRAMES = 0x02

@@ -19,12 +19,14 @@ CONFIG = ROOT / "config"
 @pytest.fixture(scope="session")
 def planar_rig():
     from cdpr_rt.config import load_rig
+
     return load_rig(CONFIG / "paper_planar4.toml")
 
 
 @pytest.fixture(scope="session")
 def spatial_rig():
     from cdpr_rt.config import load_rig
+
     return load_rig(CONFIG / "spatial8.toml")
 
 
@@ -39,6 +41,7 @@ def realtime_machine():
     can break (no time, rate, latency, miss ratio, or "no fault"): a machine that becomes loaded during it makes
     it slower, not red."""
     from cdpr_rt.system.rtsched import realtime_capable
+
     ok, msg = realtime_capable()
     if not ok:
         why = f"machine too slow for the real-time simulated rig: {msg}"
@@ -65,10 +68,11 @@ def run_in_thread(rt, duration, sim=None):
     def main():
         try:
             if sim is not None:
-                sim.pin_controller()   # this thread only
+                sim.pin_controller()  # this thread only
             box["result"] = rt.run(duration)
         except BaseException as exc:  # noqa: BLE001 - reported to the test
             box["error"] = exc
+
     th = threading.Thread(target=main, name="test-loop", daemon=True)
     th.start()
     return th, box
@@ -83,8 +87,14 @@ class CliProc:
         self.err_path = tmpdir / f"cli{n}.err"
         self._out = open(self.out_path, "w")
         self._err = open(self.err_path, "w")
-        self.p = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", *map(str, args)], cwd=ROOT,
-                                  stdout=self._out, stderr=self._err, stdin=subprocess.DEVNULL, text=True)
+        self.p = subprocess.Popen(
+            [sys.executable, "-m", "cdpr_rt.cli", *map(str, args)],
+            cwd=ROOT,
+            stdout=self._out,
+            stderr=self._err,
+            stdin=subprocess.DEVNULL,
+            text=True,
+        )
         self.pid = self.p.pid
 
     @property
@@ -103,8 +113,9 @@ class CliProc:
             if "cdpr-rt: subscribed to" in self.err_path.read_text():
                 return
             if self.p.poll() is not None:
-                raise AssertionError(f"exited {self.p.returncode} before subscribing: "
-                                     f"{self.err_path.read_text()[-2000:]}")
+                raise AssertionError(
+                    f"exited {self.p.returncode} before subscribing: {self.err_path.read_text()[-2000:]}"
+                )
             time.sleep(0.02)
         raise AssertionError(f"not subscribed after {timeout} s: {self.err_path.read_text()[-2000:]}")
 

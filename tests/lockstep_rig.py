@@ -38,6 +38,7 @@ What a :class:`LockstepRun` holds:
 - ``robot_final``: the simulated robot's status after the loop ended (drive states, applied torques), its brakes
   closed; None when the robot was killed or could not answer.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -52,29 +53,35 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.config import load_rig
-from sim_bus.rig import simulated_rig
+from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.safety.supervisor import State
+from sim_bus.rig import simulated_rig
 from sim_bus.sim_robot import SimRobotControl
 from tests.conftest import CONFIG, run_in_thread
 
 RIG = CONFIG / "sim_planar4.toml"
 RPDO1 = struct.Struct("<Hh")
-T_PERIOD = 0.001            # s, the rig's control period
+T_PERIOD = 0.001  # s, the rig's control period
 
 # Safety limits for the lockstep fault runs: lockstep has no wall-clock stalls, so the CAN sensor limits are the
 # library defaults' order (sim_planar4.toml raises them to 100 ms for real time on a shared machine), and the
 # arming ramp and the safe sequence are shortened so that each case is a few simulated seconds.
 LOCKSTEP_SAFETY = {
-    "loadcell_timeout": 0.02, "drive_timeout": 0.02, "vision_timeout": 0.06, "overrun_limit": 10,
-    "arm_ramp_time": 0.5, "hold_time": 0.2, "ramp_time": 0.3, "fault_action": "hold",
+    "loadcell_timeout": 0.02,
+    "drive_timeout": 0.02,
+    "vision_timeout": 0.06,
+    "overrun_limit": 10,
+    "arm_ramp_time": 0.5,
+    "hold_time": 0.2,
+    "ramp_time": 0.3,
+    "fault_action": "hold",
 }
 # lockstep timeouts (wall s), far above a running robot's round: they only end the waits of a robot that does not
 # answer (silenced load cells, bus-off, killed)
 LOCKSTEP_TIMEOUT = 3.0
 MISS_WAIT = 0.01
-WALL_LIMIT = 120.0          # s: an injected run that has not ended by then is a hang
+WALL_LIMIT = 120.0  # s: an injected run that has not ended by then is a hang
 
 #: sim s the robot runs alone after the loop's last round where its brakes are still closing: the brakes' delay and
 #: rise (20 + 20 ms on the simulated rig), shorter than the drives' heartbeat timeout (0.1 s), so that what the
@@ -83,6 +90,7 @@ BRAKE_SETTLE = 0.06
 
 
 # ---- the rig and the robot ----------------------------------------------------------------------------------
+
 
 def lockstep_rig(safety=None, actuator=None, *, lockstep_safety: bool = True, mutate=None):
     """sim_planar4 (the controller's copy) without telemetry; with LOCKSTEP_SAFETY (``lockstep_safety``) and the
@@ -113,6 +121,7 @@ def on_cycle(rt, fn):
         except Exception as exc:  # noqa: BLE001 - a harness error is reported by the test, not the loop's
             errors.append(exc)
         return n
+
     rt.router.drain = drain
     return errors
 
@@ -158,8 +167,10 @@ class BusTap:
         self.frames: dict[int, list[tuple[int, int]]] = {n: [] for n in nodes}
         self._stop = threading.Event()
         self._buses = [can.Bus(interface="sim_bus", channel=ch, socket_path=socket_path) for ch in channels]
-        self._threads = [threading.Thread(target=self._read, args=(b,), daemon=True, name=f"tap-{ch}")
-                         for b, ch in zip(self._buses, channels)]
+        self._threads = [
+            threading.Thread(target=self._read, args=(b,), daemon=True, name=f"tap-{ch}")
+            for b, ch in zip(self._buses, channels)
+        ]
         for th in self._threads:
             th.start()
 
@@ -172,7 +183,7 @@ class BusTap:
                 return
             if msg is None:
                 if stopping:
-                    return          # stopped and drained
+                    return  # stopped and drained
                 continue
             if msg.is_error_frame or msg.is_remote_frame:
                 continue
@@ -191,19 +202,20 @@ class BusTap:
 
 # ---- the result ---------------------------------------------------------------------------------------------
 
+
 @dataclass
 class LockstepRun:
     result: dict | None
     runtime: object
     error: BaseException | None = None
     hung: bool = False
-    t_inject: float | None = None       # loop time of the first injection (run_fault: its scheduled time)
+    t_inject: float | None = None  # loop time of the first injection (run_fault: its scheduled time)
     logs: list = field(default_factory=list)
     samples: np.ndarray | None = None
     states: list = field(default_factory=list)
     bus_frames: dict = field(default_factory=dict)
-    truth: list = field(default_factory=list)   # (loop time, [true tensions], [applied motor torques])
-    sent: list = field(default_factory=list)    # (loop time, [torques the drivers encoded last cycle])
+    truth: list = field(default_factory=list)  # (loop time, [true tensions], [applied motor torques])
+    sent: list = field(default_factory=list)  # (loop time, [torques the drivers encoded last cycle])
     robot_final: dict | None = None
 
     # -- from the result and the runtime
@@ -270,8 +282,11 @@ class LockstepRun:
         of the graceful stop when there was no fault ("safe": what the input and the safe command did, not the
         ramp down to zero torque that ends every run); the end of the run ("end")."""
         tf = self.t_fault if self.t_fault is not None else (self.t_stop or self.t_end)
-        t1 = {"fault": tf, "end": self.t_end,
-              "safe": self.t_fault + 0.5 if self.t_fault is not None else (self.t_stop or self.t_end)}[until]
+        t1 = {
+            "fault": tf,
+            "end": self.t_end,
+            "safe": self.t_fault + 0.5 if self.t_fault is not None else (self.t_stop or self.t_end),
+        }[until]
         rows = [r for r in self.truth if self.t_inject is not None and self.t_inject <= r[0] <= (t1 or math.inf)]
         return rows
 
@@ -301,7 +316,7 @@ class LockstepRun:
 
     def row(self, name: str, t_min: float) -> str:
         lo, hi = self.tension_range("safe")
-        outcome = (f"fault {self.trigger}, safe stop" if self.trigger else "ignored and counted")
+        outcome = f"fault {self.trigger}, safe stop" if self.trigger else "ignored and counted"
         tf = "-" if self.t_fault is None else f"{(self.t_fault - self.t_inject) * 1e3:.0f} ms"
         te = "-" if self.t_end is None or self.t_inject is None else f"{self.t_end - self.t_inject:.2f} s"
         return f"| {name} | {outcome} | {tf} | {te} | {lo:.1f} | {hi:.1f} |"
@@ -309,16 +324,35 @@ class LockstepRun:
 
 # ---- robot faults -------------------------------------------------------------------------------------------
 
-def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuator=None, kill_robot_at=None,
-              stall=None, ideal: bool = True, wall_limit: float = 240.0) -> LockstepRun:
+
+def run_fault(
+    tmp_path,
+    *,
+    inject=(),
+    duration: float = 4.0,
+    safety=None,
+    actuator=None,
+    kill_robot_at=None,
+    stall=None,
+    ideal: bool = True,
+    wall_limit: float = 240.0,
+) -> LockstepRun:
     """One lockstep run of ``duration`` simulated seconds (arming included) with the injections
     ``[(t, cmd, args), ...]`` (robot control commands, scheduled at simulated time t); see the module doc."""
     rig = lockstep_rig(safety, actuator)
     tap = None
     final = None
-    with simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=True, ideal=ideal, workdir=tmp_path,
-                       lockstep_timeout=LOCKSTEP_TIMEOUT, lockstep_miss_wait=MISS_WAIT,
-                       lockstep_stall=stall) as (rt, sim):
+    with simulated_rig(
+        RIG,
+        rig,
+        make_runtime=Runtime,
+        lockstep=True,
+        ideal=ideal,
+        workdir=tmp_path,
+        lockstep_timeout=LOCKSTEP_TIMEOUT,
+        lockstep_miss_wait=MISS_WAIT,
+        lockstep_stall=stall,
+    ) as (rt, sim):
         try:
             axes = rt.drives.axes
             tap = BusTap(sim.socket, sorted({a.bus for a in axes}), [a.node for a in axes])
@@ -343,15 +377,23 @@ def run_fault(tmp_path, *, inject=(), duration: float = 4.0, safety=None, actuat
                 final = _robot_final(sim, rt.t_end + (1 if rt.brakes else 2) * rt.T)
         finally:
             if tap is not None:
-                time.sleep(0.2)          # the hub delivers the last frames to the tap's socket
-                tap.close()              # (and the tap reads what is there before it stops)
+                time.sleep(0.2)  # the hub delivers the last frames to the tap's socket
+                tap.close()  # (and the tap reads what is there before it stops)
     samples = rt.ring.pop_batch()
     states = [text for _, kind, text in rt.supervisor.events if kind == "state"]
-    return LockstepRun(box["result"], rt, samples=samples, states=states, bus_frames=tap.frames,
-                       robot_final=final, t_inject=inject[0][0] if inject else kill_robot_at)
+    return LockstepRun(
+        box["result"],
+        rt,
+        samples=samples,
+        states=states,
+        bus_frames=tap.frames,
+        robot_final=final,
+        t_inject=inject[0][0] if inject else kill_robot_at,
+    )
 
 
 # ---- input injected into the loop ---------------------------------------------------------------------------
+
 
 class Injector:
     """The ``inj`` a scenario's ``step(inj, tr)`` is handed every running cycle (see the module doc)."""
@@ -376,7 +418,7 @@ class Injector:
 
     def latest_pose(self):
         p = self.rt.mailbox.latest()
-        return None if p is None else list(p.pose[:self.rt.rig.dof])
+        return None if p is None else list(p.pose[: self.rt.rig.dof])
 
     def _cycle(self, t):
         self.now = t
@@ -457,5 +499,14 @@ def _run_injected(step, duration: float, *, mutate=None, tmp_path=None, commands
     # (leaving the context stops the robot: a hung lockstep loop then ends on its load-cell wait)
     if hung:
         th.join(60.0)
-    return LockstepRun(box.get("result"), rt, error=box.get("error"), hung=hung, t_inject=inj.t_inject,
-                       logs=logs, truth=inj.truth, sent=inj.sent, robot_final=robot_final)
+    return LockstepRun(
+        box.get("result"),
+        rt,
+        error=box.get("error"),
+        hung=hung,
+        t_inject=inj.t_inject,
+        logs=logs,
+        truth=inj.truth,
+        sent=inj.sent,
+        robot_final=robot_final,
+    )

@@ -3,6 +3,7 @@ record, events are a bounded log with a count of the dropped ones, and nothing e
 
 Everything here is lockstep or pure: no assertion depends on the machine's speed (bench/soak.py measures the RSS
 of a real-time run)."""
+
 from __future__ import annotations
 
 import tracemalloc
@@ -13,8 +14,8 @@ import pytest
 from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.runtime.record import DecimatingRecord
 from cdpr_rt.safety.events import EventLog
-from sim_bus.rig import simulated_rig
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
+from sim_bus.rig import simulated_rig
 from tests.lockstep_rig import RIG, lockstep_rig, on_cycle
 
 SERIES_KEYS = {"t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", "delta_hat"}
@@ -23,7 +24,9 @@ SERIES_KEYS = {"t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "theta_hat", 
 def _lockstep(duration, probe=None, **kw):
     """A lockstep run of the simulated rig (hub and robot: child processes, stopped by PID in every case), its
     own safety limits, the ideal plant; ``probe(rt, t)`` runs in every cycle after the bus drain."""
-    with simulated_rig(RIG, lockstep_rig(lockstep_safety=False), make_runtime=Runtime, lockstep=True, ideal=True, **kw) as (rt, sim):
+    with simulated_rig(
+        RIG, lockstep_rig(lockstep_safety=False), make_runtime=Runtime, lockstep=True, ideal=True, **kw
+    ) as (rt, sim):
         if probe is not None:
             errors = on_cycle(rt, lambda t: probe(rt, t))
         res = rt.run(duration)
@@ -33,6 +36,7 @@ def _lockstep(duration, probe=None, **kw):
 
 
 # ---- the record and the event log alone ---------------------------------------------------------------------
+
 
 def _feed(rec, cycles):
     for k in cycles:
@@ -44,16 +48,16 @@ def _feed(rec, cycles):
 
 def test_the_record_keeps_the_whole_run_at_a_coarser_step_when_it_fills():
     rec = DecimatingRecord({"x": (), "v": (2,)}, capacity=100, every=10)
-    _feed(rec, range(1000))                           # 100 samples: exactly full, the 10-cycle step kept
+    _feed(rec, range(1000))  # 100 samples: exactly full, the 10-cycle step kept
     assert rec.n == 100 and rec.every == 10 and rec.decimations == 0
-    _feed(rec, range(1000, 100_000))                  # 10000 due samples at the first step
+    _feed(rec, range(1000, 100_000))  # 10000 due samples at the first step
     assert rec.n <= rec.capacity
     # 100 samples over 100000 cycles need a step of 1000 at least: the step doubled up to 1280
     assert rec.every == 1280 and rec.decimations == 7
     s = rec.series()
-    k = rec.cycle[:rec.n]
-    assert k[0] == 0 and k[-1] == 99_840                # the start of the run and its end, both kept
-    assert np.all(np.diff(k) == rec.every)             # evenly spaced, in order
+    k = rec.cycle[: rec.n]
+    assert k[0] == 0 and k[-1] == 99_840  # the start of the run and its end, both kept
+    assert np.all(np.diff(k) == rec.every)  # evenly spaced, in order
     assert np.array_equal(s["x"], 2.0 * k) and np.array_equal(s["v"], np.stack([k, -k], axis=1))
     assert s["x"].shape == (rec.n,) and s["v"].shape == (rec.n, 2)
     # the arrays are the ones allocated at the start: nothing was reallocated
@@ -62,10 +66,10 @@ def test_the_record_keeps_the_whole_run_at_a_coarser_step_when_it_fills():
     # record holds exactly the due cycles on multiples of its final step
     rec = DecimatingRecord({"x": (), "v": (2,)}, capacity=64, every=10)
     _feed(rec, range(1010, 50_000))
-    k = rec.cycle[:rec.n]
+    k = rec.cycle[: rec.n]
     assert np.array_equal(k, [c for c in range(1010, 50_000) if c % rec.every == 0])
-    assert np.array_equal(rec.arrays["x"][:rec.n], 2.0 * k) and rec.n <= 64
-    assert rec._regular                                # every decimation took the strided path
+    assert np.array_equal(rec.arrays["x"][: rec.n], 2.0 * k) and rec.n <= 64
+    assert rec._regular  # every decimation took the strided path
 
 
 def test_the_record_decimates_by_cycle_number_when_cycles_were_skipped():
@@ -74,10 +78,10 @@ def test_the_record_decimates_by_cycle_number_when_cycles_were_skipped():
     rec = DecimatingRecord({"x": (), "v": (2,)}, capacity=8, every=1)
     cycles = [0, 1, 2, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14, 15, 17, 18, 20, 21, 22, 23, 24, 26, 28, 29, 30, 31, 32]
     _feed(rec, cycles)
-    k = rec.cycle[:rec.n]
+    k = rec.cycle[: rec.n]
     assert rec.n <= 8 and np.all(k % rec.every == 0) and np.all(np.diff(k) > 0)
     assert rec.decimations >= 2
-    assert np.array_equal(rec.arrays["x"][:rec.n], 2.0 * k)
+    assert np.array_equal(rec.arrays["x"][: rec.n], 2.0 * k)
     rec.reset()
     assert rec.n == 0 and rec.every == 1 and rec.series()["x"].shape == (0,)
     with pytest.raises(ValueError):
@@ -91,7 +95,7 @@ def test_the_event_log_keeps_the_newest_and_counts_the_dropped():
     assert len(log) == 4 and log.total == 10 and log.dropped == 6
     assert [e[2] for e in log] == ["e6", "e7", "e8", "e9"]
     assert [e[2] for e in log.since(8)] == ["e8", "e9"]
-    assert [e[2] for e in log.since(2)] == ["e6", "e7", "e8", "e9"]   # the older ones are gone
+    assert [e[2] for e in log.since(2)] == ["e6", "e7", "e8", "e9"]  # the older ones are gone
     assert log.since(10) == [] and log[-1][2] == "e9"
 
 
@@ -108,17 +112,18 @@ def test_the_supervisors_events_are_bounded():
 
 # ---- the loop (lockstep) --------------------------------------------------------------------------------------
 
+
 class _MemoryProbe:
     """Samples the traced memory of this process at fixed cycles of the loop (deterministic in lockstep). Tracing
     covers only the probed window (from START to the last probe): the loop's allocations there are what is
     measured, and the cycles outside it run at full speed."""
 
-    AT = (1500, 2000, 2500)       # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
+    AT = (1500, 2000, 2500)  # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
     START = 1400
 
     def __init__(self):
         self.mem = {}
-        self.started = None       # the cycle tracing started at
+        self.started = None  # the cycle tracing started at
 
     def __call__(self, rt, t):
         k = round(rt.now() / rt.T)
@@ -153,27 +158,38 @@ def test_a_long_lockstep_run_keeps_its_record_within_capacity_and_its_summary(de
     rt_small, res_small = _lockstep(3.0, record_capacity=48)
     for r in (res_big, res_small):
         assert r["faults"] == [] and r["state"] == "stopped"
-    for key in ("cycles", "tau_min", "tau_max", "rms_e_10_30", "events", "events_dropped", "run_t0", "t_end",
-                "faults", "state", "deadline_miss_ratio"):
+    for key in (
+        "cycles",
+        "tau_min",
+        "tau_max",
+        "rms_e_10_30",
+        "events",
+        "events_dropped",
+        "run_t0",
+        "t_end",
+        "faults",
+        "state",
+        "deadline_miss_ratio",
+    ):
         assert res_small[key] == res_big[key], key
     big, small = res_big["record"], res_small["record"]
     assert big["capacity"] == 16384 and big["every_cycles"] == 10 and big["decimations"] == 0
-    assert big["samples"] == 300                         # 3 s of running, a sample every 10 ms
+    assert big["samples"] == 300  # 3 s of running, a sample every 10 ms
     assert small["capacity"] == 48 and small["samples"] <= 48 and small["decimations"] >= 3
     assert small["every_cycles"] == 10 * 2 ** small["decimations"]
     sb, ss = rt_big.series, rt_small.series
     assert set(sb) == set(ss) == SERIES_KEYS
-    for k in SERIES_KEYS:                              # the shapes the figures and npz expect
+    for k in SERIES_KEYS:  # the shapes the figures and npz expect
         assert ss[k].shape[1:] == sb[k].shape[1:] and ss[k].shape[0] == small["samples"]
-    kb = rt_big.record.cycle[:rt_big.record.n]
-    ks = rt_small.record.cycle[:rt_small.record.n]
+    kb = rt_big.record.cycle[: rt_big.record.n]
+    ks = rt_small.record.cycle[: rt_small.record.n]
     idx = np.searchsorted(kb, ks)
-    assert np.array_equal(kb[idx], ks)                  # every kept cycle was one of the full record's
+    assert np.array_equal(kb[idx], ks)  # every kept cycle was one of the full record's
     for k in SERIES_KEYS:
-        assert np.array_equal(ss[k], sb[k][idx]), k       # bit for bit (lockstep is deterministic)
+        assert np.array_equal(ss[k], sb[k][idx]), k  # bit for bit (lockstep is deterministic)
     # the small record still spans the run: its first and last samples within one step of the run's
     assert ks[0] - kb[0] < small["every_cycles"] and kb[-1] - ks[-1] < small["every_cycles"]
-    assert rt_small.record.arrays["t"].shape == (48,)   # allocated once, never grown
+    assert rt_small.record.arrays["t"].shape == (48,)  # allocated once, never grown
 
 
 @pytest.mark.slow

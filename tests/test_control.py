@@ -1,4 +1,5 @@
 """Control laws: bounded outer-loop wrench, projection, adaptation signs, RISE and PID tension tracking."""
+
 import math
 
 import numpy as np
@@ -13,7 +14,7 @@ rng = np.random.default_rng(3)
 def test_outer_wrench_is_bounded_for_errors_of_any_size(planar_rig):
     g = planar_rig.control["outer"]
     loop = OuterLoop(3, g, planar_rig.body.gravity)
-    qd, qdd = np.array([0.0, 0.5, 0.0]), np.zeros(3)
+    qd = np.array([0.0, 0.5, 0.0])
     qdd_max = 0.05
     # the bound of eq. 26: |Y_d theta_hat| + Kp + Kd + delta_max per coordinate
     ymax = np.array([qdd_max, planar_rig.body.gravity + qdd_max, qdd_max])
@@ -115,15 +116,17 @@ def test_pid_tracks_the_same_step_and_both_loops_reject_a_friction_reversal():
     tau_d = lambda t: np.full(n, 40.0)
     omega = lambda t: np.full(n, 1.0 if math.sin(2 * math.pi * t) >= 0 else -1.0)  # reversal every 0.5 s
     res = {}
-    for name, inner in (("rise", RiseInnerLoop(n, rp, 5, 1, 3, 0.5, 0.5)),
-                        ("pid", PidInnerLoop(n, rp, 0.2, 150.0, 0.0, 100.0, 200.0, 0.5, 0.5))):
+    for name, inner in (
+        ("rise", RiseInnerLoop(n, rp, 5, 1, 3, 0.5, 0.5)),
+        ("pid", PidInnerLoop(n, rp, 0.2, 150.0, 0.0, 100.0, 200.0, 0.5, 0.5)),
+    ):
         err = _static_actuator_loop(inner, tau_d, omega, 1.0, 1.0, rp, steps=3000)
         res[name] = np.sqrt(np.mean(err[1000:] ** 2))
         # each reversal jumps the friction error by 2 (0.5 + 0.5 tanh 10) / r_p = 50 N of tension; the held
         # torque makes the first sample's error 100 N. Both loops are back under 1.5 N within 0.1 s.
         for k0 in (1000, 1500, 2000, 2500):
             assert np.abs(err[k0 + 1]).max() > 50, name
-            assert np.abs(err[k0 + 100:k0 + 490]).max() < 1.5, name
+            assert np.abs(err[k0 + 100 : k0 + 490]).max() < 1.5, name
         res[name + "_tail"] = np.abs(err[1100:1490]).max()
     # measured, not the paper's words: with the static actuator of eq. 13 the Table-1 RISE keeps a slow tail
     # (its sign-integral nu winds up at each reversal) that the integral-only PID does not have

@@ -4,6 +4,7 @@ All CAN traffic runs on python-can's in-process ``virtual`` interface (the kerne
 block (canopen SDO) run against a device pump thread; everything whose numbers we check runs in lockstep: the
 controller sends, the test hands the frames to the emulated device, the device's replies come back.
 """
+
 from __future__ import annotations
 
 import copy
@@ -29,8 +30,8 @@ from sim_bus.devices import Cia402Device, LoadCellAmp, ODriveAxisDevice
 
 DBC = "config/can/loadcells.dbc"
 GEAR = 10.0
-RATED = 1.0       # motor side, N m
-TMAX = 8.0        # pulley side, N m
+RATED = 1.0  # motor side, N m
+TMAX = 8.0  # pulley side, N m
 SIGNS = [1, -1, 1, -1]
 
 
@@ -50,9 +51,17 @@ def make_rig(protocol="cia402", plan="split", fd=False, nodes=(1, 2, 3, 4), lc_b
         "rig": {"name": "test_rig", "dof": 3},
         "control": {"period": 0.001},
         "actuator": {"pulley_radius": 0.05, "gear_ratio": GEAR, "rated_torque": RATED, "max_torque": TMAX},
-        "can": {"buses": buses, "drives": drives,
-                "loadcells": {"bus": lc_bus, "dbc": DBC, "message": "LoadCells",
-                              "offset": [1.0, -2.0, 0.5, 0.0], "gain": [0.01, 0.02, 0.01, 0.005]}},
+        "can": {
+            "buses": buses,
+            "drives": drives,
+            "loadcells": {
+                "bus": lc_bus,
+                "dbc": DBC,
+                "message": "LoadCells",
+                "offset": [1.0, -2.0, 0.5, 0.0],
+                "gain": [0.01, 0.02, 0.01, 0.005],
+            },
+        },
         # the emulated ODrives here run without their watchdog (tests/test_odrive_watchdog.py checks it)
         "safety": {"drive_watchdog": "off"},
     }
@@ -64,8 +73,9 @@ class DeviceSide:
 
     def __init__(self, rig, devices_by_bus, tick_s=None):
         self.devices = devices_by_bus
-        self.buses = {n: can.Bus(interface="virtual", channel=rig["can"]["buses"][n]["channel"])
-                      for n in devices_by_bus}
+        self.buses = {
+            n: can.Bus(interface="virtual", channel=rig["can"]["buses"][n]["channel"]) for n in devices_by_bus
+        }
         self.tick_s = tick_s
         self.log: list[tuple[str, can.Message]] = []
         self._stop = threading.Event()
@@ -165,20 +175,33 @@ def armed_cia(cia_rig):
 
 # ================================================================================================= bus opening
 def test_bus_kwargs_strip_own_keys_and_fd_only_keys():
-    kw = bus_kwargs("a", {"interface": "virtual", "channel": "x", "bitrate": 500000, "budget_limit": 0.5,
-                          "data_bitrate": 2000000, "fd": False, "receive_own_messages": True})
+    kw = bus_kwargs(
+        "a",
+        {
+            "interface": "virtual",
+            "channel": "x",
+            "bitrate": 500000,
+            "budget_limit": 0.5,
+            "data_bitrate": 2000000,
+            "fd": False,
+            "receive_own_messages": True,
+        },
+    )
     assert kw == {"interface": "virtual", "channel": "x", "bitrate": 500000, "receive_own_messages": True}
     kw = bus_kwargs("a", {"interface": "socketcan", "channel": "can0", "fd": True, "data_bitrate": 5000000})
     assert kw == {"interface": "socketcan", "channel": "can0", "fd": True, "data_bitrate": 5000000}
 
 
-@pytest.mark.parametrize("cfg, key", [
-    ({"channel": "x"}, "[can.buses.a].interface"),
-    ({"interface": "virtual", "budget_limit": 1.5}, "[can.buses.a].budget_limit"),
-    ({"interface": "virtual", "bitrate": "1M"}, "[can.buses.a].bitrate"),
-    ({"interface": "virtual", "fd": "yes"}, "[can.buses.a].fd"),
-    ({"interface": "virtual", "bustype": "x"}, "[can.buses.a].bustype"),
-])
+@pytest.mark.parametrize(
+    "cfg, key",
+    [
+        ({"channel": "x"}, "[can.buses.a].interface"),
+        ({"interface": "virtual", "budget_limit": 1.5}, "[can.buses.a].budget_limit"),
+        ({"interface": "virtual", "bitrate": "1M"}, "[can.buses.a].bitrate"),
+        ({"interface": "virtual", "fd": "yes"}, "[can.buses.a].fd"),
+        ({"interface": "virtual", "bustype": "x"}, "[can.buses.a].bustype"),
+    ],
+)
 def test_bus_config_errors_name_the_key(cfg, key):
     with pytest.raises(ConfigError, match=key.replace("[", r"\[").replace("]", r"\]").replace(".", r"\.")):
         bus_kwargs("a", cfg)
@@ -196,8 +219,9 @@ def test_open_buses_opens_virtual_and_reports_failures():
     finally:
         close_buses(buses)
     with pytest.raises(ConfigError, match=r"\[can.buses.bad\]"):
-        open_buses({"buses": {"ok": {"interface": "virtual", "channel": "z"},
-                              "bad": {"interface": "no_such_interface_xyz"}}})
+        open_buses(
+            {"buses": {"ok": {"interface": "virtual", "channel": "z"}, "bad": {"interface": "no_such_interface_xyz"}}}
+        )
     with pytest.raises(ConfigError, match=r"\[can.buses\]"):
         open_buses({})
 
@@ -228,7 +252,7 @@ def test_budget_four_cia402_axes_on_one_bus_refused():
     assert "drives_a" in msg and "95.0 %" in msg
     for frame in ("RPDO1 axis3", "TPDO1 axis0", "SYNC", "id 0x181", "controller heartbeat", "id 0x77F"):
         assert frame in msg
-    assert "sensors" not in msg.split("over budget")[1]   # only the offending bus is listed
+    assert "sensors" not in msg.split("over budget")[1]  # only the offending bus is listed
 
 
 def test_budget_split_plan_accepted_with_computed_loads():
@@ -319,8 +343,9 @@ def test_config_errors_carry_the_dotted_key():
     r = copy.deepcopy(rig)
     r["safety"] = {"drive_watchdog": "maybe"}
     cases.append((make_drives, r, "safety.drive_watchdog"))
-    cases.append((lambda r: bus_kwargs("drives_a", {"interface": "virtual", "bitrate": -1}), rig,
-                  "can.buses.drives_a.bitrate"))
+    cases.append(
+        (lambda r: bus_kwargs("drives_a", {"interface": "virtual", "bitrate": -1}), rig, "can.buses.drives_a.bitrate")
+    )
     cases.append((lambda r: bus_kwargs("drives_a", {"bitrate": 500_000}), rig, "can.buses.drives_a.interface"))
     r = copy.deepcopy(rig)
     r["can"]["loadcells"]["trigger"] = "sometimes"
@@ -340,9 +365,9 @@ def test_cia402_setup_over_sdo_and_enable(cia_rig):
     for d in all_devices(devs):
         writes = {(i, s): v for op, i, s, v in d.sdo_log if op == "w"}
         assert writes[(0x6060, 0)] == 10
-        assert writes[(0x6076, 0)] == 1000                 # rated torque, mN m, from [actuator]
-        assert writes[(0x6072, 0)] == 800                  # 8 N m pulley / (10 * 1 N m) = 80 %
-        assert d.rated_torque == RATED                     # was 2.5 as shipped
+        assert writes[(0x6076, 0)] == 1000  # rated torque, mN m, from [actuator]
+        assert writes[(0x6072, 0)] == 800  # 8 N m pulley / (10 * 1 N m) = 80 %
+        assert d.rated_torque == RATED  # was 2.5 as shipped
         assert writes[(0x1600, 1)] == 0x60400010 and writes[(0x1600, 2)] == 0x60710010
         assert writes[(0x1A00, 2)] == 0x606C0020
         assert d._get(0x1400, 1) == 0x200 + d.node and d._get(0x1801, 2) == 10
@@ -359,7 +384,7 @@ def test_cia402_torque_arrives_with_value_sign_and_quantisation(cia_rig):
     assert np.max(np.abs(applied - tau)) <= 0.005 + 1e-12
     assert np.allclose(drives.tau_sent, applied)
     motor = np.array([d.motor_torque for d in all_devices(devs)])
-    assert np.allclose(motor, np.array(SIGNS) * tau / GEAR, atol=0.0005)   # winding sign reaches the drive
+    assert np.allclose(motor, np.array(SIGNS) * tau / GEAR, atol=0.0005)  # winding sign reaches the drive
     raw = [d._get(0x6071) for d in all_devices(devs)]
     assert raw == [123, -200, -50, -800]
 
@@ -382,7 +407,7 @@ def test_cia402_feedback_units_and_signs(cia_rig):
     angle = np.array([1.0, 2.0, -3.0, 0.5])
     for d, w, a in zip(all_devices(devs), omega, angle):
         d.set_feedback(w, a)
-    lockstep(drives, buses, side, np.zeros(4), cycles=10)     # TPDO2 comes every 10th SYNC
+    lockstep(drives, buses, side, np.zeros(4), cycles=10)  # TPDO2 comes every 10th SYNC
     # velocity resolution 0.001 motor rev/s = 2pi/1000/10 rad/s at the pulley
     assert np.allclose(drives.omega, omega, atol=2 * math.pi / 1000 / GEAR)
     assert np.allclose(drives.position, angle, atol=2 * math.pi / 65536 / GEAR)
@@ -406,7 +431,7 @@ def test_cia402_torque_zero_until_enabled_and_quick_stop_disable(cia_rig):
     side.pump(1.010)
     assert [d.state for d in all_devices(devs)] == ["SWITCH ON DISABLED"] * 4
     assert all(d.torque == 0.0 and d.brake_engaged for d in all_devices(devs))
-    lockstep(drives, buses, side, np.full(4, 2.0), t=1.011, cycles=2)   # no re-enable without poll_enable
+    lockstep(drives, buses, side, np.full(4, 2.0), t=1.011, cycles=2)  # no re-enable without poll_enable
     assert all(d.torque == 0.0 for d in all_devices(devs))
     assert all(state_name(int(s)) == "SWITCH ON DISABLED" for s in drives.status)
     for k in range(10):
@@ -422,7 +447,7 @@ def test_cia402_torque_zero_until_enabled_and_quick_stop_disable(cia_rig):
 def test_cia402_fault_emcy_counted_and_reset(cia_rig):
     rig, buses, side, devs = cia_rig
     drives = armed_cia(cia_rig)
-    dev = devs["drives_b"][1]   # axis 3
+    dev = devs["drives_b"][1]  # axis 3
     side.send_all("drives_b", dev.inject_fault(0x2310))
     lockstep(drives, buses, side, np.full(4, 1.0))
     assert drives.counters["emcy"] == 1
@@ -444,15 +469,16 @@ def test_cia402_garbage_counted_not_raised(cia_rig):
     m = lambda i, d, **k: can.Message(arbitration_id=i, data=d, is_extended_id=False, **k)
     assert drives.handle("drives_a", m(0x181, bytes(6)), 1.0) is True
     assert drives.counters["rx"] == 1 and drives.last_rx[0] == 1.0
-    assert drives.handle("drives_a", m(0x181, bytes(5)), 2.0) is True       # wrong DLC
+    assert drives.handle("drives_a", m(0x181, bytes(5)), 2.0) is True  # wrong DLC
     assert drives.handle("drives_a", m(0x281, bytes(8)), 2.0) is True
-    assert drives.handle("drives_a", m(0x081, bytes(3)), 2.0) is True       # short EMCY
+    assert drives.handle("drives_a", m(0x081, bytes(3)), 2.0) is True  # short EMCY
     assert drives.counters["bad_dlc"] == 3 and drives.last_rx[0] == 1.0
-    assert drives.handle("drives_a", m(0x183, bytes(6)), 2.0) is False      # node 3 lives on drives_b
+    assert drives.handle("drives_a", m(0x183, bytes(6)), 2.0) is False  # node 3 lives on drives_b
     assert drives.handle("drives_a", m(0x5FF, bytes(8)), 2.0) is False
     assert drives.handle("nowhere", m(0x181, bytes(6)), 2.0) is False
-    assert drives.handle("drives_a", can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=True), 2.) \
-        is False
+    assert (
+        drives.handle("drives_a", can.Message(arbitration_id=0x181, data=bytes(6), is_extended_id=True), 2.0) is False
+    )
     assert drives.counters["unknown_id"] == 4
     assert drives.handle("drives_a", m(0x701, bytes([0x05])), 2.0) and drives.nmt_state[0] == "OPERATIONAL"
 
@@ -473,7 +499,7 @@ def test_cia402_sdo_abort_and_silent_drive_raise_drive_error():
         with pytest.raises(RigError, match=r"axis 2 \(node 3 on drives_b\) refused 0x6060:0"):
             make_drives(rig).setup(buses, timeout=1.0)
         side.stop()
-        del devs["drives_b"][1]         # node 4 gone
+        del devs["drives_b"][1]  # node 4 gone
         devs["drives_b"][0] = Cia402Device(3, gear_ratio=GEAR)
         side.boot()
         side.start()
@@ -500,7 +526,7 @@ def test_cia402_send_failure_is_counted_not_raised(cia_rig):
 
     bad = dict(buses, drives_b=Full())
     fails = drives.send(bad, np.ones(4))
-    assert fails == 3                                   # two RPDOs + SYNC on drives_b
+    assert fails == 3  # two RPDOs + SYNC on drives_b
     assert drives.counters["send_fail"] == 3 and drives.counters["sent"] == 3
     bad["drives_b"].shutdown()
 
@@ -510,8 +536,9 @@ def odrive_devices(rig):
     d = rig["can"]["drives"]
     devs = {}
     for i, (b, n) in enumerate(zip(d["buses"], d["nodes"])):
-        devs.setdefault(b, []).append(ODriveAxisDevice(n, gear_ratio=GEAR, winding_sign=SIGNS[i],
-                                                       encoder_ms=1, heartbeat_ms=20))
+        devs.setdefault(b, []).append(
+            ODriveAxisDevice(n, gear_ratio=GEAR, winding_sign=SIGNS[i], encoder_ms=1, heartbeat_ms=20)
+        )
     return devs
 
 
@@ -534,13 +561,13 @@ def armed_odrive(odrive_rig):
         drives.setup(buses, timeout=10.0)
     finally:
         side.stop()
-    t0 = time.monotonic() + 1000.0   # lockstep time from here on: after the pump thread's clock
+    t0 = time.monotonic() + 1000.0  # lockstep time from here on: after the pump thread's clock
     side.pump(t0)
     for k in range(50):
-        t = t0 + k * 0.1             # past retry_s and the heartbeat period each step
+        t = t0 + k * 0.1  # past retry_s and the heartbeat period each step
         if drives.poll_enable(buses, t):
             break
-        side.pump(t)                 # Set_Axis_State in; heartbeat (state 8) out
+        side.pump(t)  # Set_Axis_State in; heartbeat (state 8) out
         drives.drain(buses, t)
     drives.t_lockstep = t + 1.0
     return drives
@@ -555,7 +582,7 @@ def test_odrive_setup_enable_and_torque(odrive_rig):
     tau = np.array([1.234, 2.0, -0.5, 7.5])
     lockstep(drives, buses, side, tau)
     applied = np.array([d.torque for d in all_devices(devs)])
-    assert np.allclose(applied, tau, rtol=1e-6)                     # float32
+    assert np.allclose(applied, tau, rtol=1e-6)  # float32
     motor = np.array([d.input_torque for d in all_devices(devs)])
     assert np.allclose(motor, np.array(SIGNS) * tau / GEAR, rtol=1e-6)
     lockstep(drives, buses, side, np.array([50.0, -50.0, float("nan"), 0.0]))
@@ -584,7 +611,7 @@ def test_odrive_errors_estop_and_recovery(odrive_rig):
     drives.drain(buses, t)
     assert drives.fault[1] and not drives.enabled[1] and drives.error[1] == 0x20
     assert "axis_error=0x00000020" in drives.axis_state_names()[1]
-    for k in range(20):
+    for _k in range(20):
         t += 0.1
         if drives.poll_enable(buses, t):
             break
@@ -614,7 +641,7 @@ def test_odrive_garbage_counted_not_raised(odrive_rig):
     assert drives.handle("drives_a", m((1 << 5) | 0x01, bytes(3)), 2.0)
     assert drives.counters["bad_dlc"] == 2
     assert not drives.handle("drives_a", m((9 << 5) | 0x09, bytes(8)), 2.0)
-    assert not drives.handle("drives_a", m((2 << 5) | 0x09, bytes(8)), 2.0)   # node 2 is on drives_b
+    assert not drives.handle("drives_a", m((2 << 5) | 0x09, bytes(8)), 2.0)  # node 2 is on drives_b
     assert drives.counters["unknown_id"] == 2
 
 
@@ -632,11 +659,12 @@ def test_odrive_silent_axis_raises_naming_it(odrive_rig):
 # ================================================================================================= load cells
 def test_loadcell_struct_codec_matches_cantools():
     import cantools
+
     db = cantools.database.load_file(DBC)
     rng = random.Random(7)
     layout = compile_layout(DBC, ["LoadCells", "LoadCells2"])
     assert [(n, cid, dlc) for n, cid, dlc, *_ in layout] == [("LoadCells", 0x50, 8), ("LoadCells2", 0x51, 8)]
-    for name, cid, dlc, st, names, _ in layout:
+    for _name, cid, dlc, st, names, _ in layout:
         for _ in range(200):
             data = bytes(rng.getrandbits(8) for _ in range(dlc))
             ref = db.decode_message(cid, data, scaling=False)
@@ -657,7 +685,7 @@ def test_loadcells_tension_and_amplifier_inverse():
     assert np.allclose(lc.tension, [g * r + o for g, r, o in zip(lc.gain, raw, lc.offset)])
     assert np.all(np.abs(lc.tension - tension) <= np.array(lc.gain) / 2 + 1e-12)
     assert np.all(lc.last_rx == 3.0)
-    amp.set_tension([1e6, 0, 0, 0])   # over range: saturates, flagged on both sides
+    amp.set_tension([1e6, 0, 0, 0])  # over range: saturates, flagged on both sides
     assert lc.handle("sensors", amp.frames()[0], 4.0)
     assert amp.saturated == 1 and lc.counters["saturated"] == 1
     # a saturated count is not a measurement: the cell keeps its last valid tension and time (the load-cell
@@ -673,7 +701,7 @@ def test_loadcells_bad_frames_and_config():
     assert lc.handle("sensors", can.Message(arbitration_id=0x50, data=bytes(6), is_extended_id=False), 1.0)
     assert lc.counters["bad_dlc"] == 1 and np.all(np.isinf(lc.last_rx))
     assert not lc.handle("sensors", can.Message(arbitration_id=0x51, data=bytes(8), is_extended_id=False), 1.0)
-    assert not lc.handle("drives_a", can.Message(arbitration_id=0x50, data=bytes(8), is_extended_id=False), 1.)
+    assert not lc.handle("drives_a", can.Message(arbitration_id=0x50, data=bytes(8), is_extended_id=False), 1.0)
     assert lc.counters["unknown_id"] == 2
     r = copy.deepcopy(rig)
     r["can"]["loadcells"]["gain"] = [0.01] * 3
@@ -683,12 +711,13 @@ def test_loadcells_bad_frames_and_config():
     r["can"]["loadcells"]["message"] = "Nope"
     with pytest.raises(ConfigError, match="'Nope' is not in"):
         LoadCells(r)
-    r = copy.deepcopy(rig)   # 8 cables: two frames
+    r = copy.deepcopy(rig)  # 8 cables: two frames
     r["can"]["loadcells"].update(message=["LoadCells", "LoadCells2"], offset=[0.0] * 8, gain=[0.1] * 8)
     lc8 = LoadCells(r)
     assert lc8.n == 8 and lc8.rx_ids() == {"sensors": [0x50, 0x51]}
-    lc8.handle("sensors", can.Message(arbitration_id=0x51, data=struct.pack("<4h", 1, 2, 3, 4),
-                                      is_extended_id=False), 1.0)
+    lc8.handle(
+        "sensors", can.Message(arbitration_id=0x51, data=struct.pack("<4h", 1, 2, 3, 4), is_extended_id=False), 1.0
+    )
     assert np.allclose(lc8.tension, [0, 0, 0, 0, 0.1, 0.2, 0.3, 0.4])
 
 
@@ -700,10 +729,12 @@ def test_frame_router_dispatch_unclaimed_and_bus_off():
     try:
         drives, lc = Cia402Drives(rig), LoadCells(rig)
         router = FrameRouter(buses, [drives, lc])
-        for m in (can.Message(arbitration_id=0x50, data=struct.pack("<4h", 100, 0, 0, 0), is_extended_id=False),
-                  can.Message(arbitration_id=0x182, data=struct.pack("<Hi", 0x0237, 1000), is_extended_id=False),
-                  can.Message(arbitration_id=0x333, data=b"x", is_extended_id=False),
-                  can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8))):
+        for m in (
+            can.Message(arbitration_id=0x50, data=struct.pack("<4h", 100, 0, 0, 0), is_extended_id=False),
+            can.Message(arbitration_id=0x182, data=struct.pack("<Hi", 0x0237, 1000), is_extended_id=False),
+            can.Message(arbitration_id=0x333, data=b"x", is_extended_id=False),
+            can.Message(arbitration_id=0x40, is_error_frame=True, data=bytes(8)),
+        ):
             peer.send(m)
         assert router.drain(5.0) == 4
         c = router.counters["drives_a"]
@@ -711,7 +742,7 @@ def test_frame_router_dispatch_unclaimed_and_bus_off():
         assert router.bus_off["drives_a"]
         assert lc.tension[0] == pytest.approx(1.0 + 0.01 * 100)
         assert drives.enabled[1] and drives.omega[1] == pytest.approx(-1 * 2 * math.pi / GEAR)
-        assert drives.counters["unknown_id"] == 0     # the router never offers other consumers' ids
+        assert drives.counters["unknown_id"] == 0  # the router never offers other consumers' ids
         peer.send(can.Message(arbitration_id=0x100, is_error_frame=True, data=bytes(8)))
         router.drain(6.0)
         assert not router.bus_off["drives_a"]
@@ -732,11 +763,10 @@ def test_frame_router_reads_every_time_a_bus_it_does_not_read_from_its_socket():
     class Buffered(can.BusABC):
         def __init__(self):
             super().__init__(channel="buffered")
-            self.queue = [can.Message(arbitration_id=0x50, data=struct.pack("<4h", 100, 0, 0, 0),
-                                      is_extended_id=False)]
+            self.queue = [can.Message(arbitration_id=0x50, data=struct.pack("<4h", 100, 0, 0, 0), is_extended_id=False)]
 
         def fileno(self):
-            return r                                     # never readable
+            return r  # never readable
 
         def send(self, msg, timeout=None):
             pass
@@ -766,7 +796,7 @@ def test_cia402_blocking_enable_and_timeout(cia_rig):
         drives.enable(buses, timeout=10.0)
         assert drives.enabled.all() and drives.axis_state_names() == ["OPERATION ENABLED"] * 4
         drives.disable(buses)
-        devs["drives_a"][0].state = "FAULT"          # a fault that cannot be reset: latched below
+        devs["drives_a"][0].state = "FAULT"  # a fault that cannot be reset: latched below
         devs["drives_a"][0]._controlword = lambda cw: None
         with pytest.raises(RigError, match=r"axis 0 \(node 1 on drives_a\): FAULT"):
             drives.enable(buses, timeout=0.2)
@@ -783,6 +813,7 @@ def test_socketcan_fast_reader_and_sender_on_a_stand_in_socket():
     import socket
 
     from can.interfaces.socketcan.socketcan import build_can_frame
+
     from drivers import socketcan_fast as F
 
     class FakeBus:
@@ -799,10 +830,12 @@ def test_socketcan_fast_reader_and_sender_on_a_stand_in_socket():
         bus = FakeBus(a)
         read = F.raw_reader(bus)
         assert read() is None
-        frames = [can.Message(arbitration_id=0x181, data=bytes([0x37, 2, 16, 0, 0, 0]), is_extended_id=False),
-                  can.Message(arbitration_id=0x1ABCDE, data=b"ext", is_extended_id=True),
-                  can.Message(arbitration_id=0x120, is_remote_frame=True, dlc=3, is_extended_id=False),
-                  can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8), is_extended_id=False)]
+        frames = [
+            can.Message(arbitration_id=0x181, data=bytes([0x37, 2, 16, 0, 0, 0]), is_extended_id=False),
+            can.Message(arbitration_id=0x1ABCDE, data=b"ext", is_extended_id=True),
+            can.Message(arbitration_id=0x120, is_remote_frame=True, dlc=3, is_extended_id=False),
+            can.Message(arbitration_id=0x40, is_error_frame=True, dlc=8, data=bytes(8), is_extended_id=False),
+        ]
         for m in frames:
             b.send(build_can_frame(m))
         got = [read() for _ in frames]
@@ -822,12 +855,12 @@ def test_socketcan_fast_reader_and_sender_on_a_stand_in_socket():
         cmd.data = bytearray(b"\x01\x02\x03\x04\x05\x06")
         send(0.0)
         assert b.recv(100) == build_can_frame(cmd)
-        a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1)       # fill the queue: a counted failure, no wait
+        a.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1)  # fill the queue: a counted failure, no wait
         with pytest.raises(can.CanOperationError):
             for _ in range(100000):
                 send(0.0)
-        while True:                                                 # empty b's queue, then close it: a
-            try:                                                    # read at end of file is an error
+        while True:  # empty b's queue, then close it: a
+            try:  # read at end of file is an error
                 b.recv(100, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 break

@@ -1,4 +1,5 @@
 """drivers/vision.py: packet codec, every drop reason of the mailbox, UDP and Zenoh transports on loopback."""
+
 from __future__ import annotations
 
 import math
@@ -31,26 +32,29 @@ def test_packet_layout_and_round_trip():
 
 def _corrupt(pkt: bytes, offset: int, value: bytes, fix_crc: bool = True) -> bytes:
     b = bytearray(pkt)
-    b[offset:offset + len(value)] = value
+    b[offset : offset + len(value)] = value
     if fix_crc:
         b[68:72] = struct.pack("<I", zlib.crc32(bytes(b[:68])))
     return bytes(b)
 
 
-@pytest.mark.parametrize("make, match", [
-    (lambda p: p[:-1], "71 bytes"),
-    (lambda p: p + b"\0", "73 bytes"),
-    (lambda p: _corrupt(p, 0, b"XXXX"), "magic"),
-    (lambda p: _corrupt(p, 4, b"\x02"), "version 2"),
-    (lambda p: _corrupt(p, 5, b"\x04"), "dof 4"),
-    (lambda p: _corrupt(p, 20, b"\x01", fix_crc=False), "crc32"),
-    (lambda p: _corrupt(p, 20, struct.pack("<d", math.nan)), "non-finite"),
-    (lambda p: _corrupt(p, 12, struct.pack("<d", math.inf)), "non-finite"),
-    (lambda p: _corrupt(p, 36, struct.pack("<d", -math.inf)), "non-finite"),
-    (lambda p: _corrupt(p, 20, struct.pack("<2d", math.inf, -math.inf)), "non-finite"),   # sum: nan
-    # finite but beyond any pose (the check sums the values; 2e308 overflows): refused as well
-    (lambda p: _corrupt(p, 20, struct.pack("<2d", 1e308, 1e308)), "non-finite"),
-])
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda p: p[:-1], "71 bytes"),
+        (lambda p: p + b"\0", "73 bytes"),
+        (lambda p: _corrupt(p, 0, b"XXXX"), "magic"),
+        (lambda p: _corrupt(p, 4, b"\x02"), "version 2"),
+        (lambda p: _corrupt(p, 5, b"\x04"), "dof 4"),
+        (lambda p: _corrupt(p, 20, b"\x01", fix_crc=False), "crc32"),
+        (lambda p: _corrupt(p, 20, struct.pack("<d", math.nan)), "non-finite"),
+        (lambda p: _corrupt(p, 12, struct.pack("<d", math.inf)), "non-finite"),
+        (lambda p: _corrupt(p, 36, struct.pack("<d", -math.inf)), "non-finite"),
+        (lambda p: _corrupt(p, 20, struct.pack("<2d", math.inf, -math.inf)), "non-finite"),  # sum: nan
+        # finite but beyond any pose (the check sums the values; 2e308 overflows): refused as well
+        (lambda p: _corrupt(p, 20, struct.pack("<2d", 1e308, 1e308)), "non-finite"),
+    ],
+)
 def test_decode_errors_are_clear(make, match):
     with pytest.raises(DecodeError, match=match):
         v.decode_pose(make(v.encode_pose(1, 1.0, [0, 0, 0])))
@@ -61,29 +65,39 @@ def test_mailbox_drop_reasons():
     now = 10.0
     assert mb.take() is None and mb.latest() is None
     assert mb.feed(v.encode_pose(5, now - 0.01, [1, 0, 0]), now)
-    assert mb.take().seq == 5 and mb.take() is None               # take: once per new pose
-    assert not mb.feed(v.encode_pose(6, now - 0.06, [2, 0, 0]), now)      # late
-    assert not mb.feed(v.encode_pose(5, now - 0.01, [1, 0, 0]), now)      # duplicate
-    assert not mb.feed(v.encode_pose(4, now - 0.02, [0, 0, 0]), now)      # out of order
-    assert not mb.feed(b"garbage", now)                                    # malformed
-    assert not mb.feed(v.encode_pose(9, now, [0, 0, 0, 0, 0, 0]), now)    # wrong dof for this rig: malformed
-    assert not mb.feed(None, now)                                          # not a buffer: malformed, no raise
-    assert not mb.feed(v.encode_pose(7, now - 0.011, [0, 0, 0]), now)     # newer seq, older capture: dropped
-    assert not mb.feed(v.encode_pose(8, now, [0, 0, 0], flags=0), now)    # not tracking
+    assert mb.take().seq == 5 and mb.take() is None  # take: once per new pose
+    assert not mb.feed(v.encode_pose(6, now - 0.06, [2, 0, 0]), now)  # late
+    assert not mb.feed(v.encode_pose(5, now - 0.01, [1, 0, 0]), now)  # duplicate
+    assert not mb.feed(v.encode_pose(4, now - 0.02, [0, 0, 0]), now)  # out of order
+    assert not mb.feed(b"garbage", now)  # malformed
+    assert not mb.feed(v.encode_pose(9, now, [0, 0, 0, 0, 0, 0]), now)  # wrong dof for this rig: malformed
+    assert not mb.feed(None, now)  # not a buffer: malformed, no raise
+    assert not mb.feed(v.encode_pose(7, now - 0.011, [0, 0, 0]), now)  # newer seq, older capture: dropped
+    assert not mb.feed(v.encode_pose(8, now, [0, 0, 0], flags=0), now)  # not tracking
     assert mb.last_invalid.seq == 8
     assert mb.feed(v.encode_pose(9, now, [3, 0, 0]), now)
     assert mb.latest().pose[0] == 3 and mb.latest().recv_time == now
-    assert mb.counters == {"accepted": 2, "malformed": 3, "late": 1, "future": 0, "duplicate": 1,
-                           "out_of_order": 2, "out_of_bounds": 0, "jump": 0, "restart_pending": 0,
-                           "restarts": 0, "not_tracking": 1}
+    assert mb.counters == {
+        "accepted": 2,
+        "malformed": 3,
+        "late": 1,
+        "future": 0,
+        "duplicate": 1,
+        "out_of_order": 2,
+        "out_of_bounds": 0,
+        "jump": 0,
+        "restart_pending": 0,
+        "restarts": 0,
+        "not_tracking": 1,
+    }
     assert "dof 6" in mb.last_error or "NoneType" in mb.last_error
 
 
 def test_mailbox_seq_wraparound_and_sender_restart():
     mb = v.PoseMailbox(max_age=1.0)
     assert mb.feed(v.encode_pose(2**32 - 1, 1.0, [0, 0, 0]), 1.0)
-    assert mb.feed(v.encode_pose(0, 1.004, [0, 0, 0]), 1.005)      # wrapped: newer
-    assert not mb.feed(v.encode_pose(2**32 - 2, 1.002, [0, 0, 0]), 1.01)   # before the wrap: out of order
+    assert mb.feed(v.encode_pose(0, 1.004, [0, 0, 0]), 1.005)  # wrapped: newer
+    assert not mb.feed(v.encode_pose(2**32 - 2, 1.002, [0, 0, 0]), 1.01)  # before the wrap: out of order
     assert mb.counters["out_of_order"] == 1 and mb.counters["accepted"] == 2 and mb.latest().seq == 0
     mb2 = v.PoseMailbox(max_age=1.0)
     assert mb2.feed(v.encode_pose(1000, 5.0, [0, 0, 0]), 5.0)
@@ -123,7 +137,7 @@ def test_udp_transport_loopback():
             pkts = {k: v.encode_pose(k, time.monotonic(), [k * 0.1, 0, 0]) for k in range(1, 4)}
             for k in range(1, 4):
                 tx.send(pkts[k])
-            tx.send(pkts[2])                                 # arrives again after 3: out of order, dropped
+            tx.send(pkts[2])  # arrives again after 3: out of order, dropped
             assert _wait(lambda: mb.counters["out_of_order"] == 1)
         finally:
             tx.close()
@@ -155,7 +169,8 @@ def test_zenoh_transport_loopback():
             seq += 1
             pub.put(v.encode_pose(seq, time.monotonic(), [0.5, 0.25, 0.1]))
             return mb.latest() is not None
-        assert _wait(publish_until_seen, timeout=10.0)   # the first puts may precede the route
+
+        assert _wait(publish_until_seen, timeout=10.0)  # the first puts may precede the route
         pub.put(b"short")
         assert _wait(lambda: mb.counters["malformed"] == 1)
         assert mb.latest().pose[:3] == (0.5, 0.25, 0.1)
@@ -167,11 +182,10 @@ def test_zenoh_transport_loopback():
 
 
 def test_open_vision_from_rig_config():
-    mb, rx = v.open_vision({"rig": {"name": "r", "dof": 3}, "vision": {"transport": "udp", "port": 0,
-                                                                       "max_age": 5.0}})
+    mb, rx = v.open_vision({"rig": {"name": "r", "dof": 3}, "vision": {"transport": "udp", "port": 0, "max_age": 5.0}})
     try:
         tx = v.UdpPoseSender(rx.port)
-        tx.send(v.encode_pose(1, time.monotonic(), [0, 0, 0, 0, 0, 0]))    # dof 6 on a planar rig
+        tx.send(v.encode_pose(1, time.monotonic(), [0, 0, 0, 0, 0, 0]))  # dof 6 on a planar rig
         tx.send(v.encode_pose(2, time.monotonic(), [1, 2, 3]))
         tx.close()
         assert _wait(lambda: mb.latest() is not None)

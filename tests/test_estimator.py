@@ -1,4 +1,5 @@
 """Vision estimator: prediction between frames, latency compensation, out-of-order and outlier rejection."""
+
 import math
 
 import numpy as np
@@ -8,13 +9,15 @@ from cdpr_rt.estimation.estimator import PoseEstimator
 
 def circle(t):
     w = math.pi / 15
-    return (np.array([0.25 * math.cos(w * t), 0.25 * math.sin(w * t) + 0.5, 0.0]),
-            np.array([-0.25 * w * math.sin(w * t), 0.25 * w * math.cos(w * t), 0.0]))
+    return (
+        np.array([0.25 * math.cos(w * t), 0.25 * math.sin(w * t) + 0.5, 0.0]),
+        np.array([-0.25 * w * math.sin(w * t), 0.25 * w * math.cos(w * t), 0.0]),
+    )
 
 
 def test_tracks_the_circle_between_frames_with_latency_compensated():
     est = PoseEstimator(3, pose_std=1e-4)
-    rate, latency = 200.0, 0.008
+    latency = 0.008
     worst_q, worst_v = 0.0, 0.0
     for k in range(5000):  # 5 s at 1 kHz
         t = k * 1e-3

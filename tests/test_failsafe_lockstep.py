@@ -1,6 +1,7 @@
 """The fail-safe chain in simulated time: holding brakes in the simulated winches, the simulated robot's free run
 when the controller is gone, and the controller killed or frozen in a lockstep run (docs/sim_robot.md, "Brakes"
 and "Free run")."""
+
 from __future__ import annotations
 
 import copy
@@ -20,8 +21,7 @@ import pytest
 from cdpr_rt.config import load_rig, parse_rig
 from cdpr_rt.model.dynamics import gravity
 from cdpr_rt.sim.plant import PlanarStepper
-from sim_bus.sim_robot import (BrakedPlant, SimRobot, SimRobotControl, brake_options, failsafe_figures,
-                               read_trace)
+from sim_bus.sim_robot import BrakedPlant, SimRobot, SimRobotControl, brake_options, failsafe_figures, read_trace
 from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -63,7 +63,7 @@ def _balancing_torques(plant, q, t_min=20.0):
     alpha = max(0.0, float(np.max((t_min - tau0) / null)))
     tau = tau0 + alpha * null
     assert np.all(tau >= t_min - 1e-9) and np.linalg.norm(J @ tau - G) < 1e-9
-    return tau * plant.rp                       # at rest: no gearbox friction
+    return tau * plant.rp  # at rest: no gearbox friction
 
 
 def _run(robot, seconds, dt=0.001, on_step=None):
@@ -86,25 +86,24 @@ def test_all_brakes_engaged_hold_the_robot(fast):
     q0 = p.q.copy()
     for d in robot.drives:
         d.brake_engaged, d.torque = True, 0.0
-    robot.frozen = False                         # released: only the locked cables hold it
+    robot.frozen = False  # released: only the locked cables hold it
     qs = _run(robot, 2.0)
     exc = np.max(np.linalg.norm(qs[:, :2] - q0[:2], axis=1))
     assert all(lk is not None for lk in p.locks)
     assert exc < 1e-3, f"end-effector moved {exc * 1e3:.3f} mm with every brake engaged"
     assert abs(qs[-1, 2] - q0[2]) < 1e-3
     assert np.linalg.norm(p.qd[:2]) < 1e-3
-    assert p.tau.min() > 0.0                    # held by every cable, none slack
+    assert p.tau.min() > 0.0  # held by every cable, none slack
 
 
 def test_without_brakes_the_disabled_robot_falls():
     rig = _rig(brake=False)
     robot = _robot(rig)
-    p = robot.plant
     for d in robot.drives:
         d.brake_engaged, d.torque = True, 0.0
     robot.frozen = False
     qs = _run(robot, 0.5)
-    assert rig.trajectory["q0"][1] - qs[-1, 1] > 0.020       # unbraked, gearbox friction only: > 20 mm in 0.5 s
+    assert rig.trajectory["q0"][1] - qs[-1, 1] > 0.020  # unbraked, gearbox friction only: > 20 mm in 0.5 s
 
 
 @pytest.mark.parametrize("delay,hold", [(0.01, True), (0.05, True), (0.02, False), (0.05, False)])
@@ -118,7 +117,7 @@ def test_drives_disabled_mid_motion_come_to_rest_held(delay, hold):
     p = robot.plant
     tm = _balancing_torques(p, p.q)
 
-    def drive(r):                                # hold gravity, cancel the gearbox friction: coast at ~52 mm/s
+    def drive(r):  # hold gravity, cancel the gearbox friction: coast at ~52 mm/s
         fr = p.fv * p.omega + p.fc * np.tanh(p.fk * p.omega)
         for d, t, f in zip(r.drives, tm, fr):
             d.torque = float(t + f)
@@ -127,7 +126,7 @@ def test_drives_disabled_mid_motion_come_to_rest_held(delay, hold):
     p.measure()
     drive(robot)
     robot.frozen = False
-    _run(robot, 0.2, on_step=drive)              # moving, cables pulled
+    _run(robot, 0.2, on_step=drive)  # moving, cables pulled
     q_ev = p.q.copy()
     v_ev = np.linalg.norm(p.qd[:2])
     assert v_ev > 0.03
@@ -141,8 +140,8 @@ def test_drives_disabled_mid_motion_come_to_rest_held(delay, hold):
         # at rest: < 1 mm/s; the slow rocking mode of the locked robot (rotation with translation, in which the
         # cable lengths change only at second order, held by the pretension alone) decays over seconds
         assert np.linalg.norm(p.qd[:2]) < 1e-3 and abs(p.qd[2]) < 0.01, f"not at rest 2 s after the stop: {p.qd}"
-        assert np.linalg.norm(qs[-1, :2] - qs[-200, :2]) < 1e-4        # still over the last 0.2 s
-        assert p.tau.min() > 1.0                                       # pretension kept: no slack cable
+        assert np.linalg.norm(qs[-1, :2] - qs[-200, :2]) < 1e-4  # still over the last 0.2 s
+        assert p.tau.min() > 1.0  # pretension kept: no slack cable
     assert all(lk is not None for lk in p.locks)
     engaged = [e["t"] for e in robot.events if e.get("brake") == "engaged"]
     assert len(engaged) == rig.n and all(abs(t - (t_ev + delay)) < 1e-6 for t in engaged)
@@ -151,7 +150,7 @@ def test_drives_disabled_mid_motion_come_to_rest_held(delay, hold):
 def test_brake_slips_beyond_its_holding_torque():
     """A brake holds up to brake_torque / r_p: a weak brake lets the robot sink until the cables carry its
     weight at that tension, never beyond it."""
-    rig = _rig(brake_delay=0.0, brake_torque=0.8)        # 20 N per cable at r_p = 0.04
+    rig = _rig(brake_delay=0.0, brake_torque=0.8)  # 20 N per cable at r_p = 0.04
     robot = _robot(rig)
     p = robot.plant
     p.tau_m = _balancing_torques(p, p.q, t_min=5.0)
@@ -163,7 +162,7 @@ def test_brake_slips_beyond_its_holding_torque():
     tmax = []
     _run(robot, 1.0, on_step=lambda r: tmax.append(r.plant.tau.max()))
     assert max(tmax) <= 0.8 / p.rp + 1e-6
-    assert y0 - p.q[1] > 0.005                 # it slipped: the two upper cables cannot carry 78 N at 20 N each
+    assert y0 - p.q[1] > 0.005  # it slipped: the two upper cables cannot carry 78 N at 20 N each
 
 
 def test_braked_stepper_matches_braked_plant():
@@ -204,6 +203,7 @@ def test_brake_options_defaults_and_overrides():
 # children of `cdpr-rt run` end with it
 # =============================================================================================================
 
+
 def _alive(pid: int) -> bool:
     try:
         with open(f"/proc/{pid}/stat") as f:
@@ -229,7 +229,7 @@ def _read_until(proc, pattern, lines, timeout=120.0):
         buf += chunk
         while b"\n" in buf or b"\r" in buf:
             cut = min(i for i in (buf.find(b"\n"), buf.find(b"\r")) if i >= 0)
-            line, buf = buf[:cut].decode(errors="replace"), buf[cut + 1:]
+            line, buf = buf[:cut].decode(errors="replace"), buf[cut + 1 :]
             lines.append(line)
             if pattern in line:
                 return line
@@ -248,10 +248,21 @@ def _kill_all(pids):
 def test_children_end_when_run_is_killed():
     """SIGKILL of `cdpr-rt run --lockstep` (hub, simulated robot and telemetry process as children): every child
     is gone within a generous bound (PR_SET_PDEATHSIG + the getppid watch; the telemetry child's pipe)."""
-    cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--rig", str(RIG), "--duration", "30",
-           "--quiet", "--telemetry-port", str(free_port())]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    cmd = [
+        sys.executable,
+        "-m",
+        "cdpr_rt.cli",
+        "run",
+        "--lockstep",
+        "--rig",
+        str(RIG),
+        "--duration",
+        "30",
+        "--quiet",
+        "--telemetry-port",
+        str(free_port()),
+    ]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     pids, lines = [], []
     try:
         up = _read_until(proc, "simulated robot up", lines)
@@ -280,6 +291,7 @@ def test_children_end_when_run_is_killed():
 # the controller killed or frozen in lockstep: the drives must stop it, the brakes hold the robot
 # =============================================================================================================
 
+
 class LockstepRig:
     """`cdpr-rt sim-rig --lockstep` and `cdpr-rt run --lockstep --connect-sim` on it, as subprocesses."""
 
@@ -295,17 +307,53 @@ class LockstepRig:
 
     def start(self, duration=30.0):
         self.rig_proc = subprocess.Popen(
-            [sys.executable, "-m", "cdpr_rt.cli", "sim-rig", "--rig", self.rig_path, "--socket", self.sock,
-             "--lockstep", "--vision-port", str(self.vport), "--trace", self.trace],
-            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self.rig_err)
+            [
+                sys.executable,
+                "-m",
+                "cdpr_rt.cli",
+                "sim-rig",
+                "--rig",
+                self.rig_path,
+                "--socket",
+                self.sock,
+                "--lockstep",
+                "--vision-port",
+                str(self.vport),
+                "--trace",
+                self.trace,
+            ],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=self.rig_err,
+        )
         self.ctl = SimRobotControl(self.sock, timeout=5.0)
         self._wait(lambda: os.path.exists(self.sock + ".simctl"), 120, "the simulated rig's control channel")
         self.ctl.wait_ready(60)
         self.ctl_proc = subprocess.Popen(
-            [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", self.rig_path, "--lockstep", "--connect-sim",
-             self.sock, "--vision-port", str(self.vport), "--duration", str(duration), "--quiet",
-             "--telemetry-port", str(free_port())],
-            cwd=ROOT, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=self.ctl_err)
+            [
+                sys.executable,
+                "-m",
+                "cdpr_rt.cli",
+                "run",
+                "--rig",
+                self.rig_path,
+                "--lockstep",
+                "--connect-sim",
+                self.sock,
+                "--vision-port",
+                str(self.vport),
+                "--duration",
+                str(duration),
+                "--quiet",
+                "--telemetry-port",
+                str(free_port()),
+            ],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=self.ctl_err,
+        )
         return self
 
     def _wait(self, cond, timeout, what):
@@ -358,7 +406,7 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-T_EVENT = 8.0     # s of sim time: released at ~1 s, pretension ramp 1 s, the circle from ~2.3 s, tracking by ~6 s
+T_EVENT = 8.0  # s of sim time: released at ~1 s, pretension ramp 1 s, the circle from ~2.3 s, tracking by ~6 s
 
 
 def _check_held(r, t_ev, case):
@@ -368,8 +416,9 @@ def _check_held(r, t_ev, case):
     assert fig["enabled_at_event"] == 4, f"{case}: the controller had stopped before the event: {fig}"
     assert fig["samples"] > 900, f"{case}: the fail-safe log covers too little after the event: {fig}"
     assert fig["t_end"] >= t_ev + 2.0 - 0.003, fig
-    assert all(s not in ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL") for s in st["drive_states"]), \
+    assert all(s not in ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL") for s in st["drive_states"]), (
         f"{case}: drives still enabled after the free run: {st['drive_states']} ({fig})"
+    )
     assert all(st["brakes"]["locked"]), f"{case}: brakes {st['brakes']}"
     assert fig["excursion_mm"] < 20.0, f"{case}: the end-effector moved {fig['excursion_mm']} mm ({fig})"
     assert fig["min_tension"] > 0.0, f"{case}: a cable went slack ({fig})"
@@ -398,7 +447,7 @@ def _freeze_case(rig_path, tmp):
     try:
         r.wait_sim_time(T_EVENT)
         os.kill(r.ctl_proc.pid, signal.SIGSTOP)
-        time.sleep(0.5)                          # a cycle in flight settles
+        time.sleep(0.5)  # a cycle in flight settles
         t_ev = r.ctl.status()["t"]
         res = r.ctl.free_run(3.0)
         assert res["t"] == pytest.approx(t_ev + 3.0, abs=1e-6)
@@ -409,7 +458,7 @@ def _freeze_case(rig_path, tmp):
 
 def test_odrive_controller_killed_watchdog_stops_brakes_hold(tmp_path):
     fig = _kill_case(ODRIVE_RIG, tmp_path)
-    assert fig["stop_ms"] is not None and 100.0 <= fig["stop_ms"] <= 110.0   # the axes' 100 ms watchdog
+    assert fig["stop_ms"] is not None and 100.0 <= fig["stop_ms"] <= 110.0  # the axes' 100 ms watchdog
 
 
 def test_odrive_controller_frozen_watchdog_stops_brakes_hold(tmp_path):

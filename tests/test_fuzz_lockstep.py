@@ -10,6 +10,7 @@ timeout); the input is either counted and ignored (the run ends "stopped") or th
 sequence to its end. ``pytest -s`` prints each campaign's row: outcome, time to the fault, time to the drives'
 disable, lowest and highest true tension from the first injection to the safe state.
 """
+
 from __future__ import annotations
 
 import json
@@ -31,7 +32,7 @@ T = 0.001
 T_MIN, MAX_TORQUE = 10.0, 20.0
 NODES = {1: "drives_a", 2: "drives_a", 3: "drives_b", 4: "drives_b"}
 BUSES = ("drives_a", "drives_b", "sensors")
-WINDOW = (500, 1500)     # ms of run time with injection
+WINDOW = (500, 1500)  # ms of run time with injection
 
 
 def _ms(tr):
@@ -57,11 +58,13 @@ def _extreme_bytes(rng, n):
 
 def campaign_frames(rng):
     """Random frames, any identifier, any DLC, on every bus, 3 per cycle (spoofed to the controller)."""
+
     def step(inj, tr):
         if WINDOW[0] <= _ms(tr) < WINDOW[1]:
             for _ in range(3):
                 bus = BUSES[rng.integers(3)]
                 inj.frame(bus, int(rng.integers(0, 0x800)), _extreme_bytes(rng, int(rng.integers(0, 9))))
+
     return step
 
 
@@ -81,17 +84,21 @@ def campaign_own_ids(rng):
             inj.frame(bus, cid, _extreme_bytes(rng, n))
         elif r < 0.9:
             node = int(rng.integers(0, 5))
-            inj.wire(NODES.get(node, "drives_a"), 0x000, bytes([int(rng.choice([0x01, 0x02, 0x80, 0x81, 0x82])),
-                                                                node]))
+            inj.wire(NODES.get(node, "drives_a"), 0x000, bytes([int(rng.choice([0x01, 0x02, 0x80, 0x81, 0x82])), node]))
         else:
             node = int(rng.integers(1, 5))
-            inj.wire(NODES[node], 0x200 + node, struct.pack("<Hh", int(rng.integers(0, 0x10000)),
-                                                            int(rng.integers(-32768, 32768))))
+            inj.wire(
+                NODES[node],
+                0x200 + node,
+                struct.pack("<Hh", int(rng.integers(0, 0x10000)), int(rng.integers(-32768, 32768))),
+            )
+
     return step
 
 
 def campaign_device(rng):
     """Drive state changes: a statusword out of OPERATION ENABLED, an NMT state, an EMCY: one per 50 cycles."""
+
     def step(inj, tr):
         ms = _ms(tr)
         if not WINDOW[0] <= ms < WINDOW[1] or ms % 50:
@@ -106,12 +113,14 @@ def campaign_device(rng):
             inj.frame(bus, 0x700 + node, bytes([int(rng.choice([0x00, 0x04, 0x7F, 0x33]))]))
         else:
             inj.frame(bus, 0x080 + node, struct.pack("<HB5x", int(rng.integers(1, 0x10000)), 0x01))
+
     return step
 
 
 def campaign_vision(rng):
-    """Hostile vision packets, one per 10 cycles (the malformed third of them stays below the bad-frame rate): future and past capture times, replays, an old sequence with a
-    fresh time, absurd, non-finite and jumping poses, random bytes. All are to be counted and dropped."""
+    """Hostile vision packets, one per 10 cycles (the malformed third of them stays below the bad-frame rate):
+    future and past capture times, replays, an old sequence with a fresh time, absurd, non-finite and jumping
+    poses, random bytes. All are to be counted and dropped."""
     sent = {"n": 0}
 
     def step(inj, tr):
@@ -122,25 +131,26 @@ def campaign_vision(rng):
         pose, seq, now = list(p.pose[:3]), p.seq, inj.now
         kind = int(rng.integers(9))
         if kind == 0:
-            pkt = encode_pose(seq + 1, now + float(rng.uniform(0.02, 1e3)), pose, 3)          # future
+            pkt = encode_pose(seq + 1, now + float(rng.uniform(0.02, 1e3)), pose, 3)  # future
         elif kind == 1:
-            pkt = encode_pose(seq + 1, now - float(rng.uniform(0.06, 100.0)), pose, 3)        # past
+            pkt = encode_pose(seq + 1, now - float(rng.uniform(0.06, 100.0)), pose, 3)  # past
         elif kind == 2:
-            pkt = encode_pose(seq, p.capture_time, pose, 3)                                  # replay
+            pkt = encode_pose(seq, p.capture_time, pose, 3)  # replay
         elif kind == 3:
             pkt = encode_pose(seq - int(rng.integers(1, 1000)), now, [pose[0] + 0.05] + pose[1:], 3)  # old seq
         elif kind == 4:
-            pkt = encode_pose(seq + 1, now, list(rng.uniform(-1e3, 1e3, 3)), 3)              # absurd
+            pkt = encode_pose(seq + 1, now, list(rng.uniform(-1e3, 1e3, 3)), 3)  # absurd
         elif kind == 5:
-            pkt = _raw_pose(seq + 1, now, [math.nan, math.inf, 0.0])                          # non-finite
+            pkt = _raw_pose(seq + 1, now, [math.nan, math.inf, 0.0])  # non-finite
         elif kind == 6:
-            pkt = encode_pose(seq + 1, now, [pose[0] + 0.3, pose[1] - 0.3, pose[2]], 3)      # jump
+            pkt = encode_pose(seq + 1, now, [pose[0] + 0.3, pose[1] - 0.3, pose[2]], 3)  # jump
         elif kind == 7:
-            pkt = _raw_pose(seq + 1, math.nan, pose)                                         # no time
+            pkt = _raw_pose(seq + 1, math.nan, pose)  # no time
         else:
-            pkt = rng.integers(0, 256, int(rng.integers(0, 100)), dtype=np.uint8).tobytes()   # random bytes
+            pkt = rng.integers(0, 256, int(rng.integers(0, 100)), dtype=np.uint8).tobytes()  # random bytes
         inj.vision(pkt)
         sent["n"] += 1
+
     step.sent = sent
     return step
 
@@ -181,6 +191,7 @@ def campaign_commands(rng):
             state["replies"].append(ch.handle("start", b"{}"))
         elif ms == WINDOW[1] + 500:
             state["replies"].append(ch.handle("stop", b'{"reason": "fuzz campaign over"}'))
+
     step.state = state
     return step
 
@@ -196,16 +207,22 @@ def campaign_mixed(rng):
         parts[1](inj, tr)
         if ms >= 1000:
             parts[2](inj, tr)
+
     return step
 
 
-CAMPAIGNS = {"frames": (campaign_frames, 11), "own_ids": (campaign_own_ids, 12), "device": (campaign_device, 13),
-             "vision": (campaign_vision, 14), "commands": (campaign_commands, 15), "mixed": (campaign_mixed, 16)}
+CAMPAIGNS = {
+    "frames": (campaign_frames, 11),
+    "own_ids": (campaign_own_ids, 12),
+    "device": (campaign_device, 13),
+    "vision": (campaign_vision, 14),
+    "commands": (campaign_commands, 15),
+    "mixed": (campaign_mixed, 16),
+}
 
 
 def _commands(rig):
-    return CommandChannel(enabled=True, trajectory_validator=lambda t, q: validate_trajectory(rig, t, q),
-                          dof=rig.dof)
+    return CommandChannel(enabled=True, trajectory_validator=lambda t, q: validate_trajectory(rig, t, q), dof=rig.dof)
 
 
 @pytest.mark.parametrize("name", list(CAMPAIGNS))
@@ -239,8 +256,19 @@ def test_fuzz_campaign(name, tmp_path):
         # every hostile packet is counted as dropped, and the real feed went on: no fault
         assert res["faults"] == []
         v = c["vision"]
-        dropped = sum(v[k] for k in ("malformed", "late", "future", "duplicate", "out_of_order", "out_of_bounds",
-                                     "jump", "restart_pending"))
+        dropped = sum(
+            v[k]
+            for k in (
+                "malformed",
+                "late",
+                "future",
+                "duplicate",
+                "out_of_order",
+                "out_of_bounds",
+                "jump",
+                "restart_pending",
+            )
+        )
         assert dropped >= step.sent["n"] == 100
         assert c["estimator"]["implausible"] == 0 and c["estimator"]["frames"] > 0.19 * 200 * 3.0
     if name == "commands":

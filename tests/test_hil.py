@@ -7,6 +7,7 @@ reported what it saw and went to the safe state. No assertion is on a wall-clock
 deadline-miss ratio, a latency) or on a real-time run having no fault: another process on the machine can stall
 the stand-ins past the rig's sensor limits. Those figures are bench/loop.py's.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -26,8 +27,8 @@ from cdpr_rt.config import ConfigError, load_rig, parse_rig, read_rig_dict
 from cdpr_rt.errors import RigError
 from cdpr_rt.runtime.loop import Runtime
 from cdpr_rt.safety.supervisor import State
-from sim_bus.rig import simulated_rig
 from drivers.bus import FrameRouter
+from sim_bus.rig import simulated_rig
 from tests.conftest import CONFIG, ROOT, run_in_thread
 
 RIG = CONFIG / "sim_planar4.toml"
@@ -39,8 +40,9 @@ def sim_runtime(*, lockstep: bool, ideal: bool = True, mutate=None, tmp_path=Non
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    return simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=lockstep, ideal=ideal, workdir=tmp_path,
-                         robot_in_hub=robot_in_hub)
+    return simulated_rig(
+        RIG, rig, make_runtime=Runtime, lockstep=lockstep, ideal=ideal, workdir=tmp_path, robot_in_hub=robot_in_hub
+    )
 
 
 def rms(t, e, a, b):
@@ -51,9 +53,10 @@ def rms(t, e, a, b):
 def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
     """The same rig file, ideal sensors: the HIL run's rms error over 10-30 s is within 10 % of the offline one."""
     from cdpr_rt.sim.offline import run_scenario
+
     with sim_runtime(lockstep=True, ideal=True, tmp_path=tmp_path) as (rt, sim):
         res = rt.run(30.0)
-    status = sim.robot_status()   # written by the simulated robot on exit
+    status = sim.robot_status()  # written by the simulated robot on exit
     assert res["faults"] == [] and res["state"] == "stopped"
     # lockstep: one plant period per controller cycle; the zero-torque + disable frames sent after the last
     # cycle may or may not make one or two more rounds before the robot is stopped
@@ -74,8 +77,16 @@ def test_lockstep_ideal_matches_the_offline_simulation(tmp_path):
 
 # what a loaded machine can trip by itself in a real-time run (stand-ins or loop held off the CPU): sensor silence,
 # overruns, and the slack cables / tracking error that late tensions make
-LOAD_TRIGGERS = {"loadcell_timeout", "drive_timeout", "vision_timeout", "overruns", "tension_low", "tracking_error",
-                 "saturation", "workspace"}
+LOAD_TRIGGERS = {
+    "loadcell_timeout",
+    "drive_timeout",
+    "vision_timeout",
+    "overruns",
+    "tension_low",
+    "tracking_error",
+    "saturation",
+    "workspace",
+}
 
 
 def _check_safe_end(rt, res):
@@ -87,7 +98,7 @@ def _check_safe_end(rt, res):
     seq = rt.safety.hold_time + (0.0 if rt.brakes else rt.safety.ramp_time)
     assert res["t_end"] - f["t"] >= seq - 2 * rt.T
     if rt.brakes:
-        assert np.any(rt.last_command != 0.0)      # the held torque: the brakes take it, never zero first
+        assert np.any(rt.last_command != 0.0)  # the held torque: the brakes take it, never zero first
     else:
         assert np.all(rt.last_command == 0.0)
     assert rt.supervisor.state == State.FAULT
@@ -122,16 +133,27 @@ def _garbage(sim, channel, frames):
 
 FAULTS = {
     # name: (inject(sim, rt), expected trigger)
-    "garbage_and_wrong_dlc": (lambda sim, rt: _garbage(sim, "drives_a", [
-        can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False) for _ in range(40)] + [
-        can.Message(arbitration_id=0x050, data=b"\xff" * 3, is_extended_id=False) for _ in range(40)]),
-        "bad_frames"),
-    "unknown_identifier": (lambda sim, rt: _garbage(sim, "sensors", [
-        can.Message(arbitration_id=0x5A5, data=bytes(8), is_extended_id=False) for _ in range(80)]), "bad_frames"),
+    "garbage_and_wrong_dlc": (
+        lambda sim, rt: _garbage(
+            sim,
+            "drives_a",
+            [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False) for _ in range(40)]
+            + [can.Message(arbitration_id=0x050, data=b"\xff" * 3, is_extended_id=False) for _ in range(40)],
+        ),
+        "bad_frames",
+    ),
+    "unknown_identifier": (
+        lambda sim, rt: _garbage(
+            sim, "sensors", [can.Message(arbitration_id=0x5A5, data=bytes(8), is_extended_id=False) for _ in range(80)]
+        ),
+        "bad_frames",
+    ),
     "silent_load_cell": (lambda sim, rt: sim_ctl(sim, "silence_loadcells", on=True), "loadcell_timeout"),
     "drive_stops_answering": (lambda sim, rt: sim_ctl(sim, "silence_drive", axis=2, on=True), "drive_timeout"),
-    "sim_robot_killed": (lambda sim, rt: (sim.robot.send_signal(signal.SIGKILL), sim.robot.wait(10)),
-                         ("loadcell_timeout", "drive_timeout")),   # both go silent at once
+    "sim_robot_killed": (
+        lambda sim, rt: (sim.robot.send_signal(signal.SIGKILL), sim.robot.wait(10)),
+        ("loadcell_timeout", "drive_timeout"),
+    ),  # both go silent at once
     "vision_stops": (lambda sim, rt: sim_ctl(sim, "stop_vision", on=True), "vision_timeout"),
     "bus_off": (lambda sim, rt: hub_ctl(sim).bus_off("drives_b"), "bus_off"),
 }
@@ -139,6 +161,7 @@ FAULTS = {
 
 def sim_ctl(sim, cmd, **kw):
     from sim_bus.sim_robot import SimRobotControl
+
     c = SimRobotControl(sim.socket)
     try:
         return c.request(cmd, **kw) if hasattr(c, "request") else getattr(c, cmd)(**kw)
@@ -149,6 +172,7 @@ def sim_ctl(sim, cmd, **kw):
 
 def hub_ctl(sim):
     from sim_bus.control import HubControl
+
     return HubControl(sim.socket)
 
 
@@ -191,8 +215,10 @@ def test_fault_is_detected_reported_and_the_robot_goes_safe(fault, tmp_path, rea
     # the counters report it
     c = res["counters"]
     if trigger == "bad_frames":
-        assert sum(x["unclaimed"] for x in c["router"].values()) + c["drives"]["bad_dlc"] + \
-            c["loadcells"]["bad_dlc"] > rt.safety.bad_frame_limit
+        assert (
+            sum(x["unclaimed"] for x in c["router"].values()) + c["drives"]["bad_dlc"] + c["loadcells"]["bad_dlc"]
+            > rt.safety.bad_frame_limit
+        )
 
 
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "realtime"])
@@ -206,9 +232,13 @@ def test_a_few_bad_frames_are_counted_and_tolerated(tmp_path, lockstep, request)
         th, box = run_in_thread(rt, 1.5, sim)
         running = _wait_running(rt, allow_fault=not lockstep)
         if running:
-            _garbage(sim, "drives_a", [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)] * 5
-                     + [can.Message(arbitration_id=0x6F0, data=b"", is_extended_id=False)] * 5)
-        th.join(600.0)             # bounds a hang: lockstep on a loaded machine waits for the scheduler
+            _garbage(
+                sim,
+                "drives_a",
+                [can.Message(arbitration_id=0x181, data=b"\x01", is_extended_id=False)] * 5
+                + [can.Message(arbitration_id=0x6F0, data=b"", is_extended_id=False)] * 5,
+            )
+        th.join(600.0)  # bounds a hang: lockstep on a loaded machine waits for the scheduler
         assert not th.is_alive(), "the loop did not finish"
     assert "error" not in box, box.get("error")
     res = box["result"]
@@ -239,11 +269,10 @@ def test_realtime_run_paces_itself_and_reports_its_timing(tmp_path, realtime_mac
     else:
         assert res["state"] == "stopped"
     assert res["cycles"] > 0 and 0.0 <= res["deadline_miss_ratio"] < 1.0
-    periods_run = res["cycles"] / (1.0 - res["deadline_miss_ratio"])     # run + skipped
-    assert periods_run <= res["wall_s"] / rt.T + 20                      # (wall_s is rounded to 10 ms)
+    periods_run = res["cycles"] / (1.0 - res["deadline_miss_ratio"])  # run + skipped
+    assert periods_run <= res["wall_s"] / rt.T + 20  # (wall_s is rounded to 10 ms)
     s = res["stats"]
-    for k in ("cycle_median_us", "cycle_p99_us", "wake_late_p99_us", "sensor_to_cmd_median_us",
-              "sensor_to_cmd_p99_us"):
+    for k in ("cycle_median_us", "cycle_p99_us", "wake_late_p99_us", "sensor_to_cmd_median_us", "sensor_to_cmd_p99_us"):
         assert s[k] is not None and s[k] >= 0.0, (k, s)
     assert 0 <= res["counters"]["sensor_wait_timeouts"] <= res["cycles"]
     assert set(res["phases"]) == {"lc_wait", "drain", "sensors_control", "send", "supervise"}
@@ -261,6 +290,7 @@ def _rig(mutate):
 def test_a_rig_with_an_over_budget_bus_is_refused_listing_frame_costs():
     def all_on_one_bus(d):
         d["can"]["drives"]["buses"] = ["drives_a"] * 4
+
     rig = _rig(all_on_one_bus)
     with pytest.raises(ConfigError) as ei:
         Runtime(rig).configure()
@@ -270,20 +300,24 @@ def test_a_rig_with_an_over_budget_bus_is_refused_listing_frame_costs():
 
 def test_a_cable_anchor_that_makes_the_trajectory_infeasible_is_refused():
     def move_anchor(d):
-        d["geometry"]["anchors"][2] = [0.2, 0.6]   # an anchor inside the circle: no wrench closure there
+        d["geometry"]["anchors"][2] = [0.2, 0.6]  # an anchor inside the circle: no wrench closure there
+
     rig = _rig(move_anchor)
     with pytest.raises(RigError, match=r"trajectory refused at sample \d+ \(t = [\d.]+ s\)"):
         Runtime(rig).configure()
 
 
-@pytest.mark.parametrize("mutate,msg", [
-    (lambda d: d["can"]["drives"].pop("protocol"), "protocol"),
-    (lambda d: d["can"]["buses"]["sensors"].__setitem__("bitrate", "fast"), "bitrate"),
-    (lambda d: d["safety"].__setitem__("vision_timeout", -1), r"\[safety\] vision_timeout"),
-    (lambda d: d["vision"].__setitem__("transport", "carrier-pigeon"), r"\[vision\] transport"),
-    (lambda d: d["can"]["loadcells"].__setitem__("sync_lead", "soon"), r"\[can.loadcells\].sync_lead"),
-    (lambda d: d["can"]["loadcells"].__setitem__("sync_lead", -0.001), r"\[can.loadcells\].sync_lead"),
-])
+@pytest.mark.parametrize(
+    "mutate,msg",
+    [
+        (lambda d: d["can"]["drives"].pop("protocol"), "protocol"),
+        (lambda d: d["can"]["buses"]["sensors"].__setitem__("bitrate", "fast"), "bitrate"),
+        (lambda d: d["safety"].__setitem__("vision_timeout", -1), r"\[safety\] vision_timeout"),
+        (lambda d: d["vision"].__setitem__("transport", "carrier-pigeon"), r"\[vision\] transport"),
+        (lambda d: d["can"]["loadcells"].__setitem__("sync_lead", "soon"), r"\[can.loadcells\].sync_lead"),
+        (lambda d: d["can"]["loadcells"].__setitem__("sync_lead", -0.001), r"\[can.loadcells\].sync_lead"),
+    ],
+)
 def test_bad_can_or_safety_config_is_refused_naming_the_key(mutate, msg):
     rig = _rig(mutate)
     with pytest.raises((ConfigError, RigError, ValueError), match=msg):
@@ -292,18 +326,46 @@ def test_bad_can_or_safety_config_is_refused_naming_the_key(mutate, msg):
 
 def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machine):
     """`cdpr-rt run --json` end to end, as README's main job (shortened)."""
-    proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "2",
-                           "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path),
-                           "--realtime"],
-                          capture_output=True, text=True, timeout=180, cwd=ROOT, stdin=subprocess.DEVNULL)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdpr_rt.cli",
+            "run",
+            "--rig",
+            str(RIG),
+            "--duration",
+            "2",
+            "--json",
+            "--quiet",
+            "--telemetry-port",
+            str(_free_port()),
+            "--out",
+            str(tmp_path),
+            "--realtime",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     # 0: no fault; 3: a supervisor fault, which a loaded machine can cause in real time (the stand-ins stalled
     # past the sensor limits): the command still ends cleanly with its summary, JSON line and files
     assert proc.returncode in (0, 3), proc.stderr[-3000:]
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["mode"] == "realtime"
     last = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert set(last) == {"rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us",
-                         "bus_load", "faults"}
+    assert set(last) == {
+        "rms_e_10_30",
+        "tau_min",
+        "tau_max",
+        "cycles",
+        "deadline_miss_ratio",
+        "cycle_p99_us",
+        "bus_load",
+        "faults",
+    }
     assert (proc.returncode == 3) == bool(last["faults"])
     if last["faults"]:
         assert last["faults"][0]["trigger"] in LOAD_TRIGGERS, last["faults"]
@@ -332,34 +394,35 @@ def test_loadcell_round_trip_is_measured_on_the_first_answer_after_each_sync():
             return True
 
     st = loopmod._Stamped(Inner())
-    now = time.time() - 0.5                                   # stamps must be in the last second (wall clock)
+    now = time.time() - 0.5  # stamps must be in the last second (wall clock)
     msg = can.Message(arbitration_id=0x50, data=bytes(8))
-    rtts = [200e-6 + 10e-6 * k for k in range(21)]            # 200..400 us, median 300 us
+    rtts = [200e-6 + 10e-6 * k for k in range(21)]  # 200..400 us, median 300 us
     for k, rtt in enumerate(rtts):
         st.sync_wall = now + k * 1e-3
-        msg.timestamp = st.sync_wall - 300e-6                 # stamped before the SYNC: a late earlier answer
+        msg.timestamp = st.sync_wall - 300e-6  # stamped before the SYNC: a late earlier answer
         assert st.handle("sensors", msg, 0.0)
         assert st.answers == k and st.sync_wall
         msg.timestamp = st.sync_wall + rtt
         assert st.handle("sensors", msg, 0.0)
         assert st.answers == k + 1
-        msg.timestamp += 50e-6                                # a second frame: no round trip
+        msg.timestamp += 50e-6  # a second frame: no round trip
         st.handle("sensors", msg, 0.0)
         if k == 14:
-            assert st.rtt_median() is None                    # 15 measured
+            assert st.rtt_median() is None  # 15 measured
     assert st.rtt.n == 21 and st.frames == 63 and st.answers == 21
-    assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)   # wall-clock doubles: ~0.2 us resolution
+    assert st.rtt_median() == pytest.approx(300e-6, abs=1e-6)  # wall-clock doubles: ~0.2 us resolution
     assert st.stamp == pytest.approx(now + 20e-3 + 400e-6 + 50e-6, abs=1e-6)
     # the router's raw path (plain frames without a Message) stamps and counts the same way
     from drivers.loadcell import LoadCells
     from tests.test_drivers import make_rig
+
     lc = loopmod._Stamped(LoadCells(make_rig("cia402")))
     h = lc.raw_handlers()["sensors"][0x50]
     lc.sync_wall = now
     assert h(struct.pack("<4h", 100, 0, 0, 0), now - 1e-4, 0.5) and lc.answers == 0 and lc.frames == 1
     assert h(struct.pack("<4h", 200, 0, 0, 0), now + 2e-4, 0.6) and lc.answers == 1 and lc.frames == 2
     assert lc.rtt.a[0] == pytest.approx(2e-4, abs=1e-6) and lc.stamp == now + 2e-4
-    assert lc.inner.tension[0] == pytest.approx(1.0 + 0.01 * 200) and lc.inner.last_rx[0] == 0.6   # offset 1 N
+    assert lc.inner.tension[0] == pytest.approx(1.0 + 0.01 * 200) and lc.inner.last_rx[0] == 0.6  # offset 1 N
     assert h(bytes(3), now + 3e-4, 0.7) and lc.inner.counters["bad_dlc"] == 1
 
 
@@ -399,7 +462,7 @@ def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
     late = can.Message(arbitration_id=0x50, data=bytes(8), timestamp=sync_wall - 400e-6)
     bus.queue.append(late)
     t0 = time.monotonic()
-    assert not rt._wait_loadcells(seen, 0.05, answers=True)          # only the late one came: a timeout
+    assert not rt._wait_loadcells(seen, 0.05, answers=True)  # only the late one came: a timeout
     assert time.monotonic() - t0 >= 0.045
     assert rt._lc.frames == 1 and rt._lc.answers == seen and rt._lc.rtt.n == 0
     fresh = can.Message(arbitration_id=0x50, data=bytes(8), timestamp=sync_wall + 300e-6)
@@ -411,11 +474,12 @@ def test_the_cycle_waits_for_its_own_syncs_answer_not_a_late_one_still_queued():
 
     def refuse(msg, timeout=None):
         raise can.CanOperationError("TX queue full")
-    bus.send = refuse                                                # a SYNC that did not go out ...
+
+    bus.send = refuse  # a SYNC that did not go out ...
     seen = rt._send_sensor_sync()
     assert rt._lc.sync_wall == 0.0 and Router.counters["sensors"]["recv_fail"] == 1
     bus.queue.append(can.Message(arbitration_id=0x50, data=bytes(8), timestamp=time.time()))
-    assert not rt._wait_loadcells(seen, 0.02, answers=True)          # ... has no answer
+    assert not rt._wait_loadcells(seen, 0.02, answers=True)  # ... has no answer
     assert rt._lc.answers == seen and rt._lc.frames == 4
 
 
@@ -431,16 +495,16 @@ def test_the_answer_wait_never_runs_into_the_next_sync():
     rt._update_wait_limit()
     assert rt.wait_limit() == pytest.approx(800e-6)
     assert rt.ready_median() == 0.0
-    for k in range(40):                                     # the rest of the cycle: 100..139 us, median 119.5 us
+    for k in range(40):  # the rest of the cycle: 100..139 us, median 119.5 us
         rt._post.push(100e-6 + 1e-6 * k)
         rt._ready.push(130e-6)
     rt._update_wait_limit()
     assert rt.wait_limit() == pytest.approx(1e-3 - 150e-6 - 1.5 * 119.5e-6)
     assert rt.ready_median() == pytest.approx(130e-6)
-    rt.sync_lead = 0.0                                      # SYNC at the cycle start: sensor_wait binds
+    rt.sync_lead = 0.0  # SYNC at the cycle start: sensor_wait binds
     rt._update_wait_limit()
     assert rt.wait_limit() == pytest.approx(800e-6)
-    rt.sync_lead = 0.95e-3                                  # no room at all: no wait, never negative
+    rt.sync_lead = 0.95e-3  # no room at all: no wait, never negative
     rt._update_wait_limit()
     assert rt.wait_limit() == 0.0
 
@@ -448,10 +512,30 @@ def test_the_answer_wait_never_runs_into_the_next_sync():
 def test_main_job_command_in_lockstep_runs_everywhere(tmp_path):
     """The same command with --lockstep (no wall-clock timing: it runs on a machine too slow for real time too):
     the JSON line, a clean stop and the figures."""
-    proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "1.5",
-                           "--lockstep", "--json", "--quiet", "--telemetry-port", str(_free_port()),
-                           "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT, stdin=subprocess.DEVNULL)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdpr_rt.cli",
+            "run",
+            "--rig",
+            str(RIG),
+            "--duration",
+            "1.5",
+            "--lockstep",
+            "--json",
+            "--quiet",
+            "--telemetry-port",
+            str(_free_port()),
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     assert last["faults"] == [] and last["deadline_miss_ratio"] == 0.0
@@ -468,9 +552,30 @@ def test_main_job_on_a_machine_too_slow_for_real_time_runs_in_lockstep_and_says_
     with CDPR_REALTIME_LIMIT): the same rig in lockstep, a warning before and the mode in the summary and in
     result.json; the JSON line keeps its keys."""
     env = dict(os.environ, CDPR_REALTIME_LIMIT="1e-6")
-    proc = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--duration", "1",
-                           "--json", "--quiet", "--telemetry-port", str(_free_port()), "--out", str(tmp_path)],
-                          capture_output=True, text=True, timeout=300, cwd=ROOT, stdin=subprocess.DEVNULL, env=env)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdpr_rt.cli",
+            "run",
+            "--rig",
+            str(RIG),
+            "--duration",
+            "1",
+            "--json",
+            "--quiet",
+            "--telemetry-port",
+            str(_free_port()),
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+        env=env,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "too slow for the real-time simulated rig" in proc.stderr and "LOCKSTEP instead" in proc.stderr
     assert "mode lockstep (machine too slow" in proc.stderr
@@ -478,27 +583,56 @@ def test_main_job_on_a_machine_too_slow_for_real_time_runs_in_lockstep_and_says_
     assert res["mode"] == "lockstep" and "limit 1e-06x" in res["lockstep_because"]
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     assert last["faults"] == [] and last["deadline_miss_ratio"] == 0.0 and last["cycles"] > 1000
-    assert set(last) == {"rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us",
-                         "bus_load", "faults"}
-    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--realtime"],
-                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert set(last) == {
+        "rms_e_10_30",
+        "tau_min",
+        "tau_max",
+        "cycles",
+        "deadline_miss_ratio",
+        "cycle_p99_us",
+        "bus_load",
+        "faults",
+    }
+    p = subprocess.run(
+        [sys.executable, "-m", "cdpr_rt.cli", "run", "--lockstep", "--realtime"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert p.returncode == 2 and "not allowed with argument" in p.stderr
 
 
 def test_bad_cli_arguments_give_clear_errors():
-    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", "nope.toml"], capture_output=True,
-                       text=True, timeout=60, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", "nope.toml"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert p.returncode == 2 and "cannot read rig file" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--duration", "-3"], capture_output=True,
-                       text=True, timeout=60, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, "-m", "cdpr_rt.cli", "run", "--duration", "-3"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert p.returncode == 2 and "--duration" in p.stderr
-    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "simulate", "--rig", str(RIG), "--scenario", "x",
-                        "--out", "/tmp/x"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    p = subprocess.run(
+        [sys.executable, "-m", "cdpr_rt.cli", "simulate", "--rig", str(RIG), "--scenario", "x", "--out", "/tmp/x"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=ROOT,
+    )
     assert p.returncode == 2 and "unknown scenario" in p.stderr
 
 
 def _free_port():
     import socket
+
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     p = s.getsockname()[1]

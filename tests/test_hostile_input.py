@@ -3,6 +3,7 @@ that are about a process or a pure function): every case is counted and ignored,
 the safe state; never a hang. The harness (tests/lockstep_rig.py) reads the simulated robot's true tensions every
 cycle from the first injection on.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -35,9 +36,9 @@ from tests.test_drivers import make_rig
 pytestmark = pytest.mark.slow
 
 T = 0.001
-T_MIN = 10.0          # the default rig's [tension] t_min
+T_MIN = 10.0  # the default rig's [tension] t_min
 T_MAX = 300.0
-SW_ENABLED = 0x0237   # OPERATION ENABLED (+ voltage enabled, remote)
+SW_ENABLED = 0x0237  # OPERATION ENABLED (+ voltage enabled, remote)
 
 
 def _ms(tr: float) -> int:
@@ -74,11 +75,12 @@ def test_future_absurd_pose_is_refused_and_never_hangs(tmp_path):
         # (at 1e200 m the velocity solve through J raises: "singular J J^T")
         if 500 <= _ms(tr) < 550:
             inj.vision(encode_pose(inj.seq + 1, inj.now + 100.0, [1e200, 1e200, 0.0], 3))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_future_absurd_pose_is_refused_and_never_hangs", T_MIN))
     assert not run.hung, "the loop did not end"
     c = run.result["counters"]
-    assert c["vision"]["out_of_order"] == 0        # the real feed went on being fused
+    assert c["vision"]["out_of_order"] == 0  # the real feed went on being fused
     _assert_ignored(run)
     assert c["rejected"]["vision_future"] == 50
     assert c["estimator"]["frames"] >= 0.19 * 200 * 3.0
@@ -87,6 +89,7 @@ def test_future_absurd_pose_is_refused_and_never_hangs(tmp_path):
 def test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends(tmp_path):
     """The velocity solve (or anything in a cycle) raising every cycle: logged once with its traceback, then the
     safe sequence to its end, never a loop that re-sends the held torques."""
+
     def raising(*a, **kw):
         raise np.linalg.LinAlgError("singular J J^T: the pose has no wrench closure")
 
@@ -94,6 +97,7 @@ def test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends(tmp_path)
         if _ms(tr) == 500:
             inj.rt.estimator.predict = raising
             inj.mark()
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_an_exception_in_every_cycle_is_a_fault_and_the_safe_stop_ends", T_MIN))
     assert not run.hung, "the loop did not end"
@@ -112,10 +116,11 @@ def test_future_capture_times_do_not_silence_the_feed(tmp_path):
         if 500 <= _ms(tr) < 600:
             pose = inj.latest_pose()
             inj.vision(encode_pose(inj.seq + 1, inj.now + 2.0, pose, 3))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_future_capture_times_do_not_silence_the_feed", T_MIN))
     c = run.result["counters"]
-    assert c["vision"]["out_of_order"] == 0        # the real feed went on being fused
+    assert c["vision"]["out_of_order"] == 0  # the real feed went on being fused
     _assert_ignored(run)
     assert c["rejected"]["vision_future"] == 100
     assert c["estimator"]["frames"] >= 0.19 * 200 * 3.0
@@ -128,6 +133,7 @@ def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
             pose = inj.latest_pose()
             pose[0] += 0.05
             inj.vision(encode_pose(inj.seq - 50, inj.now, pose, 3))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_old_sequence_with_fresh_time_is_not_a_restart", T_MIN))
     v = run.result["counters"]["vision"]
@@ -140,7 +146,8 @@ def test_old_sequence_with_fresh_time_is_not_a_restart(tmp_path):
 def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 520:
-            inj.frame("drives_a", 0x182, _tpdo1(0x0240, 0))     # node 2: SWITCH ON DISABLED, fault bit clear
+            inj.frame("drives_a", 0x182, _tpdo1(0x0240, 0))  # node 2: SWITCH ON DISABLED, fault bit clear
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_drive_leaving_operation_enabled_is_a_fault", T_MIN))
     _assert_safe_stop(run, "drive_state", within=T)
@@ -153,14 +160,19 @@ def test_drive_leaving_operation_enabled_is_a_fault(tmp_path):
 def test_winch_speed_beyond_the_drive_is_not_a_reading(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 550:
-            for bus, node, vel in (("drives_a", 1, 2**31 - 1), ("drives_a", 2, -2**31),
-                                   ("drives_b", 3, 2**31 - 1), ("drives_b", 4, -2**31)):
+            for bus, node, vel in (
+                ("drives_a", 1, 2**31 - 1),
+                ("drives_a", 2, -(2**31)),
+                ("drives_b", 3, 2**31 - 1),
+                ("drives_b", 4, -(2**31)),
+            ):
                 inj.frame(bus, 0x180 + node, _tpdo1(SW_ENABLED, vel))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_winch_speed_beyond_the_drive_is_not_a_reading", T_MIN))
     _assert_ignored(run)
     assert run.result["counters"]["rejected"]["drive_speed"] == 200
-    assert run.max_abs_torque() < 0.9 * 20.0          # never near the drive limit
+    assert run.max_abs_torque() < 0.9 * 20.0  # never near the drive limit
 
 
 # ---- 6. load-cell frames flagged saturated: missing, kept from the law -------------------------------------------
@@ -168,6 +180,7 @@ def test_saturated_load_cells_are_missing_not_measured(tmp_path):
     def step(inj, tr):
         if 500 <= _ms(tr) < 1050:
             inj.frame("sensors", 0x050, struct.pack("<4h", 32767, -32768, 32767, -32768))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_saturated_load_cells_are_missing_not_measured", T_MIN))
     _assert_ignored(run)
@@ -179,7 +192,7 @@ def test_default_tension_ceiling_lies_within_the_load_cell_range(tmp_path):
     """tension_high must be able to trip on the default rig: its ceiling below what the load cells can report."""
     rig = load_rig(RIG)
     lc = LoadCells(rig.raw)
-    assert lc.range_max == pytest.approx(327.66)       # int16 counts of 0.01 N, one below saturation
+    assert lc.range_max == pytest.approx(327.66)  # int16 counts of 0.01 N, one below saturation
     cfg = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"], tension_range=lc.range_max)
     assert T_MAX < cfg.tension_ceiling < lc.range_max
     # and one given above the range is refused, naming the key
@@ -192,8 +205,9 @@ def test_default_tension_ceiling_lies_within_the_load_cell_range(tmp_path):
 def test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them(tmp_path):
     def step(inj, tr):
         if _ms(tr) == 500:
-            inj.wire("drives_a", 0x000, bytes([0x02, 0x00]))     # NMT stop, all nodes
+            inj.wire("drives_a", 0x000, bytes([0x02, 0x00]))  # NMT stop, all nodes
             inj.wire("drives_b", 0x000, bytes([0x02, 0x00]))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_nmt_stop_of_all_nodes_is_a_fault_and_the_disable_reaches_them", T_MIN))
     assert not run.hung and run.error is None
@@ -218,6 +232,7 @@ def test_bootup_heartbeat_and_emcy_are_faults_with_a_log_line(what, tmp_path):
                 inj.frame("drives_b", 0x703, b"\x00")
             else:
                 inj.frame("drives_b", 0x083, struct.pack("<HB5x", 0x5113, 0x04))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row(f"test_bootup_heartbeat_and_emcy_are_faults_with_a_log_line[{what}]", T_MIN))
     trigger = {"bootup": "nmt_state", "emcy": "emcy"}[what]
@@ -238,6 +253,7 @@ def test_hold_is_the_last_command_that_passed_every_check(tmp_path):
             pose = inj.latest_pose()
             pose[0] += 0.02
             inj.vision(encode_pose(inj.seq + 1, inj.now, pose, 3))
+
     run = run_injected(step, 2.0, tmp_path=tmp_path)
     print("\n" + run.row("test_hold_is_the_last_command_that_passed_every_check", T_MIN))
     assert not run.hung and run.error is None
@@ -255,11 +271,26 @@ def test_hold_is_the_last_command_that_passed_every_check(tmp_path):
 def _run_cli(tmp_path, signals):
     out = tmp_path / "out"
     err = tmp_path / "stderr.txt"
-    cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(RIG), "--lockstep", "--duration", "30",
-           "--quiet", "--out", str(out), "--telemetry-port", str(free_port())]
+    cmd = [
+        sys.executable,
+        "-m",
+        "cdpr_rt.cli",
+        "run",
+        "--rig",
+        str(RIG),
+        "--lockstep",
+        "--duration",
+        "30",
+        "--quiet",
+        "--out",
+        str(out),
+        "--telemetry-port",
+        str(free_port()),
+    ]
     with open(err, "wb") as ef:
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=ef, stdin=subprocess.DEVNULL,
-                             start_new_session=True)
+        p = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=ef, stdin=subprocess.DEVNULL, start_new_session=True
+        )
     try:
         deadline = time.monotonic() + 90.0
         while b"pretension reached" not in err.read_bytes():
@@ -308,8 +339,7 @@ def test_trajectory_of_1e300_seconds_is_refused_quickly():
     rig = load_rig(RIG)
     q0 = [float(x) for x in rig.trajectory["q0"]]
     box = {}
-    th = threading.Thread(target=lambda: box.update(r=validate_trajectory(rig, [0.0, 1e300], [q0, q0])),
-                          daemon=True)
+    th = threading.Thread(target=lambda: box.update(r=validate_trajectory(rig, [0.0, 1e300], [q0, q0])), daemon=True)
     th.start()
     th.join(30.0)
     assert not th.is_alive(), "the validator did not return"
@@ -335,22 +365,26 @@ def test_drivers_refuse_impossible_speeds_and_report_state_changes_once_armed(pr
     d.max_omega = 50.0
     gear = d.axes[0].gear_ratio
     if protocol == "cia402":
-        k = 2 * math.pi / 1000.0 / gear                      # pulley rad/s per velocity count
+        k = 2 * math.pi / 1000.0 / gear  # pulley rad/s per velocity count
         feedback = lambda vel: ("drives_a", 0x181, struct.pack("<Hi", SW_ENABLED, round(vel / k)))  # noqa: E731
         leave = ("drives_a", 0x181, struct.pack("<Hi", 0x0240, 0))
-        before = ("drives_a", 0x701, b"\x00")                # boot-up heartbeat, before arming: a notice only
+        before = ("drives_a", 0x701, b"\x00")  # boot-up heartbeat, before arming: a notice only
     else:
-        feedback = lambda vel: ("drives_a", can_id(1, CMD_GET_ENCODER_ESTIMATES),  # noqa: E731
-                                struct.pack("<ff", 0.0, vel * gear / (2 * math.pi)))
-        leave = ("drives_a", can_id(1, CMD_HEARTBEAT), struct.pack("<IBBBx", 0, 1, 0, 0))   # IDLE, no error
+        feedback = lambda vel: (
+            "drives_a",
+            can_id(1, CMD_GET_ENCODER_ESTIMATES),  # noqa: E731
+            struct.pack("<ff", 0.0, vel * gear / (2 * math.pi)),
+        )
+        leave = ("drives_a", can_id(1, CMD_HEARTBEAT), struct.pack("<IBBBx", 0, 1, 0, 0))  # IDLE, no error
         before = leave
 
     def give(f):
         assert d.handle(f[0], can.Message(arbitration_id=f[1], data=f[2], is_extended_id=False), 1.0)
+
     give(feedback(40.0))
     assert d.omega[0] == pytest.approx(40.0, rel=1e-6) and d.last_rx[0] == 1.0
     d.last_rx[0] = 0.5
-    give(feedback(60.0))                                      # beyond the winch: not a reading
+    give(feedback(60.0))  # beyond the winch: not a reading
     assert d.counters["implausible"] == 1 and d.omega[0] == pytest.approx(40.0, rel=1e-6) and d.last_rx[0] == 0.5
     give(before)
     assert d.device_fault is None and len(d.notices) == 1 and "node 1" in d.notices[0]

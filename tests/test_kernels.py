@@ -52,17 +52,23 @@ def test_outer_planar_kernel_equals_reference(rig_name):
     worst, hit_bound = 0.0, False
     qd = np.asarray(rig.trajectory["center"], float)
     for k in range(3000):
-        big = 1000 <= k < 2000                          # large errors: the projection saturates
-        leak = k >= 2000                                # zero error: only the leakage terms act
+        big = 1000 <= k < 2000  # large errors: the projection saturates
+        leak = k >= 2000  # zero error: only the leakage terms act
         q = qd + (0.0 if leak else rng.normal(size=3) * (0.5 if big else 0.02))
         v = np.zeros(3) if leak else rng.normal(size=3) * (5.0 if big else 0.1)
         qdd = np.zeros(3) if leak else rng.normal(size=3) * (20.0 if big else 0.05)
         zero = np.zeros(3)
         wa = kern.step(q, v, qd, zero, qdd, 1e-3).copy()
         wb = ref.step_reference(q, v, qd, zero, qdd, 1e-3).copy()
-        worst = max(worst, np.abs(wa - wb).max(), np.abs(kern.theta_hat - ref.theta_hat).max(),
-                    abs(kern.delta_hat - ref.delta_hat), np.abs(kern.r - ref.r).max(),
-                    np.abs(kern.u - ref.u).max(), np.abs(kern.e - ref.e).max())
+        worst = max(
+            worst,
+            np.abs(wa - wb).max(),
+            np.abs(kern.theta_hat - ref.theta_hat).max(),
+            abs(kern.delta_hat - ref.delta_hat),
+            np.abs(kern.r - ref.r).max(),
+            np.abs(kern.u - ref.u).max(),
+            np.abs(kern.e - ref.e).max(),
+        )
         band = kern.band * (hi - lo)
         hit_bound |= bool(np.any(kern.theta_hat <= lo + band) or np.any(kern.theta_hat >= hi - band))
     assert worst < 1e-9
@@ -86,8 +92,10 @@ def test_closed_form_3x4_kernel_equals_svd_reference(rig_name):
         ref = ClosedFormSolver(3, 4, ts["t_min"], ts["t_max"], fallback=fallback)
         for q in _poses(rig, rng, 300):
             J = rig.geometry.structure_matrix(q)
-            cases = [J @ rng.uniform(ts["t_min"], ts["t_max"], 4),      # feasible, or just outside the box
-                     J @ rng.uniform(ts["t_min"], ts["t_max"], 4) * 10.0]  # infeasible
+            cases = [
+                J @ rng.uniform(ts["t_min"], ts["t_max"], 4),  # feasible, or just outside the box
+                J @ rng.uniform(ts["t_min"], ts["t_max"], 4) * 10.0,
+            ]  # infeasible
             for w in cases:
                 a = kern.solve(J, w).copy()
                 b = ref.solve_reference(J, w).copy()
@@ -120,7 +128,7 @@ def test_qp_direct_osqp_calls_equal_public_api(rig_name):
     rng = np.random.default_rng(13)
     fast = QPSolver(rig.dof, rig.n, ts["t_min"], ts["t_max"], max_step=5.0)
     slow = QPSolver(rig.dof, rig.n, ts["t_min"], ts["t_max"], max_step=5.0)
-    slow._S = None                                       # the public-API path
+    slow._S = None  # the public-API path
     for q in _poses(rig, rng, 30):
         J = rig.geometry.structure_matrix(q)
         w = J @ rng.uniform(ts["t_min"] + 20.0, 0.5 * ts["t_max"], rig.n)
@@ -142,8 +150,9 @@ def test_structure_matrix_kernel_equals_reference(rig_name):
     rng = np.random.default_rng(14)
     out = np.zeros((rig.dof, rig.n))
     for q in _poses(rig, rng, 500, spread=0.2):
-        np.testing.assert_allclose(geo.structure_matrix(q, out=out), geo.structure_matrix_reference(q),
-                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose(
+            geo.structure_matrix(q, out=out), geo.structure_matrix_reference(q), rtol=0, atol=1e-12
+        )
 
 
 # ---- winch-encoder velocity: planar Cramer kernel vs the least-squares solve ---------------------------------
@@ -157,7 +166,7 @@ def test_velocity_from_length_rates_kernel_equals_reference(rig_name):
     for q in _poses(rig, rng, 500, spread=0.2):
         J = geo.structure_matrix(q)
         qdot = rng.normal(size=3)
-        ldot = -J.T @ qdot + rng.normal(0.0, 1e-3, rig.n)       # with encoder noise: a least-squares problem
+        ldot = -J.T @ qdot + rng.normal(0.0, 1e-3, rig.n)  # with encoder noise: a least-squares problem
         a = geo.velocity_from_length_rates(q, ldot, J=J)
         b = geo.velocity_from_length_rates_reference(ldot, J)
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * max(1.0, float(np.abs(b).max())))
@@ -186,8 +195,16 @@ def test_rise_kernel_equals_reference(rig_name):
     steps."""
     rig = _rig(rig_name)
     a, c = rig.actuator, rig.control["rise"]
-    mk = lambda: RiseInnerLoop(rig.n, a["pulley_radius"], c["ks"], c["kr"], c["alpha2"], a["comp_viscous"],
-                               a["comp_coulomb"], a["friction_tanh"])
+    mk = lambda: RiseInnerLoop(
+        rig.n,
+        a["pulley_radius"],
+        c["ks"],
+        c["kr"],
+        c["alpha2"],
+        a["comp_viscous"],
+        a["comp_coulomb"],
+        a["friction_tanh"],
+    )
     kern, ref = mk(), mk()
     kern.limit = ref.limit = 2.5
     rng = np.random.default_rng(17)
@@ -220,17 +237,17 @@ def test_estimator_kernel_equals_reference(dof):
         z = 0.1 * np.sin(0.3 * t + np.arange(dof)) + rng.normal(0.0, 5e-4, dof)
         tc, t_now = t, None
         if k % 97 == 13:
-            z[k % dof] += 0.05                          # an outlier
+            z[k % dof] += 0.05  # an outlier
         if k % 211 == 50:
-            tc = t - 0.02                               # out of order
+            tc = t - 0.02  # out of order
         if k % 503 == 7:
             z[0] = np.nan
         if k % 307 == 11:
-            z[1] = 5.0                                  # outside the bounds
+            z[1] = 5.0  # outside the bounds
         if k % 401 == 3:
-            t_now = t - 1.0                             # captured in the future
+            t_now = t - 1.0  # captured in the future
         if 1500 <= k < 1507:
-            z += 0.2                                    # a real jump: re-initialised after max_rejects
+            z += 0.2  # a real jump: re-initialised after max_rejects
         ra, rb = a.update(tc, z, t_now), b.update(tc, z, t_now)
         assert ra == rb
         events["ok" if ra else "rejected"] += 1
@@ -238,8 +255,12 @@ def test_estimator_kernel_equals_reference(dof):
             qa, va = a.predict(tp)
             qb, vb = b.predict(tp)
             worst = max(worst, float(np.abs(qa - qb).max()), float(np.abs(va - vb).max()))
-        assert (a.frames, a.rejected, a.out_of_order, a.implausible) == \
-            (b.frames, b.rejected, b.out_of_order, b.implausible)
+        assert (a.frames, a.rejected, a.out_of_order, a.implausible) == (
+            b.frames,
+            b.rejected,
+            b.out_of_order,
+            b.implausible,
+        )
     np.testing.assert_allclose(a.P, b.P, rtol=1e-9, atol=1e-15)
     assert worst < 1e-12
     assert events["rejected"] > 30 and a.out_of_order > 5 and a.rejected > 30 and a.implausible > 10

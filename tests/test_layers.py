@@ -1,5 +1,6 @@
 """The structure the code keeps: one-way layers (the import-linter contracts in pyproject.toml), no import cycle
 between modules, imports at module top, and the lint and format rules (ruff, configured in pyproject.toml)."""
+
 from __future__ import annotations
 
 import ast
@@ -12,20 +13,22 @@ import grimp
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent          # the .venv's bin: lint-imports and ruff are installed beside python
+BIN = Path(sys.executable).parent  # the .venv's bin: lint-imports and ruff are installed beside python
 PACKAGES = ("cdpr_rt", "drivers", "sim_bus")
 
 # Imports made inside a function on purpose, each with its reason; every other import is at module top.
 # (module, qualified function name): reason
 FUNCTION_IMPORTS_ALLOWED = {
-    ("cdpr_rt.cli", "handler_of"):
-        "the command's module is imported by name once chosen, so --help loads no numpy, scipy or Zenoh",
-    ("cdpr_rt.runtime.systemd", "load_factory"):
-        "the --runtime MODULE:FACTORY plug-in is named on the command line",
-    ("cdpr_rt.runtime.runner", "run_main"):
-        "matplotlib only for `cdpr-rt run --out` (the figures)",
-    ("sim_bus.hub.local", "LocalBus.send_batch"):
-        "python-can only for in-process nodes, which have it loaded: `python -m sim_bus.hub` starts without it",
+    (
+        "cdpr_rt.cli",
+        "handler_of",
+    ): "the command's module is imported by name once chosen, so --help loads no numpy, scipy or Zenoh",
+    ("cdpr_rt.runtime.systemd", "load_factory"): "the --runtime MODULE:FACTORY plug-in is named on the command line",
+    ("cdpr_rt.runtime.runner", "run_main"): "matplotlib only for `cdpr-rt run --out` (the figures)",
+    (
+        "sim_bus.hub.local",
+        "LocalBus.send_batch",
+    ): "python-can only for in-process nodes, which have it loaded: `python -m sim_bus.hub` starts without it",
 }
 
 
@@ -33,8 +36,9 @@ def _tool(name: str, *args: str) -> subprocess.CompletedProcess:
     exe = BIN / name
     if not exe.exists():
         pytest.fail(f"{exe} is missing: `bash scripts/bootstrap.sh` installs the test extra of pyproject.toml")
-    return subprocess.run([str(exe), *args], cwd=ROOT, capture_output=True, text=True, timeout=300,
-                          stdin=subprocess.DEVNULL)
+    return subprocess.run(
+        [str(exe), *args], cwd=ROOT, capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL
+    )
 
 
 def test_the_layer_contracts_are_kept():
@@ -56,7 +60,7 @@ def _cycles(edges: dict) -> list[list[str]]:
     itself), each as [m0, m1, ..., m0]."""
     index, low, on, stack, comps, counter = {}, {}, set(), [], [], [0]
 
-    def strong(v):                     # Tarjan, iterative over the successors of each module
+    def strong(v):  # Tarjan, iterative over the successors of each module
         work = [(v, iter(edges[v]))]
         index[v] = low[v] = counter[0]
         counter[0] += 1
@@ -96,7 +100,7 @@ def _cycles(edges: dict) -> list[list[str]]:
         members = set(comp)
         if len(comp) == 1 and comp[0] not in edges[comp[0]]:
             continue
-        start = comp[0]                 # the shortest way from start back to itself inside the component
+        start = comp[0]  # the shortest way from start back to itself inside the component
         prev = {start: None}
         queue = deque([start])
         found = None
@@ -146,9 +150,13 @@ def _function_imports() -> list[tuple[str, str, int, str]]:
                         visit(child, (*scope, child.name), True, mod)
                     elif isinstance(child, ast.ClassDef):
                         visit(child, (*scope, child.name), in_func, mod)
-                    elif in_func and (isinstance(child, (ast.Import, ast.ImportFrom)) or (
+                    elif in_func and (
+                        isinstance(child, (ast.Import, ast.ImportFrom))
+                        or (
                             isinstance(child, ast.Call)
-                            and ast.unparse(child.func) in ("importlib.import_module", "__import__"))):
+                            and ast.unparse(child.func) in ("importlib.import_module", "__import__")
+                        )
+                    ):
                         found.append((mod, ".".join(scope), child.lineno, ast.unparse(child)))
                         visit(child, scope, in_func, mod)
                     else:
@@ -163,7 +171,8 @@ def test_imports_are_at_module_top():
     are FUNCTION_IMPORTS_ALLOWED, each with its reason."""
     hidden = [f for f in _function_imports() if (f[0], f[1]) not in FUNCTION_IMPORTS_ALLOWED]
     assert not hidden, f"{len(hidden)} imports inside functions:\n" + "\n".join(
-        f"  {m}.{fn} (line {ln}): {stmt}" for m, fn, ln, stmt in hidden)
+        f"  {m}.{fn} (line {ln}): {stmt}" for m, fn, ln, stmt in hidden
+    )
 
 
 def test_the_allowed_function_imports_still_exist():

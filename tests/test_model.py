@@ -1,4 +1,5 @@
 """Kinematics and dynamics: finite differences, Property 1-3, wrench closure of the chosen geometries."""
+
 import numpy as np
 import pytest
 
@@ -30,8 +31,8 @@ def test_structure_matrix_matches_finite_differences_of_lengths(rigname, request
     g = rig.geometry
     for _ in range(20):
         q = random_pose(rig)
-        dl_dq = fd_jacobian(g.lengths, q)          # n x dof
-        J = g.structure_matrix(q)                   # dof x n, ldot = -J^T qdot
+        dl_dq = fd_jacobian(g.lengths, q)  # n x dof
+        J = g.structure_matrix(q)  # dof x n, ldot = -J^T qdot
         np.testing.assert_allclose(-J.T, dl_dq, rtol=1e-6, atol=1e-8)
         # J-bar with base-frame angular velocity
         Jb = g.jacobian_bar(q)
@@ -48,7 +49,7 @@ def test_velocity_from_winch_length_rates_inverts_the_length_rates(rigname, requ
         q = random_pose(rig)
         qdot = rng.normal(0.0, 0.05, rig.dof)
         h = 1e-6
-        ldot = (g.lengths(q + h * qdot) - g.lengths(q - h * qdot)) / (2 * h)   # what the winches measure
+        ldot = (g.lengths(q + h * qdot) - g.lengths(q - h * qdot)) / (2 * h)  # what the winches measure
         out = np.zeros(rig.dof)
         np.testing.assert_allclose(g.velocity_from_length_rates(q, ldot, out=out), qdot, rtol=1e-6, atol=1e-9)
         np.testing.assert_allclose(out, qdot, rtol=1e-6, atol=1e-9)
@@ -58,7 +59,7 @@ def test_velocity_from_winch_length_rates_inverts_the_length_rates(rigname, requ
     bump = np.zeros(g.n)
     bump[0] = 1e-3
     dq = g.velocity_from_length_rates(q, bump, J=J)
-    assert np.linalg.norm(-J.T @ dq - bump) > 0             # not fitted exactly: the others disagree
+    assert np.linalg.norm(-J.T @ dq - bump) > 0  # not fitted exactly: the others disagree
     assert np.linalg.norm(-J.T @ dq) < np.linalg.norm(bump)  # the projection onto J's range shrinks it
 
 
@@ -74,8 +75,7 @@ def test_planar_fast_path_equals_general_formula(planar_rig):
 def test_euler_rate_matrix_is_R_times_paper_omega():
     for _ in range(10):
         eta = rng.uniform(-1, 1, 3)
-        np.testing.assert_allclose(euler_rate_matrix(*eta), rotation(*eta) @ omega_body(eta[0], eta[1]),
-                                   atol=1e-14)
+        np.testing.assert_allclose(euler_rate_matrix(*eta), rotation(*eta) @ omega_body(eta[0], eta[1]), atol=1e-14)
         # angular velocity from the rotation matrix derivative: [w]x = Rdot R^T
         etad = rng.uniform(-1, 1, 3)
         h = 1e-6
@@ -101,8 +101,9 @@ def test_regressor_times_theta_equals_inverse_dynamics(rigname, request):
         np.testing.assert_allclose(lhs, dyn.inverse_dynamics(body, q, qd, qdd), rtol=1e-10, atol=1e-10)
         # and with other parameters: the regressor is linear in theta
         th2 = body.theta * rng.uniform(0.5, 2.0, body.theta.size)
-        np.testing.assert_allclose(Y @ th2, dyn.inverse_dynamics(body.with_theta(th2), q, qd, qdd),
-                                   rtol=1e-10, atol=1e-10)
+        np.testing.assert_allclose(
+            Y @ th2, dyn.inverse_dynamics(body.with_theta(th2), q, qd, qdd), rtol=1e-10, atol=1e-10
+        )
 
 
 def test_spatial_mass_matrix_properties(spatial_rig):
@@ -112,12 +113,11 @@ def test_spatial_mass_matrix_properties(spatial_rig):
         qd = rng.normal(size=6)
         M = dyn.mass_matrix(body, q)
         np.testing.assert_allclose(M, M.T, atol=1e-12)
-        assert np.linalg.eigvalsh(M).min() > 0                       # Property 1
+        assert np.linalg.eigvalsh(M).min() > 0  # Property 1
         h = 1e-6
         Md = (dyn.mass_matrix(body, q + h * qd) - dyn.mass_matrix(body, q - h * qd)) / (2 * h)
         S = Md - 2 * dyn.coriolis(body, q, qd)
-        np.testing.assert_allclose(S, -S.T, atol=1e-6)               # Property 2
-        x1, x2 = rng.normal(size=6), rng.normal(size=6)
+        np.testing.assert_allclose(S, -S.T, atol=1e-6)  # Property 2
         # Property 5 does not hold for every valid C; we check the one our C is built for: C(q, qd) qd is the
         # Euler-Lagrange velocity term, against the energy derivative d/dt(1/2 qd^T M qd) = qd^T(M qdd + C qd)
         # with qdd = 0: 1/2 qd^T Mdot qd = qd^T C qd

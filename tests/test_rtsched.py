@@ -1,4 +1,5 @@
 """cdpr_rt/system/rtsched.py: the machine-speed precondition of the real-time simulated rig (no timing assertions)."""
+
 from __future__ import annotations
 
 import os
@@ -37,9 +38,14 @@ def test_realtime_capable_compares_the_measured_slowdown_with_the_limit(monkeypa
 
 def test_run_refuses_a_bad_limit_with_a_message_naming_it():
     env = dict(os.environ, CDPR_REALTIME_LIMIT="fast")
-    r = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", "config/sim_planar4.toml",
-                        "--duration", "1", "--quiet"], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", "config/sim_planar4.toml", "--duration", "1", "--quiet"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "CDPR_REALTIME_LIMIT must be a slowdown factor" in r.stderr, r.stderr
 
 
@@ -47,26 +53,26 @@ def test_freeze_heap_moves_start_up_objects_out_of_the_collectors_way():
     """After freeze_heap a full collection scans only what was made since: the objects alive before are in the
     permanent generation (and garbage made before was collected first)."""
     import gc
+    import weakref
 
     from cdpr_rt.system.rtsched import freeze_heap
 
-    import weakref
-
     class Node:
         pass
+
     a, b = Node(), Node()
-    a.other, b.other = b, a                     # a reference cycle: only the collector frees it
+    a.other, b.other = b, a  # a reference cycle: only the collector frees it
     dead = weakref.ref(a)
     del a, b
     kept = Node()
     try:
         dt = freeze_heap()
         assert dt >= 0.0
-        assert dead() is None                   # the cycle was collected first, not frozen
-        assert gc.get_freeze_count() > 1000     # this process' modules, pytest's objects, numpy ...
-        assert not any(o is kept for o in gc.get_objects())   # alive before: frozen, no longer scanned
+        assert dead() is None  # the cycle was collected first, not frozen
+        assert gc.get_freeze_count() > 1000  # this process' modules, pytest's objects, numpy ...
+        assert not any(o is kept for o in gc.get_objects())  # alive before: frozen, no longer scanned
         new = Node()
-        assert any(o is new for o in gc.get_objects())        # made after: scanned as usual
+        assert any(o is new for o in gc.get_objects())  # made after: scanned as usual
     finally:
         gc.unfreeze()
 
@@ -79,7 +85,7 @@ def test_freeze_heap_only_in_the_main_thread_of_a_process():
     from cdpr_rt.system.rtsched import freeze_heap_if_main
 
     box = {}
-    n0 = gc.get_freeze_count()                  # (an earlier test's real-time runtime may have frozen some)
+    n0 = gc.get_freeze_count()  # (an earlier test's real-time runtime may have frozen some)
     th = threading.Thread(target=lambda: box.update(r=freeze_heap_if_main(), n=gc.get_freeze_count()))
     th.start()
     th.join(30)

@@ -6,6 +6,7 @@ returns (LAW: the law's command, HELD: scale x held, PRETENSION: scale x the pre
 command sent unless the machine ended the run before it (``end_now``). Times are multiples of a period of
 0.125 s, so every figure below is exact in binary floating point.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,13 +17,12 @@ from cdpr_rt.safety.safe_action import Mode, Phase, SafeAction
 from cdpr_rt.safety.supervisor import SafetyConfig
 
 T = 0.125
-LAW = np.array([10.0, 20.0, 30.0, 40.0])        # what the control law commands (N m at the motor)
-PRE = np.array([2.0, 4.0, 6.0, 8.0])            # the pretension
+LAW = np.array([10.0, 20.0, 30.0, 40.0])  # what the control law commands (N m at the motor)
+PRE = np.array([2.0, 4.0, 6.0, 8.0])  # the pretension
 
 
 def machine(**kw):
-    cfg = dict(hold_time=0.5, stop_hold_time=0.25, ramp_time=1.0, arm_ramp_time=0.5, fault_action="hold",
-               brakes=False)
+    cfg = dict(hold_time=0.5, stop_hold_time=0.25, ramp_time=1.0, arm_ramp_time=0.5, fault_action="hold", brakes=False)
     cfg.update(kw)
     return SafeAction(4, **cfg)
 
@@ -42,7 +42,7 @@ def cycle(m: SafeAction, k: int, fast=False, powered=True):
     mode = m.step(k * T, fast, powered)
     tau = command(m, mode)
     if m.transition in (sa.HOLD_DONE, sa.BRAKES_TAKE) and mode == Mode.LAW:
-        m.hold_from(tau)                  # the law's last command is what the ramp scales
+        m.hold_from(tau)  # the law's last command is what the ramp scales
     return mode, tau, m.transition, m.phase
 
 
@@ -59,9 +59,10 @@ def arm(m: SafeAction, k0: int = 0) -> int:
 
 # ---- arming ------------------------------------------------------------------------------------------------
 
+
 def test_arming_commands_zero_until_a_pose_then_ramps_to_the_pretension():
     m = machine()
-    for k in range(3):                      # no pose yet: zero torque
+    for k in range(3):  # no pose yet: zero torque
         mode, tau, tr, ph = cycle(m, k)
         assert mode == Mode.ZERO and np.all(tau == 0.0) and tr is None and ph == Phase.ARMING
     m.pose_known(3 * T)
@@ -88,7 +89,7 @@ def test_a_second_pose_does_not_restart_the_pretension_ramp():
     m.pose_known(0.0)
     cycle(m, 0)
     cycle(m, 1)
-    m.pose_known(2 * T)                     # ignored: the ramp started at t = 0
+    m.pose_known(2 * T)  # ignored: the ramp started at t = 0
     mode, tau, tr, ph = cycle(m, 2)
     assert m.scale == 0.5 and m.t0 == 0.0
 
@@ -98,7 +99,7 @@ def test_no_pose_within_the_arming_timeout_is_reported_once_per_cycle_after_it()
     trs = [cycle(m, k)[2] for k in range(4)]
     # t = 0, 0.125, 0.25 are within 0.25 s of the first cycle; 0.375 is not
     assert trs == [None, None, None, sa.ARM_TIMEOUT]
-    assert m.phase == Phase.ARMING            # the loop trips the fault; the machine then takes it
+    assert m.phase == Phase.ARMING  # the loop trips the fault; the machine then takes it
     m.fault(4 * T, np.ones(4))
     assert m.phase == Phase.HOLDING and m.transition == sa.FAULT_HOLD
 
@@ -113,6 +114,7 @@ def test_fast_stop_while_arming_disables_at_zero_before_the_send():
 
 
 # ---- graceful stop -----------------------------------------------------------------------------------------
+
 
 def test_graceful_stop_without_brakes_holds_with_the_law_then_ramps_to_zero():
     m = machine()
@@ -130,7 +132,7 @@ def test_graceful_stop_without_brakes_holds_with_the_law_then_ramps_to_zero():
     assert seen[1] == (Mode.LAW, sa.HOLD_DONE, None, LAW.tolist())
     scales = [s[2] for s in seen[2:]]
     assert scales == [1 - i / 8 for i in range(1, 9)]
-    for mode, tr, s, tau in seen[2:]:
+    for mode, _tr, s, tau in seen[2:]:
         assert mode == Mode.HELD
         np.testing.assert_array_equal(tau, s * LAW)
     assert seen[-1][1] == sa.RAMPED_DOWN and seen[-1][3] == [0.0] * 4
@@ -151,7 +153,7 @@ def test_graceful_stop_with_brakes_is_disabled_from_the_held_law_torque():
 
 
 def test_fast_stop_during_the_graceful_hold_or_ramp_ends_at_once_at_zero():
-    for k_fast in (1, 4):               # in the hold (2 periods), in the ramp
+    for k_fast in (1, 4):  # in the hold (2 periods), in the ramp
         m = machine()
         k = arm(m) + 1
         m.stop(k * T)
@@ -167,7 +169,7 @@ def test_a_fast_stop_while_running_waits_for_the_stop_it_comes_with():
     k = arm(m) + 1
     mode, tau, tr, ph = cycle(m, k, fast=True)
     assert (mode, ph, tr) == (Mode.LAW, Phase.RUNNING, None)
-    m.stop(k * T)                         # the loop's graceful stop of the same request
+    m.stop(k * T)  # the loop's graceful stop of the same request
     mode, tau, tr, ph = cycle(m, k + 1, fast=True)
     assert (tr, ph, m.end_now) == (sa.FAST_STOP, Phase.DISABLED, True) and np.all(tau == 0.0)
 
@@ -197,28 +199,28 @@ def test_fault_hold_without_brakes_holds_for_hold_time_then_ramps_and_disables_b
             break
         k += 1
     # hold_time 0.5 s: 4 cycles (elapsed 0 .. 0.375) of the held torque, open loop
-    for el, mode, s, tau, tr in rows[:4]:
+    for el, mode, s, tau, _tr in rows[:4]:
         assert el < 0.5 and mode == Mode.HELD and s == 1.0 and tau == HELD.tolist()
     # then the ramp over 1 s from elapsed 0.5: scale 1 - (el - 0.5) = 1, 7/8, ..., 0
     ramp = rows[4:]
     assert [r[0] for r in ramp] == [0.5 + i * T for i in range(9)]
     assert [r[2] for r in ramp] == [1 - i / 8 for i in range(9)]
-    for el, mode, s, tau, tr in ramp:
+    for _el, _mode, s, tau, _tr in ramp:
         np.testing.assert_array_equal(tau, s * HELD)
-    assert ramp[-1][4] == sa.RAMPED_DOWN and m.end_now is True   # disabled without sending (zero) again
+    assert ramp[-1][4] == sa.RAMPED_DOWN and m.end_now is True  # disabled without sending (zero) again
 
 
 def test_fault_hold_with_brakes_disables_at_the_held_torque_after_hold_time():
     m = machine(brakes=True, hold_time=0.25)
     m.pose_known(0.0)
     cycle(m, 0)
-    m.fault(T, HELD)                       # a fault while arming
+    m.fault(T, HELD)  # a fault while arming
     out = [cycle(m, k) for k in (1, 2, 3)]
     assert [o[0] for o in out] == [Mode.HELD] * 3
     assert [o[3] for o in out] == [Phase.HOLDING, Phase.HOLDING, Phase.DISABLED]
     assert out[-1][2] == sa.BRAKES_TAKE and m.end_now is True
     for o in out:
-        np.testing.assert_array_equal(o[1], HELD)      # never ramped: the brakes take the held load
+        np.testing.assert_array_equal(o[1], HELD)  # never ramped: the brakes take the held load
 
 
 def test_fault_zero_commands_zero_until_the_drives_are_unpowered():
@@ -226,7 +228,7 @@ def test_fault_zero_commands_zero_until_the_drives_are_unpowered():
     k = arm(m) + 1
     m.fault(k * T, HELD)
     assert (m.transition, m.phase) == (sa.FAULT_ZERO, Phase.QUICK_STOP)
-    assert np.all(m.held == 0.0)           # nothing is held: the drives run their own quick stop
+    assert np.all(m.held == 0.0)  # nothing is held: the drives run their own quick stop
     for i in range(3):
         mode, tau, tr, ph = cycle(m, k + i, powered=True)
         assert (mode, ph, tr) == (Mode.ZERO, Phase.QUICK_STOP, None) and np.all(tau == 0.0)
@@ -258,7 +260,7 @@ def test_fault_during_the_graceful_ramp_holds_the_last_checked_command():
 def test_a_fault_is_taken_once_and_not_after_the_disable():
     m = machine()
     m.fault(0.0, HELD)
-    m.fault(0.25, 2 * HELD)                # latched: the first one stands
+    m.fault(0.25, 2 * HELD)  # latched: the first one stands
     assert m.t0 == 0.0
     np.testing.assert_array_equal(m.held, HELD)
     m2 = machine(brakes=True)
@@ -283,6 +285,7 @@ def test_fast_stop_in_a_fault_hold_skips_the_rest_at_zero():
 
 # ---- construction ------------------------------------------------------------------------------------------
 
+
 def test_from_safety_takes_the_rig_figures():
     cfg = SafetyConfig(hold_time=0.7, stop_hold_time=0.2, ramp_time=2.0, arm_ramp_time=1.5, fault_action="zero")
     m = SafeAction.from_safety(4, cfg, brakes=True)
@@ -290,8 +293,9 @@ def test_from_safety_takes_the_rig_figures():
     assert m.zero_on_fault and m.brakes and m.held.shape == (4,)
 
 
-@pytest.mark.parametrize("kw", [dict(fault_action="brake"), dict(ramp_time=0.0), dict(arm_ramp_time=-1.0),
-                                dict(hold_time=-0.1)])
+@pytest.mark.parametrize(
+    "kw", [dict(fault_action="brake"), dict(ramp_time=0.0), dict(arm_ramp_time=-1.0), dict(hold_time=-0.1)]
+)
 def test_bad_figures_are_refused(kw):
     with pytest.raises(ValueError):
         machine(**kw)

@@ -3,6 +3,7 @@
 The fake runtime below is also used by the subprocess tests (``--runtime test_service:FakeRuntime`` with
 this directory on PYTHONPATH).
 """
+
 import configparser
 import logging
 import os
@@ -92,7 +93,7 @@ class NotifySocket:
             self.env = "@" + name
             self._dir = None
         else:
-            self._dir = tempfile.mkdtemp(prefix="sdn", dir="/tmp")   # short: sun_path is 108 bytes
+            self._dir = tempfile.mkdtemp(prefix="sdn", dir="/tmp")  # short: sun_path is 108 bytes
             path = os.path.join(self._dir, "notify")
             self.sock.bind(path)
             self.env = path
@@ -118,7 +119,7 @@ class NotifySocket:
         while time.monotonic() < end:
             try:
                 m = self.recv(max(0.01, end - time.monotonic()))
-            except (socket.timeout, TimeoutError):
+            except TimeoutError:
                 break
             if pred(m):
                 return m
@@ -155,7 +156,7 @@ def test_notifier_sends_datagrams(nsock, abstract):
     s = nsock(abstract)
     n = svc.Notifier(s.env)
     assert n.enabled
-    assert n.ready() and not n.ready()              # READY=1 only once
+    assert n.ready() and not n.ready()  # READY=1 only once
     n.status("running\nline2")
     n.watchdog()
     n.stopping()
@@ -197,10 +198,10 @@ def test_pinger_pings_only_when_heartbeat_advances(nsock):
     s = nsock()
     hb = HB()
     p = svc.WatchdogPinger(svc.Notifier(s.env), hb, interval=1.0)
-    assert p.tick() is False                        # baseline
+    assert p.tick() is False  # baseline
     hb.heartbeat += 5
     assert p.tick() is True
-    assert p.tick() is False and p.stalls == 1       # stalled
+    assert p.tick() is False and p.stalls == 1  # stalled
     assert p.tick() is False and p.stalls == 2
     hb.heartbeat += 1
     assert p.tick() is True
@@ -239,7 +240,7 @@ def test_pinger_thread_stops_pinging_on_stall(nsock):
             time.sleep(0.005)
         after = len(s.drain())
         assert p.stalls >= s0 + 5 and after == before
-        stalled.clear()                               # loop recovers -> pings resume
+        stalled.clear()  # loop recovers -> pings resume
         s.wait_for(lambda m: m == "WATCHDOG=1")
     finally:
         p.stop()
@@ -250,6 +251,7 @@ def test_pinger_thread_stops_pinging_on_stall(nsock):
 # ---- logging ---------------------------------------------------------------------------------------------------
 def test_rate_limit_filter_and_journal_format():
     import io
+
     now = [0.0]
     stream = io.StringIO()
     h = logging.StreamHandler(stream)
@@ -298,8 +300,11 @@ def test_run_service_graceful_stop(nsock, tmp_path):
 
     stop = threading.Event()
     result = []
-    th = threading.Thread(target=lambda: result.append(
-        svc.run_service(_rig(tmp_path), factory, notifier=svc.Notifier(s.env), stop_event=stop)))
+    th = threading.Thread(
+        target=lambda: result.append(
+            svc.run_service(_rig(tmp_path), factory, notifier=svc.Notifier(s.env), stop_event=stop)
+        )
+    )
     th.start()
     try:
         s.wait_for(lambda m: m.startswith("READY=1"))
@@ -319,11 +324,14 @@ def test_run_service_graceful_stop(nsock, tmp_path):
     assert kinds.index("READY") < kinds.index("STOPPING")
 
 
-@pytest.mark.parametrize("fake, rc, ready", [
-    ("fail_configure = true\n", svc.EXIT_CONFIG, 0),
-    ("finish_after_beats = 20\nend_state = \"fault\"\n", svc.EXIT_FAULT, 1),
-    ("finish_after_beats = 20\n", svc.EXIT_OK, 1),
-])
+@pytest.mark.parametrize(
+    "fake, rc, ready",
+    [
+        ("fail_configure = true\n", svc.EXIT_CONFIG, 0),
+        ('finish_after_beats = 20\nend_state = "fault"\n', svc.EXIT_FAULT, 1),
+        ("finish_after_beats = 20\n", svc.EXIT_OK, 1),
+    ],
+)
 def test_run_service_exit_codes(nsock, tmp_path, fake, rc, ready):
     s = nsock()
     got = svc.run_service(_rig(tmp_path, fake), FakeRuntime, notifier=svc.Notifier(s.env))
@@ -333,7 +341,7 @@ def test_run_service_exit_codes(nsock, tmp_path, fake, rc, ready):
 
 def test_run_service_stop_timeout_and_bad_rig(nsock, tmp_path):
     stop = threading.Event()
-    stop.set()       # stop requested right after READY
+    stop.set()  # stop requested right after READY
     rt = []
 
     def factory(cfg):
@@ -348,8 +356,11 @@ def test_run_service_stop_timeout_and_bad_rig(nsock, tmp_path):
 
     stop2 = threading.Event()
     res = []
-    th = threading.Thread(target=lambda: res.append(svc.run_service(
-        _rig(tmp_path, "never_stops = true\n"), factory, stop_event=stop2, stop_timeout=0.2)))
+    th = threading.Thread(
+        target=lambda: res.append(
+            svc.run_service(_rig(tmp_path, "never_stops = true\n"), factory, stop_event=stop2, stop_timeout=0.2)
+        )
+    )
     th.start()
     try:
         end = time.monotonic() + 30
@@ -373,9 +384,25 @@ def _start_service(rig, env_extra, procs):
     env = dict(os.environ)
     env.update(env_extra)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "tests"), str(ROOT), env.get("PYTHONPATH", "")])
-    p = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", "service", "--rig", str(rig),
-                          "--runtime", "test_service:FakeRuntime", "--stop-timeout", "5"],
-                         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "cdpr_rt.cli",
+            "service",
+            "--rig",
+            str(rig),
+            "--runtime",
+            "test_service:FakeRuntime",
+            "--stop-timeout",
+            "5",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     procs.append(p)
     return p
 
@@ -411,11 +438,12 @@ def test_service_process_ready_watchdog_sigterm(nsock, tmp_path, procs):
 
 def test_service_process_stalled_heartbeat_stops_watchdog(nsock, tmp_path, procs):
     s = nsock()
-    p = _start_service(_rig(tmp_path, "stall_on_usr1 = true\n"),
-                       {"NOTIFY_SOCKET": s.env, "WATCHDOG_USEC": "60000"}, procs)
+    p = _start_service(
+        _rig(tmp_path, "stall_on_usr1 = true\n"), {"NOTIFY_SOCKET": s.env, "WATCHDOG_USEC": "60000"}, procs
+    )
     s.wait_for(lambda m: m.startswith("READY=1"))
     s.wait_for(lambda m: m == "WATCHDOG=1")
-    os.kill(p.pid, signal.SIGUSR1)            # the fake loop stops incrementing its heartbeat
+    os.kill(p.pid, signal.SIGUSR1)  # the fake loop stops incrementing its heartbeat
     stalls = []
     lines_seen = threading.Condition()
 
@@ -446,7 +474,7 @@ def test_service_process_stalled_heartbeat_stops_watchdog(nsock, tmp_path, procs
 
     wait_stalls(2)
     before = s.drain().count("WATCHDOG=1")
-    wait_stalls(5)                            # three more watchdog periods without a ping
+    wait_stalls(5)  # three more watchdog periods without a ping
     after = s.drain().count("WATCHDOG=1")
     assert before >= 1 and after == before
     os.kill(p.pid, signal.SIGTERM)
@@ -498,14 +526,20 @@ def _verify(unit_text, tmp_path):
     exe.parent.mkdir(parents=True)
     exe.write_text("#!/bin/sh\n")
     exe.chmod(0o755)
-    r = subprocess.run(["systemd-analyze", "verify", "--man=no", "--generators=no", f"--root={root}",
-                        "cdpr-rt.service"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        ["systemd-analyze", "verify", "--man=no", "--generators=no", f"--root={root}", "cdpr-rt.service"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     complaints = [line for line in (r.stdout + r.stderr).splitlines() if "cdpr-rt" in line]
     return r.returncode, complaints
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None,
-                    reason="systemd-analyze not installed (scripts/install_service_test_deps.sh installs it)")
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None,
+    reason="systemd-analyze not installed (scripts/install_service_test_deps.sh installs it)",
+)
 def test_systemd_analyze_verify_accepts_unit(tmp_path):
     rc, complaints = _verify(UNIT.read_text(), tmp_path / "good")
     assert rc == 0 and complaints == [], complaints

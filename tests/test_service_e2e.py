@@ -6,6 +6,7 @@ Only the notifications, the exit codes and the robot's final state are asserted:
 makes the loop itself independent of the machine's speed). Every process started here is stopped by its PID,
 also on failure.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -27,7 +28,7 @@ from tests.conftest import CONFIG, ROOT
 pytestmark = pytest.mark.slow
 
 BASE_RIG = CONFIG / "sim_planar4.toml"
-WAIT = 300.0            # wall s: generous bounds for a loaded machine, never asserted as timing
+WAIT = 300.0  # wall s: generous bounds for a loaded machine, never asserted as timing
 
 
 def _free_port(kind=socket.SOCK_STREAM) -> int:
@@ -54,7 +55,7 @@ class NotifyListener:
         while not self._stop:
             try:
                 d = self.sock.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -97,7 +98,8 @@ def service_on_simulated_rig(tmp_path):
         f'extends = "{BASE_RIG}"\n'
         f"[vision]\nport = {vision_port}\n"
         f'[telemetry]\nlisten = "tcp/127.0.0.1:{_free_port()}"\nprocess = false\n'
-        "[safety]\narm_ramp_time = 0.5\nhold_time = 0.2\nramp_time = 0.3\nstop_hold_time = 0.1\n")
+        "[safety]\narm_ramp_time = 0.5\nhold_time = 0.2\nramp_time = 0.3\nstop_hold_time = 0.1\n"
+    )
     rig = load_rig(rig_path)
     sock = str(tmp_path / "hub.sock")
     procs = []
@@ -108,10 +110,27 @@ def service_on_simulated_rig(tmp_path):
         procs.append(hub)
         robot_log = open(tmp_path / "robot.log", "w")
         logs.append(robot_log)
-        robot = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", str(rig_path),
-                                  "--socket", sock, "--mode", "lockstep", "--vision-port", str(vision_port),
-                                  "--ideal"], cwd=ROOT, stdin=subprocess.DEVNULL, stdout=robot_log,
-                                 stderr=subprocess.STDOUT)
+        robot = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "cdpr_rt.cli",
+                "sim-robot",
+                "--rig",
+                str(rig_path),
+                "--socket",
+                sock,
+                "--mode",
+                "lockstep",
+                "--vision-port",
+                str(vision_port),
+                "--ideal",
+            ],
+            cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=robot_log,
+            stderr=subprocess.STDOUT,
+        )
         procs.append(robot)
         with SimRobotControl(sock, timeout=5.0) as ctl:
             ctl.wait_ready(60.0)
@@ -121,9 +140,24 @@ def service_on_simulated_rig(tmp_path):
         svc_log_path = tmp_path / "service.log"
         svc_log = open(svc_log_path, "w")
         logs.append(svc_log)
-        svc = subprocess.Popen([sys.executable, "-m", "cdpr_rt.cli", "service", "--rig", str(rig_path),
-                                "--lockstep", "--stop-timeout", str(WAIT)], cwd=ROOT, env=env,
-                               stdin=subprocess.DEVNULL, stdout=svc_log, stderr=subprocess.STDOUT)
+        svc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "cdpr_rt.cli",
+                "service",
+                "--rig",
+                str(rig_path),
+                "--lockstep",
+                "--stop-timeout",
+                str(WAIT),
+            ],
+            cwd=ROOT,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=svc_log,
+            stderr=subprocess.STDOUT,
+        )
         procs.append(svc)
         yield svc, listener, sock, svc_log_path
     finally:
@@ -190,14 +224,14 @@ def test_service_notifies_ready_watchdog_stopping_and_stops_cleanly_on_sigterm(t
         st = _robot_final(sock)
         assert all(not d.startswith("OPERATION ENABLED") for d in st["drives"]), st["drives"]
         assert all(v == 0.0 for v in st["tau_m"]), st["tau_m"]
-        assert st["released_at"] is not None      # it did run: the robot left its fixture
+        assert st["released_at"] is not None  # it did run: the robot left its fixture
 
 
 def test_service_exits_3_on_a_supervisor_fault(tmp_path):
     with service_on_simulated_rig(tmp_path) as (svc, nl, sock, log_path):
         _wait_running(nl, svc, log_path)
         with SimRobotControl(sock, timeout=5.0) as ctl:
-            ctl.drive_fault(axis=2)            # CiA 402 FAULT + EMCY on cable 3's drive
+            ctl.drive_fault(axis=2)  # CiA 402 FAULT + EMCY on cable 3's drive
         rc = svc.wait(WAIT)
         log = log_path.read_text()
         assert rc == 3, log[-3000:]

@@ -4,6 +4,7 @@ Every hub, bus and child process is created through a fixture or try/finally tha
 Socket files live under tmp_path. Assertions are on numbers (counts, orders, bit totals, clock arithmetic of the
 hub), never on how fast something happened.
 """
+
 from __future__ import annotations
 
 import importlib.metadata
@@ -31,8 +32,20 @@ from sim_bus.can_plugin import SimBus, received_message
 from sim_bus.control import HubControl, HubError
 from sim_bus.hub import Hub, start_hub_process, stop_hub_process
 from sim_bus.wire import (
-    CAN_ERR_BUSOFF, CAN_ERR_PROT, CAN_ERR_PROT_STUFF, CAN_ERR_RESTARTED, F_ECHO, F_FD, HDR, MAX_BATCH, T_CMD, T_FRAME,
-    T_FRAMES, T_HELLO, T_HELLO_REPLY, pack_json,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_PROT,
+    CAN_ERR_PROT_STUFF,
+    CAN_ERR_RESTARTED,
+    F_ECHO,
+    F_FD,
+    HDR,
+    MAX_BATCH,
+    T_CMD,
+    T_FRAME,
+    T_FRAMES,
+    T_HELLO,
+    T_HELLO_REPLY,
+    pack_json,
 )
 from tests.test_drivers import make_rig
 
@@ -129,7 +142,7 @@ def ref_bits(aid, ext, dlc, data, rtr=False):
     else:
         put(aid, 11), put(int(rtr), 1), put(0, 1), put(0, 1)
     put(dlc, 4)
-    for b in (b"" if rtr else data):
+    for b in b"" if rtr else data:
         put(b, 8)
     crc = 0
     for bit in bits:
@@ -215,7 +228,7 @@ def test_receive_own_nonblocking_fileno_notifier(hub, mkbus):
     b = mkbus(path, "b")
     assert b.recv(0) is None
     assert select.select([b.fileno()], [], [], 0)[0] == []
-    b.send(msg(0x10, b"own?"))      # b did not ask for its own frames
+    b.send(msg(0x10, b"own?"))  # b did not ask for its own frames
     a.send(msg(0x20, b"marker"))
     got_b = recv_n(b, 1)
     assert [m.arbitration_id for m in got_b] == [0x20] and got_b[0].is_rx
@@ -254,18 +267,26 @@ def test_can_fd_round_trip_and_bits(hub, mkbus, ctl_for):
     a = mkbus(path, "fd", fd=True)
     b = mkbus(path, "fd")
     assert a.protocol is can.CanProtocol.CAN_FD
-    frames = [can.Message(arbitration_id=0x100 + i, is_extended_id=False, is_fd=True, bitrate_switch=bool(i % 2),
-                          data=bytes(range(n))) for i, n in enumerate((64, 12, 8, 0, 48))]
+    frames = [
+        can.Message(
+            arbitration_id=0x100 + i, is_extended_id=False, is_fd=True, bitrate_switch=bool(i % 2), data=bytes(range(n))
+        )
+        for i, n in enumerate((64, 12, 8, 0, 48))
+    ]
     for f in frames:
         a.send(f)
     got = recv_n(b, len(frames))
-    assert [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch) for m in got] == \
-           [(f.arbitration_id, bytes(f.data), True, f.bitrate_switch) for f in frames]
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch) for m in got] == [
+        (f.arbitration_id, bytes(f.data), True, f.bitrate_switch) for f in frames
+    ]
     st = ctl_for(path).stats("fd")
-    assert st["bits"] == sum(sum(timing.fd_frame_bits(f.arbitration_id, False, bytes(f.data), f.bitrate_switch))
-                             for f in frames)
-    busy = sum(n / 1e6 + d / 5e6 for n, d in (timing.fd_frame_bits(f.arbitration_id, False, bytes(f.data),
-                                                                    f.bitrate_switch) for f in frames))
+    assert st["bits"] == sum(
+        sum(timing.fd_frame_bits(f.arbitration_id, False, bytes(f.data), f.bitrate_switch)) for f in frames
+    )
+    busy = sum(
+        n / 1e6 + d / 5e6
+        for n, d in (timing.fd_frame_bits(f.arbitration_id, False, bytes(f.data), f.bitrate_switch) for f in frames)
+    )
     assert st["busy_s"] == pytest.approx(busy, rel=1e-9)
 
 
@@ -315,7 +336,7 @@ def test_arbitration_lowest_id_wins_fifo_per_node(hub, mkbus, ctl_for):
     A, B, C, D = (mkbus(path, "arb") for _ in range(4))
     ctl.hold("arb")
     A.send(msg(0x300, b"A1"))
-    A.send(msg(0x050, b"A2"))             # queued behind A's 0x300: a node's own frames stay in order
+    A.send(msg(0x050, b"A2"))  # queued behind A's 0x300: a node's own frames stay in order
     B.send(msg(0x100, b"B1"))
     C.send(msg((0x100 << 18) | 1, b"C1", ext=True))
     C.send(msg(0x200, b"C2"))
@@ -327,8 +348,10 @@ def test_arbitration_lowest_id_wins_fifo_per_node(hub, mkbus, ctl_for):
     # 0x100 data beats 0x100 RTR beats extended with base 0x100; then 0x200, 0x300, and A's 0x050 last
     assert labels == [b"B1", b"D-rtr", b"C1", b"C2", b"A1", b"A2"]
     # back-to-back after release: each frame starts when the previous one ends
-    durs = [timing.frame_bits(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.is_remote_frame) / 1e6
-            for m in got]
+    durs = [
+        timing.frame_bits(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.is_remote_frame) / 1e6
+        for m in got
+    ]
     for i in range(1, 6):
         assert got[i].timestamp - got[i - 1].timestamp == pytest.approx(durs[i], abs=2e-6)
 
@@ -421,7 +444,7 @@ def test_drop_with_probability_is_seeded(hub, mkbus, ctl_for):
         ctl.drop("p", probability=0.5, seed=42, arbitration_id=0x10)
         for i in range(400):
             tx.send(msg(0x10, struct.pack("<H", i)))
-        tx.send(msg(0x7FF, struct.pack("<H", 9999)))   # marker, another id: never dropped
+        tx.send(msg(0x7FF, struct.pack("<H", 9999)))  # marker, another id: never dropped
         got = []
         while not got or seqs(got[-1:]) != [9999]:
             m = rx.recv(10)
@@ -430,7 +453,7 @@ def test_drop_with_probability_is_seeded(hub, mkbus, ctl_for):
         ctl.clear_faults("p")
         kept.append(seqs(got[:-1]))
     assert 0 < len(kept[0]) < 400 and kept[0] == sorted(kept[0])
-    assert kept[0] == kept[1]                      # same seed -> same frames dropped
+    assert kept[0] == kept[1]  # same seed -> same frames dropped
     assert ctl.stats("p")["dropped"] == 2 * (400 - len(kept[0]))
 
 
@@ -454,7 +477,7 @@ def test_delay_lets_later_frames_overtake(hub, mkbus, ctl_for):
     for i in range(3):
         tx.send(msg(0x30, struct.pack("<H", i)))
     assert ctl.wait_pending("d", 3)
-    ctl.delay("d", ms=20, count=1)                 # only the next frame
+    ctl.delay("d", ms=20, count=1)  # only the next frame
     ctl.release("d")
     assert seqs(recv_n(rx, 3)) == [1, 2, 0]
     assert ctl.stats("d")["delayed"] == 2
@@ -467,15 +490,16 @@ def test_error_frame_injection(hub, mkbus, ctl_for):
     a.send(msg(0x10, b"1"))
     got = recv_n(b, 1)
     ctl.inject_error("e", count=2)
-    a.send(msg(0x11, b"2"))   # sent after the injection was acknowledged: the error frames come first
+    a.send(msg(0x11, b"2"))  # sent after the injection was acknowledged: the error frames come first
     got += recv_n(b, 3)
     assert [m.is_error_frame for m in got] == [False, True, True, False]
     for m in got[1:3]:
         assert m.arbitration_id == CAN_ERR_PROT and m.data[2] == CAN_ERR_PROT_STUFF
     assert [m.is_error_frame for m in recv_n(a, 2)] == [True, True]  # every node sees error frames
     st = ctl.stats("e")
-    assert st["error_frames"] == 2 and st["bits"] == 2 * timing.ERROR_FRAME_BITS + \
-        timing.frame_bits(0x10, False, 1, b"1") + timing.frame_bits(0x11, False, 1, b"2")
+    assert st["error_frames"] == 2 and st["bits"] == 2 * timing.ERROR_FRAME_BITS + timing.frame_bits(
+        0x10, False, 1, b"1"
+    ) + timing.frame_bits(0x11, False, 1, b"2")
     assert b.state is can.BusState.ACTIVE
 
 
@@ -498,9 +522,9 @@ def test_bus_off_and_recovery(hub, mkbus, ctl_for):
     assert ctl.stats("bo")["rejected"] == 1
     ctl.recover("bo")
     m = b.recv(10)
-    assert m.is_error_frame and m.arbitration_id == CAN_ERR_RESTARTED   # bus-off frame was read above
+    assert m.is_error_frame and m.arbitration_id == CAN_ERR_RESTARTED  # bus-off frame was read above
     assert b.state is can.BusState.ACTIVE
-    assert a.state is can.BusState.ACTIVE       # asks the hub
+    assert a.state is can.BusState.ACTIVE  # asks the hub
     a.send(msg(0x3, b"back"))
     assert bytes(recv_n(b, 1)[0].data) == b"back"
     # automatic recovery (restart-ms)
@@ -567,25 +591,25 @@ def test_malformed_datagrams_are_counted_and_dropped(hub, mkbus, ctl_for):
         assert reply[0] == T_HELLO_REPLY
         cid = 0
         bad = [
-            b"\x01",                                               # too short
-            b"\x99garbage",                                        # unknown type
-            HDR.pack(T_FRAME, 0, cid + 1, 0x10, 0.0, 1) + b"x",    # wrong channel id
-            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 9) + bytes(9),    # classic DLC 9
-            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 4) + bytes(3),    # DLC / length mismatch
-            HDR.pack(T_FRAME, 0, cid, 0x800, 0.0, 0),              # 12-bit standard id
-            HDR.pack(T_FRAME, 0x80, cid, 0x10, 0.0, 0),            # unknown flag
-            HDR.pack(T_FRAME, F_ECHO, cid, 0x10, 0.0, 0),          # echo flag from a client
-            HDR.pack(T_FRAME, F_FD, cid, 0x10, 0.0, 9) + bytes(9), # invalid FD length
+            b"\x01",  # too short
+            b"\x99garbage",  # unknown type
+            HDR.pack(T_FRAME, 0, cid + 1, 0x10, 0.0, 1) + b"x",  # wrong channel id
+            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 9) + bytes(9),  # classic DLC 9
+            HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 4) + bytes(3),  # DLC / length mismatch
+            HDR.pack(T_FRAME, 0, cid, 0x800, 0.0, 0),  # 12-bit standard id
+            HDR.pack(T_FRAME, 0x80, cid, 0x10, 0.0, 0),  # unknown flag
+            HDR.pack(T_FRAME, F_ECHO, cid, 0x10, 0.0, 0),  # echo flag from a client
+            HDR.pack(T_FRAME, F_FD, cid, 0x10, 0.0, 9) + bytes(9),  # invalid FD length
             HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 8) + bytes(200),  # oversized
-            pack_json(T_CMD, {"cmd": "ping"}),                     # command on a bus connection
-            pack_json(T_HELLO, {"role": "bus", "channel": "m"}),   # second HELLO
+            pack_json(T_CMD, {"cmd": "ping"}),  # command on a bus connection
+            pack_json(T_HELLO, {"role": "bus", "channel": "m"}),  # second HELLO
         ]
         for d in bad:
             raw.send(d)
         raw.send(HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 2) + b"ok")  # a valid frame still gets through
         raw2.settimeout(5)
         raw2.connect(path)
-        raw2.send(b"\x10{not json")                               # bad HELLO
+        raw2.send(b"\x10{not json")  # bad HELLO
         assert raw2.recv(4096)[0] == T_HELLO_REPLY
         got = recv_n(rx, 1)
         assert [(m.arbitration_id, bytes(m.data)) for m in got] == [(0x10, b"ok")]
@@ -609,18 +633,25 @@ def test_send_batch_is_one_datagram_queued_like_separate_sends(hub, mkbus, ctl_f
     rx = mkbus(path, "bt")
     A, B = mkbus(path, "bt"), mkbus(path, "bt")
     ctl.hold("bt")
-    A.send_batch([msg(0x300, b"A1"), msg(0x050, b"A2"),
-                  can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
-                  msg(0x080)])
+    A.send_batch(
+        [
+            msg(0x300, b"A1"),
+            msg(0x050, b"A2"),
+            can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
+            msg(0x080),
+        ]
+    )
     B.send(msg(0x100, b"B1"))
     assert ctl.wait_pending("bt", 5)
     ctl.release("bt")
     got = recv_n(rx, 5)
     labels = [bytes(m.data) if not m.is_remote_frame else b"rtr" for m in got]
-    assert labels == [b"B1", b"A1", b"A2", b"rtr", b""]           # B's 0x100 beats A's head 0x300; A in order
+    assert labels == [b"B1", b"A1", b"A2", b"rtr", b""]  # B's 0x100 beats A's head 0x300; A in order
     assert got[3].is_remote_frame and got[3].dlc == 3 and got[4].arbitration_id == 0x080
-    durs = [timing.frame_bits(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.is_remote_frame) / 1e6
-            for m in got]
+    durs = [
+        timing.frame_bits(m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data), m.is_remote_frame) / 1e6
+        for m in got
+    ]
     for i in range(1, 5):
         assert got[i].timestamp - got[i - 1].timestamp == pytest.approx(durs[i], abs=2e-6)
     # a batch larger than one hub read is split, nothing lost, order kept
@@ -658,7 +689,7 @@ def test_cyclic_batch_sends_what_send_batch_sends_with_the_present_data():
         b.send_batch(msgs, 0.0)
         assert a.sent == b.sent and len(a.sent) == 1 and a.sent[0][0] == T_FRAMES
         a.sent.clear(), b.sent.clear()
-    rpdo[1].data = bytearray(b"\x01\x02\x03\x04\x05\x06")        # a changed length: encoded afresh
+    rpdo[1].data = bytearray(b"\x01\x02\x03\x04\x05\x06")  # a changed length: encoded afresh
     batch.send(0.0)
     b.send_batch(msgs, 0.0)
     assert a.sent == b.sent
@@ -698,8 +729,7 @@ def _read_all(read, n, timeout=5.0):
     return out
 
 
-def test_raw_reader_gives_plain_frames_as_tuples_and_every_other_frame_as_the_message_recv_gives(
-        hub, mkbus, ctl_for):
+def test_raw_reader_gives_plain_frames_as_tuples_and_every_other_frame_as_the_message_recv_gives(hub, mkbus, ctl_for):
     """SimBus.raw_reader (the loop's drain): a classic standard-id data frame from another node comes as
     (id, data, timestamp), equal to what recv() makes of it on a second node; remote, extended, FD, error and
     echoed frames come as python-can Messages, as recv() makes them; nothing waiting is None, at once."""
@@ -710,30 +740,41 @@ def test_raw_reader_gives_plain_frames_as_tuples_and_every_other_frame_as_the_me
     tx = mkbus(path, "rr", fd=True)
     read = raw_bus.raw_reader()
     t0 = time.monotonic()
-    assert read() is None and time.monotonic() - t0 < 2.0     # does not wait for a frame (bounds a hang only)
-    sent = [msg(0x181, b"\x37\x02\x10\x00\x00\x00"), msg(0x080), msg(0x1ABCDE, b"ext", ext=True),
-            can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
-            can.Message(arbitration_id=0x300, is_extended_id=False, is_fd=True, data=bytes(range(12)))]
+    assert read() is None and time.monotonic() - t0 < 2.0  # does not wait for a frame (bounds a hang only)
+    sent = [
+        msg(0x181, b"\x37\x02\x10\x00\x00\x00"),
+        msg(0x080),
+        msg(0x1ABCDE, b"ext", ext=True),
+        can.Message(arbitration_id=0x120, is_extended_id=False, is_remote_frame=True, dlc=3),
+        can.Message(arbitration_id=0x300, is_extended_id=False, is_fd=True, data=bytes(range(12))),
+    ]
     for m in sent:
         tx.send(m)
     ctl.inject_error("rr", error_class=0x008)
-    raw_bus.send(msg(0x222, b"own"))                       # echoed back: is_rx False, a Message
+    raw_bus.send(msg(0x222, b"own"))  # echoed back: is_rx False, a Message
     got = _read_all(read, 7)
-    want = recv_n(ref, 6)                                  # ref does not receive raw_bus' own frame
+    want = recv_n(ref, 6)  # ref does not receive raw_bus' own frame
     assert len(got) == 7
     echo = [g for g in got if not isinstance(g, tuple) and not g.is_rx]
     assert len(echo) == 1 and echo[0].arbitration_id == 0x222 and bytes(echo[0].data) == b"own"
     got = [g for g in got if g is not echo[0]]
     plain = [not (w.is_extended_id or w.is_remote_frame or w.is_error_frame or w.is_fd) for w in want]
-    assert [type(g) is tuple for g in got] == plain and sum(plain) == 2    # 0x181 and the SYNC
+    assert [type(g) is tuple for g in got] == plain and sum(plain) == 2  # 0x181 and the SYNC
     for g, w in zip(got, want):
         if type(g) is tuple:
             aid, data, ts = g
             assert (aid, bytes(data), ts) == (w.arbitration_id, bytes(w.data), w.timestamp)
             assert not (w.is_extended_id or w.is_remote_frame or w.is_error_frame or w.is_fd)
         else:
-            for slot in ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd",
-                         "dlc", "timestamp"):
+            for slot in (
+                "arbitration_id",
+                "is_extended_id",
+                "is_remote_frame",
+                "is_error_frame",
+                "is_fd",
+                "dlc",
+                "timestamp",
+            ):
                 assert getattr(g, slot) == getattr(w, slot), slot
             assert bytes(g.data) == bytes(w.data)
     assert read() is None
@@ -750,10 +791,18 @@ def test_router_raw_path_leaves_the_consumers_as_the_message_path_does(hub, mkbu
     rig = make_rig("cia402", plan="single", lc_bus="drives_a")
     path = hub("drives_a:1000000")
     bus, tx = mkbus(path, "drives_a"), mkbus(path, "drives_a")
-    frames = [msg(0x50, struct.pack("<4h", 100, -20, 3, 4)), msg(0x181, struct.pack("<Hi", 0x0237, 1000)),
-              msg(0x182, struct.pack("<Hi", 0x0208, -77)), msg(0x281, struct.pack("<ih", 12345, -6)),
-              msg(0x181, bytes(5)), msg(0x50, bytes(3)), msg(0x333, b"x"), msg(0x701, b"\x05"),
-              msg(0x081, struct.pack("<HB5s", 0x2310, 1, b"vend!")), msg(0x182, struct.pack("<Hi", 0x0237, 5))]
+    frames = [
+        msg(0x50, struct.pack("<4h", 100, -20, 3, 4)),
+        msg(0x181, struct.pack("<Hi", 0x0237, 1000)),
+        msg(0x182, struct.pack("<Hi", 0x0208, -77)),
+        msg(0x281, struct.pack("<ih", 12345, -6)),
+        msg(0x181, bytes(5)),
+        msg(0x50, bytes(3)),
+        msg(0x333, b"x"),
+        msg(0x701, b"\x05"),
+        msg(0x081, struct.pack("<HB5s", 0x2310, 1, b"vend!")),
+        msg(0x182, struct.pack("<Hi", 0x0237, 5)),
+    ]
     a_drv, a_lc = Cia402Drives(rig), LoadCells(rig)
     router = FrameRouter({"drives_a": bus}, [a_drv, a_lc])
     b_drv, b_lc = Cia402Drives(rig), LoadCells(rig)
@@ -808,8 +857,12 @@ def test_router_polls_the_buses_with_a_descriptor_and_reads_the_others_every_tim
         n, end = 0, time.monotonic() + 5
         while n < 4 and time.monotonic() < end:
             n += router.drain(0.0)
-        assert n == 4 and sorted(sink.got) == [("a", 0x10, b"a1"), ("a", 0x10, b"a2"), ("b", 0x20, b"b1"),
-                                               ("v", 0x30, b"v1")]
+        assert n == 4 and sorted(sink.got) == [
+            ("a", 0x10, b"a1"),
+            ("a", 0x10, b"a2"),
+            ("b", 0x20, b"b1"),
+            ("v", 0x30, b"v1"),
+        ]
         assert router.drain(0.0) == 0 and all(c["recv_fail"] == 0 for c in router.counters.values())
         h.stop()
         end = time.monotonic() + 5
@@ -836,13 +889,13 @@ def test_malformed_batches_are_counted_and_the_good_records_before_them_kept(hub
         cid = 0
         good = HDR.pack(T_FRAME, 0, cid, 0x10, 0.0, 2) + b"ok"
         bad = [
-            bytes((T_FRAMES,)),                                            # no count
-            bytes((T_FRAMES, 0)),                                          # zero records
-            bytes((T_FRAMES, MAX_BATCH + 1)) + good * (MAX_BATCH + 1),     # too many records
-            bytes((T_FRAMES, 2)) + good,                                   # fewer records than counted
-            bytes((T_FRAMES, 1)) + good + b"x",                            # trailing byte
-            bytes((T_FRAMES, 2)) + good + HDR.pack(T_FRAME, 0, cid, 0x800, 0.0, 0),   # 2nd: 12-bit id
-            bytes((T_FRAMES, 1)) + HDR.pack(T_HELLO, 0, cid, 0x10, 0.0, 0),           # record not a FRAME
+            bytes((T_FRAMES,)),  # no count
+            bytes((T_FRAMES, 0)),  # zero records
+            bytes((T_FRAMES, MAX_BATCH + 1)) + good * (MAX_BATCH + 1),  # too many records
+            bytes((T_FRAMES, 2)) + good,  # fewer records than counted
+            bytes((T_FRAMES, 1)) + good + b"x",  # trailing byte
+            bytes((T_FRAMES, 2)) + good + HDR.pack(T_FRAME, 0, cid, 0x800, 0.0, 0),  # 2nd: 12-bit id
+            bytes((T_FRAMES, 1)) + HDR.pack(T_HELLO, 0, cid, 0x10, 0.0, 0),  # record not a FRAME
         ]
         for d in bad:
             raw.send(d)
@@ -873,8 +926,13 @@ class _EchoNode:
         if self.fail:
             raise RuntimeError("node broke")
         self.got.extend(frames)
-        self.bus.send_batch([msg(f.arbitration_id + 1, bytes(f.data)) for f in frames if f.is_rx
-                             and not f.is_error_frame and f.arbitration_id < 0x700])
+        self.bus.send_batch(
+            [
+                msg(f.arbitration_id + 1, bytes(f.data))
+                for f in frames
+                if f.is_rx and not f.is_error_frame and f.arbitration_id < 0x700
+            ]
+        )
 
     def hub_poll(self, now):
         self.polls += 1
@@ -925,7 +983,7 @@ def test_local_bus_node_runs_in_the_hub_loop_with_bus_time(tmp_path, mkbus, ctl_
 def test_local_bus_arbitrates_against_socket_clients_and_obeys_bus_off(tmp_path, mkbus, ctl_for):
     h = Hub(str(tmp_path / "l.sock"), ["loc:1000000"])
     node = _EchoNode(h, "loc")
-    node.bus.handler = lambda frames: node.got.extend(frames)       # listen only
+    node.bus.handler = lambda frames: node.got.extend(frames)  # listen only
     h.attach_node(node)
     h.start()
     try:
@@ -937,7 +995,7 @@ def test_local_bus_arbitrates_against_socket_clients_and_obeys_bus_off(tmp_path,
         assert ctl.wait_pending("loc", 3)
         ctl.release("loc")
         got = recv_n(rx, 3)
-        assert [bytes(m.data) for m in got] == [b"L1", b"A", b"L2"]     # lowest id first, then the rest
+        assert [bytes(m.data) for m in got] == [b"L1", b"A", b"L2"]  # lowest id first, then the rest
         ctl.bus_off("loc")
         node.to_send.append(msg(0x051, b"X"))
         assert _wait(lambda: not node.to_send)
@@ -968,7 +1026,7 @@ def test_a_failing_node_is_detached_and_the_hub_goes_on(tmp_path, mkbus, capfd):
         assert _wait(lambda: node not in h._nodes)
         a.send(msg(0x102, b"2"))
         got = recv_n(rx, 2)
-        assert [m.arbitration_id for m in got] == [0x100, 0x102]     # no answers, but the bus serves on
+        assert [m.arbitration_id for m in got] == [0x100, 0x102]  # no answers, but the bus serves on
         assert "failed and is detached: RuntimeError: node broke" in capfd.readouterr().err
     finally:
         h.stop()
@@ -977,7 +1035,6 @@ def test_a_failing_node_is_detached_and_the_hub_goes_on(tmp_path, mkbus, capfd):
 def test_received_message_equals_python_cans_constructor_slot_by_slot():
     """The plugin builds received Messages slot by slot (cheaper than the keyword call); for every flag
     combination and payload it is the Message the constructor makes, and it sets every slot python-can has."""
-
 
     slots = [s for s in can.Message.__slots__ if s != "__weakref__"]
     names = ("F_EXT", "F_RTR", "F_ERR", "F_FD", "F_ECHO", "F_BRS", "F_ESI")
@@ -989,11 +1046,20 @@ def test_received_message_equals_python_cans_constructor_slot_by_slot():
             dgram = bytes(wire.HDR_SIZE) + payload
             dlc = 3 if flags & wire.F_RTR else len(payload)
             got = received_message(12.5, 0x1234, flags, dlc, dgram, "drives_a")
-            want = can.Message(timestamp=12.5, arbitration_id=0x1234, is_extended_id=bool(flags & wire.F_EXT),
-                               is_remote_frame=bool(flags & wire.F_RTR), is_error_frame=bool(flags & wire.F_ERR),
-                               channel="drives_a", dlc=dlc, data=payload, is_fd=bool(flags & wire.F_FD),
-                               is_rx=not (flags & wire.F_ECHO), bitrate_switch=bool(flags & wire.F_BRS),
-                               error_state_indicator=bool(flags & wire.F_ESI))
+            want = can.Message(
+                timestamp=12.5,
+                arbitration_id=0x1234,
+                is_extended_id=bool(flags & wire.F_EXT),
+                is_remote_frame=bool(flags & wire.F_RTR),
+                is_error_frame=bool(flags & wire.F_ERR),
+                channel="drives_a",
+                dlc=dlc,
+                data=payload,
+                is_fd=bool(flags & wire.F_FD),
+                is_rx=not (flags & wire.F_ECHO),
+                bitrate_switch=bool(flags & wire.F_BRS),
+                error_state_indicator=bool(flags & wire.F_ESI),
+            )
             for s in slots:
                 a, b = getattr(got, s), getattr(want, s)
                 assert a == b and type(a) is type(b), (s, names, combo, payload, a, b)

@@ -5,6 +5,7 @@ read its true plant state) or, for the CLI test, as a subprocess.  The controlle
 (setup + lockstep enable), drivers.loadcell.LoadCells, drivers.vision.PoseMailbox on a UDP socket, following the
 lockstep handshake of docs/sim_robot.md.  No timing assertions: every check is on numbers.
 """
+
 from __future__ import annotations
 
 import copy
@@ -27,9 +28,9 @@ import pytest
 from cdpr_rt.config import load_rig, parse_rig
 from cdpr_rt.control.tension import make_solver
 from cdpr_rt.sim.plant import PlanarStepper, Plant
+from drivers.backends import make_drives
 from drivers.bus import FrameRouter, close_buses, open_buses
 from drivers.cia402 import RPDO1, RPDO1_MAP, TPDO1_MAP
-from drivers.backends import make_drives
 from drivers.loadcell import LoadCells
 from drivers.vision import PoseMailbox
 from sim_bus.control import HubControl, HubError
@@ -107,7 +108,7 @@ class MiniController:
         while True:
             self.router.drain(self.t)
             if self.lc.counters["rx"] > n0:
-                self.router.drain(self.t)   # frames that were delivered before it, on other sockets
+                self.router.drain(self.t)  # frames that were delivered before it, on other sockets
                 self.drain_vision()
                 return True
             left = deadline - time.monotonic()
@@ -118,8 +119,8 @@ class MiniController:
             select.select([self.buses[self.lc.bus]], [], [], left)
 
     def send_round(self, tau):
-        self.drives.send(self.buses, tau)           # CiA 402: RPDO1s + SYNC per drive bus
-        if self.drives.protocol == "odrive":        # sim-only SYNC for ODrive rigs
+        self.drives.send(self.buses, tau)  # CiA 402: RPDO1s + SYNC per drive bus
+        if self.drives.protocol == "odrive":  # sim-only SYNC for ODrive rigs
             for b in self.drive_buses:
                 self.buses[b].send(self._sync)
 
@@ -184,6 +185,7 @@ def static_torques(rig, plant) -> np.ndarray:
 
 # -------------------------------------------------------------------------------------------------------------
 
+
 def test_planar_stepper_matches_plant_advance(rig):
     a, b = Plant(rig), Plant(rig)
     a.qd[:] = [0.05, -0.02, 0.1]
@@ -192,7 +194,7 @@ def test_planar_stepper_matches_plant_advance(rig):
     rng = np.random.default_rng(3)
     for k in range(30):
         tau = 0.04 * (30 + 20 * rng.random(4))
-        tau[k % 4] = -0.1 if k % 7 == 0 else tau[k % 4]   # a slack cable now and then
+        tau[k % 4] = -0.1 if k % 7 == 0 else tau[k % 4]  # a slack cable now and then
         a.advance(tau, 0.001)
         st.advance(b, tau, 0.001)
     assert np.allclose(a.q, b.q, atol=1e-12, rtol=0) and np.allclose(a.qd, b.qd, atol=1e-10, rtol=0)
@@ -202,7 +204,7 @@ def test_planar_stepper_matches_plant_advance(rig):
     assert np.allclose(st.lengths, b.geometry.lengths(b.q), atol=1e-14, rtol=0)
     J = b.geometry.structure_matrix(b.q)
     G = np.array([0.0, b.body.mass * b.body.gravity, 0.0])
-    tau_m = np.array([0.9, -0.2, 1.3, 1.1])           # one slack cable: no push
+    tau_m = np.array([0.9, -0.2, 1.3, 1.1])  # one slack cable: no push
     expect = np.linalg.norm(J @ np.maximum(tau_m / b.rp, 0.0) - G)
     assert st.wrench_error(b, tau_m.tolist()) == pytest.approx(expect, rel=1e-12)
 
@@ -236,7 +238,7 @@ def test_planar_stepper_equals_plant_over_seconds_of_random_torques(rig):
         assert res.feasible, k
         tau_m = a.rp * res.tau * (1.0 + 0.2 * rng.uniform(-1.0, 1.0, rig.n))
         if k % 97 == 0:
-            tau_m[k % rig.n] = -0.1                       # a slack cable now and then
+            tau_m[k % rig.n] = -0.1  # a slack cable now and then
         a.advance(tau_m, T)
         st.advance(b, tau_m, T)
         dq = max(dq, float(np.abs(a.q - b.q).max()))
@@ -283,7 +285,7 @@ def test_lockstep_ideal_pretension_hold(rig, hub):
                 hist[kk] = (robot.plant.q.copy(), robot.plant.tau.copy(), robot.plant.omega.copy())
                 # feedback of the round = the plant state at the controller's new time
                 assert kk == round(ctl.t / ctl.T)
-                assert np.allclose(ctl.lc.tension, robot.plant.tau, atol=0.0051)   # gain/2 quantisation
+                assert np.allclose(ctl.lc.tension, robot.plant.tau, atol=0.0051)  # gain/2 quantisation
                 assert np.allclose(ctl.drives.omega, robot.plant.omega, atol=2 * np.pi * 0.001 / 10 / 2 + 1e-12)
             assert rel_k == 20 and robot.released_at == pytest.approx(20 * ctl.T)
             q_end = robot.plant.q.copy()
@@ -323,14 +325,14 @@ def test_lockstep_noise_offset_latency(rig, hub):
             ctl.setup_and_enable()
             tau_s = static_torques(rig, robot.plant)
             err = []
-            for k in range(300):
+            for _k in range(300):
                 assert ctl.cycle(tau_s)
                 err.append(ctl.lc.tension - robot.plant.tau)
-                if ctl.poses:   # latency: the newest pose was captured on the 5 ms grid at least 4 ms ago
+                if ctl.poses:  # latency: the newest pose was captured on the 5 ms grid at least 4 ms ago
                     age = ctl.t - ctl.poses[-1].capture_time
                     assert sr["vision_latency"] - 1e-9 <= age <= sr["vision_latency"] + 0.005 + 1e-9
             err = np.array(err)
-            assert np.allclose(err.mean(axis=0), sr["loadcell_offset"], atol=0.15)          # 0.5 N / sqrt(300)
+            assert np.allclose(err.mean(axis=0), sr["loadcell_offset"], atol=0.15)  # 0.5 N / sqrt(300)
             assert np.all(np.abs(err.std(axis=0) - sr["loadcell_noise"]) < 0.15)
             caps = np.array([p.capture_time for p in ctl.poses])
             assert np.allclose(np.diff(caps), 0.005) and caps[0] == pytest.approx(-0.005)
@@ -399,7 +401,7 @@ def test_lockstep_fault_hooks(rig, hub):
 def test_lockstep_odrive(rig, hub):
     raw = copy.deepcopy(rig.raw)
     raw["can"]["drives"]["protocol"] = "odrive"
-    raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
+    raw["safety"]["drive_watchdog"] = "off"  # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
     orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
     ctl = MiniController(raw, hub)
@@ -411,7 +413,7 @@ def test_lockstep_odrive(rig, hub):
             tau_s = static_torques(orig, robot.plant)
             for _ in range(50):
                 assert ctl.cycle(tau_s)
-                assert np.allclose(ctl.drives.omega, robot.plant.omega, rtol=1e-6, atol=1e-7)   # float32
+                assert np.allclose(ctl.drives.omega, robot.plant.omega, rtol=1e-6, atol=1e-7)  # float32
             assert not robot.frozen and robot.released_at == 0.0
             assert np.allclose([d.torque for d in robot.drives], tau_s, rtol=1e-6)
             ctl_ = SimRobotControl(hub)
@@ -428,7 +430,7 @@ def _exercise_realtime_robot(ctl, simctl) -> dict:
     load-cell SYNCs, each answered before the next (a count, not a rate: a loaded machine only slows it down);
     the frozen plant reports tau_m / r_p on every cell, vision poses arrive on the monotonic clock. Returns the
     robot's status."""
-    simctl.wait_ready(120.0)       # start-up (imports) on a loaded machine: bounds a hang only
+    simctl.wait_ready(120.0)  # start-up (imports) on a loaded machine: bounds a hang only
     ctl.drives.setup(ctl.buses, timeout=WAIT)
     ctl.drives.enable(ctl.buses, timeout=WAIT)
     assert ctl.drives.enabled.all()
@@ -437,12 +439,12 @@ def _exercise_realtime_robot(ctl, simctl) -> dict:
     sync = can.Message(arbitration_id=0x080, data=b"", is_extended_id=False)
     for _ in range(60):
         ctl.drives.send(ctl.buses, np.full(4, 0.2))
-        ctl.buses["sensors"].send(sync)   # the rig's amplifier is SYNC-triggered ([can.loadcells] trigger)
+        ctl.buses["sensors"].send(sync)  # the rig's amplifier is SYNC-triggered ([can.loadcells] trigger)
         ctl.t = time.monotonic()
         assert ctl.wait_loadcells(), "a load-cell SYNC was not answered"
         time.sleep(0.002)
     assert ctl.lc.counters["rx"] - n0 >= 60
-    assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)    # frozen: tau_m / r_p
+    assert np.allclose(ctl.lc.tension, 0.2 / 0.04, atol=0.006)  # frozen: tau_m / r_p
     assert ctl.poses and abs(ctl.poses[-1].capture_time - time.monotonic()) < 1.0
     st = simctl.status()
     assert st["frozen"] and st["counters"]["rounds"] > 50
@@ -454,10 +456,29 @@ def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
     vision on the monotonic clock; SIGTERM writes the status file and exits 0."""
     ctl = MiniController(rig.raw, hub)
     status = tmp_path / "status.json"
-    proc = subprocess.Popen([sys.executable, "-m", "sim_bus.sim_robot", "--rig", RIG, "--socket", hub,
-                             "--mode", "realtime", "--vision-port", str(ctl.vision_port), "--ideal",
-                             "--status-file", str(status), "--duration", "30"],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_bus.sim_robot",
+            "--rig",
+            RIG,
+            "--socket",
+            hub,
+            "--mode",
+            "realtime",
+            "--vision-port",
+            str(ctl.vision_port),
+            "--ideal",
+            "--status-file",
+            str(status),
+            "--duration",
+            "30",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         with SimRobotControl(hub) as simctl:
             _exercise_realtime_robot(ctl, simctl)
@@ -479,6 +500,7 @@ def test_realtime_subprocess_cli_sigterm(rig, hub, tmp_path):
 
 
 # ---- real-time frame handling without a hub (stub buses) -----------------------------------------------------
+
 
 class _StubBus:
     def __init__(self):
@@ -502,8 +524,10 @@ def _enabled_realtime_robot(rig):
 
     for d in r.drives:
         d.on_frame(can.Message(arbitration_id=0, is_extended_id=False, data=bytes([0x80, d.node])))  # pre-op
-        for comm, mapidx, cob, entries in ((0x1400, 0x1600, 0x200 + d.node, RPDO1_MAP),
-                                           (0x1800, 0x1A00, 0x180 + d.node, TPDO1_MAP)):
+        for comm, mapidx, cob, entries in (
+            (0x1400, 0x1600, 0x200 + d.node, RPDO1_MAP),
+            (0x1800, 0x1A00, 0x180 + d.node, TPDO1_MAP),
+        ):
             sdo(d, comm, 1, "<I", 0x80000000 | cob)
             sdo(d, comm, 2, "<B", 1)
             sdo(d, mapidx, 0, "<B", 0)
@@ -531,17 +555,18 @@ SYNC = can.Message(arbitration_id=0x080, is_extended_id=False, data=b"")
 def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
     """Three cycles waiting on drives_a (RPDOs + SYNC each, the SYNCs stamped at one instant): one plant step,
     one TPDO per drive, the newest torques applied, two SYNCs counted as coalesced; one cycle alone is one
-    plant step as usual. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the older
-    ones could step the plant too; SYNCs stamped 1 ms apart are the next test.)"""
+    plant step as usual. (Unstamped SYNCs would each take the time the robot reaches them, so on a slow machine the
+    older ones could step the plant too; SYNCs stamped 1 ms apart are the next test.)"""
     r = _enabled_realtime_robot(rig)
     bus = r.buses["drives_a"]
     nodes = [r.drives[i].node for i in r.devs_on["drives_a"]]
-    time.sleep(0.002)                 # the SYNCs come after the robot's t = 0
+    time.sleep(0.002)  # the SYNCs come after the robot's t = 0
     stamp = time.time()
     batch = []
     for raw in (100, 200, 300):
-        batch += [_rpdo(n, raw) for n in nodes] + [can.Message(arbitration_id=0x080, is_extended_id=False,
-                                                               data=b"", timestamp=stamp)]
+        batch += [_rpdo(n, raw) for n in nodes] + [
+            can.Message(arbitration_id=0x080, is_extended_id=False, data=b"", timestamp=stamp)
+        ]
     steps0 = r.counters["sync_steps"]
     r._last_sync_step = -1.0
     time.sleep(0.002)
@@ -549,9 +574,9 @@ def test_a_robot_that_fell_behind_acts_on_the_newest_sync_only(rig):
     assert r.counters["sync_coalesced"] == 2
     assert r.counters["sync_steps"] == steps0 + 1
     tpdo1 = [m for m in bus.sent if m.arbitration_id in {0x180 + n for n in nodes}]
-    assert sorted(m.arbitration_id for m in tpdo1) == sorted(0x180 + n for n in nodes)   # one each
+    assert sorted(m.arbitration_id for m in tpdo1) == sorted(0x180 + n for n in nodes)  # one each
     for i in r.devs_on["drives_a"]:
-        assert r.drives[i]._get(0x6071) == 300                     # the newest command
+        assert r.drives[i]._get(0x6071) == 300  # the newest command
     bus.sent.clear()
     r._last_sync_step = -1.0
     time.sleep(0.002)
@@ -582,27 +607,29 @@ def test_late_syncs_reach_the_plant_at_their_own_times_with_their_own_torques(ri
     def spy(duration):
         steps.append((r.t, duration, r.applied_torque()[idx].copy()))
         advance(duration)
+
     r._advance = spy
     r._last_sync_step = -1.0
-    r.t = time.monotonic() - r.t0_mono - 0.010          # the plant's last step was 10 ms ago
+    r.t = time.monotonic() - r.t0_mono - 0.010  # the plant's last step was 10 ms ago
     wall0 = time.time()
     batch = []
     for raw, ago in ((100, 0.003), (200, 0.002), (300, 0.001)):
-        batch += [_rpdo(n, raw) for n in nodes] + [can.Message(arbitration_id=0x080, is_extended_id=False,
-                                                                data=b"", timestamp=wall0 - ago)]
+        batch += [_rpdo(n, raw) for n in nodes] + [
+            can.Message(arbitration_id=0x080, is_extended_id=False, data=b"", timestamp=wall0 - ago)
+        ]
     r._on_batch("drives_a", batch)
     assert r.counters["sync_coalesced"] == 2 and r.counters["sync_steps"] == 3
     assert len(steps) == 3
     ends = [t + d for t, d, _ in steps]
     t_sync = [wall0 - ago - r._epoch - r.t0_mono for ago in (0.003, 0.002, 0.001)]
-    assert np.allclose(ends, t_sync, atol=2e-4)          # each step ends at its SYNC (stamp -> monotonic)
+    assert np.allclose(ends, t_sync, atol=2e-4)  # each step ends at its SYNC (stamp -> monotonic)
     assert np.allclose(np.diff(ends), 0.001, atol=1e-6)
     tau_final = r.applied_torque()[idx]
     assert np.all(np.abs(tau_final) > 0)
-    assert np.allclose(steps[0][2], 0.0)                               # before the stretch: no torque yet
+    assert np.allclose(steps[0][2], 0.0)  # before the stretch: no torque yet
     assert np.allclose(steps[1][2], tau_final / 3) and np.allclose(steps[2][2], 2 * tau_final / 3)
     tpdo1 = [m for m in bus.sent if m.arbitration_id in {0x180 + n for n in nodes}]
-    assert sorted(m.arbitration_id for m in tpdo1) == sorted(0x180 + n for n in nodes)   # answered once
+    assert sorted(m.arbitration_id for m in tpdo1) == sorted(0x180 + n for n in nodes)  # answered once
     # a stamp from the future or older than the last step is not trusted: the wall clock is used
     assert r._sync_time(can.Message(arbitration_id=0x80, timestamp=time.time() + 5.0)) <= time.monotonic()
     assert r._sync_time(can.Message(arbitration_id=0x80, timestamp=1.0)) >= r._last_sync_step
@@ -612,10 +639,14 @@ def test_pdo_mapping_cache_follows_sdo_writes(rig):
     """The compiled TPDO1 layout is rebuilt after the mapping is changed by SDO: statusword only -> 2 bytes."""
     r = _enabled_realtime_robot(rig)
     d = r.drives[0]
-    assert len(d._sync_tpdos()[0].data) == 6                       # statusword + velocity actual
-    d.nmt = 0x7F                                                   # mapping writes need pre-operational
-    for index, sub, fmt, v in ((0x1800, 1, "<I", 0x80000000 | (0x180 + d.node)), (0x1A00, 0, "<B", 0),
-                               (0x1A00, 0, "<B", 1), (0x1800, 1, "<I", 0x180 + d.node)):
+    assert len(d._sync_tpdos()[0].data) == 6  # statusword + velocity actual
+    d.nmt = 0x7F  # mapping writes need pre-operational
+    for index, sub, fmt, v in (
+        (0x1800, 1, "<I", 0x80000000 | (0x180 + d.node)),
+        (0x1A00, 0, "<B", 0),
+        (0x1A00, 0, "<B", 1),
+        (0x1800, 1, "<I", 0x180 + d.node),
+    ):
         n = struct.calcsize(fmt)
         data = struct.pack("<BHB", 0x23 | ((4 - n) << 2), index, sub) + struct.pack(fmt, v).ljust(4, b"\0")
         rep = d.on_frame(can.Message(arbitration_id=0x600 + d.node, is_extended_id=False, data=data))
@@ -637,6 +668,7 @@ def test_realtime_plant_dt_is_used_in_real_time_only_and_checked(rig):
 
 # ---- the robot inside the hub's process (cdpr-rt sim-robot --host-hub, the real-time default of SimRig) -------
 
+
 def test_robot_inside_the_hub_process_serves_the_same_protocols(rig, tmp_path):
     """`sim-robot --host-hub`: one process is the hub and the robot. It serves the hub's protocol at once and
     starts the robot on the hub command robot_start (with the controller's vision port); then the same set-up,
@@ -644,8 +676,22 @@ def test_robot_inside_the_hub_process_serves_the_same_protocols(rig, tmp_path):
     ends the process (exit 0) with the status file written."""
     path = str(tmp_path / "hub.sock")
     status = tmp_path / "status.json"
-    argv = [sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", RIG, "--socket", path, "--mode", "realtime",
-            "--host-hub", "--ideal", "--status-file", str(status)]
+    argv = [
+        sys.executable,
+        "-m",
+        "cdpr_rt.cli",
+        "sim-robot",
+        "--rig",
+        RIG,
+        "--socket",
+        path,
+        "--mode",
+        "realtime",
+        "--host-hub",
+        "--ideal",
+        "--status-file",
+        str(status),
+    ]
     proc = start_hub_process(path, argv=argv, timeout=60.0, cwd=ROOT)
     ctl = None
     try:
@@ -671,13 +717,29 @@ def test_robot_inside_the_hub_process_serves_the_same_protocols(rig, tmp_path):
         stop_hub_process(proc)
     st = json.loads(status.read_text())
     assert st["mode"] == "realtime" and st["frozen"] and st["counters"]["loadcell_frames"] > 50
-    assert not os.path.exists(path)          # the hub removed its socket on the way out
+    assert not os.path.exists(path)  # the hub removed its socket on the way out
 
 
 def test_host_hub_needs_real_time(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "sim-robot", "--rig", RIG, "--socket",
-                        str(tmp_path / "h.sock"), "--mode", "lockstep", "--host-hub"],
-                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cdpr_rt.cli",
+            "sim-robot",
+            "--rig",
+            RIG,
+            "--socket",
+            str(tmp_path / "h.sock"),
+            "--mode",
+            "lockstep",
+            "--host-hub",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2 and "--host-hub needs --mode realtime" in r.stderr
 
 
@@ -686,7 +748,7 @@ def test_odrive_robot_inside_a_hub_thread(rig, tmp_path):
     enable, torques and load cells through the real drivers, then a stop command ends the loop."""
     raw = copy.deepcopy(rig.raw)
     raw["can"]["drives"]["protocol"] = "odrive"
-    raw["safety"]["drive_watchdog"] = "off"     # no watchdog endpoints here (tests/test_odrive_watchdog.py)
+    raw["safety"]["drive_watchdog"] = "off"  # no watchdog endpoints here (tests/test_odrive_watchdog.py)
     raw["can"]["drives"]["nodes"] = [1, 2, 1, 2]
     orig = parse_rig(raw, "odrive-test", os.path.dirname(RIG))
     path = str(tmp_path / "hub.sock")
@@ -698,18 +760,24 @@ def test_odrive_robot_inside_a_hub_thread(rig, tmp_path):
 
     def serve():
         try:
-            box["status"] = run_hosted(orig, socket_path=path, vision_port=port, ideal=True,
-                                       on_serving=lambda h: (box.__setitem__("hub", h), served.set()))
+            box["status"] = run_hosted(
+                orig,
+                socket_path=path,
+                vision_port=port,
+                ideal=True,
+                on_serving=lambda h: (box.__setitem__("hub", h), served.set()),
+            )
         except BaseException as exc:  # noqa: BLE001 - reported to the test
             box["error"] = exc
             served.set()
+
     th = threading.Thread(target=serve, daemon=True)
     th.start()
     ctl = None
     try:
         assert served.wait(30) and "error" not in box, box.get("error")
         ctl = MiniController(raw, path)
-        ctl.udp.close()                                  # the robot sends its poses to `port` (chosen above)
+        ctl.udp.close()  # the robot sends its poses to `port` (chosen above)
         ctl.udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         ctl.udp.bind(("127.0.0.1", port))
         ctl.udp.setblocking(False)

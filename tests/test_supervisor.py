@@ -1,4 +1,5 @@
 """The safety supervisor's triggers, one cycle at a time (pure: plain numbers in, a latched fault out)."""
+
 from __future__ import annotations
 
 import subprocess
@@ -9,9 +10,20 @@ import pytest
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 
 T = 1e-3
-NOMINAL = dict(vision_age=0.002, loadcell_age=0.001, drive_age=0.001, tension_min=20.0, tension_max=60.0,
-               n_saturated=0, error_norm=0.01, feasible=True, bus_off=None, drive_fault=None, overrun=False,
-               bad_frames=0)
+NOMINAL = dict(
+    vision_age=0.002,
+    loadcell_age=0.001,
+    drive_age=0.001,
+    tension_min=20.0,
+    tension_max=60.0,
+    n_saturated=0,
+    error_norm=0.01,
+    feasible=True,
+    bus_off=None,
+    drive_fault=None,
+    overrun=False,
+    bad_frames=0,
+)
 
 
 def run(sup, k0, n, **over):
@@ -36,11 +48,11 @@ def test_nominal_cycles_never_trip():
 
 def test_overruns_trip_on_the_limit_th_late_cycle_in_a_row_and_an_on_time_cycle_resets_the_count():
     sup = make(overrun_limit=30)
-    for start in range(0, 300, 30):          # 29 late, 1 on time, again and again: never 30 in a row
+    for start in range(0, 300, 30):  # 29 late, 1 on time, again and again: never 30 in a row
         assert run(sup, start, 29, overrun=True) is None
         assert run(sup, start + 29, 1) is None
     assert sup.fault is None
-    assert run(sup, 1000, 40, overrun=True) == 1029       # the 30th in a row
+    assert run(sup, 1000, 40, overrun=True) == 1029  # the 30th in a row
     assert sup.fault.trigger == "overruns" and "30 deadline misses in a row" in sup.fault.reason
 
 
@@ -55,14 +67,17 @@ def test_a_fault_is_latched_with_its_first_trigger():
     assert sup.fault is f and sup.counts == {"loadcell_timeout": 1}
 
 
-@pytest.mark.parametrize("over,trigger", [
-    (dict(vision_age=0.051), "vision_timeout"),
-    (dict(vision_age=None), None),                      # no vision configured: never a vision timeout
-    (dict(drive_age=0.0101), "drive_timeout"),
-    (dict(bus_off="drives_b"), "bus_off"),
-    (dict(drive_fault="axis 2: statusword 0x0008"), "drive_fault"),
-    (dict(error_norm=0.31), "tracking_error"),
-])
+@pytest.mark.parametrize(
+    "over,trigger",
+    [
+        (dict(vision_age=0.051), "vision_timeout"),
+        (dict(vision_age=None), None),  # no vision configured: never a vision timeout
+        (dict(drive_age=0.0101), "drive_timeout"),
+        (dict(bus_off="drives_b"), "bus_off"),
+        (dict(drive_fault="axis 2: statusword 0x0008"), "drive_fault"),
+        (dict(error_norm=0.31), "tracking_error"),
+    ],
+)
 def test_each_immediate_trigger_trips_on_the_first_cycle_over_its_limit(over, trigger):
     sup = make()
     k = run(sup, 0, 100, **over)
@@ -72,16 +87,19 @@ def test_each_immediate_trigger_trips_on_the_first_cycle_over_its_limit(over, tr
         assert k == 0 and sup.fault.trigger == trigger
 
 
-@pytest.mark.parametrize("over,trigger,cycles", [
-    (dict(tension_min=0.4), "tension_low", 20),          # tension_floor 0.5 N for tension_cycles = 20
-    (dict(tension_max=401.0), "tension_high", 20),       # tension_ceiling 400 N
-    (dict(feasible=False), "workspace", 50),             # infeasible_cycles = 50
-    (dict(n_saturated=1), "saturation", 200),            # saturation_time 0.2 s at 1 kHz
-])
+@pytest.mark.parametrize(
+    "over,trigger,cycles",
+    [
+        (dict(tension_min=0.4), "tension_low", 20),  # tension_floor 0.5 N for tension_cycles = 20
+        (dict(tension_max=401.0), "tension_high", 20),  # tension_ceiling 400 N
+        (dict(feasible=False), "workspace", 50),  # infeasible_cycles = 50
+        (dict(n_saturated=1), "saturation", 200),  # saturation_time 0.2 s at 1 kHz
+    ],
+)
 def test_each_persistent_trigger_trips_after_its_cycle_count_and_one_good_cycle_resets_it(over, trigger, cycles):
     sup = make(tension_ceiling=400.0)
     assert run(sup, 0, cycles - 1, **over) is None
-    assert run(sup, cycles - 1, 1) is None              # one good cycle: the count starts again
+    assert run(sup, cycles - 1, 1) is None  # one good cycle: the count starts again
     assert run(sup, cycles, cycles - 1, **over) is None
     assert run(sup, 2 * cycles - 1, 1, **over) == 2 * cycles - 1
     assert sup.fault.trigger == trigger
@@ -92,7 +110,7 @@ def test_bad_frames_leaky_bucket_tolerates_bursts_up_to_the_limit_and_a_rate_bel
     sup = make(bad_frame_limit=50, bad_frame_window=1.0)
     total = 0
     assert run(sup, 0, 1, bad_frames=total) is None
-    total += 50                                           # a burst of exactly the limit: tolerated
+    total += 50  # a burst of exactly the limit: tolerated
     assert run(sup, 1, 1, bad_frames=total) is None
     # a sustained 40 frames/s (below the drain rate) for 10 s: tolerated
     for k in range(2, 10_002):
@@ -113,6 +131,7 @@ def test_bad_frames_leaky_bucket_tolerates_bursts_up_to_the_limit_and_a_rate_bel
 
 def test_safety_section_from_config_names_bad_keys():
     from cdpr_rt.config import ConfigError, Section
+
     with pytest.raises(ConfigError, match=r"rig.toml: \[safety\] overrun_limit"):
         SafetyConfig.from_section(Section({"overrun_limit": 0}, "safety", "rig.toml"), t_max=300.0)
 
@@ -120,9 +139,11 @@ def test_safety_section_from_config_names_bad_keys():
 def test_the_safety_package_imports_nothing_of_runtime_drivers_telemetry_or_sim_bus():
     """The supervisor, its event log and the safe-action machine are core: importing them alone pulls in no
     module of the layers above."""
-    code = ("import sys; import cdpr_rt.safety.supervisor, cdpr_rt.safety.events, cdpr_rt.safety.safe_action; "
-            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('drivers', 'sim_bus') or "
-            "m.startswith(('cdpr_rt.runtime', 'cdpr_rt.telemetry', 'cdpr_rt.system', 'cdpr_rt.ipc'))); "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys; import cdpr_rt.safety.supervisor, cdpr_rt.safety.events, cdpr_rt.safety.safe_action; "
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('drivers', 'sim_bus') or "
+        "m.startswith(('cdpr_rt.runtime', 'cdpr_rt.telemetry', 'cdpr_rt.system', 'cdpr_rt.ipc'))); "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -1,14 +1,15 @@
 """Wire format, decoder robustness, event queue, command validation (no network)."""
+
 import json
 import struct
 
 import numpy as np
 import pytest
 
+from cdpr_rt.errors import DecodeError
 from cdpr_rt.ipc.ring import make_sample_dtype
 from cdpr_rt.telemetry import schema as wire
 from cdpr_rt.telemetry.command import CommandChannel, command_channel_enabled
-from cdpr_rt.errors import DecodeError
 from cdpr_rt.telemetry.decode import Decoder, decode_json, parse_schema, record_to_dict
 from cdpr_rt.telemetry.publisher import EventQueue, settings_from_rig
 
@@ -44,7 +45,7 @@ def test_encode_decode_batch_and_gap_counting():
     seq, r = dec.decode(wire.encode_records(doc["schema_id"], 0, _recs(3)))
     assert seq == 0 and r["cycle"].tolist() == [0, 1, 2] and r["q"][2].tolist() == [2, 4, 6]
     dec.decode(wire.encode_records(doc["schema_id"], 3, _recs(1, 3)))
-    dec.decode(wire.encode_records(doc["schema_id"], 10, _recs(2, 10)))     # 4..9 missing
+    dec.decode(wire.encode_records(doc["schema_id"], 10, _recs(2, 10)))  # 4..9 missing
     assert dec.gaps == 6 and dec.received == 6 and dec.counters["ok"] == 3
     d = record_to_dict(r[1], dec.schema, seq=1)
     assert d["seq"] == 1 and d["state_name"] == "running" and d["tau_meas"] == [10.5] * 4
@@ -74,22 +75,25 @@ def test_malformed_state_messages_are_counted_never_raised():
     for reason, payload in cases.items():
         assert dec.decode(payload) is None, reason
         assert dec.counters[f"malformed.{reason}"] == 1, reason
-    assert dec.decode(good[:16]) is None          # header only: no record
-    assert dec.decode(12345) is None              # not bytes at all
+    assert dec.decode(good[:16]) is None  # header only: no record
+    assert dec.decode(12345) is None  # not bytes at all
     assert dec.counters.malformed == len(cases) + 2
     assert dec.decode(good) is not None and dec.received == 1
 
 
-@pytest.mark.parametrize("mutate", [
-    lambda d: d.update(format="other"),
-    lambda d: d.update(version=99),
-    lambda d: d.update(schema_id=d["schema_id"] + 1),
-    lambda d: d["record"]["fields"][0].update(dtype="|O"),
-    lambda d: d["record"]["fields"][3].update(shape=[-1]),
-    lambda d: d["record"].update(itemsize=4),
-    lambda d: d["record"]["fields"].append(dict(d["record"]["fields"][0])),
-    lambda d: d.update(state_names="running"),
-])
+@pytest.mark.parametrize(
+    "mutate",
+    [
+        lambda d: d.update(format="other"),
+        lambda d: d.update(version=99),
+        lambda d: d.update(schema_id=d["schema_id"] + 1),
+        lambda d: d["record"]["fields"][0].update(dtype="|O"),
+        lambda d: d["record"]["fields"][3].update(shape=[-1]),
+        lambda d: d["record"].update(itemsize=4),
+        lambda d: d["record"]["fields"].append(dict(d["record"]["fields"][0])),
+        lambda d: d.update(state_names="running"),
+    ],
+)
 def test_bad_schemas_rejected(mutate):
     doc = json.loads(json.dumps(wire.build_schema(DT, "rigA")))
     mutate(doc)
@@ -107,6 +111,7 @@ def test_schema_garbage_bytes():
 
 def test_decode_json():
     from cdpr_rt.telemetry.decode import Counters
+
     c = Counters()
     assert decode_json(b'{"a": 1}', c, "stats") == {"a": 1}
     assert decode_json(b"[1]", c, "stats") is None
@@ -125,8 +130,7 @@ def test_event_queue_bounded_and_counts_drops():
 
 
 def test_settings_from_rig():
-    s = settings_from_rig({"telemetry": {"listen": ["tcp/127.0.0.1:7000"], "state_hz": 50,
-                                         "command_channel": True}})
+    s = settings_from_rig({"telemetry": {"listen": ["tcp/127.0.0.1:7000"], "state_hz": 50, "command_channel": True}})
     assert s["session"] == {"listen": ["tcp/127.0.0.1:7000"]} and s["rates"] == {"state_hz": 50}
     assert s["command_channel"] is True
     with pytest.raises(ValueError, match="statehz"):
@@ -168,12 +172,16 @@ def test_command_validation():
     ok, body = ch.handle("trajectory", _traj((0, [0, 0, 0]), (0.5, [2.0, 0, 0])))
     assert not ok and body["error"] == "pose 1 outside the workspace"
     malformed = [
-        ("start", b"{not json"), ("start", b"[]"), ("stop", b'{"speed": 3}'), ("stop", b'{"reason": 5}'),
-        ("trajectory", b"{}"), ("trajectory", b'{"poses": []}'),
-        ("trajectory", _traj((0, [0, 0, 0]), (0, [0, 0, 0]))),          # t not increasing
-        ("trajectory", _traj((0, [0, 0]))),                              # wrong dof
-        ("trajectory", _traj((-1, [0, 0, 0]))),                          # negative t
-        ("trajectory", b'{"poses": [{"t": 0, "q": [0, 0, NaN]}]}'),     # non-finite
+        ("start", b"{not json"),
+        ("start", b"[]"),
+        ("stop", b'{"speed": 3}'),
+        ("stop", b'{"reason": 5}'),
+        ("trajectory", b"{}"),
+        ("trajectory", b'{"poses": []}'),
+        ("trajectory", _traj((0, [0, 0, 0]), (0, [0, 0, 0]))),  # t not increasing
+        ("trajectory", _traj((0, [0, 0]))),  # wrong dof
+        ("trajectory", _traj((-1, [0, 0, 0]))),  # negative t
+        ("trajectory", b'{"poses": [{"t": 0, "q": [0, 0, NaN]}]}'),  # non-finite
         ("trajectory", b'{"poses": [{"t": 0, "q": [0, 0, 0], "x": 1}]}'),
         ("reboot", b"{}"),
     ]
@@ -185,7 +193,7 @@ def test_command_validation():
     assert [c.kind for c in cmds[:3]] == ["start", "stop", "trajectory"] and cmds[3] is None
     assert cmds[1].args == {"reason": "operator"}
     assert cmds[2].q.shape == (2, 3) and cmds[2].t.tolist() == [0, 0.5]
-    assert len(seen) == 2     # the validator only sees structurally valid trajectories
+    assert len(seen) == 2  # the validator only sees structurally valid trajectories
 
 
 def test_command_queue_full_and_validator_exception():

@@ -5,6 +5,7 @@ Every Zenoh session uses an explicit tcp/127.0.0.1 endpoint on a free port with 
 started here (hub, simulated robot, CLI subprocesses) is stopped by PID in a finally block, also on failure.
 No assertion is on wall-clock time; the realtime runs only get generous sanity bounds.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,8 @@ from cdpr_rt.telemetry.command import CommandChannel  # noqa: E402
 from cdpr_rt.telemetry.decode import Decoder  # noqa: E402
 from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread, _matching  # noqa: E402
 from cdpr_rt.telemetry.zenoh_session import make_config, open_session  # noqa: E402
-from sim_bus.rig import simulated_rig  # noqa: E402
 from drivers.vision import BODY, MAGIC, encode_pose, zenoh_key  # noqa: E402
+from sim_bus.rig import simulated_rig  # noqa: E402
 from tests.conftest import CONFIG, ROOT, CliProc, run_in_thread  # noqa: E402
 
 RIG = CONFIG / "sim_planar4.toml"
@@ -67,16 +68,35 @@ def procs(tmp_path):
             p.kill()
 
 
-def hil(tmp_path, *, lockstep: bool, ideal: bool = True, mutate=None, robot_extra=(), vision_port=None,
-        before_robot=None, **runtime_kw):
+def hil(
+    tmp_path,
+    *,
+    lockstep: bool,
+    ideal: bool = True,
+    mutate=None,
+    robot_extra=(),
+    vision_port=None,
+    before_robot=None,
+    **runtime_kw,
+):
     """Hub + simulated robot (child processes) + a configured Runtime on them; everything stopped on exit
     (sim_bus.rig.simulated_rig, whose docstring says what ``before_robot`` is for)."""
     rig = load_rig(RIG)
     rig.raw.pop("telemetry", None)
     if mutate:
         mutate(rig)
-    return simulated_rig(RIG, rig, make_runtime=Runtime, lockstep=lockstep, ideal=ideal, workdir=tmp_path,
-                         before_robot=before_robot, robot_extra=robot_extra, vision_port=vision_port, **runtime_kw)
+    return simulated_rig(
+        RIG,
+        rig,
+        make_runtime=Runtime,
+        lockstep=lockstep,
+        ideal=ideal,
+        workdir=tmp_path,
+        before_robot=before_robot,
+        robot_extra=robot_extra,
+        vision_port=vision_port,
+        **runtime_kw,
+    )
 
 
 def join(rt, th, box, timeout=600.0):
@@ -102,6 +122,7 @@ def wait_for(cond, timeout=30.0, what="condition"):
 def wait_running(rt, box=None, timeout=60.0, allow_fault=False):
     """Until the rig runs (True); with ``allow_fault``, False if it faulted first (a real-time run on a loaded
     machine), else that is an error."""
+
     def running():
         if box is not None and "error" in box:
             raise box["error"]
@@ -111,12 +132,14 @@ def wait_running(rt, box=None, timeout=60.0, allow_fault=False):
         if sup is not None and sup.state in (State.FAULT, State.STOPPED):
             raise AssertionError(f"the rig ended before running: {sup.fault}")
         return sup is not None and sup.state == State.RUNNING
+
     wait_for(running, timeout, "the running state")
     return rt.supervisor.state == State.RUNNING
 
 
 def read_mcap(path):
     from mcap.reader import make_reader
+
     with open(path, "rb") as fh:
         r = make_reader(fh)
         msgs = {}
@@ -139,8 +162,10 @@ def get(session, key, payload, timeout=1.0):
 
 def telemetry_rig(ep):
     """[telemetry] of the rig file, on a free loopback port and publishing every sample."""
+
     def mutate(rig):
         rig.raw["telemetry"] = {"listen": [ep], "state_hz": 0.0, "stats_hz": 10.0}
+
     return mutate
 
 
@@ -177,8 +202,10 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
     assert tele.error is None
     n = res["cycles"]
     c = tele.counters()
-    print(f"\nHIL run: {n} cycles, sent {c['sent']}, ring dropped {c['ring_dropped']}, "
-          f"events {c['events_sent']}, stats {c['stats_sent']}")
+    print(
+        f"\nHIL run: {n} cycles, sent {c['sent']}, ring dropped {c['ring_dropped']}, "
+        f"events {c['events_sent']}, stats {c['stats_sent']}"
+    )
 
     # the publisher sent every cycle's sample, nothing dropped or decimated
     assert rt.ring.pushed == n == c["sent"] == c["seq"] == c["drained"]
@@ -192,8 +219,8 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
     msgs, meta = read_mcap(out)
     states = msgs["state"]
     assert [d["seq"] for d in states] == list(range(n))
-    assert [d["cycle"] for d in states] == list(range(n))            # lockstep: one cycle per period
-    assert all(d["t"] == d["cycle"] * rt.T for d in states)          # the loop's lockstep clock, bit for bit
+    assert [d["cycle"] for d in states] == list(range(n))  # lockstep: one cycle per period
+    assert all(d["t"] == d["cycle"] * rt.T for d in states)  # the loop's lockstep clock, bit for bit
     assert all(d["state_name"] == STATE_NAMES[d["state"]] for d in states)
     # the loop's own per-cycle compute times (float32 both sides)
     assert np.array_equal(np.array([d["cycle_us"] for d in states], np.float32), rt.stats.compute_us[:n])
@@ -203,7 +230,7 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
     assert len(ks) > 150 and np.all(np.diff(ks) == rt.record_every)
     for i, k in enumerate(ks):
         d = states[k]
-        assert d["state_name"] in ("running", "stopping")   # the last one may be the cycle that stopped
+        assert d["state_name"] in ("running", "stopping")  # the last one may be the cycle that stopped
         for name in ("q", "q_des", "tau_meas", "tau_des", "theta_hat"):
             assert d[name] == s[name][i].tolist(), (name, k)
         assert d["delta_hat"] == s["delta_hat"][i]
@@ -213,14 +240,18 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
     # state changes: the supervisor's own (pushed by the loop) and the ones seen in the samples
     sup_changes = [m for (_t, kind, m) in res["events"] if kind == "state"]
     assert [m.split(":")[0] for m in sup_changes] == [
-        "configured -> arming", "arming -> running", "running -> stopping", "stopping -> stopped"]
+        "configured -> arming",
+        "arming -> running",
+        "running -> stopping",
+        "stopping -> stopped",
+    ]
     evs = msgs["events"]
     assert [e["message"] for e in evs if e["kind"] == "state" and "cycle" not in e] == sup_changes
     seen = [(e["previous"], e["state"], e["cycle"]) for e in evs if e["kind"] == "state" and "cycle" in e]
     changes = [k for k in range(1, n) if states[k]["state"] != states[k - 1]["state"]]
     assert seen == [(states[k - 1]["state_name"], states[k]["state_name"], k) for k in changes]
     assert [x[:2] for x in seen] == [("arming", "running"), ("running", "stopping"), ("stopping", "stopped")]
-    assert evs[-1]["kind"] == "telemetry_end" and evs[-1]["last_seq"] == n - 1   # telemetry_start: before it subscribed
+    assert evs[-1]["kind"] == "telemetry_end" and evs[-1]["last_seq"] == n - 1  # telemetry_start: before it subscribed
     assert len(msgs["stats"]) >= 1
 
     # the monitor: 2000 consecutive samples, each the recorded one
@@ -236,8 +267,14 @@ def test_hil_run_is_monitored_recorded_and_plotted(tmp_path, procs):
 
     # figures from the recording
     figs = tmp_path / "figs"
-    p = subprocess.run([sys.executable, "-m", "cdpr_rt.cli", "plot", str(out), "--out", str(figs)],
-                       capture_output=True, text=True, timeout=120, cwd=ROOT, stdin=subprocess.DEVNULL)
+    p = subprocess.run(
+        [sys.executable, "-m", "cdpr_rt.cli", "plot", str(out), "--out", str(figs)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        stdin=subprocess.DEVNULL,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     files = [x for x in p.stdout.split() if x.endswith(".png")]
     assert files and all(os.path.getsize(f) > 5000 for f in files)
@@ -282,7 +319,7 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
     def on_state(sample):
         if slow.is_set():
             slow_calls[0] += 1
-            time.sleep(0.02)     # a stalled consumer: nothing more is read from the link meanwhile
+            time.sleep(0.02)  # a stalled consumer: nothing more is read from the link meanwhile
         with lock:
             dec.decode(sample.payload)
 
@@ -293,8 +330,13 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
 
     def setup(rt):
         name = rt.rig.name
-        tele = box["tele"] = TelemetryThread(rt.ring, name, small_buffers(make_config(listen=[ep]), "so_sndbuf"),
-                                             {"state_hz": 0}, state_names=STATE_NAMES)
+        tele = box["tele"] = TelemetryThread(
+            rt.ring,
+            name,
+            small_buffers(make_config(listen=[ep]), "so_sndbuf"),
+            {"state_hz": 0},
+            state_names=STATE_NAMES,
+        )
         tele.start()
         rt.events = tele.events
         s = box["session"] = open_session(config=small_buffers(make_config(connect=[ep]), "so_rcvbuf"))
@@ -302,8 +344,9 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
             assert dec.set_schema(r.ok.payload.to_bytes())
         # indirect=False: the callback runs on Zenoh's network thread (zenoh-python's default runs callbacks on a
         # Python thread behind an unbounded queue, which never slows the link down)
-        box["subs"].append(s.declare_subscriber(wire.key(name, "state"),
-                                                zenoh.handlers.Callback(on_state, indirect=False)))
+        box["subs"].append(
+            s.declare_subscriber(wire.key(name, "state"), zenoh.handlers.Callback(on_state, indirect=False))
+        )
         box["subs"].append(s.declare_subscriber(wire.key(name, "events"), on_event))
         assert tele.wait_for_subscribers(30) and tele.wait_for_subscribers(30, "events")
 
@@ -313,7 +356,7 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
             th, run = run_in_thread(rt, duration, sim)
             # (the timeouts bound a hang only: lockstep on a loaded machine waits for the scheduler every cycle)
             ran = wait_running(rt, run, allow_fault=not lockstep, timeout=300.0)
-            slow.set()                       # slow while the trajectory runs, fast again when it stops
+            slow.set()  # slow while the trajectory runs, fast again when it stops
             wait_for(lambda: rt.supervisor.state != State.RUNNING, 600, "the end of the trajectory")
             slow.clear()
             res = join(rt, th, run)
@@ -335,6 +378,7 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
                         with lock:
                             n, last[0] = last[0], dec.received
                         return n == last[0]
+
                     for _ in range(60):
                         if quiet():
                             break
@@ -348,18 +392,27 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
     with lock:
         received, gaps, nxt = dec.received, dec.gaps, dec.next_seq
     trailing = c["seq"] - nxt
-    print(f"\nslow subscriber: cycles {res['cycles']}, sent {c['sent']}, received {received} "
-          f"({slow_calls[0]} while slow), gaps {gaps}, lost after the last one {trailing}, ring dropped "
-          f"{c['ring_dropped']}, telemetry_end {'received' if end_event else 'lost'}, miss ratio "
-          f"{res['deadline_miss_ratio']:.4f}, cycle p99 {res['stats']['cycle_p99_us']} us")
+    print(
+        f"\nslow subscriber: cycles {res['cycles']}, sent {c['sent']}, received {received} "
+        f"({slow_calls[0]} while slow), gaps {gaps}, lost after the last one {trailing}, ring dropped "
+        f"{c['ring_dropped']}, telemetry_end {'received' if end_event else 'lost'}, miss ratio "
+        f"{res['deadline_miss_ratio']:.4f}, cycle p99 {res['stats']['cycle_p99_us']} us"
+    )
     sf = rt.safety
     if lockstep or not res["faults"]:
         assert res["faults"] == [] and res["state"] == "stopped", res["faults"]
     else:
         # a loaded machine stalled the real-time stand-ins: the run still went to the safe state
         assert res["state"] == "fault" and res["faults"][0]["trigger"] in (
-            "loadcell_timeout", "drive_timeout", "vision_timeout", "overruns", "tension_low", "tracking_error",
-            "saturation", "workspace"), res["faults"]
+            "loadcell_timeout",
+            "drive_timeout",
+            "vision_timeout",
+            "overruns",
+            "tension_low",
+            "tracking_error",
+            "saturation",
+            "workspace",
+        ), res["faults"]
         assert res["t_end"] - res["faults"][0]["t"] >= sf.hold_time + (0.0 if rt.brakes else sf.ramp_time) - 2 * rt.T
     if lockstep:
         # the loop: the whole sequence ran, one cycle per period of rig time, none missed
@@ -372,7 +425,7 @@ def test_slow_subscriber_drops_are_counted_and_the_loop_keeps_its_period(tmp_pat
     assert rt.ring.pushed == res["cycles"] == c["ring_pushed"]
     assert c["ring_pushed"] == c["drained"] + c["ring_dropped"] and c["ring_queued"] == 0
     assert c["drained"] == c["seq"] == c["sent"] + c["put_errors"] and c["decimated"] == 0
-    if end_event:      # what the publisher said at the end is what it counted
+    if end_event:  # what the publisher said at the end is what it counted
         assert end_event["last_seq"] == c["seq"] - 1 and end_event["sent"] == c["sent"]
         assert end_event["dropped"] == c["dropped"]
     assert trailing >= 0 and received + gaps + trailing == c["seq"]
@@ -387,11 +440,22 @@ def _vision_garbage(rig_name):
 
     def with_crc(body):
         return body + struct.pack("<I", zlib.crc32(body))
+
     nan_pose = with_crc(BODY.pack(MAGIC, 1, 3, 1, 2, time.monotonic(), math.nan, 0.55, 0, 0, 0, 0))
-    return [b"", b"\x00", good[:-1], good + b"\x00", b"XXXX" + good[4:], good[:4] + b"\x09" + good[5:],
-            good[:-4] + b"\x00\x00\x00\x00", with_crc(BODY.pack(MAGIC, 1, 5, 1, 3, 0.0, *[0.0] * 6)),
-            nan_pose, encode_pose(4, time.monotonic(), [0.1, 0.55, 0.0, 0, 0, 0], dof=6),
-            b"\xff" * 72, json.dumps({"pose": [9, 9, 9]}).encode()]
+    return [
+        b"",
+        b"\x00",
+        good[:-1],
+        good + b"\x00",
+        b"XXXX" + good[4:],
+        good[:4] + b"\x09" + good[5:],
+        good[:-4] + b"\x00\x00\x00\x00",
+        with_crc(BODY.pack(MAGIC, 1, 5, 1, 3, 0.0, *[0.0] * 6)),
+        nan_pose,
+        encode_pose(4, time.monotonic(), [0.1, 0.55, 0.0, 0, 0, 0], dof=6),
+        b"\xff" * 72,
+        json.dumps({"pose": [9, 9, 9]}).encode(),
+    ]
 
 
 def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_counted(tmp_path, procs):
@@ -403,22 +467,31 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
 
     def zenoh_vision(rig):
         rig.raw["vision"]["transport"] = "zenoh"
+
     session = open_session(listen=[ep])
     attacker = None
     out = tmp_path / "m.mcap"
     try:
         # lockstep (no wall-clock timeouts on this shared machine); the poses still arrive asynchronously
-        with hil(tmp_path, lockstep=True, ideal=False, mutate=zenoh_vision, zenoh_session=session,
-                 vision_port=0, robot_extra=["--zenoh-connect", ep]) as (rt, sim):
+        with hil(
+            tmp_path,
+            lockstep=True,
+            ideal=False,
+            mutate=zenoh_vision,
+            zenoh_session=session,
+            vision_port=0,
+            robot_extra=["--zenoh-connect", ep],
+        ) as (rt, sim):
             name = rt.rig.name
-            tele = TelemetryThread(rt.ring, name, rates={"state_hz": 0}, session=session, events=EventQueue(),
-                                   state_names=STATE_NAMES)
+            tele = TelemetryThread(
+                rt.ring, name, rates={"state_hz": 0}, session=session, events=EventQueue(), state_names=STATE_NAMES
+            )
             tele.start()
             rt.events = tele.events
             try:
                 rec = procs("record", "--connect", ep, "--out", out, "--until-end", "--wait", 60)
                 mon = procs("monitor", "--connect", ep, "--rig", name, "--json")
-                rec.wait_subscribed()     # both, not just one of them (else the other misses the first samples)
+                rec.wait_subscribed()  # both, not just one of them (else the other misses the first samples)
                 mon.wait_subscribed()
                 assert tele.wait_for_subscribers(60) and tele.wait_for_subscribers(60, "events")
                 attacker = open_session(connect=[ep])
@@ -432,13 +505,18 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
                     vis_pub.put(g)
                 good = wire.encode_records(tele.schema_id, 0, np.zeros(1, rt.ring.dtype))
                 tel_garbage = {
-                    "state": [b"", b"CR", b"XX" + good[2:], good[:-3],
-                              wire.encode_records(tele.schema_id ^ 5, 0, np.zeros(1, rt.ring.dtype))],
+                    "state": [
+                        b"",
+                        b"CR",
+                        b"XX" + good[2:],
+                        good[:-3],
+                        wire.encode_records(tele.schema_id ^ 5, 0, np.zeros(1, rt.ring.dtype)),
+                    ],
                     "stats": [b"\xff\x00", b"[1, 2]"],
                     "events": [b"null", b"{bad json"],
                     "schema": [b"{}", b"\x00" * 10],
                 }
-                for leaf, payloads in tel_garbage.items():     # from the rig's session: in order with the data
+                for leaf, payloads in tel_garbage.items():  # from the rig's session: in order with the data
                     for p in payloads:
                         session.put(wire.key(name, leaf), p)
                 wait_for(lambda: rt.mailbox.counters["malformed"] >= len(garbage), 30, "the vision garbage")
@@ -446,7 +524,7 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
             finally:
                 tele.stop()
             rec_out, rec_err = rec.communicate(timeout=60)
-            mon.interrupt()                       # Ctrl-C after the run
+            mon.interrupt()  # Ctrl-C after the run
             mon_out, mon_err = mon.communicate(timeout=60)
     finally:
         if attacker is not None:
@@ -479,8 +557,17 @@ def test_malformed_messages_on_the_vision_and_telemetry_keys_are_dropped_and_cou
     assert head + summary["samples"] + summary["gaps"] + tail == tele.sent, (head, summary, tail, tele.sent)
     assert summary["samples"] > 0.9 * tele.sent
     assert summary["malformed"] == n_garbage, cnt
-    for reason in ("short", "magic", "length", "schema_id", "schema", "stats.json", "stats.type",
-                   "events.json", "events.type"):
+    for reason in (
+        "short",
+        "magic",
+        "length",
+        "schema_id",
+        "schema",
+        "stats.json",
+        "stats.type",
+        "events.json",
+        "events.type",
+    ):
         assert cnt.get(f"malformed.{reason}", 0) >= 1, (reason, cnt)
     msgs, _ = read_mcap(out)
     seqs = [d["seq"] for d in msgs["state"]]
@@ -498,8 +585,13 @@ def _requests(session, name, q0):
     """Every command key, disabled channel: start, stop, a valid trajectory, garbage; none may get a reply."""
     traj = {"poses": [{"t": 0.0, "q": list(q0)}, {"t": 1.0, "q": [q0[0] + 0.05, q0[1], 0.0]}]}
     replies = []
-    for kind, payload in [("start", b"{}"), ("trajectory", json.dumps(traj).encode()), ("stop", b"{}"),
-                          ("start", b"\xff{not json"), ("**", b'{"reason": "x"}')]:
+    for kind, payload in [
+        ("start", b"{}"),
+        ("trajectory", json.dumps(traj).encode()),
+        ("stop", b"{}"),
+        ("start", b"\xff{not json"),
+        ("**", b'{"reason": "x"}'),
+    ]:
         replies.append(get(session, f"cdpr/{name}/cmd/{kind}", payload, timeout=0.3))
     for kind in ("start", "trajectory", "stop"):
         session.put(f"cdpr/{name}/cmd/{kind}", b"{}")
@@ -510,9 +602,10 @@ def _lockstep_run(tmp_path, requests: bool):
     ep = f"tcp/127.0.0.1:{free_port()}"
     commands = CommandChannel(enabled=False, dof=3)
     with hil(tmp_path, lockstep=True, commands=commands) as (rt, sim):
-        assert rt.commands is None                     # the loop never polls a disabled channel
-        tele = TelemetryThread(rt.ring, rt.rig.name, {"listen": [ep]}, {"state_hz": 0}, commands=commands,
-                               state_names=STATE_NAMES)
+        assert rt.commands is None  # the loop never polls a disabled channel
+        tele = TelemetryThread(
+            rt.ring, rt.rig.name, {"listen": [ep]}, {"state_hz": 0}, commands=commands, state_names=STATE_NAMES
+        )
         tele.start()
         rt.events = tele.events
         s = open_session(connect=[ep])
@@ -537,7 +630,7 @@ def test_command_channel_off_requests_get_no_reply_and_change_nothing(tmp_path):
     garbage) on cdpr/<rig>/cmd/* while it runs: no reply at all, and the runs are identical bit for bit."""
     res0, ser0, _, _, _ = _lockstep_run(tmp_path / "a", requests=False)
     res1, ser1, states, replies, commands = _lockstep_run(tmp_path / "b", requests=True)
-    assert states == [State.RUNNING, State.RUNNING]           # the requests were made while it ran
+    assert states == [State.RUNNING, State.RUNNING]  # the requests were made while it ran
     assert all(ok == [] and err == [] for ok, err in replies), replies
     assert commands.accepted == commands.rejected == commands.malformed == 0 and commands.pending() == 0
     for r in (res0, res1):
@@ -546,14 +639,18 @@ def test_command_channel_off_requests_get_no_reply_and_change_nothing(tmp_path):
     assert res1["rms_e_10_30"] == res0["rms_e_10_30"] and res1["tau_max"] == res0["tau_max"]
     assert set(ser1) == set(ser0)
     for k in ser0:
-        assert np.array_equal(ser1[k], ser0[k]), k                 # the error series too, bit for bit
+        assert np.array_equal(ser1[k], ser0[k]), k  # the error series too, bit for bit
     assert len(ser0["e_norm"]) > 250
 
 
-@pytest.mark.parametrize("hold_cycles", [
-    0,
-    500,
-], ids=["start_soon", "start_after_0.5s_hold"])
+@pytest.mark.parametrize(
+    "hold_cycles",
+    [
+        0,
+        500,
+    ],
+    ids=["start_soon", "start_after_0.5s_hold"],
+)
 def test_command_channel_on_holds_refuses_bad_input_and_runs_the_uploaded_trajectory(tmp_path, hold_cycles):
     """Command channel on: after arming the robot holds its pose until a valid start; malformed requests and a
     trajectory leaving the workspace are refused (naming the first bad sample) and change nothing; the uploaded
@@ -563,8 +660,9 @@ def test_command_channel_on_holds_refuses_bad_input_and_runs_the_uploaded_trajec
     with hil(tmp_path, lockstep=True, commands=commands, record_every=1) as (rt, sim):
         commands.validator = rt.validate_trajectory
         name = rt.rig.name
-        tele = TelemetryThread(rt.ring, name, {"listen": [ep]}, {"state_hz": 0}, commands=commands,
-                               state_names=STATE_NAMES)
+        tele = TelemetryThread(
+            rt.ring, name, {"listen": [ep]}, {"state_hz": 0}, commands=commands, state_names=STATE_NAMES
+        )
         tele.start()
         rt.events = tele.events
         s = open_session(connect=[ep])
@@ -579,11 +677,17 @@ def test_command_channel_on_holds_refuses_bad_input_and_runs_the_uploaded_trajec
             key = f"cdpr/{name}/cmd/"
 
             # malformed: refused with an error reply each, counted, nothing queued
-            bad = [("start", b"\xff{"), ("start", b"[1]"), ("start", b'{"go": true}'), ("stop", b'{"reason": 5}'),
-                   ("trajectory", b"{}"), ("trajectory", b'{"poses": []}'),
-                   ("trajectory", json.dumps({"poses": [{"t": 0, "q": q0}, {"t": 0, "q": q0}]}).encode()),
-                   ("trajectory", json.dumps({"poses": [{"t": 0, "q": q0[:2]}, {"t": 1, "q": q0[:2]}]}).encode()),
-                   ("trajectory", b'{"poses": [{"t": 0, "q": [NaN, 0, 0]}]}')]
+            bad = [
+                ("start", b"\xff{"),
+                ("start", b"[1]"),
+                ("start", b'{"go": true}'),
+                ("stop", b'{"reason": 5}'),
+                ("trajectory", b"{}"),
+                ("trajectory", b'{"poses": []}'),
+                ("trajectory", json.dumps({"poses": [{"t": 0, "q": q0}, {"t": 0, "q": q0}]}).encode()),
+                ("trajectory", json.dumps({"poses": [{"t": 0, "q": q0[:2]}, {"t": 1, "q": q0[:2]}]}).encode()),
+                ("trajectory", b'{"poses": [{"t": 0, "q": [NaN, 0, 0]}]}'),
+            ]
             for kind, payload in bad:
                 ok, err = get(s, key + kind, payload)
                 assert ok == [] and len(err) == 1 and err[0]["ok"] is False and err[0]["error"], (kind, payload)
@@ -591,26 +695,32 @@ def test_command_channel_on_holds_refuses_bad_input_and_runs_the_uploaded_trajec
 
             # a trajectory leaving the workspace: refused, naming the first bad sample
             t_out = [0.0, 4.0, 8.0]
-            q_out = [q0, [0.4, q0[1], 0.0], [0.9, q0[1], 0.0]]       # the frame's anchors are at x = +-0.7
-            ok, err = get(s, key + "trajectory",
-                          json.dumps({"poses": [{"t": t, "q": q} for t, q in zip(t_out, q_out)]}).encode(),
-                          timeout=10)
+            q_out = [q0, [0.4, q0[1], 0.0], [0.9, q0[1], 0.0]]  # the frame's anchors are at x = +-0.7
+            ok, err = get(
+                s,
+                key + "trajectory",
+                json.dumps({"poses": [{"t": t, "q": q} for t, q in zip(t_out, q_out)]}).encode(),
+                timeout=10,
+            )
             rep = check_trajectory(rt.rig, SplineTrajectory(t_out, q_out), duration=8.0, dt=0.01)
             assert not rep.ok and 0 < rep.first_bad < rep.samples - 1
             assert ok == [] and len(err) == 1
             assert f"refused at sample {rep.first_bad} (t = {rep.t_bad:.3f} s)" in err[0]["error"]
             assert "no tensions" in err[0]["error"]
             assert commands.rejected == 1 and commands.pending() == 0
-            h = rt.heartbeat                                  # let it hold a while after all that
+            h = rt.heartbeat  # let it hold a while after all that
             wait_for(lambda: rt.heartbeat >= h + hold_cycles, 60, f"{hold_cycles} more cycles")
             assert rt.holding and rt.pending_trajectory is None
 
             # a valid trajectory: accepted, queued; the robot still holds until start
             t_ok = [0.0, 1.0, 2.0]
             q_ok = [q0, [q0[0] + 0.04, q0[1] + 0.02, 0.0], [q0[0] + 0.08, q0[1], 0.0]]
-            ok, err = get(s, key + "trajectory",
-                          json.dumps({"poses": [{"t": t, "q": q} for t, q in zip(t_ok, q_ok)]}).encode(),
-                          timeout=10)
+            ok, err = get(
+                s,
+                key + "trajectory",
+                json.dumps({"poses": [{"t": t, "q": q} for t, q in zip(t_ok, q_ok)]}).encode(),
+                timeout=10,
+            )
             assert err == [] and len(ok) == 1 and ok[0]["ok"] is True and "3 poses" in ok[0]["message"]
             wait_for(lambda: rt.pending_trajectory is not None, 30, "the loop to take the trajectory")
             assert rt.holding

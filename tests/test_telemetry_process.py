@@ -4,6 +4,7 @@ Every Zenoh session uses an explicit tcp/127.0.0.1 endpoint on a free port with 
 process started here is stopped in a fixture teardown (stop() ends it by PID if it does not exit), and the test
 checks that its shared memory is gone.
 """
+
 import json
 import os
 import socket
@@ -31,6 +32,7 @@ def rings():
         r = ShmRing(dtype, cap)
         made.append(r)
         return r
+
     try:
         yield make
     finally:
@@ -54,7 +56,12 @@ def test_shm_ring_order_wrap_and_drops_like_ring(rings):
         assert out == [0, 1, 2] + list(range(5, 12))
         assert r.pushed == 12 and r.dropped == 2 and len(r) == 0
         assert {k: v for k, v in r.stats().items() if k != "shared_memory"} == {
-            "capacity": 3, "pushed": 12, "dropped": 2, "queued": 0, "consumed": 10}
+            "capacity": 3,
+            "pushed": 12,
+            "dropped": 2,
+            "queued": 0,
+            "consumed": 10,
+        }
 
 
 def test_shm_ring_uncommitted_invisible_views_preallocated(rings):
@@ -91,14 +98,14 @@ def test_attached_ring_sees_records_and_counters_unlink_removes_block():
         buf = np.empty(5, dt)
         b = other.pop_batch(out=buf)
         assert b["cycle"].tolist() == [0, 1, 2, 3, 4] and b["q"][4].tolist() == [4, 8, 12]
-        assert len(r) == 3 and r.consumed == 5        # the producer sees the consumer's tail
+        assert len(r) == 3 and r.consumed == 5  # the producer sees the consumer's tail
         other.close()
-        assert other.pushed == 10                     # counters survive close() (snapshot)
+        assert other.pushed == 10  # counters survive close() (snapshot)
     finally:
         r.unlink()
     assert not shm_exists(r.name)
     assert r.pushed == 10 and r.dropped == 2
-    r.unlink()                                        # idempotent
+    r.unlink()  # idempotent
 
 
 def test_spsc_across_threads_every_record_intact_or_counted(rings):
@@ -121,6 +128,7 @@ def test_spsc_across_threads_every_record_intact_or_counted(rings):
                 received.append(k.copy())
             elif fin:
                 return
+
     th = threading.Thread(target=consumer)
     th.start()
     try:
@@ -184,6 +192,7 @@ def tproc():
         started.append(tp)
         tp.start()
         return tp, ep
+
     try:
         yield make
     finally:
@@ -238,23 +247,24 @@ def test_process_publishes_every_sample_and_events(tproc):
         assert len(faults) == 1 and faults[0]["message"] == "tension 2 above t_max" and faults[0]["cable"] == 2
     finally:
         rx.close()
-    c = tp.counters()                          # the final counters, after stop()
+    c = tp.counters()  # the final counters, after stop()
     assert c["sent"] == c["drained"] == c["seq"] == 300 and c["dropped"] == 0 and tp.error is None
     assert c["events_sent"] >= 2
-    assert tp.ring.pushed == 300              # still readable after the block is gone
+    assert tp.ring.pushed == 300  # still readable after the block is gone
 
 
 def test_process_start_error_is_reported_and_cleaned_up():
     port = free_port()
-    blocker = open_session(listen=[f"tcp/127.0.0.1:{port}"])    # the port is taken: the child cannot listen
+    blocker = open_session(listen=[f"tcp/127.0.0.1:{port}"])  # the port is taken: the child cannot listen
     try:
-        tp = TelemetryProcess(make_sample_dtype(3, 4, 2), 64, RIG, {"listen": [f"tcp/127.0.0.1:{port}"]},
-                              start_timeout=60)
+        tp = TelemetryProcess(
+            make_sample_dtype(3, 4, 2), 64, RIG, {"listen": [f"tcp/127.0.0.1:{port}"]}, start_timeout=60
+        )
         with pytest.raises(RuntimeError, match="telemetry process failed to start"):
             tp.start()
         assert not tp.proc.is_alive()
         assert not shm_exists(tp.ring.name) and not shm_exists(tp.events.ring.name)
-        tp.stop()                             # idempotent
+        tp.stop()  # idempotent
     finally:
         blocker.close()
 
@@ -270,8 +280,10 @@ def _get(s, key, payload, timeout=5.0):
 
 
 def test_process_command_channel_validates_in_child_and_relays(tproc):
-    from cdpr_rt.config import load_rig
     from pathlib import Path
+
+    from cdpr_rt.config import load_rig
+
     rig = load_rig(Path(__file__).resolve().parents[1] / "config" / "sim_planar4.toml")
     tp, ep = tproc(make_sample_dtype(3, 4, 2), command_rig=rig)
     assert tp.commands is not None and tp.commands.poll() is None
@@ -284,7 +296,7 @@ def test_process_command_channel_validates_in_child_and_relays(tproc):
         assert ok and ok[0]["message"] == "trajectory accepted (2 poses)", err
         far = {"poses": [{"t": 0.0, "q": [0.0, 0.0, 0.0]}, {"t": 0.1, "q": [50.0, 0.0, 0.0]}]}
         ok, err = _get(s, f"cdpr/{RIG}/cmd/trajectory", json.dumps(far).encode())
-        assert ok == [] and err and err[0]["ok"] is False          # refused by the rig's validator, in the child
+        assert ok == [] and err and err[0]["ok"] is False  # refused by the rig's validator, in the child
         ok, err = _get(s, f"cdpr/{RIG}/cmd/stop", b"not json")
         assert ok == [] and err
         cmds = []

@@ -2,6 +2,7 @@
 
 Every behaviour check runs over both implementations of the :class:`Ring` protocol: the in-process
 :class:`LocalRing` and the shared-memory :class:`ShmRing` (both ends in this process)."""
+
 import threading
 import time
 
@@ -21,6 +22,7 @@ def make_ring(request):
         r = LocalRing(dtype, capacity) if request.param == "local" else ShmRing(dtype, capacity)
         made.append(r)
         return r
+
     try:
         yield make
     finally:
@@ -38,9 +40,26 @@ def test_both_rings_implement_the_protocol(make_ring):
 
 def test_dtype_fields_and_shapes():
     dt = make_sample_dtype(3, 4, 6)
-    assert dt.names == ("t", "cycle", "state", "q", "qdot", "q_des", "e", "tau_des", "tau_meas", "tau_m",
-                        "omega", "theta_hat", "delta_hat", "cycle_us", "wake_late_us", "overruns", "misses",
-                        "faults")
+    assert dt.names == (
+        "t",
+        "cycle",
+        "state",
+        "q",
+        "qdot",
+        "q_des",
+        "e",
+        "tau_des",
+        "tau_meas",
+        "tau_m",
+        "omega",
+        "theta_hat",
+        "delta_hat",
+        "cycle_us",
+        "wake_late_us",
+        "overruns",
+        "misses",
+        "faults",
+    )
     assert dt["q"].shape == (3,) and dt["e"].shape == (3,)
     assert dt["tau_m"].shape == (4,) and dt["omega"].shape == (4,)
     assert dt["theta_hat"].shape == (6,)
@@ -106,7 +125,7 @@ def test_push_from_record_and_kwargs(make_ring):
     assert b["cycle"].tolist() == [0, 5] and b["q"][1].tolist() == [1, 2, 3]
     with pytest.raises(ValueError):
         r.push_from(nonexistent=1)
-    assert len(r) == 0          # the failed push published nothing
+    assert len(r) == 0  # the failed push published nothing
 
 
 def test_pop_batch_max_and_out_buffer(make_ring):
@@ -129,7 +148,7 @@ def test_push_returns_preallocated_views(make_ring):
         ids.add(id(r.push()))
         r.commit()
         r.pop_batch()
-    assert len(ids) == 4          # the same 4 slot views are reused, nothing new is created
+    assert len(ids) == 4  # the same 4 slot views are reused, nothing new is created
 
 
 def test_spsc_threads_every_record_intact_or_counted(make_ring):
@@ -150,8 +169,11 @@ def test_spsc_threads_every_record_intact_or_counted(make_ring):
             if len(b):
                 c = b["cycle"].astype(np.int64)
                 # content written by the producer: q = cycle, theta_hat = -cycle, t = cycle*1e-3
-                if not (np.all(b["q"] == c[:, None]) and np.all(b["theta_hat"] == -c[:, None])
-                        and np.all(b["t"] == c * 1e-3)):
+                if not (
+                    np.all(b["q"] == c[:, None])
+                    and np.all(b["theta_hat"] == -c[:, None])
+                    and np.all(b["t"] == c * 1e-3)
+                ):
                     bad.append(c.tolist())
                 received.append(c.copy())
             elif fin:
@@ -168,12 +190,12 @@ def test_spsc_threads_every_record_intact_or_counted(make_ring):
             rec["theta_hat"][:] = -k
             r.commit()
             if k % 50 == 0:
-                time.sleep(0)     # a real loop sleeps every cycle; let the consumer in now and then
+                time.sleep(0)  # a real loop sleeps every cycle; let the consumer in now and then
     finally:
         done.set()
         th.join(30)
     got = np.concatenate(received)
     assert not bad
-    assert np.all(np.diff(got) > 0)                # in order, no duplicates
+    assert np.all(np.diff(got) > 0)  # in order, no duplicates
     assert len(got) + r.dropped == n == r.pushed
     print(f"spsc: {n} pushed, {len(got)} received, {r.dropped} dropped")

@@ -3,6 +3,7 @@
 Every session uses explicit tcp/127.0.0.1 endpoints on a free port with scouting off; every thread and
 subprocess started here is stopped in a finally/fixture teardown, by PID.
 """
+
 import json
 import socket
 import threading
@@ -133,18 +134,25 @@ def test_config_defaults_are_loopback_without_scouting():
     d = config_dict()
     assert d["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"] and d["connect"]["endpoints"] == []
     assert d["scouting"] == {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
-    assert config_dict(connect="tcp/127.0.0.1:9")["listen"]["endpoints"] == []   # connector listens nowhere
+    assert config_dict(connect="tcp/127.0.0.1:9")["listen"]["endpoints"] == []  # connector listens nowhere
     cfg = make_config(listen=["tcp/127.0.0.1:7000"])
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
     assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
     assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7000"]
 
 
-@pytest.mark.parametrize("kw", [
-    {"listen": ["127.0.0.1:7447"]}, {"listen": ["tcp/127.0.0.1"]}, {"connect": [7447]},
-    {"listen": "tcp/127.0.0.1:99999"}, {"mode": "router2"}, {"mode": "client", "connect": ["tcp/127.0.0.1:1"], "listen": ["tcp/127.0.0.1:2"]},
-    {"mode": "client"},
-])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"listen": ["127.0.0.1:7447"]},
+        {"listen": ["tcp/127.0.0.1"]},
+        {"connect": [7447]},
+        {"listen": "tcp/127.0.0.1:99999"},
+        {"mode": "router2"},
+        {"mode": "client", "connect": ["tcp/127.0.0.1:1"], "listen": ["tcp/127.0.0.1:2"]},
+        {"mode": "client"},
+    ],
+)
 def test_config_rejects_bad_endpoints(kw):
     with pytest.raises(ConfigError) as ei:
         config_dict(**kw)
@@ -170,7 +178,7 @@ def test_session_listens_on_loopback_only():
     port = free_port()
     s = open_session(listen=[f"tcp/127.0.0.1:{port}"])
     try:
-        assert _listening_addrs(port) == ["0100007F"]      # 127.0.0.1, nothing on 0.0.0.0 or ::
+        assert _listening_addrs(port) == ["0100007F"]  # 127.0.0.1, nothing on 0.0.0.0 or ::
     finally:
         s.close()
 
@@ -178,6 +186,7 @@ def test_session_listens_on_loopback_only():
 # ---- end to end ----------------------------------------------------------------------------------------------
 def _read_mcap(path):
     from mcap.reader import make_reader
+
     with open(path, "rb") as fh:
         r = make_reader(fh)
         msgs = {}
@@ -207,8 +216,10 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
     assert rec.returncode == 0, rec_err
     assert mon.returncode == 0, mon_err
     summary = json.loads(rec_out.strip().splitlines()[-1])
-    print(f"\n1 kHz stream: sent {tt.sent}, recorded {summary['samples']}, ring dropped {ring.dropped}, "
-          f"max push+fill {worst * 1e6:.0f} us")
+    print(
+        f"\n1 kHz stream: sent {tt.sent}, recorded {summary['samples']}, ring dropped {ring.dropped}, "
+        f"max push+fill {worst * 1e6:.0f} us"
+    )
 
     # the publisher's accounting
     assert ring.dropped == 0 and tt.put_errors == 0 and tt.decimated == 0
@@ -246,6 +257,7 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
 
     # figures from the recording: the CLI, and cdpr_rt.sim.plots on the series read back
     from cdpr_rt.cli import main
+
     figdir = tmp_path / "figs"
     assert main(["plot", str(out), "--out", str(figdir)]) == 0
     assert list(figdir.glob("*.png"))
@@ -259,12 +271,12 @@ def test_1khz_stream_recorded_completely_and_monitored(telemetry, procs, tmp_pat
 
 def test_state_decimated_to_100hz_with_consecutive_seq(telemetry):
     ring = LocalRing(make_sample_dtype(3, 4, 2), 4096)
-    tt, ep = telemetry(ring)      # default rates: state 100 Hz
+    tt, ep = telemetry(ring)  # default rates: state 100 Hz
     rx = Receiver([ep], RIG)
     try:
         rx.subscribe()
         assert tt.wait_for_subscribers(20)
-        for k in range(1000):                      # t = 0 .. 0.999 s at 1 kHz, pushed at full speed
+        for k in range(1000):  # t = 0 .. 0.999 s at 1 kHz, pushed at full speed
             fill(ring.push(), k)
             ring.commit()
         tt.stop()
@@ -298,7 +310,7 @@ def test_status_and_schema_queryables(telemetry, sessions):
 def test_slow_subscriber_loses_samples_counted_producer_never_blocks(telemetry, sessions):
     """A subscriber that stalls: Zenoh (congestion control DROP) drops, the receiver counts the gap, the ring
     never overflows and push() stays cheap."""
-    ring = LocalRing(make_sample_dtype(3, 4, 2000), 4096)          # 16 kB records: 16 MB/s at 1 kHz
+    ring = LocalRing(make_sample_dtype(3, 4, 2000), 4096)  # 16 kB records: 16 MB/s at 1 kHz
     tt, ep = telemetry(ring, {"state_hz": 0})
     s = sessions(ep)
     dec = Decoder()
@@ -308,7 +320,7 @@ def test_slow_subscriber_loses_samples_counted_producer_never_blocks(telemetry, 
     lock = threading.Lock()
 
     def slow(sample):
-        gate.wait()               # stalled consumer: Zenoh's receive path stops reading
+        gate.wait()  # stalled consumer: Zenoh's receive path stops reading
         with lock:
             dec.decode(sample.payload)
 
@@ -332,12 +344,14 @@ def test_slow_subscriber_loses_samples_counted_producer_never_blocks(telemetry, 
         gate.set()
         sub.undeclare()
     worst = max(worst1, worst2)
-    print(f"\nslow subscriber: sent {tt.sent}, received {received}, gaps {gaps}, ring dropped {ring.dropped}, "
-          f"max push+fill {worst * 1e6:.0f} us")
+    print(
+        f"\nslow subscriber: sent {tt.sent}, received {received}, gaps {gaps}, ring dropped {ring.dropped}, "
+        f"max push+fill {worst * 1e6:.0f} us"
+    )
     assert tt.sent == 2300 and ring.dropped == 0 and tt.put_errors == 0
     assert gaps > 0 and received < tt.sent
-    assert nxt == tt.sent and received + gaps == tt.sent      # every seq either arrived or is a counted gap
-    assert worst < 1.0                                         # very generous: never blocked on the network
+    assert nxt == tt.sent and received + gaps == tt.sent  # every seq either arrived or is a counted gap
+    assert worst < 1.0  # very generous: never blocked on the network
 
 
 def test_malformed_messages_on_every_subscribed_key(telemetry, procs, tmp_path):
@@ -352,8 +366,13 @@ def test_malformed_messages_on_every_subscribed_key(telemetry, procs, tmp_path):
     s = tt._session
     good = wire.encode_records(tt.schema_id, 0, np.zeros(1, ring.dtype))
     garbage = {
-        "state": [b"", b"CR", b"XX" + good[2:], good[:-3], wire.encode_records(tt.schema_id ^ 5, 0,
-                                                                              np.zeros(1, ring.dtype))],
+        "state": [
+            b"",
+            b"CR",
+            b"XX" + good[2:],
+            good[:-3],
+            wire.encode_records(tt.schema_id ^ 5, 0, np.zeros(1, ring.dtype)),
+        ],
         "stats": [b"\xff\x00", b"[1, 2]"],
         "events": [b"null", b"{bad json"],
         "schema": [b"{}", b"\x00" * 10],
@@ -379,8 +398,17 @@ def test_malformed_messages_on_every_subscribed_key(telemetry, procs, tmp_path):
     summary = json.loads(rec_out.strip().splitlines()[-1])
     c = summary["counters"]
     assert summary["samples"] == tt.sent == k and summary["gaps"] == 0
-    for reason in ("short", "magic", "length", "schema_id", "schema", "stats.json", "stats.type",
-                   "events.json", "events.type"):
+    for reason in (
+        "short",
+        "magic",
+        "length",
+        "schema_id",
+        "schema",
+        "stats.json",
+        "stats.type",
+        "events.json",
+        "events.type",
+    ):
         assert c.get(f"malformed.{reason}", 0) >= 1, (reason, c)
     assert summary["malformed"] == sum(v for k, v in c.items() if k.startswith("malformed."))
     lines = [json.loads(x) for x in mon_out.strip().splitlines()]
@@ -421,7 +449,7 @@ def test_command_channel_off_declares_nothing(telemetry, sessions):
     commands = CommandChannel(enabled=False)
     tt, ep = telemetry(ring, commands=commands)
     s = sessions(ep)
-    assert _get(s, f"cdpr/{RIG}/status", None, timeout=5)[0]          # the link works
+    assert _get(s, f"cdpr/{RIG}/status", None, timeout=5)[0]  # the link works
     for kind in ("start", "stop", "trajectory"):
         ok, err = _get(s, f"cdpr/{RIG}/cmd/{kind}", b"{}")
         assert ok == [] and err == []
@@ -460,15 +488,19 @@ def test_command_channel_on_validates_and_queues(telemetry, sessions):
 
 
 # ---- CLI argument errors --------------------------------------------------------------------------------------
-@pytest.mark.parametrize("argv, msg", [
-    (["monitor", "--connect", "127.0.0.1:7447"], "bad endpoint"),
-    (["monitor", "--connect", "tcp/127.0.0.1:7447", "--json", "--count", "0"], "positive integer"),
-    (["monitor", "--connect", "tcp/127.0.0.1:7447", "--rig", "a/b"], "key expression"),
-    (["record", "--connect", "tcp/127.0.0.1:7447", "--out", "x.mcap", "--duration", "-1"], "positive number"),
-    (["record", "--connect", "tcp/127.0.0.1:7447"], "--out"),
-])
+@pytest.mark.parametrize(
+    "argv, msg",
+    [
+        (["monitor", "--connect", "127.0.0.1:7447"], "bad endpoint"),
+        (["monitor", "--connect", "tcp/127.0.0.1:7447", "--json", "--count", "0"], "positive integer"),
+        (["monitor", "--connect", "tcp/127.0.0.1:7447", "--rig", "a/b"], "key expression"),
+        (["record", "--connect", "tcp/127.0.0.1:7447", "--out", "x.mcap", "--duration", "-1"], "positive number"),
+        (["record", "--connect", "tcp/127.0.0.1:7447"], "--out"),
+    ],
+)
 def test_cli_bad_arguments(argv, msg, capsys):
     from cdpr_rt.cli import main
+
     with pytest.raises(SystemExit) as exc:
         main(argv)
     assert exc.value.code == 2
@@ -477,6 +509,7 @@ def test_cli_bad_arguments(argv, msg, capsys):
 
 def test_cli_semantic_errors(tmp_path, capsys):
     from cdpr_rt.cli import main
+
     assert main(["monitor", "--connect", "tcp/127.0.0.1:7447", "--count", "3"]) == 2
     assert "--count needs --json" in capsys.readouterr().err
     assert main(["record", "--connect", "tcp/127.0.0.1:7447", "--out", str(tmp_path / "x.txt")]) == 2
@@ -490,7 +523,6 @@ def test_cli_semantic_errors(tmp_path, capsys):
 
 
 def test_monitor_with_nothing_listening_fails_cleanly(procs):
-    p = procs.start("monitor", "--connect", f"tcp/127.0.0.1:{free_port()}", "--json", "--count", "1",
-                    "--timeout", "2")
+    p = procs.start("monitor", "--connect", f"tcp/127.0.0.1:{free_port()}", "--json", "--count", "1", "--timeout", "2")
     out, err = p.communicate(timeout=60)
     assert p.returncode in (1, 2) and "Traceback" not in err and ("no rig" in err or "cannot open" in err)

@@ -130,8 +130,12 @@ def test_spatial_feasible_residual_and_bounds(kind):
 def test_bounds_close_to_t_max_are_respected():
     """Wrenches that need some cable near t_max (an upper-bound-ignoring solver fails here)."""
     rng = np.random.default_rng(3)
-    for kind, dof, n, gen in [("closed_form", 3, 4, random_planar), ("qp", 3, 4, random_planar),
-                              ("closed_form", 6, 8, random_spatial), ("qp", 6, 8, random_spatial)]:
+    for kind, dof, n, gen in [
+        ("closed_form", 3, 4, random_planar),
+        ("qp", 3, 4, random_planar),
+        ("closed_form", 6, 8, random_spatial),
+        ("qp", 6, 8, random_spatial),
+    ]:
         s = make_solver(kind, dof, n, T_MIN, T_MAX)
         hits = 0
         for _ in range(100):
@@ -186,7 +190,7 @@ def _oracle_min_norm(J, w, t_ref=None):
     n = J.shape[1]
     U, S, Vt = np.linalg.svd(J)
     p = np.linalg.pinv(J) @ w
-    N = Vt[J.shape[0]:].T
+    N = Vt[J.shape[0] :].T
     lam0 = np.zeros(N.shape[1]) if t_ref is None else N.T @ (t_ref - p)
     C = np.vstack([N, -N])
     b = np.r_[T_MIN - p, p - T_MAX]
@@ -210,7 +214,7 @@ def _oracle_min_norm(J, w, t_ref=None):
 def test_closed_form_r2_is_min_norm_against_oracle_and_qp():
     rng = np.random.default_rng(7)
     cf = ClosedFormSolver(6, 8, T_MIN, T_MAX)
-    qp0 = QPSolver(6, 8, T_MIN, T_MAX, tau_ref=0.0)       # same problem through OSQP
+    qp0 = QPSolver(6, 8, T_MIN, T_MAX, tau_ref=0.0)  # same problem through OSQP
     n_active = 0
     for _ in range(60):
         J = random_spatial(rng)
@@ -223,7 +227,7 @@ def test_closed_form_r2_is_min_norm_against_oracle_and_qp():
         assert q.feasible
         np.testing.assert_allclose(res.tau, q.tau, atol=1e-4)
         n_active += int(res.active_lower.any())
-    assert n_active >= 30          # the lower bound is active in most cases: the active set is exercised
+    assert n_active >= 30  # the lower bound is active in most cases: the active set is exercised
 
 
 def test_closed_form_r2_with_t_ref():
@@ -241,7 +245,7 @@ def test_closed_form_r2_with_t_ref():
 def test_qp_tracks_tau_ref():
     """With a feasible interior optimum the QP returns the projection of tau_ref onto J tau = w."""
     rng = np.random.default_rng(9)
-    s = QPSolver(3, 4, T_MIN, T_MAX)               # tau_ref = mid
+    s = QPSolver(3, 4, T_MIN, T_MAX)  # tau_ref = mid
     mid = np.full(4, 0.5 * (T_MIN + T_MAX))
     for _ in range(50):
         J = random_planar(rng)
@@ -300,7 +304,7 @@ def test_closed_form_clamp_is_clip_of_eq25():
     s = ClosedFormSolver(3, 4, T_MIN, T_MAX, fallback="clamp")
     J = random_planar(rng)
     nb = positive_null_vector(J)
-    w = J @ np.array([T_MIN, T_MAX, T_MAX, T_MAX]) * 1.5      # needs tensions above t_max
+    w = J @ np.array([T_MIN, T_MAX, T_MAX, T_MAX]) * 1.5  # needs tensions above t_max
     p = np.linalg.pinv(J) @ w
     ref = p + np.max((T_MIN - p) / nb) * nb
     assert ref.max() > T_MAX
@@ -317,7 +321,7 @@ TOP_A = np.array([[-1.0, 1.0], [-0.4, 1.0], [0.4, 1.0], [1.0, 1.0]])
 def test_no_wrench_closure(fallback):
     J = planar_J(np.array([0.0, 0.0, 0.0]), A=TOP_A, B=PLANAR_B)
     nb = np.linalg.svd(J)[2][-1]
-    assert nb.min() < 0 < nb.max()                  # mixed-sign null vector: no wrench closure
+    assert nb.min() < 0 < nb.max()  # mixed-sign null vector: no wrench closure
     w_down = np.array([0.0, -50.0, 0.0])
     for kind in KINDS:
         s = make_solver(kind, 3, 4, T_MIN, T_MAX, fallback=fallback)
@@ -330,14 +334,14 @@ def test_no_wrench_closure(fallback):
     w_up = J @ rng.uniform(20, 30, 4)
     cf = ClosedFormSolver(3, 4, T_MIN, T_MAX, fallback=fallback)
     assert not cf.solve(J, w_up).feasible
-    assert QPSolver(3, 4, T_MIN, T_MAX).solve(J, w_up).feasible      # the bounded QP still finds one
+    assert QPSolver(3, 4, T_MIN, T_MAX).solve(J, w_up).feasible  # the bounded QP still finds one
 
 
 @pytest.mark.parametrize("kind", KINDS)
 def test_singular_J(kind):
     rng = np.random.default_rng(13)
     J = random_planar(rng)
-    J[2] = J[0]                                      # rank 2
+    J[2] = J[0]  # rank 2
     s = make_solver(kind, 3, 4, T_MIN, T_MAX, fallback="clamp")
     res = s.solve(J, np.array([1.0, 2.0, 3.0]))
     assert not res.feasible
@@ -365,7 +369,7 @@ def test_qp_max_step_binds_and_is_respected():
         res = s.solve(J, w, tau_prev=prev)
         assert_valid(res, J, w)
         assert np.abs(res.tau - prev).max() <= step + 1e-6
-        assert np.abs(opt - prev).max() > step       # without the limit it would have moved further
+        assert np.abs(opt - prev).max() > step  # without the limit it would have moved further
         n_binding += int(np.abs(res.tau - prev).max() > step - 1e-3)
     assert n_binding >= 25
 
@@ -379,12 +383,12 @@ def test_qp_max_step_sequence_with_jump(fallback):
     J = random_planar(rng)
     tau_a = np.array([40.0, 50.0, 60.0, 70.0])
     tau_b = np.array([120.0, 30.0, 90.0, 60.0])
-    prev = s.solve(J, J @ tau_a).tau.copy()          # first call: no previous output, no step limit
+    prev = s.solve(J, J @ tau_a).tau.copy()  # first call: no previous output, no step limit
     statuses = set()
     for k in range(300):
-        tau_k = tau_a if k < 20 else tau_b           # jump at k = 20
+        tau_k = tau_a if k < 20 else tau_b  # jump at k = 20
         w = J @ tau_k + 0.01 * np.sin(k / 10.0)
-        res = s.solve(J, w)                          # tau_prev=None: the previous output is used
+        res = s.solve(J, w)  # tau_prev=None: the previous output is used
         statuses.add(res.status)
         assert np.all(np.isfinite(res.tau))
         assert np.abs(res.tau - prev).max() <= step + 1e-6
@@ -394,7 +398,7 @@ def test_qp_max_step_sequence_with_jump(fallback):
         prev = res.tau.copy()
     assert "ok" in statuses
     if fallback == "clamp":
-        assert "clamped" in statuses and res.status == "ok"     # converges at max_step per cycle
+        assert "clamped" in statuses and res.status == "ok"  # converges at max_step per cycle
     else:
         assert "fallback_last" in statuses
 
@@ -427,7 +431,7 @@ def test_non_finite_inputs(kind, geom):
         assert not np.isnan(r.residual)
         c = clamp.solve(Jb, wb, tau_prev=tau_prev)
         assert not c.feasible and c.status == "infeasible"
-        np.testing.assert_array_equal(c.tau, np.full(n, T_MAX))          # tau_prev clipped
+        np.testing.assert_array_equal(c.tau, np.full(n, T_MAX))  # tau_prev clipped
         c = clamp.solve(Jb, wb)
         assert c.status == "infeasible" and np.all(c.tau == T_MIN)
         assert c.residual == np.inf
@@ -473,14 +477,17 @@ def test_accepts_lists_and_rejects_wrong_shapes():
             s.solve(J, w[:2])
 
 
-@pytest.mark.parametrize("args, match", [
-    (("simplex", 3, 4, 5.0, 100.0), "unknown tension solver kind"),
-    (("qp", 3, 4, -1.0, 100.0), "t_min must be >= 0"),
-    (("closed_form", 3, 4, 100.0, 100.0), "t_min < t_max"),
-    (("closed_form", 3, 4, 150.0, 100.0), "t_min < t_max"),
-    (("qp", 3, 3, 5.0, 100.0), "n_cables > dof"),
-    (("closed_form", 3, 4, 5.0, float("nan")), "finite"),
-])
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (("simplex", 3, 4, 5.0, 100.0), "unknown tension solver kind"),
+        (("qp", 3, 4, -1.0, 100.0), "t_min must be >= 0"),
+        (("closed_form", 3, 4, 100.0, 100.0), "t_min < t_max"),
+        (("closed_form", 3, 4, 150.0, 100.0), "t_min < t_max"),
+        (("qp", 3, 3, 5.0, 100.0), "n_cables > dof"),
+        (("closed_form", 3, 4, 5.0, float("nan")), "finite"),
+    ],
+)
 def test_factory_validation(args, match):
     with pytest.raises(ValueError, match=match):
         make_solver(*args)

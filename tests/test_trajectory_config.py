@@ -1,4 +1,5 @@
 """Trajectories (circle, CSV spline, whole-trajectory check) and rig-file validation."""
+
 import math
 import tomllib
 
@@ -6,8 +7,13 @@ import numpy as np
 import pytest
 
 from cdpr_rt.config import ConfigError, load_rig, parse_rig
-from cdpr_rt.control.trajectory import (CircleTrajectory, SplineTrajectory, TrajectoryError, check_trajectory,
-                                        make_trajectory)
+from cdpr_rt.control.trajectory import (
+    CircleTrajectory,
+    SplineTrajectory,
+    TrajectoryError,
+    check_trajectory,
+    make_trajectory,
+)
 from tests.conftest import CONFIG
 
 
@@ -55,13 +61,16 @@ def test_csv_spline_passes_through_poses_with_continuous_velocity_and_accelerati
     np.testing.assert_allclose((a - b) / 2e-6, qd, atol=1e-6)
 
 
-@pytest.mark.parametrize("text,msg", [
-    ("t,x,y,phi\n0,0,0.5,0\n", "at least two"),
-    ("t,x,y,phi\n0,0,0.5,0\n0,0.1,0.5,0\n", "increase strictly"),
-    ("t,x,y,phi\n0,0,0.5,0\n1,abc,0.5,0\n", "line 3: not a number"),
-    ("t,x,y\n0,0,0.5\n1,0,0.5\n", "header"),
-    ("t,x,y,phi\n0,0,0.5,0\n1,0.5,0\n", "line 3: expected 4 values"),
-])
+@pytest.mark.parametrize(
+    "text,msg",
+    [
+        ("t,x,y,phi\n0,0,0.5,0\n", "at least two"),
+        ("t,x,y,phi\n0,0,0.5,0\n0,0.1,0.5,0\n", "increase strictly"),
+        ("t,x,y,phi\n0,0,0.5,0\n1,abc,0.5,0\n", "line 3: not a number"),
+        ("t,x,y\n0,0,0.5\n1,0,0.5\n", "header"),
+        ("t,x,y,phi\n0,0,0.5,0\n1,0.5,0\n", "line 3: expected 4 values"),
+    ],
+)
 def test_bad_csv_is_refused_with_the_line(tmp_path, text, msg):
     p = tmp_path / "bad.csv"
     p.write_text(text)
@@ -103,19 +112,22 @@ def _rig_dict():
     return tomllib.loads((CONFIG / "paper_planar4.toml").read_text())
 
 
-@pytest.mark.parametrize("mutate,msg", [
-    (lambda d: d["dynamics"].pop("mass"), r"\[dynamics\] mass: missing required key"),
-    (lambda d: d["dynamics"].__setitem__("mass", "eight"), r"\[dynamics\] mass: expected a number"),
-    (lambda d: d["control"]["outer"].__setitem__("kp", [5.0, 5.0]), r"\[control.outer\] kp: expected 3 numbers"),
-    (lambda d: d["tension"].__setitem__("t_min", 400.0), r"\[tension\] t_min .* must be below t_max"),
-    (lambda d: d["tension"].__setitem__("solver", "magic"), r"\[tension\] solver: must be one of"),
-    (lambda d: d["geometry"]["anchors"].pop(), r"\[geometry\] attachments: 4 points for 3 anchors"),
-    (lambda d: d["rig"].__setitem__("dof", 4), r"\[rig\] dof: must be 3"),
-    (lambda d: d["actuator"].__setitem__("pulley_radius", -0.04), r"\[actuator\] pulley_radius: must be > 0"),
-    (lambda d: d["control"]["outer"].__setitem__("theta_hat0", [50.0, 0.45]), r"theta_hat0: element 0"),
-    (lambda d: d.pop("control"), r"\[control\]: missing required table"),
-    (lambda d: d["rig"].__setitem__("name", "a/b"), r"\[rig\] name"),
-])
+@pytest.mark.parametrize(
+    "mutate,msg",
+    [
+        (lambda d: d["dynamics"].pop("mass"), r"\[dynamics\] mass: missing required key"),
+        (lambda d: d["dynamics"].__setitem__("mass", "eight"), r"\[dynamics\] mass: expected a number"),
+        (lambda d: d["control"]["outer"].__setitem__("kp", [5.0, 5.0]), r"\[control.outer\] kp: expected 3 numbers"),
+        (lambda d: d["tension"].__setitem__("t_min", 400.0), r"\[tension\] t_min .* must be below t_max"),
+        (lambda d: d["tension"].__setitem__("solver", "magic"), r"\[tension\] solver: must be one of"),
+        (lambda d: d["geometry"]["anchors"].pop(), r"\[geometry\] attachments: 4 points for 3 anchors"),
+        (lambda d: d["rig"].__setitem__("dof", 4), r"\[rig\] dof: must be 3"),
+        (lambda d: d["actuator"].__setitem__("pulley_radius", -0.04), r"\[actuator\] pulley_radius: must be > 0"),
+        (lambda d: d["control"]["outer"].__setitem__("theta_hat0", [50.0, 0.45]), r"theta_hat0: element 0"),
+        (lambda d: d.pop("control"), r"\[control\]: missing required table"),
+        (lambda d: d["rig"].__setitem__("name", "a/b"), r"\[rig\] name"),
+    ],
+)
 def test_bad_rig_is_refused_naming_the_key(mutate, msg):
     d = _rig_dict()
     mutate(d)

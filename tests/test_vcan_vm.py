@@ -190,9 +190,7 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
     script.write_text(GUEST_SCRIPT)
     result = tmp_path / "result.json"
 
-    rc, out, err, wall = run_in_vm(
-        ["python", str(script), str(result), str(N_FRAMES)], timeout=300, rwdirs=[tmp_path]
-    )
+    rc, out, err, wall = run_in_vm(["python", str(script), str(result), str(N_FRAMES)], timeout=300, rwdirs=[tmp_path])
     vm_skip_or_fail(rc, err)
     print(f"VM wall time {wall:.1f}s\n--- stdout\n{out}\n--- stderr\n{err}", file=sys.stderr)
     assert result.exists(), f"guest wrote no result file (rc={rc})\nstdout:\n{out}\nstderr:\n{err}"
@@ -251,6 +249,7 @@ def expected_cycles(rig, duration: float) -> int:
     with brakes) STOPPED on the cycle that ends the hold, or the ramp-down over ramp_time and the cycle on which
     the ramp reaches 0 (STOPPED); that cycle is the last one counted."""
     from cdpr_rt.safety.supervisor import SafetyConfig
+
     sc = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"])
     brakes = rig.section("actuator").boolean("brake", False)
     T = rig.control["period"]
@@ -294,6 +293,7 @@ def _load_result(path: Path, rc: int, out: str, err: str) -> dict:
 @pytest.fixture(scope="module")
 def cl_rig():
     from cdpr_rt.config import load_rig
+
     return load_rig(CL_RIG)
 
 
@@ -303,10 +303,28 @@ def sim_bus_closed_loop(tmp_path_factory):
     group (the scenario and the hub it started) is killed, by its id."""
     d = tmp_path_factory.mktemp("cl_sim_bus")
     out_file = d / "result.json"
-    proc = subprocess.Popen([sys.executable, str(SCENARIO), "--transport", "sim_bus", "--duration", str(CL_DURATION),
-                             "--rig", str(CL_RIG), "--out", str(out_file), "--workdir", str(d / "w")],
-                            cwd=str(REPO), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(SCENARIO),
+            "--transport",
+            "sim_bus",
+            "--duration",
+            str(CL_DURATION),
+            "--rig",
+            str(CL_RIG),
+            "--out",
+            str(out_file),
+            "--workdir",
+            str(d / "w"),
+        ],
+        cwd=str(REPO),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
         out, err = proc.communicate(timeout=300)
     finally:
@@ -323,16 +341,31 @@ def vcan_closed_loop(tmp_path_factory):
     d = tmp_path_factory.mktemp("cl_vcan")
     out_file = d / "result.json"
     # no --workdir: the robot's control-channel socket must be guest-local (Unix sockets cannot be bound on 9p)
-    rc, out, err, wall = run_in_vm(["python", str(SCENARIO), "--transport", "vcan", "--duration", str(CL_DURATION),
-                                    "--rig", str(CL_RIG), "--out", str(out_file)],
-                                   timeout=CL_VM_TIMEOUT, rwdirs=[d])
+    rc, out, err, wall = run_in_vm(
+        [
+            "python",
+            str(SCENARIO),
+            "--transport",
+            "vcan",
+            "--duration",
+            str(CL_DURATION),
+            "--rig",
+            str(CL_RIG),
+            "--out",
+            str(out_file),
+        ],
+        timeout=CL_VM_TIMEOUT,
+        rwdirs=[d],
+    )
     vm_skip_or_fail(rc, err)
     try:
         load = os.getloadavg()[0]
     except OSError:
         load = float("nan")
-    print(f"closed loop over vcan: VM wall time {wall:.1f}s (host load {load:.1f})\n--- stderr\n{err[-4000:]}",
-          file=sys.stderr)
+    print(
+        f"closed loop over vcan: VM wall time {wall:.1f}s (host load {load:.1f})\n--- stderr\n{err[-4000:]}",
+        file=sys.stderr,
+    )
     res = _load_result(out_file, rc, out, err)
     res["vm_wall_s"] = wall
     return res
@@ -349,15 +382,17 @@ def _check_closed_loop(res: dict, rig) -> None:
     assert n == 3402
     assert r["cycles"] == n
     assert r["run_t0"] == pytest.approx(0.3)
-    assert [e[2] for e in r["events"]] == ["configured -> arming: enable drives",
-                                           "arming -> running: pretension reached",
-                                           f"running -> stopping: trajectory done ({CL_DURATION:.0f} s)",
-                                           "stopping -> stopped: held, the brakes take the load"]
+    assert [e[2] for e in r["events"]] == [
+        "configured -> arming: enable drives",
+        "arming -> running: pretension reached",
+        f"running -> stopping: trajectory done ({CL_DURATION:.0f} s)",
+        "stopping -> stopped: held, the brakes take the load",
+    ]
     assert [e[0] for e in r["events"]] == pytest.approx([0.0, 0.3, 0.3 + CL_DURATION, (n - 1) * 0.001])
     assert res["robot_thread_stopped"] is True
     assert res["ctl_status_before"]["rig"] == rig.name and res["ctl_status_before"]["ideal"] is True
     # every measured tension stays positive while running (tau_min is over all cycles, the series every 10th)
-    assert r["tau_min"] > 1.0 and res["tau_series_min"] > 1.0          # measured 2.45 N
+    assert r["tau_min"] > 1.0 and res["tau_series_min"] > 1.0  # measured 2.45 N
     assert r["tau_max"] < rig.tension["t_max"]
     # the error is bounded and does not diverge: it starts 0.158 m off the circle, peaks at 0.205 m and falls
     e = res["series"]["e_norm"]
@@ -365,12 +400,12 @@ def _check_closed_loop(res: dict, rig) -> None:
     assert res["e_norm_first"] == pytest.approx(0.158, abs=0.002)
     assert res["e_norm_max"] < 0.3
     assert res["e_norm_final"] < 0.1 and res["e_norm_final"] < 0.5 * res["e_norm_max"]
-    assert max(e[-50:]) < max(e[-100:-50])                          # still falling over the last 1 s
+    assert max(e[-50:]) < max(e[-100:-50])  # still falling over the last 1 s
     # frames on all three buses, no error frames, nothing unclaimed; the vision poses all fused
     drive_buses = sorted(set(rig.raw["can"]["drives"]["buses"]))
     for b in drive_buses:
-        assert res["frames_rx"][b] >= 2 * n, (b, res["frames_rx"])     # TPDO1 of 2 axes per SYNC, + TPDO2, heartbeats
-    assert res["frames_rx"]["sensors"] >= n                          # one load-cell frame per cycle
+        assert res["frames_rx"][b] >= 2 * n, (b, res["frames_rx"])  # TPDO1 of 2 axes per SYNC, + TPDO2, heartbeats
+    assert res["frames_rx"]["sensors"] >= n  # one load-cell frame per cycle
     assert res["error_frames"] == {b: 0 for b in res["frames_rx"]}
     assert res["unclaimed"] == {b: 0 for b in res["frames_rx"]}
     v = res["vision"]
@@ -394,8 +429,11 @@ def test_closed_loop_over_sim_bus_lockstep(sim_bus_closed_loop, cl_rig):
 def test_closed_loop_over_vcan_lockstep(vcan_closed_loop, cl_rig):
     res = vcan_closed_loop
     assert res["in_vm"] is True
-    assert res["channels"] == {"drives_a": "socketcan channel 'vcan0'", "drives_b": "socketcan channel 'vcan1'",
-                               "sensors": "socketcan channel 'vcan2'"}
+    assert res["channels"] == {
+        "drives_a": "socketcan channel 'vcan0'",
+        "drives_b": "socketcan channel 'vcan1'",
+        "sensors": "socketcan channel 'vcan2'",
+    }
     _check_closed_loop(res, cl_rig)
 
 
@@ -413,6 +451,7 @@ def test_closed_loop_vcan_equals_sim_bus(vcan_closed_loop, sim_bus_closed_loop, 
     router), and after the last cycle the loop sends zero torques and the disable without waiting for replies, so
     how many of those rounds the robot runs before it is stopped is a race."""
     import numpy as np
+
     a, b = vcan_closed_loop, sim_bus_closed_loop
     ra, rb = a["result"], b["result"]
     assert ra["cycles"] == rb["cycles"]
@@ -425,7 +464,7 @@ def test_closed_loop_vcan_equals_sim_bus(vcan_closed_loop, sim_bus_closed_loop, 
         assert x.shape == y.shape, k
         assert np.allclose(x, y, rtol=1e-12, atol=1e-15), (k, float(np.max(np.abs(x - y))))
     for k in ("q", "q_des", "tau_meas", "tau_des", "theta_hat", "delta_hat", "t"):
-        assert a["series"][k] == b["series"][k], k                  # measured: bit-identical
+        assert a["series"][k] == b["series"][k], k  # measured: bit-identical
     assert a["e_norm_final"] == pytest.approx(b["e_norm_final"], rel=1e-12)
     assert a["e_norm_max"] == pytest.approx(b["e_norm_max"], rel=1e-12)
     assert a["tau_final"] == b["tau_final"]

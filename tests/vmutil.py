@@ -20,9 +20,9 @@ import signal
 import subprocess
 import tempfile
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 VM_RUN = REPO / "scripts" / "vm_run.sh"
@@ -78,8 +78,19 @@ def run_in_vm(
     the guest may write (result files); the repo always is. `cwd` (default: the repo) is the
     directory the command starts in, inside the guest as on the host.
     """
-    args = ["bash", str(VM_RUN), "--quiet", "--timeout", f"{timeout:g}", "--vcan", str(nvcan),
-            "--memory", memory, "--cpus", str(cpus)]
+    args = [
+        "bash",
+        str(VM_RUN),
+        "--quiet",
+        "--timeout",
+        f"{timeout:g}",
+        "--vcan",
+        str(nvcan),
+        "--memory",
+        memory,
+        "--cpus",
+        str(cpus),
+    ]
     for d in rwdirs:
         args += ["--rwdir", str(Path(d).resolve())]
     for k, v in (env or {}).items():
@@ -129,7 +140,7 @@ def unavailable_reason(returncode: int, stderr: str) -> str | None:
         return None
     for line in stderr.splitlines():
         if line.startswith(UNAVAILABLE_MARK):
-            return line[len(UNAVAILABLE_MARK):].strip()
+            return line[len(UNAVAILABLE_MARK) :].strip()
     return None
 
 

@@ -14,6 +14,7 @@ runtime what it needs. A command group's module, with the controller's dependenc
 Zenoh), is imported by name once its command is chosen (:func:`main`), so ``cdpr-rt --help`` and an argument
 error answer without loading them.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -79,12 +80,18 @@ def _rig_name(value: str) -> str:
 
 # ---- the subcommands -------------------------------------------------------------------------------------
 def _add_simulate(sub) -> None:
-    p = sub.add_parser("simulate", help="offline closed-loop simulation of the paper's scenarios",
-                       description="Run the paper's Simulations 1-4 (or a subset) on a rig file and write "
-                                   "metrics.json, series.npz and PNG figures to --out.")
+    p = sub.add_parser(
+        "simulate",
+        help="offline closed-loop simulation of the paper's scenarios",
+        description="Run the paper's Simulations 1-4 (or a subset) on a rig file and write "
+        "metrics.json, series.npz and PNG figures to --out.",
+    )
     p.add_argument("--rig", required=True, help="rig file, e.g. config/paper_planar4.toml")
-    p.add_argument("--scenario", default="nominal",
-                   help="nominal, pid, nonadaptive, noise, all, or a comma-separated list (default nominal)")
+    p.add_argument(
+        "--scenario",
+        default="nominal",
+        help="nominal, pid, nonadaptive, noise, all, or a comma-separated list (default nominal)",
+    )
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: the rig's [simulation])")
     p.add_argument("--jobs", type=int, default=None, help="parallel processes (default: min(scenarios, cores))")
@@ -93,62 +100,105 @@ def _add_simulate(sub) -> None:
 
 
 def _add_run(sub) -> None:
-    p = sub.add_parser("run", help="run the 1 kHz controller on a rig (starts the simulated rig for sim_bus rigs)",
-                       description="Arm the drives, ramp to pretension, track the rig's trajectory, stop; "
-                                   "prints a live status line and a summary.")
+    p = sub.add_parser(
+        "run",
+        help="run the 1 kHz controller on a rig (starts the simulated rig for sim_bus rigs)",
+        description="Arm the drives, ramp to pretension, track the rig's trajectory, stop; "
+        "prints a live status line and a summary.",
+    )
     p.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (default config/sim_planar4.toml)")
     p.add_argument("--duration", type=float, default=None, help="seconds of trajectory (default: the rig's, 30)")
     p.add_argument("--json", action="store_true", help="end with one JSON line of results")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--lockstep", action="store_true",
-                      help="the simulated robot advances one period per controller cycle (deterministic)")
-    mode.add_argument("--realtime", action="store_true",
-                      help="the simulated rig in real time even on a machine measured too slow for it (by "
-                           "default such a machine runs it in lockstep, with a warning)")
+    mode.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="the simulated robot advances one period per controller cycle (deterministic)",
+    )
+    mode.add_argument(
+        "--realtime",
+        action="store_true",
+        help="the simulated rig in real time even on a machine measured too slow for it (by "
+        "default such a machine runs it in lockstep, with a warning)",
+    )
     p.add_argument("--ideal", action="store_true", help="simulated sensors without noise, latency or offsets")
     sim = p.add_mutually_exclusive_group()
-    sim.add_argument("--sim", dest="sim", action="store_true", default=None,
-                     help="start the virtual bus and simulated robot (default when every bus is sim_bus)")
+    sim.add_argument(
+        "--sim",
+        dest="sim",
+        action="store_true",
+        default=None,
+        help="start the virtual bus and simulated robot (default when every bus is sim_bus)",
+    )
     sim.add_argument("--no-sim", dest="sim", action="store_false", help="never start the simulated rig")
     p.add_argument("--out", default=None, help="directory for result.json, series.npz and figures")
-    p.add_argument("--telemetry-port", type=_port, default=None,
-                   help="publish telemetry on tcp/127.0.0.1:PORT (default: the rig's [telemetry])")
+    p.add_argument(
+        "--telemetry-port",
+        type=_port,
+        default=None,
+        help="publish telemetry on tcp/127.0.0.1:PORT (default: the rig's [telemetry])",
+    )
     p.add_argument("--quiet", action="store_true", help="no live status line")
-    p.add_argument("--connect-sim", default=None, metavar="SOCKET",
-                   help="use the simulated rig already serving at SOCKET (cdpr-rt sim-rig) instead of starting one: "
-                        "it outlives this process")
-    p.add_argument("--vision-port", type=_port, default=None,
-                   help="the controller's UDP vision port (default: [vision] port, 0 = any free one); with "
-                        "--connect-sim --lockstep the one given to cdpr-rt sim-rig")
-    p.add_argument("--inject-freeze", action="store_true",
-                   help="TEST AID (bench/failsafe.py): SIGUSR2 then blocks the loop inside its cycle for good, as "
-                        "a hung controller; never on a rig")
+    p.add_argument(
+        "--connect-sim",
+        default=None,
+        metavar="SOCKET",
+        help="use the simulated rig already serving at SOCKET (cdpr-rt sim-rig) instead of starting one: "
+        "it outlives this process",
+    )
+    p.add_argument(
+        "--vision-port",
+        type=_port,
+        default=None,
+        help="the controller's UDP vision port (default: [vision] port, 0 = any free one); with "
+        "--connect-sim --lockstep the one given to cdpr-rt sim-rig",
+    )
+    p.add_argument(
+        "--inject-freeze",
+        action="store_true",
+        help="TEST AID (bench/failsafe.py): SIGUSR2 then blocks the loop inside its cycle for good, as "
+        "a hung controller; never on a rig",
+    )
     p.set_defaults(handler=("run", "cmd_run"))
 
 
 def _add_check(sub) -> None:
-    c = sub.add_parser("check", help="check a rig file: every key with its value and source, bus budget, trajectory",
-                       description="Check a rig file against the schema of every rig key (after extends) and "
-                                   "print each key, its value and where it came from (a file of the extends chain "
-                                   "or the default), the CAN bus budget and the trajectory check. Starts nothing. "
-                                   "Exit code 0: good; 2: refused (the first error names file, table and key).")
+    c = sub.add_parser(
+        "check",
+        help="check a rig file: every key with its value and source, bus budget, trajectory",
+        description="Check a rig file against the schema of every rig key (after extends) and "
+        "print each key, its value and where it came from (a file of the extends chain "
+        "or the default), the CAN bus budget and the trajectory check. Starts nothing. "
+        "Exit code 0: good; 2: refused (the first error names file, table and key).",
+    )
     c.add_argument("--rig", required=True, help="rig file (TOML)")
     c.add_argument("--json", action="store_true", help="one JSON object instead of the listing")
     c.set_defaults(handler=("check", "cmd_check"))
 
 
 def _add_sim_rig(sub) -> None:
-    r = sub.add_parser("sim-rig", help="the simulated rig (virtual CAN hub + simulated robot) alone, in the "
-                                       "foreground, for a controller started apart (run --connect-sim)")
+    r = sub.add_parser(
+        "sim-rig",
+        help="the simulated rig (virtual CAN hub + simulated robot) alone, in the "
+        "foreground, for a controller started apart (run --connect-sim)",
+    )
     r.add_argument("--rig", default="config/sim_planar4.toml", help="rig file (default config/sim_planar4.toml)")
     r.add_argument("--socket", required=True, help="hub socket path (the robot's control channel: SOCKET.simctl)")
     r.add_argument("--lockstep", action="store_true", help="lockstep (default real time)")
-    r.add_argument("--vision-port", type=_port, default=None,
-                   help="lockstep: the controller's UDP vision port (run --vision-port); real time: given by the "
-                        "controller when it starts the robot")
+    r.add_argument(
+        "--vision-port",
+        type=_port,
+        default=None,
+        help="lockstep: the controller's UDP vision port (run --vision-port); real time: given by the "
+        "controller when it starts the robot",
+    )
     r.add_argument("--ideal", action="store_true", help="simulated sensors without noise, latency or offsets")
-    r.add_argument("--trace", default=None, metavar="FILE",
-                   help="the simulated robot's fail-safe log (drive states, brakes, pose, true tensions)")
+    r.add_argument(
+        "--trace",
+        default=None,
+        metavar="FILE",
+        help="the simulated robot's fail-safe log (drive states, brakes, pose, true tensions)",
+    )
     r.set_defaults(handler=("run", "cmd_sim_rig"))
 
 
@@ -160,8 +210,13 @@ def _add_sim_robot(sub) -> None:
 
 def _add_telemetry(sub) -> None:
     p = sub.add_parser("monitor", help="live view of a rig's telemetry (or JSON lines)")
-    p.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the controller, e.g. tcp/127.0.0.1:7447")
+    p.add_argument(
+        "--connect",
+        required=True,
+        type=_endpoint,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint of the controller, e.g. tcp/127.0.0.1:7447",
+    )
     p.add_argument("--rig", type=_rig_name, help="rig name (default: the only rig answering)")
     p.add_argument("--json", action="store_true", help="print state samples as JSON lines instead of a view")
     p.add_argument("--count", type=_positive_int, help="with --json: exit after N samples")
@@ -174,10 +229,14 @@ def _add_telemetry(sub) -> None:
     p.add_argument("--rig", type=_rig_name)
     p.add_argument("--out", required=True, type=Path, metavar="FILE.mcap")
     p.add_argument("--duration", type=_positive_float, help="stop after S seconds (default: until SIGINT)")
-    p.add_argument("--until-end", action="store_true",
-                   help="stop when the controller publishes telemetry_end and every sample has arrived")
-    p.add_argument("--wait", type=_positive_float, default=10.0,
-                   help="how long to wait for the rig to answer, s (default 10)")
+    p.add_argument(
+        "--until-end",
+        action="store_true",
+        help="stop when the controller publishes telemetry_end and every sample has arrived",
+    )
+    p.add_argument(
+        "--wait", type=_positive_float, default=10.0, help="how long to wait for the rig to answer, s (default 10)"
+    )
     p.set_defaults(handler=("telemetry", "record_main"))
 
     p = sub.add_parser("plot", help="figures from an MCAP recording")
@@ -189,13 +248,24 @@ def _add_telemetry(sub) -> None:
 def _add_service(sub) -> None:
     p = sub.add_parser("service", help="run the controller as a systemd service (sd_notify, watchdog)")
     p.add_argument("--rig", default=DEFAULT_RIG, metavar="PATH", help=f"rig file (default {DEFAULT_RIG})")
-    p.add_argument("--runtime", default=DEFAULT_RUNTIME, metavar="MODULE:FACTORY",
-                   help=f"runtime factory, called with the rig dict (default {DEFAULT_RUNTIME})")
-    p.add_argument("--stop-timeout", type=float, default=10.0,
-                   help="seconds to wait for the graceful stop (keep below TimeoutStopSec)")
-    p.add_argument("--lockstep", action="store_true",
-                   help="simulated rig only: the loop runs in lockstep with a simulated robot started in lockstep "
-                        "on the rig's sim_bus hub (tests; docs/service.md)")
+    p.add_argument(
+        "--runtime",
+        default=DEFAULT_RUNTIME,
+        metavar="MODULE:FACTORY",
+        help=f"runtime factory, called with the rig dict (default {DEFAULT_RUNTIME})",
+    )
+    p.add_argument(
+        "--stop-timeout",
+        type=float,
+        default=10.0,
+        help="seconds to wait for the graceful stop (keep below TimeoutStopSec)",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="simulated rig only: the loop runs in lockstep with a simulated robot started in lockstep "
+        "on the rig's sim_bus hub (tests; docs/service.md)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(handler=("service", "cmd_service"))
 

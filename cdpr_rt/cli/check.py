@@ -1,6 +1,7 @@
 """`cdpr-rt check --rig FILE`: the resolved rig, every key with its value and where it came from, the CAN bus
 budget and the trajectory check (cdpr_rt.runtime.check). Starts nothing, opens nothing. Exit code 0 when the rig
 is good, 2 when it is refused (the first error, one line naming file, table and key)."""
+
 from __future__ import annotations
 
 import json

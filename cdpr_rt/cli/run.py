@@ -5,6 +5,7 @@ Here the command line chooses the rig's hardware: a rig whose buses are all sim_
 (sim_bus.rig.SimRig, started and stopped by the runner) unless --no-sim; --connect-sim attaches to one started
 apart; otherwise the runner drives the real buses.
 """
+
 from __future__ import annotations
 
 import functools

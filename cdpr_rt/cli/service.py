@@ -3,6 +3,7 @@
 Exit codes: 0 graceful stop; 1 runtime error / stop timeout; 2 bad configuration (rig file, factory);
 3 supervisor fault (the unit sets RestartPreventExitStatus=3 so a fault is not retried blindly).
 """
+
 from __future__ import annotations
 
 import functools
@@ -36,8 +37,7 @@ def cmd_service(args) -> int:
     old = install_signal_handlers(stop)
     notifier = Notifier()
     try:
-        return run_service(args.rig, factory, notifier=notifier, stop_event=stop,
-                           stop_timeout=args.stop_timeout)
+        return run_service(args.rig, factory, notifier=notifier, stop_event=stop, stop_timeout=args.stop_timeout)
     finally:
         flt.flush()
         notifier.close()

@@ -1,5 +1,6 @@
 """`cdpr-rt monitor` (a live view of a rig's telemetry), `cdpr-rt record` (to an MCAP file) and `cdpr-rt plot`
 (figures from a recording): each handler takes the parsed arguments and returns the exit code."""
+
 from __future__ import annotations
 
 from cdpr_rt.telemetry.monitor import monitor_main

@@ -6,6 +6,7 @@
 Pure: no I/O, no clock; time and measurements come in as arguments. Arrays returned are internal and are
 overwritten by the next step.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -17,8 +18,16 @@ from cdpr_rt.control.trajectory import make_trajectory
 
 
 class Controller:
-    def __init__(self, rig, *, solver: str | None = None, inner: str | None = None, adapt: bool | None = None,
-                 theta_hat0=None, trajectory=None):
+    def __init__(
+        self,
+        rig,
+        *,
+        solver: str | None = None,
+        inner: str | None = None,
+        adapt: bool | None = None,
+        theta_hat0=None,
+        trajectory=None,
+    ):
         self.rig = rig
         self.dof, self.n = rig.dof, rig.n
         gains = dict(rig.control["outer"])

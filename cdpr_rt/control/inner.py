@@ -28,6 +28,7 @@ about T / g; the default PID (Kp = 0.2, Ki = 150 /s, Kd = 0) is the lambda-tunin
 constant with a 20 % proportional share, a conventional choice that keeps > 60 degrees of phase margin with the
 one-sample delay and that does not amplify load-cell noise the way a large Kp does.
 """
+
 from __future__ import annotations
 
 import math
@@ -47,8 +48,17 @@ def gearbox_friction(omega, viscous, coulomb, k: float = 10.0, out=None):
 
 
 class RiseInnerLoop:
-    def __init__(self, n: int, pulley_radius: float, ks: float, kr: float, alpha2: float,
-                 comp_viscous, comp_coulomb, friction_tanh: float = 10.0):
+    def __init__(
+        self,
+        n: int,
+        pulley_radius: float,
+        ks: float,
+        kr: float,
+        alpha2: float,
+        comp_viscous,
+        comp_coulomb,
+        friction_tanh: float = 10.0,
+    ):
         self.n = n
         self.rp = float(pulley_radius)
         self.ks1 = float(ks) + 1.0
@@ -143,8 +153,19 @@ class RiseInnerLoop:
 
 
 class PidInnerLoop:
-    def __init__(self, n: int, pulley_radius: float, kp: float, ki: float, kd: float, d_filter_hz: float,
-                 i_limit: float, comp_viscous, comp_coulomb, friction_tanh: float = 10.0):
+    def __init__(
+        self,
+        n: int,
+        pulley_radius: float,
+        kp: float,
+        ki: float,
+        kd: float,
+        d_filter_hz: float,
+        i_limit: float,
+        comp_viscous,
+        comp_coulomb,
+        friction_tanh: float = 10.0,
+    ):
         self.n = n
         self.rp = float(pulley_radius)
         self.kp, self.ki, self.kd = float(kp), float(ki), float(kd)
@@ -188,8 +209,26 @@ def make_inner_loop(rig) -> RiseInnerLoop | PidInnerLoop:
     a, c = rig.actuator, rig.control
     if c["inner"] == "rise":
         r = c["rise"]
-        return RiseInnerLoop(rig.n, a["pulley_radius"], r["ks"], r["kr"], r["alpha2"],
-                             a["comp_viscous"], a["comp_coulomb"], a["friction_tanh"])
+        return RiseInnerLoop(
+            rig.n,
+            a["pulley_radius"],
+            r["ks"],
+            r["kr"],
+            r["alpha2"],
+            a["comp_viscous"],
+            a["comp_coulomb"],
+            a["friction_tanh"],
+        )
     p = c["pid"]
-    return PidInnerLoop(rig.n, a["pulley_radius"], p["kp"], p["ki"], p["kd"], p["d_filter_hz"], p["i_limit"],
-                        a["comp_viscous"], a["comp_coulomb"], a["friction_tanh"])
+    return PidInnerLoop(
+        rig.n,
+        a["pulley_radius"],
+        p["kp"],
+        p["ki"],
+        p["kd"],
+        p["d_filter_hz"],
+        p["i_limit"],
+        a["comp_viscous"],
+        a["comp_coulomb"],
+        a["friction_tanh"],
+    )

@@ -26,6 +26,7 @@ Discrete time: explicit Euler of (27), (29) with the controller period; e, r use
 Reference and kernel: `OuterLoop.step_reference` is the law in numpy for any DOF (the spatial robot runs it);
 `OuterLoop._step_planar` is the planar kernel in Python floats; tests/test_kernels.py ties the two.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,14 +36,15 @@ import numpy as np
 from cdpr_rt.model.dynamics import planar_regressor, spatial_regressor
 
 
-def projection(x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray, band: float,
-               out: np.ndarray | None = None) -> np.ndarray:
+def projection(
+    x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray, band: float, out: np.ndarray | None = None
+) -> np.ndarray:
     """Continuous box projection of the update y at x (element-wise)."""
     if out is None:
         out = np.empty_like(y)
     width = band * (hi - lo)
-    up = np.clip((x - (hi - width)) / width, 0.0, 1.0)      # 0 inside, 1 at the upper bound
-    down = np.clip(((lo + width) - x) / width, 0.0, 1.0)    # 0 inside, 1 at the lower bound
+    up = np.clip((x - (hi - width)) / width, 0.0, 1.0)  # 0 inside, 1 at the upper bound
+    down = np.clip(((lo + width) - x) / width, 0.0, 1.0)  # 0 inside, 1 at the lower bound
     scale = np.where(y > 0, 1.0 - up, 1.0 - down)
     np.multiply(y, scale, out=out)
     return out
@@ -66,7 +68,7 @@ class OuterLoop:
         self.theta_max = np.asarray(gains["theta_max"], float)
         self.delta_max = float(gains["delta_max"])
         self.band = float(gains.get("projection_band", 0.05))
-        self.adapt = bool(gains.get("adapt", True))              # theta_hat adaptation (27)
+        self.adapt = bool(gains.get("adapt", True))  # theta_hat adaptation (27)
         self.adapt_delta = bool(gains.get("adapt_delta", True))  # delta_hat adaptation (29)
         self.theta_hat0 = np.asarray(gains["theta_hat0"], float).copy()
         self.delta_hat0 = float(gains["delta_hat0"])
@@ -108,24 +110,24 @@ class OuterLoop:
     # -- reference: the law in numpy, any DOF ---------------------------------------------------------------
     def step_reference(self, q, qdot, qd, qd_dot, qd_ddot, dt: float) -> np.ndarray:
         """Eqs. 14, 17, 26-29 as written, in numpy, for any DOF (the spatial robot runs it)."""
-        e = q - qd                                                      # (14)
+        e = q - qd  # (14)
         tanh_e = np.tanh(e)
-        r = qdot - qd_dot + self.alpha1 * tanh_e                        # (17)
-        Y = self.regressor(qd, qd_dot, qd_ddot)                         # Y_d (9)
+        r = qdot - qd_dot + self.alpha1 * tanh_e  # (17)
+        Y = self.regressor(qd, qd_dot, qd_ddot)  # Y_d (9)
         theta = self.theta_hat
         r_norm = math.sqrt(float(r @ r))
         dh = self.delta_hat
-        u = r * (-(dh * dh) / (r_norm * dh + self.epsilon))             # (28)
+        u = r * (-(dh * dh) / (r_norm * dh + self.epsilon))  # (28)
         tau0 = Y @ theta - self.kp * tanh_e - self.kd * np.tanh(r) + u  # (26)
         self.e[:] = e
         self.r[:] = r
         self.u[:] = u
         self.tau0[:] = tau0
-        if self.adapt:                                                  # (27)
+        if self.adapt:  # (27)
             raw = -self.gamma_theta * (r @ Y + self.sigma1 * theta)
             theta_dot = projection(theta, raw, self.theta_min, self.theta_max, self.band)
             np.clip(theta + dt * theta_dot, self.theta_min, self.theta_max, out=self.theta_hat)
-        if self.adapt_delta:                                            # (29)
+        if self.adapt_delta:  # (29)
             dd = self.gamma_delta * (r_norm - self.sigma2 * dh)
             dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
             self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
@@ -145,7 +147,7 @@ class OuterLoop:
         t0, t1, t2 = tanh(e0), tanh(e1), tanh(e2)
         al = self.alpha1
         r0, r1, r2 = v0 - dv0 + al * t0, v1 - dv1 + al * t1, v2 - dv2 + al * t2
-        y00, y10, y21 = a0, self.g + a1, a2              # eq. 91
+        y00, y10, y21 = a0, self.g + a1, a2  # eq. 91
         m_hat, i_hat = self.theta_hat.tolist()
         rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
         dh = self.delta_hat

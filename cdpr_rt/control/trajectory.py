@@ -11,6 +11,7 @@
 
 `sample(t, q, qd, qdd)` fills three preallocated arrays (real-time path: no allocation).
 """
+
 from __future__ import annotations
 
 import bisect
@@ -62,8 +63,9 @@ class SplineTrajectory:
             raise TrajectoryError("times and poses must be finite")
         bad = np.nonzero(np.diff(t) <= 0)[0]
         if bad.size:
-            raise TrajectoryError(f"times must increase strictly: row {bad[0] + 2} (t={t[bad[0] + 1]}) "
-                                  f"does not come after t={t[bad[0]]}")
+            raise TrajectoryError(
+                f"times must increase strictly: row {bad[0] + 2} (t={t[bad[0] + 1]}) does not come after t={t[bad[0]]}"
+            )
         self.dof = P.shape[1]
         self.t0, self.t1 = float(t[0]), float(t[-1])
         self.duration = self.t1
@@ -75,7 +77,7 @@ class SplineTrajectory:
         self._last = P[-1].copy()
 
     @classmethod
-    def from_csv(cls, path) -> "SplineTrajectory":
+    def from_csv(cls, path) -> SplineTrajectory:
         path = Path(path)
         try:
             with path.open(newline="") as f:
@@ -146,8 +148,10 @@ class TrajectoryReport:
 
     def __str__(self):
         if self.ok:
-            return (f"trajectory ok: {self.samples} samples, feasible tensions in "
-                    f"[{self.tau_min:.1f}, {self.tau_max:.1f}] N")
+            return (
+                f"trajectory ok: {self.samples} samples, feasible tensions in "
+                f"[{self.tau_min:.1f}, {self.tau_max:.1f}] N"
+            )
         return f"trajectory refused at sample {self.first_bad} (t = {self.t_bad:.3f} s): {self.reason}"
 
 
@@ -156,12 +160,16 @@ class TrajectoryReport:
 MAX_SAMPLES = 200_000
 
 
-def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
-                     theta=None, max_samples: int | None = None) -> TrajectoryReport:
+def check_trajectory(
+    rig, traj, duration: float | None = None, dt: float = 0.01, theta=None, max_samples: int | None = None
+) -> TrajectoryReport:
     """Check every sample (every dt seconds over [0, duration]) and name the first bad one. With
     ``max_samples``, a trajectory that would need more samples is refused unchecked (bounded work)."""
-    duration = duration if duration is not None else (traj.duration if math.isfinite(traj.duration)
-                                                      else rig.simulation["duration"])
+    duration = (
+        duration
+        if duration is not None
+        else (traj.duration if math.isfinite(traj.duration) else rig.simulation["duration"])
+    )
     theta = rig.body.theta if theta is None else np.asarray(theta, float)
     ts = rig.tension
     solver = make_solver("closed_form", rig.dof, rig.n, ts["t_min"], ts["t_max"])
@@ -172,9 +180,14 @@ def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
         return TrajectoryReport(False, 0, 0, 0.0, f"duration {duration} s / step {dt} s cannot be checked")
     n_samples = int(math.floor(duration / dt + 1e-9)) + 1
     if max_samples is not None and n_samples > max_samples:
-        return TrajectoryReport(False, n_samples, 0, 0.0,
-                                f"{duration:.6g} s needs {n_samples} samples at {dt} s, more than the cap of "
-                                f"{max_samples} ({max_samples * dt:.0f} s): not checked")
+        return TrajectoryReport(
+            False,
+            n_samples,
+            0,
+            0.0,
+            f"{duration:.6g} s needs {n_samples} samples at {dt} s, more than the cap of "
+            f"{max_samples} ({max_samples * dt:.0f} s): not checked",
+        )
     for k in range(n_samples):
         t = k * dt
         traj.sample(t, q, qd, qdd)
@@ -192,8 +205,10 @@ def check_trajectory(rig, traj, duration: float | None = None, dt: float = 0.01,
             w = regressor(rig.dof, q, qd, qdd, rig.body.gravity) @ theta + friction(rig.body, qd)
             res = solver.solve(J, w)
             if not res.feasible:
-                bad = (f"pose {np.array2string(q, precision=3)} has no tensions within "
-                       f"[{ts['t_min']}, {ts['t_max']}] N for the feedforward wrench ({res.status})")
+                bad = (
+                    f"pose {np.array2string(q, precision=3)} has no tensions within "
+                    f"[{ts['t_min']}, {ts['t_max']}] N for the feedforward wrench ({res.status})"
+                )
             else:
                 lo, hi = min(lo, float(res.tau.min())), max(hi, float(res.tau.max()))
         if bad:

@@ -18,6 +18,7 @@ Per coordinate, with frame interval dt, process noise intensity qa and measureme
 
 Pure: no clock; times come in as arguments. Angles are not wrapped (the workspace of a CDPR keeps them small).
 """
+
 from __future__ import annotations
 
 import math
@@ -30,14 +31,24 @@ class PoseEstimator:
     cost dominates on 3- to 6-element arrays). :class:`PoseEstimatorReference` below is the same filter in
     numpy; tests/test_kernels.py ties the two."""
 
-    def __init__(self, dof: int, *, pose_std: float = 1e-3, accel_std: float = 2.0, gate: float = 8.0,
-                 max_rejects: int = 5, bounds=None, max_future: float = 0.01):
+    def __init__(
+        self,
+        dof: int,
+        *,
+        pose_std: float = 1e-3,
+        accel_std: float = 2.0,
+        gate: float = 8.0,
+        max_rejects: int = 5,
+        bounds=None,
+        max_future: float = 0.01,
+    ):
         self.dof = dof
-        self.bounds = None if bounds is None else ([float(x) for x in bounds[0]][:dof],
-                                                    [float(x) for x in bounds[1]][:dof])
+        self.bounds = (
+            None if bounds is None else ([float(x) for x in bounds[0]][:dof], [float(x) for x in bounds[1]][:dof])
+        )
         self.max_future = float(max_future)
-        self.r = pose_std ** 2          # measurement variance (m^2, rad^2)
-        self.qa = accel_std ** 2        # white-acceleration process noise intensity
+        self.r = pose_std**2  # measurement variance (m^2, rad^2)
+        self.qa = accel_std**2  # white-acceleration process noise intensity
         self.gate = gate
         self.max_rejects = max_rejects
         self._out_q = np.zeros(dof)
@@ -46,11 +57,11 @@ class PoseEstimator:
 
     def reset(self):
         self.initialised = False
-        self.t = -math.inf               # time of the fused state
+        self.t = -math.inf  # time of the fused state
         n = self.dof
         self._q = [0.0] * n
         self._v = [0.0] * n
-        self._p00 = [0.0] * n            # covariance of [q, qdot] per coordinate (symmetric 2 x 2)
+        self._p00 = [0.0] * n  # covariance of [q, qdot] per coordinate (symmetric 2 x 2)
         self._p01 = [0.0] * n
         self._p11 = [0.0] * n
         self.frames = 0
@@ -108,8 +119,8 @@ class PoseEstimator:
         if dt <= 0:
             self.out_of_order += 1
             return False
-        qa, r, g2 = self.qa, self.r, self.gate ** 2
-        a00, a01, a11 = qa * dt ** 3 / 3, qa * dt ** 2 / 2, qa * dt
+        qa, r, g2 = self.qa, self.r, self.gate**2
+        a00, a01, a11 = qa * dt**3 / 3, qa * dt**2 / 2, qa * dt
         qp, n00, n01, n11, innov, S = [], [], [], [], [], []
         outlier = False
         for qi, vi, p00, p01, p11, zi in zip(self._q, self._v, self._p00, self._p01, self._p11, z):
@@ -165,7 +176,7 @@ class PoseEstimatorReference(PoseEstimator):
     """The same filter in numpy arrays (q, qdot (dof,), P (dof, 2, 2)): the reference of :class:`PoseEstimator`.
     It shares the parameters, the counters and the outlier rule (`_reject`) of the kernel."""
 
-    P = None                             # an array attribute here, not the kernel's read-only view
+    P = None  # an array attribute here, not the kernel's read-only view
 
     def reset(self):
         self.initialised = False
@@ -187,8 +198,9 @@ class PoseEstimatorReference(PoseEstimator):
         if t_now is not None and t_capture - t_now > self.max_future:
             self.implausible += 1
             return False
-        if self.bounds is not None and not np.all((np.asarray(self.bounds[0]) <= z)
-                                                  & (z <= np.asarray(self.bounds[1]))):
+        if self.bounds is not None and not np.all(
+            (np.asarray(self.bounds[0]) <= z) & (z <= np.asarray(self.bounds[1]))
+        ):
             self.implausible += 1
             return False
         if not self.initialised:
@@ -206,17 +218,17 @@ class PoseEstimatorReference(PoseEstimator):
             self.out_of_order += 1
             return False
         P, qa = self.P, self.qa
-        self.q += dt * self.qdot                                        # predict
+        self.q += dt * self.qdot  # predict
         p00, p01, p11 = P[:, 0, 0].copy(), P[:, 0, 1].copy(), P[:, 1, 1].copy()
-        P[:, 0, 0] = p00 + dt * (2 * p01 + dt * p11) + qa * dt ** 3 / 3
-        P[:, 0, 1] = P[:, 1, 0] = p01 + dt * p11 + qa * dt ** 2 / 2
+        P[:, 0, 0] = p00 + dt * (2 * p01 + dt * p11) + qa * dt**3 / 3
+        P[:, 0, 1] = P[:, 1, 0] = p01 + dt * p11 + qa * dt**2 / 2
         P[:, 1, 1] = p11 + qa * dt
         innov = z - self.q
         S = P[:, 0, 0] + self.r
-        if np.any(innov * innov > (self.gate ** 2) * S):                # gate
+        if np.any(innov * innov > (self.gate**2) * S):  # gate
             return self._reject(t_capture, z)
         self._rejects_in_row = 0
-        K0 = P[:, 0, 0] / S                                             # update
+        K0 = P[:, 0, 0] / S  # update
         K1 = P[:, 1, 0] / S
         self.q += K0 * innov
         self.qdot += K1 * innov

@@ -14,15 +14,16 @@ Usage from the loop (zero-copy)::
 
 or, with one call that copies from keyword arguments / another record: ``ring.push_from(t=t, q=q, ...)``.
 
-Concurrency model of :class:`LocalRing`: exactly one producer thread and one consumer thread, relying on the GIL for atomic integer
-stores. ``_head`` (count of committed records) is written only by the producer, ``_tail`` (count of consumed
-records) only by the consumer; each side reads the other's counter. A record is written completely before
+Concurrency model of :class:`LocalRing`: exactly one producer thread and one consumer thread, relying on the GIL
+for atomic integer stores. ``_head`` (count of committed records) is written only by the producer, ``_tail``
+(count of consumed records) only by the consumer; each side reads the other's counter. A record is written completely before
 ``_head`` is advanced, so the consumer never sees a half-written record.
 
 When the ring is full the *newest* sample is dropped (and counted in ``dropped``): overwriting the oldest would
 require the producer to move the consumer's index while the consumer may be copying that slot. Drops are visible
 downstream as gaps in the ``cycle`` field.
 """
+
 from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
@@ -49,20 +50,28 @@ def make_sample_dtype(dof: int, n_cables: int, n_params: int) -> np.dtype:
         # a zero-length subarray is legal in numpy; keep the field so every rig has the same names
         return (name, "<f8", (int(n),))
 
-    return np.dtype([
-        ("t", "<f8"),
-        ("cycle", "<u8"),
-        ("state", "u1"),
-        vec("q", dof), vec("qdot", dof), vec("q_des", dof), vec("e", dof),
-        vec("tau_des", n_cables), vec("tau_meas", n_cables), vec("tau_m", n_cables), vec("omega", n_cables),
-        vec("theta_hat", n_params),
-        ("delta_hat", "<f8"),
-        ("cycle_us", "<f4"),
-        ("wake_late_us", "<f4"),
-        ("overruns", "<u4"),
-        ("misses", "<u4"),
-        ("faults", "<u4"),
-    ])
+    return np.dtype(
+        [
+            ("t", "<f8"),
+            ("cycle", "<u8"),
+            ("state", "u1"),
+            vec("q", dof),
+            vec("qdot", dof),
+            vec("q_des", dof),
+            vec("e", dof),
+            vec("tau_des", n_cables),
+            vec("tau_meas", n_cables),
+            vec("tau_m", n_cables),
+            vec("omega", n_cables),
+            vec("theta_hat", n_params),
+            ("delta_hat", "<f8"),
+            ("cycle_us", "<f4"),
+            ("wake_late_us", "<f4"),
+            ("overruns", "<u4"),
+            ("misses", "<u4"),
+            ("faults", "<u4"),
+        ]
+    )
 
 
 def copy_batch(buf: np.ndarray, capacity: int, head: int, tail: int, max_n, out):
@@ -79,9 +88,9 @@ def copy_batch(buf: np.ndarray, capacity: int, head: int, tail: int, max_n, out)
         return out[:0], 0
     i0 = tail % capacity
     first = min(n, capacity - i0)
-    out[:first] = buf[i0:i0 + first]
+    out[:first] = buf[i0 : i0 + first]
     if n > first:
-        out[first:n] = buf[:n - first]
+        out[first:n] = buf[: n - first]
     return out[:n], n
 
 
@@ -129,12 +138,12 @@ class LocalRing:
         self.capacity = capacity
         # slot `capacity` is the scratch slot handed out when the ring is full
         self._buf = np.zeros(capacity + 1, dtype=self.dtype)
-        self._views = [self._buf[i] for i in range(capacity + 1)]   # np.void views, created once
-        self._head = 0          # committed records (producer-owned)
-        self._tail = 0          # consumed records (consumer-owned)
-        self._pending = -1      # slot index claimed by push() and not yet committed (producer-owned)
-        self.pushed = 0         # commits attempted (producer-owned)
-        self.dropped = 0        # commits that found the ring full (producer-owned)
+        self._views = [self._buf[i] for i in range(capacity + 1)]  # np.void views, created once
+        self._head = 0  # committed records (producer-owned)
+        self._tail = 0  # consumed records (consumer-owned)
+        self._pending = -1  # slot index claimed by push() and not yet committed (producer-owned)
+        self.pushed = 0  # commits attempted (producer-owned)
+        self.dropped = 0  # commits that found the ring full (producer-owned)
         self._fields = self.dtype.names
 
     # ---- producer side -------------------------------------------------------------------------------------
@@ -146,7 +155,7 @@ class LocalRing:
         """
         h = self._head
         if h - self._tail >= self.capacity:
-            self._pending = self.capacity            # scratch
+            self._pending = self.capacity  # scratch
         else:
             self._pending = h % self.capacity
         return self._views[self._pending]
@@ -161,7 +170,7 @@ class LocalRing:
         if p == self.capacity:
             self.dropped += 1
             return False
-        self._head += 1          # single store: makes the whole record visible to the consumer
+        self._head += 1  # single store: makes the whole record visible to the consumer
         return True
 
     def push_from(self, record=None, **fields) -> bool:
@@ -175,7 +184,7 @@ class LocalRing:
             for k, v in fields.items():
                 rec[k] = v
         except Exception:
-            self._pending = -1   # do not publish a half-written record
+            self._pending = -1  # do not publish a half-written record
             raise
         return self.commit()
 
@@ -193,12 +202,17 @@ class LocalRing:
         With ``out`` (a preallocated array of the ring's dtype) the records are copied into it and a view
         ``out[:n]`` is returned, so the consumer does not allocate either.
         """
-        h = self._head                     # read once: records below h are complete
+        h = self._head  # read once: records below h are complete
         t = self._tail
         batch, n = copy_batch(self._buf, self.capacity, h, t, max_n, out)
-        self._tail = t + n                 # single store: frees the slots for the producer
+        self._tail = t + n  # single store: frees the slots for the producer
         return batch
 
     def stats(self) -> dict:
-        return {"capacity": self.capacity, "pushed": self.pushed, "dropped": self.dropped,
-                "queued": len(self), "consumed": self._tail}
+        return {
+            "capacity": self.capacity,
+            "pushed": self.pushed,
+            "dropped": self.dropped,
+            "queued": len(self),
+            "consumed": self._tail,
+        }

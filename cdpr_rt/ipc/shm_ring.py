@@ -30,6 +30,7 @@ The producer keeps its own copies of head / dropped / the last tail it read as P
 shared ``tail`` only when its cached copy says the ring is full, so the common path is a few attribute operations
 and one shared store per commit; nothing is allocated (the record views are made once).
 """
+
 from __future__ import annotations
 
 import json
@@ -40,8 +41,8 @@ import numpy as np
 
 from cdpr_rt.ipc.ring import copy_batch
 
-_HEAD, _DROPPED, _TAIL = 0, 1, 8          # word indexes (8-byte words)
-_HDR = 128                                # bytes before the records
+_HEAD, _DROPPED, _TAIL = 0, 1, 8  # word indexes (8-byte words)
+_HDR = 128  # bytes before the records
 
 
 class _Shm(shared_memory.SharedMemory):
@@ -78,16 +79,16 @@ class ShmRing:
         self._buf = np.ndarray((capacity + 1,), dtype=self.dtype, buffer=self._shm.buf, offset=_HDR)
         if _create:
             self._buf[...] = np.zeros((), self.dtype)
-        self._views = [self._buf[i] for i in range(capacity + 1)]   # np.void views, created once
+        self._views = [self._buf[i] for i in range(capacity + 1)]  # np.void views, created once
         # producer-local copies (only meaningful in the producer's process)
         self._head = self._mv[_HEAD]
         self._drop = self._mv[_DROPPED]
         self._tail_seen = self._mv[_TAIL]
         self._pending = -1
-        self._final = None        # counters snapshot once closed
+        self._final = None  # counters snapshot once closed
 
     @classmethod
-    def attach(cls, name: str, dtype, capacity: int) -> "ShmRing":
+    def attach(cls, name: str, dtype, capacity: int) -> ShmRing:
         """Open an existing ring (the other process); :meth:`close` it, the creator unlinks it."""
         return cls(dtype, capacity, name=name, _create=False)
 
@@ -101,7 +102,7 @@ class ShmRing:
         If the ring is full the view is a scratch slot and the record will be counted as dropped at commit."""
         h = self._head
         if h - self._tail_seen >= self.capacity:
-            self._tail_seen = self._mv[_TAIL]          # refresh only when the cached tail says full
+            self._tail_seen = self._mv[_TAIL]  # refresh only when the cached tail says full
             if h - self._tail_seen >= self.capacity:
                 self._pending = self.capacity
                 return self._views[self.capacity]
@@ -119,7 +120,7 @@ class ShmRing:
             self._mv[_DROPPED] = self._drop
             return False
         self._head += 1
-        self._mv[_HEAD] = self._head      # single aligned 8-byte store, after the record (module docstring)
+        self._mv[_HEAD] = self._head  # single aligned 8-byte store, after the record (module docstring)
         return True
 
     def push_from(self, record=None, **fields) -> bool:
@@ -156,16 +157,22 @@ class ShmRing:
         return self._word(_HEAD) - self._word(_TAIL)
 
     def stats(self) -> dict:
-        return {"capacity": self.capacity, "pushed": self.pushed, "dropped": self.dropped,
-                "queued": len(self), "consumed": self.consumed, "shared_memory": self.name}
+        return {
+            "capacity": self.capacity,
+            "pushed": self.pushed,
+            "dropped": self.dropped,
+            "queued": len(self),
+            "consumed": self.consumed,
+            "shared_memory": self.name,
+        }
 
     # ---- consumer side -------------------------------------------------------------------------------------
     def pop_batch(self, max_n: int | None = None, out: np.ndarray | None = None) -> np.ndarray:
         """Remove up to ``max_n`` records (oldest first); with ``out`` they are copied into it (no allocation)."""
-        h = self._mv[_HEAD]                # load once: records below h are complete
+        h = self._mv[_HEAD]  # load once: records below h are complete
         t = self._mv[_TAIL]
         batch, n = copy_batch(self._buf, self.capacity, h, t, max_n, out)
-        self._mv[_TAIL] = t + n            # after the copy: frees the slots for the producer
+        self._mv[_TAIL] = t + n  # after the copy: frees the slots for the producer
         return batch
 
     # ---- lifetime ------------------------------------------------------------------------------------------
@@ -179,7 +186,7 @@ class ShmRing:
         self._mv.release()
         try:
             self._shm.close()
-        except BufferError:      # a record view is still referenced (e.g. by a traceback): freed with it
+        except BufferError:  # a record view is still referenced (e.g. by a traceback): freed with it
             pass
 
     def unlink(self) -> None:
@@ -211,12 +218,12 @@ class ShmEventQueue:
         self.maxlen = self.ring.capacity
 
     @classmethod
-    def attach(cls, name: str, maxlen: int) -> "ShmEventQueue":
+    def attach(cls, name: str, maxlen: int) -> ShmEventQueue:
         return cls(ring=ShmRing.attach(name, EVENT_DTYPE, maxlen))
 
     def push(self, kind: str, message: str = "", **fields) -> None:
         data = json.dumps([time.time(), str(kind), str(message), fields], default=str).encode()
-        if len(data) > EVENT_BYTES:          # rare: keep the kind and the start of the message
+        if len(data) > EVENT_BYTES:  # rare: keep the kind and the start of the message
             msg, cut = str(message), 800
             while True:
                 data = json.dumps([time.time(), str(kind)[:100], msg[:cut] + "...", {"truncated": True}]).encode()

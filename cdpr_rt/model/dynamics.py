@@ -14,9 +14,9 @@ Parameter vector theta (Property 3): planar [m, I]; spatial [m, Ixx, Iyy, Izz]. 
 Coulomb friction (Fd, Fs) are known constants (zero by default, as in the paper's planar example) and are added
 outside the regressor by `friction()`.
 """
+
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -57,12 +57,20 @@ class RigidBody:
     def n_params(self) -> int:
         return 1 + self.inertia.size
 
-    def with_theta(self, theta) -> "RigidBody":
-        return RigidBody(self.dof, float(theta[0]), np.asarray(theta[1:], float), self.gravity,
-                         self.viscous.copy(), self.coulomb.copy(), self.coulomb_eps)
+    def with_theta(self, theta) -> RigidBody:
+        return RigidBody(
+            self.dof,
+            float(theta[0]),
+            np.asarray(theta[1:], float),
+            self.gravity,
+            self.viscous.copy(),
+            self.coulomb.copy(),
+            self.coulomb_eps,
+        )
 
 
 # ---- planar (eqs. 88-91) -------------------------------------------------------------------------------------
+
 
 def planar_mass_matrix(body: RigidBody) -> np.ndarray:
     return np.diag([body.mass, body.mass, body.inertia[0]])
@@ -83,6 +91,7 @@ def planar_regressor(qdd, g: float, out: np.ndarray | None = None) -> np.ndarray
 
 
 # ---- spatial (eq. 5) -----------------------------------------------------------------------------------------
+
 
 def _spatial_parts(body: RigidBody, q, qd):
     eta, eta_d = q[3:6], qd[3:6]
@@ -141,13 +150,14 @@ def spatial_regressor(q, qd, qdd, g: float) -> np.ndarray:
         c0 = x * ra + (w1 * vz - w2 * vy)
         c1 = y * ra + (w2 * vx - w0 * vz)
         c2 = z * ra + (w0 * vy - w1 * vx)
-        Y[3, 1 + k] = e00 * c0 + e10 * c1 + e20 * c2          # E^T col
+        Y[3, 1 + k] = e00 * c0 + e10 * c1 + e20 * c2  # E^T col
         Y[4, 1 + k] = e01 * c0 + e11 * c1 + e21 * c2
         Y[5, 1 + k] = e02 * c0 + e12 * c1 + e22 * c2
     return Y
 
 
 # ---- common ----------------------------------------------------------------------------------------------------
+
 
 def mass_matrix(body: RigidBody, q) -> np.ndarray:
     return planar_mass_matrix(body) if body.dof == 3 else spatial_mass_matrix(body, q)
@@ -178,8 +188,12 @@ def inverse_dynamics(body: RigidBody, q, qd, qdd) -> np.ndarray:
     q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
     if body.dof == 3:
         return planar_mass_matrix(body) @ qdd + planar_gravity(body) + friction(body, qd)
-    return (spatial_mass_matrix(body, q) @ qdd + spatial_coriolis(body, q, qd) @ qd
-            + spatial_gravity(body) + friction(body, qd))
+    return (
+        spatial_mass_matrix(body, q) @ qdd
+        + spatial_coriolis(body, q, qd) @ qd
+        + spatial_gravity(body)
+        + friction(body, qd)
+    )
 
 
 def forward_dynamics(body: RigidBody, q, qd, wrench) -> np.ndarray:

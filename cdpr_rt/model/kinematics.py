@@ -15,6 +15,7 @@ Conventions (docs/architecture.md):
 All functions are pure. The `Geometry` methods with an ``out=`` argument fill preallocated arrays, for the
 real-time path.
 """
+
 from __future__ import annotations
 
 import math
@@ -27,22 +28,26 @@ def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
     cp, sp = math.cos(psi), math.sin(psi)
-    return np.array([
-        [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
-        [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
-        [-st, ct * sf, ct * cf],
-    ])
+    return np.array(
+        [
+            [cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf],
+            [sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf],
+            [-st, ct * sf, ct * cf],
+        ]
+    )
 
 
 def omega_body(phi: float, theta: float) -> np.ndarray:
     """Eq. 4: Euler rates -> angular velocity in the body frame."""
     cf, sf = math.cos(phi), math.sin(phi)
     ct, st = math.cos(theta), math.sin(theta)
-    return np.array([
-        [1.0, 0.0, -st],
-        [0.0, cf, ct * sf],
-        [0.0, -sf, ct * cf],
-    ])
+    return np.array(
+        [
+            [1.0, 0.0, -st],
+            [0.0, cf, ct * sf],
+            [0.0, -sf, ct * cf],
+        ]
+    )
 
 
 def euler_rate_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
@@ -50,11 +55,13 @@ def euler_rate_matrix(phi: float, theta: float, psi: float) -> np.ndarray:
     cp, sp = math.cos(psi), math.sin(psi)
     ct, st = math.cos(theta), math.sin(theta)
     # columns: phi axis R_z R_y x, theta axis R_z y, psi axis z (closed form of R @ omega_body)
-    return np.array([
-        [cp * ct, -sp, 0.0],
-        [sp * ct, cp, 0.0],
-        [-st, 0.0, 1.0],
-    ])
+    return np.array(
+        [
+            [cp * ct, -sp, 0.0],
+            [sp * ct, cp, 0.0],
+            [-st, 0.0, 1.0],
+        ]
+    )
 
 
 def euler_rate_matrix_dot(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
@@ -64,11 +71,13 @@ def euler_rate_matrix_dot(eta: np.ndarray, eta_dot: np.ndarray) -> np.ndarray:
     cp, sp = math.cos(psi), math.sin(psi)
     ct, st = math.cos(theta), math.sin(theta)
     # columns of E: [cp ct, sp ct, -st], [-sp, cp, 0], [0, 0, 1]
-    return np.array([
-        [-sp * ct * psi_d - cp * st * theta_d, -cp * psi_d, 0.0],
-        [cp * ct * psi_d - sp * st * theta_d, -sp * psi_d, 0.0],
-        [-ct * theta_d, 0.0, 0.0],
-    ])
+    return np.array(
+        [
+            [-sp * ct * psi_d - cp * st * theta_d, -cp * psi_d, 0.0],
+            [cp * ct * psi_d - sp * st * theta_d, -sp * psi_d, 0.0],
+            [-ct * theta_d, 0.0, 0.0],
+        ]
+    )
 
 
 class Geometry:
@@ -204,9 +213,9 @@ class Geometry:
             # every CPU (numpy's matmul sums in an order that depends on its SIMD path, so a TCG guest and the
             # host would differ in the last bit, and qdot is fed back)
             j0, j1, j2 = J.tolist()
-            ld = ldot.tolist() if isinstance(ldot, np.ndarray) else ldot     # (a sequence of floats)
+            ld = ldot.tolist() if isinstance(ldot, np.ndarray) else ldot  # (a sequence of floats)
             r0 = r1 = r2 = a = b = c = e = f = i = 0.0
-            for x0, x1, x2, lk in zip(j0, j1, j2, ld):      # rhs = -J ldot and A = J J^T in one pass
+            for x0, x1, x2, lk in zip(j0, j1, j2, ld):  # rhs = -J ldot and A = J J^T in one pass
                 r0 -= x0 * lk
                 r1 -= x1 * lk
                 r2 -= x2 * lk
@@ -222,9 +231,11 @@ class Geometry:
             det = a * c0 + b * c1 + c * c2
             if det == 0.0:
                 raise np.linalg.LinAlgError("singular J J^T: the pose has no wrench closure")
-            sol = ((r0 * c0 + b * (f * r2 - r1 * i) + c * (r1 * h - e * r2)) / det,
-                   (a * (r1 * i - f * r2) + r0 * c1 + c * (d * r2 - r1 * g)) / det,
-                   (a * (e * r2 - r1 * h) + b * (r1 * g - d * r2) + r0 * c2) / det)
+            sol = (
+                (r0 * c0 + b * (f * r2 - r1 * i) + c * (r1 * h - e * r2)) / det,
+                (a * (r1 * i - f * r2) + r0 * c1 + c * (d * r2 - r1 * g)) / det,
+                (a * (e * r2 - r1 * h) + b * (r1 * g - d * r2) + r0 * c2) / det,
+            )
         if out is None:
             return sol
         out[:] = sol

@@ -4,6 +4,7 @@ A pose is wrench-closure when J has full row rank and a strictly positive tensio
 then any wrench can be balanced with large enough pretension. A wrench w is feasible with bounds when some
 t_min <= tau <= t_max gives J tau = w.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,8 +34,9 @@ def closure_margin(J: np.ndarray) -> float:
     b_eq = np.zeros(dof + 1)
     b_eq[-1] = 1.0
     A_ub = np.hstack([-np.eye(n), np.ones((n, 1))])
-    res = linprog(c, A_ub=A_ub, b_ub=np.zeros(n), A_eq=A_eq, b_eq=b_eq,
-                  bounds=[(0, None)] * n + [(None, None)], method="highs")
+    res = linprog(
+        c, A_ub=A_ub, b_ub=np.zeros(n), A_eq=A_eq, b_eq=b_eq, bounds=[(0, None)] * n + [(None, None)], method="highs"
+    )
     return float(res.x[-1]) if res.status == 0 else 0.0
 
 

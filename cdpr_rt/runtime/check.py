@@ -1,6 +1,7 @@
 """The check of `cdpr-rt check --rig FILE` (cdpr_rt.cli.check): the resolved rig, every key with its value and
 where it came from (a file of the extends chain, or the default), the CAN bus budget and the trajectory check.
 Starts nothing, opens nothing."""
+
 from __future__ import annotations
 
 import json
@@ -23,31 +24,55 @@ def _fmt(v) -> str:
 def check_rig(path) -> dict:
     """The check as a dict: ``ok``, ``error`` (one line or None), ``files`` (base first), ``keys``
     (table, key, value, source, note, type, rule), ``budget`` (per bus) and ``trajectory``."""
-    out = {"rig": str(path), "ok": False, "error": None, "files": [], "keys": [], "budget": None,
-           "trajectory": None}
+    out = {"rig": str(path), "ok": False, "error": None, "files": [], "keys": [], "budget": None, "trajectory": None}
     try:
         layers = read_rig_layers(path)
         out["files"] = [name for name, _ in layers]
         data = merge_layers(layers)
         resolved = rig_schema.validate(data, str(path), key_origins(layers), files=out["files"])
-        out["keys"] = [{"table": t, "key": k, "value": v, "source": src, "note": note,
-                        "type": spec.type.name if spec else "", "rule": spec.rule if spec else ""}
-                       for t, k, v, src, note, spec in resolved]
+        out["keys"] = [
+            {
+                "table": t,
+                "key": k,
+                "value": v,
+                "source": src,
+                "note": note,
+                "type": spec.type.name if spec else "",
+                "rule": spec.rule if spec else "",
+            }
+            for t, k, v, src, note, spec in resolved
+        ]
         rig = parse_rig(data, str(path), Path(path).parent)
         if isinstance(rig.raw.get("can"), dict):
             budgets = check_can(rig)
-            out["budget"] = {b.bus: {"load": round(b.load, 4), "limit": b.limit, "bitrate": b.bitrate, "fd": b.fd,
-                                     "ok": b.ok, "table": b.table(),
-                                     "frames": [{"name": f[0], "id": f[1], "dlc": f[2], "rate_hz": f[3],
-                                                 "bits": f[4], "share": round(f[5], 5)} for f in b.frames]}
-                             for b in budgets.values()}
+            out["budget"] = {
+                b.bus: {
+                    "load": round(b.load, 4),
+                    "limit": b.limit,
+                    "bitrate": b.bitrate,
+                    "fd": b.fd,
+                    "ok": b.ok,
+                    "table": b.table(),
+                    "frames": [
+                        {"name": f[0], "id": f[1], "dlc": f[2], "rate_hz": f[3], "bits": f[4], "share": round(f[5], 5)}
+                        for f in b.frames
+                    ],
+                }
+                for b in budgets.values()
+            }
         if rig.raw.get("telemetry") is not None:
             telemetry_listen(rig)
         rep = check_rig_trajectory(rig)
-        out["trajectory"] = {"ok": rep.ok, "samples": rep.samples, "text": str(rep),
-                             "first_bad": rep.first_bad, "t_bad": rep.t_bad, "reason": rep.reason,
-                             "tau_min": None if math.isnan(rep.tau_min) else rep.tau_min,
-                             "tau_max": None if math.isnan(rep.tau_max) else rep.tau_max}
+        out["trajectory"] = {
+            "ok": rep.ok,
+            "samples": rep.samples,
+            "text": str(rep),
+            "first_bad": rep.first_bad,
+            "t_bad": rep.t_bad,
+            "reason": rep.reason,
+            "tau_min": None if math.isnan(rep.tau_min) else rep.tau_min,
+            "tau_max": None if math.isnan(rep.tau_max) else rep.tau_max,
+        }
         if not rep.ok:
             raise ConfigError(f"{path}: {rep}", key="trajectory", source=str(path))
         out["ok"] = True
@@ -57,8 +82,7 @@ def check_rig(path) -> dict:
 
 
 def render(res: dict) -> str:
-    lines = [f"rig {res['rig']}" + (f" (extends {' <- '.join(res['files'][:-1])})" if len(res["files"]) > 1
-                                    else "")]
+    lines = [f"rig {res['rig']}" + (f" (extends {' <- '.join(res['files'][:-1])})" if len(res["files"]) > 1 else "")]
     table = None
     width = max([len(f"{r['key']} = {_fmt(r['value'])}") for r in res["keys"]] + [20])
     width = min(width, 60)

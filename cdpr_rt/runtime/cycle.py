@@ -28,6 +28,7 @@ runs (:meth:`Cycle.on_exception`); every command passes the drivers' clamp to th
 The split follows Pinocchio's Model / Data: :class:`Cycle` holds what a run does not change (the runtime's
 parts, the rig's constants), :class:`CycleData` the run's preallocated buffers and running figures.
 """
+
 from __future__ import annotations
 
 import math
@@ -94,8 +95,14 @@ class CycleStats:
         if m == 0:
             return {}
         pc = np.percentile(self.phase[:m], [50, 99, 100], axis=0)
-        return {name: {"median_us": round(float(pc[0, j]), 1), "p99_us": round(float(pc[1, j]), 1),
-                       "max_us": round(float(pc[2, j]), 1)} for j, name in enumerate(self.PHASES)}
+        return {
+            name: {
+                "median_us": round(float(pc[0, j]), 1),
+                "p99_us": round(float(pc[1, j]), 1),
+                "max_us": round(float(pc[2, j]), 1),
+            }
+            for j, name in enumerate(self.PHASES)
+        }
 
     def phase_means(self) -> dict:
         """Mean time per compute phase (us) over the recorded cycles (the load-cell wait is not compute)."""
@@ -109,7 +116,7 @@ class CycleStats:
         if m == 0:
             return 0.0
         i = self.n % self.capacity
-        a = self.compute_us[i - m:i] if i >= m else np.concatenate((self.compute_us[i - m:], self.compute_us[:i]))
+        a = self.compute_us[i - m : i] if i >= m else np.concatenate((self.compute_us[i - m :], self.compute_us[:i]))
         return float(np.percentile(a, 99))
 
     def summary(self) -> dict:
@@ -121,10 +128,18 @@ class CycleStats:
 
         def pct(a, p):
             return round(float(np.percentile(a, p)), 1) if a.size else None
-        return {"cycle_median_us": pct(c, 50), "cycle_p99_us": pct(c, 99), "cycle_max_us": pct(c, 100),
-                "wake_late_median_us": pct(la, 50), "wake_late_p99_us": pct(la, 99), "wake_late_max_us": pct(la, 100),
-                "sensor_to_cmd_median_us": pct(s, 50), "sensor_to_cmd_p99_us": pct(s, 99),
-                "sensor_to_cmd_max_us": pct(s, 100)}
+
+        return {
+            "cycle_median_us": pct(c, 50),
+            "cycle_p99_us": pct(c, 99),
+            "cycle_max_us": pct(c, 100),
+            "wake_late_median_us": pct(la, 50),
+            "wake_late_p99_us": pct(la, 99),
+            "wake_late_max_us": pct(la, 100),
+            "sensor_to_cmd_median_us": pct(s, 50),
+            "sensor_to_cmd_p99_us": pct(s, 99),
+            "sensor_to_cmd_max_us": pct(s, 100),
+        }
 
 
 class CycleData:
@@ -133,25 +148,62 @@ class CycleData:
 
     __slots__ = (
         # buffers
-        "q", "qdot", "e", "tau_cmd", "tau_hold", "tau_pre",
+        "q",
+        "qdot",
+        "e",
+        "tau_cmd",
+        "tau_hold",
+        "tau_pre",
         # the run
-        "run_t0", "t_first", "en", "e2_sum", "e2_n", "tmin_seen", "tmax_seen", "misses", "overruns_total",
-        "next_deadline", "lc_frames_seen", "last_status", "rounds", "lc_missing", "ev_seen", "sync_seen",
-        "exc_logged", "notices_seen", "t_start_wall",
+        "run_t0",
+        "t_first",
+        "en",
+        "e2_sum",
+        "e2_n",
+        "tmin_seen",
+        "tmax_seen",
+        "misses",
+        "overruns_total",
+        "next_deadline",
+        "lc_frames_seen",
+        "last_status",
+        "rounds",
+        "lc_missing",
+        "ev_seen",
+        "sync_seen",
+        "exc_logged",
+        "notices_seen",
+        "t_start_wall",
         # this cycle
-        "t", "state", "tr", "tau_meas", "omega", "j_ready", "tl", "late_us", "wait_us", "overrun", "s2c",
-        "c0", "c1", "c2", "c3", "cw", "cw_end")
+        "t",
+        "state",
+        "tr",
+        "tau_meas",
+        "omega",
+        "j_ready",
+        "tl",
+        "late_us",
+        "wait_us",
+        "overrun",
+        "s2c",
+        "c0",
+        "c1",
+        "c2",
+        "c3",
+        "cw",
+        "cw_end",
+    )
 
     def __init__(self, n: int, dof: int):
         self.q = np.zeros(dof)
         self.qdot = np.zeros(dof)
         self.e = np.zeros(dof)
         self.tau_cmd = np.zeros(n)
-        self.tau_hold = np.zeros(n)    # the last command that passed every check of its cycle: what a fault holds
-        self.tau_pre = None            # the pretension (N), once the first pose is known
+        self.tau_hold = np.zeros(n)  # the last command that passed every check of its cycle: what a fault holds
+        self.tau_pre = None  # the pretension (N), once the first pose is known
         self.run_t0 = None
         self.t_first = None
-        self.en = 0.0                  # |e|, recomputed wherever e changes (a running cycle)
+        self.en = 0.0  # |e|, recomputed wherever e changes (a running cycle)
         self.e2_sum, self.e2_n = 0.0, 0
         self.tmin_seen, self.tmax_seen = math.inf, -math.inf
         self.misses = 0
@@ -159,10 +211,10 @@ class CycleData:
         self.next_deadline = 0.0
         self.lc_frames_seen = 0
         self.last_status = 0.0
-        self.rounds = 1                # lockstep: robot rounds the last cycle's command was sent for (lockstep_stall)
-        self.lc_missing = False        # lockstep: the last cycle's wait found no load-cell frame
+        self.rounds = 1  # lockstep: robot rounds the last cycle's command was sent for (lockstep_stall)
+        self.lc_missing = False  # lockstep: the last cycle's wait found no load-cell frame
         self.ev_seen = 0
-        self.sync_seen = None          # answered-SYNC count when this cycle's SYNC was sent ahead (None: not sent)
+        self.sync_seen = None  # answered-SYNC count when this cycle's SYNC was sent ahead (None: not sent)
         self.exc_logged = False
         self.notices_seen = 0
         self.t_start_wall = 0.0
@@ -201,8 +253,11 @@ class Cycle:
         self.stamped = rt._lc
         self.safety = rt.safety
         self.rp = rig.actuator["pulley_radius"]
-        self.cv, self.cc, self.ck = (rig.actuator["comp_viscous"], rig.actuator["comp_coulomb"],
-                                     rig.actuator["friction_tanh"])
+        self.cv, self.cc, self.ck = (
+            rig.actuator["comp_viscous"],
+            rig.actuator["comp_coulomb"],
+            rig.actuator["friction_tanh"],
+        )
         self.enc_velocity = rt.velocity_source == "encoders"
         self.geom = rig.geometry
         self.lc_per_round = max(1, len(next(iter(self.lc.rx_ids().values()), ())))
@@ -210,8 +265,16 @@ class Cycle:
         self.record_ = rt.record
         self.record_.reset()
         rs = self.record_.arrays
-        self.rs = (rs["t"], rs["q"], rs["q_des"], rs["e_norm"], rs["tau_meas"], rs["tau_des"], rs["theta_hat"],
-                   rs["delta_hat"])
+        self.rs = (
+            rs["t"],
+            rs["q"],
+            rs["q_des"],
+            rs["e_norm"],
+            rs["tau_meas"],
+            rs["tau_des"],
+            rs["theta_hat"],
+            rs["delta_hat"],
+        )
         self.d = d = CycleData(rig.n, rig.dof)
         d.t_start_wall = time.monotonic()
         d.next_deadline = time.monotonic() + self.T
@@ -229,8 +292,7 @@ class Cycle:
             # load-cell frame of the last of its command's rounds (each round ends with one sample)
             if rt._k > 0:
                 wait = rt.lockstep_miss_wait if d.lc_missing else rt.lockstep_timeout
-                d.lc_missing = not rt._wait_loadcells(d.lc_frames_seen, wait,
-                                                      n=(d.rounds - 1) * self.lc_per_round + 1)
+                d.lc_missing = not rt._wait_loadcells(d.lc_frames_seen, wait, n=(d.rounds - 1) * self.lc_per_round + 1)
                 if d.lc_missing:
                     rt.lockstep_misses += 1
             if d.rounds > 1:
@@ -277,7 +339,7 @@ class Cycle:
         if p is not None:
             est.update(p.capture_time, p.pose, t)
         omega = d.omega = self.drives.omega
-        d.j_ready = False        # ctrl.J holds J at this cycle's q
+        d.j_ready = False  # ctrl.J holds J at this cycle's q
         if est.initialised:
             q = d.q
             _, qde = est.predict(t, q)
@@ -341,7 +403,7 @@ class Cycle:
             if self.fault_command(t):
                 return True
         else:
-            if (state is _ARMING and d.tau_pre is None and self.est.initialised and not fast):
+            if state is _ARMING and d.tau_pre is None and self.est.initialised and not fast:
                 # bumpless start: pretension = the tensions the controller will ask for at t = 0 (holding the
                 # present pose when a command channel decides when to start)
                 ctrl = self.ctrl
@@ -372,7 +434,7 @@ class Cycle:
         if rt.lockstep_stall is not None and self.lockstep:
             stall = int(rt.lockstep_stall(rt._k))
             for _ in range(max(0, stall)):
-                rt._send_cycle(tau_cmd)     # the drives hold it: one more period per round
+                rt._send_cycle(tau_cmd)  # the drives hold it: one more period per round
             d.rounds = 1 + max(0, stall)
         d.c3 = _clock()
         stamp = self.stamped.stamp
@@ -388,13 +450,15 @@ class Cycle:
             if rt.commands is not None:
                 rt.holding = True
             sup.transition(State.RUNNING, t, "pretension reached")
-            rt.log(f"pretension reached (tensions {np.array2string(d.tau_meas, precision=1)} N); "
-                   f"running {rt.duration:.0f} s")
+            rt.log(
+                f"pretension reached (tensions {np.array2string(d.tau_meas, precision=1)} N); "
+                f"running {rt.duration:.0f} s"
+            )
         elif tr == sa_mod.ARM_TIMEOUT:
             sup.trip("vision_timeout", "no vision pose within 2 s of arming", rt._k, t)
         elif tr == sa_mod.HOLD_DONE:
             safe.hold_from(d.tau_cmd)
-        elif tr == sa_mod.BRAKES_TAKE:       # disabled holding the pose: the brakes take the load
+        elif tr == sa_mod.BRAKES_TAKE:  # disabled holding the pose: the brakes take the load
             safe.hold_from(d.tau_cmd)
             sup.transition(State.STOPPED, t, "held, the brakes take the load")
         elif tr == sa_mod.RAMPED_DOWN:
@@ -412,8 +476,10 @@ class Cycle:
         rt, d, safe, drives = self.rt, self.d, self.safe, self.drives
         if not safe.faulted:
             f = self.sup.fault
-            rt.log(f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
-                   f"safe action: {self.safety.fault_action}")
+            rt.log(
+                f"FAULT {f.trigger} at t = {f.t:.3f} s (cycle {f.cycle}): {f.reason}; "
+                f"safe action: {self.safety.fault_action}"
+            )
             safe.fault(t, d.tau_hold)
             if safe.phase is _QUICK_STOP:
                 try:
@@ -427,8 +493,11 @@ class Cycle:
         except Exception:  # noqa: BLE001
             started = None
         if started:
-            rt.log("NMT start sent to the drive(s) of cable(s) " + ", ".join(str(i + 1) for i in started)
-                   + " (heartbeat not OPERATIONAL): the hold and the disable reach them")
+            rt.log(
+                "NMT start sent to the drive(s) of cable(s) "
+                + ", ".join(str(i + 1) for i in started)
+                + " (heartbeat not OPERATIONAL): the hold and the disable reach them"
+            )
         # the drives run their own quick stop: zero torque (and SYNC) until none reports its power stage on
         powered = any(drives.powered()) if safe.phase is _QUICK_STOP else True
         mode = safe.step(t, rt._fast_stop, powered)
@@ -447,17 +516,17 @@ class Cycle:
             tr = d.tr
             e = d.e
             np.subtract(d.q, ctrl.qd, out=e)
-            d.en = en = math.hypot(*e.tolist())       # (e @ e: a numpy matmul call, more time)
+            d.en = en = math.hypot(*e.tolist())  # (e @ e: a numpy matmul call, more time)
             if 10.0 <= tr <= 30.0:
                 d.e2_sum += en * en
                 d.e2_n += 1
-            d.tl = tl = tau_meas.tolist()     # list reductions: cheaper than numpy calls on 4 elements
+            d.tl = tl = tau_meas.tolist()  # list reductions: cheaper than numpy calls on 4 elements
             d.tmin_seen = min(d.tmin_seen, min(tl))
             d.tmax_seen = max(d.tmax_seen, max(tl))
             record = self.record_
             k = rt._k
             if k % record.every == 0:
-                i = record.slot(k)          # preallocated rows: no allocation per sample
+                i = record.slot(k)  # preallocated rows: no allocation per sample
                 rs_t, rs_q, rs_qd, rs_e, rs_tm, rs_td, rs_th, rs_dh = self.rs
                 rs_t[i] = tr
                 rs_q[i] = d.q
@@ -487,27 +556,34 @@ class Cycle:
             running = sst is _RUNNING
             ctrl_ok = not running or ctrl.tension is None or ctrl.tension.feasible
             if state is not _RUNNING:
-                d.tl = tau_meas.tolist()     # (a cycle that began running made it after the send)
+                d.tl = tau_meas.tolist()  # (a cycle that began running made it after the send)
             tl = d.tl
             if len(drives.notices) != d.notices_seen:
-                for line in drives.notices[d.notices_seen:]:
+                for line in drives.notices[d.notices_seen :]:
                     rt.log(line)
                 d.notices_seen = len(drives.notices)
             t_first = d.t_first
             est = self.est
-            checked = sup.check(cycle=rt._k, t=t,
-                                vision_age=est.age(t) if est.initialised else None,
-                                # a sensor never heard from counts from the first cycle
-                                loadcell_age=t - max(min(self.lc.last_rx.tolist()), t_first),
-                                drive_age=t - max(min(drives.last_rx.tolist()), t_first),
-                                tension_min=min(tl) if running else 1e9,
-                                tension_max=max(tl),
-                                n_saturated=ctrl.n_saturated if running else 0,
-                                error_norm=d.en if running else None,
-                                feasible=ctrl_ok, bus_off=bus_off, drive_fault=dfault, overrun=d.overrun,
-                                bad_frames=rt.bad_frame_count(), device_fault=drives.device_fault)
+            checked = sup.check(
+                cycle=rt._k,
+                t=t,
+                vision_age=est.age(t) if est.initialised else None,
+                # a sensor never heard from counts from the first cycle
+                loadcell_age=t - max(min(self.lc.last_rx.tolist()), t_first),
+                drive_age=t - max(min(drives.last_rx.tolist()), t_first),
+                tension_min=min(tl) if running else 1e9,
+                tension_max=max(tl),
+                n_saturated=ctrl.n_saturated if running else 0,
+                error_norm=d.en if running else None,
+                feasible=ctrl_ok,
+                bus_off=bus_off,
+                drive_fault=dfault,
+                overrun=d.overrun,
+                bad_frames=rt.bad_frame_count(),
+                device_fault=drives.device_fault,
+            )
             if checked is None:
-                d.tau_hold[:] = d.tau_cmd      # this command passed every check: a fault holds it
+                d.tau_hold[:] = d.tau_cmd  # this command passed every check: a fault holds it
 
     def on_exception(self, exc: BaseException) -> bool:
         """A fault: logged with its traceback once, then the safe sequence (which reads no sensor, so it runs to
@@ -535,7 +611,7 @@ class Cycle:
         rt, d, sup, ctrl = self.rt, self.d, self.sup, self.ctrl
         c4 = _clock()
         c0, c1, c2, c3, wait_us = d.c0, d.c1, d.c2, d.c3, d.wait_us
-        compute_us = (c4 - c0) * 1e6 - wait_us     # the load-cell wait is not compute
+        compute_us = (c4 - c0) * 1e6 - wait_us  # the load-cell wait is not compute
         if d.cw_end > c0:
             rt._post.push(c4 - d.cw_end)
         if d.overrun:
@@ -567,8 +643,16 @@ class Cycle:
                 rt.events.push(ev[1], ev[2], t=ev[0])
             d.ev_seen = sup.events.total
         # the compute time is the one the telemetry record carries (up to c4, before the record is written)
-        rt.stats.add(compute_us, d.late_us, d.s2c, wait_us, (c1 - c0) * 1e6, (c2 - c1) * 1e6 - wait_us,
-                     (c3 - c2) * 1e6, (c4 - c3) * 1e6)
+        rt.stats.add(
+            compute_us,
+            d.late_us,
+            d.s2c,
+            wait_us,
+            (c1 - c0) * 1e6,
+            (c2 - c1) * 1e6 - wait_us,
+            (c3 - c2) * 1e6,
+            (c4 - c3) * 1e6,
+        )
         rt.heartbeat += 1
         rt._k += 1
         if sup.state is _STOPPED:
@@ -647,13 +731,23 @@ class Cycle:
             "loadcell_rtt_p10_us": None if rtt_p10 is None else round(rtt_p10 * 1e6, 1),
             "ready_median_us": round(rt.ready_median() * 1e6, 1) if rt._ready.n else None,
             "wait_limit_us": round(rt._wait_limit * 1e6, 1) if sensor_sync else None,
-            "counters": {"sensor_wait_timeouts": rt.sensor_wait_timeouts, "loadcell_stale": rt.loadcell_stale,
-                         "lockstep_misses": rt.lockstep_misses, "overruns": d.overruns_total,
-                         "router": rt.router.counters, "drives": dict(drives.counters),
-                         "loadcells": dict(lc.counters), "vision": dict(rt.mailbox.counters),
-                         "estimator": {"frames": est.frames, "rejected": est.rejected,
-                                       "out_of_order": est.out_of_order, "implausible": est.implausible},
-                         "telemetry_ring": rt.ring.stats()},
+            "counters": {
+                "sensor_wait_timeouts": rt.sensor_wait_timeouts,
+                "loadcell_stale": rt.loadcell_stale,
+                "lockstep_misses": rt.lockstep_misses,
+                "overruns": d.overruns_total,
+                "router": rt.router.counters,
+                "drives": dict(drives.counters),
+                "loadcells": dict(lc.counters),
+                "vision": dict(rt.mailbox.counters),
+                "estimator": {
+                    "frames": est.frames,
+                    "rejected": est.rejected,
+                    "out_of_order": est.out_of_order,
+                    "implausible": est.implausible,
+                },
+                "telemetry_ring": rt.ring.stats(),
+            },
             "events": [(round(a, 4), b, c) for a, b, c in sup.events],
             "safe_stop": safe_stop,
             "events_dropped": sup.events.dropped,

@@ -3,6 +3,7 @@
 (deactivate). The cycle itself, phase by phase, is cdpr_rt/runtime/cycle.py; what it commands in each state is
 the safe-action state machine, cdpr_rt/safety/safe_action.py.
 """
+
 from __future__ import annotations
 
 import math
@@ -20,13 +21,13 @@ from cdpr_rt.control.trajectory import SplineTrajectory, check_trajectory, make_
 from cdpr_rt.errors import RigError
 from cdpr_rt.estimation.estimator import PoseEstimator
 from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype
-from cdpr_rt.runtime.cycle import Cycle, CycleStats, HoldTrajectory
+from cdpr_rt.runtime.cycle import Cycle, CycleStats
 from cdpr_rt.runtime.preflight import Preflight, check_can, check_rig_trajectory
 from cdpr_rt.runtime.record import DecimatingRecord
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 from cdpr_rt.system.rtsched import freeze_heap, set_timer_slack
-from drivers.bus import SYNC_ID, FrameRouter, close_buses, open_buses
 from drivers.backends import make_drives
+from drivers.bus import SYNC_ID, FrameRouter, close_buses, open_buses
 from drivers.loadcell import LoadCells, loadcell_options
 from drivers.vision import PoseMailbox, ZenohPoseReceiver
 
@@ -52,7 +53,7 @@ class _Window:
         """Quantile q of the values kept (s), None before ``min_n`` of them."""
         if self.n < self.min_n:
             return None
-        a = self.a if self.n >= self.a.size else self.a[:self.n]
+        a = self.a if self.n >= self.a.size else self.a[: self.n]
         return float(np.quantile(a, q))
 
 
@@ -70,8 +71,8 @@ class _Stamped:
         self.inner = inner
         self.stamp = 0.0
         self.frames = 0
-        self.sync_wall = 0.0        # when the last SYNC was sent (wall clock), 0: none outstanding
-        self.answers = 0            # SYNCs answered (a frame stamped after the SYNC arrived)
+        self.sync_wall = 0.0  # when the last SYNC was sent (wall clock), 0: none outstanding
+        self.answers = 0  # SYNCs answered (a frame stamped after the SYNC arrived)
         self.rtt = _Window(self.RTT_N)
 
     def rx_ids(self):
@@ -93,10 +94,12 @@ class _Stamped:
                 if ok:
                     stamp(ts)
                 return ok
+
             return handle
+
         inner = getattr(self.inner, "raw_handlers", None)
         if inner is None:
-            return {}          # the router then hands this consumer Messages (handle)
+            return {}  # the router then hands this consumer Messages (handle)
         return {b: {aid: wrap(h) for aid, h in table.items()} for b, table in inner().items()}
 
     def _stamp(self, ts: float) -> None:
@@ -137,7 +140,7 @@ class UdpVisionPoller:
             return 0
         recv, feed = self.sock.recv, self.mailbox.feed
         n = 0
-        while True:              # (asked again after each packet: cheaper than the receive that finds none)
+        while True:  # (asked again after each packet: cheaper than the receive that finds none)
             try:
                 d = recv(2048)
             except (BlockingIOError, InterruptedError):
@@ -165,11 +168,25 @@ class Runtime:
     # is drawn back to the short fixed point rather than settling at the long one
     LEAD_QUANTILE = 0.1
 
-    def __init__(self, rig: Rig, *, lockstep: bool = False, bus_overrides: dict | None = None,
-                 vision_port: int | None = None, zenoh_session=None, log=None, status=None,
-                 record_every: int = 10, record_capacity: int = 16384, trajectory=None, commands=None,
-                 lockstep_timeout: float = 30.0, lockstep_miss_wait: float = 0.01, lockstep_stall=None,
-                 preflight: Preflight | None = None):
+    def __init__(
+        self,
+        rig: Rig,
+        *,
+        lockstep: bool = False,
+        bus_overrides: dict | None = None,
+        vision_port: int | None = None,
+        zenoh_session=None,
+        log=None,
+        status=None,
+        record_every: int = 10,
+        record_capacity: int = 16384,
+        trajectory=None,
+        commands=None,
+        lockstep_timeout: float = 30.0,
+        lockstep_miss_wait: float = 0.01,
+        lockstep_stall=None,
+        preflight: Preflight | None = None,
+    ):
         self.rig = rig
         # the result of cdpr_rt.runtime.preflight.preflight(rig) when the caller ran it: configure() then does
         # not repeat its checks (without it, configure runs them itself)
@@ -220,8 +237,9 @@ class Runtime:
         rig = self.rig
         raw = rig.raw
         if "can" not in raw:
-            raise ConfigError(f"{rig.source}: [can]: missing required table (buses, drives, load cells)", key="can",
-                              source=rig.source)
+            raise ConfigError(
+                f"{rig.source}: [can]: missing required table (buses, drives, load cells)", key="can", source=rig.source
+            )
         vis = rig.section("vision")
         self.vision_transport = vis.string("transport", "udp", choices={"udp", "zenoh"})
         max_age = vis.number("max_age", 0.05, positive=True)
@@ -275,9 +293,12 @@ class Runtime:
         # winches with holding brakes ([actuator] brake): every stop ends disabled from a held torque, and the
         # brakes take the load (docs/protocols.md, "Drive-side protection"); without, the torques ramp to zero
         self.brakes = rig.section("actuator").boolean("brake", False)
-        self.safety = SafetyConfig.from_section(rig.section("safety"), rig.tension["t_max"],
-                                                winch_speed=4.0 * v_max / rp,
-                                                tension_range=self.loadcells.range_max)
+        self.safety = SafetyConfig.from_section(
+            rig.section("safety"),
+            rig.tension["t_max"],
+            winch_speed=4.0 * v_max / rp,
+            tension_range=self.loadcells.range_max,
+        )
         self.drives.max_omega = self.safety.max_winch_speed
         self._lc = _Stamped(self.loadcells)
         can_cfg = {"buses": {}}
@@ -293,7 +314,7 @@ class Runtime:
         # a SYNC-triggered load-cell amplifier: in real time the cycle starts with a SYNC on its bus and waits
         # (at most sensor_wait of the period) for the tensions, so they are fresh when the law runs
         self.lc_trigger = raw["can"]["loadcells"].get("trigger", "timer")
-        self.loadcell_stale = 0        # cycles that found no load-cell frame newer than the previous cycle's
+        self.loadcell_stale = 0  # cycles that found no load-cell frame newer than the previous cycle's
         self._sensor_sync = None
         if self.lc_trigger == "sync" and self.sensor_bus not in self.drive_bus_names:
             self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
@@ -318,11 +339,19 @@ class Runtime:
         self._wait_limit = self.sensor_wait * self.T
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
-            self._sync_msgs = [(b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b""))
-                               for b in self.drive_bus_names]
-        self.mailbox = PoseMailbox(max_age=max_age, clock=self.now, dof=rig.dof, max_future=max_future,
-                                   bounds=self.pose_bounds, max_speed=vis_speed, step_tol=step_tol,
-                                   restart_packets=restart_packets)
+            self._sync_msgs = [
+                (b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")) for b in self.drive_bus_names
+            ]
+        self.mailbox = PoseMailbox(
+            max_age=max_age,
+            clock=self.now,
+            dof=rig.dof,
+            max_future=max_future,
+            bounds=self.pose_bounds,
+            max_speed=vis_speed,
+            step_tol=step_tol,
+            restart_packets=restart_packets,
+        )
         self.vision_poller = None
         self.zenoh_vision = None
         if self.vision_transport == "udp":
@@ -333,18 +362,30 @@ class Runtime:
             if self.zenoh_session is None:
                 raise RigError(f"{rig.source}: [vision] transport = 'zenoh' needs a Zenoh session (telemetry)")
             self.zenoh_vision = ZenohPoseReceiver(self.zenoh_session, rig.name, self.mailbox)
-        self.estimator = PoseEstimator(rig.dof, pose_std=pose_std, accel_std=accel_std, bounds=self.pose_bounds,
-                                       max_future=max_future)
+        self.estimator = PoseEstimator(
+            rig.dof, pose_std=pose_std, accel_std=accel_std, bounds=self.pose_bounds, max_future=max_future
+        )
         self.supervisor = Supervisor(self.safety, self.T)
         n_params = self.controller.outer.n_params
         self.ring = LocalRing(make_sample_dtype(rig.dof, rig.n, n_params), 8192)
         self.stats = CycleStats(200_000)
         dof, nc = rig.dof, rig.n
-        self.record = DecimatingRecord({"t": (), "q": (dof,), "q_des": (dof,), "e_norm": (), "tau_meas": (nc,),
-                                        "tau_des": (nc,), "theta_hat": (n_params,), "delta_hat": ()},
-                                       self.record_capacity, self.record_every)
+        self.record = DecimatingRecord(
+            {
+                "t": (),
+                "q": (dof,),
+                "q_des": (dof,),
+                "e_norm": (),
+                "tau_meas": (nc,),
+                "tau_des": (nc,),
+                "theta_hat": (n_params,),
+                "delta_hat": (),
+            },
+            self.record_capacity,
+            self.record_every,
+        )
         if not self.lockstep:
-            freeze_heap()          # start-up's objects out of the collector's way (a full collection is long)
+            freeze_heap()  # start-up's objects out of the collector's way (a full collection is long)
         self.configured = True
         self.state = State.CONFIGURED
         return self
@@ -392,11 +433,16 @@ class Runtime:
             self.configure()
         rig = self.rig
         self._k = 0
-        dur = duration if duration is not None else (
-            self.trajectory.duration if math.isfinite(self.trajectory.duration) else rig.simulation["duration"])
+        dur = (
+            duration
+            if duration is not None
+            else (self.trajectory.duration if math.isfinite(self.trajectory.duration) else rig.simulation["duration"])
+        )
         self.duration = float(dur)
-        self.log(f"rig {rig.name}: {rig.dof}-DOF, {rig.n} cables, {'lockstep' if self.lockstep else 'real time'} "
-                 f"at {1 / self.T:.0f} Hz, buses {', '.join(self.buses)}")
+        self.log(
+            f"rig {rig.name}: {rig.dof}-DOF, {rig.n} cables, {'lockstep' if self.lockstep else 'real time'} "
+            f"at {1 / self.T:.0f} Hz, buses {', '.join(self.buses)}"
+        )
         self.activate()
         try:
             return self._cycles()
@@ -418,14 +464,14 @@ class Runtime:
         except Exception as exc:  # noqa: BLE001 - drives not answering is a clear start-up error
             self._shutdown_io()
             raise RigError(f"drives did not arm: {exc}") from None
-        self.drives.armed = True      # from now on a drive's own state change is a fault (drivers/monitor.py)
+        self.drives.armed = True  # from now on a drive's own state change is a fault (drivers/monitor.py)
         self.log("drives enabled; ramping to pretension")
 
     def _send_cycle(self, tau):
         fails = self.drives.send(self.buses, tau)
         for b, m in self._sync_msgs:
             try:
-                self.buses[b].send(m, 0.0)   # never waits for room: the period is the loop's, not the bus'
+                self.buses[b].send(m, 0.0)  # never waits for room: the period is the loop's, not the bus'
             except Exception:  # noqa: BLE001 - counted like a failed drive frame
                 fails += 1
         # the controller's CANopen heartbeat, from the cycle itself (after its torque frames), every
@@ -457,11 +503,11 @@ class Runtime:
 
     def _cycles(self) -> dict:
         if not self.lockstep:
-            set_timer_slack(1)   # this thread's sleeps end on time (not SCHED_OTHER's default slack)
-            freeze_heap(collect=False)   # what arming made, too (cheap: no collection)
+            set_timer_slack(1)  # this thread's sleeps end on time (not SCHED_OTHER's default slack)
+            freeze_heap(collect=False)  # what arming made, too (cheap: no collection)
         cycle = self.cycle = Cycle(self)
         cycle.run()
-        self.last_command = cycle.d.tau_cmd.copy()   # what the loop last sent before disabling the drives
+        self.last_command = cycle.d.tau_cmd.copy()  # what the loop last sent before disabling the drives
         self.t_end = self.now()
         # deactivate: every drive that can be reached (a drive whose heartbeat said it is not OPERATIONAL is
         # sent NMT start first: in STOPPED it ignores the disable), and a report of those that could not
@@ -473,10 +519,16 @@ class Runtime:
     def rejected_counts(self) -> dict:
         """Readings refused as implausible, per reason (each was treated as missing)."""
         v, d, lc, est = self.mailbox.counters, self.drives.counters, self.loadcells.counters, self.estimator
-        return {"vision_future": v["future"], "vision_out_of_bounds": v["out_of_bounds"], "vision_jump": v["jump"],
-                "vision_restart_pending": v["restart_pending"], "vision_late": v["late"],
-                "estimator_implausible": est.implausible, "drive_speed": d.get("implausible", 0),
-                "loadcell_saturated": lc["saturated"]}
+        return {
+            "vision_future": v["future"],
+            "vision_out_of_bounds": v["out_of_bounds"],
+            "vision_jump": v["jump"],
+            "vision_restart_pending": v["restart_pending"],
+            "vision_late": v["late"],
+            "estimator_implausible": est.implausible,
+            "drive_speed": d.get("implausible", 0),
+            "loadcell_saturated": lc["saturated"],
+        }
 
     def deactivate(self) -> dict:
         """Zero torque and the disable to every drive. Where a drive's state was in doubt (a device-state fault,
@@ -547,8 +599,9 @@ class Runtime:
         for c in self._router_counters:
             n += c["unclaimed"]
         dc, lcc = self.drives.counters, self.loadcells.counters
-        return (n + dc.get("bad_dlc", 0) + dc.get("garbage", 0) + lcc.get("bad_dlc", 0)
-                + self.mailbox.counters["malformed"])
+        return (
+            n + dc.get("bad_dlc", 0) + dc.get("garbage", 0) + lcc.get("bad_dlc", 0) + self.mailbox.counters["malformed"]
+        )
 
     def _send_sensor_sync(self) -> int:
         """Send the load-cell SYNC; returns the count of answered SYNCs at that moment (its answer raises it)."""
@@ -559,7 +612,7 @@ class Runtime:
             lc.sync_wall = _wall()
             self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
         except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
-            lc.sync_wall = 0.0          # no SYNC went out: no frame is its answer
+            lc.sync_wall = 0.0  # no SYNC went out: no frame is its answer
             self.router.counters[self.sensor_bus]["recv_fail"] += 1
         return seen
 

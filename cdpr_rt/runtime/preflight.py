@@ -6,6 +6,7 @@ Every problem is a :class:`cdpr_rt.config.ConfigError` with a message naming the
 port in use, the resource and the key or option that changes it), so the command line prints one line and
 exits 2. (The over-budget message also lists the cost of every frame on the offending bus.)
 """
+
 from __future__ import annotations
 
 import errno
@@ -18,15 +19,15 @@ from cdpr_rt.config import ConfigError
 from cdpr_rt.control.trajectory import TrajectoryError, TrajectoryReport, check_trajectory, make_trajectory
 from cdpr_rt.telemetry.publisher import settings_from_rig
 from cdpr_rt.telemetry.zenoh_session import config_dict
+from drivers.backends import make_drives
 from drivers.budget import check_budget, compute_budget
 from drivers.bus import bus_kwargs
-from drivers.backends import make_drives
 from drivers.loadcell import LoadCells
 
 
 @dataclass
 class Preflight:
-    budgets: dict = field(default_factory=dict)    # bus name -> drivers.budget.BusBudget ({} without [can])
+    budgets: dict = field(default_factory=dict)  # bus name -> drivers.budget.BusBudget ({} without [can])
     trajectory: TrajectoryReport | None = None
     telemetry_listen: list = field(default_factory=list)
 
@@ -36,8 +37,7 @@ def check_can(rig) -> dict:
     budget; returns the budgets. Raises ConfigError."""
     raw, src = rig.raw, rig.source
     if not isinstance(raw.get("can"), dict):
-        raise ConfigError(f"{src}: [can]: missing required table (buses, drives, load cells)", key="can",
-                          source=src)
+        raise ConfigError(f"{src}: [can]: missing required table (buses, drives, load cells)", key="can", source=src)
     try:
         for name, cfg in raw["can"].get("buses", {}).items():
             bus_kwargs(name, cfg)
@@ -58,8 +58,7 @@ def check_rig_trajectory(rig) -> TrajectoryReport:
     try:
         traj = make_trajectory(rig)
     except TrajectoryError as exc:
-        raise ConfigError(f"{rig.source}: [trajectory] file: {exc}", key="trajectory.file",
-                          source=rig.source) from None
+        raise ConfigError(f"{rig.source}: [trajectory] file: {exc}", key="trajectory.file", source=rig.source) from None
     dur = traj.duration if math.isfinite(traj.duration) else rig.simulation["duration"]
     return check_trajectory(rig, traj, duration=dur, dt=0.02)
 
@@ -88,7 +87,7 @@ def _host(h: str):
     try:
         ip = ipaddress.ip_address(h)
     except ValueError:
-        return None, None                # a host name: not probed (Zenoh resolves it)
+        return None, None  # a host name: not probed (Zenoh resolves it)
     return str(ip), socket.AF_INET6 if ip.version == 6 else socket.AF_INET
 
 
@@ -137,22 +136,39 @@ def check_telemetry_ports(rig, endpoints, telemetry_port: int | None = None, por
             continue
         host, _, port = ep.split("/", 1)[1].split("#", 1)[0].rpartition(":")
         if port.isdigit() and port_in_use(socket.SOCK_STREAM, host, int(port)):
-            raise ConfigError(listen_in_use(ep, listen_remedy(rig.source, telemetry_port, port_option)),
-                              key="telemetry.listen", source=rig.source)
+            raise ConfigError(
+                listen_in_use(ep, listen_remedy(rig.source, telemetry_port, port_option)),
+                key="telemetry.listen",
+                source=rig.source,
+            )
 
 
 def check_vision_port(rig, override: int | None = None) -> None:
     vis = rig.raw.get("vision") or {}
     port = override if override is not None else vis.get("port", 0)
-    if vis.get("transport", "udp") == "udp" and isinstance(port, int) and port > 0 \
-            and port_in_use(socket.SOCK_DGRAM, "127.0.0.1", port):
-        raise ConfigError(f"vision: UDP port {port} on 127.0.0.1 is in use (another cdpr-rt run?): change "
-                          f"[vision] port in {rig.source} (0 picks a free port)", key="vision.port",
-                          source=rig.source)
+    if (
+        vis.get("transport", "udp") == "udp"
+        and isinstance(port, int)
+        and port > 0
+        and port_in_use(socket.SOCK_DGRAM, "127.0.0.1", port)
+    ):
+        raise ConfigError(
+            f"vision: UDP port {port} on 127.0.0.1 is in use (another cdpr-rt run?): change "
+            f"[vision] port in {rig.source} (0 picks a free port)",
+            key="vision.port",
+            source=rig.source,
+        )
 
 
-def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None, ports: bool = True,
-              vision_port: int | None = None, port_option: bool = True) -> Preflight:
+def preflight(
+    rig,
+    *,
+    telemetry: bool = False,
+    telemetry_port: int | None = None,
+    ports: bool = True,
+    vision_port: int | None = None,
+    port_option: bool = True,
+) -> Preflight:
     """Everything `cdpr-rt run` / `service` check before starting anything: [can] and the budget, the
     trajectory, [telemetry] (when ``telemetry``), and with ``ports`` that the telemetry and vision ports are
     free (``port_option``: the command has --telemetry-port). Raises ConfigError (for a port in use, ``key`` is
@@ -169,8 +185,9 @@ def preflight(rig, *, telemetry: bool = False, telemetry_port: int | None = None
     return out
 
 
-def check_ports(rig, pre: Preflight, telemetry_port: int | None = None, vision_port: int | None = None,
-                port_option: bool = True) -> None:
+def check_ports(
+    rig, pre: Preflight, telemetry_port: int | None = None, vision_port: int | None = None, port_option: bool = True
+) -> None:
     """The telemetry listen endpoints of ``pre`` and the rig's vision UDP port are free (else ConfigError)."""
     check_telemetry_ports(rig, pre.telemetry_listen, telemetry_port, port_option)
     check_vision_port(rig, vision_port)

@@ -8,6 +8,7 @@ samples a 30 s run keeps its 10 ms step (3000 samples); a 10 h run ends with a s
 samples). Its memory is fixed from the start: about 200 bytes a sample (planar rig), 3.2 MB, written once when
 allocated so that the pages are resident from the start (RSS does not creep up as the record fills).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -33,7 +34,7 @@ class DecimatingRecord:
         self.every = self.every0
         self.decimations = 0
         self._last = None
-        self._regular = True      # every sample exactly `every` cycles after the one before (no skipped cycle)
+        self._regular = True  # every sample exactly `every` cycles after the one before (no skipped cycle)
 
     def due(self, k: int) -> bool:
         return k % self.every == 0
@@ -78,9 +79,12 @@ class DecimatingRecord:
 
     def series(self) -> dict[str, np.ndarray]:
         """Copies of the samples taken, in order: ``{name: (n, *shape)}``."""
-        return {k: a[:self.n].copy() for k, a in self.arrays.items()}
+        return {k: a[: self.n].copy() for k, a in self.arrays.items()}
 
     def info(self) -> dict:
-        return {"samples": self.n, "capacity": self.capacity, "every_cycles": self.every,
-                "decimations": self.decimations}
-
+        return {
+            "samples": self.n,
+            "capacity": self.capacity,
+            "every_cycles": self.every,
+            "decimations": self.decimations,
+        }

@@ -6,6 +6,7 @@ sim_bus hub and simulated robot, which the command line chooses) and starts it f
 
 Every process it starts is stopped by PID in a finally block, also on failure or Ctrl-C.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -64,13 +65,18 @@ def status_line(rt, t_run, e_norm, tau):
     st = rt.supervisor.state.name.lower()
     # called from the loop once a second: the p99 of the last second only (the whole run's is the summary's)
     p99 = rt.stats.recent_p99(1000)
-    print(f"\r[{st:8s}] t = {t_run:6.1f} s  |e| = {e_norm * 1000:7.2f} mm  tau = "
-          f"{' '.join(f'{x:6.1f}' for x in tau)} N  cycle p99 (1 s) {p99:6.0f} us ",
-          end="", file=sys.stderr, flush=True)
+    print(
+        f"\r[{st:8s}] t = {t_run:6.1f} s  |e| = {e_norm * 1000:7.2f} mm  tau = "
+        f"{' '.join(f'{x:6.1f}' for x in tau)} N  cycle p99 (1 s) {p99:6.0f} us ",
+        end="",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
-def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
-             attached: AttachedStandin | None = None) -> int:
+def run_main(
+    args, rig, *, standin: Callable[..., Standin] | None = None, attached: AttachedStandin | None = None
+) -> int:
     """`cdpr-rt run` on the loaded ``rig`` with the command's ``args``; returns the exit code.
 
     ``standin(lockstep=...)``: makes the hardware stand-in of a simulated rig, which the runner starts before the
@@ -83,8 +89,10 @@ def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
     connect = attached is not None
     vision_port = getattr(args, "vision_port", None)
     if connect and args.lockstep and vision_port is None:
-        print("cdpr-rt run: --connect-sim with --lockstep needs --vision-port (the one given to cdpr-rt sim-rig)",
-              file=sys.stderr)
+        print(
+            "cdpr-rt run: --connect-sim with --lockstep needs --vision-port (the one given to cdpr-rt sim-rig)",
+            file=sys.stderr,
+        )
         return 2
     want_telemetry = args.telemetry_port is not None or bool(rig.raw.get("telemetry"))
     try:
@@ -105,24 +113,28 @@ def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
         if sim and not lockstep:
             try:
                 ok, msg = realtime_capable(0.2)
-            except ValueError as exc:          # a bad $CDPR_REALTIME_LIMIT
+            except ValueError as exc:  # a bad $CDPR_REALTIME_LIMIT
                 print(f"cdpr-rt run: {exc}", file=sys.stderr)
                 return 2
             if not ok:
                 slow_msg = msg
                 if getattr(args, "realtime", False):
-                    _log(f"warning: this machine looks too slow for the real-time simulated rig ({msg}); expect "
-                         f"sensor timeouts or slack cables (--realtime given; without it the simulated rig "
-                         f"would run in lockstep)")
+                    _log(
+                        f"warning: this machine looks too slow for the real-time simulated rig ({msg}); expect "
+                        f"sensor timeouts or slack cables (--realtime given; without it the simulated rig "
+                        f"would run in lockstep)"
+                    )
                 else:
                     # the stand-ins would lag the controller by more than its delay margin and turn their own
                     # lag into slack cables (docs/realtime.md): run the same rig without wall-clock timing, and
                     # say so
                     lockstep, fallback = True, msg
-                    _log(f"this machine is too slow for the real-time simulated rig ({msg}): running it in "
-                         f"LOCKSTEP instead (the simulated robot advances one period per controller cycle: tracking "
-                         f"and tensions are the rig's, the timing figures are not real-time figures). --realtime "
-                         f"forces real time")
+                    _log(
+                        f"this machine is too slow for the real-time simulated rig ({msg}): running it in "
+                        f"LOCKSTEP instead (the simulated robot advances one period per controller cycle: tracking "
+                        f"and tensions are the rig's, the timing figures are not real-time figures). --realtime "
+                        f"forces real time"
+                    )
         try:
             # the ports the rig listens on are free (checked last: they may be taken any moment)
             check_ports(rig, pre, args.telemetry_port)
@@ -130,7 +142,7 @@ def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
             print(f"cdpr-rt run: {exc}", file=sys.stderr)
             return 2
         if sim:
-            starting = True     # a stand-in that fails to start says why in its own line, with its own code
+            starting = True  # a stand-in that fails to start says why in its own line, with its own code
             simrig = standin(lockstep=lockstep).start_hub()
             starting = False
             overrides = simrig.bus_overrides()
@@ -138,8 +150,13 @@ def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
         elif connect:
             overrides = attached.bus_overrides()
             _log(f"using the simulated rig at {attached.socket} (cdpr-rt sim-rig)")
-        rt = Runtime(rig, lockstep=lockstep, bus_overrides=overrides, vision_port=vision_port,
-                     status=None if args.quiet else status_line)
+        rt = Runtime(
+            rig,
+            lockstep=lockstep,
+            bus_overrides=overrides,
+            vision_port=vision_port,
+            status=None if args.quiet else status_line,
+        )
         if getattr(args, "inject_freeze", False):
             _install_freeze_injection()
         try:
@@ -196,17 +213,25 @@ def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
         if simrig is not None:
             simrig.stop()
         if rt is not None:
-            rt._shutdown_io()       # idempotent: the buses and the vision socket, also when run() never ran
+            rt._shutdown_io()  # idempotent: the buses and the vision socket, also when run() never ran
     _summary(result)
     sig_rc = 130 if interrupted.get("signal") == signal.SIGINT else None
     if sim and not lockstep and result["faults"]:
         robot = (result.get("sim_robot") or {}).get("counters", {})
         behind = robot.get("sync_coalesced", 0)
         if slow_msg or behind:
-            _log("the fault may be this machine's, not the rig's: "
-                 + "; ".join(x for x in (slow_msg, f"the simulated robot fell behind and skipped {behind} stale "
-                                                    f"SYNCs" if behind else None) if x)
-                 + ". --lockstep runs the same rig without wall-clock timing")
+            _log(
+                "the fault may be this machine's, not the rig's: "
+                + "; ".join(
+                    x
+                    for x in (
+                        slow_msg,
+                        f"the simulated robot fell behind and skipped {behind} stale SYNCs" if behind else None,
+                    )
+                    if x
+                )
+                + ". --lockstep runs the same rig without wall-clock timing"
+            )
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
@@ -214,15 +239,23 @@ def run_main(args, rig, *, standin: Callable[..., Standin] | None = None,
         if len(rt.series.get("t", [])):
             # matplotlib only when figures are asked for (allow-listed in tests/test_layers.py)
             from cdpr_rt.sim.plots import make_figures
+
             files = make_figures(rt.series, out, prefix="run_", title=rig.name)
             np.savez_compressed(out / "series.npz", **rt.series)
             rec = result.get("record") or {}
             step = f", a sample every {rec['every_cycles'] * rt.T * 1e3:g} ms" if rec.get("every_cycles") else ""
-            _log(f"wrote {out / 'result.json'} and {len(files)} figures in {out} ({len(rt.series['t'])} samples"
-                 f"{step})")
+            _log(f"wrote {out / 'result.json'} and {len(files)} figures in {out} ({len(rt.series['t'])} samples{step})")
     if args.json:
-        keys = ("rms_e_10_30", "tau_min", "tau_max", "cycles", "deadline_miss_ratio", "cycle_p99_us", "bus_load",
-                "faults")
+        keys = (
+            "rms_e_10_30",
+            "tau_min",
+            "tau_max",
+            "cycles",
+            "deadline_miss_ratio",
+            "cycle_p99_us",
+            "bus_load",
+            "faults",
+        )
         print(json.dumps({k: result.get(k) for k in keys}, default=_json_default))
     if sig_rc is not None:
         return sig_rc
@@ -239,6 +272,7 @@ def _install_freeze_injection() -> None:
         _log("--inject-freeze: SIGUSR2, the loop is blocked inside its cycle from now on")
         while True:
             time.sleep(3600)
+
     signal.signal(signal.SIGUSR2, _freeze)
 
 
@@ -261,11 +295,12 @@ def _stop_signals(rt, fast_within: float = 1.0):
             _log(f"{name} again: skipping the ramp, disabling the drives")
         else:
             seen["t"] = now
+
     old = {}
     try:
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, handler)
-    except ValueError:          # not the main thread: the caller's handlers stay
+    except ValueError:  # not the main thread: the caller's handlers stay
         pass
     try:
         yield seen
@@ -285,6 +320,7 @@ def _json_default(o):
 def _summary(r):
     def f(x, fmt):
         return "n/a" if x is None else fmt.format(x)
+
     s = r.get("stats", {})
     lines = [
         f"state {r['state']}, {r['cycles']} cycles in {r['wall_s']} s, deadline misses "
@@ -297,8 +333,11 @@ def _summary(r):
         "faults: " + ("none" if not r["faults"] else "; ".join(f"{x['trigger']}: {x['reason']}" for x in r["faults"])),
     ]
     if r.get("mode"):
-        lines.insert(0, f"mode {r['mode']}" + (f" ({r['lockstep_because']}; --realtime forces real time)"
-                                                if r.get("lockstep_because") else ""))
+        lines.insert(
+            0,
+            f"mode {r['mode']}"
+            + (f" ({r['lockstep_because']}; --realtime forces real time)" if r.get("lockstep_because") else ""),
+        )
     print("summary:\n  " + "\n  ".join(lines), file=sys.stderr, flush=True)
 
 
@@ -311,8 +350,9 @@ def _start_telemetry(rig, rt, args, cpus=None):
     try:
         tele = start_publisher(rig, rt, sess, st["rates"] or None, process=st["process"], cpus=st["cpus"] or cpus)
     except Exception as exc:  # noqa: BLE001 - Zenoh's own errors (ZError) are not one class we can import here
-        raise TelemetryError(telemetry_start_message(exc, sess.get("listen"),
-                                                     listen_remedy(rig.source, args.telemetry_port))) from None
+        raise TelemetryError(
+            telemetry_start_message(exc, sess.get("listen"), listen_remedy(rig.source, args.telemetry_port))
+        ) from None
     _log(f"telemetry on {sess.get('listen')}" + (f" (process {tele.pid})" if st["process"] else " (thread)"))
     return tele
 
@@ -326,20 +366,28 @@ def start_publisher(rig, rt, session_cfg, rates, *, process: bool = True, comman
     relay the loop polls. ``cpus``: the child's cores (None: those of the calling thread).
     ``process=False``: the TelemetryThread in this process, on ``rt.ring``.
     """
-    names = [s.name.lower() for s in State]   # the loop writes int(State) per sample
+    names = [s.name.lower() for s in State]  # the loop writes int(State) per sample
     config = {"rig": rig.name, "source": rig.source}
     if process:
         enabled = commands is not None and commands.enabled
-        tele = TelemetryProcess(rt.ring.dtype, rt.ring.capacity, rig.name, session_cfg, rates, config=config,
-                                state_names=names, command_rig=rig if enabled else None, cpus=cpus)
+        tele = TelemetryProcess(
+            rt.ring.dtype,
+            rt.ring.capacity,
+            rig.name,
+            session_cfg,
+            rates,
+            config=config,
+            state_names=names,
+            command_rig=rig if enabled else None,
+            cpus=cpus,
+        )
         tele.start()
         rt.ring = tele.ring
         rt.events = tele.events
         if enabled:
             rt.commands = tele.commands
         return tele
-    tele = TelemetryThread(rt.ring, rig.name, session_cfg, rates, config=config, commands=commands,
-                           state_names=names)
+    tele = TelemetryThread(rt.ring, rig.name, session_cfg, rates, config=config, commands=commands, state_names=names)
     tele.start()
     rt.events = tele.events
     return tele

@@ -5,6 +5,7 @@ per control cycle for the watchdog, `state` as a lower-case name.
 With `[telemetry] command_channel = true` the service arms, holds, and waits for start / stop / trajectory
 commands over Zenoh (validated before they are accepted); with it off it runs the configured trajectory once.
 """
+
 from __future__ import annotations
 
 import threading
@@ -20,8 +21,8 @@ from cdpr_rt.telemetry.publisher import settings_from_rig
 class ServiceRuntime:
     def __init__(self, rig_cfg: dict, *, lockstep: bool = False):
         source = rig_cfg.pop("__source__", "<rig>") if isinstance(rig_cfg, dict) else "<rig>"
-        self.rig = parse_rig(rig_cfg, source, validate=True)   # the schema: unknown keys, types, lengths, ranges
-        self.lockstep = bool(lockstep)     # `cdpr-rt service --lockstep`: a simulated robot in lockstep (tests)
+        self.rig = parse_rig(rig_cfg, source, validate=True)  # the schema: unknown keys, types, lengths, ranges
+        self.lockstep = bool(lockstep)  # `cdpr-rt service --lockstep`: a simulated robot in lockstep (tests)
         self.rt = None
         self.tele = None
         self.result = None
@@ -54,13 +55,24 @@ class ServiceRuntime:
             # [telemetry] process = true (default): the publisher, the command queryables and the trajectory
             # validation run in a child process; the loop polls the relayed commands
             try:
-                self.tele = start_publisher(self.rig, self.rt, st["session"], st["rates"] or None,
-                                            process=st["process"], commands=commands, cpus=st["cpus"])
+                self.tele = start_publisher(
+                    self.rig,
+                    self.rt,
+                    st["session"],
+                    st["rates"] or None,
+                    process=st["process"],
+                    commands=commands,
+                    cpus=st["cpus"],
+                )
             except Exception as exc:  # noqa: BLE001 - Zenoh's errors: one line, exit 2 (bad configuration)
                 self.rt._shutdown_io()
-                raise ConfigError(telemetry_start_message(exc, st["session"].get("listen"),
-                                                          listen_remedy(self.rig.source, port_option=False)),
-                                  key="telemetry", source=self.rig.source) from None
+                raise ConfigError(
+                    telemetry_start_message(
+                        exc, st["session"].get("listen"), listen_remedy(self.rig.source, port_option=False)
+                    ),
+                    key="telemetry",
+                    source=self.rig.source,
+                ) from None
 
     def _main(self):
         try:

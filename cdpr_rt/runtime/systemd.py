@@ -13,6 +13,7 @@ The runtime is any object made by ``runtime_factory(rig_cfg)`` with ``configure(
 ``request_stop()`` (graceful: hold, ramp down, disable), ``wait(timeout) -> bool`` (True once finished),
 a ``heartbeat`` int the loop increments every cycle and a ``state`` str.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -164,7 +165,7 @@ class WatchdogPinger:
         return True
 
     def _run(self):
-        self.tick()   # baseline
+        self.tick()  # baseline
         while not self._stop.wait(self.interval):
             self.tick()
 
@@ -200,7 +201,7 @@ class RateLimitFilter(logging.Filter):
         self.interval = interval
         self.clock = clock
         self.max_keys = max_keys
-        self._state: dict = {}   # key -> [window_start, count_in_window, suppressed]
+        self._state: dict = {}  # key -> [window_start, count_in_window, suppressed]
         self.suppressed_total = 0
 
     def filter(self, record) -> bool:
@@ -230,8 +231,7 @@ class RateLimitFilter(logging.Filter):
         logger = logger or log
         for (_name, level, text), st in list(self._state.items()):
             if st[2]:
-                logger.log(level, "%s (%d similar messages suppressed)", text, st[2],
-                           extra={"_ratelimit_report": True})
+                logger.log(level, "%s (%d similar messages suppressed)", text, st[2], extra={"_ratelimit_report": True})
                 st[2] = 0
 
 
@@ -259,6 +259,7 @@ def install_signal_handlers(stop: threading.Event):
     def handler(signum, frame):
         stop.signal_times.append(time.monotonic())
         stop.set()
+
     old = {}
     for sig in (signal.SIGTERM, signal.SIGINT):
         old[sig] = signal.signal(sig, handler)
@@ -290,8 +291,16 @@ def read_service_rig(path) -> dict:
     return d
 
 
-def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, stop_event=None,
-                stop_timeout: float = 10.0, poll: float = 0.1, watchdog_interval_s: float | None = None) -> int:
+def run_service(
+    rig_path,
+    runtime_factory,
+    *,
+    notifier: Notifier | None = None,
+    stop_event=None,
+    stop_timeout: float = 10.0,
+    poll: float = 0.1,
+    watchdog_interval_s: float | None = None,
+) -> int:
     """Configure, report READY, run until the runtime finishes or a stop signal arrives; returns an exit code."""
     notifier = notifier or Notifier()
     stop = stop_event or threading.Event()
@@ -310,7 +319,7 @@ def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, 
         log.error("configuration of rig %s failed: %s", rig_name, exc)
         notifier.status(f"configuration failed: {exc}")
         return EXIT_CONFIG
-    except Exception as exc:   # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001
         log.exception("configuration of rig %s failed: %s", rig_name, exc)
         notifier.status(f"configuration failed: {exc}")
         return EXIT_ERROR
@@ -351,13 +360,13 @@ def run_service(rig_path, runtime_factory, *, notifier: Notifier | None = None, 
             rc = EXIT_FAULT
     except _StopBeforeStart:
         notifier.stopping()
-    except Exception as exc:   # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001
         log.exception("runtime failed: %s", exc)
         notifier.stopping()
         try:
             runtime.request_stop()
             runtime.wait(stop_timeout)
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             pass
         rc = EXIT_ERROR
     finally:
@@ -370,7 +379,7 @@ class _StopBeforeStart(Exception):
     pass
 
 
-FAST_STOP_WITHIN = 1.0     # s: a second SIGINT/SIGTERM this soon after the first skips the ramp
+FAST_STOP_WITHIN = 1.0  # s: a second SIGINT/SIGTERM this soon after the first skips the ramp
 
 
 def _wait_stopped(runtime, stop, timeout: float, poll: float = 0.05) -> bool:

@@ -3,6 +3,7 @@
 It keeps the last ``maxlen`` events and counts every event taken (``total``) and those no longer kept
 (``dropped``), so a run that trips often keeps a fixed memory and still says how many there were.
 """
+
 from __future__ import annotations
 
 import collections

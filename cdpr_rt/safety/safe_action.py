@@ -26,6 +26,7 @@ The sequence of every stop (docs/architecture.md, "How every stop ends"):
   fast stop             ARMING / HOLDING / RAMPING / QUICK_STOP -> DISABLED at zero torque, at once
 A fault may come in any state but DISABLED; a fast stop in RUNNING waits for the graceful stop it comes with.
 """
+
 from __future__ import annotations
 
 import enum
@@ -44,10 +45,11 @@ class Phase(enum.IntEnum):
 
 class Mode(enum.IntEnum):
     """What the motors get this cycle."""
-    ZERO = 0          # zero torque
-    PRETENSION = 1    # scale x the pretension (the loop adds its friction compensation)
-    LAW = 2           # the control law's command
-    HELD = 3          # scale x the held torque (1 while holding, 1 -> 0 while ramping)
+
+    ZERO = 0  # zero torque
+    PRETENSION = 1  # scale x the pretension (the loop adds its friction compensation)
+    LAW = 2  # the control law's command
+    HELD = 3  # scale x the held torque (1 while holding, 1 -> 0 while ramping)
 
 
 # the members as module constants: a member lookup on an Enum class costs more than the rest of a step
@@ -55,29 +57,54 @@ _ARMING, _RUNNING, _HOLDING, _RAMPING, _QUICK_STOP, _DISABLED = Phase
 _ZERO, _PRETENSION, _LAW, _HELD = Mode
 
 # transitions (SafeAction.transition names the one the last call made; None: none)
-POSE_KNOWN = "pose_known"                   # ARMING: the first pose, the pretension ramp starts
-PRETENSION_REACHED = "pretension_reached"   # ARMING -> RUNNING
-ARM_TIMEOUT = "arm_timeout"                 # ARMING: no pose within arm_timeout (the loop trips a fault)
-STOP = "stop"                               # RUNNING -> HOLDING (graceful)
-HOLD_DONE = "hold_done"                     # HOLDING -> RAMPING
-BRAKES_TAKE = "brakes_take"                 # HOLDING -> DISABLED (brakes)
-RAMPED_DOWN = "ramped_down"                 # RAMPING -> DISABLED
-FAULT_HOLD = "fault_hold"                   # any -> HOLDING (fault_action "hold")
-FAULT_ZERO = "fault_zero"                   # any -> QUICK_STOP (fault_action "zero")
-UNPOWERED = "unpowered"                     # QUICK_STOP -> DISABLED
-FAST_STOP = "fast_stop"                     # -> DISABLED at zero torque
+POSE_KNOWN = "pose_known"  # ARMING: the first pose, the pretension ramp starts
+PRETENSION_REACHED = "pretension_reached"  # ARMING -> RUNNING
+ARM_TIMEOUT = "arm_timeout"  # ARMING: no pose within arm_timeout (the loop trips a fault)
+STOP = "stop"  # RUNNING -> HOLDING (graceful)
+HOLD_DONE = "hold_done"  # HOLDING -> RAMPING
+BRAKES_TAKE = "brakes_take"  # HOLDING -> DISABLED (brakes)
+RAMPED_DOWN = "ramped_down"  # RAMPING -> DISABLED
+FAULT_HOLD = "fault_hold"  # any -> HOLDING (fault_action "hold")
+FAULT_ZERO = "fault_zero"  # any -> QUICK_STOP (fault_action "zero")
+UNPOWERED = "unpowered"  # QUICK_STOP -> DISABLED
+FAST_STOP = "fast_stop"  # -> DISABLED at zero torque
 
 
 class SafeAction:
     """The safe-action state machine of one run. ``held`` is the torque a hold keeps and a ramp scales (the
     only array: preallocated, one value per cable)."""
 
-    __slots__ = ("hold_time", "stop_hold_time", "ramp_time", "arm_ramp_time", "zero_on_fault", "brakes",
-                 "arm_timeout", "held", "phase", "faulted", "pretensioned", "scale", "transition", "t0",
-                 "t_first", "end_now")
+    __slots__ = (
+        "hold_time",
+        "stop_hold_time",
+        "ramp_time",
+        "arm_ramp_time",
+        "zero_on_fault",
+        "brakes",
+        "arm_timeout",
+        "held",
+        "phase",
+        "faulted",
+        "pretensioned",
+        "scale",
+        "transition",
+        "t0",
+        "t_first",
+        "end_now",
+    )
 
-    def __init__(self, n: int, *, hold_time: float, stop_hold_time: float, ramp_time: float,
-                 arm_ramp_time: float, fault_action: str = "hold", brakes: bool = False, arm_timeout: float = 2.0):
+    def __init__(
+        self,
+        n: int,
+        *,
+        hold_time: float,
+        stop_hold_time: float,
+        ramp_time: float,
+        arm_ramp_time: float,
+        fault_action: str = "hold",
+        brakes: bool = False,
+        arm_timeout: float = 2.0,
+    ):
         if fault_action not in ("hold", "zero"):
             raise ValueError(f"fault_action must be 'hold' or 'zero', got {fault_action!r}")
         if not (ramp_time > 0 and arm_ramp_time > 0 and hold_time >= 0 and stop_hold_time >= 0):
@@ -93,11 +120,17 @@ class SafeAction:
         self.reset()
 
     @classmethod
-    def from_safety(cls, n: int, safety, brakes: bool) -> "SafeAction":
+    def from_safety(cls, n: int, safety, brakes: bool) -> SafeAction:
         """From a :class:`cdpr_rt.safety.supervisor.SafetyConfig`."""
-        return cls(n, hold_time=safety.hold_time, stop_hold_time=safety.stop_hold_time,
-                   ramp_time=safety.ramp_time, arm_ramp_time=safety.arm_ramp_time,
-                   fault_action=safety.fault_action, brakes=brakes)
+        return cls(
+            n,
+            hold_time=safety.hold_time,
+            stop_hold_time=safety.stop_hold_time,
+            ramp_time=safety.ramp_time,
+            arm_ramp_time=safety.arm_ramp_time,
+            fault_action=safety.fault_action,
+            brakes=brakes,
+        )
 
     def reset(self) -> None:
         """ARMING, nothing held, no pose yet."""
@@ -107,9 +140,9 @@ class SafeAction:
         self.pretensioned = False
         self.scale = 0.0
         self.transition = None
-        self.t0 = 0.0               # start of the present ramp or hold (s)
-        self.t_first = None         # the first cycle's time (the arming timeout counts from it)
-        self.end_now = False        # DISABLED before this cycle's command is sent
+        self.t0 = 0.0  # start of the present ramp or hold (s)
+        self.t_first = None  # the first cycle's time (the arming timeout counts from it)
+        self.end_now = False  # DISABLED before this cycle's command is sent
 
     # ---- transitions the loop makes ----------------------------------------------------------------------
     def pose_known(self, t: float) -> None:

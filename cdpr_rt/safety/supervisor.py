@@ -30,6 +30,7 @@ counted and treated as missing, so the timeouts above act on a sensor that only 
 The fault is latched with its reason and the cycle it was detected on; detection happens on the first cycle at
 which the limit is exceeded, so the bound from the condition to the safe command is limit + one period.
 """
+
 from __future__ import annotations
 
 import enum
@@ -62,18 +63,19 @@ class SafetyConfig:
     overrun_limit: int = 10
     bad_frame_limit: int = 50
     bad_frame_window: float = 1.0
-    fault_action: str = "hold"      # "hold": keep the last pretension open loop, then disable; "zero": 0 torque
-    hold_time: float = 0.5          # s of hold before the drives are disabled after a fault
-    stop_hold_time: float = 0.3     # graceful stop: hold, then ramp down over ramp_time, then disable
+    fault_action: str = "hold"  # "hold": keep the last pretension open loop, then disable; "zero": 0 torque
+    hold_time: float = 0.5  # s of hold before the drives are disabled after a fault
+    stop_hold_time: float = 0.3  # graceful stop: hold, then ramp down over ramp_time, then disable
     ramp_time: float = 1.0
-    arm_ramp_time: float = 1.0      # ramp to pretension
-    sensor_wait: float = 0.8        # SYNC-triggered load cells: wait at most this fraction of the period
+    arm_ramp_time: float = 1.0  # ramp to pretension
+    sensor_wait: float = 0.8  # SYNC-triggered load cells: wait at most this fraction of the period
     # past the deadline for the answer (and never into the next SYNC: Runtime.wait_limit)
-    max_winch_speed: float = 50.0   # rad/s at the pulley: a drive's feedback beyond it is not a reading
+    max_winch_speed: float = 50.0  # rad/s at the pulley: a drive's feedback beyond it is not a reading
 
     @classmethod
-    def from_section(cls, sec, t_max: float, *, winch_speed: float | None = None,
-                     tension_range: float | None = None) -> "SafetyConfig":
+    def from_section(
+        cls, sec, t_max: float, *, winch_speed: float | None = None, tension_range: float | None = None
+    ) -> SafetyConfig:
         """``winch_speed``: the default of max_winch_speed (the rig's: from its trajectory limits);
         ``tension_range``: the highest tension the load cells measure. The default tension_ceiling is
         1.3 t_max, but never above 0.95 of that range (a ceiling the load cells cannot report never trips); a
@@ -85,8 +87,10 @@ class SafetyConfig:
         if tension_range is not None and sec.has("tension_ceiling") and math.isfinite(tension_range):
             v = sec.number("tension_ceiling", ceiling, positive=True)
             if v >= tension_range:
-                raise sec._err("tension_ceiling", f"{v} N is not below the load cells' range "
-                                                  f"({tension_range:.2f} N): it could never trip")
+                raise sec._err(
+                    "tension_ceiling",
+                    f"{v} N is not below the load cells' range ({tension_range:.2f} N): it could never trip",
+                )
         return cls(
             vision_timeout=sec.number("vision_timeout", d.vision_timeout, positive=True),
             loadcell_timeout=sec.number("loadcell_timeout", d.loadcell_timeout, positive=True),
@@ -122,7 +126,7 @@ class Fault:
 
 
 class Supervisor:
-    EVENTS_MAX = 256     # events kept (state changes and faults: a handful a run); older ones are counted
+    EVENTS_MAX = 256  # events kept (state changes and faults: a handful a run); older ones are counted
 
     def __init__(self, cfg: SafetyConfig, period: float):
         self.cfg = cfg
@@ -146,8 +150,9 @@ class Supervisor:
 
     def transition(self, state: State, t: float, why: str = ""):
         if state != self.state:
-            self.events.append((t, "state", f"{self.state.name.lower()} -> {state.name.lower()}"
-                                            + (f": {why}" if why else "")))
+            self.events.append(
+                (t, "state", f"{self.state.name.lower()} -> {state.name.lower()}" + (f": {why}" if why else ""))
+            )
             self.state = state
 
     def trip(self, trigger: str, reason: str, cycle: int, t: float) -> Fault:
@@ -158,10 +163,25 @@ class Supervisor:
             self.transition(State.FAULT, t, trigger)
         return self.fault
 
-    def check(self, *, cycle: int, t: float, vision_age: float | None, loadcell_age: float, drive_age: float,
-              tension_min: float, tension_max: float, n_saturated: int, error_norm: float | None,
-              feasible: bool, bus_off: str | None, drive_fault: str | None, overrun: bool,
-              bad_frames: int = 0, device_fault: tuple[str, str] | None = None) -> Fault | None:
+    def check(
+        self,
+        *,
+        cycle: int,
+        t: float,
+        vision_age: float | None,
+        loadcell_age: float,
+        drive_age: float,
+        tension_min: float,
+        tension_max: float,
+        n_saturated: int,
+        error_norm: float | None,
+        feasible: bool,
+        bus_off: str | None,
+        drive_fault: str | None,
+        overrun: bool,
+        bad_frames: int = 0,
+        device_fault: tuple[str, str] | None = None,
+    ) -> Fault | None:
         """Evaluate every trigger for this cycle; returns the (latched) fault or None."""
         if self.fault is not None:
             return self.fault
@@ -174,32 +194,61 @@ class Supervisor:
         if device_fault is not None:
             return self.trip(device_fault[0], device_fault[1], cycle, t)
         if loadcell_age > c.loadcell_timeout:
-            return self.trip("loadcell_timeout", f"no load-cell frame for {loadcell_age * 1e3:.1f} ms "
-                                                 f"(limit {c.loadcell_timeout * 1e3:.1f} ms)", cycle, t)
+            return self.trip(
+                "loadcell_timeout",
+                f"no load-cell frame for {loadcell_age * 1e3:.1f} ms (limit {c.loadcell_timeout * 1e3:.1f} ms)",
+                cycle,
+                t,
+            )
         if drive_age > c.drive_timeout:
-            return self.trip("drive_timeout", f"no drive feedback for {drive_age * 1e3:.1f} ms "
-                                              f"(limit {c.drive_timeout * 1e3:.1f} ms)", cycle, t)
+            return self.trip(
+                "drive_timeout",
+                f"no drive feedback for {drive_age * 1e3:.1f} ms (limit {c.drive_timeout * 1e3:.1f} ms)",
+                cycle,
+                t,
+            )
         if vision_age is not None and vision_age > c.vision_timeout:
-            return self.trip("vision_timeout", f"no vision frame for {vision_age * 1e3:.1f} ms "
-                                               f"(limit {c.vision_timeout * 1e3:.1f} ms)", cycle, t)
+            return self.trip(
+                "vision_timeout",
+                f"no vision frame for {vision_age * 1e3:.1f} ms (limit {c.vision_timeout * 1e3:.1f} ms)",
+                cycle,
+                t,
+            )
         self._low = self._low + 1 if tension_min < c.tension_floor else 0
         self._high = self._high + 1 if tension_max > c.tension_ceiling else 0
         if self._low >= c.tension_cycles:
-            return self.trip("tension_low", f"a cable tension {tension_min:.1f} N below {c.tension_floor} N for "
-                                            f"{self._low} cycles (slack cable)", cycle, t)
+            return self.trip(
+                "tension_low",
+                f"a cable tension {tension_min:.1f} N below {c.tension_floor} N for {self._low} cycles (slack cable)",
+                cycle,
+                t,
+            )
         if self._high >= c.tension_cycles:
-            return self.trip("tension_high", f"a cable tension {tension_max:.1f} N above {c.tension_ceiling} N "
-                                             f"for {self._high} cycles", cycle, t)
+            return self.trip(
+                "tension_high",
+                f"a cable tension {tension_max:.1f} N above {c.tension_ceiling} N for {self._high} cycles",
+                cycle,
+                t,
+            )
         self._sat_cycles = self._sat_cycles + 1 if n_saturated else 0
         if self._sat_cycles * self.T >= c.saturation_time:
-            return self.trip("saturation", f"{n_saturated} motor(s) at the torque limit for "
-                                           f"{self._sat_cycles * self.T:.3f} s", cycle, t)
+            return self.trip(
+                "saturation",
+                f"{n_saturated} motor(s) at the torque limit for {self._sat_cycles * self.T:.3f} s",
+                cycle,
+                t,
+            )
         if error_norm is not None and error_norm > c.max_error:
             return self.trip("tracking_error", f"tracking error {error_norm:.3f} above {c.max_error}", cycle, t)
         self._infeasible = 0 if feasible else self._infeasible + 1
         if self._infeasible >= c.infeasible_cycles:
-            return self.trip("workspace", f"wrench infeasible for {self._infeasible} cycles: pose outside the "
-                                          f"wrench-closure workspace or tensions beyond bounds", cycle, t)
+            return self.trip(
+                "workspace",
+                f"wrench infeasible for {self._infeasible} cycles: pose outside the "
+                f"wrench-closure workspace or tensions beyond bounds",
+                cycle,
+                t,
+            )
         # leaky bucket: each bad frame adds one, the bucket drains at limit / window per second, so bursts of up
         # to `limit` and a sustained rate below limit / window are tolerated (counted), more trips
         if self._bad_base is None:
@@ -208,8 +257,13 @@ class Supervisor:
         self._bucket = max(0.0, self._bucket + new - (t - self._bad_t0) * c.bad_frame_limit / c.bad_frame_window)
         self._bad_base, self._bad_t0 = bad_frames, t
         if self._bucket > c.bad_frame_limit:
-            return self.trip("bad_frames", f"malformed / wrong-DLC / unknown-id frames above {c.bad_frame_limit} "
-                                           f"per {c.bad_frame_window} s ({bad_frames} dropped in all)", cycle, t)
+            return self.trip(
+                "bad_frames",
+                f"malformed / wrong-DLC / unknown-id frames above {c.bad_frame_limit} "
+                f"per {c.bad_frame_window} s ({bad_frames} dropped in all)",
+                cycle,
+                t,
+            )
         if self._overruns_row >= c.overrun_limit:
             return self.trip("overruns", f"{self._overruns_row} deadline misses in a row", cycle, t)
         return None

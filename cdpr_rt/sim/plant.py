@@ -10,6 +10,7 @@ Cables cannot push: a cable whose eq.-13 tension would be negative goes slack (t
 :class:`Plant` is the reference; :class:`PlanarStepper` is its fast kernel for planar rigs (same equations in
 scalar floats), and :func:`locked_tension` the tension law of a cable whose winch a holding brake has locked.
 """
+
 from __future__ import annotations
 
 import math
@@ -26,8 +27,9 @@ class Plant:
         p = rig.plant
         self.rig = rig
         self.dof, self.n = rig.dof, rig.n
-        self.body = RigidBody(rig.dof, p["mass"], p["inertia"], rig.body.gravity,
-                              rig.body.viscous.copy(), rig.body.coulomb.copy())
+        self.body = RigidBody(
+            rig.dof, p["mass"], p["inertia"], rig.body.gravity, rig.body.viscous.copy(), rig.body.coulomb.copy()
+        )
         A = rig.geometry.A.copy()
         if p["anchor_error"] > 0:
             rng = np.random.default_rng(p["seed"])
@@ -129,8 +131,9 @@ class PlanarStepper:
         self.locks = self._no_locks = [None] * self.n
         fv = [float(v) for v in np.broadcast_to(plant.fv, (self.n,))]
         fc = [float(v) for v in np.broadcast_to(plant.fc, (self.n,))]
-        self.pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1]), fv[i], fc[i])
-                    for i, (a, b) in enumerate(zip(g.A, g.B))]
+        self.pts = [
+            (float(a[0]), float(a[1]), float(b[0]), float(b[1]), fv[i], fc[i]) for i, (a, b) in enumerate(zip(g.A, g.B))
+        ]
         self.rp = float(plant.rp)
         self.fk = float(plant.fk)
         b = plant.body
@@ -159,11 +162,11 @@ class PlanarStepper:
             inv = 1.0 / ln
             ux, uy = sx * inv, sy * inv
             j2 = by * ux - bx * uy
-            omega = (-ux * vx - uy * vy + j2 * vphi) / rp          # -ldot / rp, ldot = -J^T qd
+            omega = (-ux * vx - uy * vy + j2 * vphi) / rp  # -ldot / rp, ldot = -J^T qd
             lk = locks[i]
             if lk is None:
                 tau = (tau_m[i] - (fv * omega + fc * tanh(fk * omega))) / rp
-            else:                                                  # braked winch: the cable's own stretch
+            else:  # braked winch: the cable's own stretch
                 tau = locked_tension(lk, ln, -rp * omega, t)
             i += 1
             if tau > 0.0:
@@ -172,9 +175,11 @@ class PlanarStepper:
                 mz += j2 * tau
         sd = math.sin(self.dist_w * t)
         d, G, bv, bc, eps, im = self.dist, self.G, self.bv, self.bc, self.beps, self.inv_m
-        return ((fx - sd * d[0] - G[0] - bv[0] * vx - bc[0] * tanh(vx / eps)) * im[0],
-                (fy - sd * d[1] - G[1] - bv[1] * vy - bc[1] * tanh(vy / eps)) * im[1],
-                (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * tanh(vphi / eps)) * im[2])
+        return (
+            (fx - sd * d[0] - G[0] - bv[0] * vx - bc[0] * tanh(vx / eps)) * im[0],
+            (fy - sd * d[1] - G[1] - bv[1] * vy - bc[1] * tanh(vy / eps)) * im[1],
+            (mz - sd * d[2] - G[2] - bv[2] * vphi - bc[2] * tanh(vphi / eps)) * im[2],
+        )
 
     def advance(self, plant, tau_m, duration: float) -> None:
         locks = self.locks = getattr(plant, "locks", self._no_locks)
@@ -240,7 +245,7 @@ class PlanarStepper:
         plant.slack_events += slack
         plant.tau = np.array(tau_out)
         plant.omega = np.array(om_out)
-        self.lengths = lengths          # cable lengths at plant.q (the drives' position feedback)
+        self.lengths = lengths  # cable lengths at plant.q (the drives' position feedback)
         self.lengths_q = (x, y, p)
 
     def wrench_error(self, plant, tm) -> float:
@@ -250,11 +255,10 @@ class PlanarStepper:
         rp = self.rp
         fx = fy = mz = 0.0
         for i, t in enumerate(tm):
-            tau = t / rp                           # omega = 0: no gearbox friction
+            tau = t / rp  # omega = 0: no gearbox friction
             if tau > 0.0:
                 fx += j0[i] * tau
                 fy += j1[i] * tau
                 mz += j2[i] * tau
         G = self.G
         return math.sqrt((fx - G[0]) ** 2 + (fy - G[1]) ** 2 + (mz - G[2]) ** 2)
-

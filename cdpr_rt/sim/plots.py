@@ -2,6 +2,7 @@
 t (k,), q (k, dof), q_des (k, dof), e_norm (k,), tau_meas (k, n), tau_des (k, n), theta_hat (k, p), delta_hat (k,).
 Used by the offline simulation, the `run` command and `cdpr-rt plot` on recordings.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -84,8 +85,11 @@ def make_scenario_figures(rig, logs: dict, out_dir) -> list[Path]:
     base = logs.get("nominal")
     if base is None:
         return written
-    labels = {"pid": "PID inner loop (Sim 2)", "nonadaptive": "Non-adaptive FF (Sim 3)",
-              "noise": "Noisy measurements (Sim 4)"}
+    labels = {
+        "pid": "PID inner loop (Sim 2)",
+        "nonadaptive": "Non-adaptive FF (Sim 3)",
+        "noise": "Noisy measurements (Sim 4)",
+    }
     for name, label in labels.items():
         if name not in logs:
             continue

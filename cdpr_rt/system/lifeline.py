@@ -13,6 +13,7 @@ The parent starts a child with ``env=child_env()`` (its pid in ``$CDPR_PARENT_PI
 Both send SIGTERM, so the child stops cleanly (the hub unlinks its socket, the simulated robot writes its status);
 a child still alive 5 s later (its main loop frozen) exits at once from the watcher thread.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -66,7 +67,7 @@ def die_with_parent(sig: int = signal.SIGTERM, period: float = 0.5, grace: float
         return None
     if how != "watch":
         _prctl_pdeathsig(sig)
-    if os.getppid() != ppid:             # the parent died before the prctl: the kernel will not tell us
+    if os.getppid() != ppid:  # the parent died before the prctl: the kernel will not tell us
         os.kill(os.getpid(), sig)
     threading.Thread(target=_watch, args=(ppid, sig, period, grace), name="lifeline", daemon=True).start()
     return ppid

@@ -6,6 +6,7 @@ its deadline and spins the rest then wakes ~50 us late on the median, and a hub 
 time delivers each late by as much. ``set_timer_slack(1)`` asks for 1 ns (per thread, inherited by threads and
 processes started afterwards). Everything here is best effort: a platform without prctl keeps its defaults.
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -143,7 +144,9 @@ def realtime_capable(duration: float = 0.3) -> tuple[bool, str]:
     """(ok, message): can this machine run the real-time simulated rig (hub + simulated robot + controller)?"""
     limit = slowdown_limit()
     m = machine_speed(duration)
-    msg = (f"a fixed workload takes {m['fixed_work_median_us']:.0f} us here (median), {m['slowdown']:.1f}x the "
-           f"{FIXED_WORK_REFERENCE_US:.0f} us of the machines the real-time simulated rig was tuned on (limit "
-           f"{limit:g}x)")
+    msg = (
+        f"a fixed workload takes {m['fixed_work_median_us']:.0f} us here (median), {m['slowdown']:.1f}x the "
+        f"{FIXED_WORK_REFERENCE_US:.0f} us of the machines the real-time simulated rig was tuned on (limit "
+        f"{limit:g}x)"
+    )
     return m["slowdown"] <= limit, msg

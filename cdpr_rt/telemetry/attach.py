@@ -3,6 +3,7 @@
 Each command's entry function takes the argparse Namespace and returns an exit code; an error for the user is
 one line on stderr (:func:`user_error`, exit code 2).
 """
+
 from __future__ import annotations
 
 import signal
@@ -22,13 +23,15 @@ def user_error(msg: str) -> int:
 
 def install_stop(stop: threading.Event) -> dict:
     """SIGINT and SIGTERM set ``stop`` (main thread only); returns the old handlers for :func:`restore`."""
+
     def handler(signum, frame):
         stop.set()
+
     old = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
             old[sig] = signal.signal(sig, handler)
-        except ValueError:   # not the main thread
+        except ValueError:  # not the main thread
             pass
     return old
 
@@ -43,17 +46,21 @@ def open_receiver(args, wait: float) -> Receiver:
     ``wait`` s); exits the command (SystemExit) with its error line when there is none."""
     try:
         rx = Receiver([args.connect], args.rig)
-    except Exception as exc:   # noqa: BLE001 - zenoh.ZError and friends
-        raise SystemExit(user_error(f"cannot open a Zenoh session to {args.connect}: {exc}"))
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError and friends
+        raise SystemExit(user_error(f"cannot open a Zenoh session to {args.connect}: {exc}")) from None
     try:
         rx.resolve_rig(wait=wait)
         rx.subscribe()
     except TelemetryError as exc:
         rx.close()
         print(f"cdpr-rt: {exc}", file=sys.stderr)
-        raise SystemExit(1)
+        raise SystemExit(1) from None
     # subscribe() declared the subscribers, then asked for the schema over the same link: the rig has seen the
     # subscriptions by now (tests wait for this line before the run starts, so no sample is missed)
-    print(f"cdpr-rt: subscribed to cdpr/{rx.rig}/{{state,stats,events,schema}} via {args.connect}"
-          f"{'' if rx.decoder.schema is not None else ' (no schema yet)'}", file=sys.stderr, flush=True)
+    print(
+        f"cdpr-rt: subscribed to cdpr/{rx.rig}/{{state,stats,events,schema}} via {args.connect}"
+        f"{'' if rx.decoder.schema is not None else ' (no schema yet)'}",
+        file=sys.stderr,
+        flush=True,
+    )
     return rx

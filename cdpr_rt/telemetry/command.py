@@ -15,6 +15,7 @@ Payloads:
                 every q the same length (== dof when known); then the runtime's validator(t, q) -> (ok, message)
                 checks workspace, tensions, speed and acceleration limits.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,16 +33,16 @@ from .schema import key, validate_rig_name
 COMMANDS = ("start", "stop", "trajectory")
 MAX_PAYLOAD = 4 << 20
 MAX_POSES = 200_000
-MAX_DURATION = _MAX_SAMPLES * 0.01 - 0.01   # s: what check_trajectory checks at dt = 0.01 within its cap
+MAX_DURATION = _MAX_SAMPLES * 0.01 - 0.01  # s: what check_trajectory checks at dt = 0.01 within its cap
 
 
 @dataclass
 class Command:
     id: int
-    kind: str                      # "start" | "stop" | "trajectory"
+    kind: str  # "start" | "stop" | "trajectory"
     args: dict = field(default_factory=dict)
-    t: np.ndarray | None = None    # trajectory: (N,) times
-    q: np.ndarray | None = None    # trajectory: (N, dof) poses
+    t: np.ndarray | None = None  # trajectory: (N,) times
+    q: np.ndarray | None = None  # trajectory: (N, dof) poses
 
 
 def command_channel_enabled(rig_cfg) -> bool:
@@ -60,8 +61,7 @@ def command_channel_enabled(rig_cfg) -> bool:
 class CommandChannel:
     """The runtime creates this (enabled or not) and polls it; the telemetry thread declares it on its session."""
 
-    def __init__(self, enabled: bool = False, trajectory_validator=None, dof: int | None = None,
-                 maxsize: int = 16):
+    def __init__(self, enabled: bool = False, trajectory_validator=None, dof: int | None = None, maxsize: int = 16):
         self.enabled = bool(enabled)
         self.validator = trajectory_validator
         self.dof = dof
@@ -70,8 +70,8 @@ class CommandChannel:
         self._lock = threading.Lock()
         self._next_id = 1
         self.accepted = 0
-        self.rejected = 0       # well-formed but refused (validator, busy)
-        self.malformed = 0      # not JSON / wrong structure
+        self.rejected = 0  # well-formed but refused (validator, busy)
+        self.malformed = 0  # not JSON / wrong structure
 
     # ---- runtime side --------------------------------------------------------------------------------------
     def poll(self) -> Command | None:
@@ -84,8 +84,13 @@ class CommandChannel:
         return self._queue.qsize()
 
     def stats(self) -> dict:
-        return {"enabled": self.enabled, "accepted": self.accepted, "rejected": self.rejected,
-                "malformed": self.malformed, "pending": self.pending()}
+        return {
+            "enabled": self.enabled,
+            "accepted": self.accepted,
+            "rejected": self.rejected,
+            "malformed": self.malformed,
+            "pending": self.pending(),
+        }
 
     # ---- network side --------------------------------------------------------------------------------------
     def declare(self, session, rig: str) -> None:
@@ -94,14 +99,15 @@ class CommandChannel:
         if not self.enabled or self._queryables:
             return
         for kind in COMMANDS:
-            self._queryables.append(session.declare_queryable(
-                key(rig, f"cmd/{kind}"), lambda q, kind=kind: self._on_query(kind, q)))
+            self._queryables.append(
+                session.declare_queryable(key(rig, f"cmd/{kind}"), lambda q, kind=kind: self._on_query(kind, q))
+            )
 
     def undeclare(self) -> None:
         for q in self._queryables:
             try:
                 q.undeclare()
-            except Exception:   # noqa: BLE001 - session may already be closed
+            except Exception:  # noqa: BLE001 - session may already be closed
                 pass
         self._queryables = []
 
@@ -118,7 +124,7 @@ class CommandChannel:
                 query.reply(query.key_expr, data, encoding="application/json")
             else:
                 query.reply_err(data, encoding="application/json")
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             pass
 
     def handle(self, kind: str, payload: bytes) -> tuple[bool, dict]:
@@ -193,13 +199,18 @@ class CommandChannel:
             if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
                 return None, None, f"pose {i}: t must be a finite number >= 0"
             if t > MAX_DURATION:
-                return None, None, (f"pose {i}: t={t} s is beyond the longest trajectory the validator checks "
-                                    f"({MAX_DURATION:.0f} s)")
+                return (
+                    None,
+                    None,
+                    (f"pose {i}: t={t} s is beyond the longest trajectory the validator checks ({MAX_DURATION:.0f} s)"),
+                )
             if ts and t <= ts[-1]:
                 return None, None, f"pose {i}: t={t} is not after the previous t={ts[-1]}"
-            if (not isinstance(q, list) or not q
-                    or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-                               for x in q)):
+            if (
+                not isinstance(q, list)
+                or not q
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in q)
+            ):
                 return None, None, f"pose {i}: q must be a non-empty list of finite numbers"
             if n is None:
                 n = len(q)

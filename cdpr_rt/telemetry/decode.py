@@ -3,6 +3,7 @@
 Nothing here raises into a receive loop: malformed input returns None and is counted in ``Counters``
 (by reason), so the monitor and recorder can show how much garbage they saw.
 """
+
 from __future__ import annotations
 
 import json
@@ -40,8 +41,11 @@ class Schema:
                 raise DecodeError(f"bad or duplicate field name {name!r}")
             if base not in ALLOWED_BASE:
                 raise DecodeError(f"field {name}: dtype {base!r} not allowed")
-            if (not isinstance(shape, list) or len(shape) > 2
-                    or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 4096 for s in shape)):
+            if (
+                not isinstance(shape, list)
+                or len(shape) > 2
+                or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 4096 for s in shape)
+            ):
                 raise DecodeError(f"field {name}: bad shape {shape!r}")
             if not isinstance(off, int) or isinstance(off, bool) or off < 0:
                 raise DecodeError(f"field {name}: bad offset {off!r}")
@@ -109,9 +113,9 @@ class Decoder:
         self.schema = schema
         self.counters = counters if counters is not None else Counters()
         self.next_seq = None
-        self.gaps = 0           # records missing between consecutive messages
-        self.received = 0       # records decoded
-        self.restarts = 0       # seq went backwards (publisher restarted)
+        self.gaps = 0  # records missing between consecutive messages
+        self.received = 0  # records decoded
+        self.restarts = 0  # seq went backwards (publisher restarted)
 
     def set_schema(self, payload) -> bool:
         try:
@@ -128,7 +132,7 @@ class Decoder:
         """Return ``(seq, records)`` or None (malformed / unknown schema, counted)."""
         try:
             if not isinstance(payload, (bytes, bytearray, memoryview)):
-                payload = payload.to_bytes()   # zenoh.ZBytes
+                payload = payload.to_bytes()  # zenoh.ZBytes
             buf = memoryview(payload).cast("B")
             if len(buf) < HEADER_SIZE:
                 return self.counters.bad("short")
@@ -146,7 +150,7 @@ class Decoder:
             if body == 0 or body % self.schema.itemsize:
                 return self.counters.bad("length")
             recs = np.frombuffer(buf, dtype=self.schema.dtype, offset=HEADER_SIZE)
-        except Exception:   # noqa: BLE001 - never raise into a receive loop
+        except Exception:  # noqa: BLE001 - never raise into a receive loop
             return self.counters.bad("exception")
         n = len(recs)
         if self.next_seq is not None:
@@ -169,7 +173,7 @@ def decode_json(payload, counters: Counters | None = None, what: str = "json"):
         if len(payload) > MAX_JSON_BYTES:
             return counters.bad(f"{what}.size")
         obj = json.loads(payload)
-    except Exception:   # noqa: BLE001
+    except Exception:  # noqa: BLE001
         return counters.bad(f"{what}.json")
     if not isinstance(obj, dict):
         return counters.bad(f"{what}.type")

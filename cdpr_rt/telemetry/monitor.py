@@ -1,4 +1,5 @@
 """``cdpr-rt monitor``: a live text view of a rig's telemetry, or its state samples as JSON lines."""
+
 from __future__ import annotations
 
 import json
@@ -43,11 +44,18 @@ def render_view(rx, last, stats, events, started) -> str:
         ]
     if stats:
         tel = stats.get("telemetry", {})
-        lines.append(f"stats    cycle mean {stats.get('cycle_us_mean')} max {stats.get('cycle_us_max')} us;  "
-                     f"sent {tel.get('sent')} dropped {tel.get('dropped')} decimated {tel.get('decimated')}")
-    lines.append(f"rx       samples {dec.received}  gaps {dec.gaps}  malformed {c.malformed}"
-                 + (f" ({', '.join(f'{k[10:]}={v}' for k, v in sorted(c.items()) if k.startswith('malformed.'))})"
-                    if c.malformed else ""))
+        lines.append(
+            f"stats    cycle mean {stats.get('cycle_us_mean')} max {stats.get('cycle_us_max')} us;  "
+            f"sent {tel.get('sent')} dropped {tel.get('dropped')} decimated {tel.get('decimated')}"
+        )
+    lines.append(
+        f"rx       samples {dec.received}  gaps {dec.gaps}  malformed {c.malformed}"
+        + (
+            f" ({', '.join(f'{k[10:]}={v}' for k, v in sorted(c.items()) if k.startswith('malformed.'))})"
+            if c.malformed
+            else ""
+        )
+    )
     lines.append("events:")
     for ev in list(events)[-6:]:
         lines.append(f"  [{ev.get('kind')}] {ev.get('message', '')}")
@@ -104,8 +112,12 @@ def monitor_main(args) -> int:
     except BrokenPipeError:
         pass
     finally:
-        summary = {"received": rx.decoder.received, "gaps": rx.decoder.gaps, "malformed": rx.counters.malformed,
-                   "counters": dict(rx.counters)}
+        summary = {
+            "received": rx.decoder.received,
+            "gaps": rx.decoder.gaps,
+            "malformed": rx.counters.malformed,
+            "counters": dict(rx.counters),
+        }
         rx.close()
         restore(old)
         print(json.dumps({"monitor_summary": summary}), file=sys.stderr)

@@ -18,6 +18,7 @@ does not, and unlinks the shared memory - also when start-up failed. The child i
 Ctrl-C reaches the whole process group; the parent stops it after the loop's own stop), stops gracefully on
 SIGTERM, and exits when its parent goes away (end of file on the control pipe).
 """
+
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -51,7 +52,7 @@ class _ForwardQueue:
     def put_nowait(self, cmd):
         if self.sent - self.consumed.value >= self.maxsize:
             raise queue.Full
-        self.conn.send(cmd)            # called under CommandChannel's lock: one sender at a time
+        self.conn.send(cmd)  # called under CommandChannel's lock: one sender at a time
         self.sent += 1
 
     def get_nowait(self):
@@ -77,7 +78,7 @@ class CommandRelay:
     def _relay(self):
         while True:
             try:
-                cmd = self._conn.recv()       # sleeps in the kernel until the child sends one
+                cmd = self._conn.recv()  # sleeps in the kernel until the child sends one
             except (EOFError, OSError):
                 return
             self.received += 1
@@ -107,22 +108,32 @@ def _child_main(spec, ctrl, cmd_conn, consumed):
 
     def _term(*_):
         raise SystemExit(0)
+
     signal.signal(signal.SIGTERM, _term)
     ring = events = th = None
     try:
         if spec["cpus"]:
-            os.sched_setaffinity(0, spec["cpus"])     # before Zenoh starts its threads: they inherit it
+            os.sched_setaffinity(0, spec["cpus"])  # before Zenoh starts its threads: they inherit it
         ring = ShmRing.attach(**spec["ring"])
         events = ShmEventQueue.attach(**spec["events"])
         commands = None
         if spec["command_rig"] is not None:
             rig = spec["command_rig"]
-            commands = CommandChannel(enabled=True, dof=rig.dof,
-                                      trajectory_validator=lambda t, q: validate_trajectory(rig, t, q))
+            commands = CommandChannel(
+                enabled=True, dof=rig.dof, trajectory_validator=lambda t, q: validate_trajectory(rig, t, q)
+            )
             commands._queue = _ForwardQueue(cmd_conn, consumed, COMMAND_QUEUE)
-        th = TelemetryThread(ring, spec["rig_name"], spec["session_cfg"], spec["rates"], events=events,
-                             config=spec["config"], state_names=spec["state_names"], commands=commands)
-        th.start()                                    # opens the session: errors go to the parent
+        th = TelemetryThread(
+            ring,
+            spec["rig_name"],
+            spec["session_cfg"],
+            spec["rates"],
+            events=events,
+            config=spec["config"],
+            state_names=spec["state_names"],
+            commands=commands,
+        )
+        th.start()  # opens the session: errors go to the parent
         ctrl.send(("ready", {"schema_id": th.schema_id, "pid": os.getpid()}))
     except BaseException as exc:  # noqa: BLE001 - reported to the parent's start()
         try:
@@ -139,7 +150,7 @@ def _child_main(spec, ctrl, cmd_conn, consumed):
                     continue
                 req = ctrl.recv()
             except (EOFError, OSError):
-                break                                 # the parent is gone
+                break  # the parent is gone
             op = req[0]
             if op == "counters":
                 ctrl.send(("ok", _counters(th)))
@@ -180,14 +191,33 @@ class TelemetryProcess:
     the affinity of the thread that calls start().
     """
 
-    def __init__(self, dtype, capacity: int, rig_name: str, session_cfg=None, rates: dict | None = None, *,
-                 config: dict | None = None, state_names=wire.DEFAULT_STATE_NAMES, command_rig=None,
-                 cpus=None, events_maxlen: int = 256, start_timeout: float = 60.0):
+    def __init__(
+        self,
+        dtype,
+        capacity: int,
+        rig_name: str,
+        session_cfg=None,
+        rates: dict | None = None,
+        *,
+        config: dict | None = None,
+        state_names=wire.DEFAULT_STATE_NAMES,
+        command_rig=None,
+        cpus=None,
+        events_maxlen: int = 256,
+        start_timeout: float = 60.0,
+    ):
         self.rig = wire.validate_rig_name(rig_name)
         self.cpus = sorted(int(c) for c in cpus) if cpus else None
         self.start_timeout = start_timeout
-        self._spec = {"rig_name": self.rig, "session_cfg": session_cfg, "rates": rates, "config": config or {},
-                      "state_names": list(state_names), "command_rig": command_rig, "cpus": self.cpus}
+        self._spec = {
+            "rig_name": self.rig,
+            "session_cfg": session_cfg,
+            "rates": rates,
+            "config": config or {},
+            "state_names": list(state_names),
+            "command_rig": command_rig,
+            "cpus": self.cpus,
+        }
         self._dtype, self._capacity, self._events_maxlen = dtype, capacity, events_maxlen
         self.ring = None
         self.events = None
@@ -210,16 +240,18 @@ class TelemetryProcess:
         try:
             self.ring = ShmRing(self._dtype, self._capacity)
             self.events = ShmEventQueue(self._events_maxlen)
-            spec = dict(self._spec, ring=self.ring.spec(),
-                        events={"name": self.events.ring.name, "maxlen": self.events.maxlen})
+            spec = dict(
+                self._spec, ring=self.ring.spec(), events={"name": self.events.ring.name, "maxlen": self.events.maxlen}
+            )
             self._ctrl, child_ctrl = ctx.Pipe()
             cmd_r, cmd_w = ctx.Pipe(duplex=False)
             consumed = ctx.RawValue("Q", 0)
-            self.proc = ctx.Process(target=_child_main, args=(spec, child_ctrl, cmd_w, consumed),
-                                    name=f"telemetry-{self.rig}", daemon=True)
+            self.proc = ctx.Process(
+                target=_child_main, args=(spec, child_ctrl, cmd_w, consumed), name=f"telemetry-{self.rig}", daemon=True
+            )
             self.proc.start()
             child_ctrl.close()
-            cmd_w.close()                      # so the relay sees end-of-file when the child exits
+            cmd_w.close()  # so the relay sees end-of-file when the child exits
             if self._spec["command_rig"] is not None:
                 self.commands = CommandRelay(cmd_r, consumed)
             else:
@@ -234,12 +266,14 @@ class TelemetryProcess:
                 kind, info = self._ctrl.recv()
             except EOFError:
                 self.proc.join(5)
-                raise RuntimeError(f"telemetry process exited with code {self.proc.exitcode} during start-up "
-                                   "(is the main module guarded by `if __name__ == '__main__':`?)") from None
+                raise RuntimeError(
+                    f"telemetry process exited with code {self.proc.exitcode} during start-up "
+                    "(is the main module guarded by `if __name__ == '__main__':`?)"
+                ) from None
             if kind != "ready":
                 first, _, detail = str(info).partition("\n")
                 err = TelemetryError(f"telemetry process failed to start: {first}")
-                err.detail = detail   # the child's traceback
+                err.detail = detail  # the child's traceback
                 raise err
         except BaseException:
             self.stop()
@@ -266,7 +300,7 @@ class TelemetryProcess:
                                 self._final = c
                 except (EOFError, OSError):
                     pass
-            if p is not None and p.pid is not None:      # pid is None if it never started
+            if p is not None and p.pid is not None:  # pid is None if it never started
                 p.join(timeout)
                 if p.is_alive():
                     os.kill(p.pid, signal.SIGTERM)
@@ -312,7 +346,7 @@ class TelemetryProcess:
             raise RuntimeError("telemetry process stopped without reporting its counters")
         try:
             c = self._request(("counters",), 10.0)
-        except (RuntimeError, OSError, EOFError) as exc:    # the child died: say so, do not fail the caller
+        except (RuntimeError, OSError, EOFError) as exc:  # the child died: say so, do not fail the caller
             code = self.proc.exitcode if self.proc is not None else None
             self.error = RuntimeError(f"telemetry process unreachable (exit code {code}): {exc}")
             return {"error": str(self.error), "alive": self.is_alive()}

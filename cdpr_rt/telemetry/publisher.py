@@ -13,6 +13,7 @@ All publishers use congestion control DROP: if Zenoh cannot keep up it drops rat
 not fit in the ring are dropped by the producer (``ring.dropped``). Zenoh-internal drops are invisible to the
 sender; receivers see them as gaps in ``seq``.
 """
+
 from __future__ import annotations
 
 import collections
@@ -40,8 +41,8 @@ class EventQueue:
     def __init__(self, maxlen: int = 256):
         self._q = collections.deque(maxlen=maxlen)
         self.maxlen = maxlen
-        self.pushed = 0      # producer-owned
-        self.popped = 0      # consumer-owned
+        self.pushed = 0  # producer-owned
+        self.popped = 0  # consumer-owned
 
     def push(self, kind: str, message: str = "", **fields) -> None:
         self._q.append((time.time(), kind, message, fields))
@@ -84,10 +85,21 @@ class TelemetryThread(threading.Thread):
     answered by the status queryable. ``commands``: a :class:`CommandChannel` declared on this session if enabled.
     """
 
-    def __init__(self, ring, rig_name: str, session_cfg=None, rates: dict | None = None, *,
-                 events: EventQueue | None = None, config: dict | None = None,
-                 state_names=wire.DEFAULT_STATE_NAMES, commands: CommandChannel | None = None,
-                 batch: int = 256, idle_sleep: float = 0.002, session=None):
+    def __init__(
+        self,
+        ring,
+        rig_name: str,
+        session_cfg=None,
+        rates: dict | None = None,
+        *,
+        events: EventQueue | None = None,
+        config: dict | None = None,
+        state_names=wire.DEFAULT_STATE_NAMES,
+        commands: CommandChannel | None = None,
+        batch: int = 256,
+        idle_sleep: float = 0.002,
+        session=None,
+    ):
         super().__init__(name=f"telemetry-{rig_name}", daemon=True)
         self.ring = ring
         self.rig = wire.validate_rig_name(rig_name)
@@ -118,11 +130,11 @@ class TelemetryThread(threading.Thread):
         self._own_session = session is None
         self._opened = False
         # counters (written by this thread only)
-        self.seq = 0                # next state seq
-        self.sent = 0               # state records handed to zenoh
-        self.put_errors = 0         # put() raised (counted as dropped)
-        self.decimated = 0          # skipped by the state rate
-        self.drained = 0            # records taken from the ring
+        self.seq = 0  # next state seq
+        self.sent = 0  # state records handed to zenoh
+        self.put_errors = 0  # put() raised (counted as dropped)
+        self.decimated = 0  # skipped by the state rate
+        self.drained = 0  # records taken from the ring
         self.events_sent = 0
         self.stats_sent = 0
         self.error: BaseException | None = None
@@ -143,14 +155,18 @@ class TelemetryThread(threading.Thread):
         s = self._session
         drop = zenoh.CongestionControl.DROP
         try:
-            self._pub_state = s.declare_publisher(wire.key(self.rig, "state"), congestion_control=drop,
-                                                  encoding="application/octet-stream")
-            self._pub_stats = s.declare_publisher(wire.key(self.rig, "stats"), congestion_control=drop,
-                                                  encoding="application/json")
-            self._pub_events = s.declare_publisher(wire.key(self.rig, "events"), congestion_control=drop,
-                                                   encoding="application/json")
-            self._pub_schema = s.declare_publisher(wire.key(self.rig, "schema"), congestion_control=drop,
-                                                   encoding="application/json")
+            self._pub_state = s.declare_publisher(
+                wire.key(self.rig, "state"), congestion_control=drop, encoding="application/octet-stream"
+            )
+            self._pub_stats = s.declare_publisher(
+                wire.key(self.rig, "stats"), congestion_control=drop, encoding="application/json"
+            )
+            self._pub_events = s.declare_publisher(
+                wire.key(self.rig, "events"), congestion_control=drop, encoding="application/json"
+            )
+            self._pub_schema = s.declare_publisher(
+                wire.key(self.rig, "schema"), congestion_control=drop, encoding="application/json"
+            )
             self._q_schema = s.declare_queryable(wire.key(self.rig, "schema"), self._on_schema_query)
             self._q_status = s.declare_queryable(wire.key(self.rig, "status"), self._on_status_query)
             self.commands.declare(s, self.rig)
@@ -183,7 +199,7 @@ class TelemetryThread(threading.Thread):
         if self._session is not None and self._own_session:
             try:
                 self._session.close()
-            except Exception:   # noqa: BLE001
+            except Exception:  # noqa: BLE001
                 pass
         self._session = None
 
@@ -205,11 +221,20 @@ class TelemetryThread(threading.Thread):
         return self.ring.dropped + self.put_errors
 
     def counters(self) -> dict:
-        return {"seq": self.seq, "sent": self.sent, "dropped": self.dropped, "ring_dropped": self.ring.dropped,
-                "put_errors": self.put_errors, "decimated": self.decimated, "drained": self.drained,
-                "ring_pushed": self.ring.pushed, "ring_queued": len(self.ring),
-                "events_sent": self.events_sent, "events_dropped": self.events.dropped,
-                "stats_sent": self.stats_sent}
+        return {
+            "seq": self.seq,
+            "sent": self.sent,
+            "dropped": self.dropped,
+            "ring_dropped": self.ring.dropped,
+            "put_errors": self.put_errors,
+            "decimated": self.decimated,
+            "drained": self.drained,
+            "ring_pushed": self.ring.pushed,
+            "ring_queued": len(self.ring),
+            "events_sent": self.events_sent,
+            "events_dropped": self.events.dropped,
+            "stats_sent": self.stats_sent,
+        }
 
     # ---- thread --------------------------------------------------------------------------------------------
     def run(self):
@@ -232,9 +257,8 @@ class TelemetryThread(threading.Thread):
                     self._stop_evt.wait(self._idle_sleep)
             self._drain_events()
             self._publish_stats()
-            self._publish_event("telemetry_end", "", last_seq=self.seq - 1, sent=self.sent,
-                                dropped=self.dropped)
-        except BaseException as exc:   # keep the error for the runtime; never propagate into the loop
+            self._publish_event("telemetry_end", "", last_seq=self.seq - 1, sent=self.sent, dropped=self.dropped)
+        except BaseException as exc:  # keep the error for the runtime; never propagate into the loop
             self.error = exc
 
     def _drain_once(self) -> int:
@@ -253,32 +277,32 @@ class TelemetryThread(threading.Thread):
                 if self._last_state is not None:
                     frm = names[self._last_state] if self._last_state < len(names) else str(self._last_state)
                     to = names[st] if st < len(names) else str(st)
-                    self._publish_event("state", f"{frm} -> {to}", t=_f(rec["t"]), cycle=int(rec["cycle"]),
-                                        state=to, previous=frm)
+                    self._publish_event(
+                        "state", f"{frm} -> {to}", t=_f(rec["t"]), cycle=int(rec["cycle"]), state=to, previous=frm
+                    )
                 self._last_state = st
             if period:
                 t = float(rec["t"])
-                if t + 1e-9 < self._next_state_t:     # tolerance: t = k*T accumulates rounding
+                if t + 1e-9 < self._next_state_t:  # tolerance: t = k*T accumulates rounding
                     self.decimated += 1
                     continue
                 nt = self._next_state_t + period
                 self._next_state_t = nt if nt > t else t + period
-            self._put_state(batch[i:i + 1])
+            self._put_state(batch[i : i + 1])
         self._last_rec = batch[n - 1].copy()
         return n
 
     def _put_state(self, recs):
         msg = wire.encode_records(self.schema_id, self.seq, recs)
-        self.seq += len(recs)     # seq advances even if put fails, so receivers see the loss as a gap
+        self.seq += len(recs)  # seq advances even if put fails, so receivers see the loss as a gap
         try:
             self._pub_state.put(msg)
             self.sent += len(recs)
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             self.put_errors += len(recs)
 
     def _new_window(self):
-        return {"n": 0, "cycle_sum": 0.0, "cycle_max": 0.0, "late_sum": 0.0, "late_max": 0.0,
-                "cycle_over": 0}
+        return {"n": 0, "cycle_sum": 0.0, "cycle_max": 0.0, "late_sum": 0.0, "late_max": 0.0, "cycle_over": 0}
 
     def _account(self, batch):
         w = self._win
@@ -291,7 +315,7 @@ class TelemetryThread(threading.Thread):
         w["late_max"] = max(w["late_max"], float(lt.max()))
 
     def _drain_events(self):
-        for (t, kind, message, fields) in self.events.pop_all():
+        for t, kind, message, fields in self.events.pop_all():
             self._publish_event(kind, message, wall_time=t, **fields)
 
     def _publish_event(self, kind, message, **fields):
@@ -301,7 +325,7 @@ class TelemetryThread(threading.Thread):
             ev[k] = v
         try:
             self._pub_events.put(json.dumps(ev, default=str))
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             pass
         self.events_sent += 1
 
@@ -309,35 +333,53 @@ class TelemetryThread(threading.Thread):
         w = self._win
         self._win = self._new_window()
         last = self._last_rec
-        st = {"rig": self.rig, "wall_time": time.time(), "window_samples": w["n"],
-              "cycle_us_mean": (w["cycle_sum"] / w["n"]) if w["n"] else None,
-              "cycle_us_max": w["cycle_max"] if w["n"] else None,
-              "wake_late_us_mean": (w["late_sum"] / w["n"]) if w["n"] else None,
-              "wake_late_us_max": w["late_max"] if w["n"] else None,
-              "telemetry": self.counters()}
+        st = {
+            "rig": self.rig,
+            "wall_time": time.time(),
+            "window_samples": w["n"],
+            "cycle_us_mean": (w["cycle_sum"] / w["n"]) if w["n"] else None,
+            "cycle_us_max": w["cycle_max"] if w["n"] else None,
+            "wake_late_us_mean": (w["late_sum"] / w["n"]) if w["n"] else None,
+            "wake_late_us_max": w["late_max"] if w["n"] else None,
+            "telemetry": self.counters(),
+        }
         if last is not None:
             code = int(last["state"])
-            st.update({"t": _f(last["t"]), "cycle": int(last["cycle"]), "state": code,
-                       "state_name": self.state_names[code] if code < len(self.state_names) else str(code),
-                       "overruns": int(last["overruns"]), "misses": int(last["misses"]),
-                       "faults": int(last["faults"])})
+            st.update(
+                {
+                    "t": _f(last["t"]),
+                    "cycle": int(last["cycle"]),
+                    "state": code,
+                    "state_name": self.state_names[code] if code < len(self.state_names) else str(code),
+                    "overruns": int(last["overruns"]),
+                    "misses": int(last["misses"]),
+                    "faults": int(last["faults"]),
+                }
+            )
         try:
             self._pub_stats.put(json.dumps(st))
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             pass
         self.stats_sent += 1
         self._update_status(st)
 
     def _update_status(self, stats=None):
-        self._status = {"rig": self.rig, "schema_id": self.schema_id, "version": wire.WIRE_VERSION,
-                        "uptime_s": time.monotonic() - self._t_start, "rates": self.rates,
-                        "last_stats": stats, "commands": self.commands.stats(), "config": self.config}
+        self._status = {
+            "rig": self.rig,
+            "schema_id": self.schema_id,
+            "version": wire.WIRE_VERSION,
+            "uptime_s": time.monotonic() - self._t_start,
+            "rates": self.rates,
+            "last_stats": stats,
+            "commands": self.commands.stats(),
+            "config": self.config,
+        }
 
     # ---- queryables (zenoh threads) ------------------------------------------------------------------------
     def _on_schema_query(self, query):
         try:
             query.reply(wire.key(self.rig, "schema"), self.schema_json, encoding="application/json")
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             pass
 
     def _on_status_query(self, query):
@@ -345,7 +387,7 @@ class TelemetryThread(threading.Thread):
             st = dict(self._status)
             st["telemetry"] = self.counters()
             query.reply(wire.key(self.rig, "status"), json.dumps(st, default=str), encoding="application/json")
-        except Exception:   # noqa: BLE001
+        except Exception:  # noqa: BLE001
             pass
 
 
@@ -356,8 +398,7 @@ def settings_from_rig(rig_cfg: dict) -> dict:
     tel = (rig_cfg or {}).get("telemetry", {}) or {}
     if not isinstance(tel, dict):
         raise ValueError("[telemetry] must be a table")
-    known = {"listen", "connect", "mode", "state_hz", "stats_hz", "command_channel", "ring_capacity", "process",
-             "cpus"}
+    known = {"listen", "connect", "mode", "state_hz", "stats_hz", "command_channel", "ring_capacity", "process", "cpus"}
     unknown = set(tel) - known
     if unknown:
         raise ValueError(f"[telemetry] unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
@@ -367,8 +408,17 @@ def settings_from_rig(rig_cfg: dict) -> dict:
     if not isinstance(process, bool):
         raise ValueError(f"[telemetry] process must be true or false, got {process!r}")
     cpus = tel.get("cpus")
-    if cpus is not None and (not isinstance(cpus, list) or not cpus or not all(
-            isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)):
+    if cpus is not None and (
+        not isinstance(cpus, list)
+        or not cpus
+        or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus)
+    ):
         raise ValueError(f"[telemetry] cpus must be a non-empty list of core numbers, got {cpus!r}")
-    return {"session": session, "rates": rates, "command_channel": tel.get("command_channel", False),
-            "ring_capacity": tel.get("ring_capacity", 4096), "process": process, "cpus": cpus}
+    return {
+        "session": session,
+        "rates": rates,
+        "command_channel": tel.get("command_channel", False),
+        "ring_capacity": tel.get("ring_capacity", 4096),
+        "process": process,
+        "cpus": cpus,
+    }

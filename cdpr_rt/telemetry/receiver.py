@@ -3,6 +3,7 @@
 Zenoh callbacks only copy the payload into a queue (cheap, never raise); the caller's thread decodes with
 :meth:`Receiver.poll`, so a malformed message is counted and dropped without touching Zenoh's threads.
 """
+
 from __future__ import annotations
 
 import queue
@@ -62,14 +63,15 @@ class Receiver:
 
     def subscribe(self):
         for leaf in ("schema", "state", "stats", "events"):
-            self._subs.append(self.session.declare_subscriber(
-                key(self.rig, leaf), lambda s, leaf=leaf: self._enqueue(leaf, s)))
+            self._subs.append(
+                self.session.declare_subscriber(key(self.rig, leaf), lambda s, leaf=leaf: self._enqueue(leaf, s))
+            )
         self.query_schema()
 
     def _enqueue(self, leaf, sample):
         try:
             self._q.put((leaf, sample.payload.to_bytes(), time.time_ns()))
-        except Exception:   # noqa: BLE001 - never raise into zenoh
+        except Exception:  # noqa: BLE001 - never raise into zenoh
             self.counters["callback_errors"] += 1
 
     def query_schema(self) -> bool:
@@ -122,25 +124,26 @@ class Receiver:
     def _maybe_requery(self):
         # no schema yet, or samples with another schema id: ask again, at most once a second
         mismatches = self.counters["malformed.schema_id"]
-        if (self.decoder.schema is None or mismatches != self._seen_mismatches) and \
-                time.monotonic() - self._last_schema_query > 1.0:
+        if (
+            self.decoder.schema is None or mismatches != self._seen_mismatches
+        ) and time.monotonic() - self._last_schema_query > 1.0:
             self._seen_mismatches = mismatches
             try:
                 self.query_schema()
-            except Exception:   # noqa: BLE001
+            except Exception:  # noqa: BLE001
                 self.counters["schema_query_errors"] += 1
 
     def close(self):
         for s in self._subs:
             try:
                 s.undeclare()
-            except Exception:   # noqa: BLE001
+            except Exception:  # noqa: BLE001
                 pass
         self._subs = []
         if self._own:
             try:
                 self.session.close()
-            except Exception:   # noqa: BLE001
+            except Exception:  # noqa: BLE001
                 pass
 
     def __enter__(self):

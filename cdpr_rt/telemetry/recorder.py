@@ -3,6 +3,7 @@
 A recording has one JSON channel per key (``cdpr/<rig>/state``, ``stats``, ``events``), each with a JSON schema
 (Foxglove plots these directly), and the telemetry schema of the state records as metadata.
 """
+
 from __future__ import annotations
 
 import json
@@ -50,36 +51,52 @@ class McapRecorder:
         self.first_seq = None
         self.last_seq = None
         self.schema_ids = []
-        obj_schema = self.w.register_schema(name="cdpr_rt.Json", encoding="jsonschema",
-                                            data=json.dumps({"type": "object"}).encode())
+        obj_schema = self.w.register_schema(
+            name="cdpr_rt.Json", encoding="jsonschema", data=json.dumps({"type": "object"}).encode()
+        )
         for leaf in ("stats", "events"):
-            self._channels[leaf] = self.w.register_channel(topic=f"cdpr/{rig}/{leaf}", message_encoding="json",
-                                                           schema_id=obj_schema)
+            self._channels[leaf] = self.w.register_channel(
+                topic=f"cdpr/{rig}/{leaf}", message_encoding="json", schema_id=obj_schema
+            )
 
     def set_schema(self, schema):
         if schema.id in self.schema_ids:
             return
         self.schema_ids.append(schema.id)
-        sid = self.w.register_schema(name=STATE_SCHEMA_NAME, encoding="jsonschema",
-                                     data=json.dumps(state_json_schema(schema)).encode())
+        sid = self.w.register_schema(
+            name=STATE_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(state_json_schema(schema)).encode()
+        )
         self._channels["state"] = self.w.register_channel(
-            topic=f"cdpr/{self.rig}/state", message_encoding="json", schema_id=sid,
-            metadata={"cdpr_rt.schema_id": str(schema.id)})
+            topic=f"cdpr/{self.rig}/state",
+            message_encoding="json",
+            schema_id=sid,
+            metadata={"cdpr_rt.schema_id": str(schema.id)},
+        )
         self.w.add_metadata(f"cdpr_rt.telemetry_schema.{schema.id}", {"schema": json.dumps(schema.doc)})
 
     def write_state(self, schema, seq, rec, ns):
         d = record_to_dict(rec, schema, seq)
         d["e_norm"] = float(np.linalg.norm(rec["e"]))
-        self.w.add_message(self._channels["state"], log_time=ns, publish_time=ns,
-                           data=json.dumps(d).encode(), sequence=seq & 0xFFFFFFFF)
+        self.w.add_message(
+            self._channels["state"],
+            log_time=ns,
+            publish_time=ns,
+            data=json.dumps(d).encode(),
+            sequence=seq & 0xFFFFFFFF,
+        )
         self.count["state"] += 1
         if self.first_seq is None:
             self.first_seq = seq
         self.last_seq = seq
 
     def write_json(self, leaf, obj, ns):
-        self.w.add_message(self._channels[leaf], log_time=ns, publish_time=ns, data=json.dumps(obj).encode(),
-                           sequence=self.count[leaf] & 0xFFFFFFFF)
+        self.w.add_message(
+            self._channels[leaf],
+            log_time=ns,
+            publish_time=ns,
+            data=json.dumps(obj).encode(),
+            sequence=self.count[leaf] & 0xFFFFFFFF,
+        )
         self.count[leaf] += 1
 
     def close(self, summary: dict):
@@ -144,10 +161,19 @@ def record_main(args) -> int:
             elif item[0] in ("stats", "events"):
                 rec.write_json(item[0], item[1], item[2])
     finally:
-        summary = {"file": str(out), "rig": rx.rig, "samples": rec.count["state"], "stats": rec.count["stats"],
-                   "events": rec.count["events"], "first_seq": rec.first_seq, "last_seq": rec.last_seq,
-                   "gaps": rx.decoder.gaps, "malformed": rx.counters.malformed,
-                   "counters": dict(rx.counters), "end": end_info}
+        summary = {
+            "file": str(out),
+            "rig": rx.rig,
+            "samples": rec.count["state"],
+            "stats": rec.count["stats"],
+            "events": rec.count["events"],
+            "first_seq": rec.first_seq,
+            "last_seq": rec.last_seq,
+            "gaps": rx.decoder.gaps,
+            "malformed": rx.counters.malformed,
+            "counters": dict(rx.counters),
+            "end": end_info,
+        }
         rx.close()
         rec.close(summary)
         restore(old)
@@ -159,8 +185,23 @@ def record_main(args) -> int:
 def load_series(path: Path) -> dict:
     """State samples of a recording as numpy arrays: t, q, q_des, e_norm, tau_meas, tau_des, theta_hat,
     delta_hat (plus seq, state, tau_m, cycle_us)."""
-    cols = {k: [] for k in ("seq", "t", "q", "q_des", "e_norm", "tau_meas", "tau_des", "tau_m", "theta_hat",
-                            "delta_hat", "state", "cycle_us")}
+    cols = {
+        k: []
+        for k in (
+            "seq",
+            "t",
+            "q",
+            "q_des",
+            "e_norm",
+            "tau_meas",
+            "tau_des",
+            "tau_m",
+            "theta_hat",
+            "delta_hat",
+            "state",
+            "cycle_us",
+        )
+    }
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         for _schema, channel, message in reader.iter_messages():
@@ -183,7 +224,7 @@ def plot_main(args) -> int:
         return user_error(f"{args.file}: no such recording")
     try:
         series = load_series(args.file)
-    except Exception as exc:   # noqa: BLE001 - a corrupt file is a user error here
+    except Exception as exc:  # noqa: BLE001 - a corrupt file is a user error here
         return user_error(f"{args.file}: not a readable MCAP recording ({type(exc).__name__}: {exc})")
     if len(series["t"]) == 0:
         return user_error(f"{args.file}: no state samples in the recording")

@@ -12,6 +12,7 @@ of the ring's numpy dtype (little-endian, packed). The header is ``struct "<2sBB
 The schema (JSON, published once on ``cdpr/<rig>/schema`` and answered by the queryable of the same key) names
 every field with its dtype, shape and byte offset, so a receiver in any language can decode the records.
 """
+
 from __future__ import annotations
 
 import json
@@ -55,8 +56,11 @@ def _fields(dtype: np.dtype) -> list[dict]:
 
 
 def schema_id(record_fields: list[dict], itemsize: int, state_names) -> int:
-    canon = json.dumps({"v": WIRE_VERSION, "fields": record_fields, "itemsize": itemsize,
-                        "states": list(state_names)}, sort_keys=True, separators=(",", ":"))
+    canon = json.dumps(
+        {"v": WIRE_VERSION, "fields": record_fields, "itemsize": itemsize, "states": list(state_names)},
+        sort_keys=True,
+        separators=(",", ":"),
+    )
     return zlib.crc32(canon.encode()) & 0xFFFFFFFF
 
 
@@ -72,8 +76,13 @@ def build_schema(dtype: np.dtype, rig: str, state_names=DEFAULT_STATE_NAMES, ext
         "version": WIRE_VERSION,
         "schema_id": sid,
         "rig": rig,
-        "header": {"struct": HEADER.format, "size": HEADER_SIZE, "magic": MAGIC.decode(),
-                   "fields": ["magic", "version", "kind", "schema_id", "seq"], "kind_state": KIND_STATE},
+        "header": {
+            "struct": HEADER.format,
+            "size": HEADER_SIZE,
+            "magic": MAGIC.decode(),
+            "fields": ["magic", "version", "kind", "schema_id", "seq"],
+            "kind_state": KIND_STATE,
+        },
         "record": {"itemsize": dtype.itemsize, "byteorder": "little", "fields": fields},
         "state_names": list(state_names),
     }

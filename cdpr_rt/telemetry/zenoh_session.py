@@ -3,6 +3,7 @@
 Zenoh's defaults listen on every interface (``tcp/[::]:0``) and scout by UDP multicast; on a rig PC we want the
 opposite: the controller listens on loopback only, and a remote monitor is an explicit config change.
 """
+
 from __future__ import annotations
 
 import json
@@ -32,8 +33,9 @@ def check_endpoints(name, value):
     if isinstance(value, str):
         value = [value]
     if not isinstance(value, (list, tuple)):
-        raise ConfigError(f"{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}",
-                          key=_key(name))
+        raise ConfigError(
+            f"{name} must be a list of endpoints like 'tcp/127.0.0.1:7447', got {value!r}", key=_key(name)
+        )
     out = []
     for ep in value:
         if not isinstance(ep, str) or not _ENDPOINT_RE.match(ep):
@@ -112,5 +114,6 @@ def session_from(spec):
         if unknown:
             raise ConfigError(f"unknown zenoh session keys: {sorted(unknown)}", key="telemetry")
         return open_session(**spec)
-    raise ConfigError(f"session config must be a zenoh.Config, a dict or None, got {type(spec).__name__}",
-                      key="telemetry")
+    raise ConfigError(
+        f"session config must be a zenoh.Config, a dict or None, got {type(spec).__name__}", key="telemetry"
+    )

@@ -8,6 +8,7 @@ Modules: ``channel`` (bus timing: arbitration, bit time, delivery, faults, stati
 (the in-process bus of a node in the hub's loop), ``server`` (Hub: the loop, clients, HELLO), ``commands`` (the
 control commands), ``process`` (start/stop as a child process), ``cli`` (``python -m sim_bus.hub``).
 """
+
 from .channel import parse_bus_spec
 from .cli import main
 from .local import LocalBus, LocalFrame

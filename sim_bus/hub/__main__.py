@@ -1,4 +1,5 @@
 """``python -m sim_bus.hub``: the hub's command line (sim_bus.hub.cli)."""
+
 import sys
 
 from .cli import main

@@ -1,5 +1,6 @@
 """Bus timing of the hub: one virtual CAN bus (Channel: arbitration, exact bit time, delivery, faults,
 load statistics), the hub's view of a client (Client), and the bus specs 'NAME:BITRATE[:DATA_BITRATE]'."""
+
 from __future__ import annotations
 
 import heapq
@@ -10,7 +11,17 @@ from collections import deque
 
 from sim_bus import timing
 from sim_bus.wire import (
-    CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_RTR, HDR, T_FRAME,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_RESTARTED,
+    F_BRS,
+    F_ECHO,
+    F_ERR,
+    F_ESI,
+    F_EXT,
+    F_FD,
+    F_RTR,
+    HDR,
+    T_FRAME,
 )
 
 
@@ -32,20 +43,34 @@ def parse_bus_spec(spec) -> tuple[str, int, int | None]:
 
 
 class Client:
-    __slots__ = ("sock", "fd", "role", "channel", "own", "txq", "outq", "malformed", "throttled", "dead", "name",
-                 "local", "inbox", "handler")
+    __slots__ = (
+        "sock",
+        "fd",
+        "role",
+        "channel",
+        "own",
+        "txq",
+        "outq",
+        "malformed",
+        "throttled",
+        "dead",
+        "name",
+        "local",
+        "inbox",
+        "handler",
+    )
 
     def __init__(self, sock: socket.socket | None):
         self.sock = sock
         self.fd = sock.fileno() if sock is not None else -1
-        self.local = False        # an in-process node's bus (Hub.local_bus): frames go to inbox, not a socket
+        self.local = False  # an in-process node's bus (Hub.local_bus): frames go to inbox, not a socket
         self.inbox = None
-        self.handler = None       # local: callable(list[LocalFrame]) the loop hands the inbox to
-        self.role = None          # None until HELLO, then "bus" or "control"
+        self.handler = None  # local: callable(list[LocalFrame]) the loop hands the inbox to
+        self.role = None  # None until HELLO, then "bus" or "control"
         self.channel = None
         self.own = False
-        self.txq = deque()        # frames waiting for the bus: (t_submit, key, flags, arb_id, dlc, data)
-        self.outq = deque()       # datagrams the kernel could not take yet
+        self.txq = deque()  # frames waiting for the bus: (t_submit, key, flags, arb_id, dlc, data)
+        self.outq = deque()  # datagrams the kernel could not take yet
         self.malformed = 0
         self.throttled = False
         self.dead = False
@@ -61,11 +86,11 @@ class Channel:
         self.data_bitrate = data_bitrate
         self.fd = data_bitrate is not None
         self.clients: list[Client] = []
-        self.pending: list[Client] = []   # clients with a non-empty txq
-        self.in_flight = None              # (end, kind, payload, sender, dur, bits)
+        self.pending: list[Client] = []  # clients with a non-empty txq
+        self.in_flight = None  # (end, kind, payload, sender, dur, bits)
         self.busy_until = 0.0
-        self.err_q: deque = deque()        # (t_submit, error_class, data, sender|None)
-        self.delayed: list = []            # heap of (due, seq, flags, arb_id, dlc, data, sender)
+        self.err_q: deque = deque()  # (t_submit, error_class, data, sender|None)
+        self.delayed: list = []  # heap of (due, seq, flags, arb_id, dlc, data, sender)
         self.held = False
         self.bus_off = False
         self.recover_at = None
@@ -80,7 +105,7 @@ class Channel:
         self.drop_p_id = None
         self.rng = random.Random(0)
         self.delay_s = 0.0
-        self.delay_left = None   # None = every matching frame until cleared
+        self.delay_left = None  # None = every matching frame until cleared
         self.delay_id = None
 
     def reset_stats(self, now: float):
@@ -115,15 +140,27 @@ class Channel:
         wbusy = sum(b for b, i in zip(self.bucket_busy, self.bucket_idx) if first <= i <= cur)
         wspan = min(now - first * self.bucket_w, elapsed)
         return {
-            "bitrate": self.bitrate, "data_bitrate": self.data_bitrate, "fd": self.fd,
-            "frames": self.frames, "bits": self.bits, "busy_s": self.busy, "elapsed_s": elapsed,
+            "bitrate": self.bitrate,
+            "data_bitrate": self.data_bitrate,
+            "fd": self.fd,
+            "frames": self.frames,
+            "bits": self.bits,
+            "busy_s": self.busy,
+            "elapsed_s": elapsed,
             "load": self.busy / elapsed if elapsed > 0 else 0.0,
-            "load_window": wbusy / wspan if wspan > 0 else 0.0, "window_s": self.hub.window,
-            "dropped": self.dropped, "delayed": self.delayed_n, "error_frames": self.error_frames,
-            "rejected": self.rejected, "rx_overflow": self.rx_overflow,
+            "load_window": wbusy / wspan if wspan > 0 else 0.0,
+            "window_s": self.hub.window,
+            "dropped": self.dropped,
+            "delayed": self.delayed_n,
+            "error_frames": self.error_frames,
+            "rejected": self.rejected,
+            "rx_overflow": self.rx_overflow,
             "pending": sum(len(c.txq) for c in self.pending) + len(self.err_q),
-            "in_flight": self.in_flight is not None, "waiting_delayed": len(self.delayed),
-            "clients": len(self.clients), "held": self.held, "bus_off": self.bus_off,
+            "in_flight": self.in_flight is not None,
+            "waiting_delayed": len(self.delayed),
+            "clients": len(self.clients),
+            "held": self.held,
+            "bus_off": self.bus_off,
             "state": "bus_off" if self.bus_off else "active",
         }
 
@@ -179,13 +216,13 @@ class Channel:
                 self.hub._rlist_dirty = True
             _, _, flags, aid, dlc, data = fr
             if flags & F_FD:
-                nom, fast = timing.fd_frame_bits(aid, bool(flags & F_EXT), data, bool(flags & F_BRS),
-                                                 bool(flags & F_ESI), self.hub.stuffing)
+                nom, fast = timing.fd_frame_bits(
+                    aid, bool(flags & F_EXT), data, bool(flags & F_BRS), bool(flags & F_ESI), self.hub.stuffing
+                )
                 dur = nom / self.bitrate + (fast / self.data_bitrate if fast else 0.0)
                 bits = nom + fast
             else:
-                bits = timing.frame_bits(aid, bool(flags & F_EXT), dlc, data, bool(flags & F_RTR),
-                                         self.hub.stuffing)
+                bits = timing.frame_bits(aid, bool(flags & F_EXT), dlc, data, bool(flags & F_RTR), self.hub.stuffing)
                 dur = bits / self.bitrate
             end = start + dur
             self.busy_until = end
@@ -245,7 +282,7 @@ class Channel:
             if cl.local:
                 if cl is not sender or cl.own:
                     if len(cl.inbox) >= self.hub.rx_queue_len:
-                        self.rx_overflow += 1      # a node that does not take its frames: bounded, as a socket's
+                        self.rx_overflow += 1  # a node that does not take its frames: bounded, as a socket's
                         continue
                     cl.inbox.append((flags if cl is not sender else flags | F_ECHO, aid, dlc, data, ts))
                     self.hub._local_ready.add(cl)

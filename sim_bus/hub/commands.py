@@ -1,5 +1,6 @@
 """The hub's control commands (ping, stats, faults: drop, delay, error frames, bus-off, hold; extra commands a
 node registers in Hub.commands), as HubControl sends them."""
+
 from __future__ import annotations
 
 import os
@@ -17,18 +18,30 @@ def _chan(hub, req: dict) -> Channel:
         raise KeyError(f"no channel {name!r}")
     return ch
 
+
 def command(hub, req: dict, now: float) -> dict:
     """The reply to control request ``req`` (a JSON object with ``cmd``) at monotonic ``now``; raises on a bad
     request (the hub replies with the error)."""
     cmd = req.get("cmd")
     if cmd == "ping":
-        return {"ok": True, "version": PROTOCOL_VERSION, "mode": hub.mode, "stuffing": hub.stuffing,
-                "channels": sorted(hub.channels), "pid": os.getpid()}
+        return {
+            "ok": True,
+            "version": PROTOCOL_VERSION,
+            "mode": hub.mode,
+            "stuffing": hub.stuffing,
+            "channels": sorted(hub.channels),
+            "pid": os.getpid(),
+        }
     if cmd == "stats":
         name = req.get("channel")
         chans = [_chan(hub, req)] if name is not None else list(hub.channels.values())
-        return {"ok": True, "malformed": hub.malformed, "clients": len(hub.clients), "mode": hub.mode,
-                "channels": {ch.name: ch.stats(now) for ch in chans}}
+        return {
+            "ok": True,
+            "malformed": hub.malformed,
+            "clients": len(hub.clients),
+            "mode": hub.mode,
+            "channels": {ch.name: ch.stats(now) for ch in chans},
+        }
     if cmd == "reset_stats":
         name = req.get("channel")
         chans = [_chan(hub, req)] if name is not None else list(hub.channels.values())
@@ -38,8 +51,9 @@ def command(hub, req: dict, now: float) -> dict:
             hub.malformed = 0
         return {"ok": True}
     if cmd == "add_bus":
-        hub.add_channel(str(req["name"]), int(req["bitrate"]),
-                         int(req["data_bitrate"]) if req.get("data_bitrate") else None)
+        hub.add_channel(
+            str(req["name"]), int(req["bitrate"]), int(req["data_bitrate"]) if req.get("data_bitrate") else None
+        )
         return {"ok": True}
     if cmd == "shutdown":
         hub._stopping = True

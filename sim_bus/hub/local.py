@@ -1,5 +1,6 @@
 """The hub's in-process bus: a node run by the hub's own loop (Hub.attach_node) sends and receives through a
 LocalBus, with the queue, arbitration and bit time of a socket client, and receives LocalFrame objects."""
+
 from __future__ import annotations
 
 import time
@@ -12,8 +13,21 @@ from .channel import Client
 class LocalFrame:
     """A frame delivered to an in-process node: the attributes of python-can's Message that the emulated
     devices read (cheaper to build than a Message, and a simulated rig receives thousands a second)."""
-    __slots__ = ("arbitration_id", "data", "dlc", "timestamp", "channel", "is_extended_id", "is_remote_frame",
-                 "is_error_frame", "is_fd", "bitrate_switch", "error_state_indicator", "is_rx")
+
+    __slots__ = (
+        "arbitration_id",
+        "data",
+        "dlc",
+        "timestamp",
+        "channel",
+        "is_extended_id",
+        "is_remote_frame",
+        "is_error_frame",
+        "is_fd",
+        "bitrate_switch",
+        "error_state_indicator",
+        "is_rx",
+    )
 
     def __init__(self, flags, aid, dlc, data, ts, channel):
         self.arbitration_id = aid
@@ -30,8 +44,10 @@ class LocalFrame:
         self.is_rx = not (flags & F_ECHO)
 
     def __repr__(self):
-        return (f"LocalFrame(channel={self.channel!r}, id=0x{self.arbitration_id:X}, dlc={self.dlc}, "
-                f"data={bytes(self.data).hex()}, t={self.timestamp:.6f}, rx={self.is_rx})")
+        return (
+            f"LocalFrame(channel={self.channel!r}, id=0x{self.arbitration_id:X}, dlc={self.dlc}, "
+            f"data={bytes(self.data).hex()}, t={self.timestamp:.6f}, rx={self.is_rx})"
+        )
 
 
 class LocalBus:
@@ -62,6 +78,7 @@ class LocalBus:
         # socket clients only and starts without it; the in-process nodes that send through a LocalBus have it
         # loaded already, so this is a lookup in sys.modules
         import can
+
         if self._c.channel is None or self._c not in self._c.channel.clients:
             raise can.CanOperationError("sim_bus: local bus is shut down")
         now = time.monotonic()

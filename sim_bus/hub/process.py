@@ -1,4 +1,5 @@
 """The hub as a child process: start_hub_process (returns once its socket answers) and stop_hub_process."""
+
 from __future__ import annotations
 
 import os
@@ -13,8 +14,16 @@ from sim_bus.control import HubControl
 from .channel import parse_bus_spec
 
 
-def start_hub_process(socket_path, buses=(), mode: str = "realtime", timeout: float = 10.0,
-                      extra_args=(), python: str | None = None, argv=None, **popen_kwargs) -> subprocess.Popen:
+def start_hub_process(
+    socket_path,
+    buses=(),
+    mode: str = "realtime",
+    timeout: float = 10.0,
+    extra_args=(),
+    python: str | None = None,
+    argv=None,
+    **popen_kwargs,
+) -> subprocess.Popen:
     """Start ``python -m sim_bus.hub`` as a child process and return once its socket answers a ping.
     ``argv``: another command that serves a hub at ``socket_path`` (e.g. ``cdpr-rt sim-robot --host-hub``).
 
@@ -29,7 +38,7 @@ def start_hub_process(socket_path, buses=(), mode: str = "realtime", timeout: fl
         args += list(extra_args)
     popen_kwargs.setdefault("stdout", subprocess.DEVNULL)
     popen_kwargs.setdefault("stderr", subprocess.PIPE)
-    popen_kwargs.setdefault("env", child_env())      # the hub ends when its starter dies (cdpr_rt.system.lifeline)
+    popen_kwargs.setdefault("env", child_env())  # the hub ends when its starter dies (cdpr_rt.system.lifeline)
     proc = subprocess.Popen(args, **popen_kwargs)
     deadline = time.monotonic() + timeout
     try:

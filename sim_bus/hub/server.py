@@ -3,6 +3,7 @@ one channel by its HELLO. Frames of each client wait in a FIFO (its TX queue); w
 the FIFOs arbitrate (lowest identifier wins), the winner occupies the bus for its exact bit time and is then
 delivered to every other client of the channel (and echoed to the sender if it asked for receive_own_messages).
 In-process nodes (attach_node) run in the same loop on local buses."""
+
 from __future__ import annotations
 
 import os
@@ -17,8 +18,28 @@ from collections import deque
 from cdpr_rt.system.rtsched import freeze_heap_if_main, set_timer_slack
 from sim_bus import timing
 from sim_bus.wire import (
-    F_BRS, F_ECHO, F_ERR, F_ESI, F_EXT, F_FD, F_KNOWN, F_RTR, HDR, HDR_SIZE, MAX_BATCH, MAX_DATAGRAM, MAX_FRAME_SIZE,
-    PROTOCOL_VERSION, T_CMD, T_FRAME, T_FRAMES, T_HELLO, T_HELLO_REPLY, T_REPLY, message_fields, pack_json,
+    F_BRS,
+    F_ECHO,
+    F_ERR,
+    F_ESI,
+    F_EXT,
+    F_FD,
+    F_KNOWN,
+    F_RTR,
+    HDR,
+    HDR_SIZE,
+    MAX_BATCH,
+    MAX_DATAGRAM,
+    MAX_FRAME_SIZE,
+    PROTOCOL_VERSION,
+    T_CMD,
+    T_FRAME,
+    T_FRAMES,
+    T_HELLO,
+    T_HELLO_REPLY,
+    T_REPLY,
+    message_fields,
+    pack_json,
     unpack_json,
 )
 
@@ -49,9 +70,18 @@ class Hub:
     dropped for it (counted as rx_overflow).
     """
 
-    def __init__(self, socket_path: str, buses=(), mode: str = "realtime", stuffing: str = "exact",
-                 default_bitrate: int = 500_000, auto_create: bool = True, tx_queue_len: int = 1024,
-                 rx_queue_len: int = 100_000, window: float = 1.0):
+    def __init__(
+        self,
+        socket_path: str,
+        buses=(),
+        mode: str = "realtime",
+        stuffing: str = "exact",
+        default_bitrate: int = 500_000,
+        auto_create: bool = True,
+        tx_queue_len: int = 1024,
+        rx_queue_len: int = 100_000,
+        window: float = 1.0,
+    ):
         if mode not in ("realtime", "instant"):
             raise ValueError(f"mode must be 'realtime' or 'instant', not {mode!r}")
         if stuffing not in ("exact", "worst", "none"):
@@ -84,10 +114,10 @@ class Hub:
         self._dead: list = []
         self._touched: set = set()
         # in-process nodes (attach_node): their buses are Client objects without a socket
-        self._local_ready: set = set()      # local clients with frames in their inbox
+        self._local_ready: set = set()  # local clients with frames in their inbox
         self._nodes: list = []
-        self._node_fds: dict = {}           # fd -> callback() of a node's own file descriptors
-        self.commands: dict = {}            # extra control commands: name -> callable(req, now) -> reply dict
+        self._node_fds: dict = {}  # fd -> callback() of a node's own file descriptors
+        self.commands: dict = {}  # extra control commands: name -> callable(req, now) -> reply dict
         for spec in buses:
             name, rate, drate = parse_bus_spec(spec)
             self.add_channel(name, rate, drate)
@@ -106,7 +136,7 @@ class Hub:
         self._by_id.append(ch)
         return ch
 
-    def local_bus(self, channel: str, *, receive_own_messages: bool = False, name: str = "") -> "LocalBus":
+    def local_bus(self, channel: str, *, receive_own_messages: bool = False, name: str = "") -> LocalBus:
         """A bus client inside this process (for a node run by the hub's own loop, see attach_node): its frames
         take the same queue, arbitration and bit time as a socket client's, and the frames delivered to it wait
         in its inbox until the loop hands them to the node (``node.hub_frames``). Only from the hub's thread (or
@@ -162,8 +192,9 @@ class Hub:
             except OSError:
                 os.unlink(path)  # stale socket file of a dead hub
             else:
-                raise RuntimeError(f"socket {path} is in use (another sim_bus hub listens on it): choose another "
-                                   f"--socket")
+                raise RuntimeError(
+                    f"socket {path} is in use (another sim_bus hub listens on it): choose another --socket"
+                )
             finally:
                 probe.close()
         s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -172,7 +203,7 @@ class Hub:
         s.setblocking(False)
         self._listener = s
 
-    def start(self) -> "Hub":
+    def start(self) -> Hub:
         """Serve in a daemon thread of this process (for tests); returns self once the socket listens."""
         self.bind()
         self._thread = threading.Thread(target=self.serve_forever, name="sim_bus-hub", daemon=True)
@@ -211,12 +242,11 @@ class Hub:
         instant = self.instant
         rlist: list = []
         monotonic = time.monotonic
-        active: set = set()   # channels with something to do
+        active: set = set()  # channels with something to do
         try:
             while not self._stopping:
                 if self._rlist_dirty:
-                    rlist = [lfd, wake] + [fd for fd, c in clients.items() if not c.throttled] + \
-                        list(self._node_fds)
+                    rlist = [lfd, wake] + [fd for fd, c in clients.items() if not c.throttled] + list(self._node_fds)
                     self._rlist_dirty = False
                 # next event
                 timeout = None
@@ -224,14 +254,20 @@ class Hub:
                 nxt_all = None
                 for ch in list(active):
                     nxt = ch.advance(now, instant)
-                    if nxt is None and ch.in_flight is None and not ch.pending and not ch.err_q and \
-                            not ch.delayed and not (ch.bus_off and ch.recover_at is not None):
+                    if (
+                        nxt is None
+                        and ch.in_flight is None
+                        and not ch.pending
+                        and not ch.err_q
+                        and not ch.delayed
+                        and not (ch.bus_off and ch.recover_at is not None)
+                    ):
                         active.discard(ch)
                     elif nxt is not None and (nxt_all is None or nxt < nxt_all):
                         nxt_all = nxt
                 if self._nodes or self._local_ready:
                     nxt_node = self._run_nodes(now)
-                    if self._touched:           # a node queued frames: they may go on the bus at once
+                    if self._touched:  # a node queued frames: they may go on the bus at once
                         active |= self._touched
                         self._touched.clear()
                         continue
@@ -261,8 +297,10 @@ class Hub:
                         try:
                             self._node_fds[fd]()
                         except Exception as exc:  # noqa: BLE001 - a node's error must not end the hub
-                            print(f"sim_bus.hub: node input on fd {fd} failed: {type(exc).__name__}: {exc}",
-                                  file=sys.stderr)
+                            print(
+                                f"sim_bus.hub: node input on fd {fd} failed: {type(exc).__name__}: {exc}",
+                                file=sys.stderr,
+                            )
                     else:
                         c = clients.get(fd)
                         if c is not None:
@@ -270,8 +308,10 @@ class Hub:
                                 ch = self._read_client(c, now)
                             except Exception as exc:  # never let one client's input bring the hub down
                                 self._bad(c)
-                                print(f"sim_bus.hub: dropping input of client {fd}: {type(exc).__name__}: {exc}",
-                                      file=sys.stderr)
+                                print(
+                                    f"sim_bus.hub: dropping input of client {fd}: {type(exc).__name__}: {exc}",
+                                    file=sys.stderr,
+                                )
                                 ch = c.channel
                             if ch is not None:
                                 active.add(ch)
@@ -299,7 +339,7 @@ class Hub:
                 q = c.inbox
                 if not q:
                     continue
-                if c.handler is None:      # no node takes this bus' frames: dropped (kept, they would pile up)
+                if c.handler is None:  # no node takes this bus' frames: dropped (kept, they would pile up)
                     q.clear()
                     continue
                 name = c.channel.name
@@ -322,8 +362,11 @@ class Hub:
 
     def _node_failed(self, who, exc):
         node = getattr(who, "__self__", who)
-        print(f"sim_bus.hub: in-process node {type(node).__name__} failed and is detached: "
-              f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}", file=sys.stderr)
+        print(
+            f"sim_bus.hub: in-process node {type(node).__name__} failed and is detached: "
+            f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}",
+            file=sys.stderr,
+        )
         self.detach_node(node)
         for ch in self.channels.values():
             for c in ch.clients:
@@ -506,7 +549,7 @@ class Hub:
                             break
                 else:
                     if off != n:
-                        self._bad(c)       # trailing bytes after the last record
+                        self._bad(c)  # trailing bytes after the last record
                 if throttled:
                     break
             elif kind == T_HELLO and c.role is None:
@@ -531,7 +574,7 @@ class Hub:
         """Validate the FRAME at d[off:end] from client c and queue it: 0 not queued (malformed: counted; or
         refused: bus-off, FD on a classic bus), 1 queued, 2 queued and the client's TX queue is now full."""
         _, flags, cid, aid, _ts, dlc = HDR.unpack_from(d, off)
-        data = d[off + HDR_SIZE:end]
+        data = d[off + HDR_SIZE : end]
         ln = end - off - HDR_SIZE
         ok = cid == ch.cid and not (flags & ~F_KNOWN) and not (flags & F_ECHO)
         if ok:
@@ -570,8 +613,9 @@ class Hub:
             return True
         if not c.txq:
             ch.pending.append(c)
-        c.txq.append((now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)),
-                      flags, aid, dlc, data))
+        c.txq.append(
+            (now, timing.arbitration_key(aid, bool(flags & F_EXT), bool(flags & F_RTR)), flags, aid, dlc, data)
+        )
         return True
 
     def _hello(self, c: Client, d: bytes, now: float):
@@ -580,8 +624,7 @@ class Hub:
             role = req.get("role", "bus")
             if role == "control":
                 c.role = "control"
-                self._send(c, pack_json(T_HELLO_REPLY, {"ok": True, "version": PROTOCOL_VERSION,
-                                                        "mode": self.mode}))
+                self._send(c, pack_json(T_HELLO_REPLY, {"ok": True, "version": PROTOCOL_VERSION, "mode": self.mode}))
                 return
             if role != "bus":
                 raise ValueError(f"unknown role {role!r}")
@@ -597,16 +640,16 @@ class Hub:
                     raise KeyError(f"no channel {name!r} on this hub (known: {sorted(self.channels)})")
                 if fd and not data_bitrate:
                     data_bitrate = bitrate or self.default_bitrate
-                ch = self.add_channel(name, int(bitrate or self.default_bitrate),
-                                      int(data_bitrate) if fd else None)
+                ch = self.add_channel(name, int(bitrate or self.default_bitrate), int(data_bitrate) if fd else None)
             else:
                 if bitrate and int(bitrate) != ch.bitrate:
                     raise ValueError(f"channel {name!r} runs at {ch.bitrate} bit/s, client asked for {bitrate}")
                 if fd and not ch.fd:
                     raise ValueError(f"channel {name!r} is not a CAN FD bus")
                 if fd and data_bitrate and int(data_bitrate) != ch.data_bitrate:
-                    raise ValueError(f"channel {name!r} data phase runs at {ch.data_bitrate} bit/s, "
-                                     f"client asked for {data_bitrate}")
+                    raise ValueError(
+                        f"channel {name!r} data phase runs at {ch.data_bitrate} bit/s, client asked for {data_bitrate}"
+                    )
         except Exception as exc:
             self._bad(c)
             self._send(c, pack_json(T_HELLO_REPLY, {"ok": False, "error": f"{type(exc).__name__}: {exc}"}))
@@ -616,9 +659,21 @@ class Hub:
         c.own = bool(req.get("receive_own_messages", False))
         c.name = str(req.get("name", ""))
         ch.clients.append(c)
-        self._send(c, pack_json(T_HELLO_REPLY, {
-            "ok": True, "version": PROTOCOL_VERSION, "mode": self.mode, "channel": name, "channel_id": ch.cid,
-            "epoch": self._epoch,
-            "bitrate": ch.bitrate, "data_bitrate": ch.data_bitrate, "fd": ch.fd,
-            "state": "bus_off" if ch.bus_off else "active"}))
-
+        self._send(
+            c,
+            pack_json(
+                T_HELLO_REPLY,
+                {
+                    "ok": True,
+                    "version": PROTOCOL_VERSION,
+                    "mode": self.mode,
+                    "channel": name,
+                    "channel_id": ch.cid,
+                    "epoch": self._epoch,
+                    "bitrate": ch.bitrate,
+                    "data_bitrate": ch.data_bitrate,
+                    "fd": ch.fd,
+                    "state": "bus_off" if ch.bus_off else "active",
+                },
+            ),
+        )

@@ -17,6 +17,7 @@ emulated drives with their lockstep hooks), ``bus`` (SYNC test, socketcan echo-a
 (SimRobotControl, the client), ``trace`` (the fail-safe log read back), ``launch`` (run_sim_robot, run_hosted),
 ``cli`` (``cdpr-rt sim-robot``, ``python -m sim_bus.sim_robot``). The names below are the public ones.
 """
+
 from .adapters import ENABLED_STATES, SimCia402Device, SimODriveAxis, brake_wanted, drive_state_name
 from .brakes import BrakedPlant, brake_options
 from .bus import BUS_INTERFACES
@@ -27,7 +28,26 @@ from .launch import rig_bus_specs, run_hosted, run_sim_robot
 from .robot import SimRobot
 from .trace import failsafe_figures, read_trace
 
-__all__ = ["BUS_INTERFACES", "CTL_SUFFIX", "ENABLED_STATES", "FAULT_COMMANDS", "BrakedPlant", "SimCia402Device",
-           "SimODriveAxis", "SimRobot", "SimRobotControl", "add_arguments", "brake_options", "brake_wanted",
-           "ctl_path", "drive_state_name", "failsafe_figures", "main", "read_trace", "rig_bus_specs", "run_from_args",
-           "run_hosted", "run_sim_robot"]
+__all__ = [
+    "BUS_INTERFACES",
+    "CTL_SUFFIX",
+    "ENABLED_STATES",
+    "FAULT_COMMANDS",
+    "BrakedPlant",
+    "SimCia402Device",
+    "SimODriveAxis",
+    "SimRobot",
+    "SimRobotControl",
+    "add_arguments",
+    "brake_options",
+    "brake_wanted",
+    "ctl_path",
+    "drive_state_name",
+    "failsafe_figures",
+    "main",
+    "read_trace",
+    "rig_bus_specs",
+    "run_from_args",
+    "run_hosted",
+    "run_sim_robot",
+]

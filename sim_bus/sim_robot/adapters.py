@@ -1,5 +1,6 @@
 """The emulated drives as the simulated robot runs them: lockstep hooks on sim_bus.devices' CiA 402 drive and
 ODrive axis, their fault codes, and the drive-state questions the brakes and the fail-safe log ask."""
+
 from __future__ import annotations
 
 import can
@@ -7,10 +8,10 @@ import can
 from drivers.odrive import AXIS_STATES
 from sim_bus.devices import Cia402Device, ODriveAxisDevice
 
-ODRIVE_STATE_CMDS = (0x02, 0x07, 0x0B, 0x18)   # Estop, Set_Axis_State, Set_Controller_Mode, Clear_Errors
-DEFAULT_CIA_FAULT = 0x2310                      # CiA 402: continuous over-current
-DEFAULT_ODRIVE_FAULT = 0x00000800               # any non-zero axis_error is a fault for the controller
-ENABLED_STATES = ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL")   # drive_state_name of an enabled drive
+ODRIVE_STATE_CMDS = (0x02, 0x07, 0x0B, 0x18)  # Estop, Set_Axis_State, Set_Controller_Mode, Clear_Errors
+DEFAULT_CIA_FAULT = 0x2310  # CiA 402: continuous over-current
+DEFAULT_ODRIVE_FAULT = 0x00000800  # any non-zero axis_error is a fault for the controller
+ENABLED_STATES = ("OPERATION ENABLED", "CLOSED_LOOP_CONTROL")  # drive_state_name of an enabled drive
 
 
 class SimCia402Device(Cia402Device):
@@ -46,8 +47,10 @@ class SimCia402Device(Cia402Device):
         return self.inject_fault(DEFAULT_CIA_FAULT if code is None else int(code))
 
     def describe(self) -> str:
-        return (f"{self.state} nmt=0x{self.nmt:02X} brake={'on' if self.brake_engaged else 'off'} "
-                f"heartbeats={self.heartbeats_seen} comm_errors={len(self.comm_errors)}")
+        return (
+            f"{self.state} nmt=0x{self.nmt:02X} brake={'on' if self.brake_engaged else 'off'} "
+            f"heartbeats={self.heartbeats_seen} comm_errors={len(self.comm_errors)}"
+        )
 
 
 class SimODriveAxis(ODriveAxisDevice):
@@ -65,7 +68,6 @@ class SimODriveAxis(ODriveAxisDevice):
 
     def describe(self) -> str:
         return f"axis_state={self.axis_state} axis_error=0x{self.axis_error:08X} control_mode={self.control_mode}"
-
 
 
 def brake_wanted(dev) -> bool:

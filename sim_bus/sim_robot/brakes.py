@@ -1,4 +1,5 @@
 """The winches' holding brakes: their options from the rig file and the plant whose winches they lock."""
+
 from __future__ import annotations
 
 import math
@@ -31,7 +32,6 @@ def brake_options(rig) -> dict:
     }
 
 
-
 class BrakedPlant(Plant):
     """:class:`~cdpr_rt.sim.plant.Plant` whose winches can be locked by their holding brakes.
 
@@ -53,9 +53,9 @@ class BrakedPlant(Plant):
         super().__init__(rig, **kw)
         self.brakes = brakes or brake_options(rig)
         self.hold_tension = float(self.brakes["torque"]) / float(self.rp)
-        self.locks: list = [None] * self.n          # per cable None or (k, c, l_rest0, hold, v0, t0, rise)
+        self.locks: list = [None] * self.n  # per cable None or (k, c, l_rest0, hold, v0, t0, rise)
         self.any_locked = False
-        self._t_eval = 0.0                          # the time cable_state is evaluated at (RK4 stage, measure)
+        self._t_eval = 0.0  # the time cable_state is evaluated at (RK4 stage, measure)
 
     def lock(self, i: int) -> None:
         """Engage winch i's brake at the present state: from now on the pulley decelerates from its present
@@ -65,7 +65,7 @@ class BrakedPlant(Plant):
         k = float(self.brakes["cable_ea"]) / ln
         c = 2.0 * float(self.brakes["damping_ratio"]) * math.sqrt(k * self.body.mass / self.n)
         tau = min(max(float(self.tau[i]), 0.0), self.hold_tension)
-        v0 = -float(self.rp) * float(self.omega[i])            # payout speed, ldot = -r_p omega
+        v0 = -float(self.rp) * float(self.omega[i])  # payout speed, ldot = -r_p omega
         rise = float(self.brakes["rise"])
         self.locks[i] = (k, c, ln - tau / k, self.hold_tension, v0 if rise > 0 else 0.0, float(self.t), rise)
         self.any_locked = True
@@ -113,4 +113,3 @@ class BrakedPlant(Plant):
         for _ in range(steps):
             super().advance(tau_m, duration / steps)
             self.slip()
-

@@ -1,5 +1,6 @@
 """The simulated robot's buses: the interfaces it runs on, the SYNC test, and a socketcan bus that tells its own
 echoes from other nodes' frames."""
+
 from __future__ import annotations
 
 import socket
@@ -12,13 +13,16 @@ from can.interfaces.socketcan.socketcan import dissect_can_frame
 from drivers.bus import SYNC_ID
 
 BUS_INTERFACES = ("sim_bus", "rig")
-EPS = 1e-9        # tolerance of sim-time comparisons (s)
+EPS = 1e-9  # tolerance of sim-time comparisons (s)
 
 
 def is_sync(msg) -> bool:
     """A CANopen SYNC from another node (not an error frame of class 0x080, a remote frame or our own echo)."""
-    return (msg.arbitration_id == SYNC_ID and msg.is_rx
-            and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame))
+    return (
+        msg.arbitration_id == SYNC_ID
+        and msg.is_rx
+        and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame)
+    )
 
 
 class SocketcanEchoAware:
@@ -58,9 +62,17 @@ class SocketcanEchoAware:
         can_id, dlc, fdflags, data = self._dissect(cf)
         c = self._c
         ext = bool(can_id & c.CAN_EFF_FLAG)
-        return can.Message(timestamp=time.time(), channel=self.channel,
-                           arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext,
-                           is_remote_frame=bool(can_id & c.CAN_RTR_FLAG), is_error_frame=bool(can_id & c.CAN_ERR_FLAG),
-                           is_fd=len(cf) == c.CANFD_MTU, bitrate_switch=bool(fdflags & c.CANFD_BRS),
-                           error_state_indicator=bool(fdflags & c.CANFD_ESI),
-                           is_rx=not flags & socket.MSG_CONFIRM, dlc=dlc, data=data)
+        return can.Message(
+            timestamp=time.time(),
+            channel=self.channel,
+            arbitration_id=can_id & (0x1FFFFFFF if ext else 0x7FF),
+            is_extended_id=ext,
+            is_remote_frame=bool(can_id & c.CAN_RTR_FLAG),
+            is_error_frame=bool(can_id & c.CAN_ERR_FLAG),
+            is_fd=len(cf) == c.CANFD_MTU,
+            bitrate_switch=bool(fdflags & c.CANFD_BRS),
+            error_state_indicator=bool(fdflags & c.CANFD_ESI),
+            is_rx=not flags & socket.MSG_CONFIRM,
+            dlc=dlc,
+            data=data,
+        )

@@ -1,5 +1,6 @@
 """The simulated robot's control channel, client side: a Unix datagram socket beside the hub's (fault hooks,
 status, stop)."""
+
 from __future__ import annotations
 
 import json
@@ -22,7 +23,7 @@ class SimRobotControl:
     def __init__(self, socket_path, timeout: float = 2.0):
         self.path = ctl_path(socket_path)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind("")           # Linux autobind (abstract address) so the robot can reply
+        self.sock.bind("")  # Linux autobind (abstract address) so the robot can reply
         self.sock.settimeout(timeout)
 
     def request(self, cmd: str, **args) -> dict:
@@ -62,8 +63,7 @@ class SimRobotControl:
         return self.request("push", force=list(force), duration=duration)
 
     def inject_frames(self, bus: str, arbitration_id: int, data=b"", count: int = 1, rounds: int = 1) -> dict:
-        return self.request("inject_frames", bus=bus, id=arbitration_id, data=list(data), count=count,
-                            rounds=rounds)
+        return self.request("inject_frames", bus=bus, id=arbitration_id, data=list(data), count=count, rounds=rounds)
 
     def hub(self, request: str, **args) -> dict:
         return self.request("hub", request=request, **args)

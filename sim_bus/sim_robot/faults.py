@@ -1,5 +1,6 @@
 """Fault injection of the simulated robot: the control-channel commands beyond the sensor silences
 (docs/sim_robot.md, "Fault injection")."""
+
 from __future__ import annotations
 
 import logging
@@ -28,16 +29,21 @@ class FaultInjection:
     def _init_faults(self) -> None:
         self.lc_scale = np.ones(len(self.drives))
         self.lc_extra = np.zeros(len(self.drives))
-        self._schedule: list[tuple[float, dict]] = []      # (sim time, command), in time order
+        self._schedule: list[tuple[float, dict]] = []  # (sim time, command), in time order
         self._push_until: float | None = None
         self._push_force: list[float] | None = None
         self._saved_stepper = None
-        self._babble: list[list] = []                     # [bus, frames, rounds left]
+        self._babble: list[list] = []  # [bus, frames, rounds left]
 
     def _fault_state(self) -> dict:
-        return {"loadcell_scale": self.lc_scale.tolist(), "loadcell_extra_offset": self.lc_extra.tolist(),
-                "push": self._push_force, "push_until": self._push_until, "scheduled": len(self._schedule),
-                "babbling": [b[0] for b in self._babble]}
+        return {
+            "loadcell_scale": self.lc_scale.tolist(),
+            "loadcell_extra_offset": self.lc_extra.tolist(),
+            "push": self._push_force,
+            "push_until": self._push_until,
+            "scheduled": len(self._schedule),
+            "babbling": [b[0] for b in self._babble],
+        }
 
     def _clear_faults(self) -> None:
         self.lc_scale[:] = 1.0
@@ -95,7 +101,7 @@ class FaultInjection:
             return
         base = type(p).disturbance.__get__(p)
         f = np.asarray(force, float)
-        p.disturbance = lambda t: base(t) - f          # the plant applies -disturbance: +f pushes
+        p.disturbance = lambda t: base(t) - f  # the plant applies -disturbance: +f pushes
         if self.stepper is not None:
             self._saved_stepper, self.stepper = self.stepper, None
         self._push_force, self._push_until = list(map(float, force)), until
@@ -115,4 +121,3 @@ class FaultInjection:
 
     def _loadcell_error(self, meas: np.ndarray) -> np.ndarray:
         return meas * self.lc_scale + self.lc_extra
-

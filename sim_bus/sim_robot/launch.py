@@ -1,5 +1,6 @@
 """Running the simulated robot: on its own (run_sim_robot), or inside the sim_bus hub's loop (run_hosted); the
 hub's channels for a rig (rig_bus_specs)."""
+
 from __future__ import annotations
 
 import logging
@@ -14,16 +15,36 @@ from .robot import SimRobot
 log = logging.getLogger("sim_robot")
 
 
-def run_sim_robot(rig_path_or_rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
-                  zenoh_connect=None, ideal: bool | None = None, duration: float | None = None,
-                  status_file=None, stop_event: threading.Event | None = None, ready_event=None,
-                  barrier_timeout: float = 0.05, bus_interface: str = "sim_bus", trace=None) -> dict:
+def run_sim_robot(
+    rig_path_or_rig,
+    *,
+    socket_path=None,
+    mode: str = "lockstep",
+    vision_port: int | None = None,
+    zenoh_connect=None,
+    ideal: bool | None = None,
+    duration: float | None = None,
+    status_file=None,
+    stop_event: threading.Event | None = None,
+    ready_event=None,
+    barrier_timeout: float = 0.05,
+    bus_interface: str = "sim_bus",
+    trace=None,
+) -> dict:
     """Run the simulated robot until ``stop_event`` is set, a ``stop`` control command, or ``duration`` seconds
     of sim time; returns the final status dict (also written to ``status_file``).  ``ready_event`` (optional)
     is set once the buses and the control channel are open.  ``bus_interface``: see :class:`SimRobot`."""
-    robot = SimRobot(rig_path_or_rig, socket_path=socket_path, mode=mode, vision_port=vision_port,
-                     zenoh_connect=zenoh_connect, ideal=ideal, barrier_timeout=barrier_timeout,
-                     bus_interface=bus_interface, trace=trace)
+    robot = SimRobot(
+        rig_path_or_rig,
+        socket_path=socket_path,
+        mode=mode,
+        vision_port=vision_port,
+        zenoh_connect=zenoh_connect,
+        ideal=ideal,
+        barrier_timeout=barrier_timeout,
+        bus_interface=bus_interface,
+        trace=trace,
+    )
     robot.open()
     try:
         if ready_event is not None:
@@ -44,9 +65,19 @@ def rig_bus_specs(rig) -> list[str]:
     return specs
 
 
-def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, zenoh_connect=None,
-               ideal: bool | None = None, duration: float | None = None, status_file=None, hub_kwargs=None,
-               on_serving=None, trace=None) -> dict:
+def run_hosted(
+    rig_path_or_rig,
+    *,
+    socket_path,
+    vision_port: int | None = None,
+    zenoh_connect=None,
+    ideal: bool | None = None,
+    duration: float | None = None,
+    status_file=None,
+    hub_kwargs=None,
+    on_serving=None,
+    trace=None,
+) -> dict:
     """The sim_bus hub and the simulated robot in one process and one loop (real time only): the robot is a node
     of the hub's loop (Hub.attach_node) on local buses, so a frame between them costs no socket, no wake-up of
     a second process and no python-can message. The controller and every other client reach the hub at
@@ -59,8 +90,17 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
     SIGINT (Hub.stop), a ``stop`` command to the robot, or ``duration``; returns the robot's final status."""
     rig = rig_path_or_rig if hasattr(rig_path_or_rig, "raw") else load_rig(rig_path_or_rig)
     hub = Hub(socket_path, rig_bus_specs(rig), mode="realtime", auto_create=False, **(hub_kwargs or {}))
-    robot = SimRobot(rig, socket_path=socket_path, mode="realtime", vision_port=vision_port,
-                     zenoh_connect=zenoh_connect, ideal=ideal, bus_interface="local", hub=hub, trace=trace)
+    robot = SimRobot(
+        rig,
+        socket_path=socket_path,
+        mode="realtime",
+        vision_port=vision_port,
+        zenoh_connect=zenoh_connect,
+        ideal=ideal,
+        bus_interface="local",
+        hub=hub,
+        trace=trace,
+    )
     state = {"started": False}
 
     def start(req=None, now=None):
@@ -77,19 +117,22 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
             robot.write_status(status_file)
         hub.attach_node(robot)
         state["started"] = True
-        freeze_heap_if_main(collect=False)   # the robot's set-up objects, too (no collection: in the hub's loop)
+        freeze_heap_if_main(collect=False)  # the robot's set-up objects, too (no collection: in the hub's loop)
         return {"ok": True}
 
     hub.commands["robot_start"] = start
-    hub.commands["robot_status"] = lambda req, now: {"ok": True, "started": state["started"],
-                                                      "status": robot.status()}
+    hub.commands["robot_status"] = lambda req, now: {"ok": True, "started": state["started"], "status": robot.status()}
     try:
         hub.bind()
         if robot.vision_port or robot._zenoh_wanted:
             start()
         else:
-            log.info("sim_bus hub at %s (channels %s) with the simulated robot inside; the robot starts on the hub "
-                     "command robot_start", socket_path, ", ".join(sorted(hub.channels)))
+            log.info(
+                "sim_bus hub at %s (channels %s) with the simulated robot inside; the robot starts on the hub "
+                "command robot_start",
+                socket_path,
+                ", ".join(sorted(hub.channels)),
+            )
         if on_serving is not None:
             on_serving(hub)
         hub.serve_forever()
@@ -98,4 +141,3 @@ def run_hosted(rig_path_or_rig, *, socket_path, vision_port: int | None = None, 
         robot.close()
         hub.stop()
     return st
-

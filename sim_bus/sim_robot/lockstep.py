@@ -1,5 +1,6 @@
 """Lockstep pacing of the simulated robot: one round per controller SYNC (reply, barrier, load cells), and the
 free run that advances sim time when the controller is gone or frozen."""
+
 from __future__ import annotations
 
 import logging
@@ -70,7 +71,7 @@ class LockstepPacing:
                     msg = bus.recv(0)
                     if msg is None:
                         break
-                    if msg.is_rx:   # a controller frame during our reply (unusual): keep it for the round logic
+                    if msg.is_rx:  # a controller frame during our reply (unusual): keep it for the round logic
                         self._early.setdefault(name, deque()).append(msg)
                     else:
                         self._on_frame(name, msg)
@@ -98,14 +99,15 @@ class LockstepPacing:
             self.counters["setup_rounds"] += 1
             if self.all_enabled():
                 self.started = True
-                log.info("all drives enabled: t = 0 round (setup rounds before it: %d)",
-                         self.counters["setup_rounds"] - 1)
+                log.info(
+                    "all drives enabled: t = 0 round (setup rounds before it: %d)", self.counters["setup_rounds"] - 1
+                )
             # while not started: plant frozen, time stays 0; keep the tensions in step with the torques
             p = self.plant
             p.tau_m = self.applied_torque()
             p.measure()
         self._reply()
-        self._account_cost(c0, self._barrier_s)   # our work, not the wait for the hub
+        self._account_cost(c0, self._barrier_s)  # our work, not the wait for the hub
 
     # ---- free run (lockstep without a controller) -------------------------------------------------------------
     def controller_gone(self) -> bool:
@@ -134,8 +136,7 @@ class LockstepPacing:
         if isinstance(duration, bool) or not isinstance(duration, (int, float)) or not 0 < duration <= 3600:
             raise ValueError(f"free_run duration must be in (0, 3600] s, got {duration!r}")
         n = int(round(duration / self.T))
-        sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"", is_rx=True,
-                           timestamp=time.time())
+        sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"", is_rx=True, timestamp=time.time())
         frames = 0
         t0 = self.t
         for _ in range(n):
@@ -182,7 +183,7 @@ class LockstepPacing:
                 r, _, _ = select.select(fds, [], [], 0.05)
             except InterruptedError:
                 continue
-            if any(obj is not self._ctl for obj in r):      # control commands do not count: a frame does
+            if any(obj is not self._ctl for obj in r):  # control commands do not count: a frame does
                 idle_since = None
             elif self.started and self.free_run_after_disconnect > 0 and not self._gone_handled:
                 now = time.monotonic()
@@ -195,8 +196,9 @@ class LockstepPacing:
                         dur = self.free_run_after_disconnect
                         if all(brake_wanted(d) for d in self.drives):
                             dur = min(dur, self.brakes["delay"] + self.brakes["rise"] + 10 * self.T)
-                        log.warning("the controller has left the drive buses at t=%.4f s: free run of %.3f s",
-                                    self.t, dur)
+                        log.warning(
+                            "the controller has left the drive buses at t=%.4f s: free run of %.3f s", self.t, dur
+                        )
                         self._gone_handled = True
                         self.free_run(dur)
                         for b in synced:
@@ -208,7 +210,7 @@ class LockstepPacing:
                 name = self._name_of[id(obj)]
                 for _ in range(256):
                     if synced.get(name, False):
-                        break   # frames after this bus' SYNC belong to the next round: leave them queued
+                        break  # frames after this bus' SYNC belong to the next round: leave them queued
                     msg = obj.recv(0)
                     if msg is None:
                         break
@@ -217,4 +219,3 @@ class LockstepPacing:
             if status_file and time.monotonic() >= next_status:
                 self.write_status(status_file)
                 next_status = time.monotonic() + 1.0
-

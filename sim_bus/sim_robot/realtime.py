@@ -1,5 +1,6 @@
 """Real-time pacing of the simulated robot: its own 1 kHz monotonic clock, plant steps on the controller's SYNCs,
 late SYNCs caught up, and the hooks that run it inside the hub's loop (Hub.attach_node)."""
+
 from __future__ import annotations
 
 import logging
@@ -150,8 +151,9 @@ class RealtimePacing:
                 break
             timeout = max(0.0, nxt - time.monotonic())
             try:
-                r, _, _ = select.select(([] if self._ctl is None else [self._ctl]) + list(self.buses.values()),
-                                        [], [], timeout)
+                r, _, _ = select.select(
+                    ([] if self._ctl is None else [self._ctl]) + list(self.buses.values()), [], [], timeout
+                )
             except InterruptedError:
                 continue
             for obj in r:
@@ -173,7 +175,7 @@ class RealtimePacing:
         nxt = self._rt_poll(now)
         if nxt is None and self._hub is not None:
             self._hub.detach_node(self)
-            self._hub.stop()       # the robot is the rig: when it ends, its hub ends with it
+            self._hub.stop()  # the robot is the rig: when it ends, its hub ends with it
         return nxt
 
     def hub_fds(self) -> dict:

@@ -2,6 +2,7 @@
 brakes and the fail-safe log, the sensors (drive feedback, load cells, vision), frame handling, the control
 channel's commands and the status. Lockstep and real-time pacing are mixins (lockstep.py, realtime.py), fault
 injection another (faults.py)."""
+
 from __future__ import annotations
 
 import json
@@ -55,9 +56,21 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
     ``socket_path`` (optional) only names the control channel, ``socket_path + ".simctl"``; None: no control
     channel.  Construct, then ``open()``, ``run(...)``, ``close()`` (or use :func:`run_sim_robot`)."""
 
-    def __init__(self, rig, *, socket_path=None, mode: str = "lockstep", vision_port: int | None = None,
-                 zenoh_connect=None, ideal: bool | None = None, barrier_timeout: float = 0.05,
-                 fast_plant: bool = True, bus_interface: str = "sim_bus", hub=None, trace=None):
+    def __init__(
+        self,
+        rig,
+        *,
+        socket_path=None,
+        mode: str = "lockstep",
+        vision_port: int | None = None,
+        zenoh_connect=None,
+        ideal: bool | None = None,
+        barrier_timeout: float = 0.05,
+        fast_plant: bool = True,
+        bus_interface: str = "sim_bus",
+        hub=None,
+        trace=None,
+    ):
         if not hasattr(rig, "raw"):
             rig = load_rig(rig)
         if mode not in ("lockstep", "realtime"):
@@ -93,7 +106,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         # SYNC has come for 1.5 periods (controller silent or gone)
         self.step_on_sync = bool(sr.get("step_on_sync", True))
         self._last_sync_step = -math.inf
-        self._epoch = time.time() - time.monotonic()   # frame stamps (wall clock) -> monotonic
+        self._epoch = time.time() - time.monotonic()  # frame stamps (wall clock) -> monotonic
 
         # plant, frozen on the fixture at q0 until released; winches with holding brakes
         self.brakes = brake_options(rig)
@@ -103,8 +116,9 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         rt_dt = sr.get("realtime_plant_dt")
         if rt_dt is not None:
             if isinstance(rt_dt, bool) or not isinstance(rt_dt, (int, float)) or not 0 < rt_dt <= 0.01:
-                raise ValueError(f"{rig.source}: [sim_robot].realtime_plant_dt must be a step in (0, 0.01] s, "
-                                 f"got {rt_dt!r}")
+                raise ValueError(
+                    f"{rig.source}: [sim_robot].realtime_plant_dt must be a step in (0, 0.01] s, got {rt_dt!r}"
+                )
             if not self.lockstep:
                 self.plant.dt = float(rt_dt)
         self.q0 = self.plant.q.copy()
@@ -118,14 +132,19 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         self.axes = axis_configs(self.raw)
         dcfg = self.raw["can"]["drives"]
         self.protocol = dcfg["protocol"]
-        signs = sr.get("winding_sign", [a.sign for a in self.axes])   # the true wiring (default: as configured)
+        signs = sr.get("winding_sign", [a.sign for a in self.axes])  # the true wiring (default: as configured)
         self.drives = []
         if self.protocol == "cia402":
             opt = cia402_options(dcfg)
             for a in self.axes:
-                d = SimCia402Device(a.node, gear_ratio=a.gear_ratio, winding_sign=int(signs[a.index]),
-                                    rated_torque=a.rated_torque, vel_counts_per_rev_s=opt["vel_counts_per_rev_s"],
-                                    pos_counts_per_rev=opt["pos_counts_per_rev"])
+                d = SimCia402Device(
+                    a.node,
+                    gear_ratio=a.gear_ratio,
+                    winding_sign=int(signs[a.index]),
+                    rated_torque=a.rated_torque,
+                    vel_counts_per_rev_s=opt["vel_counts_per_rev_s"],
+                    pos_counts_per_rev=opt["pos_counts_per_rev"],
+                )
                 d.defer_tpdo = self.lockstep
                 self.drives.append(d)
         elif self.protocol == "odrive":
@@ -136,19 +155,31 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
                 if len(fw_t) != 3:
                     raise ValueError
             except ValueError:
-                raise ValueError(f"{rig.source}: [sim_robot].odrive_firmware must be 'MAJOR.MINOR.REVISION', "
-                                 f"got {fw!r}") from None
-            wd = sr.get("odrive_watchdog", False)      # as shipped: off
+                raise ValueError(
+                    f"{rig.source}: [sim_robot].odrive_firmware must be 'MAJOR.MINOR.REVISION', got {fw!r}"
+                ) from None
+            wd = sr.get("odrive_watchdog", False)  # as shipped: off
             wdt = sr.get("odrive_watchdog_timeout", watchdog_policy(self.raw)[1])
             if not isinstance(wd, bool) or isinstance(wdt, bool) or not isinstance(wdt, (int, float)) or wdt < 0:
-                raise ValueError(f"{rig.source}: [sim_robot].odrive_watchdog must be true/false and "
-                                 f"odrive_watchdog_timeout a duration >= 0 s")
+                raise ValueError(
+                    f"{rig.source}: [sim_robot].odrive_watchdog must be true/false and "
+                    f"odrive_watchdog_timeout a duration >= 0 s"
+                )
             for a in self.axes:
-                self.drives.append(SimODriveAxis(a.node, gear_ratio=a.gear_ratio, winding_sign=int(signs[a.index]),
-                                                 encoder_ms=opt["encoder_ms"], heartbeat_ms=opt["heartbeat_ms"],
-                                                 torque_limit=a.max_torque / a.gear_ratio, firmware=fw_t,
-                                                 enable_watchdog=wd, watchdog_timeout=float(wdt),
-                                                 endpoints=opt["watchdog_endpoints"]))
+                self.drives.append(
+                    SimODriveAxis(
+                        a.node,
+                        gear_ratio=a.gear_ratio,
+                        winding_sign=int(signs[a.index]),
+                        encoder_ms=opt["encoder_ms"],
+                        heartbeat_ms=opt["heartbeat_ms"],
+                        torque_limit=a.max_torque / a.gear_ratio,
+                        firmware=fw_t,
+                        enable_watchdog=wd,
+                        watchdog_timeout=float(wdt),
+                        endpoints=opt["watchdog_endpoints"],
+                    )
+                )
         else:
             raise ValueError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {self.protocol!r}")
         self.drive_bus = [a.bus for a in self.axes]
@@ -166,17 +197,23 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         # load cells
         lo = loadcell_options(self.raw)
         self.lc_bus = lo["bus"]
-        self.lc_trigger = lo.get("trigger", "timer")   # "sync": realtime, the amplifier answers each SYNC
+        self.lc_trigger = lo.get("trigger", "timer")  # "sync": realtime, the amplifier answers each SYNC
         rate = lo["rate_hz"] or 1000.0
-        self.amp = LoadCellAmp(str(resolve_path(str(lo["dbc"]))), lo["messages"], lo["offset"], lo["gain"],
-                               rate_hz=float(rate))
+        self.amp = LoadCellAmp(
+            str(resolve_path(str(lo["dbc"]))), lo["messages"], lo["offset"], lo["gain"], rate_hz=float(rate)
+        )
 
         # vision
         self.vision_port = vision_port
         self.zenoh_connect = list(zenoh_connect) if zenoh_connect else None
         vis = self.raw.get("vision", {}) or {}
-        if self.vision_port is None and not self.zenoh_connect and vis.get("transport", "udp") == "udp" \
-                and isinstance(vis.get("port"), int) and vis["port"] > 0:
+        if (
+            self.vision_port is None
+            and not self.zenoh_connect
+            and vis.get("transport", "udp") == "udp"
+            and isinstance(vis.get("port"), int)
+            and vis["port"] > 0
+        ):
             self.vision_port = vis["port"]
         self._zenoh_wanted = bool(self.zenoh_connect) and not self.vision_port
         self._vis_j0 = math.floor(-self.vision_latency * self.vision_rate + EPS)
@@ -201,7 +238,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
             raise ValueError(f"{rig.source}: [sim_robot].free_run must be a duration in [0, 3600] s, got {fr!r}")
         self.free_run_after_disconnect = float(fr)
         self.free_runs = 0
-        self._gone_handled = False      # the free run after the controller left has been done
+        self._gone_handled = False  # the free run after the controller left has been done
 
         # fault hooks
         self.silent_loadcells = False
@@ -211,15 +248,33 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         self._init_faults()
 
         # run state
-        self.t = 0.0              # sim time (lockstep: k*T from the t=0 round; realtime: monotonic - t0)
-        self.t0_mono = 0.0        # realtime: monotonic time of t = 0
-        self.started = False      # lockstep: the t=0 round has happened
+        self.t = 0.0  # sim time (lockstep: k*T from the t=0 round; realtime: monotonic - t0)
+        self.t0_mono = 0.0  # realtime: monotonic time of t = 0
+        self.started = False  # lockstep: the t=0 round has happened
         self.stop_flag = False
         self.buses: dict[str, can.BusABC] = {}
-        self.counters = {"rounds": 0, "bare_rounds": 0, "setup_rounds": 0, "run_rounds": 0, "frames_rx": 0, "frames_tx": 0,
-                         "echo_rx": 0, "error_frames": 0, "send_fail": 0, "vision_sent": 0, "vision_fail": 0,
-                         "loadcell_frames": 0, "barrier_timeouts": 0, "ctl_commands": 0, "overruns": 0, "sync_coalesced": 0,
-                         "plant_steps": 0, "sync_steps": 0, "free_run_rounds": 0, "free_run_frames": 0}
+        self.counters = {
+            "rounds": 0,
+            "bare_rounds": 0,
+            "setup_rounds": 0,
+            "run_rounds": 0,
+            "frames_rx": 0,
+            "frames_tx": 0,
+            "echo_rx": 0,
+            "error_frames": 0,
+            "send_fail": 0,
+            "vision_sent": 0,
+            "vision_fail": 0,
+            "loadcell_frames": 0,
+            "barrier_timeouts": 0,
+            "ctl_commands": 0,
+            "overruns": 0,
+            "sync_coalesced": 0,
+            "plant_steps": 0,
+            "sync_steps": 0,
+            "free_run_rounds": 0,
+            "free_run_frames": 0,
+        }
         self.min_tension = math.inf
         self.max_tension = -math.inf
         self.cost = {"n": 0, "sum_us": 0.0, "max_us": 0.0}
@@ -230,13 +285,13 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         self._pub = None
 
     # ---- set-up ----------------------------------------------------------------------------------------------
-    def open(self) -> "SimRobot":
+    def open(self) -> SimRobot:
         try:
             for name, cfg in self.raw["can"]["buses"].items():
                 if self._hub is not None:
                     self._epoch = self._hub._epoch
                     bus = self._hub.local_bus(cfg.get("channel", name), name=f"sim_robot:{name}")
-                    bus.handler = (lambda frames, _n=name: self._on_batch(_n, frames))
+                    bus.handler = lambda frames, _n=name: self._on_batch(_n, frames)
                     self.buses[name] = bus
                     continue
                 kw = bus_kwargs(name, cfg)
@@ -252,7 +307,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
                 if kw["interface"] == "socketcan":
                     bus = SocketcanEchoAware(bus, kw.get("channel"))
                 elif isinstance(getattr(bus, "hub_epoch", None), float):
-                    self._epoch = bus.hub_epoch       # the hub's own offset of its frame stamps
+                    self._epoch = bus.hub_epoch  # the hub's own offset of its frame stamps
                 self.buses[name] = bus
             if self.trace_path is not None and self._trace is None:
                 self.open_trace(self.trace_path)
@@ -282,10 +337,18 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         for i, d in enumerate(self.drives):
             if isinstance(d, SimCia402Device):
                 self._send(self.drive_bus[i], d.boot(), count_echo=False, axis=i)
-        log.info("sim robot %s: %s, %d %s drives on %s, load cells on %s, buses %s, vision %s, ideal=%s",
-                 self.rig.name, self.mode, len(self.drives), self.protocol, self.drive_buses, self.lc_bus,
-                 {"sim_bus": "sim_bus hub", "local": "inside the sim_bus hub"}.get(self.bus_interface, "of the rig"),
-                 f"udp:{self.vision_port}" if self._udp else ("zenoh" if self._pub else "off"), self.ideal)
+        log.info(
+            "sim robot %s: %s, %d %s drives on %s, load cells on %s, buses %s, vision %s, ideal=%s",
+            self.rig.name,
+            self.mode,
+            len(self.drives),
+            self.protocol,
+            self.drive_buses,
+            self.lc_bus,
+            {"sim_bus": "sim_bus hub", "local": "inside the sim_bus hub"}.get(self.bus_interface, "of the rig"),
+            f"udp:{self.vision_port}" if self._udp else ("zenoh" if self._pub else "off"),
+            self.ideal,
+        )
         return self
 
     def close(self) -> None:
@@ -396,8 +459,9 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
             if err <= 0.1 * gn:
                 self.frozen = False
                 self.released_at = self.t
-                log.info("released from the fixture at t=%.4f s (||J tau - G|| = %.3g N, ||G|| = %.3g N)",
-                         self.t, err, gn)
+                log.info(
+                    "released from the fixture at t=%.4f s (||J tau - G|| = %.3g N, ||G|| = %.3g N)", self.t, err, gn
+                )
         self._log_drive_states()
         if self.frozen:
             p.tau_m = tau_m
@@ -476,9 +540,17 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
 
     def _trace_sample(self) -> None:
         p = self.plant
-        self._trace.write(json.dumps({"t": round(self.t, 6), "q": [round(v, 7) for v in p.q.tolist()],
-                                      "tension": [round(v, 3) for v in p.tau.tolist()],
-                                      "locked": [lk is not None for lk in p.locks]}) + "\n")
+        self._trace.write(
+            json.dumps(
+                {
+                    "t": round(self.t, 6),
+                    "q": [round(v, 7) for v in p.q.tolist()],
+                    "tension": [round(v, 3) for v in p.tau.tolist()],
+                    "locked": [lk is not None for lk in p.locks],
+                }
+            )
+            + "\n"
+        )
         self._trace_next = self.t + self.trace_dt
 
     def open_trace(self, path) -> None:
@@ -492,13 +564,13 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         p = self.plant
         st = self.stepper
         if st is not None and getattr(st, "lengths_q", None) == tuple(p.q.tolist()):
-            lengths = st.lengths                                  # computed by the step's measurement
+            lengths = st.lengths  # computed by the step's measurement
         else:
             lengths = p.geometry.lengths(p.q).tolist()
         rp, l0 = p.rp, self.l0
         om = p.omega.tolist()
         for i, d in enumerate(self.drives):
-            d.set_feedback(om[i], -(lengths[i] - float(l0[i])) / rp)   # winding in shortens the cable
+            d.set_feedback(om[i], -(lengths[i] - float(l0[i])) / rp)  # winding in shortens the cable
 
     # ---- sensors ---------------------------------------------------------------------------------------------
     def _vision_step(self, t: float, clock_offset: float) -> None:
@@ -548,8 +620,13 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         if msg.is_error_frame:
             self.counters["error_frames"] += 1
             return False
-        if (bus_name == self.lc_bus and msg.arbitration_id == SYNC_ID and not msg.data and not self.lockstep
-                and self.lc_trigger == "sync"):
+        if (
+            bus_name == self.lc_bus
+            and msg.arbitration_id == SYNC_ID
+            and not msg.data
+            and not self.lockstep
+            and self.lc_trigger == "sync"
+        ):
             # a SYNC-triggered amplifier: sample now (the plant state of the last step) and send
             if not self.silent_loadcells:
                 frames = self._loadcell_frames()
@@ -560,21 +637,26 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         idx = self.devs_on.get(bus_name)
         if not idx:
             return False
-        sync = is_sync(msg)   # (echoes and error frames have returned above)
+        sync = is_sync(msg)  # (echoes and error frames have returned above)
         if sync and self.step_on_sync and not self.lockstep:
             self._step_to_sync(msg)
         if not sync and msg.arbitration_id in self.cmd_ids.get(bus_name, ()) and not msg.is_remote_frame:
             self._cmd_seen = True
             self._gone_handled = False
-        out = []            # every drive's answer on this bus, sent together (one datagram on sim_bus)
+        out = []  # every drive's answer on this bus, sent together (one datagram on sim_bus)
         for i in idx:
             d = self.drives[i]
             if sync and not isinstance(d, SimCia402Device):
-                continue   # the sim-only SYNC of ODrive rigs is not an ODrive frame
+                continue  # the sim-only SYNC of ODrive rigs is not an ODrive frame
             replies = d.on_frame(msg)
-            if (self.lockstep and isinstance(d, SimODriveAxis) and not msg.is_remote_frame
-                    and msg.arbitration_id >> 5 == d.node and msg.arbitration_id & 0x1F in ODRIVE_STATE_CMDS):
-                replies = list(replies) + d.status_frames()   # set-up/arming answered at once (no SYNC needed)
+            if (
+                self.lockstep
+                and isinstance(d, SimODriveAxis)
+                and not msg.is_remote_frame
+                and msg.arbitration_id >> 5 == d.node
+                and msg.arbitration_id & 0x1F in ODRIVE_STATE_CMDS
+            ):
+                replies = list(replies) + d.status_frames()  # set-up/arming answered at once (no SYNC needed)
             if replies and not self.silent_drive[i]:
                 out.extend(replies)
         self._send(bus_name, out)
@@ -612,7 +694,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         on = bool(req.get("on", True))
         if cmd == "status":
             if self._trace is not None:
-                self._trace.flush()           # the fail-safe log is complete up to now for whoever reads it
+                self._trace.flush()  # the fail-safe log is complete up to now for whoever reads it
             return {"ok": True, "status": self.status()}
         if cmd == "silence_loadcells":
             self.silent_loadcells = on
@@ -652,11 +734,20 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         p = self.plant
         c = self.cost
         return {
-            "rig": self.rig.name, "mode": self.mode, "ideal": self.ideal, "protocol": self.protocol,
+            "rig": self.rig.name,
+            "mode": self.mode,
+            "ideal": self.ideal,
+            "protocol": self.protocol,
             "counters": dict(self.counters),
-            "t": self.t, "plant_time": p.t, "started": self.started, "frozen": self.frozen,
+            "t": self.t,
+            "plant_time": p.t,
+            "started": self.started,
+            "frozen": self.frozen,
             "released_at": self.released_at,
-            "q": p.q.tolist(), "qd": p.qd.tolist(), "tension": p.tau.tolist(), "tau_m": p.tau_m.tolist(),
+            "q": p.q.tolist(),
+            "qd": p.qd.tolist(),
+            "tension": p.tau.tolist(),
+            "tau_m": p.tau_m.tolist(),
             "omega": p.omega.tolist(),
             "min_tension": None if math.isinf(self.min_tension) else self.min_tension,
             "max_tension": None if math.isinf(self.max_tension) else self.max_tension,
@@ -664,9 +755,14 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
             "drives": [d.describe() for d in self.drives],
             "drive_states": [drive_state_name(d) for d in self.drives],
             "brakes": {"enabled": self.brakes["enabled"], "locked": [lk is not None for lk in p.locks]},
-            "events": list(self.events)[-50:], "free_runs": self.free_runs,
-            "faults": {"silent_loadcells": self.silent_loadcells, "silent_drive": list(self.silent_drive),
-                       "vision_stopped": self.vision_stopped, **self._fault_state()},
+            "events": list(self.events)[-50:],
+            "free_runs": self.free_runs,
+            "faults": {
+                "silent_loadcells": self.silent_loadcells,
+                "silent_drive": list(self.silent_drive),
+                "vision_stopped": self.vision_stopped,
+                **self._fault_state(),
+            },
             "cycle_cost_us": {"mean": c["sum_us"] / c["n"] if c["n"] else None, "max": c["max_us"], "n": c["n"]},
         }
 
@@ -675,7 +771,6 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         with open(tmp, "w") as f:
             json.dump(self.status(), f, indent=1)
         os.replace(tmp, path)
-
 
     def _account_cost(self, c0: float, excluded_s: float = 0.0) -> None:
         """Add one round's compute, from perf_counter() value c0 to now less ``excluded_s`` of waiting, to the
@@ -687,8 +782,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         c["max_us"] = max(c["max_us"], us)
 
     # ---- running ---------------------------------------------------------------------------------------------
-    def run(self, duration: float | None = None, stop_event: threading.Event | None = None,
-            status_file=None) -> dict:
+    def run(self, duration: float | None = None, stop_event: threading.Event | None = None, status_file=None) -> dict:
         freeze_heap_if_main()
         try:
             if self.lockstep:
@@ -707,7 +801,13 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
                 self.write_status(status_file)
             except OSError as exc:
                 log.error("cannot write the status file %s: %s", status_file, exc)
-        log.info("stopped: %d rounds (%d run), t=%.4f s, released_at=%s, q=%s, cycle cost mean %.0f us",
-                 st["counters"]["rounds"], st["counters"]["run_rounds"], st["t"], st["released_at"],
-                 np.round(st["q"], 5).tolist(), st["cycle_cost_us"]["mean"] or 0.0)
+        log.info(
+            "stopped: %d rounds (%d run), t=%.4f s, released_at=%s, q=%s, cycle cost mean %.0f us",
+            st["counters"]["rounds"],
+            st["counters"]["run_rounds"],
+            st["t"],
+            st["released_at"],
+            np.round(st["q"], 5).tolist(),
+            st["cycle_cost_us"]["mean"] or 0.0,
+        )
         return st

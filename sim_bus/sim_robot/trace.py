@@ -1,5 +1,6 @@
 """The simulated robot's fail-safe log read back: its events and samples, and the figures of a stop
 (bench/failsafe.py, tests/test_failsafe_lockstep.py)."""
+
 from __future__ import annotations
 
 import json
@@ -17,7 +18,7 @@ def read_trace(path):
         for line in f:
             try:
                 d = json.loads(line)
-            except ValueError:          # a line cut by a kill
+            except ValueError:  # a line cut by a kill
                 continue
             (events.append(d["ev"]) if "ev" in d else samples.append(d))
     return events, samples
@@ -46,14 +47,27 @@ def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
         at_event = sum(s in enabled for s in state)
     win = [s for s in samples if t_ev - 1e-9 <= s["t"] <= t_ev + window + 1e-9]
     if not win:
-        return {"stop_ms": None, "excursion_mm": None, "min_tension": None, "drives_after": state, "samples": 0,
-                "enabled_at_event": at_event}
+        return {
+            "stop_ms": None,
+            "excursion_mm": None,
+            "min_tension": None,
+            "drives_after": state,
+            "samples": 0,
+            "enabled_at_event": at_event,
+        }
     q0 = np.array(win[0]["q"][:2])
     exc = max(float(np.linalg.norm(np.array(s["q"][:2]) - q0)) for s in win)
-    stop = None if any(s in enabled or s is None for s in state) or any(x is None for x in left) else \
-        round((max(left) - t_ev) * 1000.0, 1)
-    return {"stop_ms": stop, "excursion_mm": round(exc * 1000.0, 3),
-            "min_tension": round(min(min(s["tension"]) for s in win), 3), "drives_after": state,
-            "samples": len(win), "t_end": win[-1]["t"], "enabled_at_event": at_event}
-
-
+    stop = (
+        None
+        if any(s in enabled or s is None for s in state) or any(x is None for x in left)
+        else round((max(left) - t_ev) * 1000.0, 1)
+    )
+    return {
+        "stop_ms": stop,
+        "excursion_mm": round(exc * 1000.0, 3),
+        "min_tension": round(min(min(s["tension"]) for s in win), 3),
+        "drives_after": state,
+        "samples": len(win),
+        "t_end": win[-1]["t"],
+        "enabled_at_event": at_event,
+    }

@@ -14,6 +14,7 @@ the Runtime's result, its series, the robot's final status and the scenario's wa
 asserts on it. Exit code 0 only if nothing raised. Everything started here (hub process, robot thread, sockets)
 is stopped in finally blocks.
 """
+
 from __future__ import annotations
 
 import time
@@ -37,6 +38,7 @@ if str(REPO) not in sys.path:
 
 def _jsonable(o):
     import numpy as np
+
     if isinstance(o, dict):
         return {str(k): _jsonable(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
@@ -96,6 +98,7 @@ def run(args, res: dict) -> None:
     from cdpr_rt.config import load_rig
     from cdpr_rt.runtime.loop import Runtime
     from sim_bus.sim_robot import SimRobot, SimRobotControl
+
     res["import_s"] = round(time.monotonic() - t_imp, 2)
     res["numpy"] = np.__version__
 
@@ -108,6 +111,7 @@ def run(args, res: dict) -> None:
     try:
         if args.transport == "sim_bus":
             from sim_bus.hub import start_hub_process
+
             sock = str(workdir / "hub.sock")
             specs = [f"{b['channel']}:{int(b.get('bitrate', 1_000_000))}" for b in rig.raw["can"]["buses"].values()]
             hub = start_hub_process(sock, specs, mode="instant")
@@ -119,8 +123,13 @@ def run(args, res: dict) -> None:
             # no hub: the path only names the robot's control channel (<path>.simctl)
             robot_kw = {"socket_path": str(workdir / "robot"), "bus_interface": "rig"}
 
-        rt = Runtime(rig, lockstep=True, bus_overrides=overrides, vision_port=None,
-                     log=lambda m: logs.append(f"{time.monotonic() - T_START:7.2f} {m}"))
+        rt = Runtime(
+            rig,
+            lockstep=True,
+            bus_overrides=overrides,
+            vision_port=None,
+            log=lambda m: logs.append(f"{time.monotonic() - T_START:7.2f} {m}"),
+        )
         rt.configure()
         res["vision_port"] = rt.vision_port
         robot = SimRobot(rig, mode="lockstep", vision_port=rt.vision_port, **robot_kw)
@@ -130,8 +139,13 @@ def run(args, res: dict) -> None:
         # the control channel answers without a hub
         with SimRobotControl(robot_kw["socket_path"], timeout=30.0) as ctl:
             st = ctl.wait_ready(60.0)
-        res["ctl_status_before"] = {"rig": st["rig"], "mode": st["mode"], "ideal": st["ideal"], "t": st["t"],
-                                    "started": st["started"]}
+        res["ctl_status_before"] = {
+            "rig": st["rig"],
+            "mode": st["mode"],
+            "ideal": st["ideal"],
+            "t": st["t"],
+            "started": st["started"],
+        }
 
         t_run = time.monotonic()
         result = rt.run(args.duration)
@@ -140,8 +154,22 @@ def run(args, res: dict) -> None:
         s = rt.series
         e = np.asarray(s.get("e_norm", []), float)
         tau = np.asarray(s.get("tau_meas", np.zeros((0, rig.n))), float)
-        res["result"] = {k: result.get(k) for k in ("faults", "state", "cycles", "rms_e_10_30", "tau_min", "tau_max",
-                                                    "run_t0", "events", "stats", "counters", "wall_s")}
+        res["result"] = {
+            k: result.get(k)
+            for k in (
+                "faults",
+                "state",
+                "cycles",
+                "rms_e_10_30",
+                "tau_min",
+                "tau_max",
+                "run_t0",
+                "events",
+                "stats",
+                "counters",
+                "wall_s",
+            )
+        }
         res["series"] = {k: np.asarray(v).tolist() for k, v in s.items()}
         res["e_norm_max"] = float(e.max()) if e.size else None
         res["e_norm_final"] = float(e[-1]) if e.size else None
@@ -158,15 +186,29 @@ def run(args, res: dict) -> None:
         res["channels"] = {name: getattr(bus, "channel_info", None) for name, bus in rt.buses.items()}
     finally:
         if rt is not None:
-            rt._shutdown_io()   # run() closes its buses and UDP socket itself; this covers a failure before it
+            rt._shutdown_io()  # run() closes its buses and UDP socket itself; this covers a failure before it
         if robot_thread is not None:
             res["robot_thread_stopped"] = robot_thread.close()
             res["robot_error"] = robot_thread.error
             st = robot_thread.status or robot_thread.robot.status()
-            res["robot"] = {k: st.get(k) for k in ("t", "started", "released_at", "q", "tension", "min_tension",
-                                                   "max_tension", "slack_events", "counters", "drives")}
+            res["robot"] = {
+                k: st.get(k)
+                for k in (
+                    "t",
+                    "started",
+                    "released_at",
+                    "q",
+                    "tension",
+                    "min_tension",
+                    "max_tension",
+                    "slack_events",
+                    "counters",
+                    "drives",
+                )
+            }
         if hub is not None:
             from sim_bus.hub import stop_hub_process
+
             res["hub_rc"] = stop_hub_process(hub)
 
 
@@ -176,13 +218,23 @@ def main(argv=None) -> int:
     ap.add_argument("--transport", choices=("vcan", "sim_bus"), default="vcan")
     ap.add_argument("--rig", default=str(REPO / "config" / "vcan_planar4.toml"))
     ap.add_argument("--duration", type=float, default=1.5, help="trajectory seconds after arming")
-    ap.add_argument("--workdir", default=None,
-                    help="dir for the hub / control-channel Unix sockets (default: a new tmp dir). In the VM it must "
-                         "be guest-local (e.g. under /tmp): binding a Unix socket on the 9p-shared repo or a "
-                         "--rwdir fails with ENXIO")
+    ap.add_argument(
+        "--workdir",
+        default=None,
+        help="dir for the hub / control-channel Unix sockets (default: a new tmp dir). In the VM it must "
+        "be guest-local (e.g. under /tmp): binding a Unix socket on the 9p-shared repo or a "
+        "--rwdir fails with ENXIO",
+    )
     args = ap.parse_args(argv)
-    res = {"transport": args.transport, "rig": args.rig, "duration": args.duration, "in_vm": bool(os.environ.get(
-        "CDPR_IN_VM")), "kernel": platform.release(), "python": platform.python_version(), "cpu_flags": _cpu_flags()}
+    res = {
+        "transport": args.transport,
+        "rig": args.rig,
+        "duration": args.duration,
+        "in_vm": bool(os.environ.get("CDPR_IN_VM")),
+        "kernel": platform.release(),
+        "python": platform.python_version(),
+        "cpu_flags": _cpu_flags(),
+    }
     rc = 0
     try:
         run(args, res)
@@ -196,9 +248,12 @@ def main(argv=None) -> int:
     with open(tmp, "w") as f:
         json.dump(_jsonable(res), f)
     os.replace(tmp, args.out)
-    print(f"vcan_closed_loop: {args.transport}: state {res.get('result', {}).get('state')}, cycles "
-          f"{res.get('result', {}).get('cycles')}, e_norm max {res.get('e_norm_max')}, wall {res['wall_s']} s"
-          + (f"\n{res['exception']}" if "exception" in res else ""), file=sys.stderr)
+    print(
+        f"vcan_closed_loop: {args.transport}: state {res.get('result', {}).get('state')}, cycles "
+        f"{res.get('result', {}).get('cycles')}, e_norm max {res.get('e_norm_max')}, wall {res['wall_s']} s"
+        + (f"\n{res['exception']}" if "exception" in res else ""),
+        file=sys.stderr,
+    )
     return rc
 
 

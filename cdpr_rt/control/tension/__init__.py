@@ -49,7 +49,6 @@ wrench cannot be realised is the caller's choice, ``fallback=``:
 In every non-"ok" case ``feasible`` is False. Wrong shapes of J or w are programming errors: ValueError.
 """
 
-
 from cdpr_rt.control.tension.closed_form import ClosedFormSolver
 from cdpr_rt.control.tension.factory import make_solver
 from cdpr_rt.control.tension.qp import QPSolver

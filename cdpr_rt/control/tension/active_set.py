@@ -27,10 +27,10 @@ def project(N, p, lam0, t_min: float, t_max: float, tol: float, max_iter: int):
     tmin, tmax = t_min, t_max
     lam = [0.0] * r if lam0 is None else lam0.tolist()
     rng_r = range(r)
-    act_a: list[list[float]] = []        # active constraint normals
-    act_b: list[float] = []              # their right-hand sides
-    act_key: list[int] = []              # i for lower, ~i (negative) for upper
-    mult: list[float] = []               # their multipliers (>= 0)
+    act_a: list[list[float]] = []  # active constraint normals
+    act_b: list[float] = []  # their right-hand sides
+    act_key: list[int] = []  # i for lower, ~i (negative) for upper
+    mult: list[float] = []  # their multipliers (>= 0)
     it = 0
     while True:
         # tensions at lam and the most violated bound
@@ -94,7 +94,7 @@ def project(N, p, lam0, t_min: float, t_max: float, tol: float, max_iter: int):
                         if tj < t1:
                             t1, jdrop = tj, j
             if t1 == _INF and t2 == _INF:
-                return None, it                                 # dual unbounded: primal infeasible
+                return None, it  # dual unbounded: primal infeasible
             t = t1 if t1 < t2 else t2
             if t2 != _INF:
                 for j in rng_r:

@@ -15,8 +15,17 @@ class TensionSolverBase:
 
     kind = ""
 
-    def __init__(self, dof: int, n_cables: int, t_min: float, t_max: float, *,
-                 fallback: str = "last_feasible", residual_tol: float = 1e-6, active_tol: float = 1e-6):
+    def __init__(
+        self,
+        dof: int,
+        n_cables: int,
+        t_min: float,
+        t_max: float,
+        *,
+        fallback: str = "last_feasible",
+        residual_tol: float = 1e-6,
+        active_tol: float = 1e-6,
+    ):
         dof_i, n_i = int(dof), int(n_cables)
         if dof_i != dof or n_i != n_cables or dof_i < 1:
             raise ValueError(f"dof and n_cables must be positive integers, got dof={dof!r}, n_cables={n_cables!r}")
@@ -38,7 +47,7 @@ class TensionSolverBase:
         self.fallback = fallback
         self.residual_tol = float(residual_tol)
         self.active_tol = float(active_tol)
-        self._bound_tol = 1e-9 * max(1.0, t_max)      # allowed numerical bound violation (then clipped)
+        self._bound_tol = 1e-9 * max(1.0, t_max)  # allowed numerical bound violation (then clipped)
         self._lo_act = t_min + self.active_tol
         self._hi_act = t_max - self.active_tol
         self.result = TensionResult(n_i)
@@ -65,8 +74,7 @@ class TensionSolverBase:
         if type(w) is not np.ndarray:
             w = np.asarray(w, dtype=float)
         if J.shape != (self.dof, self.n_cables) or w.shape != (self.dof,):
-            raise ValueError(f"expected J {(self.dof, self.n_cables)} and w {(self.dof,)}, "
-                             f"got {J.shape} and {w.shape}")
+            raise ValueError(f"expected J {(self.dof, self.n_cables)} and w {(self.dof,)}, got {J.shape} and {w.shape}")
         return J, w
 
     def _res_limit(self, w_norm: float) -> float:
@@ -85,8 +93,9 @@ class TensionSolverBase:
         res.status = "ok"
         return res
 
-    def _finish_infeasible(self, J, w, finite_inputs: bool, have_candidate: bool, tau_prev,
-                           lo=None, hi=None) -> TensionResult:
+    def _finish_infeasible(
+        self, J, w, finite_inputs: bool, have_candidate: bool, tau_prev, lo=None, hi=None
+    ) -> TensionResult:
         """Apply the fallback. If ``have_candidate``, res.tau holds a finite unclipped candidate."""
         res = self.result
         tau = res.tau
@@ -134,4 +143,3 @@ class TensionSolverBase:
             return False
         np.copyto(self.result.tau, tau)
         return True
-

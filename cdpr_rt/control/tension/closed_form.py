@@ -36,11 +36,23 @@ class ClosedFormSolver(TensionSolverBase):
 
     kind = "closed_form"
 
-    def __init__(self, dof: int, n_cables: int, t_min: float, t_max: float, *, fallback: str = "last_feasible",
-                 residual_tol: float = 1e-6, active_tol: float = 1e-6, null_tol: float = 1e-9,
-                 t_ref=None, max_iter: int | None = None):
-        super().__init__(dof, n_cables, t_min, t_max, fallback=fallback, residual_tol=residual_tol,
-                         active_tol=active_tol)
+    def __init__(
+        self,
+        dof: int,
+        n_cables: int,
+        t_min: float,
+        t_max: float,
+        *,
+        fallback: str = "last_feasible",
+        residual_tol: float = 1e-6,
+        active_tol: float = 1e-6,
+        null_tol: float = 1e-9,
+        t_ref=None,
+        max_iter: int | None = None,
+    ):
+        super().__init__(
+            dof, n_cables, t_min, t_max, fallback=fallback, residual_tol=residual_tol, active_tol=active_tol
+        )
         if not 0.0 < null_tol < 1.0:
             raise ValueError(f"null_tol must be in (0, 1), got {null_tol}")
         self.null_tol = float(null_tol)
@@ -56,7 +68,7 @@ class ClosedFormSolver(TensionSolverBase):
         self._kernel_3x4 = self.dof == 3 and n == 4
         self._nbar = np.zeros(n)
         self._ones_tmin = np.full(n, self.t_min)
-        self.last_iterations = 0           # active-set iterations of the last r > 1 solve (diagnostic)
+        self.last_iterations = 0  # active-set iterations of the last r > 1 solve (diagnostic)
 
     # -- public -----------------------------------------------------------------------------------------------
     def solve(self, J, w, tau_prev=None) -> TensionResult:
@@ -74,9 +86,9 @@ class ClosedFormSolver(TensionSolverBase):
         3 x 4 kernel and the solver of every other shape."""
         J, w = self._inputs(J, w)
         chk = float(J.sum()) + float(w.sum())
-        if chk - chk != 0.0:                       # NaN/inf somewhere
+        if chk - chk != 0.0:  # NaN/inf somewhere
             return self._finish_infeasible(J, w, False, False, tau_prev)
-        dof, n = self.dof, self.n_cables
+        dof = self.dof
         res = self.result
         tau = res.tau
         try:
@@ -85,8 +97,8 @@ class ClosedFormSolver(TensionSolverBase):
             return self._finish_infeasible(J, w, True, False, tau_prev)
         if not S[-1] > self.null_tol * S[0]:
             return self._candidate_or_fail(J, w, tau_prev)
-        p = Vt[:dof].T @ ((U.T @ w) / S)           # pinv(J) w, orthogonal to the null space
-        N = Vt[dof:].T                              # (n, r) orthonormal null-space basis
+        p = Vt[:dof].T @ ((U.T @ w) / S)  # pinv(J) w, orthogonal to the null space
+        N = Vt[dof:].T  # (n, r) orthonormal null-space basis
         wn = math.sqrt(float(w @ w))
         if self.redundancy == 1:
             nbar = N[:, 0]
@@ -104,8 +116,7 @@ class ClosedFormSolver(TensionSolverBase):
             ok = float(tau.max()) <= self.t_max
         else:
             lam0 = None if self.t_ref is None else N.T @ self.t_ref
-            xl, self.last_iterations = project(N, p, lam0, self.t_min, self.t_max, self._bound_tol,
-                                               self.max_iter)
+            xl, self.last_iterations = project(N, p, lam0, self.t_min, self.t_max, self._bound_tol, self.max_iter)
             if xl is None:
                 if lam0 is None:
                     np.copyto(tau, p)
@@ -141,7 +152,7 @@ class ClosedFormSolver(TensionSolverBase):
         (a0, a1, a2, a3), (b0, b1, b2, b3), (c0, c1, c2, c3) = J.tolist()
         w0, w1, w2 = w.tolist()
         s = a0 + a1 + a2 + a3 + b0 + b1 + b2 + b3 + c0 + c1 + c2 + c3 + w0 + w1 + w2
-        if s - s != 0.0:                      # NaN or inf somewhere (sum of finite values is finite)
+        if s - s != 0.0:  # NaN or inf somewhere (sum of finite values is finite)
             return self._finish_infeasible(J, w, False, False, tau_prev)
         # 2x2 minors of rows b, c
         m01 = b0 * c1 - b1 * c0
@@ -160,7 +171,7 @@ class ClosedFormSolver(TensionSolverBase):
         ra = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
         rb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
         rc = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2 + c3 * c3)
-        if not nmax > self.null_tol * ra * rb * rc:      # rank-deficient J (Hadamard bound scale)
+        if not nmax > self.null_tol * ra * rb * rc:  # rank-deficient J (Hadamard bound scale)
             return self._candidate_or_fail(J, w, tau_prev)
         # particular solution: Cramer on the 3 columns with the largest minor, the dropped column's entry 0
         # (det of columns (x, y, z) of [J | w] expanded along row a with the minors of rows b, c)
@@ -170,25 +181,25 @@ class ClosedFormSolver(TensionSolverBase):
         mw1 = b1 * w2 - w1 * c1
         mw2 = b2 * w2 - w1 * c2
         mw3 = b3 * w2 - w1 * c3
-        if nmax == an3:      # columns 0, 1, 2 ; D = det(0,1,2) = -n3
+        if nmax == an3:  # columns 0, 1, 2 ; D = det(0,1,2) = -n3
             D = -n3
-            x0 = (w0 * m12 - a1 * (-mw2) + a2 * (-mw1)) / D      # det(w,1,2)
-            x1 = (a0 * (-mw2) - w0 * m02 + a2 * mw0) / D         # det(0,w,2)
-            x2 = (a0 * mw1 - a1 * mw0 + w0 * m01) / D            # det(0,1,w)
+            x0 = (w0 * m12 - a1 * (-mw2) + a2 * (-mw1)) / D  # det(w,1,2)
+            x1 = (a0 * (-mw2) - w0 * m02 + a2 * mw0) / D  # det(0,w,2)
+            x2 = (a0 * mw1 - a1 * mw0 + w0 * m01) / D  # det(0,1,w)
             x3 = 0.0
-        elif nmax == an2:    # columns 0, 1, 3 ; D = det(0,1,3) = n2
+        elif nmax == an2:  # columns 0, 1, 3 ; D = det(0,1,3) = n2
             D = n2
             x0 = (w0 * m13 - a1 * (-mw3) + a3 * (-mw1)) / D
             x1 = (a0 * (-mw3) - w0 * m03 + a3 * mw0) / D
             x3 = (a0 * mw1 - a1 * mw0 + w0 * m01) / D
             x2 = 0.0
-        elif nmax == an1:    # columns 0, 2, 3 ; D = det(0,2,3) = -n1
+        elif nmax == an1:  # columns 0, 2, 3 ; D = det(0,2,3) = -n1
             D = -n1
             x0 = (w0 * m23 - a2 * (-mw3) + a3 * (-mw2)) / D
             x2 = (a0 * (-mw3) - w0 * m03 + a3 * mw0) / D
             x3 = (a0 * mw2 - a2 * mw0 + w0 * m02) / D
             x1 = 0.0
-        else:                # columns 1, 2, 3 ; D = det(1,2,3) = n0
+        else:  # columns 1, 2, 3 ; D = det(1,2,3) = n0
             D = n0
             x1 = (w0 * m23 - a2 * (-mw3) + a3 * (-mw2)) / D
             x2 = (a1 * (-mw3) - w0 * m13 + a3 * mw1) / D

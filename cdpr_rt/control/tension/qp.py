@@ -34,11 +34,26 @@ class QPSolver(TensionSolverBase):
 
     kind = "qp"
 
-    def __init__(self, dof: int, n_cables: int, t_min: float, t_max: float, *, fallback: str = "last_feasible",
-                 residual_tol: float = 1e-6, active_tol: float = 1e-6, tau_ref=None, max_step: float | None = 0.0,
-                 eps: float = 1e-7, polish: bool = True, max_iter: int = 4000, rho: float = 0.1):
-        super().__init__(dof, n_cables, t_min, t_max, fallback=fallback, residual_tol=residual_tol,
-                         active_tol=active_tol)
+    def __init__(
+        self,
+        dof: int,
+        n_cables: int,
+        t_min: float,
+        t_max: float,
+        *,
+        fallback: str = "last_feasible",
+        residual_tol: float = 1e-6,
+        active_tol: float = 1e-6,
+        tau_ref=None,
+        max_step: float | None = 0.0,
+        eps: float = 1e-7,
+        polish: bool = True,
+        max_iter: int = 4000,
+        rho: float = 0.1,
+    ):
+        super().__init__(
+            dof, n_cables, t_min, t_max, fallback=fallback, residual_tol=residual_tol, active_tol=active_tol
+        )
         dof, n = self.dof, self.n_cables
         ms = 0.0 if max_step is None else float(max_step)
         if not (ms >= 0.0 and math.isfinite(ms)):
@@ -52,11 +67,11 @@ class QPSolver(TensionSolverBase):
         indptr = np.arange(0, n * nnz_col + 1, nnz_col, dtype=np.int64)
         indices = np.empty(n * nnz_col, dtype=np.int64)
         for j in range(n):
-            indices[j * nnz_col: j * nnz_col + dof] = np.arange(dof)
+            indices[j * nnz_col : j * nnz_col + dof] = np.arange(dof)
             indices[j * nnz_col + dof] = dof + j
         self._Ax = np.ones(n * nnz_col)
-        self._Ax_J = self._Ax.reshape(n, nnz_col)[:, :dof]      # view: Ax_J[j, i] = J[i, j]
-        self._Ax_J[:] = 1.0                                      # a harmless non-singular placeholder
+        self._Ax_J = self._Ax.reshape(n, nnz_col)[:, :dof]  # view: Ax_J[j, i] = J[i, j]
+        self._Ax_J[:] = 1.0  # a harmless non-singular placeholder
         A = sp.csc_matrix((self._Ax.copy(), indices, indptr), shape=(self._m, n))
         P = sp.csc_matrix(sp.identity(n, format="csc"))
         self._q = -self.tau_ref
@@ -66,20 +81,31 @@ class QPSolver(TensionSolverBase):
         self._u[:dof] = 0.0
         self._l[dof:] = self.t_min
         self._u[dof:] = self.t_max
-        self._lo = self._l[dof:]                                 # views: the effective per-cable box
+        self._lo = self._l[dof:]  # views: the effective per-cable box
         self._hi = self._u[dof:]
         self._prob = osqp.OSQP()
-        self._prob.setup(P, self._q.copy(), A, self._l.copy(), self._u.copy(), verbose=False,
-                         eps_abs=float(eps), eps_rel=float(eps), polishing=bool(polish), max_iter=int(max_iter),
-                         rho=float(rho), warm_starting=True)
+        self._prob.setup(
+            P,
+            self._q.copy(),
+            A,
+            self._l.copy(),
+            self._u.copy(),
+            verbose=False,
+            eps_abs=float(eps),
+            eps_rel=float(eps),
+            polishing=bool(polish),
+            max_iter=int(max_iter),
+            rho=float(rho),
+            warm_starting=True,
+        )
         self._S = self._prob._solver if hasattr(self._prob, "_solver") else None
         SS = osqp.SolverStatus
         self._ok_status = (int(SS.OSQP_SOLVED), int(SS.OSQP_SOLVED_INACCURATE))
         self._y0 = np.zeros(self._m)
-        self._box_default = True                # lo/hi currently hold [t_min, t_max]
+        self._box_default = True  # lo/hi currently hold [t_min, t_max]
         self._tmin_list = [self.t_min] * n
         self._tmax_list = [self.t_max] * n
-        self.last_osqp_status = 0           # diagnostics of the last solve
+        self.last_osqp_status = 0  # diagnostics of the last solve
         self.last_iterations = 0
 
     # -- public ------------------------------------------------------------------------------------------------
@@ -110,7 +136,7 @@ class QPSolver(TensionSolverBase):
                 if tp.shape != (self.n_cables,):
                     raise ValueError(f"tau_prev must have shape ({self.n_cables},), got {tp.shape}")
                 s = float(tp.sum())
-                if s - s != 0.0:                 # non-finite tau_prev: ignored, as if None
+                if s - s != 0.0:  # non-finite tau_prev: ignored, as if None
                     tp = self._last_out if self._have_out else None
             elif self._have_out:
                 tp = self._last_out
@@ -142,7 +168,7 @@ class QPSolver(TensionSolverBase):
             status = info.status_val
             self.last_iterations = info.iter
             x = S.solution.x
-        else:                                    # public API (builds a namespace per solve)
+        else:  # public API (builds a namespace per solve)
             self._prob.update(Ax=self._Ax, l=self._l, u=self._u)
             out = self._prob.solve(raise_error=False)
             status = out.info.status_val
@@ -161,7 +187,7 @@ class QPSolver(TensionSolverBase):
         for i in range(self.n_cables):
             xi, a, b = xl[i], lol[i], hil[i]
             if xi < a:
-                if not xi >= a - bt:               # also catches NaN
+                if not xi >= a - bt:  # also catches NaN
                     return self._qp_failed(J, w, tau_prev, box_step, x)
                 xl[i] = a
             elif xi > b:

@@ -24,7 +24,7 @@ class TensionResult:
         self.active_upper = np.zeros(n, dtype=bool)
         self.status = "infeasible"
 
-    def copy(self) -> "TensionResult":
+    def copy(self) -> TensionResult:
         out = TensionResult.__new__(TensionResult)
         out.tau = self.tau.copy()
         out.feasible = self.feasible
@@ -35,6 +35,7 @@ class TensionResult:
         return out
 
     def __repr__(self) -> str:
-        return (f"TensionResult(status={self.status!r}, feasible={self.feasible}, residual={self.residual:.3g}, "
-                f"tau={np.array2string(self.tau, precision=4)})")
-
+        return (
+            f"TensionResult(status={self.status!r}, feasible={self.feasible}, residual={self.residual:.3g}, "
+            f"tau={np.array2string(self.tau, precision=4)})"
+        )
