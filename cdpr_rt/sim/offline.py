@@ -65,9 +65,15 @@ def initial_motor_torque(rig, plant: Plant, ctrl: Controller) -> np.ndarray:
 
 
 def run_scenario(rig, name: str, duration: float | None = None, log_rate: float = 100.0,
-                 progress=None, solver: str | None = None, plant_t0: float = 0.0) -> dict:
+                 progress=None, solver: str | None = None, plant_t0: float = 0.0,
+                 window: tuple[float, float] | None = None, stop=None) -> dict:
     """One scenario; `plant_t0` starts the plant's clock (the disturbance phase) later than the trajectory's,
-    as on the rig, where the arming sequence runs before the trajectory starts."""
+    as on the rig, where the arming sequence runs before the trajectory starts.
+
+    ``window`` (t0, t1): the extra metrics ``*_window`` (mean error vector, rms error, mean filtered error r)
+    are taken over it; default [10, 30] s clipped to the run. ``stop(t, e_norm)``: called every controller
+    step; a true return ends the run early (``metrics["stopped_at"]``), e.g. a search dropping a candidate
+    that has left the workspace. Neither changes the other metrics of a full run."""
     spec = scenario_spec(rig, name)
     sim = rig.simulation
     duration = float(duration or sim["duration"])
@@ -98,6 +104,23 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
     e2_sum, e2_cnt, emax_win, emax = 0.0, 0, 0.0, 0.0
     tmin, tmax, energy = math.inf, -math.inf, 0.0
     infeasible = 0
+    w0, w1 = window if window is not None else (10.0, 30.0)
+    w1 = min(w1, duration)
+    e_win = np.zeros(dof)
+    r_win = np.zeros(dof)
+    th_win = np.zeros(ctrl.outer.n_params)
+    dh_win = 0.0
+    ytr_win = np.zeros(ctrl.outer.n_params)
+    th_w0 = th_w1 = None
+    e2_win, n_win = 0.0, 0
+    sat_cycles, tau_d_min, tau_d_max = 0, math.inf, -math.inf
+    stopped_at = None
+    oc = ctrl.outer
+    th_band_lo = oc.theta_min + oc.band * (oc.theta_max - oc.theta_min)
+    th_band_hi = oc.theta_max - oc.band * (oc.theta_max - oc.theta_min)
+    dh_band = oc.band * oc.delta_max
+    proj_theta = np.zeros(oc.n_params, dtype=int)    # cycles with theta_hat_j inside a projection band
+    proj_delta = 0                                   # cycles with delta_hat inside a projection band
     wall0 = time.monotonic()
     last_print = wall0
     j = 0
@@ -118,6 +141,24 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
             e2_sum += en * en
             e2_cnt += 1
             emax_win = max(emax_win, en)
+        if w0 <= t <= w1:
+            e_win += e
+            r_win += ctrl.outer.r
+            th_win += ctrl.outer.theta_hat
+            dh_win += ctrl.outer.delta_hat
+            ytr_win += ctrl.outer.r @ ctrl.outer.regressor(ctrl.qd, ctrl.qd_dot, ctrl.qd_ddot)
+            if th_w0 is None:
+                th_w0 = [float(x) for x in ctrl.outer.theta_hat]
+            th_w1 = [float(x) for x in ctrl.outer.theta_hat]
+            e2_win += en * en
+            n_win += 1
+        if ctrl.n_saturated:
+            sat_cycles += 1
+        proj_theta += (oc.theta_hat < th_band_lo) | (oc.theta_hat > th_band_hi)
+        if oc.delta_hat < dh_band or oc.delta_hat > oc.delta_max - dh_band:
+            proj_delta += 1
+        tau_d_min = min(tau_d_min, float(ctrl.tau_d.min()))
+        tau_d_max = max(tau_d_max, float(ctrl.tau_d.max()))
         tau_true = plant.tau
         tmin = min(tmin, float(tau_true.min()))
         tmax = max(tmax, float(tau_true.max()))
@@ -133,6 +174,9 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
             log["delta_hat"][j] = ctrl.outer.delta_hat
             j += 1
         if k == steps:
+            break
+        if stop is not None and stop(t, en):
+            stopped_at = t
             break
         plant.advance(tau_m, T)
         energy += float(plant.tau @ plant.tau) * T
@@ -155,6 +199,20 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
         "infeasible_cycles": infeasible,
         "duration": duration,
         "wall_s": time.monotonic() - wall0,
+        "window": [w0, w1],
+        "mean_e_window": [float(x) for x in e_win / n_win] if n_win else None,
+        "mean_r_window": [float(x) for x in r_win / n_win] if n_win else None,
+        "mean_theta_hat_window": [float(x) for x in th_win / n_win] if n_win else None,
+        "mean_delta_hat_window": dh_win / n_win if n_win else None,
+        "mean_Ytr_window": [float(x) for x in ytr_win / n_win] if n_win else None,  # mean Y_d^T r (eq. 27)
+        "theta_hat_window": [th_w0, th_w1],  # theta_hat at the window's first and last step
+        "rms_e_window": math.sqrt(e2_win / n_win) if n_win else None,
+        "saturated_cycles": sat_cycles,
+        "tau_des_min": tau_d_min,
+        "tau_des_max": tau_d_max,
+        "projection_band_cycles_theta": [int(x) for x in proj_theta],
+        "projection_band_cycles_delta": proj_delta,
+        "stopped_at": stopped_at,
     }
     return {"name": name, "metrics": metrics, "log": log}
 

@@ -1,0 +1,188 @@
+"""``cdpr-rt tune``: search the gains on the offline simulation, write a rig file that extends the input and a
+report of before and after.
+
+    cdpr-rt tune --rig config/paper_planar4.toml --scenario nominal,noise --budget 30 --out out/tune \
+        --write config/tuned_planar4.toml
+
+Register with ``add_tune_arguments(subparser)`` and dispatch to ``tune_main(args)`` (returns the exit code).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cdpr_rt.config import load_rig
+from cdpr_rt.errors import ConfigError
+from cdpr_rt.sim.offline import SCENARIOS, run_scenario
+from cdpr_rt.tune.search import Constraints, Horizon, gains_of, gains_overrides, rig_file_text, tune
+from cdpr_rt.tune.variants import rig_with
+
+
+def add_tune_arguments(p) -> None:
+    p.add_argument("--rig", required=True, help="rig file to tune, e.g. config/paper_planar4.toml")
+    p.add_argument("--scenario", default="nominal,noise",
+                   help="scenarios each candidate runs (comma-separated; noise runs once per --seeds)")
+    p.add_argument("--budget", type=int, default=30, help="candidate evaluations (default 30)")
+    p.add_argument("--out", required=True, help="folder for report.md, history.json and figures")
+    p.add_argument("--write", help="tuned rig file to write (default OUT/tuned.toml)")
+    p.add_argument("--name", help="[rig] name of the tuned file (default <input name>_tuned)")
+    p.add_argument("--duration", type=float, default=10.0, help="s per search run (default 10)")
+    p.add_argument("--window", default="5,10", help="error window of the search runs, s (default 5,10)")
+    p.add_argument("--seeds", default="1,2", help="noise seeds of the search (default 1,2)")
+    p.add_argument("--plant-dt", type=float, default=1e-3,
+                   help="plant step of the search runs, s (default 1e-3; 0: the rig's)")
+    p.add_argument("--t-margin", type=float, default=2.0, help="N below t_min (and below t_max) allowed")
+    p.add_argument("--energy-factor", type=float, default=1.5, help="energy limit against the input gains")
+    p.add_argument("--max-error", type=float, default=0.15, help="m: a run beyond it fails")
+    p.add_argument("--step", type=float, default=3.0, help="initial simplex: each gain times this factor")
+    p.add_argument("--start", help="JSON of start gains (kp, kd lists; alpha1, sigma1, epsilon, ks)")
+    p.add_argument("--final-duration", type=float, default=None,
+                   help="s of the before/after runs of the report (default the rig's; 0 skips them)")
+    p.add_argument("--no-figures", action="store_true")
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def tune_main(args) -> int:
+    try:
+        rig = load_rig(args.rig)
+    except ConfigError as exc:
+        print(f"tune: {exc}", file=sys.stderr)
+        return 2
+    scen = tuple(s.strip() for s in args.scenario.split(",") if s.strip())
+    bad = [s for s in scen if s not in SCENARIOS]
+    if bad or not scen:
+        print(f"tune: unknown scenario(s) {bad}; choose from {', '.join(SCENARIOS)}", file=sys.stderr)
+        return 2
+    w = _floats(args.window)
+    if len(w) != 2 or not 0 <= w[0] < w[1] <= args.duration:
+        print(f"tune: --window needs t0,t1 with 0 <= t0 < t1 <= --duration, got {args.window}", file=sys.stderr)
+        return 2
+    if args.budget < 0:
+        print("tune: --budget must be >= 0", file=sys.stderr)
+        return 2
+    hz = Horizon(duration=args.duration, window=(w[0], w[1]), plant_dt=args.plant_dt or None, scenarios=scen,
+                 seeds=tuple(int(s) for s in _floats(args.seeds)) or (1,))
+    cons = Constraints(t_margin=args.t_margin, energy_factor=args.energy_factor, max_error=args.max_error)
+    start = None
+    if args.start:
+        s = json.loads(Path(args.start).read_text()) if Path(args.start).exists() else json.loads(args.start)
+        start = {k: (np.asarray(v, float) if isinstance(v, list) else float(v)) for k, v in s.items()}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _say(f"tune: rig {rig.name}, scenarios {','.join(scen)} (noise seeds {list(hz.seeds)}), {hz.duration:g} s "
+         f"runs, window {hz.window}, budget {args.budget}")
+    res = tune(rig, start=start, budget=args.budget, horizon=hz, constraints=cons, step=math.log(args.step),
+               progress=_say)
+    best = res.best
+    (out / "history.json").write_text(json.dumps(
+        [{"gains": e.gains, "value": e.value, "objective": e.objective, "feasible": e.feasible,
+          "violations": e.violations, "runs": e.runs} for e in res.history], indent=1, default=float))
+    if not best.feasible:
+        _say("tune: no candidate met the constraints; no rig file written")
+        return 1
+    name = args.name or f"{rig.name}_tuned"
+    target = Path(args.write) if args.write else out / "tuned.toml"
+    g = {k: (np.asarray(v, float) if isinstance(v, list) else v) for k, v in best.gains.items()}
+    note = (f"Gains found by `cdpr-rt tune --rig {args.rig} --scenario {args.scenario} --budget {args.budget}` on "
+            f"the offline simulation\n({hz.duration:g} s runs, error window {hz.window[0]:g}-{hz.window[1]:g} s, "
+            f"noise seeds {list(hz.seeds)}): search objective {1e3 * best.objective:.2f} mm against "
+            f"{1e3 * res.start.objective:.2f} mm\nfor the input's gains. Report: the command's --out folder.")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(rig_file_text(Path(args.rig), target, name, g, note))
+    tuned = load_rig(target)  # the file must load and extend the input
+    _say(f"tune: wrote {target}")
+    final = rig.simulation["duration"] if args.final_duration is None else args.final_duration
+    rows = {}
+    logs = {}
+    if final > 0:
+        for label, r in (("input", rig), ("tuned", tuned)):
+            for s in scen:
+                _say(f"tune: report run {label} {s} ({final:g} s)")
+                rr = run_scenario(r, s, final)
+                rows[(label, s)] = rr["metrics"]
+                logs[(label, s)] = rr["log"]
+    (out / "report.md").write_text(report_text(args, rig, tuned, res, rows, final))
+    if logs and not args.no_figures:
+        report_figures(logs, out)
+    _say(f"tune: wrote {out / 'report.md'}")
+    return 0
+
+
+def report_text(args, rig, tuned, res, rows, final) -> str:
+    g0, g1 = gains_of(rig), gains_of(tuned)
+    lines = [f"# Tuning report: {rig.name} -> {tuned.name}", "",
+             f"Command: `cdpr-rt tune --rig {args.rig} --scenario {args.scenario} --budget {args.budget}"
+             f" --out {args.out}" + (f" --write {args.write}" if args.write else "") + "`", "",
+             "| gain | input | tuned |", "|---|---|---|"]
+    for k in ("kp", "kd", "alpha1", "sigma1", "epsilon", "ks"):
+        a, b = g0[k], g1[k]
+        fmt = (lambda v: ", ".join(f"{x:.4g}" for x in v)) if isinstance(a, np.ndarray) else (lambda v: f"{v:.4g}")
+        lines.append(f"| {k} | {fmt(a)} | {fmt(b)} |")
+    lines += ["", f"Search: {len(res.history)} evaluations; objective (mean RMS error over the search window) "
+              f"{1e3 * res.start.objective:.2f} mm -> {1e3 * res.best.objective:.2f} mm.", ""]
+    if rows:
+        lines += [f"Full runs ({final:g} s, error window 10-30 s, the rig's plant step):", "",
+                  "| gains | scenario | rms e 10-30 (mm) | max e 10-30 (mm) | tau min (N) | tau max (N) | energy (N^2 s) "
+                  "| slack samples | infeasible cycles | saturated cycles |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for (label, s), m in rows.items():
+            rms = m["rms_e_10_30"]
+            mx = m["max_e_10_30"]
+            lines.append(f"| {label} | {s} | {1e3 * rms:.2f} | {1e3 * mx:.2f} | {m['tau_min']:.1f} | {m['tau_max']:.1f} | "
+                         f"{m['energy']:.3g} | {m['slack_events']} | {m['infeasible_cycles']} | "
+                         f"{m['saturated_cycles']} |" if rms is not None else f"| {label} | {s} | - |")
+        lines += ["", "![](error_norm.png) ![](tensions.png)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def report_figures(logs: dict, out: Path) -> None:
+    # matplotlib: a heavy optional dependency of this command's report only
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for (label, s), log in logs.items():
+        ax.plot(log["t"], 1e3 * log["e_norm"], label=f"{label} {s}", lw=0.8)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("|e| (mm, rad)")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "error_norm.png", dpi=110)
+    plt.close(fig)
+    scen = sorted({s for _, s in logs})
+    fig, axes = plt.subplots(len(scen), 2, figsize=(9, 3 * len(scen)), squeeze=False, sharey=True)
+    for i, s in enumerate(scen):
+        for j, label in enumerate(("input", "tuned")):
+            log = logs.get((label, s))
+            if log is None:
+                continue
+            axes[i][j].plot(log["t"], log["tau_meas"], lw=0.6)
+            axes[i][j].set_title(f"{label} gains, {s}")
+            axes[i][j].set_xlabel("t (s)")
+        axes[i][0].set_ylabel("tension (N)")
+    fig.tight_layout()
+    fig.savefig(out / "tensions.png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m cdpr_rt.tune.cli", description=__doc__.split("\n")[0])
+    add_tune_arguments(p)
+    return tune_main(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

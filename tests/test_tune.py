@@ -1,0 +1,109 @@
+"""The gain search on the offline simulation (cdpr_rt.tune): short horizons, fixed seeds, no lockstep."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdpr_rt.config import load_rig, read_rig_layers
+from cdpr_rt.sim.offline import run_scenario
+from cdpr_rt.tune.bias import leakage_prediction
+from cdpr_rt.tune.closure import closure_along, null_vector
+from cdpr_rt.tune.search import (Constraints, Horizon, check, from_vector, gains_of, gains_overrides,
+                                 rig_file_text, to_vector, tune)
+from cdpr_rt.tune.variants import rig_with
+
+CONFIG = Path(__file__).resolve().parent.parent / "config"
+PAPER = CONFIG / "paper_planar4.toml"
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return load_rig(PAPER)
+
+
+@pytest.fixture(scope="module")
+def short_search(rig):
+    hz = Horizon(duration=1.0, window=(0.5, 1.0), plant_dt=1e-3, scenarios=("nominal",), seeds=(1,))
+    cons = Constraints(t_margin=2.0, energy_factor=1.5)
+    return tune(rig, budget=4, horizon=hz, constraints=cons), hz, cons
+
+
+def test_search_beats_the_start_and_meets_the_constraints(rig, short_search):
+    res, hz, cons = short_search
+    assert res.start.feasible
+    assert res.best.feasible
+    assert res.best.objective < 0.9 * res.start.objective     # at least 10 % better on the window
+    assert len(res.history) <= 1 + 4                           # the budget holds
+    # re-run the best gains independently and check every constraint on the numbers themselves
+    best = rig_with(rig, gains_overrides({k: np.asarray(v) if isinstance(v, list) else v
+                                          for k, v in res.best.gains.items()}))
+    m = run_scenario(rig_with(best, {"simulation": {"plant_dt": hz.plant_dt}}), "nominal", hz.duration,
+                     window=hz.window)["metrics"]
+    assert m["rms_e_window"] == pytest.approx(res.best.objective, rel=1e-12)
+    assert m["tau_min"] >= rig.tension["t_min"] - cons.t_margin
+    assert m["tau_max"] <= rig.tension["t_max"] - cons.t_margin
+    assert m["saturated_cycles"] == 0 and m["infeasible_cycles"] == 0
+    assert m["energy"] <= cons.energy_factor * res.start.runs["nominal"]["energy"]
+    assert check(rig, {"nominal": m}, cons, {"nominal": res.start.runs["nominal"]["energy"]}) == {}
+
+
+def test_constraint_violations_are_reported(rig):
+    hz = Horizon(duration=0.5, window=(0.2, 0.5), plant_dt=1e-3, scenarios=("nominal",))
+    m = run_scenario(rig_with(rig, {"simulation": {"plant_dt": 1e-3}}), "nominal", 0.5, window=hz.window)["metrics"]
+    # a tension margin that no run can meet (t_min - margin above the smallest tension) is a violation
+    v = check(rig, {"nominal": m}, Constraints(t_margin=-100.0), None)
+    assert any("below t_min" in k for k in v) and all(x > 0 for x in v.values())
+    v = check(rig, {"nominal": m}, Constraints(energy_factor=0.5), {"nominal": m["energy"]})
+    assert list(v) == ["nominal: energy above factor"] and v["nominal: energy above factor"] == pytest.approx(1.0)
+
+
+def test_log_gain_vector_round_trips_and_keeps_the_rotation_ratio(rig):
+    g = gains_of(rig)
+    x = to_vector(g, g)
+    back = from_vector(x, g)
+    for k in g:
+        assert np.allclose(back[k], g[k])
+    twice = from_vector(x + np.log(2.0) * np.eye(len(x))[0], g)
+    assert np.allclose(twice["kp"], 2.0 * g["kp"])             # all three axes scale together
+
+
+def test_written_rig_file_loads_and_extends_the_input(rig, tmp_path):
+    g = gains_of(rig)
+    g["kp"] = g["kp"] * 4.0
+    g["sigma1"] = 0.001
+    g["ks"] = 3.0
+    out = tmp_path / "sub" / "tuned.toml"
+    out.parent.mkdir()
+    out.write_text(rig_file_text(PAPER, out, "paper_planar4_tuned", g, "test file\nsecond line"))
+    tuned = load_rig(out)
+    layers = read_rig_layers(out)
+    assert len(layers) == 2 and Path(layers[0][0]).resolve() == PAPER.resolve()
+    assert tuned.name == "paper_planar4_tuned"
+    assert np.allclose(tuned.control["outer"]["kp"], 4.0 * rig.control["outer"]["kp"])
+    assert tuned.control["outer"]["sigma1"] == 0.001 and tuned.control["rise"]["ks"] == 3.0
+    # everything else comes from the input
+    assert np.array_equal(tuned.geometry.A, rig.geometry.A)
+    assert tuned.tension == rig.tension and tuned.control["outer"]["gamma_theta"].tolist() == [0.5, 5.0]
+
+
+def test_leakage_prediction_matches_the_window_identity(rig):
+    """Eq. 27 integrated over the window: mean Y_d^T r = -sigma1 mean(m_hat) - drift, to rounding."""
+    m = run_scenario(rig_with(rig, {"simulation": {"plant_dt": 1e-3}}), "nominal", 3.0, window=(1.0, 3.0))["metrics"]
+    p = leakage_prediction(rig, m)
+    # the identity is exact for the Euler step up to the one-sample offset of the window ends
+    assert p["ytr_meas"] == pytest.approx(p["ytr_pred"], abs=2e-3 * abs(p["ytr_pred"]) + 1e-4)
+    assert p["steady_e_y"] == pytest.approx(-0.01 * m["mean_theta_hat_window"][0] / (9.81 * 0.4))
+
+
+def test_closure_margin_of_the_paper_layout(rig):
+    c = closure_along(rig, 24)
+    assert c["min_null_component"] == pytest.approx(c["min_lp_margin"], abs=1e-6)
+    assert 0.15 < c["min_null_component"] < 0.25
+    # quasi-static tensions: the smallest at t_min, the largest below t_max
+    assert c["static_tau_min"] == pytest.approx(rig.tension["t_min"])
+    assert rig.tension["t_min"] < c["static_tau_max"] < rig.tension["t_max"]
+    J = rig.geometry.structure_matrix(np.asarray(rig.trajectory["q0"]))
+    n = null_vector(J)
+    assert np.allclose(J @ n, 0.0, atol=1e-12) and n.sum() == pytest.approx(1.0)
