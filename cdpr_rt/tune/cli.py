@@ -37,10 +37,13 @@ def add_tune_arguments(p) -> None:
     p.add_argument("--plant-dt", type=float, default=1e-3,
                    help="plant step of the search runs, s (default 1e-3; 0: the rig's)")
     p.add_argument("--t-margin", type=float, default=2.0, help="N below t_min (and below t_max) allowed")
+    p.add_argument("--noise-t-margin", type=float, default=None,
+                   help="N below t_min allowed in the noise runs (default: --t-margin)")
     p.add_argument("--energy-factor", type=float, default=1.5, help="energy limit against the input gains")
     p.add_argument("--max-error", type=float, default=0.15, help="m: a run beyond it fails")
     p.add_argument("--step", type=float, default=3.0, help="initial simplex: each gain times this factor")
-    p.add_argument("--start", help="JSON of start gains (kp, kd lists; alpha1, sigma1, epsilon, ks)")
+    p.add_argument("--start", help="JSON (or a file of it) of start gains: kp, kd, gamma_theta lists; alpha1, "
+                   "sigma1, epsilon, ks")
     p.add_argument("--final-duration", type=float, default=None,
                    help="s of the before/after runs of the report (default the rig's; 0 skips them)")
     p.add_argument("--no-figures", action="store_true")
@@ -74,7 +77,8 @@ def tune_main(args) -> int:
         return 2
     hz = Horizon(duration=args.duration, window=(w[0], w[1]), plant_dt=args.plant_dt or None, scenarios=scen,
                  seeds=tuple(int(s) for s in _floats(args.seeds)) or (1,))
-    cons = Constraints(t_margin=args.t_margin, energy_factor=args.energy_factor, max_error=args.max_error)
+    cons = Constraints(t_margin=args.t_margin, energy_factor=args.energy_factor, max_error=args.max_error,
+                       noise_t_margin=args.noise_t_margin)
     start = None
     if args.start:
         s = json.loads(Path(args.start).read_text()) if Path(args.start).exists() else json.loads(args.start)
@@ -95,10 +99,10 @@ def tune_main(args) -> int:
     name = args.name or f"{rig.name}_tuned"
     target = Path(args.write) if args.write else out / "tuned.toml"
     g = {k: (np.asarray(v, float) if isinstance(v, list) else v) for k, v in best.gains.items()}
-    note = (f"Gains found by `cdpr-rt tune --rig {args.rig} --scenario {args.scenario} --budget {args.budget}` on "
-            f"the offline simulation\n({hz.duration:g} s runs, error window {hz.window[0]:g}-{hz.window[1]:g} s, "
-            f"noise seeds {list(hz.seeds)}): search objective {1e3 * best.objective:.2f} mm against "
-            f"{1e3 * res.start.objective:.2f} mm\nfor the input's gains. Report: the command's --out folder.")
+    note = (f"Gains found by `cdpr-rt tune {command_line(args)}`\non the offline simulation "
+            f"({hz.duration:g} s runs, error window {hz.window[0]:g}-{hz.window[1]:g} s, noise seeds "
+            f"{list(hz.seeds)}): search objective {1e3 * best.objective:.2f} mm\nagainst "
+            f"{1e3 * res.start.objective:.2f} mm for the input's gains (docs/reproduction.md, \"Tuned gains\").")
     target.parent.mkdir(parents=True, exist_ok=True)
     target.write_text(rig_file_text(Path(args.rig), target, name, g, note))
     tuned = load_rig(target)  # the file must load and extend the input
@@ -120,13 +124,26 @@ def tune_main(args) -> int:
     return 0
 
 
+def command_line(args) -> str:
+    """The options of this run that differ from the defaults, as a command line."""
+    parts = [f"--rig {args.rig}", f"--scenario {args.scenario}", f"--budget {args.budget}"]
+    defaults = {"duration": 10.0, "window": "5,10", "seeds": "1,2", "plant_dt": 1e-3, "t_margin": 2.0,
+                "noise_t_margin": None, "energy_factor": 1.5, "max_error": 0.15, "step": 3.0, "start": None}
+    for k, d in defaults.items():
+        v = getattr(args, k)
+        if v != d:
+            text = f"'{v}'" if k == "start" else str(v)
+            parts.append(f"--{k.replace('_', '-')} {text}")
+    return " ".join(parts)
+
+
 def report_text(args, rig, tuned, res, rows, final) -> str:
     g0, g1 = gains_of(rig), gains_of(tuned)
     lines = [f"# Tuning report: {rig.name} -> {tuned.name}", "",
-             f"Command: `cdpr-rt tune --rig {args.rig} --scenario {args.scenario} --budget {args.budget}"
-             f" --out {args.out}" + (f" --write {args.write}" if args.write else "") + "`", "",
+             f"Command: `cdpr-rt tune {command_line(args)} --out {args.out}"
+             + (f" --write {args.write}" if args.write else "") + "`", "",
              "| gain | input | tuned |", "|---|---|---|"]
-    for k in ("kp", "kd", "alpha1", "sigma1", "epsilon", "ks"):
+    for k in ("kp", "kd", "alpha1", "sigma1", "gamma_theta", "epsilon", "ks"):
         a, b = g0[k], g1[k]
         fmt = (lambda v: ", ".join(f"{x:.4g}" for x in v)) if isinstance(a, np.ndarray) else (lambda v: f"{v:.4g}")
         lines.append(f"| {k} | {fmt(a)} | {fmt(b)} |")

@@ -33,9 +33,9 @@ from cdpr_rt.sim.offline import run_scenario
 from cdpr_rt.tune.variants import merge, rig_with
 
 # name -> (table path, key, index or None); "kp"/"kd" scale every axis (the rotation keeps its ratio)
-PARAMS = ("kp", "kd", "alpha1", "sigma1", "epsilon", "ks")
+PARAMS = ("kp", "kd", "alpha1", "sigma1", "gamma_m", "epsilon", "ks")
 BOUNDS = {"kp": (0.5, 500.0), "kd": (0.5, 500.0), "alpha1": (0.05, 20.0), "sigma1": (1e-5, 0.1),
-          "epsilon": (1e-3, 10.0), "ks": (0.5, 50.0)}
+          "gamma_m": (0.01, 50.0), "epsilon": (1e-3, 10.0), "ks": (0.5, 50.0)}
 
 
 @dataclass
@@ -44,7 +44,8 @@ class Constraints:
     energy_factor: float = 1.5     # energy <= factor x the start gains' energy (same run)
     max_saturated: int = 0         # controller cycles with a motor at the drive clamp, per run
     max_infeasible_nominal: int = 0
-    max_error: float = 0.15        # m: a run whose error norm exceeds it (after 1 s) is stopped and fails
+    max_error: float = 0.15        # m: a run whose error norm exceeds it in the window is stopped and fails
+    noise_t_margin: float | None = None  # N below t_min allowed in the noise runs (None: t_margin)
 
 
 @dataclass
@@ -78,14 +79,16 @@ class TuneResult:
 def gains_of(rig) -> dict:
     oc, rise = rig.control["outer"], rig.control["rise"]
     return {"kp": np.asarray(oc["kp"], float).copy(), "kd": np.asarray(oc["kd"], float).copy(),
-            "alpha1": float(oc["alpha1"]), "sigma1": float(oc["sigma1"]), "epsilon": float(oc["epsilon"]),
+            "alpha1": float(oc["alpha1"]), "sigma1": float(oc["sigma1"]),
+            "gamma_theta": np.asarray(oc["gamma_theta"], float).copy(), "epsilon": float(oc["epsilon"]),
             "ks": float(rise["ks"])}
 
 
 def to_vector(g: dict, ref: dict) -> np.ndarray:
-    """log of each searched gain; kp, kd as the log of the translation gain (axis 0)."""
+    """log of each searched gain; kp, kd as the log of the translation gain (axis 0), gamma_m the mass
+    entry of gamma_theta."""
     return np.array([math.log(g["kp"][0]), math.log(g["kd"][0]), math.log(g["alpha1"]), math.log(g["sigma1"]),
-                     math.log(g["epsilon"]), math.log(g["ks"])])
+                     math.log(g["gamma_theta"][0]), math.log(g["epsilon"]), math.log(g["ks"])])
 
 
 def from_vector(x: np.ndarray, ref: dict) -> dict:
@@ -93,27 +96,31 @@ def from_vector(x: np.ndarray, ref: dict) -> dict:
     v = {k: float(np.clip(math.exp(xi), *BOUNDS[k])) for k, xi in zip(PARAMS, x)}
     kp = np.asarray(ref["kp"], float) * (v["kp"] / ref["kp"][0])
     kd = np.asarray(ref["kd"], float) * (v["kd"] / ref["kd"][0])
-    return {"kp": kp, "kd": kd, "alpha1": v["alpha1"], "sigma1": v["sigma1"], "epsilon": v["epsilon"],
-            "ks": v["ks"]}
+    gam = np.asarray(ref["gamma_theta"], float).copy()
+    gam[0] = v["gamma_m"]
+    return {"kp": kp, "kd": kd, "alpha1": v["alpha1"], "sigma1": v["sigma1"], "gamma_theta": gam,
+            "epsilon": v["epsilon"], "ks": v["ks"]}
 
 
 def gains_overrides(g: dict) -> dict:
     """The rig-file tables that carry the gains."""
     return {"control": {"outer": {"kp": [float(x) for x in g["kp"]], "kd": [float(x) for x in g["kd"]],
                                   "alpha1": float(g["alpha1"]), "sigma1": float(g["sigma1"]),
+                                  "gamma_theta": [float(x) for x in g["gamma_theta"]],
                                   "epsilon": float(g["epsilon"])},
                         "rise": {"ks": float(g["ks"])}}}
 
 
-def _run_set(rig, g: dict, hz: Horizon, cons: Constraints) -> dict:
-    """Every run of one candidate: label -> metrics."""
+def _run_set(rig, g: dict, hz: Horizon, cons: Constraints, early_stop: bool = True) -> dict:
+    """Every run of one candidate: label -> metrics. ``early_stop``: stop a run whose error norm exceeds
+    max_error inside the window (the reference gains run to the end, for their energy)."""
     runs = {}
     base = gains_overrides(g)
     if hz.plant_dt is not None:
         base = merge(base, {"simulation": {"plant_dt": hz.plant_dt}})
 
     def stop(t, en):
-        return t > 1.0 and not (en <= cons.max_error)  # also stops on NaN
+        return t >= hz.window[0] and not (en <= cons.max_error)  # also stops on NaN
 
     for scen in hz.scenarios:
         seeds = hz.seeds if scen == "noise" else (None,)
@@ -122,19 +129,24 @@ def _run_set(rig, g: dict, hz: Horizon, cons: Constraints) -> dict:
             variant = rig_with(rig, over)
             label = scen if seed is None else f"{scen}#{seed}"
             runs[label] = run_scenario(variant, scen, hz.duration, log_rate=10.0, window=hz.window,
-                                       stop=stop)["metrics"]
+                                       stop=stop if early_stop else None)["metrics"]
     return runs
 
 
 def check(rig, runs: dict, cons: Constraints, energy_ref: dict | None) -> dict:
     """Relative violation of each constraint (empty: feasible)."""
     t_min, t_max = rig.tension["t_min"], rig.tension["t_max"]
-    lo, hi = t_min - cons.t_margin, t_max - cons.t_margin
+    hi = t_max - cons.t_margin
     v = {}
     for label, m in runs.items():
+        noisy = label.startswith("noise")
+        margin = cons.noise_t_margin if noisy and cons.noise_t_margin is not None else cons.t_margin
+        lo = t_min - margin
         if m["stopped_at"] is not None or m["rms_e_window"] is None or not math.isfinite(m["rms_e_window"]):
             v[f"{label}: error above max_error"] = 1.0
             continue
+        if m["max_e_window"] > cons.max_error:
+            v[f"{label}: error above max_error"] = (m["max_e_window"] - cons.max_error) / cons.max_error
         if m["tau_min"] < lo:
             v[f"{label}: tension below t_min - margin"] = (lo - m["tau_min"]) / max(t_min, 1.0)
         if m["tau_max"] > hi:
@@ -150,9 +162,10 @@ def check(rig, runs: dict, cons: Constraints, energy_ref: dict | None) -> dict:
     return v
 
 
-def evaluate(rig, g: dict, hz: Horizon, cons: Constraints, energy_ref: dict | None = None) -> Evaluation:
+def evaluate(rig, g: dict, hz: Horizon, cons: Constraints, energy_ref: dict | None = None,
+             early_stop: bool = True) -> Evaluation:
     t0 = time.monotonic()
-    runs = _run_set(rig, g, hz, cons)
+    runs = _run_set(rig, g, hz, cons, early_stop)
     viol = check(rig, runs, cons, energy_ref)
     rms = [m["rms_e_window"] for m in runs.values() if m["rms_e_window"] is not None]
     objective = float(np.mean(rms)) if len(rms) == len(runs) else math.inf
@@ -172,8 +185,8 @@ def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon |
     cons = constraints or Constraints()
     say = progress or (lambda s: None)
     ref = gains_of(rig)
-    g0 = start or ref
-    base_eval = evaluate(rig, ref, hz, cons, None)
+    g0 = {**ref, **(start or {})}   # the rotation gains and gamma_theta[1] keep their ratio to the start's
+    base_eval = evaluate(rig, ref, hz, cons, None, early_stop=False)
     energy_ref = {k: m["energy"] for k, m in base_eval.runs.items()}
     say(f"tune: start gains (the rig's): objective {1e3 * base_eval.objective:.2f} mm, "
         f"{'feasible' if base_eval.feasible else 'violates ' + ', '.join(base_eval.violations)} "
@@ -184,7 +197,7 @@ def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon |
         start_eval = evaluate(rig, g0, hz, cons, energy_ref)
         history.append(start_eval)
         say(f"tune: start point: value {start_eval.value:.4g}")
-    x0 = to_vector(g0, ref)
+    x0 = to_vector(g0, g0)
     cache: dict[tuple, Evaluation] = {}
     state = {"n": 0, "best": start_eval if start_eval.feasible or not base_eval.feasible else base_eval}
     if not state["best"].feasible and base_eval.feasible:
@@ -200,7 +213,7 @@ def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon |
         if state["n"] >= budget:
             raise _Budget
         state["n"] += 1
-        g = from_vector(x, ref)
+        g = from_vector(x, g0)
         ev = evaluate(rig, g, hz, cons, energy_ref)
         cache[key] = ev
         history.append(ev)
@@ -208,7 +221,7 @@ def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon |
         if ev.value < b.value:
             state["best"] = ev
         say(f"tune: [{state['n']:3d}/{budget}] kp {g['kp'][0]:.3g} kd {g['kd'][0]:.3g} alpha1 {g['alpha1']:.3g} "
-            f"sigma1 {g['sigma1']:.3g} eps {g['epsilon']:.3g} ks {g['ks']:.3g} -> "
+            f"sigma1 {g['sigma1']:.3g} gamma_m {g['gamma_theta'][0]:.3g} eps {g['epsilon']:.3g} ks {g['ks']:.3g} -> "
             + (f"{1e3 * ev.objective:.2f} mm" if ev.feasible else
                f"infeasible ({', '.join(sorted(ev.violations))})")
             + f"  best {1e3 * state['best'].objective:.2f} mm ({ev.wall_s:.0f} s)")
@@ -238,10 +251,11 @@ def rig_file_text(input_path: Path, out_path: Path, name: str, g: dict, note: st
     rel = Path(_relpath(input_path, out_path.parent))
     kp = ", ".join(f"{x:.6g}" for x in g["kp"])
     kd = ", ".join(f"{x:.6g}" for x in g["kd"])
+    gam = ", ".join(f"{x:.6g}" for x in g["gamma_theta"])
     lines = [f"# {line}".rstrip() for line in note.splitlines()]
     lines += [f'extends = "{rel.as_posix()}"', "", "[rig]", f'name = "{name}"', "",
               "[control.outer]", f"kp = [{kp}]", f"kd = [{kd}]", f"alpha1 = {g['alpha1']:.6g}",
-              f"sigma1 = {g['sigma1']:.6g}", f"epsilon = {g['epsilon']:.6g}", "",
+              f"sigma1 = {g['sigma1']:.6g}", f"gamma_theta = [{gam}]", f"epsilon = {g['epsilon']:.6g}", "",
               "[control.rise]", f"ks = {g['ks']:.6g}", ""]
     return "\n".join(lines)
 
