@@ -26,7 +26,8 @@ def rig():
 @pytest.fixture(scope="module")
 def short_search(rig):
     hz = Horizon(duration=1.0, window=(0.5, 1.0), plant_dt=1e-3, scenarios=("nominal",), seeds=(1,))
-    cons = Constraints(t_margin=2.0, energy_factor=1.5)
+    # the window lies in the start transient (error ~0.2 m), so the error bound is opened up
+    cons = Constraints(t_margin=2.0, energy_factor=1.5, max_error=1.0)
     return tune(rig, budget=4, horizon=hz, constraints=cons), hz, cons
 
 
@@ -50,12 +51,12 @@ def test_search_beats_the_start_and_meets_the_constraints(rig, short_search):
 
 
 def test_constraint_violations_are_reported(rig):
-    hz = Horizon(duration=0.5, window=(0.2, 0.5), plant_dt=1e-3, scenarios=("nominal",))
-    m = run_scenario(rig_with(rig, {"simulation": {"plant_dt": 1e-3}}), "nominal", 0.5, window=hz.window)["metrics"]
-    # a tension margin that no run can meet (t_min - margin above the smallest tension) is a violation
-    v = check(rig, {"nominal": m}, Constraints(t_margin=-100.0), None)
+    m = run_scenario(rig_with(rig, {"simulation": {"plant_dt": 1e-3}}), "nominal", 0.5, window=(0.2, 0.5))["metrics"]
+    # a negative margin puts the lower bound above every tension: a violation, and a positive one
+    assert m["tau_min"] < rig.tension["t_min"] + 100.0
+    v = check(rig, {"nominal": m}, Constraints(t_margin=-100.0, max_error=10.0), None)
     assert any("below t_min" in k for k in v) and all(x > 0 for x in v.values())
-    v = check(rig, {"nominal": m}, Constraints(energy_factor=0.5), {"nominal": m["energy"]})
+    v = check(rig, {"nominal": m}, Constraints(energy_factor=0.5, max_error=10.0), {"nominal": m["energy"]})
     assert list(v) == ["nominal: energy above factor"] and v["nominal: energy above factor"] == pytest.approx(1.0)
 
 
@@ -92,8 +93,10 @@ def test_leakage_prediction_matches_the_window_identity(rig):
     """Eq. 27 integrated over the window: mean Y_d^T r = -sigma1 mean(m_hat) - drift, to rounding."""
     m = run_scenario(rig_with(rig, {"simulation": {"plant_dt": 1e-3}}), "nominal", 3.0, window=(1.0, 3.0))["metrics"]
     p = leakage_prediction(rig, m)
-    # the identity is exact for the Euler step up to the one-sample offset of the window ends
-    assert p["ytr_meas"] == pytest.approx(p["ytr_pred"], abs=2e-3 * abs(p["ytr_pred"]) + 1e-4)
+    # exact for the Euler step but for the one-sample offset of the window ends (the mean has one term more
+    # than the estimate's change), which in this transient window is 0.3 %; the leakage term is 17 % of it
+    assert p["ytr_meas"] == pytest.approx(p["ytr_pred"], rel=5e-3)
+    assert abs(p["ytr_meas"] - (p["ytr_pred"] + 0.01 * m["mean_theta_hat_window"][0])) > 0.05 * abs(p["ytr_pred"])
     assert p["steady_e_y"] == pytest.approx(-0.01 * m["mean_theta_hat_window"][0] / (9.81 * 0.4))
 
 

@@ -39,6 +39,8 @@ def add_tune_arguments(p) -> None:
     p.add_argument("--t-margin", type=float, default=2.0, help="N below t_min (and below t_max) allowed")
     p.add_argument("--noise-t-margin", type=float, default=None,
                    help="N below t_min allowed in the noise runs (default: --t-margin)")
+    p.add_argument("--max-slack-noise", type=int, default=None,
+                   help="plant samples with a slack cable allowed per noise run (default: any)")
     p.add_argument("--energy-factor", type=float, default=1.5, help="energy limit against the input gains")
     p.add_argument("--max-error", type=float, default=0.15, help="m: a run beyond it fails")
     p.add_argument("--step", type=float, default=3.0, help="initial simplex: each gain times this factor")
@@ -78,7 +80,7 @@ def tune_main(args) -> int:
     hz = Horizon(duration=args.duration, window=(w[0], w[1]), plant_dt=args.plant_dt or None, scenarios=scen,
                  seeds=tuple(int(s) for s in _floats(args.seeds)) or (1,))
     cons = Constraints(t_margin=args.t_margin, energy_factor=args.energy_factor, max_error=args.max_error,
-                       noise_t_margin=args.noise_t_margin)
+                       noise_t_margin=args.noise_t_margin, max_slack_noise=args.max_slack_noise)
     start = None
     if args.start:
         s = json.loads(Path(args.start).read_text()) if Path(args.start).exists() else json.loads(args.start)
@@ -128,7 +130,7 @@ def command_line(args) -> str:
     """The options of this run that differ from the defaults, as a command line."""
     parts = [f"--rig {args.rig}", f"--scenario {args.scenario}", f"--budget {args.budget}"]
     defaults = {"duration": 10.0, "window": "5,10", "seeds": "1,2", "plant_dt": 1e-3, "t_margin": 2.0,
-                "noise_t_margin": None, "energy_factor": 1.5, "max_error": 0.15, "step": 3.0, "start": None}
+                "noise_t_margin": None, "max_slack_noise": None, "energy_factor": 1.5, "max_error": 0.15, "step": 3.0, "start": None}
     for k, d in defaults.items():
         v = getattr(args, k)
         if v != d:

@@ -46,6 +46,7 @@ class Constraints:
     max_infeasible_nominal: int = 0
     max_error: float = 0.15        # m: a run whose error norm exceeds it in the window is stopped and fails
     noise_t_margin: float | None = None  # N below t_min allowed in the noise runs (None: t_margin)
+    max_slack_noise: int | None = None   # plant samples with a slack cable allowed per noise run (None: any)
 
 
 @dataclass
@@ -149,6 +150,8 @@ def check(rig, runs: dict, cons: Constraints, energy_ref: dict | None) -> dict:
             v[f"{label}: error above max_error"] = (m["max_e_window"] - cons.max_error) / cons.max_error
         if m["tau_min"] < lo:
             v[f"{label}: tension below t_min - margin"] = (lo - m["tau_min"]) / max(t_min, 1.0)
+        if noisy and cons.max_slack_noise is not None and m["slack_events"] > cons.max_slack_noise:
+            v[f"{label}: slack samples"] = (m["slack_events"] - cons.max_slack_noise) / 1000.0 + 0.01
         if m["tau_max"] > hi:
             v[f"{label}: tension above t_max - margin"] = (m["tau_max"] - hi) / t_max
         if m["saturated_cycles"] > cons.max_saturated:
@@ -198,7 +201,7 @@ def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon |
         history.append(start_eval)
         say(f"tune: start point: value {start_eval.value:.4g}")
     x0 = to_vector(g0, g0)
-    cache: dict[tuple, Evaluation] = {}
+    cache: dict[tuple, Evaluation] = {tuple(np.round(x0, 6)): start_eval}  # Nelder-Mead starts at x0
     state = {"n": 0, "best": start_eval if start_eval.feasible or not base_eval.feasible else base_eval}
     if not state["best"].feasible and base_eval.feasible:
         state["best"] = base_eval
