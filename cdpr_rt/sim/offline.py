@@ -112,7 +112,7 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
     dh_win = 0.0
     ytr_win = np.zeros(ctrl.outer.n_params)
     th_w0 = th_w1 = None
-    e2_win, n_win = 0.0, 0
+    e2_win, n_win, emax_w = 0.0, 0, 0.0
     sat_cycles, tau_d_min, tau_d_max = 0, math.inf, -math.inf
     stopped_at = None
     oc = ctrl.outer
@@ -151,6 +151,7 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
                 th_w0 = [float(x) for x in ctrl.outer.theta_hat]
             th_w1 = [float(x) for x in ctrl.outer.theta_hat]
             e2_win += en * en
+            emax_w = max(emax_w, en)
             n_win += 1
         if ctrl.n_saturated:
             sat_cycles += 1
@@ -207,6 +208,7 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
         "mean_Ytr_window": [float(x) for x in ytr_win / n_win] if n_win else None,  # mean Y_d^T r (eq. 27)
         "theta_hat_window": [th_w0, th_w1],  # theta_hat at the window's first and last step
         "rms_e_window": math.sqrt(e2_win / n_win) if n_win else None,
+        "max_e_window": emax_w if n_win else None,
         "saturated_cycles": sat_cycles,
         "tau_des_min": tau_d_min,
         "tau_des_max": tau_d_max,
