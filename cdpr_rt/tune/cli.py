@@ -19,8 +19,7 @@ import numpy as np
 from cdpr_rt.config import load_rig
 from cdpr_rt.errors import ConfigError
 from cdpr_rt.sim.offline import SCENARIOS, run_scenario
-from cdpr_rt.tune.search import Constraints, Horizon, gains_of, gains_overrides, rig_file_text, tune
-from cdpr_rt.tune.variants import rig_with
+from cdpr_rt.tune.search import Constraints, Horizon, gains_of, rig_file_text, tune
 
 
 def add_tune_arguments(p) -> None:
@@ -130,7 +129,8 @@ def command_line(args) -> str:
     """The options of this run that differ from the defaults, as a command line."""
     parts = [f"--rig {args.rig}", f"--scenario {args.scenario}", f"--budget {args.budget}"]
     defaults = {"duration": 10.0, "window": "5,10", "seeds": "1,2", "plant_dt": 1e-3, "t_margin": 2.0,
-                "noise_t_margin": None, "max_slack_noise": None, "energy_factor": 1.5, "max_error": 0.15, "step": 3.0, "start": None}
+                "noise_t_margin": None, "max_slack_noise": None, "energy_factor": 1.5, "max_error": 0.15,
+                "step": 3.0, "start": None}
     for k, d in defaults.items():
         v = getattr(args, k)
         if v != d:
@@ -152,15 +152,17 @@ def report_text(args, rig, tuned, res, rows, final) -> str:
     lines += ["", f"Search: {len(res.history)} evaluations; objective (mean RMS error over the search window) "
               f"{1e3 * res.start.objective:.2f} mm -> {1e3 * res.best.objective:.2f} mm.", ""]
     if rows:
-        lines += [f"Full runs ({final:g} s, error window 10-30 s, the rig's plant step):", "",
-                  "| gains | scenario | rms e 10-30 (mm) | max e 10-30 (mm) | tau min (N) | tau max (N) | energy (N^2 s) "
+        lines += [f"Full runs ({final:g} s, the rig's plant step; error window 10-30 s clipped to the run):", "",
+                  "| gains | scenario | rms e (mm) | max e (mm) | tau min (N) | tau max (N) | energy (N^2 s) "
                   "| slack samples | infeasible cycles | saturated cycles |", "|---|---|---|---|---|---|---|---|---|---|"]
         for (label, s), m in rows.items():
-            rms = m["rms_e_10_30"]
-            mx = m["max_e_10_30"]
-            lines.append(f"| {label} | {s} | {1e3 * rms:.2f} | {1e3 * mx:.2f} | {m['tau_min']:.1f} | {m['tau_max']:.1f} | "
-                         f"{m['energy']:.3g} | {m['slack_events']} | {m['infeasible_cycles']} | "
-                         f"{m['saturated_cycles']} |" if rms is not None else f"| {label} | {s} | - |")
+            rms, mx = m["rms_e_window"], m["max_e_window"]
+            if rms is None:
+                lines.append(f"| {label} | {s} | (run shorter than 10 s) |")
+                continue
+            lines.append(f"| {label} | {s} | {1e3 * rms:.2f} | {1e3 * mx:.2f} | {m['tau_min']:.1f} | "
+                         f"{m['tau_max']:.1f} | {m['energy']:.3g} | {m['slack_events']} | {m['infeasible_cycles']} | "
+                         f"{m['saturated_cycles']} |")
         lines += ["", "![](error_norm.png) ![](tensions.png)", ""]
     return "\n".join(lines) + "\n"
 
