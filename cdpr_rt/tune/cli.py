@@ -39,7 +39,7 @@ def add_tune_arguments(p) -> None:
     p.add_argument("--noise-t-margin", type=float, default=None,
                    help="N below t_min allowed in the noise runs (default: --t-margin)")
     p.add_argument("--max-slack-noise", type=int, default=None,
-                   help="plant samples with a slack cable allowed per noise run (default: any)")
+                   help="slack cable samples (per cable and controller step) allowed per noise run (default: any)")
     p.add_argument("--energy-factor", type=float, default=1.5, help="energy limit against the input gains")
     p.add_argument("--max-error", type=float, default=0.15, help="m: a run beyond it fails")
     p.add_argument("--step", type=float, default=3.0, help="initial simplex: each gain times this factor")

@@ -46,7 +46,7 @@ class Constraints:
     max_infeasible_nominal: int = 0
     max_error: float = 0.15        # m: a run whose error norm exceeds it in the window is stopped and fails
     noise_t_margin: float | None = None  # N below t_min allowed in the noise runs (None: t_margin)
-    max_slack_noise: int | None = None   # plant samples with a slack cable allowed per noise run (None: any)
+    max_slack_noise: int | None = None   # slack samples (per cable and step) allowed per noise run; None: any
 
 
 @dataclass
