@@ -124,8 +124,8 @@ def format_clamps(rows: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cdpr_rt.tune.bias", description=__doc__.split("\n")[0])
     ap.add_argument("--rig", default="config/paper_planar4.toml")
-    ap.add_argument("--cases", default=",".join(DEFAULT_CASES),
-                    help=f"comma-separated, or 'all'; from: {'; '.join(CASES)}")
+    ap.add_argument("--cases", default=";".join(DEFAULT_CASES),
+                    help=f"separated by ';' (the names hold commas), or 'all'; from: {'; '.join(CASES)}")
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--from-json", help="print the tables of an earlier --json run")
@@ -134,8 +134,7 @@ def main(argv=None) -> int:
     if a.from_json:
         rows = json.loads(Path(a.from_json).read_text())
     else:
-        names = list(CASES) if a.cases == "all" else [c.strip() for c in a.cases.split(";" if ";" in a.cases
-                                                                                     else ",") if c.strip()]
+        names = list(CASES) if a.cases == "all" else [c.strip() for c in a.cases.split(";") if c.strip()]
         unknown = [n for n in names if n not in CASES]
         if unknown:
             ap.error(f"unknown case(s) {unknown}")
