@@ -1,16 +1,17 @@
 """Constrained search of the controller gains on the offline simulation.
 
-The decision vector is the logarithm of a few gains (`PARAMS`): the outer loop's Kp and Kd (translation; the
-rotation gains keep their ratio to them), alpha1, the leakage sigma1, the robust term's epsilon, and the RISE
-gain ks of the inner loop. Every candidate is a rig (`cdpr_rt.tune.variants.rig_with`) run through
+The decision vector is the logarithm of seven gains (`PARAMS`): the outer loop's Kp and Kd (translation; the
+rotation gains keep their ratio to them), alpha1, the leakage sigma1, the mass adaptation gain Gamma_1, the
+robust term's epsilon, and the RISE gain ks of the inner loop. Every candidate is a rig (`cdpr_rt.tune.variants.rig_with`) run through
 `cdpr_rt.sim.offline.run_scenario`: the nominal scenario and the noise scenario (Sim 4) with several seeds, on a
 short horizon, the error taken over a window after the start transient.
 
 Objective: the mean over those runs of the RMS error over the window (m). Constraints a rig engineer sets
 (`Constraints`), checked on every run: every true cable tension within [t_min - t_margin, t_max - t_margin], no
 motor torque at the drive clamp (`saturated_cycles`), no infeasible tension distribution in the nominal run,
-the energy (integral of tau^T tau) within `energy_factor` times the start gains' energy, and under the noise the
-error bounded by `max_error` (a candidate that leaves it is stopped early). A violated constraint makes the
+the energy (integral of tau^T tau) within `energy_factor` times the input gains' energy, the error inside the
+window under `max_error` (a run that leaves it is stopped early), and, optionally, a looser tension margin and a
+cap on slack cable samples for the noise runs. A violated constraint makes the
 value 1 + the summed relative violations, above any feasible value, so that Nelder-Mead (scipy.optimize)
 walks back into the feasible set.
 
@@ -32,7 +33,7 @@ from scipy.optimize import minimize
 from cdpr_rt.sim.offline import run_scenario
 from cdpr_rt.tune.variants import merge, rig_with
 
-# name -> (table path, key, index or None); "kp"/"kd" scale every axis (the rotation keeps its ratio)
+# searched gains (log scale) and their bounds; "kp"/"kd" scale every axis (the rotation keeps its ratio)
 PARAMS = ("kp", "kd", "alpha1", "sigma1", "gamma_m", "epsilon", "ks")
 BOUNDS = {"kp": (0.5, 500.0), "kd": (0.5, 500.0), "alpha1": (0.05, 20.0), "sigma1": (1e-5, 0.1),
           "gamma_m": (0.01, 50.0), "epsilon": (1e-3, 10.0), "ks": (0.5, 50.0)}
