@@ -1,4 +1,5 @@
 """The gain search on the offline simulation (cdpr_rt.tune): short horizons, fixed seeds, no lockstep."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -10,8 +11,17 @@ from cdpr_rt.config import load_rig, read_rig_layers
 from cdpr_rt.sim.offline import run_scenario
 from cdpr_rt.tune.bias import leakage_prediction
 from cdpr_rt.tune.closure import closure_along, null_vector
-from cdpr_rt.tune.search import (Constraints, Horizon, check, from_vector, gains_of, gains_overrides,
-                                 rig_file_text, to_vector, tune)
+from cdpr_rt.tune.search import (
+    Constraints,
+    Horizon,
+    check,
+    from_vector,
+    gains_of,
+    gains_overrides,
+    rig_file_text,
+    to_vector,
+    tune,
+)
 from cdpr_rt.tune.variants import rig_with
 
 CONFIG = Path(__file__).resolve().parent.parent / "config"
@@ -35,13 +45,15 @@ def test_search_beats_the_start_and_meets_the_constraints(rig, short_search):
     res, hz, cons = short_search
     assert res.start.feasible
     assert res.best.feasible
-    assert res.best.objective < 0.9 * res.start.objective     # at least 10 % better on the window
-    assert len(res.history) <= 1 + 4                           # the budget holds
+    assert res.best.objective < 0.9 * res.start.objective  # at least 10 % better on the window
+    assert len(res.history) <= 1 + 4  # the budget holds
     # re-run the best gains independently and check every constraint on the numbers themselves
-    best = rig_with(rig, gains_overrides({k: np.asarray(v) if isinstance(v, list) else v
-                                          for k, v in res.best.gains.items()}))
-    m = run_scenario(rig_with(best, {"simulation": {"plant_dt": hz.plant_dt}}), "nominal", hz.duration,
-                     window=hz.window)["metrics"]
+    best = rig_with(
+        rig, gains_overrides({k: np.asarray(v) if isinstance(v, list) else v for k, v in res.best.gains.items()})
+    )
+    m = run_scenario(
+        rig_with(best, {"simulation": {"plant_dt": hz.plant_dt}}), "nominal", hz.duration, window=hz.window
+    )["metrics"]
     assert m["rms_e_window"] == pytest.approx(res.best.objective, rel=1e-12)
     assert m["tau_min"] >= rig.tension["t_min"] - cons.t_margin
     assert m["tau_max"] <= rig.tension["t_max"] - cons.t_margin
@@ -67,7 +79,7 @@ def test_log_gain_vector_round_trips_and_keeps_the_rotation_ratio(rig):
     for k in g:
         assert np.allclose(back[k], g[k])
     twice = from_vector(x + np.log(2.0) * np.eye(len(x))[0], g)
-    assert np.allclose(twice["kp"], 2.0 * g["kp"])             # all three axes scale together
+    assert np.allclose(twice["kp"], 2.0 * g["kp"])  # all three axes scale together
 
 
 def test_written_rig_file_loads_and_extends_the_input(rig, tmp_path):

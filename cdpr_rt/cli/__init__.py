@@ -208,6 +208,56 @@ def _add_sim_robot(sub) -> None:
     s.set_defaults(handler=("run", "cmd_sim_robot"))
 
 
+def _add_tune(sub) -> None:
+    p = sub.add_parser(
+        "tune",
+        help="search the gains on the offline simulation; write a rig file that extends the input and a report",
+    )
+    p.add_argument("--rig", required=True, help="rig file to tune, e.g. config/paper_planar4.toml")
+    p.add_argument(
+        "--scenario",
+        default="nominal,noise",
+        help="scenarios each candidate runs (comma-separated; noise runs once per --seeds)",
+    )
+    p.add_argument("--budget", type=int, default=30, help="candidate evaluations (default 30)")
+    p.add_argument("--out", required=True, help="folder for report.md, history.json and figures")
+    p.add_argument("--write", help="tuned rig file to write (default OUT/tuned.toml)")
+    p.add_argument("--name", help="[rig] name of the tuned file (default <input name>_tuned)")
+    p.add_argument("--duration", type=float, default=10.0, help="s per search run (default 10)")
+    p.add_argument("--window", default="5,10", help="error window of the search runs, s (default 5,10)")
+    p.add_argument("--seeds", default="1,2", help="noise seeds of the search (default 1,2)")
+    p.add_argument(
+        "--plant-dt", type=float, default=1e-3, help="plant step of the search runs, s (default 1e-3; 0: the rig's)"
+    )
+    p.add_argument("--t-margin", type=float, default=2.0, help="N below t_min (and below t_max) allowed")
+    p.add_argument(
+        "--noise-t-margin",
+        type=float,
+        default=None,
+        help="N below t_min allowed in the noise runs (default: --t-margin)",
+    )
+    p.add_argument(
+        "--max-slack-noise",
+        type=int,
+        default=None,
+        help="slack cable samples (per cable and controller step) allowed per noise run (default: any)",
+    )
+    p.add_argument("--energy-factor", type=float, default=1.5, help="energy limit against the input gains")
+    p.add_argument("--max-error", type=float, default=0.15, help="m: a run beyond it fails")
+    p.add_argument("--step", type=float, default=3.0, help="initial simplex: each gain times this factor")
+    p.add_argument(
+        "--start", help="JSON (or a file of it) of start gains: kp, kd, gamma_theta lists; alpha1, sigma1, epsilon, ks"
+    )
+    p.add_argument(
+        "--final-duration",
+        type=float,
+        default=None,
+        help="s of the before/after runs of the report (default the rig's; 0 skips them)",
+    )
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(handler=("tune", "tune_main"))
+
+
 def _add_telemetry(sub) -> None:
     p = sub.add_parser("monitor", help="live view of a rig's telemetry (or JSON lines)")
     p.add_argument(
@@ -273,7 +323,16 @@ def _add_service(sub) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="cdpr-rt", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_simulate, _add_run, _add_check, _add_sim_rig, _add_sim_robot, _add_telemetry, _add_service):
+    for add in (
+        _add_simulate,
+        _add_tune,
+        _add_run,
+        _add_check,
+        _add_sim_rig,
+        _add_sim_robot,
+        _add_telemetry,
+        _add_service,
+    ):
         add(sub)
     return parser
 

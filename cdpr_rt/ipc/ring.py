@@ -16,8 +16,8 @@ or, with one call that copies from keyword arguments / another record: ``ring.pu
 
 Concurrency model of :class:`LocalRing`: exactly one producer thread and one consumer thread, relying on the GIL
 for atomic integer stores. ``_head`` (count of committed records) is written only by the producer, ``_tail``
-(count of consumed records) only by the consumer; each side reads the other's counter. A record is written completely before
-``_head`` is advanced, so the consumer never sees a half-written record.
+(count of consumed records) only by the consumer; each side reads the other's counter. A record is written
+completely before ``_head`` is advanced, so the consumer never sees a half-written record.
 
 When the ring is full the *newest* sample is dropped (and counted in ``dropped``): overwriting the oldest would
 require the producer to move the consumer's index while the consumer may be copying that slot. Drops are visible

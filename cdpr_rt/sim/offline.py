@@ -13,6 +13,7 @@ Scenarios (paper Section 4):
                (2e-3, 2e-4, 20), taken as per-sample variances at noise_ref_rate (1 kHz) and scaled with the
                controller rate so that the noise power spectral density stays the same.
 """
+
 from __future__ import annotations
 
 import json
@@ -26,9 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
+from cdpr_rt.config import load_rig
 from cdpr_rt.control.controller import Controller
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.sim.plant import Plant
+from cdpr_rt.sim.plots import make_scenario_figures
 
 SCENARIOS = ("nominal", "pid", "nonadaptive", "noise")
 
@@ -64,9 +67,17 @@ def initial_motor_torque(rig, plant: Plant, ctrl: Controller) -> np.ndarray:
     return rig.actuator["pulley_radius"] * tau_d0 + gearbox_friction(np.zeros(rig.n), plant.fv, plant.fc, plant.fk)
 
 
-def run_scenario(rig, name: str, duration: float | None = None, log_rate: float = 100.0,
-                 progress=None, solver: str | None = None, plant_t0: float = 0.0,
-                 window: tuple[float, float] | None = None, stop=None) -> dict:
+def run_scenario(
+    rig,
+    name: str,
+    duration: float | None = None,
+    log_rate: float = 100.0,
+    progress=None,
+    solver: str | None = None,
+    plant_t0: float = 0.0,
+    window: tuple[float, float] | None = None,
+    stop=None,
+) -> dict:
     """One scenario; `plant_t0` starts the plant's clock (the disturbance phase) later than the trajectory's,
     as on the rig, where the arming sequence runs before the trajectory starts.
 
@@ -96,9 +107,18 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
     dec = max(1, int(round(1.0 / (log_rate * T))))
     nlog = steps // dec + 1
     dof, n = rig.dof, rig.n
-    log = {k: np.zeros((nlog, m)) for k, m in
-           (("q", dof), ("q_des", dof), ("e", dof), ("tau_meas", n), ("tau_des", n), ("tau_m", n),
-            ("theta_hat", ctrl.outer.n_params))}
+    log = {
+        k: np.zeros((nlog, m))
+        for k, m in (
+            ("q", dof),
+            ("q_des", dof),
+            ("e", dof),
+            ("tau_meas", n),
+            ("tau_des", n),
+            ("tau_m", n),
+            ("theta_hat", ctrl.outer.n_params),
+        )
+    }
     log["t"] = np.zeros(nlog)
     log["delta_hat"] = np.zeros(nlog)
     e2_sum, e2_cnt, emax_win, emax = 0.0, 0, 0.0, 0.0
@@ -119,8 +139,8 @@ def run_scenario(rig, name: str, duration: float | None = None, log_rate: float 
     th_band_lo = oc.theta_min + oc.band * (oc.theta_max - oc.theta_min)
     th_band_hi = oc.theta_max - oc.band * (oc.theta_max - oc.theta_min)
     dh_band = oc.band * oc.delta_max
-    proj_theta = np.zeros(oc.n_params, dtype=int)    # cycles with theta_hat_j inside a projection band
-    proj_delta = 0                                   # cycles with delta_hat inside a projection band
+    proj_theta = np.zeros(oc.n_params, dtype=int)  # cycles with theta_hat_j inside a projection band
+    proj_delta = 0  # cycles with delta_hat inside a projection band
     wall0 = time.monotonic()
     last_print = wall0
     j = 0
@@ -225,27 +245,32 @@ def _progress_line(name, t, duration, wall):
 
 def _run_one(args):
     rig_path, name, duration = args
-    from cdpr_rt.config import load_rig
     rig = load_rig(rig_path)
     return run_scenario(rig, name, duration, progress=_progress_line)
 
 
 def simulate(rig_path, scenarios, out_dir, duration=None, jobs=None, figures=True) -> dict:
-    from cdpr_rt.config import load_rig
     rig = load_rig(rig_path)  # validate before forking
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     jobs = jobs or min(len(scenarios), os.cpu_count() or 1)
-    print(f"simulate: rig {rig.name} ({rig.dof}-DOF, {rig.n} cables), scenarios {', '.join(scenarios)}, "
-          f"{duration or rig.simulation['duration']:.0f} s each, {jobs} process(es)", file=sys.stderr, flush=True)
+    print(
+        f"simulate: rig {rig.name} ({rig.dof}-DOF, {rig.n} cables), scenarios {', '.join(scenarios)}, "
+        f"{duration or rig.simulation['duration']:.0f} s each, {jobs} process(es)",
+        file=sys.stderr,
+        flush=True,
+    )
     t0 = time.monotonic()
     results = {}
     if jobs > 1 and len(scenarios) > 1:
         with ProcessPoolExecutor(max_workers=jobs) as ex:
             for res in ex.map(_run_one, [(str(rig_path), s, duration) for s in scenarios]):
                 results[res["name"]] = res
-                print(f"  [{res['name']}] done: rms_e_10_30 = {res['metrics']['rms_e_10_30']:.4g} m",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"  [{res['name']}] done: rms_e_10_30 = {res['metrics']['rms_e_10_30']:.4g} m",
+                    file=sys.stderr,
+                    flush=True,
+                )
     else:
         for s in scenarios:
             res = run_scenario(rig, s, duration, progress=_progress_line)
@@ -255,7 +280,6 @@ def simulate(rig_path, scenarios, out_dir, duration=None, jobs=None, figures=Tru
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     np.savez_compressed(out / "series.npz", **{f"{k}__{f}": a for k, v in results.items() for f, a in v["log"].items()})
     if figures:
-        from cdpr_rt.sim.plots import make_scenario_figures
         make_scenario_figures(rig, {k: v["log"] for k, v in results.items()}, out)
     print(f"simulate: wrote {out / 'metrics.json'} and figures in {time.monotonic() - t0:.1f} s", file=sys.stderr)
     return metrics

@@ -4,7 +4,8 @@
 - :mod:`cdpr_rt.tune.bias`      the mean tracking error against the leakage bias of eq. 27
 - :mod:`cdpr_rt.tune.closure`   wrench-closure margin and tension headroom along the trajectory
 - :mod:`cdpr_rt.tune.search`    the constrained gain search, the tuned rig file and its report
-- :mod:`cdpr_rt.tune.cli`       ``tune_main(args)`` and ``add_tune_arguments(parser)`` for ``cdpr-rt tune``
+
+The command ``cdpr-rt tune`` is cdpr_rt/cli/tune.py (its options in cdpr_rt/cli/__init__.py).
 
 The package imports the core, the offline simulation and scipy; never the runtime, drivers or sim_bus.
 """

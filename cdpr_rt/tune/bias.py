@@ -18,6 +18,7 @@ set where m_hat settles (the feedback supplies the weight that m_hat g lacks), n
 ``python -m cdpr_rt.tune.bias --rig config/paper_planar4.toml`` runs the cases below one after another and
 prints the table (markdown); ``--json FILE`` keeps the metrics, ``--from-json FILE`` prints without running.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -40,8 +41,7 @@ CASES = {
     "noise, no disturbance": ("noise", no_disturbance),
     "noise: pose only, no disturbance": ("noise", lambda dof: merge(noise_only("pose"), no_disturbance(dof))),
     "noise: velocity only, no disturbance": ("noise", lambda dof: merge(noise_only("vel"), no_disturbance(dof))),
-    "noise: load cells only, no disturbance": ("noise", lambda dof: merge(noise_only("tension"),
-                                                                          no_disturbance(dof))),
+    "noise: load cells only, no disturbance": ("noise", lambda dof: merge(noise_only("tension"), no_disturbance(dof))),
 }
 DEFAULT_CASES = ("nominal", "nominal, no disturbance", "nominal, sigma1 = 0", "noise", "noise, no disturbance")
 
@@ -57,10 +57,16 @@ def leakage_prediction(rig, metrics: dict) -> dict:
     m_mean = metrics["mean_theta_hat_window"][0]
     gam = oc["gamma_theta"][0]
     drift = (th1[0] - th0[0]) / (gam * tw) if gam > 0 else 0.0
-    ytr_pred = -s1 * m_mean - drift                     # mean Y_d^T r, mass row
+    ytr_pred = -s1 * m_mean - drift  # mean Y_d^T r, mass row
     steady = -s1 * m_mean / (g * a1)
-    return {"steady_e_y": steady, "ytr_pred": ytr_pred, "ytr_meas": metrics["mean_Ytr_window"][0],
-            "r_y_pred": ytr_pred / g, "r_y_meas": metrics["mean_r_window"][1], "drift_term": drift}
+    return {
+        "steady_e_y": steady,
+        "ytr_pred": ytr_pred,
+        "ytr_meas": metrics["mean_Ytr_window"][0],
+        "r_y_pred": ytr_pred / g,
+        "r_y_meas": metrics["mean_r_window"][1],
+        "drift_term": drift,
+    }
 
 
 def run_cases(rig, names=DEFAULT_CASES, duration=None, progress=None) -> dict:
@@ -85,47 +91,62 @@ def _rms_about_mean(m: dict) -> float:
 
 
 def format_table(rows: dict) -> str:
-    lines = ["| case | mean e_x (mm) | mean e_y (mm) | mean e_phi (mrad) | leakage e_y (mm) | rms e (mm) | "
-             "|mean e| (mm) | rms about mean (mm) | m_hat mean (kg) | delta_hat mean |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| case | mean e_x (mm) | mean e_y (mm) | mean e_phi (mrad) | leakage e_y (mm) | rms e (mm) | "
+        "|mean e| (mm) | rms about mean (mm) | m_hat mean (kg) | delta_hat mean |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, m in rows.items():
         ex, ey, ep = m["mean_e_window"]
         p = m["prediction"]
         mu = math.sqrt(ex * ex + ey * ey + ep * ep)
-        lines.append(f"| {name} | {1e3 * ex:.2f} | {1e3 * ey:.2f} | {1e3 * ep:.2f} | {1e3 * p['steady_e_y']:.2f} | "
-                     f"{1e3 * m['rms_e_window']:.2f} | {1e3 * mu:.2f} | {1e3 * _rms_about_mean(m):.2f} | "
-                     f"{m['mean_theta_hat_window'][0]:.3f} | {m['mean_delta_hat_window']:.2f} |")
+        lines.append(
+            f"| {name} | {1e3 * ex:.2f} | {1e3 * ey:.2f} | {1e3 * ep:.2f} | {1e3 * p['steady_e_y']:.2f} | "
+            f"{1e3 * m['rms_e_window']:.2f} | {1e3 * mu:.2f} | {1e3 * _rms_about_mean(m):.2f} | "
+            f"{m['mean_theta_hat_window'][0]:.3f} | {m['mean_delta_hat_window']:.2f} |"
+        )
     return "\n".join(lines)
 
 
 def format_balance(rows: dict) -> str:
     """The window identity of eq. 27, measured against predicted (mass row)."""
-    lines = ["| case | mean Y_d^T r measured | -sigma1 mean m_hat - drift | mean r_y (mm/s) | drift term |",
-             "|---|---|---|---|---|"]
+    lines = [
+        "| case | mean Y_d^T r measured | -sigma1 mean m_hat - drift | mean r_y (mm/s) | drift term |",
+        "|---|---|---|---|---|",
+    ]
     for name, m in rows.items():
         p = m["prediction"]
-        lines.append(f"| {name} | {p['ytr_meas']:.5f} | {p['ytr_pred']:.5f} | {1e3 * p['r_y_meas']:.3f} | "
-                     f"{p['drift_term']:.5f} |")
+        lines.append(
+            f"| {name} | {p['ytr_meas']:.5f} | {p['ytr_pred']:.5f} | {1e3 * p['r_y_meas']:.3f} | "
+            f"{p['drift_term']:.5f} |"
+        )
     return "\n".join(lines)
 
 
 def format_clamps(rows: dict) -> str:
-    lines = ["| case | rms e (mm) | tau min (N) | tau max (N) | tau_d max (N) | slack samples | infeasible cycles | "
-             "saturated cycles | theta_hat in proj. band (cycles) | delta_hat in proj. band (cycles) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| case | rms e (mm) | tau min (N) | tau max (N) | tau_d max (N) | slack samples | infeasible cycles | "
+        "saturated cycles | theta_hat in proj. band (cycles) | delta_hat in proj. band (cycles) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for name, m in rows.items():
-        lines.append(f"| {name} | {1e3 * m['rms_e_10_30']:.1f} | {m['tau_min']:.1f} | {m['tau_max']:.1f} | "
-                     f"{m['tau_des_max']:.1f} | {m['slack_events']} | {m['infeasible_cycles']} | "
-                     f"{m['saturated_cycles']} | {m['projection_band_cycles_theta']} | "
-                     f"{m['projection_band_cycles_delta']} |")
+        lines.append(
+            f"| {name} | {1e3 * m['rms_e_10_30']:.1f} | {m['tau_min']:.1f} | {m['tau_max']:.1f} | "
+            f"{m['tau_des_max']:.1f} | {m['slack_events']} | {m['infeasible_cycles']} | "
+            f"{m['saturated_cycles']} | {m['projection_band_cycles_theta']} | "
+            f"{m['projection_band_cycles_delta']} |"
+        )
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m cdpr_rt.tune.bias", description=__doc__.split("\n")[0])
     ap.add_argument("--rig", default="config/paper_planar4.toml")
-    ap.add_argument("--cases", default=";".join(DEFAULT_CASES),
-                    help=f"separated by ';' (the names hold commas), or 'all'; from: {'; '.join(CASES)}")
+    ap.add_argument(
+        "--cases",
+        default=";".join(DEFAULT_CASES),
+        help=f"separated by ';' (the names hold commas), or 'all'; from: {'; '.join(CASES)}",
+    )
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--json", help="write the metrics here")
     ap.add_argument("--from-json", help="print the tables of an earlier --json run")

@@ -9,6 +9,7 @@ At each pose q of the desired path (and at q0):
   disturbance wrench along the worst direction that the bounds still admit is reported as a ratio
   (tau_max - t_min) / t_max.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -70,9 +71,16 @@ def closure_along(rig, n_points: int = 120) -> dict:
         min_lp = min(min_lp, lp)
         max_tau = max(max_tau, float(np.max(tau)))
         min_tau = min(min_tau, float(np.min(tau)))
-    return {"min_null_component": min_null, "min_lp_margin": min_lp, "worst_pose": worst_pose.tolist(),
-            "static_tau_max": max_tau, "static_tau_min": min_tau, "headroom": t_max - max_tau,
-            "t_min": t_min, "t_max": t_max}
+    return {
+        "min_null_component": min_null,
+        "min_lp_margin": min_lp,
+        "worst_pose": worst_pose.tolist(),
+        "static_tau_max": max_tau,
+        "static_tau_min": min_tau,
+        "headroom": t_max - max_tau,
+        "t_min": t_min,
+        "t_max": t_max,
+    }
 
 
 def main(argv=None) -> int:
@@ -83,8 +91,10 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|")
     for path in a.rigs:
         c = closure_along(load_rig(path))
-        print(f"| {path} | {c['min_null_component']:.3f} | {c['min_lp_margin']:.3f} | {c['static_tau_max']:.1f} | "
-              f"{c['headroom']:.1f} |")
+        print(
+            f"| {path} | {c['min_null_component']:.3f} | {c['min_lp_margin']:.3f} | {c['static_tau_max']:.1f} | "
+            f"{c['headroom']:.1f} |"
+        )
     return 0
 
 

@@ -2,9 +2,9 @@
 
 The decision vector is the logarithm of seven gains (`PARAMS`): the outer loop's Kp and Kd (translation; the
 rotation gains keep their ratio to them), alpha1, the leakage sigma1, the mass adaptation gain Gamma_1, the
-robust term's epsilon, and the RISE gain ks of the inner loop. Every candidate is a rig (`cdpr_rt.tune.variants.rig_with`) run through
-`cdpr_rt.sim.offline.run_scenario`: the nominal scenario and the noise scenario (Sim 4) with several seeds, on a
-short horizon, the error taken over a window after the start transient.
+robust term's epsilon, and the RISE gain ks of the inner loop. Every candidate is a rig
+(`cdpr_rt.tune.variants.rig_with`) run through `cdpr_rt.sim.offline.run_scenario`: the nominal scenario and
+the noise scenario (Sim 4) with several seeds, on a short horizon, the error taken over a window after the start transient.
 
 Objective: the mean over those runs of the RMS error over the window (m). Constraints a rig engineer sets
 (`Constraints`), checked on every run: every true cable tension within [t_min - t_margin, t_max - t_margin], no
@@ -18,14 +18,15 @@ walks back into the feasible set.
 `tune(...)` returns a `TuneResult`; `confirm`, a callable taking the best rigs, is the hook for a second
 stage (the lockstep run on the simulated rig) that re-ranks the last candidates; `None` skips it.
 """
+
 from __future__ import annotations
 
 import math
 import os.path
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 from scipy.optimize import minimize
@@ -35,24 +36,31 @@ from cdpr_rt.tune.variants import merge, rig_with
 
 # searched gains (log scale) and their bounds; "kp"/"kd" scale every axis (the rotation keeps its ratio)
 PARAMS = ("kp", "kd", "alpha1", "sigma1", "gamma_m", "epsilon", "ks")
-BOUNDS = {"kp": (0.5, 500.0), "kd": (0.5, 500.0), "alpha1": (0.05, 20.0), "sigma1": (1e-5, 0.1),
-          "gamma_m": (0.01, 50.0), "epsilon": (1e-3, 10.0), "ks": (0.5, 50.0)}
+BOUNDS = {
+    "kp": (0.5, 500.0),
+    "kd": (0.5, 500.0),
+    "alpha1": (0.05, 20.0),
+    "sigma1": (1e-5, 0.1),
+    "gamma_m": (0.01, 50.0),
+    "epsilon": (1e-3, 10.0),
+    "ks": (0.5, 50.0),
+}
 
 
 @dataclass
 class Constraints:
-    t_margin: float = 2.0          # N: true tensions within [t_min - t_margin, t_max - t_margin]
-    energy_factor: float = 1.5     # energy <= factor x the start gains' energy (same run)
-    max_saturated: int = 0         # controller cycles with a motor at the drive clamp, per run
+    t_margin: float = 2.0  # N: true tensions within [t_min - t_margin, t_max - t_margin]
+    energy_factor: float = 1.5  # energy <= factor x the start gains' energy (same run)
+    max_saturated: int = 0  # controller cycles with a motor at the drive clamp, per run
     max_infeasible_nominal: int = 0
-    max_error: float = 0.15        # m: a run whose error norm exceeds it in the window is stopped and fails
+    max_error: float = 0.15  # m: a run whose error norm exceeds it in the window is stopped and fails
     noise_t_margin: float | None = None  # N below t_min allowed in the noise runs (None: t_margin)
-    max_slack_noise: int | None = None   # slack samples (per cable and step) allowed per noise run; None: any
+    max_slack_noise: int | None = None  # slack samples (per cable and step) allowed per noise run; None: any
 
 
 @dataclass
 class Horizon:
-    duration: float = 10.0         # s per run
+    duration: float = 10.0  # s per run
     window: tuple[float, float] = (5.0, 10.0)
     plant_dt: float | None = 1e-3  # coarser plant step for the search (None: the rig's)
     scenarios: tuple[str, ...] = ("nominal", "noise")
@@ -66,7 +74,7 @@ class Evaluation:
     objective: float
     feasible: bool
     violations: dict
-    runs: dict                     # label -> metrics
+    runs: dict  # label -> metrics
     wall_s: float
 
 
@@ -80,17 +88,31 @@ class TuneResult:
 
 def gains_of(rig) -> dict:
     oc, rise = rig.control["outer"], rig.control["rise"]
-    return {"kp": np.asarray(oc["kp"], float).copy(), "kd": np.asarray(oc["kd"], float).copy(),
-            "alpha1": float(oc["alpha1"]), "sigma1": float(oc["sigma1"]),
-            "gamma_theta": np.asarray(oc["gamma_theta"], float).copy(), "epsilon": float(oc["epsilon"]),
-            "ks": float(rise["ks"])}
+    return {
+        "kp": np.asarray(oc["kp"], float).copy(),
+        "kd": np.asarray(oc["kd"], float).copy(),
+        "alpha1": float(oc["alpha1"]),
+        "sigma1": float(oc["sigma1"]),
+        "gamma_theta": np.asarray(oc["gamma_theta"], float).copy(),
+        "epsilon": float(oc["epsilon"]),
+        "ks": float(rise["ks"]),
+    }
 
 
 def to_vector(g: dict, ref: dict) -> np.ndarray:
     """log of each searched gain; kp, kd as the log of the translation gain (axis 0), gamma_m the mass
     entry of gamma_theta."""
-    return np.array([math.log(g["kp"][0]), math.log(g["kd"][0]), math.log(g["alpha1"]), math.log(g["sigma1"]),
-                     math.log(g["gamma_theta"][0]), math.log(g["epsilon"]), math.log(g["ks"])])
+    return np.array(
+        [
+            math.log(g["kp"][0]),
+            math.log(g["kd"][0]),
+            math.log(g["alpha1"]),
+            math.log(g["sigma1"]),
+            math.log(g["gamma_theta"][0]),
+            math.log(g["epsilon"]),
+            math.log(g["ks"]),
+        ]
+    )
 
 
 def from_vector(x: np.ndarray, ref: dict) -> dict:
@@ -100,17 +122,32 @@ def from_vector(x: np.ndarray, ref: dict) -> dict:
     kd = np.asarray(ref["kd"], float) * (v["kd"] / ref["kd"][0])
     gam = np.asarray(ref["gamma_theta"], float).copy()
     gam[0] = v["gamma_m"]
-    return {"kp": kp, "kd": kd, "alpha1": v["alpha1"], "sigma1": v["sigma1"], "gamma_theta": gam,
-            "epsilon": v["epsilon"], "ks": v["ks"]}
+    return {
+        "kp": kp,
+        "kd": kd,
+        "alpha1": v["alpha1"],
+        "sigma1": v["sigma1"],
+        "gamma_theta": gam,
+        "epsilon": v["epsilon"],
+        "ks": v["ks"],
+    }
 
 
 def gains_overrides(g: dict) -> dict:
     """The rig-file tables that carry the gains."""
-    return {"control": {"outer": {"kp": [float(x) for x in g["kp"]], "kd": [float(x) for x in g["kd"]],
-                                  "alpha1": float(g["alpha1"]), "sigma1": float(g["sigma1"]),
-                                  "gamma_theta": [float(x) for x in g["gamma_theta"]],
-                                  "epsilon": float(g["epsilon"])},
-                        "rise": {"ks": float(g["ks"])}}}
+    return {
+        "control": {
+            "outer": {
+                "kp": [float(x) for x in g["kp"]],
+                "kd": [float(x) for x in g["kd"]],
+                "alpha1": float(g["alpha1"]),
+                "sigma1": float(g["sigma1"]),
+                "gamma_theta": [float(x) for x in g["gamma_theta"]],
+                "epsilon": float(g["epsilon"]),
+            },
+            "rise": {"ks": float(g["ks"])},
+        }
+    }
 
 
 def _run_set(rig, g: dict, hz: Horizon, cons: Constraints, early_stop: bool = True) -> dict:
@@ -130,8 +167,9 @@ def _run_set(rig, g: dict, hz: Horizon, cons: Constraints, early_stop: bool = Tr
             over = base if seed is None else merge(base, {"simulation": {"seed": int(seed)}})
             variant = rig_with(rig, over)
             label = scen if seed is None else f"{scen}#{seed}"
-            runs[label] = run_scenario(variant, scen, hz.duration, log_rate=10.0, window=hz.window,
-                                       stop=stop if early_stop else None)["metrics"]
+            runs[label] = run_scenario(
+                variant, scen, hz.duration, log_rate=10.0, window=hz.window, stop=stop if early_stop else None
+            )["metrics"]
     return runs
 
 
@@ -166,8 +204,9 @@ def check(rig, runs: dict, cons: Constraints, energy_ref: dict | None) -> dict:
     return v
 
 
-def evaluate(rig, g: dict, hz: Horizon, cons: Constraints, energy_ref: dict | None = None,
-             early_stop: bool = True) -> Evaluation:
+def evaluate(
+    rig, g: dict, hz: Horizon, cons: Constraints, energy_ref: dict | None = None, early_stop: bool = True
+) -> Evaluation:
     t0 = time.monotonic()
     runs = _run_set(rig, g, hz, cons, early_stop)
     viol = check(rig, runs, cons, energy_ref)
@@ -175,26 +214,42 @@ def evaluate(rig, g: dict, hz: Horizon, cons: Constraints, energy_ref: dict | No
     objective = float(np.mean(rms)) if len(rms) == len(runs) else math.inf
     feasible = not viol and math.isfinite(objective)
     value = objective if feasible else 1.0 + sum(viol.values()) + (0.0 if math.isfinite(objective) else 1.0)
-    return Evaluation({k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in g.items()}, value,
-                      objective, feasible, viol, runs, time.monotonic() - t0)
+    return Evaluation(
+        {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in g.items()},
+        value,
+        objective,
+        feasible,
+        viol,
+        runs,
+        time.monotonic() - t0,
+    )
 
 
-def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon | None = None,
-         constraints: Constraints | None = None, step: float = math.log(3.0),
-         progress: Callable[[str], None] | None = None,
-         confirm: Callable[[list], object] | None = None) -> TuneResult:
+def tune(
+    rig,
+    *,
+    start: dict | None = None,
+    budget: int = 30,
+    horizon: Horizon | None = None,
+    constraints: Constraints | None = None,
+    step: float = math.log(3.0),
+    progress: Callable[[str], None] | None = None,
+    confirm: Callable[[list], object] | None = None,
+) -> TuneResult:
     """Nelder-Mead on the log-gains from ``start`` (default: the rig's gains), at most ``budget`` candidate
     evaluations after the start's. ``step``: the initial simplex edge in log units (log 3: each gain x 3)."""
     hz = horizon or Horizon()
     cons = constraints or Constraints()
     say = progress or (lambda s: None)
     ref = gains_of(rig)
-    g0 = {**ref, **(start or {})}   # the rotation gains and gamma_theta[1] keep their ratio to the start's
+    g0 = {**ref, **(start or {})}  # the rotation gains and gamma_theta[1] keep their ratio to the start's
     base_eval = evaluate(rig, ref, hz, cons, None, early_stop=False)
     energy_ref = {k: m["energy"] for k, m in base_eval.runs.items()}
-    say(f"tune: start gains (the rig's): objective {1e3 * base_eval.objective:.2f} mm, "
+    say(
+        f"tune: start gains (the rig's): objective {1e3 * base_eval.objective:.2f} mm, "
         f"{'feasible' if base_eval.feasible else 'violates ' + ', '.join(base_eval.violations)} "
-        f"({base_eval.wall_s:.0f} s)")
+        f"({base_eval.wall_s:.0f} s)"
+    )
     history = [base_eval]
     start_eval = base_eval
     if start is not None:
@@ -224,19 +279,27 @@ def tune(rig, *, start: dict | None = None, budget: int = 30, horizon: Horizon |
         b = state["best"]
         if ev.value < b.value:
             state["best"] = ev
-        say(f"tune: [{state['n']:3d}/{budget}] kp {g['kp'][0]:.3g} kd {g['kd'][0]:.3g} alpha1 {g['alpha1']:.3g} "
+        say(
+            f"tune: [{state['n']:3d}/{budget}] kp {g['kp'][0]:.3g} kd {g['kd'][0]:.3g} alpha1 {g['alpha1']:.3g} "
             f"sigma1 {g['sigma1']:.3g} gamma_m {g['gamma_theta'][0]:.3g} eps {g['epsilon']:.3g} ks {g['ks']:.3g} -> "
-            + (f"{1e3 * ev.objective:.2f} mm" if ev.feasible else
-               f"infeasible ({', '.join(sorted(ev.violations))})")
-            + f"  best {1e3 * state['best'].objective:.2f} mm ({ev.wall_s:.0f} s)")
+            + (f"{1e3 * ev.objective:.2f} mm" if ev.feasible else f"infeasible ({', '.join(sorted(ev.violations))})")
+            + f"  best {1e3 * state['best'].objective:.2f} mm ({ev.wall_s:.0f} s)"
+        )
         return ev.value
 
-    simplex = [x0] + [x0 + step * np.eye(len(x0))[i] * (-1.0 if PARAMS[i] == "sigma1" else 1.0)
-                      for i in range(len(x0))]
+    simplex = [x0] + [x0 + step * np.eye(len(x0))[i] * (-1.0 if PARAMS[i] == "sigma1" else 1.0) for i in range(len(x0))]
     try:
-        minimize(f, x0, method="Nelder-Mead",
-                 options={"initial_simplex": np.array(simplex), "maxfev": budget + len(x0) + 1,
-                          "xatol": 1e-3, "fatol": 1e-6})
+        minimize(
+            f,
+            x0,
+            method="Nelder-Mead",
+            options={
+                "initial_simplex": np.array(simplex),
+                "maxfev": budget + len(x0) + 1,
+                "xatol": 1e-3,
+                "fatol": 1e-6,
+            },
+        )
     except _Budget:
         pass
     result = TuneResult(start=base_eval, best=state["best"], history=history)
@@ -257,10 +320,24 @@ def rig_file_text(input_path: Path, out_path: Path, name: str, g: dict, note: st
     kd = ", ".join(f"{x:.6g}" for x in g["kd"])
     gam = ", ".join(f"{x:.6g}" for x in g["gamma_theta"])
     lines = [f"# {line}".rstrip() for line in note.splitlines()]
-    lines += [f'extends = "{rel.as_posix()}"', "", "[rig]", f'name = "{name}"', "",
-              "[control.outer]", f"kp = [{kp}]", f"kd = [{kd}]", f"alpha1 = {g['alpha1']:.6g}",
-              f"sigma1 = {g['sigma1']:.6g}", f"gamma_theta = [{gam}]", f"epsilon = {g['epsilon']:.6g}", "",
-              "[control.rise]", f"ks = {g['ks']:.6g}", ""]
+    lines += [
+        f'extends = "{rel.as_posix()}"',
+        "",
+        "[rig]",
+        f'name = "{name}"',
+        "",
+        "[control.outer]",
+        f"kp = [{kp}]",
+        f"kd = [{kd}]",
+        f"alpha1 = {g['alpha1']:.6g}",
+        f"sigma1 = {g['sigma1']:.6g}",
+        f"gamma_theta = [{gam}]",
+        f"epsilon = {g['epsilon']:.6g}",
+        "",
+        "[control.rise]",
+        f"ks = {g['ks']:.6g}",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -1,4 +1,5 @@
 """A rig with some keys replaced, parsed and validated exactly like a rig file that `extends` it."""
+
 from __future__ import annotations
 
 import copy

@@ -1,0 +1,225 @@
+"""``cdpr-rt tune``: search the gains on the offline simulation, write a rig file that extends the input and a
+report of before and after.
+
+    cdpr-rt tune --rig config/paper_planar4.toml --scenario nominal,noise --budget 30 --out out/tune \
+        --write config/tuned_planar4.toml
+
+The arguments are declared in cdpr_rt/cli/__init__.py; ``tune_main(args)`` returns the exit code.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402 - after choosing the file backend
+
+from cdpr_rt.config import load_rig
+from cdpr_rt.errors import ConfigError
+from cdpr_rt.sim.offline import SCENARIOS, run_scenario
+from cdpr_rt.tune.search import Constraints, Horizon, gains_of, rig_file_text, tune
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x.strip()]
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def tune_main(args) -> int:
+    try:
+        rig = load_rig(args.rig)
+    except ConfigError as exc:
+        print(f"tune: {exc}", file=sys.stderr)
+        return 2
+    scen = tuple(s.strip() for s in args.scenario.split(",") if s.strip())
+    bad = [s for s in scen if s not in SCENARIOS]
+    if bad or not scen:
+        print(f"tune: unknown scenario(s) {bad}; choose from {', '.join(SCENARIOS)}", file=sys.stderr)
+        return 2
+    w = _floats(args.window)
+    if len(w) != 2 or not 0 <= w[0] < w[1] <= args.duration:
+        print(f"tune: --window needs t0,t1 with 0 <= t0 < t1 <= --duration, got {args.window}", file=sys.stderr)
+        return 2
+    if args.budget < 0:
+        print("tune: --budget must be >= 0", file=sys.stderr)
+        return 2
+    hz = Horizon(
+        duration=args.duration,
+        window=(w[0], w[1]),
+        plant_dt=args.plant_dt or None,
+        scenarios=scen,
+        seeds=tuple(int(s) for s in _floats(args.seeds)) or (1,),
+    )
+    cons = Constraints(
+        t_margin=args.t_margin,
+        energy_factor=args.energy_factor,
+        max_error=args.max_error,
+        noise_t_margin=args.noise_t_margin,
+        max_slack_noise=args.max_slack_noise,
+    )
+    start = None
+    if args.start:
+        s = json.loads(Path(args.start).read_text()) if Path(args.start).exists() else json.loads(args.start)
+        start = {k: (np.asarray(v, float) if isinstance(v, list) else float(v)) for k, v in s.items()}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    _say(
+        f"tune: rig {rig.name}, scenarios {','.join(scen)} (noise seeds {list(hz.seeds)}), {hz.duration:g} s "
+        f"runs, window {hz.window}, budget {args.budget}"
+    )
+    res = tune(
+        rig, start=start, budget=args.budget, horizon=hz, constraints=cons, step=math.log(args.step), progress=_say
+    )
+    best = res.best
+    (out / "history.json").write_text(
+        json.dumps(
+            [
+                {
+                    "gains": e.gains,
+                    "value": e.value,
+                    "objective": e.objective,
+                    "feasible": e.feasible,
+                    "violations": e.violations,
+                    "runs": e.runs,
+                }
+                for e in res.history
+            ],
+            indent=1,
+            default=float,
+        )
+    )
+    if not best.feasible:
+        _say("tune: no candidate met the constraints; no rig file written")
+        return 1
+    name = args.name or f"{rig.name}_tuned"
+    target = Path(args.write) if args.write else out / "tuned.toml"
+    g = {k: (np.asarray(v, float) if isinstance(v, list) else v) for k, v in best.gains.items()}
+    note = (
+        f"Gains found by `cdpr-rt tune {command_line(args)}`\non the offline simulation "
+        f"({hz.duration:g} s runs, error window {hz.window[0]:g}-{hz.window[1]:g} s, noise seeds "
+        f"{list(hz.seeds)}): search objective {1e3 * best.objective:.2f} mm\nagainst "
+        f'{1e3 * res.start.objective:.2f} mm for the input\'s gains (docs/reproduction.md, "Tuned gains").'
+    )
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(rig_file_text(Path(args.rig), target, name, g, note))
+    tuned = load_rig(target)  # the file must load and extend the input
+    _say(f"tune: wrote {target}")
+    final = rig.simulation["duration"] if args.final_duration is None else args.final_duration
+    rows = {}
+    logs = {}
+    if final > 0:
+        for label, r in (("input", rig), ("tuned", tuned)):
+            for s in scen:
+                _say(f"tune: report run {label} {s} ({final:g} s)")
+                rr = run_scenario(r, s, final)
+                rows[(label, s)] = rr["metrics"]
+                logs[(label, s)] = rr["log"]
+    (out / "report.md").write_text(report_text(args, rig, tuned, res, rows, final))
+    if logs and not args.no_figures:
+        report_figures(logs, out)
+    _say(f"tune: wrote {out / 'report.md'}")
+    return 0
+
+
+def command_line(args) -> str:
+    """The options of this run that differ from the defaults, as a command line."""
+    parts = [f"--rig {args.rig}", f"--scenario {args.scenario}", f"--budget {args.budget}"]
+    defaults = {
+        "duration": 10.0,
+        "window": "5,10",
+        "seeds": "1,2",
+        "plant_dt": 1e-3,
+        "t_margin": 2.0,
+        "noise_t_margin": None,
+        "max_slack_noise": None,
+        "energy_factor": 1.5,
+        "max_error": 0.15,
+        "step": 3.0,
+        "start": None,
+    }
+    for k, d in defaults.items():
+        v = getattr(args, k)
+        if v != d:
+            text = f"'{v}'" if k == "start" else str(v)
+            parts.append(f"--{k.replace('_', '-')} {text}")
+    return " ".join(parts)
+
+
+def report_text(args, rig, tuned, res, rows, final) -> str:
+    g0, g1 = gains_of(rig), gains_of(tuned)
+    lines = [
+        f"# Tuning report: {rig.name} -> {tuned.name}",
+        "",
+        f"Command: `cdpr-rt tune {command_line(args)} --out {args.out}"
+        + (f" --write {args.write}" if args.write else "")
+        + "`",
+        "",
+        "| gain | input | tuned |",
+        "|---|---|---|",
+    ]
+    for k in ("kp", "kd", "alpha1", "sigma1", "gamma_theta", "epsilon", "ks"):
+        a, b = g0[k], g1[k]
+        fmt = (lambda v: ", ".join(f"{x:.4g}" for x in v)) if isinstance(a, np.ndarray) else (lambda v: f"{v:.4g}")
+        lines.append(f"| {k} | {fmt(a)} | {fmt(b)} |")
+    lines += [
+        "",
+        f"Search: {len(res.history)} evaluations; objective (mean RMS error over the search window) "
+        f"{1e3 * res.start.objective:.2f} mm -> {1e3 * res.best.objective:.2f} mm.",
+        "",
+    ]
+    if rows:
+        lines += [
+            f"Full runs ({final:g} s, the rig's plant step; error window 10-30 s clipped to the run):",
+            "",
+            "| gains | scenario | rms e (mm) | max e (mm) | tau min (N) | tau max (N) | energy (N^2 s) "
+            "| slack samples | infeasible cycles | saturated cycles |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for (label, s), m in rows.items():
+            rms, mx = m["rms_e_window"], m["max_e_window"]
+            if rms is None:
+                lines.append(f"| {label} | {s} | (run shorter than 10 s) |")
+                continue
+            lines.append(
+                f"| {label} | {s} | {1e3 * rms:.2f} | {1e3 * mx:.2f} | {m['tau_min']:.1f} | "
+                f"{m['tau_max']:.1f} | {m['energy']:.3g} | {m['slack_events']} | {m['infeasible_cycles']} | "
+                f"{m['saturated_cycles']} |"
+            )
+        lines += ["", "![](error_norm.png) ![](tensions.png)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def report_figures(logs: dict, out: Path) -> None:
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for (label, s), log in logs.items():
+        ax.plot(log["t"], 1e3 * log["e_norm"], label=f"{label} {s}", lw=0.8)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("|e| (mm, rad)")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "error_norm.png", dpi=110)
+    plt.close(fig)
+    scen = sorted({s for _, s in logs})
+    fig, axes = plt.subplots(len(scen), 2, figsize=(9, 3 * len(scen)), squeeze=False, sharey=True)
+    for i, s in enumerate(scen):
+        for j, label in enumerate(("input", "tuned")):
+            log = logs.get((label, s))
+            if log is None:
+                continue
+            axes[i][j].plot(log["t"], log["tau_meas"], lw=0.6)
+            axes[i][j].set_title(f"{label} gains, {s}")
+            axes[i][j].set_xlabel("t (s)")
+        axes[i][0].set_ylabel("tension (N)")
+    fig.tight_layout()
+    fig.savefig(out / "tensions.png", dpi=110)
+    plt.close(fig)
