@@ -4,7 +4,8 @@ The decision vector is the logarithm of seven gains (`PARAMS`): the outer loop's
 rotation gains keep their ratio to them), alpha1, the leakage sigma1, the mass adaptation gain Gamma_1, the
 robust term's epsilon, and the RISE gain ks of the inner loop. Every candidate is a rig
 (`cdpr_rt.tune.variants.rig_with`) run through `cdpr_rt.sim.offline.run_scenario`: the nominal scenario and
-the noise scenario (Sim 4) with several seeds, on a short horizon, the error taken over a window after the start transient.
+the noise scenario (Sim 4) with several seeds, on a short horizon, the error taken over a window after the
+start transient.
 
 Objective: the mean over those runs of the RMS error over the window (m). Constraints a rig engineer sets
 (`Constraints`), checked on every run: every true cable tension within [t_min - t_margin, t_max - t_margin], no
