@@ -280,7 +280,7 @@ TABLES: dict[str, tuple[bool, str]] = {
     "trajectory": (True, "desired trajectory and its limits"),
     "simulation": (False, "offline simulation (cdpr-rt simulate)"),
     "plant": (False, "true plant of the simulations and the simulated robot (default: nominal)"),
-    "sim_robot": (False, "the simulated robot's sensors (sim_bus/sim_robot.py)"),
+    "sim_robot": (False, "the simulated robot's sensors (sim_bus/sim_robot/)"),
     "can": (False, "CAN: buses, drives, load cells (needed by cdpr-rt run)"),
     "can.buses": (False, "one [can.buses.NAME] per bus"),
     "can.buses.*": (False, "a bus: python-can configuration (other keys go to can.Bus unchanged)"),

@@ -1,4 +1,4 @@
-"""Seeded fuzz campaigns against a running lockstep loop on the simulated robot (harness: tests/hostile.py).
+"""Seeded fuzz campaigns against a running lockstep loop on the simulated robot (harness: tests/lockstep_rig.py).
 
 Each campaign injects for one second of run time: random and extreme frames on every bus and identifier (the
 drives' own and the load cells' included, spoofed to the controller and put on the wire), drive state and NMT

@@ -228,7 +228,7 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The closed loop in lockstep over vcan0..2 (controller = cdpr_rt.runtime.loop.Runtime, robot = sim_bus/sim_robot.py
+# The closed loop in lockstep over vcan0..2 (controller = cdpr_rt.runtime.loop.Runtime, robot = sim_bus/sim_robot/
 # with bus_interface="rig"), and the same scenario over the sim_bus hub on the host.
 
 SCENARIO = REPO / "tests" / "vm_scenarios" / "vcan_closed_loop.py"

@@ -30,7 +30,7 @@ def cmd_service(args) -> int:
         log.error("cannot load runtime factory %s: %s", args.runtime, exc)
         return EXIT_CONFIG
     if args.lockstep:
-        # the loop paced by a simulated robot (sim_bus/sim_robot.py --mode lockstep) instead of the wall clock:
+        # the loop paced by a simulated robot (python -m sim_bus.sim_robot --mode lockstep) instead of the wall clock:
         # for tests of the service itself on a simulated rig; the factory must take lockstep=True
         factory = functools.partial(factory, lockstep=True)
     stop = threading.Event()

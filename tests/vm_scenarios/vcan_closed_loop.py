@@ -1,4 +1,4 @@
-"""The closed loop in lockstep: `cdpr_rt.runtime.loop.Runtime` against the simulated robot (sim_bus/sim_robot.py).
+"""The closed loop in lockstep: `cdpr_rt.runtime.loop.Runtime` against the simulated robot (sim_bus/sim_robot/).
 
     python tests/vm_scenarios/vcan_closed_loop.py --out R.json [--transport vcan|sim_bus] [--duration 1.5]
                                                   [--rig config/vcan_planar4.toml] [--workdir DIR]
