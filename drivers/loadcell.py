@@ -4,9 +4,14 @@ The frame layout comes from the DBC named by ``[can.loadcells].dbc`` (default ``
 cantools reads it once, at construction, and we compile each message into a ``struct.Struct``; cantools is
 never in the receive path (a test checks the struct decode against cantools' own decode of the DBC).
 
-Every signal of the listed messages is one cell's raw count, cells numbered in message order and then by start
-bit.  Signals must be byte-aligned little-endian 8/16/32-bit integers (the usual amplifier layout: four int16 in
-one 8-byte frame).  Tension of cell i: ``gain[i] * raw + offset[i]`` (N).
+Every signal of the listed messages is one cell, cells numbered in message order and then by byte position.
+Each signal is read as the DBC defines it: its length (8, 16 or 32 bits), signedness, byte order (one per
+message), factor and offset; :func:`compile_layout` refuses at load, naming the message and the signal, what the
+struct decoder cannot honour (multiplexing, floats, value tables, fields off byte boundaries, mixed byte orders).
+The signal's value, in the DBC's unit, is ``scale * raw + dbc_offset``; the rig's calibration maps it to
+newtons: tension of cell i ``gain[i] * value + offset[i]`` (N).  The DBC's unit is not interpreted: a DBC in
+counts (the shipped one) needs gain in N per count, a DBC in N gain 1 and offset 0; ``LoadCells.units`` lists
+the DBC's units.  The receive path folds both into one multiply-add per cell on the raw integer.
 
 Rig keys, ``[can.loadcells]``: ``bus``; ``dbc``; ``message`` (a name or a list of names, e.g.
 ``["LoadCells", "LoadCells2"]`` for 8 cables); ``offset`` and ``gain`` (one per cell); ``rate_hz`` (optional,
@@ -19,6 +24,7 @@ import math
 import struct
 from collections.abc import Mapping
 from pathlib import Path
+from typing import NamedTuple
 
 import can
 import cantools
@@ -36,8 +42,38 @@ def resolve_path(p: str) -> Path:
     return path
 
 
-def compile_layout(dbc_path, messages) -> list[tuple[str, int, int, struct.Struct, list[str], float | None]]:
-    """``[(message name, can_id, dlc, Struct, [signal names], cycle_time_ms)]`` compiled from the DBC."""
+class MessageLayout(NamedTuple):
+    """One DBC message compiled for the receive path: ``struct`` unpacks every signal's raw integer, in
+    ``signals`` order; the signal's value in its DBC unit is ``raw * scale[j] + offset[j]``."""
+
+    name: str
+    can_id: int
+    dlc: int
+    struct: struct.Struct
+    signals: list[str]
+    cycle_time: float | None
+    scale: list[float]
+    offset: list[float]
+    raw_range: list[tuple[int, int]]
+    units: list[str]
+
+
+_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h", (32, False): "I", (32, True): "i"}
+
+
+def _refuse(path, msg_name: str, sig_name: str, why: str) -> ConfigError:
+    return ConfigError(f"{path}: message {msg_name}, signal {sig_name}: {why}", key="can.loadcells.dbc")
+
+
+def compile_layout(dbc_path, messages) -> list[MessageLayout]:
+    """Each listed DBC message compiled into a :class:`MessageLayout`.
+
+    Honoured from the DBC: each signal's start bit, length, signedness, byte order (``@1`` little-endian,
+    ``@0`` big-endian), factor and offset.  Refused with a :class:`ConfigError` naming the message and the
+    signal: a multiplexer or multiplexed signal, a float signal, a signal with a value table (choices), a length
+    other than 8/16/32 bits, a field not on byte boundaries, little- and big-endian signals in one message,
+    overlapping signals, and a factor that is zero or not finite.  A message with an extended id is refused too.
+    """
     path = resolve_path(str(dbc_path))
     try:
         db = cantools.database.load_file(str(path))
@@ -56,24 +92,56 @@ def compile_layout(dbc_path, messages) -> list[tuple[str, int, int, struct.Struc
             raise ConfigError(
                 f"{path}: {name} uses an extended id; only 11-bit ids are supported", key="can.loadcells.message"
             )
-        fmt, pos, names = "<", 0, []
-        for s in sorted(m.signals, key=lambda s: s.start):
-            if s.start % 8 or s.length not in (8, 16, 32) or s.byte_order != "little_endian" or s.is_float:
-                raise ConfigError(
-                    f"{path}: {name}.{s.name} must be a byte-aligned little-endian "
-                    f"8/16/32-bit integer (start {s.start}, length {s.length})",
-                    key="can.loadcells.message",
+        order, pos, fields = None, 0, []
+        for s in m.signals:
+            if s.is_multiplexer or s.multiplexer_ids:
+                why = "is the multiplexer switch" if s.is_multiplexer else f"is multiplexed (ids {s.multiplexer_ids})"
+                raise _refuse(path, name, s.name, f"{why}; the load-cell decoder reads every signal of every frame")
+            if s.is_float:
+                raise _refuse(path, name, s.name, "is an IEEE float; the load-cell decoder reads integer signals")
+            if s.choices:
+                raise _refuse(path, name, s.name, "has a value table (choices); a load-cell signal is a number")
+            if s.length not in (8, 16, 32):
+                raise _refuse(path, name, s.name, f"is {s.length} bits; the decoder reads 8, 16 or 32-bit fields")
+            big = s.byte_order == "big_endian"
+            if s.start % 8 != (7 if big else 0):
+                raise _refuse(
+                    path,
+                    name,
+                    s.name,
+                    f"starts at bit {s.start}, not on a byte boundary (a {s.byte_order} field starts at bit "
+                    f"{'8k+7' if big else '8k'})",
                 )
-            if s.start // 8 < pos:
-                raise ConfigError(f"{path}: {name}.{s.name} overlaps the previous signal", key="can.loadcells.message")
-            fmt += "x" * (s.start // 8 - pos)
-            fmt += ("b" if s.is_signed else "B", "h" if s.is_signed else "H", None, "i" if s.is_signed else "I")[
-                s.length // 8 - 1
-            ]
-            pos = s.start // 8 + s.length // 8
+            if order is not None and s.byte_order != order[1]:
+                raise _refuse(
+                    path, name, s.name, f"is {s.byte_order} where {order[0]} is {order[1]}: one byte order per message"
+                )
+            order = order or (s.name, s.byte_order)
+            scale, offset = float(s.scale), float(s.offset)
+            if scale == 0 or not math.isfinite(scale) or not math.isfinite(offset):
+                raise _refuse(
+                    path, name, s.name, f"factor {s.scale} and offset {s.offset}: need a finite non-zero factor"
+                )
+            fields.append((s.start // 8, s))
+        fmt = ">" if order and order[1] == "big_endian" else "<"
+        names, scales, offsets, ranges, units = [], [], [], [], []
+        for byte, s in sorted(fields, key=lambda f: f[0]):
+            if byte < pos:
+                raise _refuse(path, name, s.name, "overlaps the previous signal")
+            fmt += "x" * (byte - pos) + _CODES[s.length, s.is_signed]
+            pos = byte + s.length // 8
             names.append(s.name)
+            scales.append(float(s.scale))
+            offsets.append(float(s.offset))
+            bits = s.length
+            ranges.append((-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if s.is_signed else (0, (1 << bits) - 1))
+            units.append(s.unit or "")
         fmt += "x" * (m.length - pos)
-        out.append((name, m.frame_id, m.length, struct.Struct(fmt), names, m.cycle_time))
+        out.append(
+            MessageLayout(
+                name, m.frame_id, m.length, struct.Struct(fmt), names, m.cycle_time, scales, offsets, ranges, units
+            )
+        )
     return out
 
 
@@ -129,7 +197,7 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     """Load-cell frames for the bus budget: ``[(bus, name, can_id, dlc, rate_hz)]``."""
     opt = loadcell_options(rig_cfg)
     plan = []
-    for name, cid, dlc, _, _, cycle in compile_layout(opt["dbc"], opt["messages"]):
+    for name, cid, dlc, _, _, cycle, *_ in compile_layout(opt["dbc"], opt["messages"]):
         rate = opt["rate_hz"] or (1000.0 / cycle if cycle else 1000.0)
         plan.append((opt["bus"], name, cid, dlc, float(rate)))
     if opt["trigger"] == "sync":
@@ -152,9 +220,10 @@ class LoadCells:
         opt = loadcell_options(rig_cfg)
         self.bus = opt["bus"]
         self.layout = compile_layout(opt["dbc"], opt["messages"])
-        n = sum(len(names) for *_, names, _ in self.layout)
+        n = sum(len(lay.signals) for lay in self.layout)
         self.n = n
-        self.signal_names = [s for *_, names, _ in self.layout for s in names]
+        self.signal_names = [s for lay in self.layout for s in lay.signals]
+        self.units = [u for lay in self.layout for u in lay.units]
         offset, gain = opt["offset"], opt["gain"]
         for key, v in (("offset", offset), ("gain", gain)):
             if not isinstance(v, (list, tuple)) or len(v) != n:
@@ -168,7 +237,9 @@ class LoadCells:
                     f"[can.loadcells].{key} entries must be finite numbers, got {v!r}", key=f"can.loadcells.{key}"
                 )
         if any(g == 0 for g in gain):
-            raise ConfigError("[can.loadcells].gain entries must be non-zero (N per count)", key="can.loadcells.gain")
+            raise ConfigError(
+                "[can.loadcells].gain entries must be non-zero (N per unit of the DBC signal)", key="can.loadcells.gain"
+            )
         self.offset = [float(x) for x in offset]
         self.gain = [float(x) for x in gain]
         self.tension = np.zeros(n)
@@ -178,27 +249,17 @@ class LoadCells:
         self._table = {}
         first = 0
         self.range_max = math.inf
-        for _name, cid, dlc, st, names, _ in self.layout:
-            k = len(names)
-            sizes = {"b": 8, "B": 8, "h": 16, "H": 16, "i": 32, "I": 32}
-            codes = [c for c in st.format if c in sizes]
-            extremes = set()
-            for j, c in enumerate(codes):
-                bits = sizes[c]
-                lo_raw, hi_raw = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if c.islower() else (0, (1 << bits) - 1)
-                extremes |= {lo_raw, hi_raw} if c.islower() else {hi_raw}
-                i = first + j
-                top = max(self.gain[i] * (lo_raw + 1), self.gain[i] * (hi_raw - 1)) + self.offset[i]
-                self.range_max = min(self.range_max, top)
+        for lay in self.layout:
+            k = len(lay.signals)
             cells = list(range(first, first + k))
-            self._table[cid] = (
-                dlc,
-                st.unpack_from,
-                cells,
-                [self.gain[i] for i in cells],
-                [self.offset[i] for i in cells],
-                frozenset(extremes),
-            )
+            # tension = gain * (scale * raw + dbc_offset) + offset, folded into one multiply-add per cell
+            gains = [self.gain[i] * sc for i, sc in zip(cells, lay.scale)]
+            offsets = [self.gain[i] * off + self.offset[i] for i, off in zip(cells, lay.offset)]
+            extremes = []  # per cell: the counts that mean over-range (both ends if signed, the top if unsigned)
+            for (lo_raw, hi_raw), g, o in zip(lay.raw_range, gains, offsets):
+                extremes.append(frozenset((lo_raw, hi_raw) if lo_raw < 0 else (hi_raw,)))
+                self.range_max = min(self.range_max, max(g * (lo_raw + 1), g * (hi_raw - 1)) + o)
+            self._table[lay.can_id] = (lay.dlc, lay.struct.unpack_from, tuple(zip(cells, gains, offsets, extremes)))
             first += k
 
     def rx_ids(self) -> dict[str, list[int]]:
@@ -220,18 +281,17 @@ class LoadCells:
         }
 
     def _take(self, entry, data, t: float) -> bool:
-        dlc, unpack, cells, gains, offsets, extremes = entry
+        dlc, unpack, cells = entry
         if len(data) != dlc:
             self.counters["bad_dlc"] += 1
             return True
         self.counters["rx"] += 1
         tension, raw_arr, last = self.tension, self.raw, self.last_rx
-        for j, raw in enumerate(unpack(data)):
-            i = cells[j]
+        for raw, (i, gain, offset, extremes) in zip(unpack(data), cells):
             if raw in extremes:
                 self.counters["saturated"] += 1
                 continue
             raw_arr[i] = raw
-            tension[i] = gains[j] * raw + offsets[j]
+            tension[i] = gain * raw + offset
             last[i] = t
         return True

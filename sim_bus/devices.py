@@ -842,10 +842,13 @@ class ODriveAxisDevice:
 class LoadCellAmp:
     """An emulated load-cell amplifier: tensions (N) -> raw counts -> the DBC's frames.
 
-    ``raw = round((tension - offset) / gain)`` per cell, saturated to the signal's range: the inverse of the
-    controller's ``tension = gain * raw + offset``.  The frame layout is read from the DBC with cantools once,
-    at construction; frames are packed with a precompiled ``struct``.  Noise is the caller's business (add it to
-    the tensions).  ``rate_hz`` sets the :meth:`tick` period.
+    Per cell, the inverse of the controller's ``tension = gain * (scale * raw + dbc_offset) + offset``:
+    ``raw = round(((tension - offset) / gain - dbc_offset) / scale)``, saturated to the signal's range, with
+    ``scale`` (factor), ``dbc_offset``, length, signedness and byte order from the DBC's signal.  The frame layout
+    is read from the DBC with cantools once, at construction; frames are packed with a precompiled ``struct``
+    (one byte order per message; multiplexed, float, value-table and non-byte-aligned signals are refused with a
+    ``ValueError``).  Noise is the caller's business (add it to the tensions).  ``rate_hz`` sets the
+    :meth:`tick` period.
     """
 
     def __init__(
@@ -857,23 +860,33 @@ class LoadCellAmp:
         rate_hz: float = 1000.0,
     ):
         db = cantools.database.load_file(str(dbc_path))
-        self.layout = []  # (can_id, dlc, Struct, [(cell index, lo, hi)])
-        self._order = []
+        self.layout = []  # (can_id, dlc, Struct, [(cell index, lo, hi, scale, dbc_offset)])
         cell = 0
         for name in messages:
             m = db.get_message_by_name(name)
-            sigs = sorted(m.signals, key=lambda s: s.start)
-            fmt, pos, cells = "<", 0, []
-            for s in sigs:
-                if s.start % 8 or s.length not in (8, 16, 32) or s.byte_order != "little_endian":
-                    raise ValueError(f"{dbc_path}: {name}.{s.name} is not a byte-aligned little-endian integer")
+            orders = {s.byte_order for s in m.signals}
+            if len(orders) > 1:
+                raise ValueError(f"{dbc_path}: {name} mixes little- and big-endian signals")
+            big = orders == {"big_endian"}
+            fmt, pos, cells = ">" if big else "<", 0, []
+            for s in sorted(m.signals, key=lambda s: s.start // 8):
+                if (
+                    s.start % 8 != (7 if big else 0)
+                    or s.length not in (8, 16, 32)
+                    or s.is_float
+                    or s.choices
+                    or s.is_multiplexer
+                    or s.multiplexer_ids
+                    or not s.scale
+                ):
+                    raise ValueError(f"{dbc_path}: {name}.{s.name} is not a byte-aligned, plain, scaled integer")
                 fmt += "x" * (s.start // 8 - pos)
                 fmt += {8: "b", 16: "h", 32: "i"}[s.length] if s.is_signed else {8: "B", 16: "H", 32: "I"}[s.length]
                 pos = s.start // 8 + s.length // 8
                 lo, hi = (
                     (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
                 )
-                cells.append((cell, lo, hi))
+                cells.append((cell, lo, hi, float(s.scale), float(s.offset)))
                 cell += 1
             fmt += "x" * (m.length - pos)
             self.layout.append((m.frame_id, m.length, struct.Struct(fmt), cells))
@@ -896,8 +909,8 @@ class LoadCellAmp:
         out = []
         for can_id, _dlc, st, cells in self.layout:
             vals = []
-            for i, lo, hi in cells:
-                raw = round((self.tension[i] - self.offset[i]) / self.gain[i])
+            for i, lo, hi, scale, dbc_offset in cells:
+                raw = round(((self.tension[i] - self.offset[i]) / self.gain[i] - dbc_offset) / scale)
                 if raw < lo or raw > hi:
                     self.saturated += 1
                     raw = lo if raw < lo else hi

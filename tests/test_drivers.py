@@ -664,7 +664,7 @@ def test_loadcell_struct_codec_matches_cantools():
     rng = random.Random(7)
     layout = compile_layout(DBC, ["LoadCells", "LoadCells2"])
     assert [(n, cid, dlc) for n, cid, dlc, *_ in layout] == [("LoadCells", 0x50, 8), ("LoadCells2", 0x51, 8)]
-    for _name, cid, dlc, st, names, _ in layout:
+    for _name, cid, dlc, st, names, *_ in layout:
         for _ in range(200):
             data = bytes(rng.getrandbits(8) for _ in range(dlc))
             ref = db.decode_message(cid, data, scaling=False)
