@@ -119,9 +119,8 @@ def compile_layout(dbc_path, messages) -> list[MessageLayout]:
             order = order or (s.name, s.byte_order)
             scale, offset = float(s.scale), float(s.offset)
             if scale == 0 or not math.isfinite(scale) or not math.isfinite(offset):
-                raise _refuse(
-                    path, name, s.name, f"factor {s.scale} and offset {s.offset}: need a finite non-zero factor"
-                )
+                why = f"factor {s.scale}, offset {s.offset}: need a finite non-zero factor, a finite offset"
+                raise _refuse(path, name, s.name, why)
             fields.append((s.start // 8, s))
         fmt = ">" if order and order[1] == "big_endian" else "<"
         names, scales, offsets, ranges, units = [], [], [], [], []
@@ -136,6 +135,8 @@ def compile_layout(dbc_path, messages) -> list[MessageLayout]:
             bits = s.length
             ranges.append((-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if s.is_signed else (0, (1 << bits) - 1))
             units.append(s.unit or "")
+        if pos > m.length:
+            raise _refuse(path, name, names[-1], f"ends at byte {pos}, past the message's {m.length} bytes")
         fmt += "x" * (m.length - pos)
         out.append(
             MessageLayout(
