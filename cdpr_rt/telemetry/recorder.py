@@ -1,7 +1,22 @@
 """MCAP recordings of a rig's telemetry: ``cdpr-rt record`` writes them, ``cdpr-rt plot`` draws them.
 
 A recording has one JSON channel per key (``cdpr/<rig>/state``, ``stats``, ``events``), each with a JSON schema
-(Foxglove plots these directly), and the telemetry schema of the state records as metadata.
+whose every field has one plain type (``number``, ``integer``, ``string``, ``boolean``, ``array`` of one item
+type, ``object`` with its ``properties``), so Foxglove opens and plots them; the telemetry schema of the state
+records is kept as metadata. docs/telemetry.md lists the channels and their fields.
+
+Values JSON cannot carry: a non-finite scalar (NaN, inf) is left out of the message, and so is a vector with any
+non-finite element; the names of the fields left out are listed in the message's ``missing`` (strings).
+``cdpr-rt plot`` reads a field that is left out as NaN. A stats or events field the schema does not declare (an
+event pushed with a field of its own) or whose value does not have the declared type goes into ``extra``, a JSON
+string of those fields by name (dotted for nested ones).
+
+Times: every message's ``log_time`` and ``publish_time`` are the loop's own sample time ``t`` (seconds) mapped to
+nanoseconds on one fixed epoch offset, taken once per recording from the first message that carries a ``t``
+(offset = receive wall time - t). State samples, stats (the ``t`` of the window's last sample) and the events that
+carry a ``t`` use it; events without one use their ``wall_time``. Log times strictly increase within a channel: a
+message whose mapped time is not after the channel's previous one (two samples sharing a ``t``) is logged 1 ns
+after it.
 """
 
 from __future__ import annotations
@@ -20,25 +35,58 @@ from cdpr_rt.sim.plots import make_figures
 
 from .attach import install_stop, open_receiver, restore, user_error
 from .decode import record_to_dict
+from .json_schemas import EVENTS_SCHEMA, STATE_SCHEMA_NAME, STATS_SCHEMA, conform, state_json_schema
 
-STATE_SCHEMA_NAME = "cdpr_rt.State"
 MCAP_PROFILE = ""
+NS = 1_000_000_000
 
 
-def state_json_schema(schema) -> dict:
-    """JSON schema of one recorded state message (from the telemetry schema)."""
-    props = {"seq": {"type": "integer"}, "state_name": {"type": "string"}, "e_norm": {"type": "number"}}
-    for f in schema.doc["record"]["fields"]:
-        kind = "number" if f["dtype"][1] == "f" else "integer"
-        if f["shape"]:
-            props[f["name"]] = {"type": "array", "items": {"type": [kind, "null"]}}
-        else:
-            props[f["name"]] = {"type": [kind, "null"]}
-    return {"title": STATE_SCHEMA_NAME, "type": "object", "properties": props}
+def _json(obj) -> bytes:
+    return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+
+
+def _text(v):
+    """A value for ``extra``: JSON-able, non-finite floats as null (``extra`` is a string, not a typed field)."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, (list, tuple)):
+        return [_text(x) for x in v]
+    if isinstance(v, dict):
+        return {str(k): _text(x) for k, x in v.items()}
+    return v if v is None or isinstance(v, (int, str, bool)) else str(v)
+
+
+class LogClock:
+    """Log times (ns) from the loop's sample time ``t`` on one epoch offset, strictly increasing per channel.
+
+    The offset (receive wall time - t) is taken from the first message that carries a ``t`` and kept for the
+    whole recording. A time not after the channel's previous one becomes that one + 1 ns.
+    """
+
+    def __init__(self):
+        self.offset_ns: int | None = None
+        self._last: dict[str, int] = {}
+        self.bumped = 0  # times moved forward to keep a channel strictly increasing
+
+    def mapped(self, t, recv_ns: int) -> int | None:
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t):
+            return None
+        t_ns = round(t * NS)
+        if self.offset_ns is None:
+            self.offset_ns = int(recv_ns) - t_ns
+        return self.offset_ns + t_ns
+
+    def stamp(self, channel: str, ns: int) -> int:
+        last = self._last.get(channel)
+        if last is not None and ns <= last:
+            ns = last + 1
+            self.bumped += 1
+        self._last[channel] = ns
+        return ns
 
 
 class McapRecorder:
-    """Writes state (JSON per record), stats and events (JSON) channels; the telemetry schema as metadata."""
+    """Writes the state, stats and events channels (JSON, JSON-schema schemas); the telemetry schema as metadata."""
 
     def __init__(self, path: Path, rig: str):
         self.path = Path(path)
@@ -51,21 +99,22 @@ class McapRecorder:
         self.first_seq = None
         self.last_seq = None
         self.schema_ids = []
-        obj_schema = self.w.register_schema(
-            name="cdpr_rt.Json", encoding="jsonschema", data=json.dumps({"type": "object"}).encode()
-        )
-        for leaf in ("stats", "events"):
+        self.clock = LogClock()
+        self.left_out = 0  # fields left out of messages (non-finite or not of their type)
+        self._schemas = {"stats": STATS_SCHEMA, "events": EVENTS_SCHEMA}
+        for leaf, sch in self._schemas.items():
+            sid = self.w.register_schema(name=sch["title"], encoding="jsonschema", data=_json(sch))
             self._channels[leaf] = self.w.register_channel(
-                topic=f"cdpr/{rig}/{leaf}", message_encoding="json", schema_id=obj_schema
+                topic=f"cdpr/{rig}/{leaf}", message_encoding="json", schema_id=sid
             )
 
     def set_schema(self, schema):
         if schema.id in self.schema_ids:
             return
         self.schema_ids.append(schema.id)
-        sid = self.w.register_schema(
-            name=STATE_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(state_json_schema(schema)).encode()
-        )
+        sch = state_json_schema(schema)
+        self._schemas["state"] = sch
+        sid = self.w.register_schema(name=STATE_SCHEMA_NAME, encoding="jsonschema", data=_json(sch))
         self._channels["state"] = self.w.register_channel(
             topic=f"cdpr/{self.rig}/state",
             message_encoding="json",
@@ -74,30 +123,35 @@ class McapRecorder:
         )
         self.w.add_metadata(f"cdpr_rt.telemetry_schema.{schema.id}", {"schema": json.dumps(schema.doc)})
 
-    def write_state(self, schema, seq, rec, ns):
+    def _add(self, leaf, obj, ns, sequence):
+        msg, missing, extra = conform(obj, self._schemas[leaf])
+        if missing:
+            msg["missing"] = missing
+            self.left_out += len(missing)
+        if extra:
+            msg["extra"] = json.dumps(_text(extra), allow_nan=False)
+        ns = self.clock.stamp(leaf, ns)
+        self.w.add_message(
+            self._channels[leaf], log_time=ns, publish_time=ns, data=_json(msg), sequence=sequence & 0xFFFFFFFF
+        )
+        self.count[leaf] += 1
+
+    def write_state(self, schema, seq, rec, recv_ns):
         d = record_to_dict(rec, schema, seq)
         d["e_norm"] = float(np.linalg.norm(rec["e"]))
-        self.w.add_message(
-            self._channels["state"],
-            log_time=ns,
-            publish_time=ns,
-            data=json.dumps(d).encode(),
-            sequence=seq & 0xFFFFFFFF,
-        )
-        self.count["state"] += 1
+        ns = self.clock.mapped(d.get("t"), recv_ns)
+        self._add("state", d, recv_ns if ns is None else ns, seq)
         if self.first_seq is None:
             self.first_seq = seq
         self.last_seq = seq
 
-    def write_json(self, leaf, obj, ns):
-        self.w.add_message(
-            self._channels[leaf],
-            log_time=ns,
-            publish_time=ns,
-            data=json.dumps(obj).encode(),
-            sequence=self.count[leaf] & 0xFFFFFFFF,
-        )
-        self.count[leaf] += 1
+    def write_json(self, leaf, obj, recv_ns):
+        ns = self.clock.mapped(obj.get("t"), recv_ns)
+        if ns is None:
+            wall = obj.get("wall_time")
+            ok = isinstance(wall, (int, float)) and not isinstance(wall, bool) and math.isfinite(wall)
+            ns = round(wall * NS) if ok else recv_ns
+        self._add(leaf, obj, ns, self.count[leaf])
 
     def close(self, summary: dict):
         self.w.add_metadata("cdpr_rt.recording", {k: json.dumps(v) for k, v in summary.items()})
@@ -173,6 +227,8 @@ def record_main(args) -> int:
             "malformed": rx.counters.malformed,
             "counters": dict(rx.counters),
             "end": end_info,
+            "left_out": rec.left_out,
+            "time_bumped": rec.clock.bumped,
         }
         rx.close()
         rec.close(summary)
@@ -202,18 +258,23 @@ def load_series(path: Path) -> dict:
             "cycle_us",
         )
     }
+    widths = {}  # vector lengths from the state schema (a field left out of a message reads as NaN)
     with open(path, "rb") as fh:
         reader = make_reader(fh)
-        for _schema, channel, message in reader.iter_messages():
+        for schema, channel, message in reader.iter_messages():
             if not channel.topic.endswith("/state"):
                 continue
+            if schema is not None and schema.id not in widths:
+                props = json.loads(schema.data).get("properties", {})
+                widths[schema.id] = {k: p.get("maxItems") for k, p in props.items() if p.get("type") == "array"}
+            width = widths.get(schema.id if schema is not None else None, {})
             d = json.loads(message.data)
             for k in cols:
                 v = d.get(k)
                 if isinstance(v, list):
                     v = [math.nan if x is None else x for x in v]
                 elif v is None:
-                    v = math.nan
+                    v = [math.nan] * width[k] if width.get(k) is not None else math.nan
                 cols[k].append(v)
     return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
 

@@ -1,0 +1,174 @@
+"""Recordings Foxglove opens: read back with the official ``mcap`` reader, every channel's JSON schema has plain
+field types and every object its properties, every message validates against its schema, log times strictly
+increase within each channel and come from the loop's sample time.
+
+The validator here is written for the subset of JSON schema the recorder uses (type, properties, items,
+minItems, maxItems), independent of the recorder's code. Every thread and subprocess started is stopped in a
+fixture teardown, by PID.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("zenoh")
+
+from mcap.reader import make_reader  # noqa: E402
+
+from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype  # noqa: E402
+from cdpr_rt.telemetry.publisher import EventQueue  # noqa: E402
+from cdpr_rt.telemetry.recorder import load_series  # noqa: E402
+from tests.test_telemetry_zenoh import RIG, fill, procs, telemetry  # noqa: E402, F401
+
+PLAIN = {"number", "integer", "string", "boolean", "array", "object"}
+
+
+def plain_type_problems(sch, path="$"):
+    """Every place in a JSON schema where a field is not one plain type or an object lacks its properties."""
+    out = []
+    t = sch.get("type")
+    if not isinstance(t, str) or t not in PLAIN:
+        return [f"{path}: type {t!r}"]
+    if t == "object":
+        props = sch.get("properties")
+        if not isinstance(props, dict) or not props:
+            return [f"{path}: object without properties"]
+        for k, p in props.items():
+            out += plain_type_problems(p, f"{path}.{k}")
+    elif t == "array":
+        if not isinstance(sch.get("items"), dict):
+            return [f"{path}: array without one item schema"]
+        out += plain_type_problems(sch["items"], f"{path}[]")
+    return out
+
+
+def validate(v, sch, path="$"):
+    """Errors of value ``v`` against ``sch`` (the subset above); extra object fields are errors too."""
+    t = sch["type"]
+    if t == "object":
+        if not isinstance(v, dict):
+            return [f"{path}: not an object"]
+        errs = [f"{path}.{k}: not declared" for k in v if k not in sch["properties"]]
+        for k, x in v.items():
+            if k in sch["properties"]:
+                errs += validate(x, sch["properties"][k], f"{path}.{k}")
+        return errs
+    if t == "array":
+        if not isinstance(v, list):
+            return [f"{path}: not an array"]
+        if not sch.get("minItems", 0) <= len(v) <= sch.get("maxItems", math.inf):
+            return [f"{path}: {len(v)} items"]
+        return [e for i, x in enumerate(v) for e in validate(x, sch["items"], f"{path}[{i}]")]
+    ok = {
+        "number": isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v),
+        "integer": isinstance(v, int) and not isinstance(v, bool),
+        "string": isinstance(v, str),
+        "boolean": isinstance(v, bool),
+    }[t]
+    return [] if ok else [f"{path}: {v!r} is not {t}"]
+
+
+def test_validator_catches_what_foxglove_rejects():
+    assert plain_type_problems({"type": "object", "properties": {"a": {"type": ["number", "null"]}}})
+    assert plain_type_problems({"type": "object"})
+    assert plain_type_problems({"type": "array", "items": {"type": "object"}})
+    sch = {
+        "type": "object",
+        "properties": {"a": {"type": "number"}, "v": {"type": "array", "items": {"type": "number"}}},
+    }
+    assert not plain_type_problems(sch)
+    assert validate({"a": None}, sch) and validate({"v": [1.0, None]}, sch) and validate({"b": 1}, sch)
+    assert not validate({"a": 1.5, "v": [1, 2.0]}, sch)
+
+
+def read(path):
+    """Per topic: (schema dict, [(log_time, publish_time, message dict)]), with the official reader."""
+    out = {}
+    with open(path, "rb") as fh:
+        for schema, channel, message in make_reader(fh).iter_messages(log_time_order=False):
+            assert schema is not None and schema.encoding == "jsonschema", channel.topic
+            assert channel.message_encoding == "json"
+            text = message.data.decode()
+            assert "NaN" not in text and "Infinity" not in text  # strict JSON
+            entry = out.setdefault(channel.topic, (json.loads(schema.data), []))
+            entry[1].append((message.log_time, message.publish_time, json.loads(text)))
+    return out
+
+
+def test_recording_has_plain_schemas_valid_messages_and_loop_times(telemetry, procs, tmp_path):  # noqa: F811
+    """A recorded stream with NaN tensions, two samples sharing a t, a fault event with a field of its own."""
+    n = 400
+    ring = LocalRing(make_sample_dtype(3, 4, 6), 1024)
+    events = EventQueue()
+    tt, ep = telemetry(ring, {"state_hz": 0}, events=events)
+    out = tmp_path / "rec.mcap"
+    rec = procs.start("record", "--connect", ep, "--rig", RIG, "--out", str(out), "--until-end")
+    assert tt.wait_for_subscribers(60) and tt.wait_for_subscribers(60, key="events"), "recorder not matched"
+    rec.wait_subscribed(120)
+    events.push("fault", "tension 2 above t_max", cable=2, trigger="tension", t=0.05)
+    nan_cycles = set(range(150, 160))
+    for k in range(n):  # the ring holds them all: no pacing needed
+        r = ring.push()
+        fill(r, k)
+        if k in nan_cycles:
+            r["tau_meas"][2] = np.nan  # a load cell without a reading
+            r["delta_hat"] = np.nan
+        if k == 201:
+            r["t"] = 200 * 1e-3  # two samples sharing a t
+        ring.commit()
+    tt.stop()
+    rec_out, rec_err = rec.communicate(timeout=180)
+    assert rec.returncode == 0, rec_err
+    summary = json.loads(rec_out.strip().splitlines()[-1])
+    assert summary["samples"] == n and summary["gaps"] == 0
+
+    topics = read(out)
+    assert set(topics) == {f"cdpr/{RIG}/{leaf}" for leaf in ("state", "stats", "events")}
+    for topic, (sch, msgs) in topics.items():
+        assert plain_type_problems(sch) == [], topic
+        for _, _, m in msgs:
+            assert validate(m, sch) == [], (topic, m)
+        logs = [lt for lt, _, _ in msgs]
+        assert all(b > a for a, b in zip(logs, logs[1:])), topic
+        assert all(lt == pt for lt, pt, _ in msgs)
+
+    # state: log time = the loop's t on one fixed offset (1 ns later for the sample sharing t)
+    sch, states = topics[f"cdpr/{RIG}/state"]
+    assert [m["cycle"] for _, _, m in states] == list(range(n))
+    offset = states[0][0] - round(states[0][2]["t"] * 1e9)
+    for lt, _, m in states:
+        want = offset + round(m["t"] * 1e9) + (1 if m["cycle"] == 201 else 0)
+        assert lt == want, m["cycle"]
+    assert states[201][2]["t"] == states[200][2]["t"] and states[201][0] == states[200][0] + 1
+    assert sch["properties"]["tau_meas"] == {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4}
+    # a non-finite value is left out and named in `missing`; the others are as sent
+    for _, _, m in states:
+        if m["cycle"] in nan_cycles:
+            assert "tau_meas" not in m and "delta_hat" not in m
+            assert sorted(m["missing"]) == ["delta_hat", "tau_meas"]
+        else:
+            assert "missing" not in m and m["tau_meas"] == [49.0 + m["cycle"] % 7] * 4 and m["delta_hat"] == 0.25
+
+    # stats on the same clock: the t of the window's last sample
+    _, stats = topics[f"cdpr/{RIG}/stats"]
+    assert stats
+    for lt, _, m in stats:
+        if "t" in m:
+            assert offset + round(m["t"] * 1e9) <= lt <= offset + round(m["t"] * 1e9) + len(stats)
+
+    # events: the fault with its declared field, the undeclared one kept in `extra`; loop time where given
+    _, evs = topics[f"cdpr/{RIG}/events"]
+    fault = next((lt, m) for lt, _, m in evs if m["kind"] == "fault")
+    assert fault[1]["cable"] == 2 and json.loads(fault[1]["extra"]) == {"trigger": "tension"}
+    assert fault[0] == offset + round(0.05 * 1e9)
+    change = next(m for _, _, m in evs if m["kind"] == "state")
+    assert change["message"] == "armed -> running" and change["cycle"] == 100
+    assert any(m["kind"] == "telemetry_end" and m["last_seq"] == n - 1 for _, _, m in evs)
+
+    # `cdpr-rt plot`'s reader: a field left out reads as NaN of the vector's width
+    series = load_series(out)
+    assert series["tau_meas"].shape == (n, 4)
+    assert np.isnan(series["tau_meas"][150]).all() and np.isnan(series["delta_hat"][150])
+    assert series["tau_meas"][149] == pytest.approx([49.0 + 149 % 7] * 4)
