@@ -7,6 +7,7 @@ minItems, maxItems), independent of the recorder's code. Every thread and subpro
 fixture teardown, by PID.
 """
 
+import argparse
 import json
 import math
 
@@ -17,10 +18,14 @@ pytest.importorskip("zenoh")
 
 from mcap.reader import make_reader  # noqa: E402
 
+from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype  # noqa: E402
-from cdpr_rt.telemetry.publisher import EventQueue  # noqa: E402
+from cdpr_rt.runtime.runner import _start_telemetry  # noqa: E402
+from cdpr_rt.telemetry.publisher import EventQueue, TelemetryThread  # noqa: E402
 from cdpr_rt.telemetry.recorder import load_series  # noqa: E402
-from tests.test_telemetry_zenoh import RIG, fill, procs, telemetry  # noqa: E402, F401
+from tests.conftest import CONFIG  # noqa: E402
+from tests.test_telemetry_hil import hil, telemetry_rig  # noqa: E402
+from tests.test_telemetry_zenoh import RIG, fill, free_port, procs  # noqa: E402, F401
 
 PLAIN = {"number", "integer", "string", "boolean", "array", "object"}
 
@@ -97,32 +102,44 @@ def read(path):
     return out
 
 
-def test_recording_has_plain_schemas_valid_messages_and_loop_times(telemetry, procs, tmp_path):  # noqa: F811
-    """A recorded stream with NaN tensions, two samples sharing a t, a fault event with a field of its own."""
-    n = 400
+def record_stream(procs, tmp_path, n=400, nan_cycles=(), rig_name=RIG, config=None):  # noqa: F811
+    """Publish ``n`` samples of ``fill`` (cycle 201 sharing cycle 200's t; NaN tensions in ``nan_cycles``) and a
+    fault event through a TelemetryThread, recorded by ``cdpr-rt record``; the file and the summary."""
     ring = LocalRing(make_sample_dtype(3, 4, 6), 1024)
     events = EventQueue()
-    tt, ep = telemetry(ring, {"state_hz": 0}, events=events)
-    out = tmp_path / "rec.mcap"
-    rec = procs.start("record", "--connect", ep, "--rig", RIG, "--out", str(out), "--until-end")
-    assert tt.wait_for_subscribers(60) and tt.wait_for_subscribers(60, key="events"), "recorder not matched"
-    rec.wait_subscribed(120)
-    events.push("fault", "tension 2 above t_max", cable=2, trigger="tension", t=0.05)
-    nan_cycles = set(range(150, 160))
-    for k in range(n):  # the ring holds them all: no pacing needed
-        r = ring.push()
-        fill(r, k)
-        if k in nan_cycles:
-            r["tau_meas"][2] = np.nan  # a load cell without a reading
-            r["delta_hat"] = np.nan
-        if k == 201:
-            r["t"] = 200 * 1e-3  # two samples sharing a t
-        ring.commit()
-    tt.stop()
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    tt = TelemetryThread(ring, rig_name, {"listen": [ep]}, {"state_hz": 0}, events=events, config=config)
+    tt.start()
+    try:
+        out = tmp_path / "rec.mcap"
+        rec = procs.start("record", "--connect", ep, "--rig", rig_name, "--out", str(out), "--until-end")
+        assert tt.wait_for_subscribers(60) and tt.wait_for_subscribers(60, key="events"), "recorder not matched"
+        rec.wait_subscribed(120)
+        events.push("fault", "tension 2 above t_max", cable=2, trigger="tension", t=0.05)
+        for k in range(n):  # the ring holds them all: no pacing needed
+            r = ring.push()
+            fill(r, k)
+            if k in nan_cycles:
+                r["tau_meas"][2] = np.nan  # a load cell without a reading
+                r["delta_hat"] = np.nan
+            if k == 201:
+                r["t"] = 200 * 1e-3  # two samples sharing a t
+            ring.commit()
+    finally:
+        tt.stop()
     rec_out, rec_err = rec.communicate(timeout=180)
     assert rec.returncode == 0, rec_err
     summary = json.loads(rec_out.strip().splitlines()[-1])
     assert summary["samples"] == n and summary["gaps"] == 0
+    return out, summary
+
+
+def test_recording_has_plain_schemas_valid_messages_and_loop_times(procs, tmp_path):  # noqa: F811
+    """A recorded stream with NaN tensions, two samples sharing a t, a fault event with a field of its own."""
+    n = 400
+    nan_cycles = set(range(150, 160))
+    out, summary = record_stream(procs, tmp_path, n, nan_cycles)
+    assert summary["scene"]["messages"] == 0  # the status names no rig file
 
     topics = read(out)
     assert set(topics) == {f"cdpr/{RIG}/{leaf}" for leaf in ("state", "stats", "events")}
@@ -172,3 +189,105 @@ def test_recording_has_plain_schemas_valid_messages_and_loop_times(telemetry, pr
     assert series["tau_meas"].shape == (n, 4)
     assert np.isnan(series["tau_meas"][150]).all() and np.isnan(series["delta_hat"][150])
     assert series["tau_meas"][149] == pytest.approx([49.0 + 149 % 7] * 4)
+
+
+def test_scene_has_one_entity_per_cable_at_the_loop_pose(procs, tmp_path):  # noqa: F811
+    """The rig file the status names gives the scene: at 20 Hz of sample time, one SceneUpdate with one line per
+    cable from its anchor to its attachment point at the sample's pose, coloured by tension (grey without a
+    reading), and a FrameTransform of the pose; both schemas plain and every message valid."""
+    path = CONFIG / "sim_planar4.toml"
+    rig = load_rig(path)
+    n = 400
+    out, summary = record_stream(
+        procs, tmp_path, n, nan_cycles={150}, rig_name=rig.name, config={"rig": rig.name, "source": str(path)}
+    )
+    assert summary["scene"]["from"] == str(path)
+    topics = read(out)
+    for topic, (sch, msgs) in topics.items():
+        assert plain_type_problems(sch) == [], topic
+        assert all(validate(m, sch) == [] for _, _, m in msgs), topic
+        logs = [lt for lt, _, _ in msgs]
+        assert all(b > a for a, b in zip(logs, logs[1:])), topic
+    _, states = topics[f"cdpr/{rig.name}/state"]
+    sch, scenes = topics[f"cdpr/{rig.name}/scene"]
+    tsch, tfs = topics[f"cdpr/{rig.name}/tf"]
+    assert sch["title"] == "foxglove.SceneUpdate" and tsch["title"] == "foxglove.FrameTransform"
+    # t = k ms, 0..399 ms: a scene at the first sample of each 50 ms, on that sample's log time
+    cycles = list(range(0, n, 50))
+    assert len(scenes) == len(tfs) == len(cycles) == summary["scene"]["messages"]
+    A, B = rig.geometry.A, rig.geometry.B
+    t_min, t_max = rig.tension["t_min"], rig.tension["t_max"]
+    for k, (lt, _, sc), (tlt, _, tf) in zip(cycles, scenes, tfs):
+        assert lt == tlt == states[k][0]
+        q = states[k][2]["q"]
+        c, s_ = np.cos(q[2]), np.sin(q[2])
+        Bw = B @ np.array([[c, -s_], [s_, c]]).T + np.array(q[:2])
+        ids = [e["id"] for e in sc["entities"]]
+        assert sorted(i for i in ids if i.startswith("cable_")) == [f"cable_{i}" for i in range(rig.n)]
+        assert len(ids) == len(set(ids))
+        for i in range(rig.n):
+            (line,) = next(e for e in sc["entities"] if e["id"] == f"cable_{i}")["lines"]
+            p0, p1 = ([p["x"], p["y"], p["z"]] for p in line["points"])
+            assert p0 == pytest.approx([*A[i], 0.0]) and p1 == pytest.approx([*Bw[i], 0.0], abs=1e-12)
+            col = line["color"]
+            if k == 150 and i == 2:  # no reading: grey
+                assert col["r"] == col["g"] == col["b"]
+            else:
+                u = (49.0 + k % 7 - t_min) / (t_max - t_min)
+                assert col["r"] == pytest.approx(u) and col["b"] == pytest.approx(1 - u)
+        tr, rot = tf["translation"], tf["rotation"]
+        assert [tr["x"], tr["y"], tr["z"]] == pytest.approx([q[0], q[1], 0.0])
+        assert [rot["z"], rot["w"]] == pytest.approx([np.sin(q[2] / 2), np.cos(q[2] / 2)])
+        assert tf["child_frame_id"] == "end_effector" and tf["parent_frame_id"] == "world"
+
+
+@pytest.mark.slow
+def test_simulated_run_recording_opens_in_foxglove(procs, tmp_path):  # noqa: F811
+    """A lockstep closed-loop run on the simulated robot (the `cdpr-rt run` telemetry path, every sample),
+    recorded by `cdpr-rt record`: every channel plain-typed and valid, log times the loop's t on one offset and
+    strictly increasing, one scene entity per cable at the loop's own pose and tensions."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    out = tmp_path / "run.mcap"
+    with hil(tmp_path, lockstep=True, mutate=telemetry_rig(ep)) as (rt, _sim):
+        tele = _start_telemetry(rt.rig, rt, argparse.Namespace(telemetry_port=None))
+        try:
+            rec = procs.start("record", "--connect", ep, "--out", out, "--until-end", "--wait", 60)
+            rec.wait_subscribed()
+            assert tele.wait_for_subscribers(60) and tele.wait_for_subscribers(60, "events"), "nobody subscribed"
+            res = rt.run(1.0)
+        finally:
+            tele.stop()
+        rec_out, rec_err = rec.communicate(timeout=60)
+    assert res["faults"] == [] and res["state"] == "stopped", res["faults"]
+    assert rec.returncode == 0, rec_err[-2000:]
+    summary = json.loads(rec_out.strip().splitlines()[-1])
+    n = res["cycles"]
+    assert summary["samples"] == n and summary["gaps"] == 0 and summary["scene"]["from"] == str(rt.rig.source)
+    name = rt.rig.name
+    topics = read(out)
+    assert set(topics) == {f"cdpr/{name}/{leaf}" for leaf in ("state", "stats", "events", "scene", "tf")}
+    for topic, (sch, msgs) in topics.items():
+        assert plain_type_problems(sch) == [], topic
+        assert all(validate(m, sch) == [] for _, _, m in msgs), topic
+        logs = [lt for lt, _, _ in msgs]
+        assert all(b > a for a, b in zip(logs, logs[1:])), topic
+    _, states = topics[f"cdpr/{name}/state"]
+    assert [m["cycle"] for _, _, m in states] == list(range(n))
+    offset = states[0][0] - round(states[0][2]["t"] * 1e9)
+    assert all(lt == offset + round(m["t"] * 1e9) for lt, _, m in states)  # lockstep: distinct t, no bump
+    # 20 Hz of sample time: one scene per 50 ms of the run, on the log time of its state sample
+    _, scenes = topics[f"cdpr/{name}/scene"]
+    by_time = {lt: m for lt, _, m in states}
+    assert len(scenes) == pytest.approx(n * rt.T / 0.05, abs=1)
+    g, tension = rt.rig.geometry, rt.rig.tension
+    for lt, _, sc in scenes:
+        d = by_time[lt]
+        cables = [e for e in sc["entities"] if e["id"].startswith("cable_")]
+        assert [e["id"] for e in cables] == [f"cable_{i}" for i in range(g.n)]
+        Bw, _ = g.attachments_world(np.array(d["q"]))
+        for i, e in enumerate(cables):
+            (line,) = e["lines"]
+            p1 = line["points"][1]
+            assert [p1["x"], p1["y"]] == pytest.approx(Bw[i].tolist(), abs=1e-12)
+            u = np.clip((d["tau_meas"][i] - tension["t_min"]) / (tension["t_max"] - tension["t_min"]), 0, 1)
+            assert line["color"]["r"] == pytest.approx(u)

@@ -287,6 +287,8 @@ def _add_telemetry(sub) -> None:
     p.add_argument(
         "--wait", type=_positive_float, default=10.0, help="how long to wait for the rig to answer, s (default 10)"
     )
+    p.add_argument("--rig-file", type=Path, metavar="PATH", help="rig file for the 3D scene (default: the status's)")
+    p.add_argument("--scene-hz", type=float, default=20.0, help="3D scene rate by sample time, Hz (0: no scene)")
     p.set_defaults(handler=("telemetry", "record_main"))
 
     p = sub.add_parser("plot", help="figures from an MCAP recording")

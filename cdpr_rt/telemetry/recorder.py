@@ -31,11 +31,14 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from cdpr_rt.config import load_rig
+from cdpr_rt.errors import ConfigError
 from cdpr_rt.sim.plots import make_figures
 
 from .attach import install_stop, open_receiver, restore, user_error
 from .decode import record_to_dict
 from .json_schemas import EVENTS_SCHEMA, STATE_SCHEMA_NAME, STATS_SCHEMA, conform, state_json_schema
+from .scene import FRAME_TRANSFORM_SCHEMA, SCENE_UPDATE_SCHEMA, SceneBuilder
 
 MCAP_PROFILE = ""
 NS = 1_000_000_000
@@ -88,20 +91,24 @@ class LogClock:
 class McapRecorder:
     """Writes the state, stats and events channels (JSON, JSON-schema schemas); the telemetry schema as metadata."""
 
-    def __init__(self, path: Path, rig: str):
+    def __init__(self, path: Path, rig: str, scene: SceneBuilder | None = None):
         self.path = Path(path)
         self.rig = rig
         self._fh = open(self.path, "wb")
         self.w = Writer(self._fh)
         self.w.start(profile=MCAP_PROFILE, library="cdpr-rt")
         self._channels = {}
-        self.count = {"state": 0, "stats": 0, "events": 0}
+        self.count = {"state": 0, "stats": 0, "events": 0, "scene": 0, "tf": 0}
+        self.scene = scene
+        self.scene_skipped = 0  # scene samples without a finite pose
         self.first_seq = None
         self.last_seq = None
         self.schema_ids = []
         self.clock = LogClock()
         self.left_out = 0  # fields left out of messages (non-finite or not of their type)
         self._schemas = {"stats": STATS_SCHEMA, "events": EVENTS_SCHEMA}
+        if scene is not None:
+            self._schemas.update(scene=SCENE_UPDATE_SCHEMA, tf=FRAME_TRANSFORM_SCHEMA)
         for leaf, sch in self._schemas.items():
             sid = self.w.register_schema(name=sch["title"], encoding="jsonschema", data=_json(sch))
             self._channels[leaf] = self.w.register_channel(
@@ -131,8 +138,16 @@ class McapRecorder:
         if extra:
             msg["extra"] = json.dumps(_text(extra), allow_nan=False)
         ns = self.clock.stamp(leaf, ns)
+        self._put(leaf, msg, ns, sequence)
+        return ns
+
+    def _put(self, leaf, msg, ns, sequence):
         self.w.add_message(
-            self._channels[leaf], log_time=ns, publish_time=ns, data=_json(msg), sequence=sequence & 0xFFFFFFFF
+            self._channels[leaf],
+            log_time=ns,
+            publish_time=ns,
+            data=msg if isinstance(msg, bytes) else _json(msg),
+            sequence=sequence & 0xFFFFFFFF,
         )
         self.count[leaf] += 1
 
@@ -140,7 +155,20 @@ class McapRecorder:
         d = record_to_dict(rec, schema, seq)
         d["e_norm"] = float(np.linalg.norm(rec["e"]))
         ns = self.clock.mapped(d.get("t"), recv_ns)
-        self._add("state", d, recv_ns if ns is None else ns, seq)
+        ns = self._add("state", d, recv_ns if ns is None else ns, seq)
+        if self.scene is not None and self.scene.due(d.get("t")):
+            # built to their schemas (scene.py) from finite values: written as they are, at the sample's time
+            try:
+                sc = self.scene.scene(d, ns)
+                tf = None if sc is None else self.scene.transform(d, ns)
+                data = None if sc is None else (_json(sc), _json(tf))
+            except (ValueError, TypeError):  # a value JSON cannot carry: no scene for this sample
+                data = None
+            if data is None:
+                self.scene_skipped += 1
+            else:
+                for leaf, raw in zip(("scene", "tf"), data):
+                    self._put(leaf, raw, self.clock.stamp(leaf, ns), self.count[leaf])
         if self.first_seq is None:
             self.first_seq = seq
         self.last_seq = seq
@@ -159,6 +187,38 @@ class McapRecorder:
         self._fh.close()
 
 
+def scene_for(args, rx) -> tuple[SceneBuilder | None, str]:
+    """The scene builder of the recorded rig and what it was built from (or why there is none).
+
+    The telemetry does not publish the rig's geometry; the status names the rig file the controller loaded
+    (``config.source``), which is read when it is reachable from here; ``--rig-file`` names another copy.
+    """
+    hz = getattr(args, "scene_hz", 20.0)
+    if not hz:
+        return None, "off (--scene-hz 0)"
+    path = getattr(args, "rig_file", None)
+    if path is None:
+        try:
+            st = rx.status() or {}
+        except Exception as exc:  # noqa: BLE001 - zenoh errors: record without a scene
+            return None, f"no status ({type(exc).__name__}: {exc})"
+        cfg = st.get("config") if isinstance(st.get("config"), dict) else {}
+        src = cfg.get("source")
+        if not isinstance(src, str) or not Path(src).is_file():
+            return None, f"the rig file the status names ({src!r}) is not readable here; give --rig-file"
+        path = Path(src)
+    try:
+        rig = load_rig(path)
+    except (OSError, ConfigError) as exc:
+        return None, f"{path}: {exc}"
+    if rig.name != rx.rig:
+        return None, f"{path} is rig {rig.name!r}, not the recorded {rx.rig!r}"
+    try:
+        return SceneBuilder(rig.geometry, rig.tension["t_min"], rig.tension["t_max"], hz), str(path)
+    except ValueError as exc:
+        return None, str(exc)
+
+
 def record_main(args) -> int:
     """``cdpr-rt record``: the rig's telemetry into ``args.out`` (MCAP) until the duration, the end of the
     run (``--until-end``) or a signal; prints the summary as one JSON line; the exit code."""
@@ -172,7 +232,8 @@ def record_main(args) -> int:
     started = time.monotonic()
     deadline = started + args.duration if args.duration else None
     rx = open_receiver(args, wait=args.wait)
-    rec = McapRecorder(out, rx.rig)
+    scene, scene_from = scene_for(args, rx)
+    rec = McapRecorder(out, rx.rig, scene)
     end_info = None
     end_deadline = None
     try:
@@ -227,6 +288,7 @@ def record_main(args) -> int:
             "malformed": rx.counters.malformed,
             "counters": dict(rx.counters),
             "end": end_info,
+            "scene": {"messages": rec.count["scene"], "skipped": rec.scene_skipped, "from": scene_from},
             "left_out": rec.left_out,
             "time_bumped": rec.clock.bumped,
         }
