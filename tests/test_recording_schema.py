@@ -18,6 +18,7 @@ pytest.importorskip("zenoh")
 
 from mcap.reader import make_reader  # noqa: E402
 
+from cdpr_rt.cli import main  # noqa: E402
 from cdpr_rt.config import load_rig  # noqa: E402
 from cdpr_rt.ipc.ring import LocalRing, make_sample_dtype  # noqa: E402
 from cdpr_rt.runtime.runner import _start_telemetry  # noqa: E402
@@ -291,3 +292,10 @@ def test_simulated_run_recording_opens_in_foxglove(procs, tmp_path):  # noqa: F8
             assert [p1["x"], p1["y"]] == pytest.approx(Bw[i].tolist(), abs=1e-12)
             u = np.clip((d["tau_meas"][i] - tension["t_min"]) / (tension["t_max"] - tension["t_min"]), 0, 1)
             assert line["color"]["r"] == pytest.approx(u)
+
+
+@pytest.mark.parametrize("hz", ["-1", "nan", "fast"])
+def test_record_refuses_a_bad_scene_rate(hz, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["record", "--connect", "tcp/127.0.0.1:7447", "--out", str(tmp_path / "x.mcap"), "--scene-hz", hz])
+    assert exc.value.code == 2 and "rate in Hz" in capsys.readouterr().err

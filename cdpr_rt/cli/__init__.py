@@ -71,6 +71,16 @@ def _positive_float(value: str) -> float:
     return v
 
 
+def _rate_hz(value: str) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        v = math.nan
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"expected a rate in Hz >= 0, got {value!r}")
+    return v
+
+
 def _rig_name(value: str) -> str:
     try:
         return validate_rig_name(value)
@@ -288,7 +298,7 @@ def _add_telemetry(sub) -> None:
         "--wait", type=_positive_float, default=10.0, help="how long to wait for the rig to answer, s (default 10)"
     )
     p.add_argument("--rig-file", type=Path, metavar="PATH", help="rig file for the 3D scene (default: the status's)")
-    p.add_argument("--scene-hz", type=float, default=20.0, help="3D scene rate by sample time, Hz (0: no scene)")
+    p.add_argument("--scene-hz", type=_rate_hz, default=20.0, help="3D scene rate by sample time, Hz (0: no scene)")
     p.set_defaults(handler=("telemetry", "record_main"))
 
     p = sub.add_parser("plot", help="figures from an MCAP recording")
