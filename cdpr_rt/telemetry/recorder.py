@@ -3,7 +3,9 @@
 A recording has one JSON channel per key (``cdpr/<rig>/state``, ``stats``, ``events``), each with a JSON schema
 whose every field has one plain type (``number``, ``integer``, ``string``, ``boolean``, ``array`` of one item
 type, ``object`` with its ``properties``), so Foxglove opens and plots them; the telemetry schema of the state
-records is kept as metadata. docs/telemetry.md lists the channels and their fields.
+records is kept as metadata. With the rig's geometry (:func:`scene_for`) the recording also has the 3D scene
+(``cdpr/<rig>/scene``, ``foxglove.SceneUpdate``) and the end-effector's pose (``cdpr/<rig>/tf``,
+``foxglove.FrameTransform``), see scene.py. docs/telemetry.md lists the channels and their fields.
 
 Values JSON cannot carry: a non-finite scalar (NaN, inf) is left out of the message, and so is a vector with any
 non-finite element; the names of the fields left out are listed in the message's ``missing`` (strings).
