@@ -11,6 +11,9 @@ Bit counts (standard 11-bit identifier), with worst-case bit stuffing:
   its fixed stuff bits (6 or 7) at ``data_bitrate`` (default: ``bitrate``).  Data lengths round up to the FD
   sizes 0-8, 12, 16, 20, 24, 32, 48, 64.  ``bits`` is then the equivalent at the nominal bitrate.
 
+A bus table without ``bitrate`` (or, with ``fd = true``, without ``data_bitrate``) takes it from python-can's
+configuration for that bus (can.rc, ``CAN_BITRATE``, a config context: drivers.bus.python_can_config).
+
 load = sum over frames of ``rate_hz * time_per_frame``.  Sporadic traffic (SDO, EMCY, NMT) is not counted:
 it happens during set-up or once on a fault, and the limit's margin is for it and for retransmissions.
 """
@@ -22,6 +25,7 @@ from dataclasses import dataclass, field
 
 from cdpr_rt.errors import ConfigError
 from drivers import backends, loadcell
+from drivers.bus import python_can_config
 
 FD_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 DEFAULT_LIMIT = 0.7
@@ -95,19 +99,46 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     return plan
 
 
+def _bitrates(name: str, cfg: Mapping) -> tuple[object, object, str]:
+    """``(bitrate, data_bitrate, where)`` of a bus: the table's, else python-can's configuration's (``where``
+    says so in a message); ``data_bitrate`` only for ``fd = true``."""
+    fd = isinstance(cfg, Mapping) and cfg.get("fd", False) is True
+    if isinstance(cfg, Mapping) and "bitrate" in cfg and (not fd or "data_bitrate" in cfg):
+        return cfg["bitrate"], cfg.get("data_bitrate") if fd else None, ""
+    resolved = python_can_config(name, cfg)
+    bitrate = cfg.get("bitrate", resolved.get("bitrate"))
+    data_bitrate = cfg.get("data_bitrate", resolved.get("data_bitrate")) if fd else None
+    if data_bitrate is not None and (not isinstance(data_bitrate, int) or data_bitrate <= 0):
+        raise ConfigError(
+            f"[can.buses.{name}].data_bitrate from python-can's configuration must be a positive integer (bit/s), "
+            f"got {data_bitrate!r}",
+            key=f"can.buses.{name}.data_bitrate",
+        )
+    if "bitrate" in cfg:
+        where = ""
+    elif bitrate is None:
+        where = " (neither the table nor python-can's configuration sets it)"
+    else:
+        where = " (from python-can's configuration)"
+    return bitrate, data_bitrate, where
+
+
 def compute_budget(rig_cfg: Mapping) -> dict[str, BusBudget]:
     """Worst-case load of every ``[can.buses.NAME]`` from the rig's frame plan."""
     buses = rig_cfg.get("can", {}).get("buses")
     if not isinstance(buses, Mapping) or not buses:
         raise ConfigError("[can.buses] is missing or empty", key="can.buses")
     out: dict[str, BusBudget] = {}
+    data_bitrates: dict[str, int | None] = {}
     for name, cfg in buses.items():
-        bitrate = cfg.get("bitrate")
+        bitrate, data_bitrate, where = _bitrates(name, cfg)
         if not isinstance(bitrate, int) or isinstance(bitrate, bool) or bitrate <= 0:
             raise ConfigError(
-                f"[can.buses.{name}].bitrate must be a positive integer (bit/s) for the bus budget, got {bitrate!r}",
+                f"[can.buses.{name}].bitrate must be a positive integer (bit/s) for the bus budget, got "
+                f"{bitrate!r}{where}",
                 key=f"can.buses.{name}.bitrate",
             )
+        data_bitrates[name] = data_bitrate
         fd = bool(cfg.get("fd", False))
         limit = cfg.get("budget_limit", DEFAULT_LIMIT)
         if not isinstance(limit, (int, float)) or isinstance(limit, bool) or not 0 < limit <= 1:
@@ -123,8 +154,7 @@ def compute_budget(rig_cfg: Mapping) -> dict[str, BusBudget]:
             )
         b = out[bus]
         if b.fd:
-            data_bitrate = buses[bus].get("data_bitrate")
-            bits = fd_bits(dlc, b.bitrate, data_bitrate)[2]
+            bits = fd_bits(dlc, b.bitrate, data_bitrates[bus])[2]
         else:
             bits = float(classic_bits(dlc, cid > 0x7FF))
         share = rate * bits / b.bitrate

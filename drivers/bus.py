@@ -3,12 +3,20 @@
 Every bus is opened through python-can's own configuration, ``can.Bus(**cfg)``, so the same code runs on
 ``socketcan`` (can0 on the rig, vcan0 in the VM), on sim_bus's hub and on python-can's in-process ``virtual``
 interface used by the unit tests.  Keys that are ours (``budget_limit``) are stripped; ``fd`` and
-``data_bitrate`` are passed only when ``fd = true`` (a classic bus refuses ``data_bitrate`` on some interfaces).
-Every other key goes to python-can unchanged.
+``data_bitrate`` are passed only when ``fd = true`` (a classic bus refuses ``data_bitrate`` on some interfaces);
+``context`` is python-can's config context (``config_context``: a section of the config file, a suffix of the
+environment variables).  Every other key goes to python-can unchanged, and what the table leaves out
+(``interface``, ``channel``, ``bitrate``, ...) python-can takes from its own configuration (can.rc, the
+``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG`` environment, ``~/.canrc`` and the other
+config files): :func:`python_can_config` resolves it at preflight, so a bus without an interface anywhere is
+refused before any bus opens.
 
 :class:`FrameRouter` is the loop's receive step (design section 2, step 2): it drains each bus with
 ``recv(0)`` until empty, offers every frame to the consumers in turn (drives, load cells), counts the frames no
-one claimed, and watches error frames for bus-off (``BusABC.state`` is not reliable on socketcan).
+one claimed, and watches error frames for bus-off (``BusABC.state`` is not reliable on socketcan). On a bus
+whose interface reports its state (a python-can interface that overrides ``BusABC.state``: ixxat, etas, ...) and
+that is neither socketcan nor sim_bus (both deliver error frames), the router also reads ``bus.state`` every
+``state_every`` drains: ``BusState.ERROR`` is bus-off.
 """
 
 from __future__ import annotations
@@ -37,20 +45,16 @@ CAN_ERR_CRTL_RX_PASSIVE = 0x10
 CAN_ERR_CRTL_TX_PASSIVE = 0x20
 
 
-def bus_kwargs(name: str, cfg: Mapping) -> dict:
-    """The keyword arguments ``can.Bus`` gets for bus ``name`` (validated, our own keys stripped)."""
+def _check_table(name: str, cfg: Mapping) -> None:
+    """The checks of a ``[can.buses.NAME]`` table that read nothing but the table."""
     where = f"[can.buses.{name}]"
     if not isinstance(cfg, Mapping):
         raise ConfigError(f"{where} must be a table, got {type(cfg).__name__}", key=f"can.buses.{name}")
-    if "interface" not in cfg:
-        raise ConfigError(
-            f"{where}.interface is missing (python-can interface name, e.g. 'socketcan')",
-            key=f"can.buses.{name}.interface",
-        )
-    if not isinstance(cfg["interface"], str):
-        raise ConfigError(
-            f"{where}.interface must be a string, got {cfg['interface']!r}", key=f"can.buses.{name}.interface"
-        )
+    for key in ("interface", "context"):
+        if key in cfg and (not isinstance(cfg[key], str) or not cfg[key]):
+            raise ConfigError(
+                f"{where}.{key} must be a non-empty string, got {cfg[key]!r}", key=f"can.buses.{name}.{key}"
+            )
     if "bustype" in cfg:
         raise ConfigError(
             f"{where}.bustype is deprecated in python-can; use 'interface'", key=f"can.buses.{name}.bustype"
@@ -68,12 +72,79 @@ def bus_kwargs(name: str, cfg: Mapping) -> dict:
         raise ConfigError(
             f"{where}.budget_limit must be a fraction in (0, 1], got {limit!r}", key=f"can.buses.{name}.budget_limit"
         )
-    kw = {k: v for k, v in cfg.items() if k not in OWN_KEYS and k not in FD_KEYS and k != "fd"}
-    if fd:
+
+
+def _table_kwargs(cfg: Mapping) -> dict:
+    kw = {k: v for k, v in cfg.items() if k not in OWN_KEYS and k not in FD_KEYS and k not in ("fd", "context")}
+    if cfg.get("fd", False):
         kw["fd"] = True
         for k in FD_KEYS:
             if k in cfg:
                 kw[k] = cfg[k]
+    return kw
+
+
+def config_sources(context: str | None) -> str:
+    """Where python-can looks for a bus's configuration (can.util.load_config), in its order, for messages."""
+    files = ", ".join(can.util.CONFIG_FILES)
+    if context:
+        env = f"CAN_INTERFACE_{context} / CAN_CHANNEL_{context} / CAN_BITRATE_{context} / CAN_CONFIG_{context}, "
+        sections = f"sections [{context}] then [default]"
+    else:
+        env, sections = "", "section [default]"
+    return (
+        f"the table, can.rc, the environment ({env}CAN_INTERFACE / CAN_CHANNEL / CAN_BITRATE / CAN_CONFIG) "
+        f"and the files {files} ({sections})"
+    )
+
+
+def python_can_config(name: str, cfg: Mapping) -> dict:
+    """The configuration python-can opens bus ``name`` with: the table's keys over can.rc, the environment and
+    the config files, as ``can.util.load_config(config=..., context=cfg["context"])`` resolves them (only the
+    table with ``ignore_config = true``). A bus python-can cannot resolve (no interface anywhere, an unknown
+    one, a malformed ``CAN_CONFIG``) is a :class:`ConfigError` naming the key and where python-can looked."""
+    _check_table(name, cfg)
+    where, context = f"[can.buses.{name}]", cfg.get("context")
+    kw = _table_kwargs(cfg)
+    own_only = bool(kw.get("ignore_config"))
+    looked = "the table (ignore_config = true)" if own_only else config_sources(context)
+    missing = ConfigError(
+        f"{where}.interface is missing and python-can found no interface in {looked}: set interface "
+        f"(e.g. 'socketcan') or context, or configure python-can",
+        key=f"can.buses.{name}.interface",
+    )
+    if own_only:
+        if not kw.get("interface"):
+            raise missing
+        return dict(kw)
+    try:
+        merged = can.util.load_config(config=dict(kw), context=context)
+    except can.CanInterfaceNotImplementedError as exc:
+        # python-can's text is 'Unknown interface type "None"' where no source names an interface
+        if not kw.get("interface") and '"None"' in str(exc):
+            raise missing from None
+        named = f"interface {kw['interface']!r}" if kw.get("interface") else f"the interface named in {looked}"
+        raise ConfigError(
+            f"{where}.interface: python-can does not know {named}: {exc}", key=f"can.buses.{name}.interface"
+        ) from None
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(
+            f"{where}: python-can's configuration ({config_sources(context)}) is invalid: {exc}",
+            key=f"can.buses.{name}",
+        ) from None
+    return dict(merged)
+
+
+def bus_kwargs(name: str, cfg: Mapping) -> dict:
+    """The keyword arguments ``can.Bus`` gets for bus ``name`` (validated, our own keys stripped; ``context``
+    becomes python-can's ``config_context``). A table without ``interface`` leaves it to python-can's own
+    configuration, which must then name one (:func:`python_can_config`, else ConfigError)."""
+    _check_table(name, cfg)
+    if "interface" not in cfg:
+        python_can_config(name, cfg)
+    kw = _table_kwargs(cfg)
+    if "context" in cfg:
+        kw["config_context"] = cfg["context"]
     return kw
 
 
@@ -194,12 +265,21 @@ class FrameRouter:
     frames (classic, standard id, data) that a bus delivers without a Message (:func:`raw_reader`).
     Dispatch is one dict lookup per frame.  ``counters[bus]`` holds ``rx``, ``unclaimed`` (an identifier no
     consumer owns), ``error_frames``, ``recv_fail``; ``bus_off[bus]`` is set by a bus-off error frame and cleared
-    by a "restarted" one; ``error_passive[bus]`` follows the controller-status byte of error frames.
+    by a "restarted" one, and on a bus in ``state_polled`` (:func:`reports_state`) also set while ``bus.state`` is
+    ``BusState.ERROR`` (read every ``state_every`` drains; ``state_fail[bus]`` counts reads that raised);
+    ``error_passive[bus]`` follows the controller-status byte of error frames.
     """
 
-    def __init__(self, buses: Mapping[str, can.BusABC], consumers: Iterable, max_per_bus: int = 256):
+    def __init__(
+        self, buses: Mapping[str, can.BusABC], consumers: Iterable, max_per_bus: int = 256, state_every: int = 100
+    ):
         self.buses = dict(buses)
         self.max_per_bus = max_per_bus
+        self.state_every = max(1, int(state_every))
+        self.state_polled = [name for name, bus in self.buses.items() if reports_state(bus)]
+        self.state_fail = {name: 0 for name in self.state_polled}
+        self._state_off = {name: False for name in self.state_polled}
+        self._since_state = 0
         self.counters = {name: {"rx": 0, "unclaimed": 0, "error_frames": 0, "recv_fail": 0} for name in self.buses}
         self.bus_off = {name: False for name in self.buses}
         self.error_passive = {name: False for name in self.buses}
@@ -255,7 +335,26 @@ class FrameRouter:
                 total += self._drain(by_fd[fd], t, m)
         for item in self._unpolled:
             total += self._drain(item, t, m)
+        if self.state_polled:
+            self._since_state += 1
+            if self._since_state >= self.state_every:
+                self._since_state = 0
+                self.poll_state()
         return total
+
+    def poll_state(self) -> None:
+        """Read ``bus.state`` of every bus in ``state_polled``: ERROR sets ``bus_off``; leaving ERROR clears a
+        bus-off that the state set (one an error frame set waits for its "restarted" frame)."""
+        for name in self.state_polled:
+            try:
+                off = self.buses[name].state is can.BusState.ERROR
+            except Exception:  # noqa: BLE001 - an interface's own error: counted, the error frames still count
+                self.state_fail[name] += 1
+                continue
+            if off:
+                self.bus_off[name] = self._state_off[name] = True
+            elif self._state_off[name]:
+                self.bus_off[name] = self._state_off[name] = False
 
     def receive(self, bus_name: str, t: float) -> bool:
         """Receive and dispatch at most one frame of ``bus_name`` without blocking; True if there was one."""
@@ -303,6 +402,16 @@ class FrameRouter:
             self.error_passive[name] = False
         if cls & CAN_ERR_CRTL and len(msg.data) > 1:
             self.error_passive[name] = bool(msg.data[1] & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE))
+
+
+def reports_state(bus) -> bool:
+    """True where the router reads ``bus.state`` for bus-off: the interface overrides ``BusABC.state`` (the base
+    class always says ACTIVE) and is neither socketcan nor sim_bus, whose error frames arrive on their socket
+    (and sim_bus's ``state`` is a round trip to its hub)."""
+    inner = getattr(bus, "__wrapped__", bus)  # can.ThreadSafeBus forwards to the bus it wraps
+    if socketcan_fast.is_socketcan(inner) or hasattr(inner, "raw_reader"):
+        return False
+    return getattr(type(inner), "state", None) is not can.BusABC.state
 
 
 def _as_message(bus_name: str, aid: int, handle: Callable) -> Callable:

@@ -1,5 +1,6 @@
 """Checks of a loaded rig that `cdpr-rt run`, `service` and `check` make before any process starts or any bus,
-socket or Zenoh session is opened: the CAN tables as the drivers read them, the bus budget, the trajectory, the
+socket or Zenoh session is opened: the CAN tables as the drivers read them (with python-can's own configuration
+resolved for each bus, so a bus no source gives an interface is refused here), the bus budget, the trajectory, the
 telemetry settings, and whether the ports the rig listens on are free.
 
 Every problem is a :class:`cdpr_rt.config.ConfigError` with a message naming the file and the key (or, for a
@@ -21,7 +22,7 @@ from cdpr_rt.telemetry.publisher import settings_from_rig
 from cdpr_rt.telemetry.zenoh_session import config_dict
 from drivers.backends import make_drives
 from drivers.budget import check_budget, compute_budget
-from drivers.bus import bus_kwargs
+from drivers.bus import bus_kwargs, python_can_config
 from drivers.loadcell import LoadCells
 
 
@@ -41,6 +42,7 @@ def check_can(rig) -> dict:
     try:
         for name, cfg in raw["can"].get("buses", {}).items():
             bus_kwargs(name, cfg)
+            python_can_config(name, cfg)  # can.rc, the environment, the config files: an interface named
         budgets = compute_budget(raw)
         make_drives(raw)
         LoadCells(raw)
