@@ -328,6 +328,11 @@ def _add_service(sub) -> None:
         help="simulated rig only: the loop runs in lockstep with a simulated robot started in lockstep "
         "on the rig's sim_bus hub (tests; docs/service.md)",
     )
+    p.add_argument(
+        "--print-unit-dropin",
+        action="store_true",
+        help="print the systemd drop-in that binds the unit to the rig's socketcan devices, and exit (docs/service.md)",
+    )
     p.add_argument("-v", "--verbose", action="store_true")
     p.set_defaults(handler=("service", "cmd_service"))
 

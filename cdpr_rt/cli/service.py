@@ -9,8 +9,10 @@ from __future__ import annotations
 import functools
 import logging
 import signal
+import sys
 import threading
 
+from cdpr_rt.config import ConfigError, read_rig_dict
 from cdpr_rt.runtime.systemd import (
     EXIT_CONFIG,
     Notifier,
@@ -20,9 +22,12 @@ from cdpr_rt.runtime.systemd import (
     run_service,
     setup_logging,
 )
+from cdpr_rt.runtime.unit_dropin import unit_dropin
 
 
 def cmd_service(args) -> int:
+    if args.print_unit_dropin:
+        return print_unit_dropin(args.rig)
     flt = setup_logging(logging.DEBUG if args.verbose else logging.INFO)
     try:
         factory = load_factory(args.runtime)
@@ -43,3 +48,14 @@ def cmd_service(args) -> int:
         notifier.close()
         for sig, h in old.items():
             signal.signal(sig, h)
+
+
+def print_unit_dropin(rig_path) -> int:
+    """`cdpr-rt service --print-unit-dropin --rig FILE`: the drop-in (cdpr_rt.runtime.unit_dropin) on stdout."""
+    try:
+        text = unit_dropin(read_rig_dict(rig_path), str(rig_path))
+    except (ConfigError, OSError) as exc:
+        print(f"cdpr-rt service: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    sys.stdout.write(text)
+    return 0
