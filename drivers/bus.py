@@ -279,6 +279,7 @@ class FrameRouter:
         self.state_polled = [name for name, bus in self.buses.items() if reports_state(bus)]
         self.state_fail = {name: 0 for name in self.state_polled}
         self._state_off = {name: False for name in self.state_polled}
+        self._state_src = {name: self.buses[name] for name in self.state_polled}
         self._since_state = 0
         self.counters = {name: {"rx": 0, "unclaimed": 0, "error_frames": 0, "recv_fail": 0} for name in self.buses}
         self.bus_off = {name: False for name in self.buses}
@@ -342,12 +343,23 @@ class FrameRouter:
                 self.poll_state()
         return total
 
+    def watch_state(self, name: str, source=None) -> None:
+        """Read the state of bus ``name`` too (``source``: the object whose ``state`` is read, default the bus),
+        for an interface :func:`reports_state` does not know to report it."""
+        if name not in self.buses:
+            raise ConfigError(f"bus {name!r} is not in [can.buses] ({sorted(self.buses)})", key="can.buses")
+        self._state_src[name] = self.buses[name] if source is None else source
+        if name not in self.state_polled:
+            self.state_polled.append(name)
+            self.state_fail[name] = 0
+            self._state_off[name] = False
+
     def poll_state(self) -> None:
         """Read ``bus.state`` of every bus in ``state_polled``: ERROR sets ``bus_off``; leaving ERROR clears a
         bus-off that the state set (one an error frame set waits for its "restarted" frame)."""
         for name in self.state_polled:
             try:
-                off = self.buses[name].state is can.BusState.ERROR
+                off = self._state_src[name].state is can.BusState.ERROR
             except Exception:  # noqa: BLE001 - an interface's own error: counted, the error frames still count
                 self.state_fail[name] += 1
                 continue

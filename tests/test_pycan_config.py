@@ -9,6 +9,7 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from cdpr_rt.config import load_rig
@@ -229,3 +230,45 @@ def test_router_reads_bus_off_from_bus_state_every_state_every_drains():
     finally:
         virt.shutdown()
         sb.shutdown()
+
+
+class _Reported:
+    """What an interface that reports its state says: ERROR once ``off`` is set."""
+
+    def __init__(self):
+        self.off = False
+
+    @property
+    def state(self):
+        return can.BusState.ERROR if self.off else can.BusState.ACTIVE
+
+
+def test_bus_off_from_bus_state_trips_the_loop_in_lockstep(tmp_path):
+    """The closed loop on the simulated rig, with the sensor bus's state read as an interface that reports it
+    would be: bus-off read from ``bus.state`` trips ``bus_off`` within ``state_every`` cycles, the drives end
+    disabled."""
+    from tests.lockstep_rig import run_injected
+
+    rep = _Reported()
+    seen = {}
+
+    def step(inj, tr):
+        router = inj.rt.router
+        if not seen:
+            router.watch_state("sensors", rep)
+            seen["every"] = router.state_every
+        if tr >= 0.3:
+            rep.off = True
+            inj.mark()
+
+    run = run_injected(step, 2.0, tmp_path=tmp_path)
+    assert not run.hung and run.error is None, run.error
+    assert (
+        run.result["state"] == "fault" and run.trigger == "bus_off" and run.fault["reason"] == "bus sensors is bus-off"
+    )
+    assert run.t_inject <= run.t_fault <= run.t_inject + (seen["every"] + 2) * 1e-3
+    assert run.runtime.router.bus_off["sensors"] and not run.runtime.router.bus_off["drives_a"]
+    # the sensor bus is only read as bus-off: the drives' buses carry the safe sequence to its end
+    drives = run.robot_final["drives"]
+    assert all("OPERATION ENABLED" not in d for d in drives), drives
+    assert np.allclose(run.robot_final["tau_m"], 0.0)
