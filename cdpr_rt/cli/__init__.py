@@ -6,7 +6,7 @@ validators. A subcommand's handler lives in the module of its command group and 
 - ``simulate``                     cdpr_rt.cli.simulate  (offline closed-loop simulation)
 - ``run``, ``sim-rig``, ``sim-robot``  cdpr_rt.cli.run   (the controller on a real or a simulated rig)
 - ``check``                        cdpr_rt.cli.check     (a rig file, starting nothing)
-- ``monitor``, ``record``, ``plot``  cdpr_rt.cli.telemetry (telemetry over Zenoh, MCAP recordings)
+- ``monitor``, ``record``, ``foxglove``, ``plot``  cdpr_rt.cli.telemetry (telemetry over Zenoh, MCAP recordings)
 - ``service``                      cdpr_rt.cli.service   (the systemd daemon)
 
 The command line is the one layer that may import ``sim_bus``: it chooses a simulated or a real rig and hands the
@@ -300,6 +300,21 @@ def _add_telemetry(sub) -> None:
     p.add_argument("--rig-file", type=Path, metavar="PATH", help="rig file for the 3D scene (default: the status's)")
     p.add_argument("--scene-hz", type=_rate_hz, default=20.0, help="3D scene rate by sample time, Hz (0: no scene)")
     p.set_defaults(handler=("telemetry", "record_main"))
+
+    p = sub.add_parser("foxglove", help="serve a rig's telemetry to Foxglove (WebSocket, live)")
+    p.add_argument("--connect", required=True, type=_endpoint, metavar="ENDPOINT")
+    p.add_argument("--rig", type=_rig_name)
+    p.add_argument("--port", type=_port, default=8765, help="WebSocket port (default 8765)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1, loopback only)")
+    p.add_argument(
+        "--wait", type=_positive_float, default=10.0, help="how long to wait for the rig to answer, s (default 10)"
+    )
+    p.add_argument("--rig-file", type=Path, metavar="PATH", help="rig file for the 3D scene (default: the status's)")
+    p.add_argument("--scene-hz", type=_rate_hz, default=20.0, help="3D scene rate by sample time, Hz (0: no scene)")
+    p.add_argument(
+        "--queue", type=_positive_int, default=2048, help="messages queued per viewer, oldest dropped (default 2048)"
+    )
+    p.set_defaults(handler=("telemetry", "foxglove_main"))
 
     p = sub.add_parser("plot", help="figures from an MCAP recording")
     p.add_argument("file", type=Path, metavar="FILE.mcap")

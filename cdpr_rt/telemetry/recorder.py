@@ -90,15 +90,15 @@ class LogClock:
         return ns
 
 
-class McapRecorder:
-    """Writes the state, stats and events channels (JSON, JSON-schema schemas); the telemetry schema as metadata."""
+class ChannelWriter:
+    """The state, stats and events channels (JSON, JSON-schema schemas), and the scene and tf channels with a
+    scene builder, written to ``writer``: an MCAP ``Writer`` (:class:`McapRecorder`) or anything with its
+    ``register_schema`` / ``register_channel`` / ``add_message`` / ``add_metadata`` (the live view's server,
+    foxglove_ws.py). The telemetry schema goes in as metadata."""
 
-    def __init__(self, path: Path, rig: str, scene: SceneBuilder | None = None):
-        self.path = Path(path)
+    def __init__(self, writer, rig: str, scene: SceneBuilder | None = None):
+        self.w = writer
         self.rig = rig
-        self._fh = open(self.path, "wb")
-        self.w = Writer(self._fh)
-        self.w.start(profile=MCAP_PROFILE, library="cdpr-rt")
         self._channels = {}
         self.count = {"state": 0, "stats": 0, "events": 0, "scene": 0, "tf": 0}
         self.scene = scene
@@ -183,6 +183,31 @@ class McapRecorder:
             ns = round(wall * NS) if ok else recv_ns
         self._add(leaf, obj, ns, self.count[leaf])
 
+    def write_item(self, rx, item) -> None:
+        """Write one item of ``rx.poll()`` (state samples, a schema, stats or an event)."""
+        kind = item[0]
+        if kind == "state":
+            _, seq, recs, ns = item
+            schema = rx.decoder.schema
+            self.set_schema(schema)
+            for i in range(len(recs)):
+                self.write_state(schema, seq + i, recs[i], ns)
+        elif kind == "schema":
+            self.set_schema(item[1])
+        else:
+            self.write_json(kind, item[1], item[2])
+
+
+class McapRecorder(ChannelWriter):
+    """A :class:`ChannelWriter` into an MCAP file; :meth:`close` adds the summary as metadata."""
+
+    def __init__(self, path: Path, rig: str, scene: SceneBuilder | None = None):
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")
+        w = Writer(self._fh)
+        w.start(profile=MCAP_PROFILE, library="cdpr-rt")
+        super().__init__(w, rig, scene)
+
     def close(self, summary: dict):
         self.w.add_metadata("cdpr_rt.recording", {k: json.dumps(v) for k, v in summary.items()})
         self.w.finish()
@@ -252,20 +277,10 @@ def record_main(args) -> int:
             item = rx.poll(0.05)
             if item is None:
                 continue
-            kind = item[0]
-            if kind == "state":
-                _, seq, recs, ns = item
-                schema = rx.decoder.schema
-                rec.set_schema(schema)
-                for i in range(len(recs)):
-                    rec.write_state(schema, seq + i, recs[i], ns)
-            elif kind == "schema":
-                rec.set_schema(item[1])
-            else:
-                rec.write_json(kind, item[1], item[2])
-                if kind == "events" and args.until_end and item[1].get("kind") == "telemetry_end":
-                    end_info = item[1]
-                    end_deadline = time.monotonic() + 3.0
+            rec.write_item(rx, item)
+            if item[0] == "events" and args.until_end and item[1].get("kind") == "telemetry_end":
+                end_info = item[1]
+                end_deadline = time.monotonic() + 3.0
         # take what is already queued
         while rx.pending():
             item = rx.poll(None)
