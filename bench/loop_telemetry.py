@@ -6,13 +6,16 @@ a rig engineer would record. Prints cycle compute median / p99 / max per mode, w
 sensor-to-command p99, what the telemetry sent/dropped and what the recorder got, and the p99 ratio on / off
 (target: within 10 %).
 
-    python bench/loop_telemetry.py [--duration 25] [--modes off,100hz,1khz] [--rounds 1] [--no-subscriber]
+    python bench/loop_telemetry.py [--duration 25] [--modes off,100hz,1khz,100hz+viewer] [--rounds 1]
+                                   [--no-subscriber]
                                    [--publisher process|thread] [--telemetry-cpus auto|loop|other]
                                    [--switch-interval S] [--json]
 
 Modes: ``off`` (no telemetry thread), ``100hz`` (the rig file's rate: state decimated to 100 Hz),
-``1khz`` (every sample). ``--rounds N`` repeats the sequence of modes N times (interleaved, so a drift of the
-machine's load hits every mode alike) and reports each mode's median of its rounds' p99s.
+``1khz`` (every sample); ``100hz+viewer`` / ``1khz+viewer``: the same with `cdpr-rt foxglove` serving a viewer
+(bench/foxglove_viewer.py, subscribed to every channel) on the stand-in core. ``--rounds N`` repeats the
+sequence of modes N times (interleaved, so a drift of the machine's load hits every mode alike) and reports each
+mode's median of its rounds' p99s.
 With --json the last line is ``{"modes": {mode: {...}}, "ratio_p99_on_off": {mode: r}, "machine": {...}}``.
 
 The hub and the simulated robot are pinned to the first core and the controller to the others (SimRig's CPU
@@ -34,14 +37,25 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
-from rigkit import DEFAULT_RIG, ROOT, cli_command, cpu_plan, free_port, pin_controller, simulated_rig, start_telemetry
+from rigkit import (
+    DEFAULT_RIG,
+    ROOT,
+    cli_command,
+    cpu_plan,
+    free_port,
+    pin_controller,
+    simulated_rig,
+    start_telemetry,
+    stop_process,
+)
 
 from cdpr_rt.config import load_rig
 from cdpr_rt.runtime.loop import Runtime
 
-MODES = {"off": None, "100hz": 100.0, "1khz": 0.0}
+MODES = {"off": None, "100hz": 100.0, "1khz": 0.0, "100hz+viewer": 100.0, "1khz+viewer": 0.0}
 try:
     ALL_CPUS = os.sched_getaffinity(0)
 except (AttributeError, OSError):
@@ -56,6 +70,7 @@ def run_mode(
     workdir: Path,
     telemetry_cpus: str = "loop",
     publisher: str = "process",
+    viewer: bool = False,
 ) -> dict:
     rig = load_rig(rig_path)
     rig.raw.pop("telemetry", None)
@@ -77,13 +92,14 @@ def run_mode(
     tele_stopped = False
     rec = None
     rec_out = None
+    fox = fox_out = view = view_out = None
 
     def before_robot(rt):
         # the controller's core first, so the telemetry and Zenoh threads started next share it (as in
         # `cdpr-rt run`); telemetry and recorder before the robot, so run() starts right after the robot is up
         # (in real time the loop trips "no vision pose while arming" at its first cycle if the UDP buffer holds
         # only stale poses)
-        nonlocal tele, rec, rec_out
+        nonlocal tele, rec, rec_out, fox, fox_out, view, view_out
         _, standin = cpu_plan()
         if telemetry_cpus == "other" and standin:
             os.sched_setaffinity(0, standin)  # threads started now inherit the stand-in core
@@ -109,6 +125,8 @@ def run_mode(
                         pass
                 if not tele.wait_for_subscribers(60):
                     raise RuntimeError("the recorder did not subscribe")
+            if viewer:
+                fox, fox_out, view, view_out = start_viewer(ep, workdir, standin)
         if ALL_CPUS:
             os.sched_setaffinity(0, ALL_CPUS)
         pin_controller()  # the loop's thread (this one) on the controller core
@@ -126,6 +144,9 @@ def run_mode(
     finally:
         if tele is not None and not tele_stopped:  # the set-up before the robot failed
             tele.stop()
+        for p in (view, fox):  # the viewer first: it prints what it got, then the server its summary
+            if p is not None:
+                stop_process(p, first=signal.SIGINT)
         if rec is not None:
             try:
                 rec.wait(60)
@@ -161,7 +182,54 @@ def run_mode(
             out["recorder"] = {k: summ.get(k) for k in ("samples", "gaps", "malformed", "last_seq")}
         except (IndexError, ValueError):
             out["recorder"] = None
+    for key, fh in (("viewer", view_out), ("foxglove", fox_out)):
+        if fh is not None:
+            fh.seek(0)
+            lines = fh.read().strip().splitlines()
+            fh.close()
+            try:
+                out[key] = json.loads(lines[-1])
+            except (IndexError, ValueError):
+                out[key] = None
+    if out.get("foxglove"):
+        out["foxglove"] = {k: out["foxglove"].get(k) for k in ("samples", "gaps", "server")}
     return out
+
+
+def start_viewer(ep, workdir: Path, standin):
+    """`cdpr-rt foxglove` on a free port and a viewer (bench/foxglove_viewer.py) subscribed to every channel, both
+    on the stand-in core; returns once the viewer's subscription is in place."""
+    port = free_port()
+    fox_out = open(workdir / "foxglove.out", "w+")
+    fox = subprocess.Popen(
+        cli_command("foxglove", "--connect", ep, "--port", port, "--wait", "60"),
+        cwd=ROOT,
+        stdout=fox_out,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+    )
+    view_out = open(workdir / "viewer.out", "w+")
+    view = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("foxglove_viewer.py")), str(port)],
+        cwd=ROOT,
+        stdout=view_out,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+    )
+    for p in (fox, view):
+        if standin:
+            try:
+                os.sched_setaffinity(p.pid, standin)
+            except OSError:
+                pass
+    end = time.monotonic() + 90
+    while "subscribed" not in (workdir / "viewer.out").read_text():
+        if view.poll() is not None or fox.poll() is not None or time.monotonic() > end:
+            stop_process(view)
+            stop_process(fox)
+            raise RuntimeError("the Foxglove viewer did not subscribe")
+        time.sleep(0.05)
+    return fox, fox_out, view, view_out
 
 
 def show(name, r):
@@ -171,6 +239,9 @@ def show(name, r):
         extra = f"  sent {tel['sent']} dropped {tel['dropped']}"
         if r.get("recorder"):
             extra += f"  recorded {r['recorder']['samples']} gaps {r['recorder']['gaps']}"
+        if r.get("viewer"):
+            srv = (r.get("foxglove") or {}).get("server") or {}
+            extra += f"  viewer got {r['viewer']['frames']} frames, dropped {srv.get('dropped')}"
     print(
         f"{name:6s} cycle median/p99/max {r['cycle_median_us']}/{r['cycle_p99_us']}/{r['cycle_max_us']} us  "
         f"wake-late median/p99 {r['wake_late_median_us']}/{r['wake_late_p99_us']} us  misses "
@@ -251,6 +322,7 @@ def main(argv=None) -> int:
                     Path(tmp) / f"{m}{rnd}",
                     args.telemetry_cpus,
                     args.publisher,
+                    m.endswith("+viewer"),
                 )
                 runs[m].append(r)
                 show(m, r)
