@@ -19,7 +19,7 @@ from websockets.exceptions import InvalidHandshake  # noqa: E402
 from websockets.sync.client import connect  # noqa: E402
 
 from cdpr_rt.runtime.runner import _start_telemetry  # noqa: E402
-from cdpr_rt.telemetry.foxglove_ws import FoxgloveServer  # noqa: E402
+from cdpr_rt.telemetry.foxglove_ws import FoxgloveServer, is_loopback  # noqa: E402
 from tests.test_recording_schema import plain_type_problems, validate  # noqa: E402
 from tests.test_telemetry_hil import cycle_of, hil, telemetry_rig  # noqa: E402
 from tests.test_telemetry_zenoh import free_port, procs  # noqa: E402, F401
@@ -199,3 +199,57 @@ def test_a_client_without_the_subprotocol_is_refused(server):
     with pytest.raises(InvalidHandshake):
         with connect(f"ws://127.0.0.1:{server.port}", open_timeout=60) as ws:
             ws.recv(timeout=60)
+
+
+def test_bad_client_messages_get_a_status_and_a_new_schema_is_readvertised(server):
+    """Malformed or unsupported client messages are answered with a status error and change nothing; a channel
+    registered again for a topic (a new state schema) unadvertises the old id and drops its subscription."""
+    sid = server.register_schema("S", "jsonschema", b'{"title":"S","type":"object","properties":{}}')
+    old = server.register_channel("cdpr/x/state", "json", sid)
+    with connect(f"ws://127.0.0.1:{server.port}", subprotocols=[SUB], open_timeout=60, max_size=None) as ws:
+        recv_json(ws)  # serverInfo
+        recv_json(ws)  # advertise
+        for bad in (
+            "not json",
+            json.dumps([1, 2]),
+            json.dumps({"op": "subscribe", "subscriptions": [{"id": -1, "channelId": old}]}),
+            json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": old + 99}]}),
+            json.dumps({"op": "unsubscribe", "subscriptionIds": "all"}),
+            b"\x02binary",
+        ):
+            ws.send(bad)
+            st = recv_json(ws)
+            assert st["op"] == "status" and st["level"] == 2, (bad, st)
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": old}]}))
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": old}]}))  # again: refused
+        assert recv_json(ws)["level"] == 2
+        (client,) = server.stats()["clients"]
+        assert client["subscriptions"] == 1
+        new = server.register_channel("cdpr/x/state", "json", sid)
+        assert new != old
+        assert recv_json(ws) == {"op": "unadvertise", "channelIds": [old]}
+        assert [ch["id"] for ch in recv_json(ws)["channels"]] == [new]
+        server.add_message(old, 1, 1, b"{}")  # the old channel: nobody is subscribed any more
+        server.add_message(new, 2, 2, b"{}")
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 2, "channelId": new}]}))
+        ws.send(json.dumps({"op": "barrier"}))
+        assert recv_json(ws)["op"] == "status"
+        server.add_message(new, 3, 3, b'{"k":3}')
+        frame = ws.recv(timeout=60)
+        assert struct.unpack_from("<BIQ", frame) == (1, 2, 3) and json.loads(frame[13:]) == {"k": 3}
+
+
+@pytest.mark.parametrize(
+    "host,loop",
+    [
+        ("127.0.0.1", True),
+        ("127.5.0.1", True),
+        ("::1", True),
+        ("localhost", True),
+        ("0.0.0.0", False),
+        ("192.168.1.10", False),
+        ("rig-pc", False),
+    ],
+)
+def test_loopback_hosts(host, loop):
+    assert is_loopback(host) is loop
