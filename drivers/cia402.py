@@ -48,6 +48,7 @@ from canopen.sdo.exceptions import SdoAbortedError, SdoCommunicationError
 from cdpr_rt.errors import ConfigError, RigError
 from drivers.bus import SYNC_ID
 from drivers.drive import DriveGroup, axis_configs, control_rate, watchdog_options
+from drivers.frames import frame
 from drivers.monitor import DeviceMonitor
 
 MODE_CST = 10
@@ -200,7 +201,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         self._k_tq = []  # pulley N m per 0.1 % unit
         for a in self.axes:
             k = a.sign * 1000.0 / (a.gear_ratio * a.rated_torque)
-            msg = can.Message(arbitration_id=0x200 + a.node, is_extended_id=False, data=bytearray(RPDO1.size))
+            msg = frame(0x200 + a.node, bytearray(RPDO1.size), a.bus in self.fd_buses)
             self._tx.append((a.bus, msg, k))
             self._k_vel.append(a.sign * vel_scale / a.gear_ratio)
             self._k_pos.append(a.sign * pos_scale / a.gear_ratio)
@@ -215,7 +216,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
             raw_max = abs(a.max_torque * self._tx[a.index][2])
             if raw_max > 32767:
                 self._limit[a.index] = 32767 / abs(self._tx[a.index][2])
-        self._sync = {b: can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"") for b in self.bus_names}
+        self._sync = {b: frame(SYNC_ID, b"", b in self.fd_buses) for b in self.bus_names}
         # per bus: its RPDOs, then its SYNC (the drives apply the RPDOs on it); grouped so that a bus with
         # send_batch (sim_bus) takes them in one call (DriveGroup.send)
         self._frames = []
@@ -234,8 +235,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
                     key="can.controller_node",
                 )
         self._hb_frames = [
-            (b, can.Message(arbitration_id=0x700 + ctrl, is_extended_id=False, data=bytes([NMT_OPERATIONAL])))
-            for b in self.bus_names
+            (b, frame(0x700 + ctrl, bytes([NMT_OPERATIONAL]), b in self.fd_buses)) for b in self.bus_names
         ]
         # per axis after set-up: {(index, sub): value read back} of the protection objects the drive has
         self.protection: list[dict[tuple[int, int], int]] = [{} for _ in range(self.n)]
@@ -604,7 +604,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         for a in self.axes:
             if self.nmt_state[a.index] in ("UNKNOWN", "OPERATIONAL", "START SENT"):
                 continue
-            msg = can.Message(arbitration_id=0x000, is_extended_id=False, data=bytes([0x01, a.node]))
+            msg = frame(0x000, bytes([0x01, a.node]), a.bus in self.fd_buses)
             self._send(buses[a.bus], msg)
             self.nmt_state[a.index] = "START SENT"
             out.append(a.index)

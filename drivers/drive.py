@@ -38,6 +38,7 @@ import numpy as np
 
 from cdpr_rt.errors import ConfigError, RigError
 from drivers.bus import cyclic_senders
+from drivers.frames import fd_buses
 
 
 @dataclass(frozen=True)
@@ -198,6 +199,8 @@ class DriveGroup:
         self.rate_hz = control_rate(rig_cfg)
         self.drives_cfg = dict(rig_cfg["can"]["drives"])
         self.bus_names = sorted({a.bus for a in self.axes})
+        # buses with fd = true: every frame the group sends there is CAN FD with bit rate switching
+        self.fd_buses = fd_buses(rig_cfg)
         self.omega = np.zeros(n)
         self.position = np.zeros(n)
         self.torque_actual = np.full(n, np.nan)

@@ -55,6 +55,7 @@ import numpy as np
 
 from cdpr_rt.errors import ConfigError, RigError
 from drivers.drive import DriveGroup, axis_configs, control_rate
+from drivers.frames import frame
 from drivers.monitor import DeviceMonitor
 
 log = logging.getLogger("drivers.odrive")
@@ -212,9 +213,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
         self._k_pos = []
         for a in self.axes:
             k = a.sign / a.gear_ratio  # motor N m per pulley N m
-            msg = can.Message(
-                arbitration_id=can_id(a.node, CMD_SET_INPUT_TORQUE), is_extended_id=False, data=bytearray(TORQUE.size)
-            )
+            msg = frame(can_id(a.node, CMD_SET_INPUT_TORQUE), bytearray(TORQUE.size), a.bus in self.fd_buses)
             self._tx.append((a.bus, msg, k))
             self._k_vel.append(a.sign * 2 * math.pi / a.gear_ratio)
             self._k_pos.append(a.sign * 2 * math.pi / a.gear_ratio)
@@ -325,7 +324,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
 
     # ---- arming --------------------------------------------------------------------------------------------
     def _cmd(self, buses, a, cmd: int, data: bytes) -> bool:
-        msg = can.Message(arbitration_id=can_id(a.node, cmd), is_extended_id=False, data=data)
+        msg = frame(can_id(a.node, cmd), data, a.bus in self.fd_buses)
         return self._send(buses[a.bus], msg)
 
     def powered(self) -> list[bool]:

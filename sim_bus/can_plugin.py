@@ -392,12 +392,14 @@ class CyclicBatch:
         bus = self.bus
         recs = [bus._record(m) for m in self.msgs]
         self.pkts = []  # [bytearray datagram]
-        self._plan = []  # per message: (message, its datagram, payload start, end, length)
+        # per message: (message, its datagram, payload start, end, its data length); the record's payload may be
+        # longer than the message's data (an FD length padded up, wire.message_fields): the padding stays zero
+        self._plan = []
         for chunk, pkt in _datagrams(recs):
             pkt = bytearray(pkt)
             off = 0 if len(chunk) == 1 else 2
             for j in chunk:
-                n = len(recs[j]) - HDR_SIZE
+                n = len(self.msgs[j].data)
                 self._plan.append((self.msgs[j], pkt, off + HDR_SIZE, off + HDR_SIZE + n, n))
                 off += len(recs[j])
             self.pkts.append(pkt)

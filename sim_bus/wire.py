@@ -28,6 +28,8 @@ from __future__ import annotations
 import json
 import struct
 
+from sim_bus.timing import FD_LENGTHS
+
 PROTOCOL_VERSION = 1  # of the HELLO / CMD exchange, reported in every HELLO_REPLY and ping
 
 T_FRAME = 0x01
@@ -84,6 +86,11 @@ def message_fields(msg) -> tuple[int, int, bytes]:
     data = bytes(msg.data) if msg.data else b""
     if msg.is_fd:
         flags |= F_FD | (F_BRS if msg.bitrate_switch else 0) | (F_ESI if msg.error_state_indicator else 0)
+        n = len(data)
+        if 8 < n < 64 and n not in FD_LENGTHS:
+            # an FD data length code counts 12, 16, 20, 24, 32, 48 or 64 bytes past 8: a controller sends a
+            # payload in between padded with zero bytes up to the next of them (as SocketCAN does)
+            data += bytes(next(k for k in FD_LENGTHS if k > n) - n)
     elif msg.is_remote_frame:
         return flags | F_RTR, msg.dlc, b""
     return flags, len(data), data

@@ -870,3 +870,55 @@ def test_socketcan_fast_reader_and_sender_on_a_stand_in_socket():
     finally:
         a.close()
         b.close()
+
+
+class _RecordingBus:
+    """A bus that keeps what is sent to it."""
+
+    def __init__(self):
+        self.sent: list[can.Message] = []
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+
+@pytest.mark.parametrize("cls", [Cia402Drives, ODriveDrives])
+def test_frames_on_an_fd_bus_are_fd_with_brs_and_classic_elsewhere(cls):
+    """fd = true on drives_a only: every frame the group sends there (command, SYNC, heartbeat, NMT start, ODrive
+    commands) is CAN FD with bit rate switching, with the same id and bytes as the classic frame; drives_b
+    stays classic."""
+    protocol = "cia402" if cls is Cia402Drives else "odrive"
+    classic_rig = make_rig(protocol, plan="split")
+    fd_rig = copy.deepcopy(classic_rig)
+    fd_rig["can"]["buses"]["drives_a"].update(fd=True, data_bitrate=5_000_000)
+    groups = []
+    for rig in (classic_rig, fd_rig):
+        g = cls(rig)
+        g.enabled[:] = True
+        groups.append(g)
+    tau = [1.5, -2.0, 3.25, 0.5]
+    classic = [(b, m.arbitration_id, bytes(m.data), m.is_fd) for b, m in groups[0].command_frames(tau)]
+    fd = [(b, m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch) for b, m in groups[1].command_frames(tau)]
+    assert [c[:3] for c in classic] == [f[:3] for f in fd]
+    assert not any(c[3] for c in classic)
+    assert all(f[3] == f[4] == (f[0] == "drives_a") for f in fd)
+    assert any(f[0] == "drives_a" for f in fd) and any(f[0] == "drives_b" for f in fd)
+    if protocol == "cia402":
+        assert any(f[1] == 0x080 and f[0] == "drives_a" and f[3] for f in fd)  # the drive bus's SYNC
+        hb = groups[1]._hb_frames
+        assert sorted(b for b, _ in hb) == ["drives_a", "drives_b"]
+        assert all(m.is_fd == m.bitrate_switch == (b == "drives_a") for b, m in hb)
+        buses = {"drives_a": _RecordingBus(), "drives_b": _RecordingBus()}
+        groups[1].nmt_state = ["STOPPED"] * 4
+        assert groups[1].start_stopped_nodes(buses) == [0, 1, 2, 3]
+        assert [(m.arbitration_id, bytes(m.data), m.is_fd) for m in buses["drives_a"].sent] == [
+            (0x000, bytes([1, 1]), True),
+            (0x000, bytes([1, 2]), True),
+        ]
+        assert [m.is_fd for m in buses["drives_b"].sent] == [False, False]
+    else:
+        buses = {"drives_a": _RecordingBus(), "drives_b": _RecordingBus()}
+        groups[1].quick_stop(buses)
+        assert buses["drives_a"].sent and buses["drives_b"].sent
+        assert all(m.is_fd and m.bitrate_switch for m in buses["drives_a"].sent)
+        assert not any(m.is_fd for m in buses["drives_b"].sent)

@@ -1066,3 +1066,52 @@ def test_received_message_equals_python_cans_constructor_slot_by_slot():
             assert got.equals(want, timestamp_delta=None)
             n_checked += 1
     assert n_checked == 2 ** len(bits) * 4
+
+
+def test_fd_payload_between_fd_lengths_padded_as_hardware_does(hub, mkbus, ctl_for):
+    """An FD frame of 10 (13, 33, 63) data bytes goes on the bus padded with zero bytes to the next FD length
+    (12, 16, 48, 64), as a controller does: delivered, timed and counted at that length; also from a cyclic
+    batch, whose padding stays zero while the data change."""
+    path = hub("fd:1000000:2000000")
+    a, b = mkbus(path, "fd", fd=True), mkbus(path, "fd")
+    sizes = {10: 12, 13: 16, 33: 48, 63: 64, 8: 8, 12: 12}
+    frames = [msg(0x100 + n, bytes(range(1, n + 1)), is_fd=True, bitrate_switch=True) for n in sizes]
+    for f in frames:
+        a.send(f)
+    got = recv_n(b, len(frames))
+    assert [(m.arbitration_id, len(m.data)) for m in got] == [(0x100 + n, p) for n, p in sizes.items()]
+    for f, m in zip(frames, got):
+        n = len(f.data)
+        assert m.is_fd and m.bitrate_switch and bytes(m.data) == bytes(f.data) + bytes(len(m.data) - n)
+    st = ctl_for(path).stats("fd")
+    assert st["frames"] == st["fd_frames"] == len(frames) and st["dropped"] == st["rejected"] == 0
+    padded = [bytes(m.data) for m in got]
+    bits = [timing.fd_frame_bits(m.arbitration_id, False, d, True) for m, d in zip(got, padded)]
+    assert st["bits"] == sum(n + d for n, d in bits)
+    assert st["busy_s"] == pytest.approx(sum(n / 1e6 + d / 2e6 for n, d in bits), rel=1e-9)
+    assert wire.message_fields(frames[0])[1:] == (12, bytes(frames[0].data) + bytes(2))
+    m10 = msg(0x201, bytearray(10), is_fd=True, bitrate_switch=True)
+    batch = a.cyclic_batch([m10, msg(0x080, b"", is_fd=True, bitrate_switch=True)])
+    for k in range(3):
+        m10.data[:] = bytes([k + 1]) * 10
+        batch.send(0.0)
+    got = recv_n(b, 6)
+    assert [(m.arbitration_id, bytes(m.data)) for m in got[::2]] == [
+        (0x201, bytes([k + 1]) * 10 + b"\0\0") for k in range(3)
+    ]
+    assert [len(m.data) for m in got[1::2]] == [0, 0, 0]
+
+
+def test_fd_mismatch_with_the_channel_is_refused(hub, mkbus):
+    """fd=False on a CAN FD channel and fd=True on a classic one are refused at open, as a bitrate mismatch is;
+    fd not given takes the channel as it is."""
+    path = hub("fd:1000000:5000000", "classic:1000000", auto_create=False)
+    with pytest.raises(can.CanInitializationError, match="is a CAN FD bus"):
+        mkbus(path, "fd", fd=False)
+    with pytest.raises(can.CanInitializationError, match="is a CAN FD bus"):
+        mkbus(path, "fd", fd="false")  # as a can.rc file writes it
+    with pytest.raises(can.CanInitializationError, match="not a CAN FD bus"):
+        mkbus(path, "classic", fd=True)
+    assert mkbus(path, "fd").protocol is can.CanProtocol.CAN_FD
+    assert mkbus(path, "fd", fd=True).protocol is can.CanProtocol.CAN_FD
+    assert mkbus(path, "classic", fd=False).protocol is can.CanProtocol.CAN_20

@@ -12,7 +12,6 @@ import socket
 import sys
 import time
 
-import can
 import numpy as np
 
 from cdpr_rt.config import ConfigError, Rig
@@ -28,6 +27,7 @@ from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 from cdpr_rt.system.rtsched import freeze_heap, set_timer_slack
 from drivers.backends import make_drives
 from drivers.bus import SYNC_ID, FrameRouter, close_buses, open_buses
+from drivers.frames import fd_buses, frame
 from drivers.loadcell import LoadCells, loadcell_options
 from drivers.vision import PoseMailbox, ZenohPoseReceiver
 
@@ -316,8 +316,9 @@ class Runtime:
         self.lc_trigger = raw["can"]["loadcells"].get("trigger", "timer")
         self.loadcell_stale = 0  # cycles that found no load-cell frame newer than the previous cycle's
         self._sensor_sync = None
+        fd = fd_buses(raw)  # buses with fd = true: the SYNCs sent there are CAN FD frames
         if self.lc_trigger == "sync" and self.sensor_bus not in self.drive_bus_names:
-            self._sensor_sync = can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")
+            self._sensor_sync = frame(SYNC_ID, b"", self.sensor_bus in fd)
         self.sensor_wait = self.safety.sensor_wait
         # SYNC phasing (real time): the SYNC for cycle k goes out `lead` seconds before its deadline, so that the
         # answer arrives about when the cycle is ready for it and the law runs on fresh tensions (a SYNC at the
@@ -339,9 +340,7 @@ class Runtime:
         self._wait_limit = self.sensor_wait * self.T
         self._sync_msgs = []
         if self.lockstep and raw["can"]["drives"]["protocol"] != "cia402":
-            self._sync_msgs = [
-                (b, can.Message(arbitration_id=SYNC_ID, is_extended_id=False, data=b"")) for b in self.drive_bus_names
-            ]
+            self._sync_msgs = [(b, frame(SYNC_ID, b"", b in fd)) for b in self.drive_bus_names]
         self.mailbox = PoseMailbox(
             max_age=max_age,
             clock=self.now,

@@ -111,6 +111,7 @@ class Channel:
     def reset_stats(self, now: float):
         self.t_reset = now
         self.frames = 0
+        self.fd_frames = 0  # of which CAN FD
         self.bits = 0
         self.busy = 0.0
         self.dropped = 0
@@ -144,6 +145,7 @@ class Channel:
             "data_bitrate": self.data_bitrate,
             "fd": self.fd,
             "frames": self.frames,
+            "fd_frames": self.fd_frames,
             "bits": self.bits,
             "busy_s": self.busy,
             "elapsed_s": elapsed,
@@ -221,6 +223,7 @@ class Channel:
                 )
                 dur = nom / self.bitrate + (fast / self.data_bitrate if fast else 0.0)
                 bits = nom + fast
+                self.fd_frames += 1
             else:
                 bits = timing.frame_bits(aid, bool(flags & F_EXT), dlc, data, bool(flags & F_RTR), self.hub.stuffing)
                 dur = bits / self.bitrate

@@ -646,6 +646,10 @@ class Hub:
                     raise ValueError(f"channel {name!r} runs at {ch.bitrate} bit/s, client asked for {bitrate}")
                 if fd and not ch.fd:
                     raise ValueError(f"channel {name!r} is not a CAN FD bus")
+                if fd is False and ch.fd:
+                    # a classic controller on an FD bus sees every FD frame as a form error: refused, as a
+                    # bitrate mismatch is (fd not given: the client takes the channel as it is)
+                    raise ValueError(f"channel {name!r} is a CAN FD bus, client asked for classic CAN (fd=False)")
                 if fd and data_bitrate and int(data_bitrate) != ch.data_bitrate:
                     raise ValueError(
                         f"channel {name!r} data phase runs at {ch.data_bitrate} bit/s, client asked for {data_bitrate}"

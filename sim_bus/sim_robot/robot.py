@@ -25,6 +25,7 @@ from cdpr_rt.system.rtsched import freeze_heap_if_main
 from drivers.bus import SYNC_ID, bus_kwargs
 from drivers.cia402 import cia402_options
 from drivers.drive import axis_configs
+from drivers.frames import fd_buses
 from drivers.loadcell import loadcell_options, resolve_path
 from drivers.odrive import odrive_options, watchdog_policy
 from drivers.vision import UdpPoseSender, encode_pose, zenoh_config, zenoh_key
@@ -184,6 +185,8 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
             raise ValueError(f"[can.drives].protocol must be 'cia402' or 'odrive', got {self.protocol!r}")
         self.drive_bus = [a.bus for a in self.axes]
         self.drive_buses = sorted(set(self.drive_bus))
+        # buses with fd = true: the devices' frames go out there as CAN FD with bit rate switching (_send)
+        self.fd_buses = fd_buses(self.raw)
         self.devs_on: dict[str, list[int]] = {}
         for a in self.axes:
             self.devs_on.setdefault(a.bus, []).append(a.index)
@@ -394,6 +397,10 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         if axis is not None and self.silent_drive[axis]:
             return
         bus = self.buses[bus_name]
+        if bus_name in self.fd_buses:
+            for m in msgs:
+                if not m.is_remote_frame:  # CAN FD has no remote frames: a classic one is valid on an FD bus
+                    m.is_fd = m.bitrate_switch = True
         batch = getattr(bus, "send_batch", None) if len(msgs) > 1 else None
         if batch is not None:
             try:
