@@ -167,6 +167,23 @@ def frame_plan(rig_cfg: Mapping) -> list[tuple[str, str, int, int, float]]:
     return plan
 
 
+class _FdNetwork(canopen.Network):
+    """The set-up's CANopen network on a bus with fd = true: its frames (NMT, SDO) are CAN FD with bit rate
+    switching, as every other frame the controller sends there (remote frames stay classic: FD has none)."""
+
+    def send_message(self, can_id: int, data: bytes, remote: bool = False) -> None:
+        if remote:
+            return super().send_message(can_id, data, remote)
+        if not self.bus:
+            raise RuntimeError("Not connected to CAN bus")
+        msg = can.Message(
+            is_extended_id=can_id > 0x7FF, arbitration_id=can_id, data=data, is_fd=True, bitrate_switch=True
+        )
+        with self.send_lock:
+            self.bus.send(msg)
+        self.check()
+
+
 class _SetupListener(can.Listener):
     """During the blocking set-up: feed canopen (SDO responses) and our own decoders from one notifier."""
 
@@ -428,7 +445,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         self.warnings = []
         try:
             for b in self.bus_names:
-                net = canopen.Network(buses[b])
+                net = (_FdNetwork if b in self.fd_buses else canopen.Network)(buses[b])
                 self._networks[b] = net
                 notifiers.append(can.Notifier(buses[b], [_SetupListener(self, b, net)], timeout=0.01))
             nodes = {}
