@@ -49,12 +49,13 @@ class _Tap(can.Listener):
 
 
 def _lockstep_run(path, workdir, duration, during=None):
-    """A lockstep closed-loop run of the rig at ``path``: (result, series, what ``during(sim, run)`` returned)."""
+    """A lockstep closed-loop run of the rig at ``path``: (result, series, what ``during(sim, rt, run)``
+    returned, the period)."""
     rig = load_rig(path)
     rig.raw.pop("telemetry", None)
     workdir.mkdir()
     with simulated_rig(path, rig, make_runtime=Runtime, lockstep=True, ideal=True, workdir=workdir) as (rt, sim):
-        res, extra = during(sim, lambda: rt.run(duration)) if during else (rt.run(duration), None)
+        res, extra = during(sim, rt, lambda: rt.run(duration)) if during else (rt.run(duration), None)
         T = rt.T
     return res, {k: np.asarray(v) for k, v in rt.series.items()}, extra, T
 
@@ -65,7 +66,7 @@ def test_fd_rig_closed_loop_in_lockstep_sends_only_fd_frames_under_70_percent(tm
     bit rate switching, and those frames took under 70 % of the simulated time on the bus."""
     duration = 2.0
 
-    def tapped(sim, run):
+    def tapped(sim, rt, run):
         tap_bus = can.Bus(interface="sim_bus", channel=DRIVE_BUS, socket_path=sim.socket)
         tap = _Tap()
         notifier = can.Notifier(tap_bus, [tap], timeout=0.05)
@@ -100,3 +101,31 @@ def test_fd_rig_closed_loop_in_lockstep_sends_only_fd_frames_under_70_percent(tm
     # bus time the frames took (at the nominal and data bitrates) over the simulated time they covered
     load = st["busy_s"] / (res["cycles"] * T)
     assert 0.3 < load < 0.7, load
+
+
+def test_load_cells_on_an_fd_bus_send_and_answer_fd(tmp_path):
+    """The load-cell bus made FD as well: the controller's SYNC there and the amplifier's frames are FD frames
+    with bit rate switching, and the closed loop is the classic one's, bit for bit."""
+    duration = 1.0
+
+    # a rig file (the simulated robot, a process of its own, reads the rig from its file)
+    rig_file = tmp_path / "sensors_fd.toml"
+    rig_file.write_text(f'extends = "{RIG}"\n\n[can.buses.sensors]\nfd = true\ndata_bitrate = 2000000\n')
+
+    def stats(sim, rt, run):
+        # the SYNC the loop sends on the load-cell bus in real time (in lockstep the robot samples on its own)
+        sync = rt._sensor_sync
+        assert sync is not None and sync.is_fd and sync.bitrate_switch and sync.arbitration_id == 0x080
+        with HubControl(sim.socket, timeout=10.0) as hc:
+            hc.reset_stats("sensors")
+            res = run()
+            return res, hc.stats("sensors")
+
+    ref, ref_series, _, _ = _lockstep_run(CONFIG / "sim_planar4.toml", tmp_path / "classic", duration)
+    res, series, st, _ = _lockstep_run(rig_file, tmp_path / "fd", duration, stats)
+    assert res["faults"] == [] and res["cycles"] == ref["cycles"]
+    for k in series:
+        assert np.array_equal(series[k], ref_series[k]), k
+    # the amplifier's frame every cycle, all FD (the hub counts FD frames as it times them at both bitrates)
+    assert st["fd"] and st["data_bitrate"] == 2_000_000
+    assert st["frames"] >= res["cycles"] - 1 and st["fd_frames"] == st["frames"], st
