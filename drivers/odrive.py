@@ -381,7 +381,7 @@ class ODriveDrives(DeviceMonitor, DriveGroup):
             last[0] = now
             for a in self.axes:
                 if self.firmware[a.index] is None:
-                    self._send(
+                    self._send(  # a remote frame: classic on an FD bus too (CAN FD has none)
                         buses[a.bus],
                         can.Message(
                             arbitration_id=can_id(a.node, CMD_GET_VERSION),
