@@ -27,6 +27,7 @@ from pathlib import Path
 from cdpr_rt.config import ConfigError, load_rig
 from cdpr_rt.errors import HubError, RigError
 from cdpr_rt.system.lifeline import child_env
+from drivers.bus import python_can_config
 from sim_bus.control import HubControl
 from sim_bus.hub import start_hub_process, stop_hub_process
 from sim_bus.sim_robot import SimRobotControl, rig_bus_specs
@@ -48,9 +49,13 @@ def _log(msg):
 
 
 def uses_sim_bus(rig) -> bool:
-    """True when the rig has buses and every one of them is a sim_bus bus (a simulated rig)."""
+    """True when the rig has buses and every one of them is a sim_bus bus (a simulated rig): the interface as
+    python-can resolves it (the table, or can.rc, the environment and the config files)."""
     buses = rig.raw.get("can", {}).get("buses", {})
-    return bool(buses) and all(isinstance(b, dict) and b.get("interface") == "sim_bus" for b in buses.values())
+    return bool(buses) and all(
+        isinstance(b, dict) and (b.get("interface") or python_can_config(name, b).get("interface")) == "sim_bus"
+        for name, b in buses.items()
+    )
 
 
 def _one_line(text: str) -> str:

@@ -22,7 +22,7 @@ from cdpr_rt.config import load_rig
 from cdpr_rt.model.dynamics import gravity
 from cdpr_rt.sim.plant import PlanarStepper
 from cdpr_rt.system.rtsched import freeze_heap_if_main
-from drivers.bus import SYNC_ID, bus_kwargs
+from drivers.bus import SYNC_ID, bus_kwargs, python_can_config
 from drivers.cia402 import cia402_options
 from drivers.drive import axis_configs
 from drivers.frames import fd_buses
@@ -307,7 +307,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
                 # queues it on every other socket of the interface
                 kw["receive_own_messages"] = self.lockstep and name in self.drive_buses
                 bus = can.Bus(**kw)
-                if kw["interface"] == "socketcan":
+                if (kw.get("interface") or python_can_config(name, cfg)["interface"]) == "socketcan":
                     bus = SocketcanEchoAware(bus, kw.get("channel"))
                 elif isinstance(getattr(bus, "hub_epoch", None), float):
                     self._epoch = bus.hub_epoch  # the hub's own offset of its frame stamps
