@@ -92,27 +92,8 @@ def pin_controller() -> None:
 
 def pin_standin(sim: SimRig, pid: int) -> None:
     """An extra process that plays hardware beside ``sim``'s stand-ins (an echo node, a hub of its own): their
-    core and their scheduling class (``sim.standin_sched``, or $CDPR_STANDIN_SCHED; "mixed" is SCHED_FIFO for a
-    hub that hosts the robot, else nice)."""
-    _, standin = cpu_plan()
-    if standin:
-        try:
-            os.sched_setaffinity(pid, standin)
-        except OSError:
-            pass
-    policy = os.environ.get("CDPR_STANDIN_SCHED", sim.standin_sched)
-    if policy == "mixed":
-        policy = "fifo" if sim.robot_in_hub else "nice"
-    if policy == "fifo":
-        try:
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(40))
-        except (AttributeError, OSError):
-            pass
-    elif policy == "nice":
-        try:
-            os.setpriority(os.PRIO_PROCESS, pid, -15)
-        except (AttributeError, OSError):
-            pass
+    core and their scheduling class (SimRig.pin_standin)."""
+    sim.pin_standin(pid)
 
 
 def cli_command(*args) -> list[str]:

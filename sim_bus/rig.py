@@ -125,7 +125,7 @@ class SimRig:
             code = 2 if m and m.group(1) == "2" else 1
             msg = self._child_error() or (m and _one_line(m.group(2))) or _one_line(text)
             raise RigError(msg, code) from None
-        self._pin(self.hub.pid)
+        self.pin_standin(self.hub.pid)
         return self
 
     def _child_error(self) -> str:
@@ -143,7 +143,7 @@ class SimRig:
             return None, None
         return set(cores[1:]), {cores[0]}
 
-    def _pin(self, pid):
+    def pin_standin(self, pid):
         """The stand-ins play hardware, which does not stall: their own core, and a scheduling class that keeps a
         busy shell, Zenoh threads or telemetry from delaying them (STANDIN_SCHED, or $CDPR_STANDIN_SCHED):
 
@@ -222,7 +222,7 @@ class SimRig:
         self.robot = subprocess.Popen(
             self._robot_cmd("--vision-port", str(vision_port), *extra), stdin=subprocess.DEVNULL, env=child_env()
         )
-        self._pin(self.robot.pid)
+        self.pin_standin(self.robot.pid)
         return self
 
     def wait_ready(self, timeout: float = 60.0) -> None:
