@@ -116,8 +116,9 @@ class SimRig:
                     self.socket, argv=self._robot_cmd("--host-hub"), timeout=60.0, stdout=None, stderr=None
                 )
             else:
+                # 60 s, as above: a bound for a failed start, not a speed test (a loaded machine takes seconds)
                 self.hub = start_hub_process(
-                    self.socket, rig_bus_specs(self.rig), mode="instant" if self.lockstep else "realtime"
+                    self.socket, rig_bus_specs(self.rig), mode="instant" if self.lockstep else "realtime", timeout=60.0
                 )
         except RuntimeError as exc:  # the child's own message: its stderr (hub) or its error file (robot)
             text = str(exc)
