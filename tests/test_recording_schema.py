@@ -178,9 +178,15 @@ def test_recording_has_plain_schemas_valid_messages_and_loop_times(procs, tmp_pa
 
     # events: the fault with its declared field, the undeclared one kept in `extra`; loop time where given
     _, evs = topics[f"cdpr/{RIG}/events"]
-    fault = next((lt, m) for lt, _, m in evs if m["kind"] == "fault")
+    i = next(k for k, (_, _, m) in enumerate(evs) if m["kind"] == "fault")
+    fault = (evs[i][0], evs[i][2])
     assert fault[1]["cable"] == 2 and json.loads(fault[1]["extra"]) == {"trigger": "tension"}
-    assert fault[0] == offset + round(0.05 * 1e9)
+    # its loop time, unless an event stamped before it (an event without t logs its wall time, which may come
+    # later than this fake stream's t) makes the channel move it to that one's time + 1 ns
+    expected = offset + round(0.05 * 1e9)
+    if i > 0 and expected <= evs[i - 1][0]:
+        expected = evs[i - 1][0] + 1
+    assert fault[0] == expected, [(lt, m["kind"]) for lt, _, m in evs[: i + 1]]
     change = next(m for _, _, m in evs if m["kind"] == "state")
     assert change["message"] == "armed -> running" and change["cycle"] == 100
     assert any(m["kind"] == "telemetry_end" and m["last_seq"] == n - 1 for _, _, m in evs)
