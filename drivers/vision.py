@@ -25,12 +25,13 @@ in ``counters``: ``malformed`` (size, magic, version, dof, crc, non-finite), ``l
 arrival), ``future`` (captured more than ``max_future`` after the receiver's clock says now), ``duplicate`` (same
 seq as the newest accepted), ``out_of_order`` (older seq than the newest accepted), ``out_of_bounds`` (a pose
 outside the rig's ``bounds``), ``jump`` (a step from the newest accepted pose beyond ``max_speed`` x the time
-between them + ``step_tol``), ``restart_pending`` (a packet of a new, lower sequence with a later capture time:
-a restart of the sender is accepted only after ``restart_packets`` consecutive packets of the new sequence, so
-one replayed packet cannot pass as a restart); plus ``accepted``, ``restarts`` (restarts accepted) and
-``not_tracking`` (flag bit 0 clear; accepted into ``last_invalid`` only, never the mailbox).
-Transports: :class:`UdpPoseReceiver` (a thread on a loopback socket) and :class:`ZenohPoseReceiver` (a Zenoh
-subscriber callback).
+between them + ``step_tol``; an angle's step is taken the short way round, so a yaw reported as +pi then -pi
+is a step of 0, not 2 pi: cdpr_rt/estimation/estimator.py filters the angles unwrapped), ``restart_pending`` (a
+packet of a new, lower sequence with a later capture time: a restart of the sender is accepted only after
+``restart_packets`` consecutive packets of the new sequence, so one replayed packet cannot pass as a restart);
+plus ``accepted``, ``restarts`` (restarts accepted) and ``not_tracking`` (flag bit 0 clear; accepted into
+``last_invalid`` only, never the mailbox). Transports: :class:`UdpPoseReceiver` (a thread on a loopback socket)
+and :class:`ZenohPoseReceiver` (a Zenoh subscriber callback).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from typing import NamedTuple
 import zenoh
 
 from cdpr_rt.errors import ConfigError, DecodeError
+from cdpr_rt.estimation.estimator import angle_indices
 
 MAGIC = b"CDPV"
 VERSION = 1
@@ -56,6 +58,7 @@ FLAG_PREDICTED = 0x2
 PACKET = struct.Struct("<4sBBHId6dI")
 BODY = struct.Struct("<4sBBHId6d")
 SIZE = PACKET.size  # 72
+_TAU = 2.0 * math.pi
 
 
 class Pose(NamedTuple):
@@ -124,9 +127,9 @@ class PoseMailbox:
     ``dof``: if given, packets of another dof are malformed for this rig.
     Plausibility (each None: not checked): ``max_future`` (s) a capture time may lie ahead of ``now``;
     ``bounds`` = (lo, hi), per pose coordinate (the first ``dof`` of the packet's six), the box a real pose lies
-    in; ``max_speed`` (m/s and rad/s) and ``step_tol`` (m and rad): the largest step between two accepted poses
-    is ``max_speed * dt + step_tol``; ``restart_packets``: consecutive packets of a new sequence that make a
-    restart (default 3).
+    in (its angles: the rig's ``[vision] max_angle``); ``max_speed`` (m/s and rad/s) and ``step_tol`` (m and
+    rad): the largest step between two accepted poses is ``max_speed * dt + step_tol``; ``restart_packets``:
+    consecutive packets of a new sequence that make a restart (default 3).
     """
 
     def __init__(
@@ -153,6 +156,8 @@ class PoseMailbox:
         self.max_speed = None if max_speed is None else float(max_speed)
         self.step_tol = float(step_tol)
         self.restart_packets = max(1, int(restart_packets))
+        # the angle coordinates of this rig's pose (their step is taken modulo 2 pi); None: the packet's dof says
+        self._angles = frozenset(angle_indices(dof)) if dof in (3, 6) else None
         self.counters = {
             "accepted": 0,
             "malformed": 0,
@@ -242,11 +247,15 @@ class PoseMailbox:
                 lim = self.max_speed * (tcap - cur.capture_time) + self.step_tol
                 n = len(b[0]) if b is not None else (self.dof or 6)
                 a, c = p.pose, cur.pose
+                angles = self._angles if self._angles is not None else angle_indices(p.dof)
                 for j in range(n):
-                    if abs(a[j] - c[j]) > lim:
+                    step = a[j] - c[j]
+                    if j in angles and (step > math.pi or step < -math.pi):
+                        step = math.remainder(step, _TAU)  # through +-pi: the short way round
+                    if abs(step) > lim:
                         self.counters["jump"] += 1
                         self.last_error = (
-                            f"vision pose coordinate {j} moved {a[j] - c[j]:.4g} in "
+                            f"vision pose coordinate {j} moved {step:.4g} in "
                             f"{tcap - cur.capture_time:.4g} s (limit {lim:.4g})"
                         )
                         return False

@@ -198,3 +198,26 @@ def test_open_vision_from_rig_config():
         v.open_vision({"vision": {"transport": "udp"}})
     with pytest.raises(ConfigError, match="session"):
         v.open_vision({"vision": {"transport": "zenoh"}})
+
+
+@pytest.mark.parametrize("dof", (6, 3, None))
+def test_mailbox_step_check_takes_an_angle_the_short_way_round(dof):
+    """A yaw (spatial psi, planar phi) reported as pi - 0.002, then -pi + 0.002 5 ms later, stepped 0.004 rad, not
+    2 pi: accepted. A real 0.5 rad step of the same angle is still a jump, and a position never wraps (a 6.28 m
+    step is one). ``dof=None`` takes the angles from each packet's own dof."""
+    n = dof or 6
+    j = 5 if n == 6 else 2
+    mb = v.PoseMailbox(max_age=0.05, dof=dof, max_speed=1.0, step_tol=0.02)
+    pose = [0.0] * n
+    pose[j] = math.pi - 0.002
+    assert mb.feed(v.encode_pose(1, 0.0, pose), 0.001)
+    pose[j] = -math.pi + 0.002
+    assert mb.feed(v.encode_pose(2, 0.005, pose), 0.006)
+    pose[j] = -math.pi + 0.502
+    assert not mb.feed(v.encode_pose(3, 0.010, pose), 0.011)
+    assert mb.counters["jump"] == 1 and f"coordinate {j} moved 0.5" in mb.last_error
+    pose[j] = -math.pi + 0.002
+    pose[0] = 2 * math.pi
+    assert not mb.feed(v.encode_pose(4, 0.015, pose), 0.016)
+    assert mb.counters["jump"] == 2 and "coordinate 0 moved 6.28" in mb.last_error
+    assert mb.counters["accepted"] == 2

@@ -265,3 +265,32 @@ def test_estimator_kernel_equals_reference(dof):
     assert worst < 1e-12
     assert events["rejected"] > 30 and a.out_of_order > 5 and a.rejected > 30 and a.implausible > 10
     assert math.isfinite(a.t)
+
+
+def test_estimator_kernel_equals_reference_through_the_yaw_wrap_and_the_singularity():
+    """Spatial frames whose yaw turns through +-pi (reported wrapped into (-pi, pi]), a real move across pi that
+    re-initialises the filter, and a stretch of frames at the ZYX singularity (theta = pi/2): both filters fuse,
+    refuse and count the same frames and predict the same continuous pose (1e-12 rad; the wrap of the
+    reference is numpy's remainder, the kernel's math.remainder)."""
+    rng = np.random.default_rng(5)
+    a = PoseEstimator(6, pose_std=2e-4, accel_std=0.3)
+    b = PoseEstimatorReference(6, pose_std=2e-4, accel_std=0.3)
+    t, worst, ok = 0.0, 0.0, 0
+    for k in range(2000):
+        t += 0.005
+        psi = 2.5 + 0.6 * t + (0.3 if k >= 1200 else 0.0)  # through pi at t = 1.07 s; a real 0.3 rad move
+        z = np.array([0.1, 0.0, 1.5, 0.05, 0.02, math.pi - (math.pi - psi) % (2 * math.pi)])
+        z += rng.normal(0.0, 2e-4, 6)
+        if 700 <= k < 720:
+            z[4] = math.pi / 2  # singular
+        ra, rb = a.update(t, z), b.update(t, z)
+        assert ra == rb, k
+        ok += ra
+        qa, va = a.predict(t + 1e-3)
+        qb, vb = b.predict(t + 1e-3)
+        worst = max(worst, float(np.abs(qa - qb).max()), float(np.abs(va - vb).max()))
+    assert (a.frames, a.rejected, a.singular) == (b.frames, b.rejected, b.singular)
+    assert a.singular == 20 and a.rejected >= 5
+    assert worst < 1e-12
+    q, _ = a.predict(t)
+    assert q[5] == pytest.approx(2.5 + 0.6 * t + 0.3, abs=5e-3)  # 8.8 rad: continuous, through +pi and +3 pi

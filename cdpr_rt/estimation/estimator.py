@@ -16,7 +16,23 @@ Per coordinate, with frame interval dt, process noise intensity qa and measureme
     gate      (z - q)^2 > gate^2 S,   S = P00 + r
     update    K = [P00, P10] / S,   [q, v] <- [q, v] + K (z - q),   P <- (I - K [1, 0]) P
 
-Pure: no clock; times come in as arguments. Angles are not wrapped (the workspace of a CDPR keeps them small).
+Angles (planar: phi; spatial: the ZYX Euler angles phi, theta, psi, R = Rz(psi) Ry(theta) Rx(phi)) are
+filtered like the positions, one independent filter per angle, so qdot holds the Euler rates the control law
+takes (it maps them to the angular velocity itself, docs/architecture.md "Conventions"). Two things differ:
+
+- wrap: a sensor reports each angle in (-pi, pi], so a platform turning through +-pi reports a 2 pi step. The
+  innovation of an angle is wrapped into [-pi, pi] (``math.remainder(z - q, 2 pi)``), and so is a
+  re-initialisation after ``max_rejects`` (onto the branch of the state it replaces): the filter's angle is
+  continuous (unwrapped), and the pose it predicts may leave (-pi, pi] by the turn it followed. An innovation
+  already inside [-pi, pi] is used as it is (the same floating-point numbers as without the wrap).
+- singular attitude (spatial): at theta = +-pi/2 the ZYX angles are undefined (only phi -+ psi is) and the
+  Euler-rate map E(eta) loses rank; near it a small rotation moves phi and psi by ~ 1 / cos(theta). A frame with
+  |theta| > pi/2 - ``singular_margin`` is never fused nor re-initialised on (counted in ``singular``): the state
+  keeps the last regular attitude and its age grows, and the supervisor's attitude limit
+  (``[safety] max_tilt`` < pi/2 - singular_margin, cdpr_rt/safety/supervisor.py) faults before a platform gets
+  there.
+
+Pure: no clock; times come in as arguments.
 """
 
 from __future__ import annotations
@@ -24,6 +40,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+TAU = 2.0 * math.pi
+#: rad: a spatial frame with |theta| beyond pi/2 - this is refused as singular (1 / cos(theta) = 20 there)
+SINGULAR_MARGIN = 0.05
+
+
+def angle_indices(dof: int) -> tuple[int, ...]:
+    """The angle coordinates of a pose: planar (x, y, phi): (2,); spatial (x, y, z, phi, theta, psi): (3, 4, 5)."""
+    return (2,) if dof == 3 else (3, 4, 5) if dof == 6 else ()
 
 
 class PoseEstimator:
@@ -41,8 +66,14 @@ class PoseEstimator:
         max_rejects: int = 5,
         bounds=None,
         max_future: float = 0.01,
+        singular_margin: float = SINGULAR_MARGIN,
     ):
         self.dof = dof
+        self.angles = angle_indices(dof)
+        self._is_angle = [j in self.angles for j in range(dof)]
+        # the pitch theta of a spatial pose, and the largest |theta| fused (None: planar, no singularity)
+        self.pitch = 4 if dof == 6 else None
+        self.pitch_limit = math.pi / 2 - float(singular_margin)
         self.bounds = (
             None if bounds is None else ([float(x) for x in bounds[0]][:dof], [float(x) for x in bounds[1]][:dof])
         )
@@ -68,7 +99,9 @@ class PoseEstimator:
         self.rejected = 0
         self.out_of_order = 0
         self.implausible = 0
+        self.singular = 0
         self._rejects_in_row = 0
+        self._branch = None  # the state's angles a re-initialisation unwraps onto (set by _reject)
 
     @property
     def P(self) -> np.ndarray:
@@ -82,16 +115,18 @@ class PoseEstimator:
         self.rejected += 1
         self.t = t_capture
         if self._rejects_in_row >= self.max_rejects:
+            self._branch = self._state_q()
             self.initialised = False
             self._rejects_in_row = 0
             self.update(t_capture, z)
         return False
 
-    def update(self, t_capture: float, pose, t_now: float | None = None) -> bool:
-        """Fuse one vision frame (capture time on the controller's clock; ``t_now``: the present time, if
-        known, for the future check). Returns False if it was ignored."""
-        n = self.dof
-        z = pose.tolist()[:n] if isinstance(pose, np.ndarray) else [float(x) for x in pose][:n]
+    def _state_q(self) -> list:
+        return list(self._q)
+
+    def _plausible(self, t_capture: float, z: list, t_now: float | None) -> bool:
+        """The frame's checks before the filter sees it: finite, not from the future, inside the bounds, not at
+        the singular attitude. False: refused and counted."""
         if not all(map(math.isfinite, z)) or not math.isfinite(t_capture):
             self.rejected += 1
             return False
@@ -104,9 +139,32 @@ class PoseEstimator:
                 if not lo <= zi <= hi:
                     self.implausible += 1
                     return False
+        if self.pitch is not None and abs(z[self.pitch]) > self.pitch_limit:
+            self.singular += 1
+            return False
+        return True
+
+    def _unwrap_onto(self, z: list) -> list:
+        """z with each angle moved by whole turns onto the branch of the state being replaced (after a
+        re-initialisation on a real move: the pose stays continuous through +-pi)."""
+        ref, self._branch = self._branch, None
+        if ref is not None:
+            for j in self.angles:
+                d = z[j] - ref[j]
+                if d > math.pi or d < -math.pi:
+                    z[j] = ref[j] + math.remainder(d, TAU)
+        return z
+
+    def update(self, t_capture: float, pose, t_now: float | None = None) -> bool:
+        """Fuse one vision frame (capture time on the controller's clock; ``t_now``: the present time, if
+        known, for the future check). Returns False if it was ignored."""
+        n = self.dof
+        z = pose.tolist()[:n] if isinstance(pose, np.ndarray) else [float(x) for x in pose][:n]
+        if not self._plausible(t_capture, z, t_now):
+            return False
         if not self.initialised:
             # first frame: position known to the sensor noise, velocity unknown (1 m/s standard deviation)
-            self._q = z
+            self._q = self._unwrap_onto(z)
             self._v = [0.0] * n
             self._p00 = [self.r] * n
             self._p01 = [0.0] * n
@@ -123,13 +181,16 @@ class PoseEstimator:
         a00, a01, a11 = qa * dt**3 / 3, qa * dt**2 / 2, qa * dt
         qp, n00, n01, n11, innov, S = [], [], [], [], [], []
         outlier = False
-        for qi, vi, p00, p01, p11, zi in zip(self._q, self._v, self._p00, self._p01, self._p11, z):
+        pi = math.pi
+        for qi, vi, p00, p01, p11, zi, ang in zip(self._q, self._v, self._p00, self._p01, self._p11, z, self._is_angle):
             # predict to the capture time (constant velocity, white acceleration)
             qi += dt * vi
             m00 = p00 + dt * (2 * p01 + dt * p11) + a00
             m01 = p01 + dt * p11 + a01
             m11 = p11 + a11
             d = zi - qi
+            if ang and (d > pi or d < -pi):
+                d = math.remainder(d, TAU)  # an angle through +-pi: the innovation, not a 2 pi step
             s = m00 + r
             if d * d > g2 * s:
                 outlier = True
@@ -188,7 +249,12 @@ class PoseEstimatorReference(PoseEstimator):
         self.rejected = 0
         self.out_of_order = 0
         self.implausible = 0
+        self.singular = 0
         self._rejects_in_row = 0
+        self._branch = None
+
+    def _state_q(self) -> list:
+        return self.q.tolist()
 
     def update(self, t_capture: float, pose, t_now: float | None = None) -> bool:
         z = np.asarray(pose, float)[: self.dof]
@@ -203,7 +269,18 @@ class PoseEstimatorReference(PoseEstimator):
         ):
             self.implausible += 1
             return False
+        if self.pitch is not None and abs(z[self.pitch]) > self.pitch_limit:
+            self.singular += 1
+            return False
         if not self.initialised:
+            if self._branch is not None:
+                ref = np.asarray(self._branch)
+                self._branch = None
+                z = z.copy()
+                ang = list(self.angles)
+                d = z[ang] - ref[ang]
+                far = np.abs(d) > math.pi
+                z[ang] = np.where(far, ref[ang] + np.remainder(d + math.pi, TAU) - math.pi, z[ang])
             self.q[:] = z
             self.qdot[:] = 0.0
             self.P[:] = 0.0
@@ -224,6 +301,11 @@ class PoseEstimatorReference(PoseEstimator):
         P[:, 0, 1] = P[:, 1, 0] = p01 + dt * p11 + qa * dt**2 / 2
         P[:, 1, 1] = p11 + qa * dt
         innov = z - self.q
+        ang = list(self.angles)
+        d = innov[ang]
+        far = np.abs(d) > math.pi
+        if far.any():  # an angle through +-pi: the innovation, not a 2 pi step
+            innov[ang] = np.where(far, np.remainder(d + math.pi, TAU) - math.pi, d)
         S = P[:, 0, 0] + self.r
         if np.any(innov * innov > (self.gate**2) * S):  # gate
             return self._reject(t_capture, z)
