@@ -202,10 +202,12 @@ def test_schema_defaults_are_the_ones_the_code_uses():
     checked = 0
     d = SafetyConfig()
     for f in d.__dataclass_fields__:
-        if f not in ("tension_ceiling", "max_winch_speed"):  # both derived from the rig: checked below
+        if f not in ("tension_ceiling", "max_winch_speed", "max_tilt", "max_yaw"):  # derived: checked below
             assert _schema_default("safety", f) == getattr(d, f), f
             checked += 1
     rig = read_rig_dict(SIM)
+    for f in ("max_tilt", "max_yaw"):  # from [vision] max_angle: the dataclass has them for its default pi/2
+        assert _schema_default("safety", f).fn({}) == pytest.approx(getattr(d, f)), f
     assert _schema_default("safety", "max_winch_speed").fn(rig) == pytest.approx(
         4.0 * rig["trajectory"]["max_speed"] / rig["actuator"]["pulley_radius"]
     )
@@ -313,7 +315,7 @@ def test_check_passes_every_shipped_rig_and_lists_every_key_with_its_source(path
     text = render(res)
     assert "check: ok" in text and "[tension]" in text
     if "can" in read_rig_dict(path):
-        assert set(res["budget"]) == {"drives_a", "drives_b", "sensors"}
+        assert set(res["budget"]) == set(read_rig_dict(path)["can"]["buses"])  # every bus of the rig
         assert all(b["ok"] and 0 <= b["load"] <= 0.7 for b in res["budget"].values())
         # every bus carries frames, but the FD rig's drives_b: it puts all four axes on drives_a
         idle = {name for name, b in res["budget"].items() if b["load"] == 0}

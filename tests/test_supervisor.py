@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 
 import pytest
 
+from cdpr_rt.config import ConfigError, Section
 from cdpr_rt.safety.supervisor import SafetyConfig, State, Supervisor
 
 T = 1e-3
@@ -130,10 +132,62 @@ def test_bad_frames_leaky_bucket_tolerates_bursts_up_to_the_limit_and_a_rate_bel
 
 
 def test_safety_section_from_config_names_bad_keys():
-    from cdpr_rt.config import ConfigError, Section
-
     with pytest.raises(ConfigError, match=r"rig.toml: \[safety\] overrun_limit"):
         SafetyConfig.from_section(Section({"overrun_limit": 0}, "safety", "rig.toml"), t_max=300.0)
+
+
+LEVEL = [0.1, 0.0, 1.5, 0.0, 0.0, 0.0]
+
+
+def pose(**ang):
+    q = list(LEVEL)
+    for name, j in (("phi", 3), ("theta", 4), ("psi", 5)):
+        q[j] = ang.get(name, 0.0)
+    return q
+
+
+@pytest.mark.parametrize(
+    "q, words",
+    [
+        (pose(phi=0.36), ["tilted 0.360 rad (20.6 deg) from level", "roll 0.360", "limit max_tilt 0.350"]),
+        (pose(theta=-0.36), ["tilted 0.360 rad", "pitch -0.360"]),
+        # roll and pitch of 0.25 rad each: each inside 0.35, together a tilt of acos(cos^2 0.25) = 0.352 rad
+        (pose(phi=0.25, theta=0.25), ["tilted 0.352 rad"]),
+        (pose(psi=-0.36), ["turned -0.360 rad (-20.6 deg) about z (yaw psi)", "limit max_yaw 0.350"]),
+        ([0.0, 0.5, 0.36], ["turned 0.360 rad", "(phi)"]),
+    ],
+)
+def test_an_attitude_beyond_its_limit_trips_on_the_first_cycle_with_the_angles_in_the_reason(q, words):
+    """Tilt from level (spatial: acos(cos phi cos theta)) beyond max_tilt, turn about z (|psi|; planar |phi|)
+    beyond max_yaw: the attitude fault on the first cycle, naming the angle, its value and the limit."""
+    sup = make(max_tilt=0.35, max_yaw=0.35)
+    assert run(sup, 0, 100, pose=[0.0, 0.5, 0.34] if len(q) == 3 else pose(phi=0.24, theta=0.24, psi=0.34)) is None
+    assert run(sup, 100, 10, pose=q) == 100
+    assert sup.fault.trigger == "attitude"
+    for w in words:
+        assert w in sup.fault.reason, (w, sup.fault.reason)
+
+
+def test_a_pitch_near_the_zyx_singularity_is_an_attitude_fault_that_says_so():
+    sup = make(max_tilt=1.4)
+    assert run(sup, 0, 10, pose=pose(theta=1.39)) is None
+    assert run(sup, 10, 10, pose=pose(theta=1.45)) == 10
+    assert "tilted 1.450 rad" in sup.fault.reason
+    assert "pitch within 0.121 rad of the ZYX singularity" in sup.fault.reason
+
+
+def test_attitude_limits_from_the_rig_follow_vision_max_angle_and_refuse_what_could_never_trip():
+    sec = Section({}, "safety", "rig.toml")
+    d = SafetyConfig.from_section(sec, t_max=300.0, max_angle=0.6)
+    assert d.max_tilt == pytest.approx(0.48) and d.max_yaw == pytest.approx(0.48)
+    d = SafetyConfig.from_section(sec, t_max=300.0, max_angle=math.pi)
+    assert d.max_tilt == pytest.approx(1.4) and d.max_yaw == pytest.approx(0.8 * math.pi)
+    with pytest.raises(ConfigError, match=r"rig.toml: \[safety\] max_tilt: 0.6 rad is not below \[vision\] max_angle"):
+        SafetyConfig.from_section(Section({"max_tilt": 0.6}, "safety", "rig.toml"), t_max=300.0, max_angle=0.6)
+    with pytest.raises(ConfigError, match=r"\[safety\] max_yaw: 0.7 rad is not below"):
+        SafetyConfig.from_section(Section({"max_yaw": 0.7}, "safety", "rig.toml"), t_max=300.0, max_angle=0.6)
+    with pytest.raises(ConfigError, match=r"max_tilt: 1.55 rad is not below pi/2 - 0.05 rad"):
+        SafetyConfig.from_section(Section({"max_tilt": 1.55}, "safety", "rig.toml"), t_max=300.0, max_angle=3.0)
 
 
 def test_the_safety_package_imports_nothing_of_runtime_drivers_telemetry_or_sim_bus():

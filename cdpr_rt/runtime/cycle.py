@@ -581,6 +581,7 @@ class Cycle:
                 overrun=d.overrun,
                 bad_frames=rt.bad_frame_count(),
                 device_fault=drives.device_fault,
+                pose=d.q if est.initialised else None,
             )
             if checked is None:
                 d.tau_hold[:] = d.tau_cmd  # this command passed every check: a fault holds it

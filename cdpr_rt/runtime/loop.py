@@ -298,6 +298,7 @@ class Runtime:
             rig.tension["t_max"],
             winch_speed=4.0 * v_max / rp,
             tension_range=self.loadcells.range_max,
+            max_angle=max_angle,
         )
         self.drives.max_omega = self.safety.max_winch_speed
         self._lc = _Stamped(self.loadcells)

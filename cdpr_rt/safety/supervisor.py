@@ -11,6 +11,13 @@ Triggers, each checked every cycle from plain numbers the loop hands in (pure: n
   tension_low/high   a measured tension below tension_floor or above tension_ceiling for tension_cycles cycles
   saturation         a motor clamped at the drive limit for saturation_time (s)
   tracking_error     ||e|| above max_error (m/rad, SI norm)
+  attitude           the estimated pose's orientation beyond its limits: spatial, the platform tilted more than
+                     max_tilt from level (the angle between its z axis and the base's, acos(cos phi cos theta)
+                     for R = Rz(psi) Ry(theta) Rx(phi)) or turned more than max_yaw about z (|psi|); planar,
+                     |phi| above max_yaw. Both below [vision] max_angle (refused otherwise: a pose beyond
+                     max_angle is refused by the vision checks and would end in vision_timeout, not here), and
+                     max_tilt below the ZYX singularity at theta = +-pi/2 (|theta| <= tilt; the estimator refuses
+                     frames within SINGULAR_MARGIN of it)
   workspace          the tension solver found the wrench infeasible (pose outside the wrench-closure workspace or
                      tensions beyond bounds) for infeasible_cycles cycles in a row
   bus_off            a CAN bus reported bus-off (error frame)
@@ -37,7 +44,11 @@ import enum
 import math
 from dataclasses import dataclass
 
+from cdpr_rt.estimation.estimator import SINGULAR_MARGIN
 from cdpr_rt.safety.events import EventLog
+
+#: the default max_tilt is 0.8 x [vision] max_angle, at most this (rad): below pi/2 - SINGULAR_MARGIN
+TILT_CAP = 1.4
 
 
 class State(enum.IntEnum):
@@ -71,16 +82,41 @@ class SafetyConfig:
     sensor_wait: float = 0.8  # SYNC-triggered load cells: wait at most this fraction of the period
     # past the deadline for the answer (and never into the next SYNC: Runtime.wait_limit)
     max_winch_speed: float = 50.0  # rad/s at the pulley: a drive's feedback beyond it is not a reading
+    max_tilt: float = 0.8 * math.pi / 2  # rad from level (spatial)
+    max_yaw: float = 0.8 * math.pi / 2  # rad about z: |psi| (spatial), |phi| (planar)
 
     @classmethod
     def from_section(
-        cls, sec, t_max: float, *, winch_speed: float | None = None, tension_range: float | None = None
+        cls,
+        sec,
+        t_max: float,
+        *,
+        winch_speed: float | None = None,
+        tension_range: float | None = None,
+        max_angle: float = math.pi / 2,
     ) -> SafetyConfig:
         """``winch_speed``: the default of max_winch_speed (the rig's: from its trajectory limits);
         ``tension_range``: the highest tension the load cells measure. The default tension_ceiling is
         1.3 t_max, but never above 0.95 of that range (a ceiling the load cells cannot report never trips); a
-        tension_ceiling given above the range is refused."""
+        tension_ceiling given above the range is refused. ``max_angle``: the rig's [vision] max_angle; the
+        defaults of max_tilt (at most TILT_CAP) and max_yaw are 0.8 of it, and a limit at or above it is
+        refused (the vision checks refuse such a pose first: the limit could never trip)."""
         d = cls()
+        tilt = sec.number("max_tilt", min(0.8 * max_angle, TILT_CAP), positive=True)
+        yaw = sec.number("max_yaw", 0.8 * max_angle, positive=True)
+        for key, v in (("max_tilt", tilt), ("max_yaw", yaw)):
+            if sec.has(key) and v >= max_angle:
+                raise sec._err(
+                    key,
+                    f"{v} rad is not below [vision] max_angle ({max_angle:.4g} rad): the vision checks refuse "
+                    f"such a pose first, so it could never trip",
+                )
+        if tilt >= math.pi / 2 - SINGULAR_MARGIN:
+            raise sec._err(
+                "max_tilt",
+                f"{tilt} rad is not below pi/2 - {SINGULAR_MARGIN} rad: the ZYX Euler angles are singular at "
+                f"theta = +-pi/2",
+            )
         ceiling = 1.3 * t_max
         if tension_range is not None and math.isfinite(tension_range):
             ceiling = min(ceiling, 0.95 * tension_range)
@@ -111,6 +147,8 @@ class SafetyConfig:
             arm_ramp_time=sec.number("arm_ramp_time", d.arm_ramp_time, positive=True),
             sensor_wait=sec.number("sensor_wait", d.sensor_wait, min=0.0, max=0.9),
             max_winch_speed=sec.number("max_winch_speed", winch_speed or d.max_winch_speed, positive=True),
+            max_tilt=tilt,
+            max_yaw=yaw,
         )
 
 
@@ -131,6 +169,7 @@ class Supervisor:
     def __init__(self, cfg: SafetyConfig, period: float):
         self.cfg = cfg
         self.T = period
+        self._cos_tilt = math.cos(cfg.max_tilt)  # tilt > max_tilt <=> cos(phi) cos(theta) < this
         self.reset()
 
     def reset(self):
@@ -163,6 +202,35 @@ class Supervisor:
             self.transition(State.FAULT, t, trigger)
         return self.fault
 
+    def attitude_fault(self, pose) -> str | None:
+        """Why the orientation of ``pose`` is beyond the limits (None: within them)."""
+        c = self.cfg
+        if len(pose) == 6:
+            phi, theta, psi = pose[3], pose[4], pose[5]
+            if math.cos(phi) * math.cos(theta) < self._cos_tilt:
+                tilt = math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(theta))))
+                near = (
+                    f"; pitch within {math.pi / 2 - abs(theta):.3f} rad of the ZYX singularity at +-pi/2"
+                    if abs(theta) > 0.9 * math.pi / 2
+                    else ""
+                )
+                return (
+                    f"platform tilted {tilt:.3f} rad ({math.degrees(tilt):.1f} deg) from level (roll {phi:.3f}, "
+                    f"pitch {theta:.3f} rad), limit max_tilt {c.max_tilt:.3f} rad "
+                    f"({math.degrees(c.max_tilt):.1f} deg){near}"
+                )
+            yaw, name = psi, "yaw psi"
+        elif len(pose) == 3:
+            yaw, name = pose[2], "phi"
+        else:
+            return None
+        if abs(yaw) > c.max_yaw:
+            return (
+                f"platform turned {yaw:.3f} rad ({math.degrees(yaw):.1f} deg) about z ({name}), limit max_yaw "
+                f"{c.max_yaw:.3f} rad ({math.degrees(c.max_yaw):.1f} deg)"
+            )
+        return None
+
     def check(
         self,
         *,
@@ -181,8 +249,10 @@ class Supervisor:
         overrun: bool,
         bad_frames: int = 0,
         device_fault: tuple[str, str] | None = None,
+        pose=None,
     ) -> Fault | None:
-        """Evaluate every trigger for this cycle; returns the (latched) fault or None."""
+        """Evaluate every trigger for this cycle; returns the (latched) fault or None. ``pose``: the estimated
+        pose (3 or 6 numbers; None before the first one) for the attitude limits."""
         if self.fault is not None:
             return self.fault
         c = self.cfg
@@ -240,6 +310,10 @@ class Supervisor:
             )
         if error_norm is not None and error_norm > c.max_error:
             return self.trip("tracking_error", f"tracking error {error_norm:.3f} above {c.max_error}", cycle, t)
+        if pose is not None:
+            why = self.attitude_fault(pose)
+            if why is not None:
+                return self.trip("attitude", why, cycle, t)
         self._infeasible = 0 if feasible else self._infeasible + 1
         if self._infeasible >= c.infeasible_cycles:
             return self.trip(
