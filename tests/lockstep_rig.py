@@ -92,10 +92,10 @@ BRAKE_SETTLE = 0.06
 # ---- the rig and the robot ----------------------------------------------------------------------------------
 
 
-def lockstep_rig(safety=None, actuator=None, *, lockstep_safety: bool = True, mutate=None):
-    """sim_planar4 (the controller's copy) without telemetry; with LOCKSTEP_SAFETY (``lockstep_safety``) and the
-    given [safety] / [actuator] overrides; ``mutate(rig)`` last."""
-    rig = load_rig(RIG)
+def lockstep_rig(safety=None, actuator=None, *, lockstep_safety: bool = True, mutate=None, path=RIG):
+    """sim_planar4 (or the rig file ``path``; the controller's copy) without telemetry; with LOCKSTEP_SAFETY
+    (``lockstep_safety``) and the given [safety] / [actuator] overrides; ``mutate(rig)`` last."""
+    rig = load_rig(path)
     rig.raw.pop("telemetry", None)
     if lockstep_safety:
         rig.raw.setdefault("safety", {}).update(LOCKSTEP_SAFETY)
@@ -336,14 +336,16 @@ def run_fault(
     stall=None,
     ideal: bool = True,
     wall_limit: float = 240.0,
+    path=RIG,
 ) -> LockstepRun:
     """One lockstep run of ``duration`` simulated seconds (arming included) with the injections
-    ``[(t, cmd, args), ...]`` (robot control commands, scheduled at simulated time t); see the module doc."""
-    rig = lockstep_rig(safety, actuator)
+    ``[(t, cmd, args), ...]`` (robot control commands, scheduled at simulated time t) on sim_planar4 or the rig
+    file ``path``; see the module doc."""
+    rig = lockstep_rig(safety, actuator, path=path)
     tap = None
     final = None
     with simulated_rig(
-        RIG,
+        path,
         rig,
         make_runtime=Runtime,
         lockstep=True,
