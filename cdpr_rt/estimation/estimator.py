@@ -71,7 +71,7 @@ class PoseEstimator:
         self.dof = dof
         self.angles = angle_indices(dof)
         self._is_angle = [j in self.angles for j in range(dof)]
-        # the pitch theta of a spatial pose, and the largest |theta| fused (None: planar, no singularity)
+        # the index of a spatial pose's pitch theta (None: planar, no singularity) and the largest |theta| fused
         self.pitch = 4 if dof == 6 else None
         self.pitch_limit = math.pi / 2 - float(singular_margin)
         self.bounds = (
