@@ -3,7 +3,7 @@ messages, a 6-DOF vision feed) on the simulated CAN bus, in lockstep with the si
 the harness, stopped by PID): the closed loop against the offline simulation of the same rig, the non-ideal
 sensors, the recorded 3-D scene, and the supervisor's attitude limit tripping on a tilted platform.
 
-A spatial lockstep second costs several seconds of wall time on the reference machine, so the runs are short:
+A spatial lockstep second costs several times a planar one in wall time, so the runs are short:
 TRAJ s of trajectory after the arming, the error compared over [W0, TRAJ] s of trajectory time (the convergence
 from q0 onto the circle included, which both runs share). The rig's own 10-30 s figures are the note's
 (docs/architecture.md, "Spatial rig"), measured with `cdpr-rt run --rig config/sim_spatial8.toml --lockstep`.
