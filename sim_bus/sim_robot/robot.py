@@ -20,7 +20,7 @@ import zenoh
 
 from cdpr_rt.config import load_rig
 from cdpr_rt.model.dynamics import gravity
-from cdpr_rt.sim.plant import PlanarStepper
+from cdpr_rt.sim.plant import PlanarStepper, SpatialStepper
 from cdpr_rt.system.rtsched import freeze_heap_if_main
 from drivers.bus import SYNC_ID, bus_kwargs, python_can_config
 from drivers.cia402 import cia402_options
@@ -124,7 +124,8 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
                 self.plant.dt = float(rt_dt)
         self.q0 = self.plant.q.copy()
         self.G = gravity(self.plant.body, self.plant.q)
-        self.stepper = PlanarStepper(self.plant) if (fast_plant and rig.dof == 3) else None
+        # the plant's fast kernel (cdpr_rt/sim/plant.py; tied to Plant by tests), or the reference itself
+        self.stepper = (PlanarStepper if rig.dof == 3 else SpatialStepper)(self.plant) if fast_plant else None
         self.frozen = True
         self.released_at: float | None = None
         self.l0 = self.plant.geometry.lengths(self.q0)
