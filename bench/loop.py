@@ -4,14 +4,26 @@ processes on this machine): deadline misses, wake-up lateness, cycle compute tim
 scheduler and once with SCHED_FIFO where the machine allows it (root with RLIMIT_RTPRIO), and optionally with
 telemetry on and off in the same run.
 
-    python bench/loop.py [--duration 60] [--json] [--no-fifo] [--telemetry-compare] [--standin-sched nice|fifo]
+    python bench/loop.py [--rig RIG] [--duration 60] [--json] [--no-fifo] [--telemetry-compare]
+                         [--standin-sched nice|fifo] [--compare-rig RIG2] [--repeat N]
 
 First it measures the machine floor (a null 1 kHz loop and a fixed workload on the controller's core), so that
 the loop's figures can be read against what this machine gives any Python loop in the same run.
 
+``--compare-rig RIG2`` runs a second rig right after the first, in the same sitting (the default scheduler
+only), and prints the ratio of the two cycle compute p99s, RIG / RIG2: the spatial rig against the planar one,
+
+    python bench/loop.py --rig config/sim_spatial8.toml --compare-rig config/sim_planar4.toml --no-fifo --json
+
+``--repeat N`` does the sitting (floor, RIG, RIG2) N times and prints each sitting's figures, the machine's load
+average around each, and the median of the ratios: the machine is shared, and one sitting can meet a busy
+moment.
+
 With --json the last line is {"deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us",
-"bus_load"} for the default scheduling; the line before it ("details: {...}") has medians, maxima, faults and the
-"fifo" / "telemetry" runs.
+"bus_load"} of the first sitting's RIG run with the default scheduling, plus, with --compare-rig or --repeat,
+"sittings" (per sitting: each rig's cycle median / p99, misses, sensor-to-command p99, bus loads, the floor's
+misses, the ratio) and "cycle_p99_ratio_median"; the line before it ("details: {...}") has medians, maxima,
+faults and the "fifo" / "telemetry" runs.
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from rigkit import DEFAULT_RIG, cpu_plan, free_port, simulated_rig, start_telemetry
@@ -179,6 +192,35 @@ def show(name, r):
         )
 
 
+def _floor_line(floor) -> None:
+    nl, fw = floor["null"], floor["fixed_work"]
+    print(
+        f"{'machine floor':22s} null 1 kHz loop: misses {nl['deadline_miss_ratio'] * 100:.3f} %, wake-late "
+        f"median/p99/max {nl['wake_late_median_us']}/{nl['wake_late_p99_us']}/{nl['wake_late_max_us']} us; "
+        f"fixed work median/p99 {fw['work_median_us']}/{fw['work_p99_us']} us "
+        f"(p99/median {fw['work_p99_over_median']})",
+        flush=True,
+    )
+
+
+def _load() -> list[float]:
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+def _brief(r: dict) -> dict:
+    """The figures of one run that a sitting's summary keeps."""
+    return {
+        "cycle_median_us": r["cycle_median_us"],
+        "cycle_p99_us": r["cycle_p99_us"],
+        "deadline_miss_ratio": r["deadline_miss_ratio"],
+        "sensor_to_cmd_p99_us": r["sensor_to_cmd_p99_us"],
+        "bus_load": r["bus_load"],
+        "faults": r["faults"],
+        "load_before": r.get("load_before"),
+        "load_after": r.get("load_after"),
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rig", default=str(DEFAULT_RIG))
@@ -200,32 +242,64 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--telemetry-compare", action="store_true", help="also run with telemetry on, to compare cycle p99 with it off"
     )
+    ap.add_argument(
+        "--compare-rig",
+        default=None,
+        help="a second rig run in the same sitting; prints the ratio of the cycle compute p99s, RIG / COMPARE_RIG",
+    )
+    ap.add_argument("--repeat", type=int, default=1, help="sittings (floor, rig, compare rig), each reported")
     args = ap.parse_args(argv)
     if args.duration <= 0:
         ap.error("--duration must be > 0")
+    if args.repeat < 1:
+        ap.error("--repeat must be >= 1")
+    print(f"{'machine load':22s} load average (1, 5, 15 min) {_load()} on {os.cpu_count()} CPUs", flush=True)
     speed = machine_speed(0.5)
     print(
         f"{'machine speed':22s} fixed work {speed['fixed_work_median_us']} us in a tight loop, "
         f"{speed['slowdown']}x the reference (the real-time rig needs <= {slowdown_limit():g}x)",
         flush=True,
     )
-    floor = None
-    if args.floor_duration > 0:
-        floor = machine_floor(args.floor_duration)
-        nl, fw = floor["null"], floor["fixed_work"]
-        print(
-            f"{'machine floor':22s} null 1 kHz loop: misses {nl['deadline_miss_ratio'] * 100:.3f} %, wake-late "
-            f"median/p99/max {nl['wake_late_median_us']}/{nl['wake_late_p99_us']}/{nl['wake_late_max_us']} us; "
-            f"fixed work median/p99 {fw['work_median_us']}/{fw['work_p99_us']} us "
-            f"(p99/median {fw['work_p99_over_median']})",
-            flush=True,
-        )
-    out = run_once(args.rig, args.duration, fifo=False, telemetry=False, standin_sched=args.standin_sched)
-    out["standin_sched"] = args.standin_sched
-    out["machine_speed"] = speed
-    if floor is not None:
-        out["machine_floor"] = floor
-    show("default scheduler", out)
+    sittings = []
+    out = None
+    for rep in range(args.repeat):
+        if args.repeat > 1:
+            print(f"--- sitting {rep + 1} of {args.repeat}", flush=True)
+        floor = None
+        if args.floor_duration > 0:
+            floor = machine_floor(args.floor_duration)
+            _floor_line(floor)
+        load0 = _load()
+        r = run_once(args.rig, args.duration, fifo=False, telemetry=False, standin_sched=args.standin_sched)
+        r["load_before"], r["load_after"] = load0, _load()
+        show(f"{Path(args.rig).stem}", r)
+        sit = {"rig": _brief(r), "floor_miss_ratio": None if floor is None else floor["null"]["deadline_miss_ratio"]}
+        if floor is not None:
+            sit["floor_wake_late_p99_us"] = floor["null"]["wake_late_p99_us"]
+            sit["fixed_work_median_us"] = floor["fixed_work"]["work_median_us"]
+        if out is None:
+            out = r
+            out["standin_sched"] = args.standin_sched
+            out["machine_speed"] = speed
+            if floor is not None:
+                out["machine_floor"] = floor
+        if args.compare_rig:
+            load0 = _load()
+            c = run_once(args.compare_rig, args.duration, fifo=False, telemetry=False, standin_sched=args.standin_sched)
+            c["load_before"], c["load_after"] = load0, _load()
+            show(f"{Path(args.compare_rig).stem}", c)
+            sit["compare"] = _brief(c)
+            if r["cycle_p99_us"] and c["cycle_p99_us"]:
+                sit["cycle_p99_ratio"] = round(r["cycle_p99_us"] / c["cycle_p99_us"], 3)
+                sit["cycle_median_ratio"] = round((r["cycle_median_us"] or 0.0) / c["cycle_median_us"], 3)
+                print(
+                    f"{'ratio':22s} cycle compute {Path(args.rig).stem} / {Path(args.compare_rig).stem}: "
+                    f"median {sit['cycle_median_ratio']}, p99 {sit['cycle_p99_ratio']}",
+                    flush=True,
+                )
+            if rep == 0:
+                out["compare"] = c
+        sittings.append(sit)
     if not args.no_fifo:
         ok, why = fifo_allowed()
         if ok:
@@ -243,9 +317,25 @@ def main(argv=None) -> int:
         ratio = out["telemetry"]["cycle_p99_us"] / out["cycle_p99_us"]
         out["telemetry"]["cycle_p99_ratio_on_off"] = round(ratio, 3)
         print(f"cycle p99 telemetry on / off: {ratio:.3f}")
-    print("targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, every bus <= 70 %")
+    ratios = [s["cycle_p99_ratio"] for s in sittings if s.get("cycle_p99_ratio")]
+    if args.compare_rig or args.repeat > 1:
+        out["sittings"] = sittings
+        if ratios:
+            out["cycle_p99_ratio_median"] = round(float(np.median(ratios)), 3)
+            med = out["cycle_p99_ratio_median"]
+            print(f"{'ratio':22s} cycle compute p99, median over {len(ratios)} sitting(s): {med}")
+    if args.compare_rig:
+        print(
+            "targets: cycle compute p99 <= 2x the compare rig's, deadline misses within 0.05 % of the null loop's "
+            "in the same sitting, sensor-to-command p99 <= 300 us, every bus <= 70 %"
+        )
+    else:
+        print(
+            "targets: deadline misses <= 0.1 %, cycle p99 <= 200 us, sensor-to-command p99 <= 300 us, every bus <= 70 %"
+        )
     # the cycle against the machine's fixed workload, measured in this run: a figure to compare runs on machines
     # of different speed (Python code scales about as the fixed work does)
+    floor = out.get("machine_floor")
     fw_med = (floor or {}).get("fixed_work", {}).get("work_median_us") or speed["fixed_work_median_us"]
     if out.get("cycle_p99_us") and fw_med:
         r99, r50 = out["cycle_p99_us"] / fw_med, (out.get("cycle_median_us") or 0.0) / fw_med
@@ -255,10 +345,15 @@ def main(argv=None) -> int:
             f"machine's fixed work is {FIXED_WORK_REFERENCE_US:.0f} us; the target p99 of 200 us is "
             f"{200 / FIXED_WORK_REFERENCE_US:.2f} of it)"
         )
+    print(f"{'machine load':22s} load average at the end {_load()}", flush=True)
     if args.json:
         print("details:", json.dumps(out))
         keys = ("deadline_miss_ratio", "wake_late_p99_us", "cycle_p99_us", "sensor_to_cmd_p99_us", "bus_load")
-        print(json.dumps({k: out[k] for k in keys}))
+        last = {k: out[k] for k in keys}
+        for k in ("sittings", "cycle_p99_ratio_median"):
+            if k in out:
+                last[k] = out[k]
+        print(json.dumps(last))
     return 0
 
 

@@ -214,7 +214,8 @@ class Cia402Device:
         self._e_hb_producer = od[(0x1017, 0)]  # and these every tick
         self._e_rpdo_timer = [od[(0x1400 + k, 5)] for k in range(4)]
         self._latched: dict[int, bytes] = {}
-        self._pdo_cache: dict[int, tuple] = {}  # mapping index -> (struct.Struct, [(index, sub)]); see _compiled
+        # mapping index -> (struct.Struct, [(index, sub)]) (_compiled); "rx", "tx": the RPDO and TPDO plans
+        self._pdo_cache: dict = {}
         # heartbeat consumer (0x1016:1): the producer's COB-ID (-1: off), timeout (s), time of the last heartbeat
         # on the device's clock (None: not monitoring)
         self._hbc_cob, self._hbc_time, self._hbc_last = -1, 0.0, None
@@ -319,16 +320,27 @@ class Cia402Device:
         if cid == 0x600 + self.node and self.nmt in (NMT_PREOP, NMT_OPERATIONAL):
             return self._on_sdo(bytes(msg.data))
         if self.nmt == NMT_OPERATIONAL and not msg.is_remote_frame:
+            k = self._rpdo_plan().get(cid)
+            if k is not None:
+                self._latched[k] = bytes(msg.data)
+                self.rpdo_count += 1
+                self._rpdo_seen.add(k)  # stamped by the next tick
+                if self._get(0x1400 + k, 2) >= 0xFE:  # asynchronous RPDO: apply now
+                    self._apply_rpdo(k)
+        return []
+
+    def _rpdo_plan(self) -> dict[int, int]:
+        """{11-bit COB-ID: RPDO k} of the valid RPDOs (the lowest k where two share an id), cached like
+        :meth:`_compiled` until an SDO write to a PDO object."""
+        plan = self._pdo_cache.get("rx")
+        if plan is None:
+            plan = {}
             for k in range(4):
                 cob = self._get(0x1400 + k, 1)
-                if not cob & 0x80000000 and cid == cob & 0x7FF:
-                    self._latched[k] = bytes(msg.data)
-                    self.rpdo_count += 1
-                    self._rpdo_seen.add(k)  # stamped by the next tick
-                    if self._get(0x1400 + k, 2) >= 0xFE:  # asynchronous RPDO: apply now
-                        self._apply_rpdo(k)
-                    break
-        return []
+                if not cob & 0x80000000:
+                    plan.setdefault(cob & 0x7FF, k)
+            self._pdo_cache["rx"] = plan
+        return plan
 
     def tick(self, t: float) -> list[can.Message]:
         """One step of the device's clock to ``t`` (s): the end of a quick-stop ramp, the heartbeat consumer and
@@ -595,16 +607,22 @@ class Cia402Device:
     def _sync_tpdos(self) -> list[can.Message]:
         """SYNC, second half: the synchronous TPDOs due at this SYNC count, from the present actual values."""
         self._update_actuals()
-        out = []
-        od = self.od
-        for k in range(4):
-            cob = od[(0x1800 + k, 1)][1]
-            ttype = od[(0x1800 + k, 2)][1]
-            if cob & 0x80000000 or not 1 <= ttype <= 240 or self.sync_count % ttype:
-                continue
-            st, keys = self._compiled(0x1A00 + k)
-            out.append(classic_frame(cob & 0x7FF, st.pack(*[od[key][1] for key in keys])))
-        return out
+        plan = self._pdo_cache.get("tx")
+        if plan is None:
+            # (COB-ID, transmission type, Struct, the mapped entries) of the valid synchronous TPDOs; the entries
+            # are the object dictionary's own lists, whose values change in place
+            plan = []
+            od = self.od
+            for k in range(4):
+                cob = od[(0x1800 + k, 1)][1]
+                ttype = od[(0x1800 + k, 2)][1]
+                if cob & 0x80000000 or not 1 <= ttype <= 240:
+                    continue
+                st, keys = self._compiled(0x1A00 + k)
+                plan.append((cob & 0x7FF, ttype, st.pack, [od[key] for key in keys]))
+            self._pdo_cache["tx"] = plan
+        n = self.sync_count
+        return [classic_frame(cob, pack(*[e[1] for e in ent])) for cob, ttype, pack, ent in plan if not n % ttype]
 
     # ---- 402 state machine ---------------------------------------------------------------------------------
     def _controlword(self, cw: int) -> None:
