@@ -94,6 +94,7 @@ RPDO1 = struct.Struct("<Hh")  # controlword, target torque (0.1 % rated)
 TPDO1 = struct.Struct("<Hi")  # statusword, velocity actual
 TPDO2 = struct.Struct("<ih")  # position actual, torque actual (0.1 % rated)
 EMCY = struct.Struct("<HB5s")  # error code, error register, vendor bytes
+_unpack_tpdo1 = TPDO1.unpack_from
 
 # PDO mapping entries: (index << 16) | (subindex << 8) | bit length
 RPDO1_MAP = (0x60400010, 0x60710010)
@@ -262,9 +263,10 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         if len(data) != 6:
             self.counters["bad_dlc"] += 1
             return
-        sw, vel = TPDO1.unpack_from(data)
+        sw, vel = _unpack_tpdo1(data)
         w = vel * self._k_vel[i]
-        if not -self.max_omega <= w <= self.max_omega:
+        lim = self.max_omega
+        if not -lim <= w <= lim:
             # beyond what the winch can turn: not a reading (the drive timeout acts if it persists)
             self.counters["implausible"] += 1
             return
@@ -272,7 +274,7 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
         self.omega[i] = w
         en = (sw & 0x6F) == 0x27
         self.enabled[i] = en
-        self.fault[i] = bool(sw & 0x08)
+        self.fault[i] = sw & 0x08 != 0
         self.last_rx[i] = t
         self._stale[i] = False
         if self.nmt_state[i] == "START SENT":
@@ -319,14 +321,14 @@ class Cia402Drives(DeviceMonitor, DriveGroup):
     # ---- transmit (hot path) -------------------------------------------------------------------------------
     def command_frames(self, tau_m: Sequence[float]) -> list[tuple[str, can.Message]]:
         vals = tau_m.tolist() if hasattr(tau_m, "tolist") else list(tau_m)
-        pack, cw, enabled, clamp, sent = self._pack, self._cw, self.enabled, self._clamp, self.tau_sent
-        for i, (_, msg, k) in enumerate(self._tx):
-            if enabled[i]:
-                raw = round(clamp(vals[i], i) * k)
-            else:
-                raw = 0
+        pack, cw, clamp = self._pack, self._cw, self._clamp
+        # per axis in plain floats (the enabled flags as one list); tau_sent written once, not per axis
+        sent = []
+        for i, (en, (_, msg, k)) in enumerate(zip(self.enabled.tolist(), self._tx)):
+            raw = round(clamp(vals[i], i) * k) if en else 0
             pack(msg.data, 0, cw[i], raw)
-            sent[i] = raw / k
+            sent.append(raw / k)
+        self.tau_sent[:] = sent
         return self._frames
 
     # ---- arming --------------------------------------------------------------------------------------------
