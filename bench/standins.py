@@ -28,7 +28,7 @@ import can  # noqa: E402
 import numpy as np  # noqa: E402
 
 from cdpr_rt.config import load_rig  # noqa: E402
-from cdpr_rt.sim.plant import PlanarStepper, Plant  # noqa: E402
+from cdpr_rt.sim.plant import PlanarStepper, Plant, SpatialStepper  # noqa: E402
 from cdpr_rt.system.rtsched import machine_speed  # noqa: E402
 from drivers.bus import SYNC_ID  # noqa: E402
 from drivers.cia402 import RPDO1, TPDO1_MAP  # noqa: E402
@@ -70,10 +70,9 @@ def main(argv=None) -> int:
     for name, dt in dts.items():
         p = Plant(rig, plant_dt=dt)
         out[f"plant_numpy_{name}"] = _stats(lambda: p.advance(tau, T), max(10, args.n // 4))
-        if rig.dof == 3:
-            p2 = Plant(rig, plant_dt=dt)
-            st = PlanarStepper(p2)
-            out[f"plant_scalar_{name}"] = _stats(lambda: st.advance(p2, tau, T), args.n)
+        p2 = Plant(rig, plant_dt=dt)
+        st = (PlanarStepper if rig.dof == 3 else SpatialStepper)(p2)
+        out[f"plant_scalar_{name}"] = _stats(lambda: st.advance(p2, tau, T), args.n)
 
     r = SimRobot(rig, socket_path="/nonexistent/hub.sock", mode="realtime")
     r.buses = {b: _StubBus() for b in rig.raw["can"]["buses"]}
