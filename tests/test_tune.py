@@ -122,3 +122,29 @@ def test_closure_margin_of_the_paper_layout(rig):
     J = rig.geometry.structure_matrix(np.asarray(rig.trajectory["q0"]))
     n = null_vector(J)
     assert np.allclose(J @ n, 0.0, atol=1e-12) and n.sum() == pytest.approx(1.0)
+
+
+def test_fixed_settings_reach_every_candidate_and_the_written_file(rig, tmp_path):
+    """``fixed``: the QP solver with a lower t_max (mid-tension reference (t_min + t_max) / 2) runs in every
+    candidate, not in the input's reference run, and the written file carries it."""
+    hz = Horizon(duration=0.5, window=(0.2, 0.5), plant_dt=1e-3, scenarios=("nominal",), seeds=(1,))
+    cons = Constraints(max_error=1.0, energy_factor=100.0)
+    fixed = {"tension": {"solver": "qp", "t_max": 150.0}}
+    res = tune(rig, budget=1, horizon=hz, constraints=cons, fixed=fixed)
+    base, cands = res.history[0], res.history[1:]
+    assert len(cands) == 2  # the start with the fixed settings, then one simplex vertex
+    # the closed form puts the least tension at t_min; the QP pulls every cable towards 77.5 N
+    assert base.runs["nominal"]["tau_des_min"] == pytest.approx(rig.tension["t_min"], abs=1e-6)
+    for ev in cands:
+        assert ev.runs["nominal"]["tau_des_min"] > rig.tension["t_min"] + 5.0
+        assert ev.runs["nominal"]["tau_des_max"] <= 150.0 + 1e-6
+    assert res.best is not base
+    out = tmp_path / "tuned.toml"
+    g = {k: np.asarray(v) if isinstance(v, list) else v for k, v in res.best.gains.items()}
+    out.write_text(rig_file_text(PAPER, out, "t", g, "note", fixed))
+    tuned = load_rig(out)
+    assert tuned.tension["solver"] == "qp" and tuned.tension["t_max"] == 150.0
+    assert tuned.tension["t_min"] == rig.tension["t_min"]
+    assert np.allclose(tuned.control["outer"]["kp"], g["kp"]) and tuned.control["rise"]["ks"] == pytest.approx(g["ks"])
+    m = run_scenario(rig_with(tuned, {"simulation": {"plant_dt": 1e-3}}), "nominal", 0.5, window=(0.2, 0.5))["metrics"]
+    assert m["rms_e_window"] == pytest.approx(res.best.objective, rel=1e-9)

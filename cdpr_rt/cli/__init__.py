@@ -259,6 +259,11 @@ def _add_tune(sub) -> None:
         "--start", help="JSON (or a file of it) of start gains: kp, kd, gamma_theta lists; alpha1, sigma1, epsilon, ks"
     )
     p.add_argument(
+        "--fixed",
+        help="JSON (or a file of it) of rig-file tables every candidate runs with and the tuned file keeps, "
+        'e.g. \'{"tension": {"solver": "qp", "t_max": 100}}\'',
+    )
+    p.add_argument(
         "--final-duration",
         type=float,
         default=None,

@@ -24,6 +24,7 @@ from cdpr_rt.config import load_rig
 from cdpr_rt.errors import ConfigError
 from cdpr_rt.sim.offline import SCENARIOS, run_scenario
 from cdpr_rt.tune.search import Constraints, Horizon, gains_of, rig_file_text, tune
+from cdpr_rt.tune.variants import rig_with
 
 
 def _floats(text: str) -> list[float]:
@@ -70,6 +71,17 @@ def tune_main(args) -> int:
     if args.start:
         s = json.loads(Path(args.start).read_text()) if Path(args.start).exists() else json.loads(args.start)
         start = {k: (np.asarray(v, float) if isinstance(v, list) else float(v)) for k, v in s.items()}
+    fixed = None
+    if args.fixed:
+        fixed = json.loads(Path(args.fixed).read_text()) if Path(args.fixed).exists() else json.loads(args.fixed)
+        if not isinstance(fixed, dict):
+            print("tune: --fixed must be a JSON object of rig-file tables", file=sys.stderr)
+            return 2
+        try:
+            rig_with(rig, fixed)
+        except ConfigError as exc:
+            print(f"tune: --fixed: {exc}", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _say(
@@ -77,7 +89,14 @@ def tune_main(args) -> int:
         f"runs, window {hz.window}, budget {args.budget}"
     )
     res = tune(
-        rig, start=start, budget=args.budget, horizon=hz, constraints=cons, step=math.log(args.step), progress=_say
+        rig,
+        start=start,
+        budget=args.budget,
+        horizon=hz,
+        constraints=cons,
+        step=math.log(args.step),
+        progress=_say,
+        fixed=fixed,
     )
     best = res.best
     (out / "history.json").write_text(
@@ -110,7 +129,7 @@ def tune_main(args) -> int:
         f'{1e3 * res.start.objective:.2f} mm for the input\'s gains (docs/reproduction.md, "Tuned gains").'
     )
     target.parent.mkdir(parents=True, exist_ok=True)
-    target.write_text(rig_file_text(Path(args.rig), target, name, g, note))
+    target.write_text(rig_file_text(Path(args.rig), target, name, g, note, fixed))
     tuned = load_rig(target)  # the file must load and extend the input
     _say(f"tune: wrote {target}")
     final = rig.simulation["duration"] if args.final_duration is None else args.final_duration
@@ -145,11 +164,12 @@ def command_line(args) -> str:
         "max_error": 0.15,
         "step": 3.0,
         "start": None,
+        "fixed": None,
     }
     for k, d in defaults.items():
         v = getattr(args, k)
         if v != d:
-            text = f"'{v}'" if k == "start" else str(v)
+            text = f"'{v}'" if k in ("start", "fixed") else str(v)
             parts.append(f"--{k.replace('_', '-')} {text}")
     return " ".join(parts)
 

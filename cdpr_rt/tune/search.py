@@ -16,6 +16,11 @@ cap on slack cable samples for the noise runs. A violated constraint makes the
 value 1 + the summed relative violations, above any feasible value, so that Nelder-Mead (scipy.optimize)
 walks back into the feasible set.
 
+``fixed`` (a nested dict in the rig file's layout, e.g. ``{"tension": {"solver": "qp", "t_max": 100.0}}``) is
+merged into every candidate, not into the input's reference run, and is written into the tuned rig file with
+the gains: the settings a search holds fixed while it moves the gains (tension solver and bounds, RISE kr and
+alpha2, gamma_delta, ...). The tension constraints use the candidate's own [t_min, t_max].
+
 `tune(...)` returns a `TuneResult`; `confirm`, a callable taking the best rigs, is the hook for a second
 stage (the lockstep run on the simulated rig) that re-ranks the last candidates; `None` skips it.
 """
@@ -236,6 +241,7 @@ def tune(
     step: float = math.log(3.0),
     progress: Callable[[str], None] | None = None,
     confirm: Callable[[list], object] | None = None,
+    fixed: dict | None = None,
 ) -> TuneResult:
     """Nelder-Mead on the log-gains from ``start`` (default: the rig's gains), at most ``budget`` candidate
     evaluations after the start's. ``step``: the initial simplex edge in log units (log 3: each gain x 3)."""
@@ -245,6 +251,7 @@ def tune(
     ref = gains_of(rig)
     g0 = {**ref, **(start or {})}  # the rotation gains and gamma_theta[1] keep their ratio to the start's
     base_eval = evaluate(rig, ref, hz, cons, None, early_stop=False)
+    cand_rig = rig_with(rig, fixed) if fixed else rig  # every candidate runs on this one
     energy_ref = {k: m["energy"] for k, m in base_eval.runs.items()}
     say(
         f"tune: start gains (the rig's): objective {1e3 * base_eval.objective:.2f} mm, "
@@ -254,14 +261,20 @@ def tune(
     history = [base_eval]
     start_eval = base_eval
     if start is not None:
-        start_eval = evaluate(rig, g0, hz, cons, energy_ref)
+        start_eval = evaluate(cand_rig, g0, hz, cons, energy_ref)
         history.append(start_eval)
         say(f"tune: start point: value {start_eval.value:.4g}")
     x0 = to_vector(g0, g0)
+    if start is None and fixed:
+        start_eval = evaluate(cand_rig, g0, hz, cons, energy_ref)
+        history.append(start_eval)
+        say(f"tune: start gains with the fixed settings: value {start_eval.value:.4g}")
     cache: dict[tuple, Evaluation] = {tuple(np.round(x0, 6)): start_eval}  # Nelder-Mead starts at x0
-    state = {"n": 0, "best": start_eval if start_eval.feasible or not base_eval.feasible else base_eval}
-    if not state["best"].feasible and base_eval.feasible:
-        state["best"] = base_eval
+    # the input's own run is a candidate only when nothing is held fixed (its settings are the input's)
+    best = start_eval
+    if not fixed and not start_eval.feasible and base_eval.feasible:
+        best = base_eval
+    state = {"n": 0, "best": best}
 
     class _Budget(Exception):
         pass
@@ -274,7 +287,7 @@ def tune(
             raise _Budget
         state["n"] += 1
         g = from_vector(x, g0)
-        ev = evaluate(rig, g, hz, cons, energy_ref)
+        ev = evaluate(cand_rig, g, hz, cons, energy_ref)
         cache[key] = ev
         history.append(ev)
         b = state["best"]
@@ -306,7 +319,7 @@ def tune(
     result = TuneResult(start=base_eval, best=state["best"], history=history)
     if confirm is not None:
         ranked = sorted((e for e in history if e.feasible), key=lambda e: e.value)[:3]
-        result.confirmed = confirm([rig_with(rig, gains_overrides(_as_arrays(e.gains))) for e in ranked])
+        result.confirmed = confirm([rig_with(cand_rig, gains_overrides(_as_arrays(e.gains))) for e in ranked])
     return result
 
 
@@ -314,32 +327,39 @@ def _as_arrays(g: dict) -> dict:
     return {k: (np.asarray(v, float) if isinstance(v, list) else v) for k, v in g.items()}
 
 
-def rig_file_text(input_path: Path, out_path: Path, name: str, g: dict, note: str) -> str:
-    """A rig file that extends ``input_path`` (written relative to ``out_path``'s folder) with the gains."""
+def rig_file_text(input_path: Path, out_path: Path, name: str, g: dict, note: str, fixed: dict | None = None) -> str:
+    """A rig file that extends ``input_path`` (written relative to ``out_path``'s folder) with the gains and
+    the ``fixed`` settings of the search."""
     rel = Path(_relpath(input_path, out_path.parent))
-    kp = ", ".join(f"{x:.6g}" for x in g["kp"])
-    kd = ", ".join(f"{x:.6g}" for x in g["kd"])
-    gam = ", ".join(f"{x:.6g}" for x in g["gamma_theta"])
+    tables = merge({"rig": {"name": name}}, merge(fixed or {}, gains_overrides(g)))
     lines = [f"# {line}".rstrip() for line in note.splitlines()]
-    lines += [
-        f'extends = "{rel.as_posix()}"',
-        "",
-        "[rig]",
-        f'name = "{name}"',
-        "",
-        "[control.outer]",
-        f"kp = [{kp}]",
-        f"kd = [{kd}]",
-        f"alpha1 = {g['alpha1']:.6g}",
-        f"sigma1 = {g['sigma1']:.6g}",
-        f"gamma_theta = [{gam}]",
-        f"epsilon = {g['epsilon']:.6g}",
-        "",
-        "[control.rise]",
-        f"ks = {g['ks']:.6g}",
-        "",
-    ]
+    lines += [f'extends = "{rel.as_posix()}"', ""]
+    _emit_tables(tables, "", lines)
     return "\n".join(lines)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple, np.ndarray)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return f"{float(v):.6g}"
+
+
+def _emit_tables(d: dict, prefix: str, lines: list) -> None:
+    """TOML tables of a nested dict: a table's own keys under its header, then its sub-tables."""
+    scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
+    if scalars:
+        lines.append(f"[{prefix}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in scalars.items()]
+        lines.append("")
+    for k, v in d.items():
+        if isinstance(v, dict):
+            _emit_tables(v, f"{prefix}.{k}" if prefix else k, lines)
 
 
 def _relpath(target: Path, start: Path) -> str:
