@@ -11,6 +11,7 @@ from cdpr_rt.config import load_rig, read_rig_layers
 from cdpr_rt.sim.offline import run_scenario
 from cdpr_rt.tune.bias import leakage_prediction
 from cdpr_rt.tune.closure import closure_along, null_vector
+from cdpr_rt.tune.floor import tension_floor
 from cdpr_rt.tune.search import (
     Constraints,
     Horizon,
@@ -148,3 +149,16 @@ def test_fixed_settings_reach_every_candidate_and_the_written_file(rig, tmp_path
     assert np.allclose(tuned.control["outer"]["kp"], g["kp"]) and tuned.control["rise"]["ks"] == pytest.approx(g["ks"])
     m = run_scenario(rig_with(tuned, {"simulation": {"plant_dt": 1e-3}}), "nominal", 0.5, window=(0.2, 0.5))["metrics"]
     assert m["rms_e_window"] == pytest.approx(res.best.objective, rel=1e-9)
+
+
+def test_tension_floor_splits_desired_tension_and_inner_loop_error(rig):
+    """The true tension during step k is tau_d(k) plus the inner-loop error; with ideal measurements the
+    RISE loop starts converged (e_tau(0) ~ 0), so the error stays well below the tensions themselves."""
+    r = rig_with(rig, {"simulation": {"plant_dt": 1e-3}})
+    f = tension_floor(r, "nominal", 0.5, margin=2.0)
+    lo = rig.tension["t_min"] - 2.0
+    assert (f["samples_below"] == 0) == (f["tau_min"] >= lo)
+    assert f["tau_des_min"] == pytest.approx(rig.tension["t_min"], abs=1e-6)  # eq. 25: the least at t_min
+    assert max(abs(x) for x in f["inner_error_min"]) < 3.0
+    every = tension_floor(r, "nominal", 0.5, margin=-1000.0)  # the threshold above every tension
+    assert every["samples_below"] == rig.n * (int(round(0.5 / rig.control["period"])) + 1)
