@@ -4,6 +4,9 @@ report of before and after.
     cdpr-rt tune --rig config/paper_planar4.toml --scenario nominal,noise --budget 30 --out out/tune \
         --write config/tuned_planar4.toml
 
+``--fixed '{"tension": {"solver": "qp", "t_max": 120}}'`` holds rig-file tables fixed in every candidate and
+writes them into the tuned file with the gains (docs/reproduction.md, "Tuned gains").
+
 The arguments are declared in cdpr_rt/cli/__init__.py; ``tune_main(args)`` returns the exit code.
 """
 
