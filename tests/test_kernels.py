@@ -17,8 +17,10 @@ from cdpr_rt.config import load_rig
 from cdpr_rt.control.inner import RiseInnerLoop
 from cdpr_rt.control.outer import OuterLoop
 from cdpr_rt.control.tension import ClosedFormSolver, QPSolver
+from cdpr_rt.control.tension.active_set import project, project2
 from cdpr_rt.estimation.estimator import PoseEstimator, PoseEstimatorReference
 from cdpr_rt.model.dynamics import RigidBody, inverse_dynamics, spatial_regressor
+from cdpr_rt.model.kinematics import Geometry
 from tests.conftest import CONFIG
 
 PLANAR_RIGS = ("paper_planar4.toml", "sim_planar4.toml")
@@ -76,6 +78,44 @@ def test_outer_planar_kernel_equals_reference(rig_name):
     assert np.any(kern.theta_hat != np.asarray(g["theta_hat0"]))
 
 
+# ---- outer loop (eqs. 17, 26-29): spatial kernel _step_spatial vs step_reference -----------------------------
+def test_outer_spatial_kernel_equals_reference():
+    """The spatial rig's gains; 3000 steps fed the same random states along random desired motions (the
+    regressor's rotational block moves with the desired angles, rates and accelerations), with a phase of large
+    errors that drives theta_hat into the projection band and a phase of zero error (leakage only).
+    Tolerance 1e-9 (N, N m, kg, kg m^2): the same products summed in another order (the 6 x 4 regressor product
+    unrolled over its non-zero entries); the rounding accumulates over the Euler steps of the estimates."""
+    rig = _rig("spatial8.toml")
+    g = dict(rig.control["outer"])
+    kern, ref = OuterLoop(6, g, rig.body.gravity), OuterLoop(6, g, rig.body.gravity)
+    rng = np.random.default_rng(18)
+    lo, hi = kern.theta_min, kern.theta_max
+    worst, hit_bound = 0.0, False
+    for k, qd in enumerate(_poses(rig, rng, 3000, spread=0.3)):
+        big = 1000 <= k < 2000
+        leak = k >= 2000
+        qd_dot = rng.normal(size=6) * 0.3
+        qd_ddot = rng.normal(size=6) * (20.0 if big else 0.5)
+        q = qd + (0.0 if leak else rng.normal(size=6) * (0.5 if big else 0.02))
+        v = qd_dot + (0.0 if leak else rng.normal(size=6) * (5.0 if big else 0.1))
+        wa = kern.step(q, v, qd, qd_dot, qd_ddot, 1e-3).copy()
+        wb = ref.step_reference(q, v, qd, qd_dot, qd_ddot, 1e-3).copy()
+        worst = max(
+            worst,
+            np.abs(wa - wb).max(),
+            np.abs(kern.theta_hat - ref.theta_hat).max(),
+            abs(kern.delta_hat - ref.delta_hat),
+            np.abs(kern.r - ref.r).max(),
+            np.abs(kern.u - ref.u).max(),
+            np.abs(kern.e - ref.e).max(),
+        )
+        band = kern.band * (hi - lo)
+        hit_bound |= bool(np.any(kern.theta_hat <= lo + band) or np.any(kern.theta_hat >= hi - band))
+    assert worst < 1e-9
+    assert hit_bound, "the comparison never reached the projection band"
+    assert np.all(kern.theta_hat != np.asarray(g["theta_hat0"]))
+
+
 # ---- tension distribution (eq. 25): 3 x 4 kernel _solve_3x4 vs solve_reference (SVD) -------------------------
 @pytest.mark.parametrize("rig_name", PLANAR_RIGS)
 def test_closed_form_3x4_kernel_equals_svd_reference(rig_name):
@@ -116,6 +156,85 @@ def test_closed_form_3x4_kernel_equals_svd_reference(rig_name):
             assert a.status == b.status and not a.feasible
             np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=1e-9 * ts["t_max"])
     assert {"ok", "fallback_last", "clamped"} <= statuses, statuses
+
+
+# ---- tension distribution (eq. 25), r = 1 and 2: kernel _solve_null vs solve_reference (SVD) ------------------
+@pytest.mark.parametrize("n_cables", (8, 7))
+def test_closed_form_null_kernel_equals_svd_reference(n_cables):
+    """The spatial rig (6 x 8: 2-D null space, the active set of `project2`) and the same rig without its last
+    cable (6 x 7: 1-D null space, kappa with min(tau) = t_min), at random poses; wrenches of random tensions
+    across [t_min, t_max] (mostly feasible), 3x and 10x that (infeasible: both fallbacks), with and without a
+    reference tension t_ref; then a pose with no wrench closure and a rank-deficient J (handed to the
+    reference). Tolerance 1e-9 t_max on tau: the same minimum-norm tensions from an LU solve and Gram-Schmidt
+    instead of an SVD; the structure matrices of the workspace are well conditioned (measured agreement
+    ~2e-14 t_max)."""
+    rig = _rig("spatial8.toml")
+    ts = rig.tension
+    geo = Geometry(rig.geometry.A[:n_cables], rig.geometry.B[:n_cables])
+    rng = np.random.default_rng(19)
+    statuses, tol = set(), 1e-9 * ts["t_max"]
+    for fallback, t_ref in (("last_feasible", None), ("clamp", None), ("last_feasible", 150.0)):
+        kern = ClosedFormSolver(6, n_cables, ts["t_min"], ts["t_max"], fallback=fallback, t_ref=t_ref)
+        ref = ClosedFormSolver(6, n_cables, ts["t_min"], ts["t_max"], fallback=fallback, t_ref=t_ref)
+        for q in _poses(rig, rng, 200, spread=0.2):
+            J = geo.structure_matrix(q)
+            for scale in (1.0, 3.0, 10.0):
+                w = J @ rng.uniform(ts["t_min"], ts["t_max"], n_cables) * scale
+                a = kern.solve(J, w).copy()
+                b = ref.solve_reference(J, w).copy()
+                statuses.add(a.status)
+                assert a.status == b.status and a.feasible == b.feasible
+                np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=tol)
+                assert a.residual == pytest.approx(b.residual, rel=1e-6, abs=tol)
+                np.testing.assert_array_equal(a.active_lower, b.active_lower)
+                np.testing.assert_array_equal(a.active_upper, b.active_upper)
+                if a.feasible:
+                    assert np.abs(J @ a.tau - w).max() <= 1e-6 * max(1.0, np.linalg.norm(w))
+                    assert a.tau.min() >= ts["t_min"] and a.tau.max() <= ts["t_max"]
+        assert kern.kernel_handoffs == 0  # the workspace never needs the reference
+    # no wrench closure (every cable pulls towards +x) and a rank-deficient J (two zero rows)
+    J_open = np.abs(geo.structure_matrix(np.asarray(rig.trajectory["center"], float)))
+    J_sing = geo.structure_matrix(np.asarray(rig.trajectory["center"], float))
+    J_sing[4:] = 0.0
+    kern = ClosedFormSolver(6, n_cables, ts["t_min"], ts["t_max"], fallback="clamp")
+    ref = ClosedFormSolver(6, n_cables, ts["t_min"], ts["t_max"], fallback="clamp")
+    for J in (J_open, J_sing):
+        w = J @ np.full(n_cables, 50.0)
+        before = kern.kernel_handoffs
+        a = kern.solve(J, w).copy()
+        b = ref.solve_reference(J, w).copy()
+        statuses.add(a.status)
+        assert a.status == b.status and not a.feasible
+        np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=tol)
+    assert kern.kernel_handoffs == before + 1  # the singular J goes to the reference, which judges its rank
+    assert {"ok", "fallback_last", "clamped"} <= statuses, statuses
+
+
+# ---- the active set for r = 2: project2 (lists, unrolled) vs project ------------------------------------------
+def test_project2_kernel_equals_project():
+    """Random orthonormal 8 x 2 bases, particular solutions and reference points, boxes from wide to empty: the
+    same Goldfarb-Idnani iterations. Tolerance 1e-9 N on tau and equal iteration counts: the same arithmetic,
+    unrolled; infeasibility (None) on the same problems."""
+    rng = np.random.default_rng(20)
+    outcomes = {"solved": 0, "infeasible": 0, "active2": 0}
+    for _ in range(3000):
+        N = np.linalg.qr(rng.normal(size=(8, 2)))[0]
+        p = rng.uniform(-50.0, 150.0, 8)
+        lam0 = None if rng.random() < 0.5 else rng.normal(size=2) * 50.0
+        t_min = float(rng.uniform(0.0, 40.0))
+        t_max = t_min + float(rng.choice([1.0, 30.0, 300.0]))
+        a, ia = project2(N.tolist(), p.tolist(), None if lam0 is None else lam0.tolist(), t_min, t_max, 1e-7, 36)
+        b, ib = project(N, p, lam0, t_min, t_max, 1e-7, 36)
+        assert ia == ib
+        assert (a is None) == (b is None)
+        if a is None:
+            outcomes["infeasible"] += 1
+            continue
+        outcomes["solved"] += 1
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+        on_bound = np.sum((np.isclose(a, t_min, atol=1e-9)) | (np.isclose(a, t_max, atol=1e-9)))
+        outcomes["active2"] += int(on_bound >= 2)
+    assert min(outcomes.values()) > 100, outcomes
 
 
 # ---- QP (OSQP): the extension object called directly vs the public update/solve API --------------------------

@@ -98,26 +98,28 @@ class RiseInnerLoop:
         if self._e0_l is None:
             self._e0_l = [a - b for a, b in zip(tm, td)]
             self.e0 = np.array(self._e0_l)
-        ks1, kr, a2, rp, k = self.ks1, self.kr, self.alpha2, self.rp, self.k
+        ks1, kr, rp, k = self.ks1, self.kr, self.rp, self.k
+        ks1a2 = ks1 * self.alpha2  # (ks1 * a2) * e, the same product as the reference's
         nu, X, e0 = self._nu_l, self._X_l, self._e0_l
-        cv, cc = self._cv_l, self._cc_l
         out = self._out_l
         tanh = math.tanh
         lim = self.limit
         sat = 0
-        for i in range(self.n):
-            e = tm[i] - td[i]
+        i = 0
+        for tmi, tdi, w, cvi, cci, e0i in zip(tm, td, om, self._cv_l, self._cc_l, e0):
+            e = tmi - tdi
             sg = 1.0 if e > 0 else (-1.0 if e < 0 else 0.0)
-            nu[i] += dt * (ks1 * a2 * e + kr * sg)
-            chi = ks1 * (e - e0[i]) + nu[i]
-            X[i] += dt * chi
-            w = om[i]
-            v = rp * td[i] + cv[i] * w + cc[i] * tanh(k * w) - X[i]
+            nui = nu[i] + dt * (ks1a2 * e + kr * sg)
+            nu[i] = nui
+            Xi = X[i] + dt * (ks1 * (e - e0i) + nui)
+            X[i] = Xi
+            v = rp * tdi + cvi * w + cci * tanh(k * w) - Xi
             if v > lim:
                 v, sat = lim, sat + 1
             elif v < -lim:
                 v, sat = -lim, sat + 1
             out[i] = v
+            i += 1
         self.n_saturated = sat
         self.tau_m[:] = out
         return self.tau_m

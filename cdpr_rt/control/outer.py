@@ -23,8 +23,10 @@ so the estimate is finally clipped to the box (never active in the tests' runs u
 
 Discrete time: explicit Euler of (27), (29) with the controller period; e, r use the measured q, qdot.
 
-Reference and kernel: `OuterLoop.step_reference` is the law in numpy for any DOF (the spatial robot runs it);
-`OuterLoop._step_planar` is the planar kernel in Python floats; tests/test_kernels.py ties the two.
+Reference and kernels: `OuterLoop.step_reference` is the law in numpy for any DOF; `OuterLoop._step_planar`
+(3 DOF) and `OuterLoop._step_spatial` (6 DOF, the regressor's rotational block from
+`model.dynamics.spatial_regressor_rot`) are the kernels in Python floats that the robots run;
+tests/test_kernels.py ties each to the reference.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import math
 
 import numpy as np
 
-from cdpr_rt.model.dynamics import planar_regressor, spatial_regressor
+from cdpr_rt.model.dynamics import planar_regressor, spatial_regressor, spatial_regressor_rot
 
 
 def projection(
@@ -102,9 +104,11 @@ class OuterLoop:
         """Wrench tau0 (eq. 26) for this cycle; updates the estimates (eqs. 27, 29) by one Euler step.
 
         Returns an internal array, overwritten by the next call. The planar robot runs the kernel
-        :meth:`_step_planar`, every other robot :meth:`step_reference`."""
+        :meth:`_step_planar`, the spatial one :meth:`_step_spatial`, any other :meth:`step_reference`."""
         if self.dof == 3:
             return self._step_planar(q, qdot, qd, qd_dot, qd_ddot, dt)
+        if self.dof == 6 and self.n_params == 4:
+            return self._step_spatial(q, qdot, qd, qd_dot, qd_ddot, dt)
         return self.step_reference(q, qdot, qd, qd_dot, qd_ddot, dt)
 
     # -- reference: the law in numpy, any DOF ---------------------------------------------------------------
@@ -176,6 +180,64 @@ class OuterLoop:
             th[0] = min(max(m_new, lo0), hi0)
             th[1] = min(max(i_new, lo1), hi1)
         if self.adapt_delta:
+            dd = self.gamma_delta * (rn - self.sigma2 * dh)
+            dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
+            self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)
+        return tau0
+
+    # -- kernel: the spatial law in Python floats (reference: step_reference) -------------------------------
+    def _step_spatial(self, q, qdot, qd, qd_dot, qd_ddot, dt):
+        """:meth:`step_reference` for dof = 6 in Python floats, with the regressor of eq. 9 in its sparse form
+        (column 0 translational, the 3 x 3 rotational block of `spatial_regressor_rot`). tests/test_kernels.py
+        ties the two."""
+        tanh = math.tanh
+        ql = q.tolist() if isinstance(q, np.ndarray) else list(q)
+        vl = qdot.tolist() if isinstance(qdot, np.ndarray) else list(qdot)
+        dl, dvl, al_ = qd.tolist(), qd_dot.tolist(), qd_ddot.tolist()
+        alpha = self.alpha1
+        e = [a - b for a, b in zip(ql, dl)]  # (14)
+        te = [tanh(x) for x in e]
+        r = [v - dv + alpha * t for v, dv, t in zip(vl, dvl, te)]  # (17)
+        y0, y1, y2 = al_[0], al_[1], al_[2] + self.g  # column 0 of Y_d
+        y33, y34, y35, y43, y44, y45, y53, y54, y55 = spatial_regressor_rot(dl, dvl, al_)
+        m_hat, i0, i1, i2 = self.theta_hat.tolist()
+        r0, r1, r2, r3, r4, r5 = r
+        rn = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3 + r4 * r4 + r5 * r5)
+        dh = self.delta_hat
+        c = -(dh * dh) / (rn * dh + self.epsilon)
+        u = [c * x for x in r]  # (28)
+        yt = (
+            y0 * m_hat,
+            y1 * m_hat,
+            y2 * m_hat,
+            y33 * i0 + y34 * i1 + y35 * i2,
+            y43 * i0 + y44 * i1 + y45 * i2,
+            y53 * i0 + y54 * i1 + y55 * i2,
+        )
+        w = [a - kp * t - kd * tanh(ri) + ui for a, kp, t, kd, ri, ui in zip(yt, self._kp_l, te, self._kd_l, r, u)]
+        self.e[:] = e
+        self.r[:] = r
+        self.u[:] = u
+        tau0 = self.tau0
+        tau0[:] = w  # (26)
+        if self.adapt:  # (27)
+            s1 = self.sigma1
+            th = (m_hat, i0, i1, i2)
+            ry = (
+                y0 * r0 + y1 * r1 + y2 * r2,
+                y33 * r3 + y43 * r4 + y53 * r5,
+                y34 * r3 + y44 * r4 + y54 * r5,
+                y35 * r3 + y45 * r4 + y55 * r5,
+            )
+            band = self.band
+            new = [0.0] * 4
+            for j in range(4):
+                tj, lo, hi = th[j], self._lo_l[j], self._hi_l[j]
+                up = -self._gamma_l[j] * (ry[j] + s1 * tj)
+                v = tj + dt * _proj1(tj, up, lo, hi, band * (hi - lo))
+                new[j] = lo if v < lo else (hi if v > hi else v)
+            self.theta_hat[:] = new
+        if self.adapt_delta:  # (29)
             dd = self.gamma_delta * (rn - self.sigma2 * dh)
             dd = _proj1(dh, dd, 0.0, self.delta_max, self.band * self.delta_max)
             self.delta_hat = min(max(dh + dt * dd, 0.0), self.delta_max)

@@ -17,6 +17,7 @@ outside the regressor by `friction()`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -125,35 +126,58 @@ def spatial_gravity(body: RigidBody) -> np.ndarray:
 
 
 def spatial_regressor(q, qd, qdd, g: float) -> np.ndarray:
-    """Y (6 x 4) with Y [m, Ixx, Iyy, Izz] = M qdd + C qd + G (eq. 9 without friction)."""
-    eta, eta_d, eta_dd = q[3:6], qd[3:6], qdd[3:6]
-    R = rotation(*eta)
-    E = euler_rate_matrix(*eta)
-    Ed = euler_rate_matrix_dot(eta, eta_d)
-    w = E @ eta_d
-    alpha = E @ eta_dd + Ed @ eta_d  # angular acceleration, base frame
+    """Y (6 x 4) with Y [m, Ixx, Iyy, Izz] = M qdd + C qd + G (eq. 9 without friction). The reference is
+    M qdd + C qd + G of spatial_mass_matrix, spatial_coriolis, spatial_gravity (tests/test_kernels.py)."""
     Y = np.zeros((6, 4))
     Y[0, 0] = qdd[0]
     Y[1, 0] = qdd[1]
     Y[2, 0] = qdd[2] + g
-    # the rotational columns in Python floats (numpy's per-call cost dominates 3-vectors); the reference is
-    # M qdd + C qd + G of spatial_mass_matrix, spatial_coriolis, spatial_gravity (tests/test_kernels.py)
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
-    (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = E.tolist()
-    w0, w1, w2 = w.tolist()
-    a0, a1, a2 = alpha.tolist()
-    for k, (x, y, z) in enumerate(((r00, r10, r20), (r01, r11, r21), (r02, r12, r22))):
-        # I_A = sum_k I_k r_k r_k^T  ->  I_A alpha + w x I_A w is linear in I_k
-        ra = x * a0 + y * a1 + z * a2
-        rw = x * w0 + y * w1 + z * w2
-        vx, vy, vz = x * rw, y * rw, z * rw
-        c0 = x * ra + (w1 * vz - w2 * vy)
-        c1 = y * ra + (w2 * vx - w0 * vz)
-        c2 = z * ra + (w0 * vy - w1 * vx)
-        Y[3, 1 + k] = e00 * c0 + e10 * c1 + e20 * c2  # E^T col
-        Y[4, 1 + k] = e01 * c0 + e11 * c1 + e21 * c2
-        Y[5, 1 + k] = e02 * c0 + e12 * c1 + e22 * c2
+    Y[3:, 1:] = np.reshape(spatial_regressor_rot(q, qd, qdd), (3, 3))
     return Y
+
+
+def spatial_regressor_rot(q, qd, qdd) -> tuple:
+    """The rotational block Y[3:6, 1:4] of :func:`spatial_regressor`, row by row as 9 Python floats (the
+    translational block is [qdd_x, qdd_y, qdd_z + g] in column 0, the rest of Y is zero). Scalar code: numpy's
+    per-call cost dominates 3-vectors. ``q``, ``qd``, ``qdd``: 6-sequences (only the angles are read)."""
+    phi, theta, psi = q[3], q[4], q[5]
+    pd, td, sd = qd[3], qd[4], qd[5]
+    pdd, tdd, sdd = qdd[3], qdd[4], qdd[5]
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(theta), math.sin(theta)
+    cp, sp = math.cos(psi), math.sin(psi)
+    # columns of R = Rz(psi) Ry(theta) Rx(phi) (kinematics.rotation)
+    cols = (
+        (cp * ct, sp * ct, -st),
+        (cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf),
+        (cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf),
+    )
+    # E = [[cp ct, -sp, 0], [sp ct, cp, 0], [-st, 0, 1]] (kinematics.euler_rate_matrix) and its time derivative
+    e00, e01, e10, e11, e20 = cp * ct, -sp, sp * ct, cp, -st
+    d00 = -sp * ct * sd - cp * st * td
+    d01 = -cp * sd
+    d10 = cp * ct * sd - sp * st * td
+    d11 = -sp * sd
+    d20 = -ct * td
+    w0 = e00 * pd + e01 * td  # omega = E eta_dot (base frame)
+    w1 = e10 * pd + e11 * td
+    w2 = e20 * pd + sd
+    a0 = (e00 * pdd + e01 * tdd) + (d00 * pd + d01 * td)  # alpha = E eta_ddot + Edot eta_dot
+    a1 = (e10 * pdd + e11 * tdd) + (d10 * pd + d11 * td)
+    a2 = (e20 * pdd + sdd) + d20 * pd
+    y = [0.0] * 9
+    for k, (x, yy, z) in enumerate(cols):
+        # I_A = sum_k I_k r_k r_k^T  ->  I_A alpha + w x I_A w is linear in I_k
+        ra = x * a0 + yy * a1 + z * a2
+        rw = x * w0 + yy * w1 + z * w2
+        vx, vy, vz = x * rw, yy * rw, z * rw
+        c0 = x * ra + (w1 * vz - w2 * vy)
+        c1 = yy * ra + (w2 * vx - w0 * vz)
+        c2 = z * ra + (w0 * vy - w1 * vx)
+        y[k] = e00 * c0 + e10 * c1 + e20 * c2  # E^T c
+        y[3 + k] = e01 * c0 + e11 * c1
+        y[6 + k] = c2
+    return tuple(y)
 
 
 # ---- common ----------------------------------------------------------------------------------------------------

@@ -98,10 +98,13 @@ class Geometry:
         self.dof = 3 if self.planar else 6
         if self.n <= self.dof:
             raise ValueError(f"a fully constrained robot needs more cables than DOF: {self.n} cables, {self.dof} DOF")
-        # scalar copies for the planar real-time path
+        # scalar copies for the real-time kernels
         if self.planar:
             self._pts = [(float(a[0]), float(a[1]), float(b[0]), float(b[1])) for a, b in zip(A, B)]
             self._rows = ([0.0] * self.n, [0.0] * self.n, [0.0] * self.n)
+        else:
+            self._pts = [tuple(float(v) for v in (*a, *b)) for a, b in zip(A, B)]
+            self._rows = tuple([0.0] * self.n for _ in range(6))
 
     # ---- poses --------------------------------------------------------------------------------------------
     def rot(self, q) -> np.ndarray:
@@ -155,21 +158,46 @@ class Geometry:
         return self._structure_spatial(q, out)
 
     def _structure_spatial(self, q, out):
-        # J = -[u; E^T (b x u)] with few numpy calls: the cross products by columns, no jacobian_bar/upsilon
-        R = rotation(q[3], q[4], q[5])
-        b = self.B @ R.T
-        s = b + (np.asarray(q[:3], dtype=float) - self.A)
-        ln = np.sqrt(np.einsum("ij,ij->i", s, s))
-        u = s / ln[:, None]
-        m = np.empty_like(u)
-        m[:, 0] = b[:, 1] * u[:, 2] - b[:, 2] * u[:, 1]
-        m[:, 1] = b[:, 2] * u[:, 0] - b[:, 0] * u[:, 2]
-        m[:, 2] = b[:, 0] * u[:, 1] - b[:, 1] * u[:, 0]
+        # the spatial robot in Python floats (numpy's per-call cost dominates 3-vectors): per cable b = R B_i,
+        # s = b + p - A_i, u = s / |s|, m = b x u, rows -u and -E^T m with E = [[cp ct, -sp, 0], [sp ct, cp, 0],
+        # [-st, 0, 1]] (euler_rate_matrix)
+        x, y, z, phi, theta, psi = q.tolist() if isinstance(q, np.ndarray) else q
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(theta), math.sin(theta)
+        cp, sp = math.cos(psi), math.sin(psi)
+        # R = Rz(psi) Ry(theta) Rx(phi) (rotation)
+        r00, r01, r02 = cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf
+        r10, r11, r12 = sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf
+        r20, r21, r22 = -st, ct * sf, ct * cf
+        e00, e10 = cp * ct, sp * ct
+        sqrt = math.sqrt
+        j0, j1, j2, j3, j4, j5 = self._rows
+        for i, (ax, ay, az, bx0, by0, bz0) in enumerate(self._pts):
+            bx = r00 * bx0 + r01 * by0 + r02 * bz0
+            by = r10 * bx0 + r11 * by0 + r12 * bz0
+            bz = r20 * bx0 + r21 * by0 + r22 * bz0
+            sx = bx + (x - ax)
+            sy = by + (y - ay)
+            sz = bz + (z - az)
+            inv = 1.0 / sqrt(sx * sx + sy * sy + sz * sz)
+            ux, uy, uz = sx * inv, sy * inv, sz * inv
+            mx = by * uz - bz * uy
+            my = bz * ux - bx * uz
+            mz = bx * uy - by * ux
+            j0[i] = -ux
+            j1[i] = -uy
+            j2[i] = -uz
+            j3[i] = -(e00 * mx + e10 * my - st * mz)
+            j4[i] = sp * mx - cp * my
+            j5[i] = -mz
         if out is None:
             out = np.empty((6, self.n))
-        np.negative(u.T, out=out[:3])
-        np.matmul(euler_rate_matrix(q[3], q[4], q[5]).T, m.T, out=out[3:])
-        np.negative(out[3:], out=out[3:])
+        out[0] = j0
+        out[1] = j1
+        out[2] = j2
+        out[3] = j3
+        out[4] = j4
+        out[5] = j5
         return out
 
     def _structure_planar(self, q, out):

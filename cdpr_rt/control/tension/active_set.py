@@ -6,10 +6,12 @@ min |tau - t_ref|^2 s.t. J tau = w, t_min <= tau <= t_max is the projection of l
 method (identity Hessian): it starts at the unconstrained optimum, adds the most violated bound and drops
 constraints whose multiplier would turn negative; finite, deterministic, and it proves infeasibility when the
 dual step is unbounded. The r-vectors are small (r = 2 for the spatial 8-cable robot), so the method runs in
-Python floats.
+Python floats; `project2` is its kernel for r = 2 (lists in, unrolled 2 x 2 algebra), beside it.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from cdpr_rt.control.tension.result import _INF
 
@@ -152,3 +154,107 @@ def _solve_small(G, rhs):
             s -= M[i][j] * x[j]
         x[i] = s / M[i][i]
     return x
+
+
+def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int):
+    """`project` for r = 2 with Python lists, unrolled: ``Nl`` the n rows (N_i0, N_i1) of the null-space basis,
+    ``pl`` the n entries of p, ``lam0`` a 2-sequence or None. The same iterations, tolerances and result as
+    `project` (tests/test_kernels.py ties the two). In two dimensions at most two linearly independent bounds
+    are active; if rounding ever asks for a third, the general `project` solves the problem instead."""
+    tmin, tmax = t_min, t_max
+    if lam0 is None:
+        l0 = l1 = 0.0
+    else:
+        l0, l1 = lam0
+    # active constraints: normals (x, y), and their multipliers
+    act: list[tuple[float, float]] = []
+    mult: list[float] = []
+    it = 0
+    while True:
+        tl = [pi + a0 * l0 + a1 * l1 for pi, (a0, a1) in zip(pl, Nl)]
+        worst, q_key = -tol, 0
+        i = 0
+        for ti in tl:
+            v = ti - tmin
+            if v < worst:
+                worst, q_key = v, i
+            v = tmax - ti
+            if v < worst:
+                worst, q_key = v, ~i
+            i += 1
+        if worst >= -tol:
+            break
+        if q_key >= 0:
+            ax, ay = Nl[q_key]
+            bq = tmin - pl[q_key]
+        else:
+            ax, ay = Nl[~q_key]
+            ax, ay = -ax, -ay
+            bq = pl[~q_key] - tmax
+        aa = ax * ax + ay * ay
+        uq = 0.0
+        while True:
+            it += 1
+            if it > max_iter:
+                return None, it
+            k = len(act)
+            r0 = r1 = 0.0
+            if k == 0:
+                zx, zy = ax, ay
+            elif k == 1:
+                (px, py) = act[0]
+                g00 = px * px + py * py
+                if g00 == 0.0:
+                    return None, it
+                r0 = (px * ax + py * ay) / g00
+                zx, zy = ax - r0 * px, ay - r0 * py
+            else:
+                (px, py), (qx, qy) = act
+                g00 = px * px + py * py
+                g01 = px * qx + py * qy
+                g11 = qx * qx + qy * qy
+                det = g00 * g11 - g01 * g01
+                if det == 0.0:
+                    return None, it
+                b0 = px * ax + py * ay
+                b1 = qx * ax + qy * ay
+                r0 = (b0 * g11 - g01 * b1) / det
+                r1 = (g00 * b1 - g01 * b0) / det
+                zx = ax - r0 * px - r1 * qx
+                zy = ay - r0 * py - r1 * qy
+            zz = zx * zx + zy * zy
+            if zz > 1e-20 * aa and zz > 0.0:
+                if k == 2:  # a third independent bound: only rounding gets here
+                    return _project_general(Nl, pl, lam0, tmin, tmax, tol, max_iter)
+                t2 = (bq - (ax * l0 + ay * l1)) / zz
+            else:
+                t2 = _INF
+            t1, jdrop = _INF, -1
+            if k >= 1 and r0 > 1e-12:
+                t1, jdrop = mult[0] / r0, 0
+            if k == 2 and r1 > 1e-12:
+                tj = mult[1] / r1
+                if tj < t1:
+                    t1, jdrop = tj, 1
+            if t1 == _INF and t2 == _INF:
+                return None, it  # dual unbounded: primal infeasible
+            t = t1 if t1 < t2 else t2
+            if t2 != _INF:
+                l0 += t * zx
+                l1 += t * zy
+            if k >= 1:
+                mult[0] -= t * r0
+                if k == 2:
+                    mult[1] -= t * r1
+            uq += t
+            if t2 <= t1:
+                act.append((ax, ay))
+                mult.append(uq)
+                break
+            del act[jdrop], mult[jdrop]
+    return [tmin if ti < tmin else (tmax if ti > tmax else ti) for ti in tl], it
+
+
+def _project_general(Nl, pl, lam0, t_min, t_max, tol, max_iter):
+    lam = None if lam0 is None else np.asarray(lam0, dtype=float)
+    return project(np.asarray(Nl, dtype=float), np.asarray(pl, dtype=float), lam, t_min, t_max, tol, max_iter)

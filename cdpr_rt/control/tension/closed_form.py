@@ -8,10 +8,12 @@
   |tau|^2) s.t. J tau = w, t_min <= tau <= t_max, by the dual active set of `active_set.project` on the
   null-space coordinates. Both bounds are constraints, so "infeasible" means no tension in the box realises w.
 
-Reference and kernel side by side: `ClosedFormSolver.solve_reference` is the numpy form (one SVD of J: p =
-pinv(J) w and an orthonormal null-space basis), used for every shape but 3 x 4; `ClosedFormSolver._solve_3x4` is
-the planar 4-cable kernel in Python floats (signed minors and Cramer's rule instead of the SVD).
-tests/test_kernels.py checks that they agree.
+Reference and kernels side by side: `ClosedFormSolver.solve_reference` is the numpy form (one SVD of J: p =
+pinv(J) w and an orthonormal null-space basis), used for a null space of more than two dimensions;
+`ClosedFormSolver._solve_3x4` is the planar 4-cable kernel in Python floats (signed minors and Cramer's rule
+instead of the SVD); `ClosedFormSolver._solve_null` the kernel of every other shape with r = 1 or 2 (the spatial
+6 x 8), in Python floats (Gaussian elimination on J instead of the SVD, the r = 2 active set `project2`).
+tests/test_kernels.py checks that each agrees with the reference.
 """
 
 from __future__ import annotations
@@ -19,8 +21,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dgesv
 
-from cdpr_rt.control.tension.active_set import project
+from cdpr_rt.control.tension.active_set import project, project2
 from cdpr_rt.control.tension.base import TensionSolverBase
 from cdpr_rt.control.tension.result import TensionResult
 
@@ -66,17 +69,27 @@ class ClosedFormSolver(TensionSolverBase):
             self.t_ref = t_ref_a
         self.max_iter = int(max_iter) if max_iter is not None else 10 * (2 * n + r)
         self._kernel_3x4 = self.dof == 3 and n == 4
+        self._kernel_null = not self._kernel_3x4 and r in (1, 2)
+        # [A | B | w] in column-major order: A and [B | w] are views that LAPACK overwrites in place
+        self._lu_buf = np.zeros((self.dof, n + 1), order="F")
+        self._lu_a = self._lu_buf[:, : self.dof]
+        self._lu_b = self._lu_buf[:, self.dof :]
         self._nbar = np.zeros(n)
         self._ones_tmin = np.full(n, self.t_min)
         self.last_iterations = 0  # active-set iterations of the last r > 1 solve (diagnostic)
+        self.kernel_handoffs = 0  # solves the kernel _solve_null handed to the reference (singular A; diagnostic)
 
     # -- public -----------------------------------------------------------------------------------------------
     def solve(self, J, w, tau_prev=None) -> TensionResult:
         """Distribute w over the cables. Returns ``self.result`` (overwritten by the next call). A 3 x 4 J runs
-        the kernel :meth:`_solve_3x4`, every other shape :meth:`solve_reference`."""
+        the kernel :meth:`_solve_3x4`, other shapes with a 1- or 2-D null space (the spatial 6 x 8) the kernel
+        :meth:`_solve_null`, every other shape :meth:`solve_reference`."""
         if self._kernel_3x4:
             J, w = self._inputs(J, w)
             return self._solve_3x4(J, w, tau_prev)
+        if self._kernel_null:
+            J, w = self._inputs(J, w)
+            return self._solve_null(J, w, tau_prev)
         return self.solve_reference(J, w, tau_prev)
 
     # -- reference: one SVD (eq. 25), any shape -----------------------------------------------------------------
@@ -142,6 +155,136 @@ class ClosedFormSolver(TensionSolverBase):
             return self._finish_infeasible(J, w, True, True, tau_prev)
         res.residual = r
         return self._finish_ok()
+
+    # -- kernel: r = 1 or 2, any dof (reference: solve_reference) --------------------------------------------
+    def _solve_null(self, J, w, tau_prev):
+        """:meth:`solve_reference` for a null space of dimension r = 1 or 2 (the spatial 6 x 8 robot: r = 2)
+        without the SVD. With J = [A | B] (A the first dof columns), one LU solve (LAPACK dgesv, partial
+        pivoting) gives X = A^-1 [B | w]; the columns of V = [-A^-1 B; I] span the null space and x = [A^-1 w; 0]
+        solves J x = w. In Python floats: N = V L^-T with L L^T = V^T V (Cholesky of the r x r Gram matrix, i.e.
+        Gram-Schmidt on V) is an orthonormal basis, p = x - N N^T x = pinv(J) w. Then the steps of the
+        reference: r = 1 kappa with min(tau) = t_min, r = 2 the active set `project2`. A singular or badly
+        conditioned A (LAPACK's info > 0, or |A^-1 B| > 1e4) hands the solve to the reference, which also
+        judges the rank of J. tests/test_kernels.py ties the two."""
+        r = self.redundancy
+        C = self._lu_buf
+        C[:, : self.n_cables] = J
+        C[:, -1] = w
+        chk = float(C.sum())
+        if chk - chk != 0.0:  # NaN/inf somewhere
+            return self._finish_infeasible(J, w, False, False, tau_prev)
+        _, _, X, info = dgesv(self._lu_a, self._lu_b, overwrite_a=1, overwrite_b=1)
+        if info != 0:
+            self.kernel_handoffs += 1
+            return self.solve_reference(J, w, tau_prev)
+        Xl = X.tolist()
+        sqrt = math.sqrt
+        res = self.result
+        tau = res.tau
+        wl = w.tolist()
+        wn = sqrt(sum([x * x for x in wl]))
+        if r == 1:
+            g00 = 1.0
+            h0 = 0.0
+            grow = 0.0
+            for x0, xw in Xl:
+                g00 += x0 * x0
+                h0 -= x0 * xw
+                a0 = abs(x0)
+                if a0 > grow:
+                    grow = a0
+            if not grow <= 1e4:  # also NaN
+                self.kernel_handoffs += 1
+                return self.solve_reference(J, w, tau_prev)
+            l00 = sqrt(g00)
+            c1 = h0 / l00  # N^T x
+            sg = -1.0 if Xl[0][0] > 0.0 else 1.0  # orient nbar[0] >= 0, as the reference
+            nb = [-sg * x0 / l00 for x0, _ in Xl]
+            nb.append(sg / l00)
+            c1 *= sg
+            p = [xw - c1 * b for (_, xw), b in zip(Xl, nb)]
+            p.append(-c1 * nb[-1])  # pinv(J) w
+            ntol = self.null_tol * max(map(abs, nb))
+            if not min(nb) > ntol:
+                tau[:] = p
+                return self._finish_infeasible(J, w, True, True, tau_prev)
+            tmin = self.t_min
+            kk = [(tmin - a) / b for a, b in zip(p, nb)]
+            kap = max(kk)
+            i = kk.index(kap)
+            tl = [a + kap * b for a, b in zip(p, nb)]
+            tl[i] = tmin
+            tau[:] = tl
+            resid = self._residual(J, w)
+            if not (max(tl) <= self.t_max and resid <= self._res_limit(wn)):
+                return self._finish_infeasible(J, w, True, True, tau_prev)
+            res.residual = resid
+            return self._finish_ok()
+        # r = 2: the Gram matrix V^T V = X_B^T X_B + I and V^T x = -X_B^T X_w
+        g00 = g11 = 1.0
+        g01 = h0 = h1 = grow = 0.0
+        for x0, x1, xw in Xl:
+            g00 += x0 * x0
+            g01 += x0 * x1
+            g11 += x1 * x1
+            h0 -= x0 * xw
+            h1 -= x1 * xw
+            a0, a1 = abs(x0), abs(x1)
+            if a0 > grow:
+                grow = a0
+            if a1 > grow:
+                grow = a1
+        if not grow <= 1e4:  # also NaN
+            self.kernel_handoffs += 1
+            return self.solve_reference(J, w, tau_prev)
+        l00 = sqrt(g00)
+        l10 = g01 / l00
+        l11 = sqrt(g11 - l10 * l10)
+        i00, i11 = 1.0 / l00, 1.0 / l11
+        c1 = h0 * i00  # N^T x = L^-1 V^T x
+        c2 = (h1 - l10 * c1) * i11
+        Nl = []
+        p = []
+        for x0, x1, xw in Xl:  # rows of A: v = (-x0, -x1)
+            a = -x0 * i00
+            b = (-x1 - l10 * a) * i11
+            Nl.append((a, b))
+            p.append(xw - c1 * a - c2 * b)
+        b = -l10 * i00 * i11  # the identity rows of V: (1, 0) and (0, 1)
+        Nl.append((i00, b))
+        Nl.append((0.0, i11))
+        p.append(-c1 * i00 - c2 * b)
+        p.append(-c2 * i11)
+        tr = self.t_ref
+        if tr is None:
+            lam0 = None
+        else:
+            l0 = l1 = 0.0
+            for (a, b), t in zip(Nl, tr.tolist()):
+                l0 += a * t
+                l1 += b * t
+            lam0 = (l0, l1)
+        xl, self.last_iterations = project2(Nl, p, lam0, self.t_min, self.t_max, self._bound_tol, self.max_iter)
+        if xl is None:
+            if lam0 is None:
+                tau[:] = p
+            else:
+                l0, l1 = lam0
+                tau[:] = [pi + a * l0 + b * l1 for pi, (a, b) in zip(p, Nl)]
+            return self._finish_infeasible(J, w, True, True, tau_prev)
+        tau[:] = xl
+        resid = self._residual(J, w)
+        if not resid <= self._res_limit(wn):
+            return self._finish_infeasible(J, w, True, True, tau_prev)
+        res.residual = resid
+        return self._finish_ok()
+
+    def _residual(self, J, w) -> float:
+        """|J tau - w| for tau = self.result.tau."""
+        e = self._tmp_w
+        np.matmul(J, self.result.tau, out=e)
+        e -= w
+        return math.sqrt(float(e @ e))
 
     # -- kernel: 3 x 4 in plain floats (reference: solve_reference) ------------------------------------------
     def _solve_3x4(self, J, w, tau_prev):
