@@ -5,7 +5,10 @@ spatial8_qp, planar4_ref, spatial8_ref.
 
     python bench/step.py [--steps N] [--json]
 
-Prints median and p99 in microseconds; with --json the last line is one JSON object.
+Prints median and p99 in microseconds, then the spatial targets from the p99 of this run, each with whether it is
+met: spatial8_ref / spatial8_cf >= 3 (the kernels), spatial8_cf / planar4_cf <= 4 (6 DOF and 8 cables against
+3 and 4), spatial8_qp / spatial8_cf <= 1.5 (the QP path against the closed form). With --json the last line is
+one JSON object, the ratios under "ratios".
 """
 
 from __future__ import annotations
@@ -82,6 +85,19 @@ def bench_case(rig_file: str, solver: str, steps: int, reference: bool = False) 
     }
 
 
+def spatial_ratios(out: dict) -> dict:
+    """The three spatial targets from the p99 of one run: name -> (ratio, comparison, limit, met)."""
+    p99 = {k: v["p99_us"] for k, v in out.items()}
+    speedup = p99["spatial8_ref"] / p99["spatial8_cf"]
+    vs_planar = p99["spatial8_cf"] / p99["planar4_cf"]
+    qp_vs_cf = p99["spatial8_qp"] / p99["spatial8_cf"]
+    return {
+        "spatial8_ref/spatial8_cf": (speedup, ">=", 3.0, speedup >= 3.0),
+        "spatial8_cf/planar4_cf": (vs_planar, "<=", 4.0, vs_planar <= 4.0),
+        "spatial8_qp/spatial8_cf": (qp_vs_cf, "<=", 1.5, qp_vs_cf <= 1.5),
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20000)
@@ -115,6 +131,10 @@ def main(argv=None) -> int:
             flush=True,
         )
     print("targets (planar4): closed form p99 <= 50 us, QP p99 <= 150 us")
+    ratios = spatial_ratios(out)
+    for name, (value, op, limit, met) in ratios.items():
+        print(f"target {name:28s} p99 ratio {value:6.2f}  (want {op} {limit:g})  {'met' if met else 'NOT MET'}")
+    out["ratios"] = {name: {"p99_ratio": round(v[0], 3), "met": v[3]} for name, v in ratios.items()}
     if args.json:
         print(json.dumps(out))
     return 0

@@ -240,8 +240,9 @@ def test_project2_kernel_equals_project():
 # ---- QP (OSQP): the extension object called directly vs the public update/solve API --------------------------
 @pytest.mark.parametrize("rig_name", ALL_RIGS)
 def test_qp_direct_osqp_calls_equal_public_api(rig_name):
-    """Same OSQP problem through both call paths, with the per-cycle step limit; then an infeasible wrench.
-    Tolerance 1e-9 N: the same solver iterates on the same data; only the call path differs."""
+    """Same OSQP problem (the full QP of solve_reference) through both call paths, with the per-cycle step
+    limit; then an infeasible wrench. Tolerance 1e-9 N: the same solver iterates on the same data; only the call
+    path differs."""
     rig = _rig(rig_name)
     ts = rig.tension
     rng = np.random.default_rng(13)
@@ -251,12 +252,55 @@ def test_qp_direct_osqp_calls_equal_public_api(rig_name):
     for q in _poses(rig, rng, 30):
         J = rig.geometry.structure_matrix(q)
         w = J @ rng.uniform(ts["t_min"] + 20.0, 0.5 * ts["t_max"], rig.n)
-        a, b = fast.solve(J, w), slow.solve(J, w)
+        a, b = fast.solve_reference(J, w), slow.solve_reference(J, w)
         assert a.status == b.status
         np.testing.assert_allclose(a.tau, b.tau, atol=1e-9)
     w_big = 1e3 * J @ np.full(rig.n, ts["t_max"])
-    assert fast.solve(J, w_big).status == slow.solve(J, w_big).status == "fallback_last"
+    assert fast.solve_reference(J, w_big).status == slow.solve_reference(J, w_big).status == "fallback_last"
     np.testing.assert_allclose(fast.result.tau, slow.result.tau, atol=1e-9)
+
+
+# ---- QP, r = 2: the QP in null-space coordinates (_solve_reduced) vs the full QP (solve_reference) ------------
+@pytest.mark.parametrize("max_step", (0.0, 5.0))
+def test_qp_reduced_kernel_equals_full_qp(max_step):
+    """The spatial rig at poses along a random walk, wrenches of tensions along a random walk; without a step
+    limit the reference tension is t_min (lower bounds active in most solves), with the 5 N step limit the
+    reference tension jumps between 150 and 250 N every 40 solves (the step limit active while the tensions
+    follow). Now and then a wrench 50x too large (fallback) and back. Tolerance 1e-6 N on tau: both solve the
+    same strictly convex QP with OSQP's polish step, which makes each answer exact on its active set; they
+    differ by the rounding of two factorisations and by the equality rows, which the full QP meets to OSQP's
+    tolerance and the reduced one to rounding (residuals both within 1e-6 |w|)."""
+    rig = _rig("spatial8.toml")
+    ts = rig.tension
+    rng = np.random.default_rng(21)
+    tau_ref = ts["t_min"] if max_step == 0.0 else None
+    kern = QPSolver(6, 8, ts["t_min"], ts["t_max"], max_step=max_step, tau_ref=tau_ref)
+    ref = QPSolver(6, 8, ts["t_min"], ts["t_max"], max_step=max_step, tau_ref=tau_ref)
+    assert kern._R is not None
+    statuses, active = set(), 0
+    q = np.asarray(rig.trajectory["center"], float)
+    t = np.full(8, 100.0)
+    for k in range(600):
+        if max_step > 0.0 and k % 40 == 0:
+            for s in (kern, ref):
+                s.set_tau_ref(150.0 if (k // 40) % 2 else 250.0)
+        q = q + rng.normal(size=6) * 0.002
+        J = rig.geometry.structure_matrix(q)
+        t = np.clip(t + rng.normal(size=8) * 1.0, ts["t_min"], 0.95 * ts["t_max"])
+        w = J @ t * (50.0 if k % 97 == 5 else 1.0)
+        a = kern.solve(J, w).copy()
+        b = ref.solve_reference(J, w).copy()
+        statuses.add(a.status)
+        assert a.status == b.status and a.feasible == b.feasible
+        np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=1e-6)
+        if a.feasible:
+            limit = 1e-6 * max(1.0, float(np.linalg.norm(w)))
+            assert a.residual <= limit and b.residual <= limit
+            on_box = np.isclose(a.tau, kern._lo, rtol=0, atol=1e-9) | np.isclose(a.tau, kern._hi, rtol=0, atol=1e-9)
+            active += int(on_box.any())
+    assert kern.kernel_handoffs == 0
+    assert {"ok", "fallback_last"} <= statuses, statuses
+    assert active > 100, active  # a bound of the box (t_min, t_max or the step limit) was active
 
 
 # ---- structure matrix (eq. 6): structure_matrix vs structure_matrix_reference --------------------------------

@@ -21,10 +21,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg.lapack import dgesv
 
 from cdpr_rt.control.tension.active_set import project, project2
 from cdpr_rt.control.tension.base import TensionSolverBase
+from cdpr_rt.control.tension.nullspace import GROWTH_LIMIT, LuNullSpace, orthonormal2
 from cdpr_rt.control.tension.result import TensionResult
 
 
@@ -70,10 +70,7 @@ class ClosedFormSolver(TensionSolverBase):
         self.max_iter = int(max_iter) if max_iter is not None else 10 * (2 * n + r)
         self._kernel_3x4 = self.dof == 3 and n == 4
         self._kernel_null = not self._kernel_3x4 and r in (1, 2)
-        # [A | B | w] in column-major order: A and [B | w] are views that LAPACK overwrites in place
-        self._lu_buf = np.zeros((self.dof, n + 1), order="F")
-        self._lu_a = self._lu_buf[:, : self.dof]
-        self._lu_b = self._lu_buf[:, self.dof :]
+        self._null = LuNullSpace(self.dof, n)
         self._nbar = np.zeros(n)
         self._ones_tmin = np.full(n, self.t_min)
         self.last_iterations = 0  # active-set iterations of the last r > 1 solve (diagnostic)
@@ -159,41 +156,29 @@ class ClosedFormSolver(TensionSolverBase):
     # -- kernel: r = 1 or 2, any dof (reference: solve_reference) --------------------------------------------
     def _solve_null(self, J, w, tau_prev):
         """:meth:`solve_reference` for a null space of dimension r = 1 or 2 (the spatial 6 x 8 robot: r = 2)
-        without the SVD. With J = [A | B] (A the first dof columns), one LU solve (LAPACK dgesv, partial
-        pivoting) gives X = A^-1 [B | w]; the columns of V = [-A^-1 B; I] span the null space and x = [A^-1 w; 0]
-        solves J x = w. In Python floats: N = V L^-T with L L^T = V^T V (Cholesky of the r x r Gram matrix, i.e.
-        Gram-Schmidt on V) is an orthonormal basis, p = x - N N^T x = pinv(J) w. Then the steps of the
-        reference: r = 1 kappa with min(tau) = t_min, r = 2 the active set `project2`. A singular or badly
-        conditioned A (LAPACK's info > 0, or |A^-1 B| > 1e4) hands the solve to the reference, which also
-        judges the rank of J. tests/test_kernels.py ties the two."""
+        without the SVD: the null space and p = pinv(J) w from one LU solve and Gram-Schmidt (`nullspace`),
+        then the steps of the reference in Python floats: r = 1 kappa with min(tau) = t_min, r = 2 the active
+        set `project2`. A singular or badly conditioned A hands the solve to the reference, which also judges
+        the rank of J (counted in ``kernel_handoffs``). tests/test_kernels.py ties the two."""
         r = self.redundancy
-        C = self._lu_buf
-        C[:, : self.n_cables] = J
-        C[:, -1] = w
-        chk = float(C.sum())
+        chk = float(J.sum()) + float(w.sum())
         if chk - chk != 0.0:  # NaN/inf somewhere
             return self._finish_infeasible(J, w, False, False, tau_prev)
-        _, _, X, info = dgesv(self._lu_a, self._lu_b, overwrite_a=1, overwrite_b=1)
-        if info != 0:
+        Xl = self._null.solve(J, w)
+        if Xl is None:
             self.kernel_handoffs += 1
             return self.solve_reference(J, w, tau_prev)
-        Xl = X.tolist()
         sqrt = math.sqrt
         res = self.result
         tau = res.tau
-        wl = w.tolist()
-        wn = sqrt(sum([x * x for x in wl]))
+        wn = sqrt(sum([x * x for x in w.tolist()]))
         if r == 1:
             g00 = 1.0
             h0 = 0.0
-            grow = 0.0
             for x0, xw in Xl:
                 g00 += x0 * x0
                 h0 -= x0 * xw
-                a0 = abs(x0)
-                if a0 > grow:
-                    grow = a0
-            if not grow <= 1e4:  # also NaN
+            if not g00 <= GROWTH_LIMIT * GROWTH_LIMIT:  # |A^-1 B| too large, or NaN
                 self.kernel_handoffs += 1
                 return self.solve_reference(J, w, tau_prev)
             l00 = sqrt(g00)
@@ -220,41 +205,11 @@ class ClosedFormSolver(TensionSolverBase):
                 return self._finish_infeasible(J, w, True, True, tau_prev)
             res.residual = resid
             return self._finish_ok()
-        # r = 2: the Gram matrix V^T V = X_B^T X_B + I and V^T x = -X_B^T X_w
-        g00 = g11 = 1.0
-        g01 = h0 = h1 = grow = 0.0
-        for x0, x1, xw in Xl:
-            g00 += x0 * x0
-            g01 += x0 * x1
-            g11 += x1 * x1
-            h0 -= x0 * xw
-            h1 -= x1 * xw
-            a0, a1 = abs(x0), abs(x1)
-            if a0 > grow:
-                grow = a0
-            if a1 > grow:
-                grow = a1
-        if not grow <= 1e4:  # also NaN
+        got = orthonormal2(Xl)
+        if got is None:
             self.kernel_handoffs += 1
             return self.solve_reference(J, w, tau_prev)
-        l00 = sqrt(g00)
-        l10 = g01 / l00
-        l11 = sqrt(g11 - l10 * l10)
-        i00, i11 = 1.0 / l00, 1.0 / l11
-        c1 = h0 * i00  # N^T x = L^-1 V^T x
-        c2 = (h1 - l10 * c1) * i11
-        Nl = []
-        p = []
-        for x0, x1, xw in Xl:  # rows of A: v = (-x0, -x1)
-            a = -x0 * i00
-            b = (-x1 - l10 * a) * i11
-            Nl.append((a, b))
-            p.append(xw - c1 * a - c2 * b)
-        b = -l10 * i00 * i11  # the identity rows of V: (1, 0) and (0, 1)
-        Nl.append((i00, b))
-        Nl.append((0.0, i11))
-        p.append(-c1 * i00 - c2 * b)
-        p.append(-c2 * i11)
+        Nl, p = got
         tr = self.t_ref
         if tr is None:
             lam0 = None
