@@ -23,10 +23,12 @@ Result object
 Solvers (one module each)
 -------------------------
 * ``closed_form.ClosedFormSolver`` -- the paper's eq. 25, tau = pinv(J) w + kappa nbar (r = 1: min(tau) = t_min;
-  r > 1: minimum-norm tensions by ``active_set.project``); its numpy reference (one SVD) and the planar 3 x 4
-  kernel in Python floats sit side by side there.
+  r > 1: minimum-norm tensions by ``active_set.project``); its numpy reference (one SVD), the planar 3 x 4
+  kernel and the r = 1, 2 kernel (the spatial 6 x 8; ``nullspace`` and ``active_set.project2``) in Python floats
+  sit side by side there.
 * ``qp.QPSolver`` -- OSQP, minimise |tau - tau_ref|^2 s.t. J tau = w and the box (with an optional per-cycle
-  step limit ``max_step``).
+  step limit ``max_step``); for r = 2 the same QP in null-space coordinates (``_solve_reduced``) beside the full
+  one (``solve_reference``).
 * ``base.TensionSolverBase`` -- what both share: validation, fallbacks, result bookkeeping; ``result`` holds
   :class:`TensionResult`; ``factory.make_solver`` builds a solver by kind.
 

@@ -10,6 +10,10 @@ the bounds, independently of OSQP.
 
 Each solve talks to OSQP's extension object (``OSQP._solver``) directly; the public ``update``/``solve`` API,
 used when that attribute is missing, is its reference (tests/test_kernels.py checks they agree).
+
+Kernel for a 2-D null space (the spatial 6 x 8): `QPSolver._solve_reduced` solves the same QP over tau = p + N lam
+(p = pinv(J) w, N orthonormal, from `nullspace`), 2 variables and n bounds instead of n variables and dof + n
+rows; `QPSolver.solve_reference` is the full QP above, and tests/test_kernels.py ties the two.
 """
 
 from __future__ import annotations
