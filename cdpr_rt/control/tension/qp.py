@@ -202,7 +202,8 @@ class QPSolver(TensionSolverBase):
     def _setup_reduced(self, eps: float, polish: bool, max_iter: int, rho: float) -> None:
         """OSQP problem of :meth:`_solve_reduced`: variables (lam0, lam1, s), P = I, rows N lam in [lo - p,
         hi - p] and the pinned row s = 0 with q_s = -1. The pinned row is always active, so OSQP's polish step
-        (which makes the answer exact) always runs; without an active row it would print a notice instead."""
+        (which makes the answer exact) always runs; without an active row it would print a notice instead. The
+        stopping test (eps as for the full QP) is checked every 5 iterations instead of every 25."""
         n = self.n_cables
         indptr = np.array([0, n, 2 * n, 2 * n + 1], dtype=np.int64)
         indices = np.concatenate([np.arange(n), np.arange(n), [n]]).astype(np.int64)
@@ -229,6 +230,7 @@ class QPSolver(TensionSolverBase):
             max_iter=max_iter,
             rho=rho,
             warm_starting=True,
+            check_termination=5,  # warm-started, the small problem meets eps within a few iterations
         )
         self._R_prob = prob
         self._R = prob._solver
