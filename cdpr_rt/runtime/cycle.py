@@ -160,6 +160,8 @@ class CycleData:
         "en",
         "e2_sum",
         "e2_n",
+        "npos",
+        "p2_sum",
         "tmin_seen",
         "tmax_seen",
         "misses",
@@ -205,6 +207,8 @@ class CycleData:
         self.t_first = None
         self.en = 0.0  # |e|, recomputed wherever e changes (a running cycle)
         self.e2_sum, self.e2_n = 0.0, 0
+        self.npos = 2 if dof == 3 else 3  # the position part of e: x, y (planar) or x, y, z
+        self.p2_sum = 0.0  # sum of |e_position|^2 over the 10-30 s window
         self.tmin_seen, self.tmax_seen = math.inf, -math.inf
         self.misses = 0
         self.overruns_total = 0
@@ -516,10 +520,13 @@ class Cycle:
             tr = d.tr
             e = d.e
             np.subtract(d.q, ctrl.qd, out=e)
-            d.en = en = math.hypot(*e.tolist())  # (e @ e: a numpy matmul call, more time)
+            el = e.tolist()
+            d.en = en = math.hypot(*el)  # (e @ e: a numpy matmul call, more time)
             if 10.0 <= tr <= 30.0:
                 d.e2_sum += en * en
                 d.e2_n += 1
+                ep = math.hypot(*el[: d.npos])
+                d.p2_sum += ep * ep
             d.tl = tl = tau_meas.tolist()  # list reductions: cheaper than numpy calls on 4 elements
             d.tmin_seen = min(d.tmin_seen, min(tl))
             d.tmax_seen = max(d.tmax_seen, max(tl))
@@ -713,6 +720,7 @@ class Cycle:
         sensor_sync = rt._sensor_sync is not None
         result = {
             "rms_e_10_30": math.sqrt(d.e2_sum / d.e2_n) if d.e2_n else None,
+            "rms_pos_10_30": math.sqrt(d.p2_sum / d.e2_n) if d.e2_n else None,
             "tau_min": d.tmin_seen if math.isfinite(d.tmin_seen) else None,
             "tau_max": d.tmax_seen if math.isfinite(d.tmax_seen) else None,
             "cycles": cycles,

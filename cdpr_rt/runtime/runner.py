@@ -248,6 +248,7 @@ def run_main(
     if args.json:
         keys = (
             "rms_e_10_30",
+            "rms_pos_10_30",
             "tau_min",
             "tau_max",
             "cycles",
@@ -325,7 +326,8 @@ def _summary(r):
     lines = [
         f"state {r['state']}, {r['cycles']} cycles in {r['wall_s']} s, deadline misses "
         f"{r['deadline_miss_ratio'] * 100:.3f} %",
-        f"tracking: rms |e| over 10-30 s {f(r['rms_e_10_30'], '{:.4f}')} m; tensions "
+        f"tracking: rms |e| over 10-30 s {f(r['rms_e_10_30'], '{:.4f}')} m/rad (position "
+        f"{f(r.get('rms_pos_10_30'), '{:.4f}')} m); tensions "
         f"{f(r['tau_min'], '{:.1f}')} .. {f(r['tau_max'], '{:.1f}')} N",
         f"cycle compute median {s.get('cycle_median_us')} us, p99 {s.get('cycle_p99_us')} us; wake-up late p99 "
         f"{s.get('wake_late_p99_us')} us; sensor-to-command p99 {s.get('sensor_to_cmd_p99_us')} us",

@@ -122,6 +122,7 @@ def run_scenario(
     log["t"] = np.zeros(nlog)
     log["delta_hat"] = np.zeros(nlog)
     e2_sum, e2_cnt, emax_win, emax = 0.0, 0, 0.0, 0.0
+    npos, p2_sum = (2 if dof == 3 else 3), 0.0  # the position part of e: x, y (planar) or x, y, z
     tmin, tmax, energy = math.inf, -math.inf, 0.0
     infeasible = 0
     w0, w1 = window if window is not None else (10.0, 30.0)
@@ -160,6 +161,7 @@ def run_scenario(
         if 10.0 <= t <= 30.0:
             e2_sum += en * en
             e2_cnt += 1
+            p2_sum += float(e[:npos] @ e[:npos])
             emax_win = max(emax_win, en)
         if w0 <= t <= w1:
             e_win += e
@@ -209,6 +211,7 @@ def run_scenario(
     log["e_norm"] = np.linalg.norm(log["e"], axis=1)
     metrics = {
         "rms_e_10_30": math.sqrt(e2_sum / e2_cnt) if e2_cnt else None,
+        "rms_pos_10_30": math.sqrt(p2_sum / e2_cnt) if e2_cnt else None,
         "max_e_10_30": emax_win if e2_cnt else None,
         "max_e": emax,
         "tau_min": tmin,
