@@ -65,6 +65,11 @@ class SimRobotControl:
     def inject_frames(self, bus: str, arbitration_id: int, data=b"", count: int = 1, rounds: int = 1) -> dict:
         return self.request("inject_frames", bus=bus, id=arbitration_id, data=list(data), count=count, rounds=rounds)
 
+    def fixture(self, on: bool = True) -> dict:
+        """The start fixture holds on (never lets go) or catches the platform where it is; off: released by its
+        rules again (sim_bus/sim_robot/fixture.py)."""
+        return self.request("fixture", on=on)
+
     def hub(self, request: str, **args) -> dict:
         return self.request("hub", request=request, **args)
 

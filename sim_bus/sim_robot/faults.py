@@ -15,12 +15,13 @@ from .bus import EPS
 
 log = logging.getLogger("sim_robot")
 
-FAULT_COMMANDS = ("at", "loadcell_error", "push", "inject_frames", "hub")
+FAULT_COMMANDS = ("at", "loadcell_error", "push", "inject_frames", "hub", "fixture")
 
 
 class FaultInjection:
     """The simulated robot's fault-injection commands: a faulty load-cell channel (offset / scale), an external
-    push on the platform, frames from a babbling node, hub faults (bus-off, error frames) issued by the robot, and
+    push on the platform, frames from a babbling node, hub faults (bus-off, error frames) issued by the robot, a
+    fixture that holds on or catches the platform (fixture.py), and
     ``at``: any control command applied at a given sim time (deterministic in lockstep). The robot calls
     :meth:`_init_faults` once, :meth:`_fault_tick` at the start of every plant advance (before the step, at
     sim time ``self.t``), :meth:`_loadcell_error` on each load-cell sample and :meth:`_fault_command` for the
@@ -43,6 +44,7 @@ class FaultInjection:
             "push_until": self._push_until,
             "scheduled": len(self._schedule),
             "babbling": [b[0] for b in self._babble],
+            "fixture": self.fixture_jammed,
         }
 
     def _clear_faults(self) -> None:
@@ -50,6 +52,7 @@ class FaultInjection:
         self.lc_extra[:] = 0.0
         self._babble = []
         self._set_push(None)
+        self.fixture_hold(False)
 
     def _fault_command(self, cmd: str, req: dict) -> None:
         if cmd == "at":
@@ -81,6 +84,8 @@ class FaultInjection:
                 raise ValueError(f"inject_frames: a classic frame carries at most 8 bytes, got {len(data)}")
             frames = [classic_frame(int(req["id"]) & 0x7FF, data) for _ in range(int(req.get("count", 1)))]
             self._babble.append([bus, frames, int(req.get("rounds", 1))])
+        elif cmd == "fixture":
+            self.fixture_hold(bool(req.get("on", True)))
         elif cmd == "hub":
             if self.bus_interface != "sim_bus":
                 raise ValueError("hub: only for a robot on a sim_bus hub in its own process")

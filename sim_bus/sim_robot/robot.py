@@ -36,6 +36,7 @@ from .brakes import BrakedPlant, brake_options
 from .bus import BUS_INTERFACES, EPS, SocketcanEchoAware, is_sync
 from .control_channel import ctl_path
 from .faults import FAULT_COMMANDS, FaultInjection
+from .fixture import Fixture
 from .lockstep import LockstepPacing
 from .realtime import RealtimePacing
 
@@ -49,7 +50,7 @@ def _sim_cfg(rig) -> dict:
     return sr
 
 
-class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
+class SimRobot(Fixture, FaultInjection, LockstepPacing, RealtimePacing):
     """One simulated robot on the hub at ``socket_path``; :meth:`run` serves it until stopped.
 
     ``bus_interface="sim_bus"`` (default): every bus on the sim_bus hub at ``socket_path``.  ``"rig"``: the rig's
@@ -127,6 +128,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         self.stepper = PlanarStepper(self.plant) if (fast_plant and rig.dof == 3) else None
         self.frozen = True
         self.released_at: float | None = None
+        self._init_fixture(rig)  # the release rules (fixture.py)
         self.l0 = self.plant.geometry.lengths(self.q0)
 
         # drives
@@ -453,22 +455,14 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
         return float(np.linalg.norm(J @ tau - self.G)), float(np.linalg.norm(self.G))
 
     def _advance(self, duration: float) -> None:
-        """Apply the drives' present torques for ``duration`` (plant frozen on the fixture until released)."""
+        """Apply the drives' present torques for ``duration`` (plant frozen on the fixture until released:
+        fixture.py)."""
         self._fault_tick()
         tau_m = self.applied_torque()
         p = self.plant
         t_end = self.t + duration
-        if self.frozen and self.all_enabled():
-            if self.stepper is not None:
-                err, gn = self.stepper.wrench_error(p, tau_m.tolist()), float(np.linalg.norm(self.G))
-            else:
-                err, gn = self.wrench_error(tau_m)
-            if err <= 0.1 * gn:
-                self.frozen = False
-                self.released_at = self.t
-                log.info(
-                    "released from the fixture at t=%.4f s (||J tau - G|| = %.3g N, ||G|| = %.3g N)", self.t, err, gn
-                )
+        if self.frozen:
+            self._release_check(tau_m)
         self._log_drive_states()
         if self.frozen:
             p.tau_m = tau_m
@@ -751,6 +745,7 @@ class SimRobot(FaultInjection, LockstepPacing, RealtimePacing):
             "started": self.started,
             "frozen": self.frozen,
             "released_at": self.released_at,
+            "released_by": self.released_by,
             "q": p.q.tolist(),
             "qd": p.qd.tolist(),
             "tension": p.tau.tolist(),
