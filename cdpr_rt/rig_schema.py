@@ -453,6 +453,22 @@ KEYS: list[K] = [
     K("sim_robot", "step_on_sync", BOOL, True, doc="real time: advance the plant on the drives' SYNC"),
     K(
         "sim_robot",
+        "release_after",
+        NUM,
+        Derived("[safety] arm_ramp_time", _d("safety.arm_ramp_time", 1.0)),
+        ge=0.0,
+        doc="s after every drive is enabled: the arming step lets the fixture go (pretension reached)",
+    ),
+    K(
+        "sim_robot",
+        "release_tension",
+        NUM,
+        Derived("0.8 x [tension] t_min", lambda d: 0.8 * _get(d, "tension.t_min", 0.0)),
+        ge=0.0,
+        doc="N every cable must pull for the arming step to let the fixture go",
+    ),
+    K(
+        "sim_robot",
         "free_run",
         NUM,
         5.0,
@@ -640,6 +656,10 @@ KEYS: list[K] = [
         doc="the drives stop on a dead controller (heartbeat consumer / axis watchdog)",
     ),
     K("safety", "drive_watchdog_timeout", NUM, 0.1, gt=0, doc="s"),
+    K("safety", "stall_time", NUM, 1.0, ge=0.0, doc="s a running robot may stay still while asked to move; 0 = off"),
+    K("safety", "stall_motion", NUM, 0.002, gt=0, doc="m of cable (encoders) and m/rad of pose: less is still"),
+    K("safety", "stall_path", NUM, 0.01, gt=0, doc="m/rad the desired pose moves in stall_time: asked to move"),
+    K("safety", "stall_error", NUM, 0.05, gt=0, doc="m/rad of tracking error: asked to move"),
     K(
         "telemetry",
         "listen",

@@ -41,6 +41,7 @@ import numpy as np
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.safety import safe_action as sa_mod
 from cdpr_rt.safety.safe_action import Mode, Phase, SafeAction
+from cdpr_rt.safety.stall import StallCheck
 from cdpr_rt.safety.supervisor import State
 from cdpr_rt.system.rtsched import wait_until
 
@@ -262,6 +263,7 @@ class Cycle:
         self.geom = rig.geometry
         self.lc_per_round = max(1, len(next(iter(self.lc.rx_ids().values()), ())))
         self.safe = SafeAction.from_safety(rig.n, rt.safety, rt.brakes)
+        self.stall = StallCheck.from_safety(rt.safety, self.rp)  # a robot that does not move (supervise)
         self.record_ = rt.record
         self.record_.reset()
         rs = self.record_.arrays
@@ -511,12 +513,14 @@ class Cycle:
     def supervise(self) -> None:
         rt, d, sup, ctrl = self.rt, self.d, self.sup, self.ctrl
         t, state, tau_meas = d.t, d.state, d.tau_meas
+        stall = None
         if state is _RUNNING:
             # what of a running cycle can wait until its torques are out
             tr = d.tr
             e = d.e
             np.subtract(d.q, ctrl.qd, out=e)
             d.en = en = math.hypot(*e.tolist())  # (e @ e: a numpy matmul call, more time)
+            stall = self.stall.update(t, d.q.tolist(), ctrl.qd.tolist(), d.omega.tolist(), en)
             if 10.0 <= tr <= 30.0:
                 d.e2_sum += en * en
                 d.e2_n += 1
@@ -581,6 +585,7 @@ class Cycle:
                 overrun=d.overrun,
                 bad_frames=rt.bad_frame_count(),
                 device_fault=drives.device_fault,
+                stall=stall,
             )
             if checked is None:
                 d.tau_hold[:] = d.tau_cmd  # this command passed every check: a fault holds it

@@ -10,6 +10,9 @@ Triggers, each checked every cycle from plain numbers the loop hands in (pure: n
   drive_timeout      no feedback from some drive for this long (s)
   tension_low/high   a measured tension below tension_floor or above tension_ceiling for tension_cycles cycles
   saturation         a motor clamped at the drive limit for saturation_time (s)
+  stall              running, asked to move (the desired pose moved stall_path, or ||e|| >= stall_error) while the
+                     winch encoders and the pose stayed within stall_motion for stall_time (s): a held platform
+                     or blocked winches (the verdict of cdpr_rt/safety/stall.py, handed in)
   tracking_error     ||e|| above max_error (m/rad, SI norm)
   workspace          the tension solver found the wrench infeasible (pose outside the wrench-closure workspace or
                      tensions beyond bounds) for infeasible_cycles cycles in a row
@@ -71,6 +74,11 @@ class SafetyConfig:
     sensor_wait: float = 0.8  # SYNC-triggered load cells: wait at most this fraction of the period
     # past the deadline for the answer (and never into the next SYNC: Runtime.wait_limit)
     max_winch_speed: float = 50.0  # rad/s at the pulley: a drive's feedback beyond it is not a reading
+    # a running robot that stays still while asked to move (cdpr_rt/safety/stall.py); stall_time 0: off
+    stall_time: float = 1.0
+    stall_motion: float = 0.002  # m of cable and m/rad of pose: less over stall_time is still
+    stall_path: float = 0.01  # m/rad the desired pose moves in stall_time: asked to move
+    stall_error: float = 0.05  # m/rad of tracking error: asked to move
 
     @classmethod
     def from_section(
@@ -111,6 +119,10 @@ class SafetyConfig:
             arm_ramp_time=sec.number("arm_ramp_time", d.arm_ramp_time, positive=True),
             sensor_wait=sec.number("sensor_wait", d.sensor_wait, min=0.0, max=0.9),
             max_winch_speed=sec.number("max_winch_speed", winch_speed or d.max_winch_speed, positive=True),
+            stall_time=sec.number("stall_time", d.stall_time, min=0.0),
+            stall_motion=sec.number("stall_motion", d.stall_motion, positive=True),
+            stall_path=sec.number("stall_path", d.stall_path, positive=True),
+            stall_error=sec.number("stall_error", d.stall_error, positive=True),
         )
 
 
@@ -181,8 +193,10 @@ class Supervisor:
         overrun: bool,
         bad_frames: int = 0,
         device_fault: tuple[str, str] | None = None,
+        stall: str | None = None,
     ) -> Fault | None:
-        """Evaluate every trigger for this cycle; returns the (latched) fault or None."""
+        """Evaluate every trigger for this cycle; returns the (latched) fault or None. ``stall``: the reason
+        :class:`cdpr_rt.safety.stall.StallCheck` gave this cycle, if any."""
         if self.fault is not None:
             return self.fault
         c = self.cfg
@@ -238,6 +252,8 @@ class Supervisor:
                 cycle,
                 t,
             )
+        if stall is not None:
+            return self.trip("stall", stall, cycle, t)
         if error_norm is not None and error_norm > c.max_error:
             return self.trip("tracking_error", f"tracking error {error_norm:.3f} above {c.max_error}", cycle, t)
         self._infeasible = 0 if feasible else self._infeasible + 1
