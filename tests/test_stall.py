@@ -60,6 +60,16 @@ def test_a_held_platform_on_a_moving_path_is_a_stall_after_exactly_stall_time():
     assert "held or the winches are blocked" in reason
 
 
+def test_the_first_window_counts_from_the_start_of_running():
+    """reset(t_start): the cycle the pretension was reached (its command the ramp's last) opens the window; the
+    first law cycle, one period later, is the first update."""
+    chk = _check()
+    chk.reset(0.5)
+    k, reason = _run(chk, 2000, lambda t: [0.1, 0.55, 0.0], lambda t: [0.0] * 4, t0=0.501)
+    assert 0.501 + k * T == pytest.approx(1.5), k
+    assert reason.startswith("no motion for 1.00 s")
+
+
 def test_a_tracking_robot_never_stalls():
     """The robot on the path (lagging 20 mm, vision noise), the winches turning as the cable lengths change."""
     chk = _check()

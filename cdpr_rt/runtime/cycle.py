@@ -16,7 +16,8 @@
              the send (torque frames + SYNC)  (write). Only the inner loop and the send lie between the
              load-cell frame and the torque frames (the sensor-to-command latency).
   supervise  the running figures (error, tension extremes, the figures' record), the end of the trajectory,
-             and the supervisor's checks; on a fault the safe command starts on the next cycle  (error)
+             the stall check (cdpr_rt.safety.stall) and the supervisor's checks; on a fault the safe command
+             starts on the next cycle  (error)
   record     one telemetry sample into the preallocated ring (the telemetry thread publishes it), the cycle's
              statistics, the events
   sync_ahead real time, SYNC-triggered amplifier: the next cycle's SYNC, ahead of its deadline by the round trip
@@ -449,6 +450,7 @@ class Cycle:
         if tr == sa_mod.PRETENSION_REACHED:
             self.ctrl.reset()
             d.run_t0 = t
+            self.stall.reset(t)  # the stall check's first window counts from here
             if rt.commands is not None:
                 rt.holding = True
             sup.transition(State.RUNNING, t, "pretension reached")

@@ -11,7 +11,8 @@ that is blocked (a brake that did not release, a jammed drum) or drives that do 
 the tracking-error limit (``[safety] max_error``) would see it only once the path has run far enough away, after
 seconds, and without saying why.
 
-Windows: the first starts at the first call (the first running cycle); any motion beyond ``stall_motion`` starts
+Windows: the first starts when the run began running (``reset(t_start)``: the cycle the pretension was reached,
+whose command is the last of the ramp) or else at the first call; any motion beyond ``stall_motion`` starts
 a new one at once; a window that ends without a stall (the robot still, and rightly so: the path holds) is
 followed by a new one. So a robot that stops moving is reported ``stall_time`` after its last motion, if the path
 moved ``stall_path`` in that time (a path that starts in the middle of a quiet window: at most 2 ``stall_time``).
@@ -42,6 +43,7 @@ class StallCheck:
         "qd_a",
         "dl",
         "t_prev",
+        "t_start",
     )
 
     def __init__(
@@ -78,7 +80,10 @@ class StallCheck:
             pulley_radius=r,
         )
 
-    def reset(self) -> None:
+    def reset(self, t_start: float | None = None) -> None:
+        """A new run; ``t_start``: when it began running (the first window counts from there; None: from the
+        first update)."""
+        self.t_start = t_start
         self.t_a = None  # start of the present window (s)
         self.q_a = None  # the pose and the desired pose there
         self.qd_a = None
@@ -102,7 +107,7 @@ class StallCheck:
         if self.stall_time <= 0.0:
             return None
         if self.t_a is None:
-            self._anchor(t, q, q_des, len(omega))
+            self._anchor(t if self.t_start is None else min(t, self.t_start), q, q_des, len(omega))
             self.t_prev = t
             return None
         dt = t - self.t_prev
