@@ -94,11 +94,7 @@ class StallCheck:
         self.t_a = t
         self.q_a = list(q)
         self.qd_a = list(q_des)
-        if self.dl is None or len(self.dl) != n:
-            self.dl = [0.0] * n
-        else:
-            for i in range(n):
-                self.dl[i] = 0.0
+        self.dl = [0.0] * n
 
     def update(self, t: float, q, q_des, omega, error_norm: float) -> str | None:
         """One running cycle at time ``t`` (s): ``q`` the estimated pose, ``q_des`` the desired one (m, rad),
@@ -112,25 +108,14 @@ class StallCheck:
             return None
         dt = t - self.t_prev
         self.t_prev = t
-        dl = self.dl
         r = self.radius
         lim = self.motion
-        moved = False
         if isinstance(r, float):
             k = r * dt
-            for i, w in enumerate(omega):
-                v = dl[i] + k * w
-                dl[i] = v
-                if v > lim or v < -lim:
-                    moved = True
+            dl = self.dl = [a + k * w for a, w in zip(self.dl, omega)]
         else:
-            for i, w in enumerate(omega):
-                v = dl[i] + r[i] * dt * w
-                dl[i] = v
-                if v > lim or v < -lim:
-                    moved = True
-        if not moved:
-            moved = math.dist(q, self.q_a) > lim
+            dl = self.dl = [a + ri * dt * w for a, ri, w in zip(self.dl, r, omega)]
+        moved = max(dl) > lim or min(dl) < -lim or math.dist(q, self.q_a) > lim
         if moved:
             self._anchor(t, q, q_des, len(omega))
             return None
