@@ -522,7 +522,8 @@ class Cycle:
             e = d.e
             np.subtract(d.q, ctrl.qd, out=e)
             d.en = en = math.hypot(*e.tolist())  # (e @ e: a numpy matmul call, more time)
-            stall = self.stall.update(t, d.q.tolist(), ctrl.qd.tolist(), d.omega.tolist(), en)
+            if rt._k % 10 == 0:  # the stall check samples every 10th cycle: a 1 s window needs no more
+                stall = self.stall.update(t, d.q.tolist(), ctrl.qd.tolist(), d.omega.tolist(), en)
             if 10.0 <= tr <= 30.0:
                 d.e2_sum += en * en
                 d.e2_n += 1
