@@ -16,7 +16,8 @@
              the send (torque frames + SYNC)  (write). Only the inner loop and the send lie between the
              load-cell frame and the torque frames (the sensor-to-command latency).
   supervise  the running figures (error, tension extremes, the figures' record), the end of the trajectory,
-             and the supervisor's checks; on a fault the safe command starts on the next cycle  (error)
+             the stall check (cdpr_rt.safety.stall) and the supervisor's checks; on a fault the safe command
+             starts on the next cycle  (error)
   record     one telemetry sample into the preallocated ring (the telemetry thread publishes it), the cycle's
              statistics, the events
   sync_ahead real time, SYNC-triggered amplifier: the next cycle's SYNC, ahead of its deadline by the round trip
@@ -41,6 +42,7 @@ import numpy as np
 from cdpr_rt.control.inner import gearbox_friction
 from cdpr_rt.safety import safe_action as sa_mod
 from cdpr_rt.safety.safe_action import Mode, Phase, SafeAction
+from cdpr_rt.safety.stall import StallCheck
 from cdpr_rt.safety.supervisor import State
 from cdpr_rt.system.rtsched import wait_until
 
@@ -266,6 +268,7 @@ class Cycle:
         self.geom = rig.geometry
         self.lc_per_round = max(1, len(next(iter(self.lc.rx_ids().values()), ())))
         self.safe = SafeAction.from_safety(rig.n, rt.safety, rt.brakes)
+        self.stall = StallCheck.from_safety(rt.safety, self.rp)  # a robot that does not move (supervise)
         self.record_ = rt.record
         self.record_.reset()
         rs = self.record_.arrays
@@ -451,6 +454,7 @@ class Cycle:
         if tr == sa_mod.PRETENSION_REACHED:
             self.ctrl.reset()
             d.run_t0 = t
+            self.stall.reset(t)  # the stall check's first window counts from here
             if rt.commands is not None:
                 rt.holding = True
             sup.transition(State.RUNNING, t, "pretension reached")
@@ -515,6 +519,7 @@ class Cycle:
     def supervise(self) -> None:
         rt, d, sup, ctrl = self.rt, self.d, self.sup, self.ctrl
         t, state, tau_meas = d.t, d.state, d.tau_meas
+        stall = None
         if state is _RUNNING:
             # what of a running cycle can wait until its torques are out
             tr = d.tr
@@ -522,6 +527,8 @@ class Cycle:
             np.subtract(d.q, ctrl.qd, out=e)
             el = e.tolist()
             d.en = en = math.hypot(*el)  # (e @ e: a numpy matmul call, more time)
+            if rt._k % 10 == 0:  # the stall check samples every 10th cycle: a 1 s window needs no more
+                stall = self.stall.update(t, d.q.tolist(), ctrl.qd.tolist(), d.omega.tolist(), en)
             if 10.0 <= tr <= 30.0:
                 d.e2_sum += en * en
                 d.e2_n += 1
@@ -589,6 +596,7 @@ class Cycle:
                 bad_frames=rt.bad_frame_count(),
                 device_fault=drives.device_fault,
                 pose=d.q if est.initialised else None,
+                stall=stall,
             )
             if checked is None:
                 d.tau_hold[:] = d.tau_cmd  # this command passed every check: a fault holds it

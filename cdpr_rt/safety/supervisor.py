@@ -10,6 +10,9 @@ Triggers, each checked every cycle from plain numbers the loop hands in (pure: n
   drive_timeout      no feedback from some drive for this long (s)
   tension_low/high   a measured tension below tension_floor or above tension_ceiling for tension_cycles cycles
   saturation         a motor clamped at the drive limit for saturation_time (s)
+  stall              running, asked to move (the desired pose moved stall_path, or ||e|| >= stall_error) while the
+                     winch encoders and the pose stayed within stall_motion for stall_time (s): a held platform
+                     or blocked winches (the verdict of cdpr_rt/safety/stall.py, handed in)
   tracking_error     ||e|| above max_error (m/rad, SI norm)
   attitude           the estimated pose's orientation beyond its limits: spatial, the platform tilted more than
                      max_tilt from level (the angle between its z axis and the base's, acos(cos phi cos theta)
@@ -84,6 +87,11 @@ class SafetyConfig:
     max_winch_speed: float = 50.0  # rad/s at the pulley: a drive's feedback beyond it is not a reading
     max_tilt: float = 0.8 * math.pi / 2  # rad from level (spatial)
     max_yaw: float = 0.8 * math.pi / 2  # rad about z: |psi| (spatial), |phi| (planar)
+    # a running robot that stays still while asked to move (cdpr_rt/safety/stall.py); stall_time 0: off
+    stall_time: float = 1.0
+    stall_motion: float = 0.002  # m of cable and m/rad of pose: less over stall_time is still
+    stall_path: float = 0.01  # m/rad the desired pose moves in stall_time: asked to move
+    stall_error: float = 0.05  # m/rad of tracking error: asked to move
 
     @classmethod
     def from_section(
@@ -149,6 +157,10 @@ class SafetyConfig:
             max_winch_speed=sec.number("max_winch_speed", winch_speed or d.max_winch_speed, positive=True),
             max_tilt=tilt,
             max_yaw=yaw,
+            stall_time=sec.number("stall_time", d.stall_time, min=0.0),
+            stall_motion=sec.number("stall_motion", d.stall_motion, positive=True),
+            stall_path=sec.number("stall_path", d.stall_path, positive=True),
+            stall_error=sec.number("stall_error", d.stall_error, positive=True),
         )
 
 
@@ -250,9 +262,11 @@ class Supervisor:
         bad_frames: int = 0,
         device_fault: tuple[str, str] | None = None,
         pose=None,
+        stall: str | None = None,
     ) -> Fault | None:
         """Evaluate every trigger for this cycle; returns the (latched) fault or None. ``pose``: the estimated
-        pose (3 or 6 numbers; None before the first one) for the attitude limits."""
+        pose (3 or 6 numbers; None before the first one) for the attitude limits. ``stall``: the reason
+        :class:`cdpr_rt.safety.stall.StallCheck` gave this cycle, if any."""
         if self.fault is not None:
             return self.fault
         c = self.cfg
@@ -308,6 +322,8 @@ class Supervisor:
                 cycle,
                 t,
             )
+        if stall is not None:
+            return self.trip("stall", stall, cycle, t)
         if error_norm is not None and error_norm > c.max_error:
             return self.trip("tracking_error", f"tracking error {error_norm:.3f} above {c.max_error}", cycle, t)
         if pose is not None:
