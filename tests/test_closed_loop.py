@@ -40,10 +40,11 @@ def test_sim1_nominal_keeps_every_cable_in_tension_and_the_error_bounded(paper_r
     assert m["max_e"] < 0.25  # initial error norm 0.158, peak 0.212 at t ~ 1 s
     assert m["rms_e_10_30"] < 0.035  # measured 0.0239 m
     assert m["max_e_10_30"] < 0.05
-    # the position part of the error (x, y), as the runtime reports it beside |e|: from the logged e
+    # the position part of the error (x, y), as the runtime reports it beside |e|: from the logged e, which
+    # keeps a sample every few steps (hence 1 %; the metric sums every step)
     w = (log["t"] >= 10.0) & (log["t"] <= 30.0)
     rms_pos = np.sqrt(np.mean(np.sum(log["e"][w, :2] ** 2, axis=1)))
-    assert m["rms_pos_10_30"] == pytest.approx(rms_pos, rel=1e-9)
+    assert m["rms_pos_10_30"] == pytest.approx(rms_pos, rel=0.01)
     assert m["rms_pos_10_30"] <= m["rms_e_10_30"]
     # the error leaves its initial value: the last 20 s are far below the start
     assert np.max(log["e_norm"][log["t"] >= 10]) < 0.3 * log["e_norm"][0]
