@@ -66,6 +66,7 @@ def run_in_vm(
     rwdirs: Iterable[os.PathLike | str] = (),
     env: Mapping[str, str] | None = None,
     nvcan: int = 3,
+    fd: bool = False,
     memory: str = "2G",
     cpus: int = 2,
     cwd: os.PathLike | str | None = None,
@@ -76,7 +77,8 @@ def run_in_vm(
     vm_run.sh kills its qemu and returncode is 124 (77 if the guest had not even booted).
     stderr holds the guest's stderr plus vm_run's own "vm_run: ..." lines. `rwdirs` are host dirs
     the guest may write (result files); the repo always is. `cwd` (default: the repo) is the
-    directory the command starts in, inside the guest as on the host.
+    directory the command starts in, inside the guest as on the host. `fd`: every vcan bus gets the CAN FD MTU
+    (vm_run.sh --fd), so it carries FD frames as well as classic ones.
     """
     args = [
         "bash",
@@ -86,6 +88,7 @@ def run_in_vm(
         f"{timeout:g}",
         "--vcan",
         str(nvcan),
+        *(["--fd"] if fd else []),
         "--memory",
         memory,
         "--cpus",
