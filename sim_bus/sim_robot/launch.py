@@ -55,12 +55,14 @@ def run_sim_robot(
 
 
 def rig_bus_specs(rig) -> list[str]:
-    """The hub's channel specs for the rig's [can.buses] ('NAME:BITRATE[:DATA_BITRATE]')."""
+    """The hub's channel specs for the rig's [can.buses] ('NAME:BITRATE[:DATA_BITRATE]'). An FD bus without
+    ``data_bitrate`` runs its data phase at the nominal bitrate, as the bus budget assumes (drivers/budget.py)."""
     specs = []
     for name, b in rig.raw["can"]["buses"].items():
-        spec = f"{b.get('channel', name)}:{int(b.get('bitrate', 1_000_000))}"
+        rate = int(b.get("bitrate", 1_000_000))
+        spec = f"{b.get('channel', name)}:{rate}"
         if b.get("fd"):
-            spec += f":{int(b.get('data_bitrate', 5_000_000))}"
+            spec += f":{int(b.get('data_bitrate', rate))}"
         specs.append(spec)
     return specs
 
