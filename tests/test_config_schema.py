@@ -317,7 +317,8 @@ def test_check_passes_every_shipped_rig_and_lists_every_key_with_its_source(path
         assert all(b["ok"] and 0 <= b["load"] <= 0.7 for b in res["budget"].values())
         # every bus carries frames, but the FD rig's drives_b: it puts all four axes on drives_a
         idle = {name for name, b in res["budget"].items() if b["load"] == 0}
-        assert idle == ({"drives_b"} if path.name == "sim_planar4_fd.toml" else set()), idle
+        fd_rigs = ("sim_planar4_fd.toml", "vcan_planar4_fd.toml")
+        assert idle == ({"drives_b"} if path.name in fd_rigs else set()), idle
         first_frame = {"cia402": "RPDO1 axis0", "odrive": "Set_Input_Torque axis0"}
         assert "% of 1 Mbit/s" in text and first_frame[read_rig_dict(path)["can"]["drives"]["protocol"]] in text
 

@@ -228,16 +228,34 @@ def test_socketcan_vcan0_send_recv_and_error_frames(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The closed loop in lockstep over vcan0..2 (controller = cdpr_rt.runtime.loop.Runtime, robot = sim_bus/sim_robot/
-# with bus_interface="rig"), and the same scenario over the sim_bus hub on the host.
+# The closed loop in lockstep over vcan (controller = cdpr_rt.runtime.loop.Runtime, robot = sim_bus/sim_robot/ with
+# bus_interface="rig"), and the same scenarios over the sim_bus hub on the host. One VM boot (vcan0..vcan4, all
+# with the CAN FD MTU) runs the three rigs one after the other in one guest process: the planar rig on three
+# classic buses, its FD variant (four axes on one CAN FD bus) and the spatial rig (eight axes on four buses + the
+# sensor bus). The wall times of each are printed (docs/vcan_vm.md has the figures).
 
 SCENARIO = REPO / "tests" / "vm_scenarios" / "vcan_closed_loop.py"
 CL_RIG = REPO / "config" / "vcan_planar4.toml"
+FD_RIG = REPO / "config" / "vcan_planar4_fd.toml"
+SP_RIG = REPO / "config" / "vcan_spatial8.toml"
 # 3 s of trajectory: the error peaks (0.205 m at ~1.45 s from the initial 0.158 m off the circle) and has fallen to a
 # third by the end, so "bounded and not diverging" is visible: 3402 lockstep cycles (the VM's run time:
 # docs/vcan_vm.md).
 CL_DURATION = 3.0
-CL_VM_TIMEOUT = 600.0
+FD_DURATION = 1.5
+SP_DURATION = 1.0
+CASES = {"planar": (CL_RIG, CL_DURATION), "fd": (FD_RIG, FD_DURATION), "spatial": (SP_RIG, SP_DURATION)}
+CL_VM_TIMEOUT = 1200.0
+FD_BUS = "drives_a"
+LOAD_LIMIT = 0.7
+
+
+def _case_args(cases, d: Path) -> list[str]:
+    args = []
+    for name in cases:
+        rig, duration = CASES[name]
+        args += ["--case", str(rig), str(duration), str(d / f"{name}.json")]
+    return args
 
 
 def expected_cycles(rig, duration: float) -> int:
@@ -297,27 +315,11 @@ def cl_rig():
     return load_rig(CL_RIG)
 
 
-@pytest.fixture(scope="module")
-def sim_bus_closed_loop(tmp_path_factory):
-    """The scenario on the host over the sim_bus hub (instant mode), in its own process group: on a timeout the
-    group (the scenario and the hub it started) is killed, by its id."""
-    d = tmp_path_factory.mktemp("cl_sim_bus")
-    out_file = d / "result.json"
+def _run_on_host(d: Path, cases) -> dict:
+    """The scenarios on the host over the sim_bus hub (instant mode), in a process group of their own: on a
+    timeout the group (the scenario and the hubs it started) is killed, by its id."""
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            str(SCENARIO),
-            "--transport",
-            "sim_bus",
-            "--duration",
-            str(CL_DURATION),
-            "--rig",
-            str(CL_RIG),
-            "--out",
-            str(out_file),
-            "--workdir",
-            str(d / "w"),
-        ],
+        [sys.executable, str(SCENARIO), "--transport", "sim_bus", "--workdir", str(d / "w"), *_case_args(cases, d)],
         cwd=str(REPO),
         stdin=subprocess.DEVNULL,
         stdout=subprocess.PIPE,
@@ -326,49 +328,74 @@ def sim_bus_closed_loop(tmp_path_factory):
         start_new_session=True,
     )
     try:
-        out, err = proc.communicate(timeout=300)
+        out, err = proc.communicate(timeout=600)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
-    return _load_result(out_file, proc.returncode, out, err)
+    # the exit code is 1 if any case failed: each case's own result says whether it did
+    return {name: _load_result(d / f"{name}.json", 0, out, err) for name in cases}
 
 
 @pytest.fixture(scope="module")
-def vcan_closed_loop(tmp_path_factory):
-    """The scenario inside the VM over socketcan vcan0..2 (skips only if the VM cannot start)."""
+def sim_bus_closed_loop(tmp_path_factory):
+    return _run_on_host(tmp_path_factory.mktemp("cl_sim_bus"), ["planar"])["planar"]
+
+
+@pytest.fixture(scope="module")
+def sim_bus_fd_spatial(tmp_path_factory):
+    """The FD and the spatial scenarios on the host over sim_bus, in one process."""
+    return _run_on_host(tmp_path_factory.mktemp("fd_sp_sim_bus"), ["fd", "spatial"])
+
+
+@pytest.fixture(scope="module")
+def vcan_cases(tmp_path_factory):
+    """The three scenarios inside one VM over socketcan vcan0..4 (FD MTU), one after the other in one guest
+    process (skips only if the VM cannot start). A case that failed fails its own tests, not the others'."""
     require_vm()
     d = tmp_path_factory.mktemp("cl_vcan")
-    out_file = d / "result.json"
     # no --workdir: the robot's control-channel socket must be guest-local (Unix sockets cannot be bound on 9p)
     rc, out, err, wall = run_in_vm(
-        [
-            "python",
-            str(SCENARIO),
-            "--transport",
-            "vcan",
-            "--duration",
-            str(CL_DURATION),
-            "--rig",
-            str(CL_RIG),
-            "--out",
-            str(out_file),
-        ],
+        ["python", str(SCENARIO), "--transport", "vcan", *_case_args(CASES, d)],
         timeout=CL_VM_TIMEOUT,
         rwdirs=[d],
+        nvcan=5,
+        fd=True,
     )
     vm_skip_or_fail(rc, err)
     try:
         load = os.getloadavg()[0]
     except OSError:
         load = float("nan")
+    walls = []
+    for name in CASES:
+        f = d / f"{name}.json"
+        if f.exists():
+            r = json.loads(f.read_text())
+            walls.append(
+                f"{name}: case {r.get('case_wall_s')} s (imports {r.get('import_s')} s, Runtime.run "
+                f"{r.get('run_wall_s')} s, {r.get('result', {}).get('cycles')} cycles)"
+            )
     print(
-        f"closed loop over vcan: VM wall time {wall:.1f}s (host load {load:.1f})\n--- stderr\n{err[-4000:]}",
+        f"closed loops over vcan: VM wall time {wall:.1f}s (host load {load:.1f}); "
+        + "; ".join(walls)
+        + f"\n--- stderr\n{err[-4000:]}",
         file=sys.stderr,
     )
-    res = _load_result(out_file, rc, out, err)
-    res["vm_wall_s"] = wall
+    return {"rc": rc, "out": out, "err": err, "wall": wall, "dir": d}
+
+
+def _vcan_case(vcan_cases, name: str) -> dict:
+    v = vcan_cases
+    # the guest's exit code is 1 if any case failed: each case's own result says whether it did
+    res = _load_result(v["dir"] / f"{name}.json", 0, v["out"], v["err"])
+    res["vm_wall_s"] = v["wall"]
     return res
+
+
+@pytest.fixture(scope="module")
+def vcan_closed_loop(vcan_cases):
+    return _vcan_case(vcan_cases, "planar")
 
 
 def _check_closed_loop(res: dict, rig) -> None:
@@ -473,3 +500,158 @@ def test_closed_loop_vcan_equals_sim_bus(vcan_closed_loop, sim_bus_closed_loop, 
     bare = max(a["robot"]["counters"]["bare_rounds"], b["robot"]["counters"]["bare_rounds"])
     for bus in sorted(set(cl_rig.raw["can"]["drives"]["buses"])):
         assert abs(a["frames_rx"][bus] - b["frames_rx"][bus]) <= 2 * bare, (bus, a["frames_rx"], b["frames_rx"])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The FD rig (config/vcan_planar4_fd.toml: the four axes on vcan0, one CAN FD bus) and the spatial rig
+# (config/vcan_spatial8.toml: eight axes on vcan0..3, load cells on vcan4).
+
+
+@pytest.fixture(scope="module")
+def fd_rig():
+    from cdpr_rt.config import load_rig
+
+    return load_rig(FD_RIG)
+
+
+@pytest.fixture(scope="module")
+def sp_rig():
+    from cdpr_rt.config import load_rig
+
+    return load_rig(SP_RIG)
+
+
+def _check_fd_closed_loop(res: dict, rig) -> None:
+    """What a lockstep run of the FD rig must show, on either transport: the classic rig's stop sequence, every
+    frame on the FD bus an FD frame with bit rate switching and an FD length, the load-cell bus classic, and the
+    bus time of the FD bus's frames (at 1 Mbit/s nominal, 5 Mbit/s data) under the 70 % limit."""
+    from drivers import budget as bud
+
+    r = res["result"]
+    assert r["faults"] == [], r["faults"]
+    assert r["state"] == "stopped"
+    n = expected_cycles(rig, FD_DURATION)
+    assert r["cycles"] == n
+    assert [e[2] for e in r["events"]] == [
+        "configured -> arming: enable drives",
+        "arming -> running: pretension reached",
+        f"running -> stopping: trajectory done ({FD_DURATION:.0f} s)",  # the loop prints whole seconds
+        "stopping -> stopped: held, the brakes take the load",
+    ]
+    assert 1.0 < r["tau_min"] and r["tau_max"] < rig.tension["t_max"]
+    assert res["e_norm_max"] < 0.3 and math.isfinite(res["e_norm_final"])
+    b = res["bus"]
+    fd = b[FD_BUS]
+    assert fd["fd_bus"] and fd["bitrate"] == 1_000_000 and fd["data_bitrate"] == 5_000_000
+    # every axis's RPDO + SYNC + TPDO1 each cycle (TPDO2 every 10th, heartbeats): > 9 frames a cycle, all FD + BRS
+    assert fd["frames"] > 9 * n and fd["fd"] == fd["brs"] == fd["frames"], fd
+    assert set(map(int, fd["lengths"])) <= set(bud.FD_SIZES)
+    cyclic = {0x080} | {base + k for base in (0x180, 0x200, 0x700) for k in (1, 2, 3, 4)}
+    assert cyclic <= set(fd["ids"]), sorted(cyclic - set(fd["ids"]))
+    assert b["sensors"]["frames"] >= n - 1 and b["sensors"]["fd"] == 0
+    assert b["drives_b"]["frames"] == 0  # the idle bus of the FD rig
+    assert all(v["error_frames"] == 0 for v in b.values())
+    # the bus time the loop's traffic takes, over the simulated time of the run: under the limit the budget
+    # promises for it, and near the budget's worst case (exact stuffing < worst case; TPDO2 and heartbeats are
+    # not all in the budget's plan)
+    planned = bud.check_budget(rig.raw)[FD_BUS].load
+    assert 0.3 < fd["load"] < LOAD_LIMIT, fd["load"]
+    assert fd["load"] < planned * 1.1, (fd["load"], planned)
+    assert res["unclaimed"] == {k: 0 for k in res["unclaimed"]}
+    rc = res["robot"]["counters"]
+    assert rc["barrier_timeouts"] == 0 and rc["send_fail"] == 0 and rc["error_frames"] == 0
+
+
+def test_fd_closed_loop_over_sim_bus_lockstep(sim_bus_fd_spatial, fd_rig):
+    res = sim_bus_fd_spatial["fd"]
+    assert "sim_bus" in res["channels"][FD_BUS]
+    _check_fd_closed_loop(res, fd_rig)
+
+
+@pytest.mark.vm
+def test_fd_closed_loop_over_vcan_lockstep(vcan_cases, fd_rig):
+    """The FD rig on real SocketCAN FD frames: vcan0 with the FD MTU, the controller's and the robot's buses
+    opened with python-can's fd=True (drivers/bus.py passes it; a socket without it never sees FD frames)."""
+    res = _vcan_case(vcan_cases, "fd")
+    assert res["in_vm"] is True
+    assert res["channels"] == {
+        "drives_a": "socketcan channel 'vcan0'",
+        "drives_b": "socketcan channel 'vcan1'",
+        "sensors": "socketcan channel 'vcan2'",
+    }
+    assert res["protocols"] == {
+        "drives_a": "CanProtocol.CAN_FD",
+        "drives_b": "CanProtocol.CAN_20",
+        "sensors": "CanProtocol.CAN_20",
+    }
+    _check_fd_closed_loop(res, fd_rig)
+
+
+@pytest.mark.vm
+def test_fd_closed_loop_vcan_equals_sim_bus(vcan_cases, sim_bus_fd_spatial):
+    """Lockstep, ideal sensors: the FD run over the kernel's CAN FD stack is the run over the hub, number for
+    number (e_norm to 1 ulp, as for the classic rig), and its frames have the same kinds and lengths."""
+    _check_same_run(_vcan_case(vcan_cases, "fd"), sim_bus_fd_spatial["fd"])
+
+
+def _check_same_run(a: dict, b: dict) -> None:
+    import numpy as np
+
+    ra, rb = a["result"], b["result"]
+    assert ra["cycles"] == rb["cycles"] and ra["events"] == rb["events"] and ra["faults"] == rb["faults"]
+    assert ra["tau_min"] == rb["tau_min"] and ra["tau_max"] == rb["tau_max"]
+    assert set(a["series"]) == set(b["series"])
+    for k in a["series"]:
+        x, y = np.asarray(a["series"][k], float), np.asarray(b["series"][k], float)
+        assert x.shape == y.shape, k
+        assert np.allclose(x, y, rtol=1e-12, atol=1e-15), (k, float(np.max(np.abs(x - y))))
+    for k in ("q", "q_des", "tau_meas", "tau_des", "t"):
+        assert a["series"][k] == b["series"][k], k
+    for bus in a["bus"]:
+        x, y = a["bus"][bus], b["bus"][bus]
+        assert (x["fd_bus"], x["ids"]) == (y["fd_bus"], y["ids"]), bus
+        assert x["fd"] == x["frames"] if x["fd_bus"] else x["fd"] == 0
+        # frame counts differ only by the set-up's and the stop's wall-clock rounds (test_closed_loop_vcan_equals_...)
+        assert x["frames"] == pytest.approx(y["frames"], rel=0.02), bus
+        assert x["load"] == pytest.approx(y["load"], rel=0.02), bus
+
+
+def _check_spatial_closed_loop(res: dict, rig) -> None:
+    """A second of the spatial trajectory after arming: no fault, every tension in [0, t_max] and the desired ones
+    in [t_min, t_max], the error bounded; frames on the four drive buses and the sensor bus, each under 70 %."""
+    r = res["result"]
+    assert r["faults"] == [], r["faults"]
+    assert r["state"] == "stopped"
+    n = expected_cycles(rig, SP_DURATION)
+    assert r["cycles"] == n
+    t_min, t_max = rig.tension["t_min"], rig.tension["t_max"]
+    assert 0.0 < r["tau_min"] and r["tau_max"] < t_max
+    tau_des = res["series"]["tau_des"]
+    assert min(min(row) for row in tau_des) >= t_min - 1e-6 and max(max(row) for row in tau_des) <= t_max + 1e-6
+    assert res["e_norm_max"] < 0.3 and math.isfinite(res["e_norm_final"])
+    b = res["bus"]
+    for bus in ("drives_a", "drives_b", "drives_c", "drives_d"):
+        assert b[bus]["frames"] > 4 * n and b[bus]["fd"] == 0, (bus, b[bus])
+        assert 0.2 < b[bus]["load"] < LOAD_LIMIT, (bus, b[bus]["load"])
+    assert b["sensors"]["frames"] >= 2 * (n - 1) and b["sensors"]["load"] < LOAD_LIMIT
+    assert all(v["error_frames"] == 0 for v in b.values())
+
+
+def test_spatial_closed_loop_over_sim_bus_lockstep(sim_bus_fd_spatial, sp_rig):
+    _check_spatial_closed_loop(sim_bus_fd_spatial["spatial"], sp_rig)
+
+
+@pytest.mark.vm
+def test_spatial_closed_loop_over_vcan_lockstep(vcan_cases, sp_rig):
+    res = _vcan_case(vcan_cases, "spatial")
+    assert res["in_vm"] is True
+    assert res["channels"] == {f"drives_{x}": f"socketcan channel 'vcan{i}'" for i, x in enumerate("abcd")} | {
+        "sensors": "socketcan channel 'vcan4'"
+    }
+    _check_spatial_closed_loop(res, sp_rig)
+
+
+@pytest.mark.vm
+def test_spatial_closed_loop_vcan_equals_sim_bus(vcan_cases, sim_bus_fd_spatial):
+    """The spatial run over vcan0..4 is the run over the hub, number for number, faults included."""
+    _check_same_run(_vcan_case(vcan_cases, "spatial"), sim_bus_fd_spatial["spatial"])

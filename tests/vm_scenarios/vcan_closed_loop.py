@@ -2,17 +2,26 @@
 
     python tests/vm_scenarios/vcan_closed_loop.py --out R.json [--transport vcan|sim_bus] [--duration 1.5]
                                                   [--rig config/vcan_planar4.toml] [--workdir DIR]
+    python tests/vm_scenarios/vcan_closed_loop.py --case RIG DURATION OUT [--case RIG DURATION OUT ...]
 
---transport vcan (default; inside the VM of scripts/vm_run.sh, which has vcan0..vcan2 up): the controller and
+--transport vcan (default; inside the VM of scripts/vm_run.sh, which has vcan0..vcanN up): the controller and
 the simulated robot both open the rig's own socketcan buses (the robot with `bus_interface="rig"`), so every
 frame goes through the kernel's CAN stack. --transport sim_bus (on the host, no CAN needed): the same rig with
 every bus overridden to the sim_bus hub, started here in instant mode; the robot on the hub as usual.
 Either way the robot runs in a thread of this process (one import of numpy, not two: the VM's imports take
 20-30 s), lockstep, with the rig's [sim_robot].ideal sensors, and its control channel on a path under
---workdir (no hub is needed for it on vcan). The JSON result (written also on failure, with "exception") holds
-the Runtime's result, its series, the robot's final status and the scenario's wall times; tests/test_vcan_vm.py
-asserts on it. Exit code 0 only if nothing raised. Everything started here (hub process, robot thread, sockets)
-is stopped in finally blocks.
+--workdir (no hub is needed for it on vcan). Each `--case` is one such run, one after the other in this process
+(one boot and one import for several rigs); the single-run options are one case.
+
+A tap (a bus of its own on every rig bus, as a bus analyser) counts the frames of the run by kind (CAN FD, bit
+rate switching, lengths) and adds up the time each takes on the wire at the table's `bitrate` / `data_bitrate`
+(sim_bus.timing, exact stuffing): on vcan, which has no bit timing, that is the load the traffic would put on a
+real bus, over the simulated time of the run's cycles.
+
+The JSON result of a case (written also on failure, with "exception") holds the Runtime's result, its series,
+the robot's final status, the taps' counts and the scenario's wall times; tests/test_vcan_vm.py asserts on it.
+Exit code 0 only if no case raised. Everything started here (hub process, robot thread, taps, sockets) is
+stopped in finally blocks.
 """
 
 from __future__ import annotations
@@ -91,7 +100,100 @@ class RobotThread:
         return not self.thread.is_alive()
 
 
+class BusTap:
+    """A listening node on every bus of the rig (its own python-can bus, FD if the table says ``fd = true``):
+    per bus the frames seen, of which CAN FD and with bit rate switching, their data lengths, and the wire time
+    they take at the table's bitrates (sim_bus.timing.frame_duration, exact stuffing)."""
+
+    def __init__(self, rig, transport: str, socket_path: str | None):
+        import can
+
+        from sim_bus import timing
+
+        self._timing = timing
+        self.lock = threading.Lock()
+        self.stats: dict[str, dict] = {}
+        self.buses = []
+        self.notifiers = []
+        try:
+            for name, cfg in rig.raw["can"]["buses"].items():
+                fd = cfg.get("fd") is True
+                if transport == "sim_bus":
+                    kw = {"interface": "sim_bus", "channel": cfg["channel"], "socket_path": socket_path}
+                else:
+                    kw = {"interface": "socketcan", "channel": cfg["channel"], "fd": fd}
+                bus = can.Bus(**kw)
+                self.buses.append(bus)
+                st = {"frames": 0, "fd": 0, "brs": 0, "error_frames": 0, "lengths": {}, "ids": set(), "busy_s": 0.0}
+                st.update(fd_bus=fd, bitrate=int(cfg["bitrate"]), data_bitrate=cfg.get("data_bitrate") if fd else None)
+                self.stats[name] = st
+                self.notifiers.append(can.Notifier(bus, [self._listener(st)], timeout=0.05))
+        except BaseException:
+            self.close()
+            raise
+
+    def _listener(self, st):
+        import can
+
+        timing = self._timing
+
+        lock = self.lock
+
+        class On(can.Listener):
+            def on_message_received(self, msg):
+                with lock:
+                    count(msg)
+
+        def count(msg):
+            if msg.is_error_frame:
+                st["error_frames"] += 1
+                return
+            data = bytes(msg.data)
+            dur, _bits = timing.frame_duration(
+                msg.arbitration_id,
+                msg.is_extended_id,
+                len(data) if not msg.is_remote_frame else msg.dlc,
+                data,
+                is_remote=msg.is_remote_frame,
+                is_fd=msg.is_fd,
+                bitrate_switch=msg.bitrate_switch,
+                bitrate=st["bitrate"],
+                data_bitrate=st["data_bitrate"],
+            )
+            st["frames"] += 1
+            st["fd"] += msg.is_fd
+            st["brs"] += msg.bitrate_switch
+            st["lengths"][len(data)] = st["lengths"].get(len(data), 0) + 1
+            st["ids"].add(msg.arbitration_id)
+            st["busy_s"] += dur
+
+        return On()
+
+    def close(self) -> None:
+        for n in self.notifiers:
+            n.stop(2.0)
+        self.notifiers = []
+        for bus in self.buses:
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001 - closing is best effort
+                pass
+        self.buses = []
+
+    def result(self, sim_time: float) -> dict:
+        with self.lock:
+            out = {}
+            for name, st in self.stats.items():
+                d = {k: v for k, v in st.items() if k not in ("ids", "lengths")}
+                d["ids"] = sorted(st["ids"])
+                d["lengths"] = {str(k): v for k, v in sorted(st["lengths"].items())}
+                d["load"] = st["busy_s"] / sim_time if sim_time > 0 else None
+                out[name] = d
+            return out
+
+
 def run(args, res: dict) -> None:
+    """One case: ``args`` has rig, duration, transport, workdir."""
     t_imp = time.monotonic()
     import numpy as np
 
@@ -107,14 +209,16 @@ def run(args, res: dict) -> None:
     workdir.mkdir(parents=True, exist_ok=True)
     logs: list[str] = []
     res["runtime_log"] = logs
-    hub = robot_thread = rt = None
+    hub = robot_thread = rt = tap = None
+    sock = None
     try:
         if args.transport == "sim_bus":
             from sim_bus.hub import start_hub_process
 
             sock = str(workdir / "hub.sock")
-            specs = [f"{b['channel']}:{int(b.get('bitrate', 1_000_000))}" for b in rig.raw["can"]["buses"].values()]
-            hub = start_hub_process(sock, specs, mode="instant")
+            from sim_bus.sim_robot import rig_bus_specs
+
+            hub = start_hub_process(sock, rig_bus_specs(rig), mode="instant")
             res["hub_pid"] = hub.pid
             overrides = {"*": {"interface": "sim_bus", "socket_path": sock}}
             robot_kw = {"socket_path": sock, "bus_interface": "sim_bus"}
@@ -132,7 +236,9 @@ def run(args, res: dict) -> None:
         )
         rt.configure()
         res["vision_port"] = rt.vision_port
-        robot = SimRobot(rig, mode="lockstep", vision_port=rt.vision_port, **robot_kw)
+        # the barrier waits for the echoes of the robot's own frames, by the wall clock: 2 s (not 50 ms) so that a
+        # loaded host or the TCG guest does not time it out and leave the round's order to chance
+        robot = SimRobot(rig, mode="lockstep", vision_port=rt.vision_port, barrier_timeout=2.0, **robot_kw)
         robot.open()
         robot_thread = RobotThread(robot).start()
 
@@ -147,9 +253,13 @@ def run(args, res: dict) -> None:
             "started": st["started"],
         }
 
+        tap = BusTap(rig, args.transport, sock)
         t_run = time.monotonic()
         result = rt.run(args.duration)
         res["run_wall_s"] = round(time.monotonic() - t_run, 2)
+        time.sleep(0.5)  # the taps' notifiers read the last frames
+        tap.close()
+        res["bus"] = tap.result(result["cycles"] * rig.control["period"])
 
         s = rt.series
         e = np.asarray(s.get("e_norm", []), float)
@@ -184,7 +294,10 @@ def run(args, res: dict) -> None:
         res["vision"] = c["vision"]
         res["vision_fused"] = c["estimator"]["frames"]
         res["channels"] = {name: getattr(bus, "channel_info", None) for name, bus in rt.buses.items()}
+        res["protocols"] = {name: str(getattr(bus, "protocol", None)) for name, bus in rt.buses.items()}
     finally:
+        if tap is not None:
+            tap.close()
         if rt is not None:
             rt._shutdown_io()  # run() closes its buses and UDP socket itself; this covers a failure before it
         if robot_thread is not None:
@@ -212,24 +325,16 @@ def run(args, res: dict) -> None:
             res["hub_rc"] = stop_hub_process(hub)
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", required=True, help="JSON result file")
-    ap.add_argument("--transport", choices=("vcan", "sim_bus"), default="vcan")
-    ap.add_argument("--rig", default=str(REPO / "config" / "vcan_planar4.toml"))
-    ap.add_argument("--duration", type=float, default=1.5, help="trajectory seconds after arming")
-    ap.add_argument(
-        "--workdir",
-        default=None,
-        help="dir for the hub / control-channel Unix sockets (default: a new tmp dir). In the VM it must "
-        "be guest-local (e.g. under /tmp): binding a Unix socket on the 9p-shared repo or a "
-        "--rwdir fails with ENXIO",
-    )
-    args = ap.parse_args(argv)
+def run_case(args, rig: str, duration: float, out: str) -> int:
+    """One run of ``rig`` for ``duration`` s; its JSON result to ``out``; 0 if nothing raised."""
+    t0 = time.monotonic()
+    case = argparse.Namespace(**{**vars(args), "rig": rig, "duration": duration})
+    if case.workdir and len(args.case or ()) > 1:
+        case.workdir = str(Path(case.workdir) / Path(out).stem)
     res = {
-        "transport": args.transport,
-        "rig": args.rig,
-        "duration": args.duration,
+        "transport": case.transport,
+        "rig": rig,
+        "duration": duration,
         "in_vm": bool(os.environ.get("CDPR_IN_VM")),
         "kernel": platform.release(),
         "python": platform.python_version(),
@@ -237,23 +342,57 @@ def main(argv=None) -> int:
     }
     rc = 0
     try:
-        run(args, res)
+        run(case, res)
         if res.get("robot_error"):
             rc = 1
     except BaseException as exc:  # noqa: BLE001 - reported in the result and the exit code
         res["exception"] = f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         rc = 1
+    res["case_wall_s"] = round(time.monotonic() - t0, 2)
     res["wall_s"] = round(time.monotonic() - T_START, 2)
-    tmp = f"{args.out}.tmp"
+    tmp = f"{out}.tmp"
     with open(tmp, "w") as f:
         json.dump(_jsonable(res), f)
-    os.replace(tmp, args.out)
+    os.replace(tmp, out)
     print(
-        f"vcan_closed_loop: {args.transport}: state {res.get('result', {}).get('state')}, cycles "
-        f"{res.get('result', {}).get('cycles')}, e_norm max {res.get('e_norm_max')}, wall {res['wall_s']} s"
-        + (f"\n{res['exception']}" if "exception" in res else ""),
+        f"vcan_closed_loop: {case.transport}: {Path(rig).name}: state {res.get('result', {}).get('state')}, cycles "
+        f"{res.get('result', {}).get('cycles')}, e_norm max {res.get('e_norm_max')}, case wall {res['case_wall_s']} s, "
+        f"since start {res['wall_s']} s" + (f"\n{res['exception']}" if "exception" in res else ""),
         file=sys.stderr,
     )
+    return rc
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", help="JSON result file (the single run)")
+    ap.add_argument("--transport", choices=("vcan", "sim_bus"), default="vcan")
+    ap.add_argument("--rig", default=str(REPO / "config" / "vcan_planar4.toml"))
+    ap.add_argument("--duration", type=float, default=1.5, help="trajectory seconds after arming")
+    ap.add_argument(
+        "--case",
+        nargs=3,
+        action="append",
+        metavar=("RIG", "DURATION", "OUT"),
+        help="one run (repeatable; the runs follow one another in this process); replaces --rig/--duration/--out",
+    )
+    ap.add_argument(
+        "--workdir",
+        default=None,
+        help="dir for the hub / control-channel Unix sockets (default: a new tmp dir; with several cases one "
+        "subdir each). In the VM it must be guest-local (e.g. under /tmp): binding a Unix socket on the "
+        "9p-shared repo or a --rwdir fails with ENXIO",
+    )
+    args = ap.parse_args(argv)
+    if args.case:
+        cases = [(rig, float(d), out) for rig, d, out in args.case]
+    elif args.out:
+        cases = [(args.rig, args.duration, args.out)]
+    else:
+        ap.error("give --out or at least one --case")
+    rc = 0
+    for rig, duration, out in cases:
+        rc |= run_case(args, rig, duration, out)
     return rc
 
 
