@@ -15,7 +15,7 @@ Modes: ``off`` (no telemetry thread), ``100hz`` (the rig file's rate: state deci
 ``1khz`` (every sample); ``100hz+viewer`` / ``1khz+viewer``: the same with `cdpr-rt foxglove` serving a viewer
 (bench/foxglove_viewer.py, subscribed to every channel) on the stand-in core. ``--rounds N`` repeats the
 sequence of modes N times (interleaved, so a drift of the machine's load hits every mode alike) and reports each
-mode's median of its rounds' p99s.
+mode's median of its rounds' p99s and their min-max (the run-to-run spread).
 With --json the last line is ``{"modes": {mode: {...}}, "ratio_p99_on_off": {mode: r}, "machine": {...}}``.
 
 The hub and the simulated robot are pinned to the first core and the controller to the others (SimRig's CPU
@@ -332,23 +332,33 @@ def main(argv=None) -> int:
         vals = [r[key] for r in runs[m] if r[key] is not None]
         return round(statistics.median(vals), 1) if vals else None
 
+    def spread(m, key):
+        """[min, max] of the rounds' values: the run-to-run spread of the figure on this machine."""
+        vals = [r[key] for r in runs[m] if r[key] is not None]
+        return [round(min(vals), 1), round(max(vals), 1)] if vals else None
+
     summary = {}
     for m in modes:
         summary[m] = {
             "cycle_median_us": med(m, "cycle_median_us"),
             "cycle_p99_us": med(m, "cycle_p99_us"),
+            "cycle_p99_spread_us": spread(m, "cycle_p99_us"),
             "wake_late_p99_us": med(m, "wake_late_p99_us"),
             "deadline_miss_ratio": statistics.median(r["deadline_miss_ratio"] for r in runs[m]),
             "sensor_to_cmd_p99_us": med(m, "sensor_to_cmd_p99_us"),
             "faults": sum(len(r["faults"]) for r in runs[m]),
             "rounds": runs[m],
         }
-    ref = summary["off"]["cycle_p99_us"]
+    ref = summary["off"]["cycle_p99_us"] if "off" in summary else None
     ratios = {m: round(summary[m]["cycle_p99_us"] / ref, 3) for m in modes if m != "off" and ref}
-    print(f"\n{'mode':6s} {'median':>8s} {'p99':>8s}  (cycle compute, us; median of {args.rounds} round(s))")
+    print(
+        f"\n{'mode':12s} {'median':>8s} {'p99':>8s} {'p99 min-max':>15s}  "
+        f"(cycle compute, us; median of {args.rounds} round(s), min-max over the rounds)"
+    )
     for m in modes:
+        lo, hi = summary[m]["cycle_p99_spread_us"] or (float("nan"), float("nan"))
         print(
-            f"{m:6s} {summary[m]['cycle_median_us']:8.1f} {summary[m]['cycle_p99_us']:8.1f}"
+            f"{m:12s} {summary[m]['cycle_median_us']:8.1f} {summary[m]['cycle_p99_us']:8.1f} {lo:7.1f}-{hi:<7.1f}"
             + (f"   p99 on/off {ratios[m]:.3f}" if m in ratios else "")
         )
     print("target: telemetry on within 10 % of off (p99 ratio <= 1.10)")

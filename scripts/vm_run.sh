@@ -193,8 +193,11 @@ finish() {
     [ -n "${KEEP_STATE:-}" ] || rm -rf "$STATE"
 }
 on_signal() {
-    echo "vm_run: interrupted, killing qemu" >&2
+    # the caller may be gone with our stdout/stderr pipes (a killed test run): a write there must not end this
+    # script (SIGPIPE) before qemu is killed, so ignore SIGPIPE and kill first, then say so
+    trap '' PIPE
     cleanup_qemu
+    echo "vm_run: interrupted, qemu killed" >&2
     status result=interrupted rc=130 "wall_s=$(elapsed)"
     finish
     exit 130

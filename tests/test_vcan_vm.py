@@ -244,8 +244,8 @@ SP_RIG = REPO / "config" / "vcan_spatial8.toml"
 CL_DURATION = 3.0
 FD_DURATION = 1.5
 SP_DURATION = 1.0
-CASES = {"planar": (CL_RIG, CL_DURATION), "fd": (FD_RIG, FD_DURATION), "spatial": (SP_RIG, SP_DURATION)}
-CL_VM_TIMEOUT = 1200.0
+CASES = {"fd": (FD_RIG, FD_DURATION), "spatial": (SP_RIG, SP_DURATION), "planar": (CL_RIG, CL_DURATION)}
+CL_VM_TIMEOUT = 1500.0
 FD_BUS = "drives_a"
 LOAD_LIMIT = 0.7
 

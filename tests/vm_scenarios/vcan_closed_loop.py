@@ -72,6 +72,13 @@ def _cpu_flags() -> list[str]:
     return []
 
 
+def _log(logs: list, m: str) -> None:
+    """The Runtime's log line, kept for the result and shown on stderr (the VM streams it: progress)."""
+    line = f"{time.monotonic() - T_START:7.2f} {m}"
+    logs.append(line)
+    print(line, file=sys.stderr, flush=True)
+
+
 class RobotThread:
     """The simulated robot in a thread; close() stops and joins it and closes its buses and sockets."""
 
@@ -202,6 +209,9 @@ def run(args, res: dict) -> None:
     from sim_bus.sim_robot import SimRobot, SimRobotControl
 
     res["import_s"] = round(time.monotonic() - t_imp, 2)
+    print(
+        f"{time.monotonic() - T_START:7.2f} imports done ({res['import_s']} s); {args.rig}", file=sys.stderr, flush=True
+    )
     res["numpy"] = np.__version__
 
     rig = load_rig(args.rig)
@@ -232,7 +242,7 @@ def run(args, res: dict) -> None:
             lockstep=True,
             bus_overrides=overrides,
             vision_port=None,
-            log=lambda m: logs.append(f"{time.monotonic() - T_START:7.2f} {m}"),
+            log=lambda m: _log(logs, m),
         )
         rt.configure()
         res["vision_port"] = rt.vision_port
