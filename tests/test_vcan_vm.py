@@ -521,7 +521,7 @@ def sp_rig():
     return load_rig(SP_RIG)
 
 
-def _check_fd_closed_loop(res: dict, rig) -> None:
+def _check_fd_closed_loop(res: dict, rig, duration: float = FD_DURATION) -> None:
     """What a lockstep run of the FD rig must show, on either transport: the classic rig's stop sequence, every
     frame on the FD bus an FD frame with bit rate switching and an FD length, the load-cell bus classic, and the
     bus time of the FD bus's frames (at 1 Mbit/s nominal, 5 Mbit/s data) under the 70 % limit."""
@@ -530,12 +530,12 @@ def _check_fd_closed_loop(res: dict, rig) -> None:
     r = res["result"]
     assert r["faults"] == [], r["faults"]
     assert r["state"] == "stopped"
-    n = expected_cycles(rig, FD_DURATION)
+    n = expected_cycles(rig, duration)
     assert r["cycles"] == n
     assert [e[2] for e in r["events"]] == [
         "configured -> arming: enable drives",
         "arming -> running: pretension reached",
-        f"running -> stopping: trajectory done ({FD_DURATION:.0f} s)",  # the loop prints whole seconds
+        f"running -> stopping: trajectory done ({duration:.0f} s)",  # the loop prints whole seconds
         "stopping -> stopped: held, the brakes take the load",
     ]
     assert 1.0 < r["tau_min"] and r["tau_max"] < rig.tension["t_max"]
@@ -616,13 +616,13 @@ def _check_same_run(a: dict, b: dict) -> None:
         assert x["load"] == pytest.approx(y["load"], rel=0.02), bus
 
 
-def _check_spatial_closed_loop(res: dict, rig) -> None:
+def _check_spatial_closed_loop(res: dict, rig, duration: float = SP_DURATION) -> None:
     """A second of the spatial trajectory after arming: no fault, every tension in [0, t_max] and the desired ones
     in [t_min, t_max], the error bounded; frames on the four drive buses and the sensor bus, each under 70 %."""
     r = res["result"]
     assert r["faults"] == [], r["faults"]
     assert r["state"] == "stopped"
-    n = expected_cycles(rig, SP_DURATION)
+    n = expected_cycles(rig, duration)
     assert r["cycles"] == n
     t_min, t_max = rig.tension["t_min"], rig.tension["t_max"]
     assert 0.0 < r["tau_min"] and r["tau_max"] < t_max
