@@ -296,10 +296,11 @@ class Cycle:
         d.overrun = False
         if self.lockstep:
             # cycle 0 uses the t = 0 round's reply, received while enabling; a later cycle waits for the
-            # load-cell frame of the last of its command's rounds (each round ends with one sample)
+            # load-cell frames of every one of its command's rounds (each round ends with one sample: a frame
+            # per load-cell message), so that every cell is this round's
             if rt._k > 0:
                 wait = rt.lockstep_miss_wait if d.lc_missing else rt.lockstep_timeout
-                d.lc_missing = not rt._wait_loadcells(d.lc_frames_seen, wait, n=(d.rounds - 1) * self.lc_per_round + 1)
+                d.lc_missing = not rt._wait_loadcells(d.lc_frames_seen, wait, n=d.rounds * self.lc_per_round)
                 if d.lc_missing:
                     rt.lockstep_misses += 1
             if d.rounds > 1:

@@ -60,19 +60,22 @@ class _Window:
 class _Stamped:
     """Wraps the load-cell consumer to count frames and keep the time the newest one reached this process
     (wall clock, as python-can timestamps): the start of the sensor-to-command latency. With a SYNC-triggered
-    amplifier it also counts the answers to SYNCs (``answers``: the first frame *stamped after* each SYNC; a
+    amplifier it also counts the answers to SYNCs (``answers``: a SYNC is answered when ``per_sync`` frames
+    *stamped after* it arrived, one per load-cell message (cells 1-4 and 5-8 of an 8-cable rig are two); a
     frame still queued from before the SYNC is a late answer to an earlier one, not this SYNC's) and measures
-    their round trips, which set how far ahead of the cycle the loop sends the next SYNC
-    (``[can.loadcells] sync_lead = "auto"``)."""
+    their round trips to the last of those frames, which set how far ahead of the cycle the loop sends the next
+    SYNC (``[can.loadcells] sync_lead = "auto"``)."""
 
     RTT_N = 256
 
-    def __init__(self, inner):
+    def __init__(self, inner, per_sync: int = 1):
         self.inner = inner
         self.stamp = 0.0
         self.frames = 0
+        self.per_sync = per_sync  # frames that answer one SYNC: one per load-cell message
         self.sync_wall = 0.0  # when the last SYNC was sent (wall clock), 0: none outstanding
-        self.answers = 0  # SYNCs answered (a frame stamped after the SYNC arrived)
+        self.sync_frames = 0  # frames stamped after that SYNC so far
+        self.answers = 0  # SYNCs answered (per_sync frames stamped after the SYNC arrived)
         self.rtt = _Window(self.RTT_N)
 
     def rx_ids(self):
@@ -108,11 +111,13 @@ class _Stamped:
         now = _wall()
         self.stamp = ts = ts if 0.0 < now - ts < 1.0 else now
         if self.sync_wall and ts >= self.sync_wall:
-            rtt = ts - self.sync_wall
-            if rtt < 0.1:
-                self.rtt.push(rtt)
-            self.sync_wall = 0.0
-            self.answers += 1
+            self.sync_frames += 1
+            if self.sync_frames >= self.per_sync:
+                rtt = ts - self.sync_wall
+                if rtt < 0.1:
+                    self.rtt.push(rtt)
+                self.sync_wall = 0.0
+                self.answers += 1
         self.frames += 1
 
     def rtt_median(self) -> float | None:
@@ -301,7 +306,7 @@ class Runtime:
             max_angle=max_angle,
         )
         self.drives.max_omega = self.safety.max_winch_speed
-        self._lc = _Stamped(self.loadcells)
+        self._lc = _Stamped(self.loadcells, per_sync=sum(len(ids) for ids in self.loadcells.rx_ids().values()))
         can_cfg = {"buses": {}}
         for name, cfg in raw["can"]["buses"].items():
             c = dict(cfg)
@@ -610,6 +615,7 @@ class Runtime:
         try:
             # stamped just before the send: an answer cannot complete on the bus before its SYNC was sent
             lc.sync_wall = _wall()
+            lc.sync_frames = 0
             self.buses[self.sensor_bus].send(self._sensor_sync, 0.0)
         except Exception:  # noqa: BLE001 - counted; the load-cell timeout trips if it persists
             lc.sync_wall = 0.0  # no SYNC went out: no frame is its answer

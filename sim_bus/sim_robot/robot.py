@@ -459,8 +459,13 @@ class SimRobot(Fixture, FaultInjection, LockstepPacing, RealtimePacing):
         """Apply the drives' present torques for ``duration`` (plant frozen on the fixture until released:
         fixture.py)."""
         self._fault_tick()
-        tau_m = self.applied_torque()
         p = self.plant
+        if self.frozen:
+            # brakes work on the fixture too: a disabled drive's closing brake takes the load from its held
+            # torque (applied_torque) once it engages, as on the moving plant below
+            p.t = self.t
+            self._update_brakes(self.t)
+        tau_m = self.applied_torque()
         t_end = self.t + duration
         if self.frozen:
             self._release_check(tau_m)
