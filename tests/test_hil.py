@@ -358,6 +358,7 @@ def test_main_job_command_runs_and_prints_one_json_line(tmp_path, realtime_machi
     last = json.loads(proc.stdout.strip().splitlines()[-1])
     assert set(last) == {
         "rms_e_10_30",
+        "rms_pos_10_30",
         "tau_min",
         "tau_max",
         "cycles",
