@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -162,3 +165,30 @@ def test_tension_floor_splits_desired_tension_and_inner_loop_error(rig):
     assert max(abs(x) for x in f["inner_error_min"]) < 3.0
     every = tension_floor(r, "nominal", 0.5, margin=-1000.0)  # the threshold above every tension
     assert every["samples_below"] == rig.n * (int(round(0.5 / rig.control["period"])) + 1)
+
+
+def test_tune_confirms_its_best_candidates_in_lockstep_on_the_simulated_rig(tmp_path):
+    """`cdpr-rt tune --confirm-rig`: the best candidates of the offline search run on the simulated rig in
+    lockstep (simulated robot, drives, load cells, estimator), and the written file takes the best confirmed."""
+    out, target = tmp_path / "out", tmp_path / "tuned.toml"
+    cmd = [sys.executable, "-m", "cdpr_rt.cli", "tune", "--rig", str(PAPER), "--scenario", "nominal"]
+    cmd += ["--budget", "0", "--duration", "1", "--window", "0.5,1", "--max-error", "1.0", "--final-duration", "0"]
+    cmd += ["--no-figures", "--out", str(out), "--write", str(target)]
+    # the main job's own tension criterion, t_min - 5 N (Table 1's gains dip to 6.6 N on the 10 N rig)
+    cmd += ["--confirm-rig", str(CONFIG / "sim_planar4.toml"), "--confirm-duration", "1", "--t-margin", "5"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "tune: confirm 1/" in proc.stderr and "tune: confirmed candidate" in proc.stderr
+    confirmed = json.loads((out / "confirm.json").read_text())
+    assert confirmed
+    t_min = load_rig(CONFIG / "sim_planar4.toml").tension["t_min"]
+    for c in confirmed:
+        # a real closed-loop run: no fault, cables in tension, an error of the start transient's size
+        assert c["error"] is None and c["faults"] == []
+        assert c["ok"] == (c["tau_min"] >= t_min - 5.0)
+        assert 0.0 < c["rms"] < 0.3 and c["tau_min"] > 0.0
+    tuned = load_rig(target)
+    ok = [c for c in confirmed if c["ok"]]
+    best = min(ok, key=lambda c: c["rms"])
+    assert np.allclose(tuned.control["outer"]["kp"], best["gains"]["kp"])
+    assert tuned.control["outer"]["sigma1"] == pytest.approx(best["gains"]["sigma1"])

@@ -269,6 +269,17 @@ def _add_tune(sub) -> None:
         default=None,
         help="s of the before/after runs of the report (default the rig's; 0 skips them)",
     )
+    p.add_argument(
+        "--confirm-rig",
+        help="a simulated rig (sim_bus) to confirm the best three candidates on, in lockstep (cdpr-rt run "
+        "--lockstep on a rig extending it with each candidate's gains); the tuned file takes the best confirmed",
+    )
+    p.add_argument(
+        "--confirm-duration",
+        type=_positive_float,
+        default=12.0,
+        help="s of trajectory of each confirm run (default 12; the error window is 10-30 s of it, else all)",
+    )
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(handler=("tune", "tune_main"))
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import math
+import socket
+import subprocess
 import sys
 from pathlib import Path
 
@@ -91,6 +93,16 @@ def tune_main(args) -> int:
         f"tune: rig {rig.name}, scenarios {','.join(scen)} (noise seeds {list(hz.seeds)}), {hz.duration:g} s "
         f"runs, window {hz.window}, budget {args.budget}"
     )
+    confirm = None
+    if args.confirm_rig:
+        try:
+            confirm_rig = load_rig(args.confirm_rig)
+        except ConfigError as exc:
+            print(f"tune: --confirm-rig: {exc}", file=sys.stderr)
+            return 2
+        confirm = Confirm(
+            Path(args.confirm_rig), confirm_rig, out / "confirm", args.confirm_duration, cons.t_margin, fixed
+        )
     res = tune(
         rig,
         start=start,
@@ -100,8 +112,19 @@ def tune_main(args) -> int:
         step=math.log(args.step),
         progress=_say,
         fixed=fixed,
+        confirm=confirm,
     )
     best = res.best
+    if confirm is not None:
+        (out / "confirm.json").write_text(json.dumps(res.confirmed, indent=1, default=float))
+        if not any(c["ok"] for c in res.confirmed):
+            _say("tune: no candidate passed the lockstep confirm run on the simulated rig; no rig file written")
+            return 1
+        # the candidates in the order tune() handed them over: the best three feasible ones
+        ranked = sorted((e for e in res.history if e.feasible), key=lambda e: e.value)[: len(res.confirmed)]
+        k = min((i for i, c in enumerate(res.confirmed) if c["ok"]), key=lambda i: res.confirmed[i]["rms"])
+        best = ranked[k]
+        _say(f"tune: confirmed candidate {k + 1} ({1e3 * res.confirmed[k]['rms']:.2f} mm on {args.confirm_rig})")
     (out / "history.json").write_text(
         json.dumps(
             [
@@ -152,6 +175,61 @@ def tune_main(args) -> int:
     return 0
 
 
+class Confirm:
+    """The second stage of the search: each of the best candidates runs on the simulated rig in lockstep
+    (`cdpr-rt run --lockstep`, the sensor latency, noise, estimator, drives and fixture of the simulated robot),
+    in a subprocess, from a rig file that extends ``rig_path`` with the candidate's gains and the search's
+    ``fixed`` tables. A candidate passes with no fault and every measured tension at or above the confirm rig's
+    t_min - ``t_margin``; the passing ones
+    are ranked by their RMS error (over 10-30 s of trajectory, or the second half of a shorter run)."""
+
+    def __init__(self, rig_path: Path, rig, folder: Path, duration: float, t_margin: float, fixed=None):
+        self.rig_path, self.rig, self.folder = rig_path, rig, folder
+        self.duration, self.t_margin, self.fixed = duration, t_margin, fixed
+
+    def __call__(self, rigs: list) -> list[dict]:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        out = []
+        for k, cand in enumerate(rigs):
+            g = gains_of(cand)
+            path = self.folder / f"candidate_{k}.toml"
+            note = "a candidate of cdpr-rt tune, confirmed in lockstep"
+            path.write_text(rig_file_text(self.rig_path, path, f"{self.rig.name}_confirm_{k}", g, note, self.fixed))
+            _say(f"tune: confirm {k + 1}/{len(rigs)}: lockstep run of {self.duration:g} s on {self.rig_path}")
+            r = self.run(path, self.folder / f"run_{k}")
+            t_floor = load_rig(path).tension["t_min"] - self.t_margin
+            r["gains"] = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in g.items()}
+            r["ok"] = r.get("error") is None and not r["faults"] and r["tau_min"] is not None
+            r["ok"] = r["ok"] and r["tau_min"] >= t_floor and r["rms"] is not None
+            why = r.get("error") or (
+                "; ".join(f["trigger"] for f in r["faults"]) or (f"tau_min {r['tau_min']} N < {t_floor:g} N")
+            )
+            _say(
+                f"tune: confirm {k + 1}: "
+                + (f"rms {1e3 * r['rms']:.2f} mm, tau_min {r['tau_min']:.1f} N" if r["ok"] else f"refused: {why}")
+            )
+            out.append(r)
+        return out
+
+    def run(self, rig_file: Path, out_dir: Path) -> dict:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        cmd = [sys.executable, "-m", "cdpr_rt.cli", "run", "--rig", str(rig_file), "--lockstep", "--quiet"]
+        cmd += ["--duration", f"{self.duration:g}", "--json", "--out", str(out_dir), "--telemetry-port", str(port)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, stdin=subprocess.DEVNULL, timeout=3600)
+        lines = proc.stdout.strip().splitlines()
+        if proc.returncode != 0 or not lines:
+            return {"error": f"cdpr-rt run exited {proc.returncode}: {proc.stderr.strip()[-300:]}", "faults": []}
+        res = json.loads(lines[-1])
+        rms = res.get("rms_e_10_30")
+        if rms is None:
+            series = np.load(out_dir / "series.npz")
+            e = series["e_norm"][len(series["e_norm"]) // 2 :]
+            rms = float(np.sqrt(np.mean(e * e))) if len(e) else None
+        return {"rms": rms, "tau_min": res.get("tau_min"), "faults": res.get("faults") or [], "error": None}
+
+
 def command_line(args) -> str:
     """The options of this run that differ from the defaults, as a command line."""
     parts = [f"--rig {args.rig}", f"--scenario {args.scenario}", f"--budget {args.budget}"]
@@ -168,6 +246,8 @@ def command_line(args) -> str:
         "step": 3.0,
         "start": None,
         "fixed": None,
+        "confirm_rig": None,
+        "confirm_duration": 12.0,
     }
     for k, d in defaults.items():
         v = getattr(args, k)
