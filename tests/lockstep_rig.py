@@ -337,11 +337,12 @@ def run_fault(
     ideal: bool = True,
     wall_limit: float = 240.0,
     path=RIG,
+    mutate=None,
 ) -> LockstepRun:
     """One lockstep run of ``duration`` simulated seconds (arming included) with the injections
     ``[(t, cmd, args), ...]`` (robot control commands, scheduled at simulated time t) on sim_planar4 or the rig
-    file ``path``; see the module doc."""
-    rig = lockstep_rig(safety, actuator, path=path)
+    file ``path``; ``mutate(rig)`` changes the controller's copy of the rig last; see the module doc."""
+    rig = lockstep_rig(safety, actuator, path=path, mutate=mutate)
     tap = None
     final = None
     with simulated_rig(

@@ -31,9 +31,20 @@ from tests.lockstep_rig import run_fault
 SPATIAL = CONFIG / "sim_spatial8.toml"
 TRAJ = 4.0  # s of trajectory per run
 W0 = 1.0  # s: the error window is [W0, TRAJ] of trajectory time
-# N m: an external moment the outer loop's orientation gains (kp 2, kd 3 on the angles) yield to, turning the
-# platform by 0.1 rad in about 0.2 s
+# N m: an external moment the outer loop's orientation gains yield to, turning the platform by 0.1 rad in about
+# 0.2 s, with spatial8.toml's soft angle gains (kp 2, kd 3; SOFT_ANGLES below). sim_spatial8's tuned angle gains
+# (kp 20, kd 20) keep the platform inside the 0.1 rad limit against it (the same push trips nothing).
 PUSH_MOMENT = 3.0
+
+
+def soft_angles(rig):
+    """The controller's angle gains set back to spatial8.toml's (kp 2, kd 3): the platform yields to a push."""
+    rig.control["outer"]["kp"] = np.array(rig.control["outer"]["kp"], float)
+    rig.control["outer"]["kd"] = np.array(rig.control["outer"]["kd"], float)
+    rig.control["outer"]["kp"][3:] = 2.0
+    rig.control["outer"]["kd"][3:] = 3.0
+
+
 pytestmark = pytest.mark.slow
 
 
@@ -159,6 +170,7 @@ def test_a_tilted_or_turned_platform_trips_the_attitude_limit_in_lockstep(axis, 
         inject=[(1.2, "push", {"force": moment, "duration": 1.0})],
         duration=3.0,
         safety={"max_tilt": limit, "max_yaw": limit},
+        mutate=soft_angles,
     )
     assert run.trigger == "attitude", run.result["faults"]
     reason = run.fault["reason"]
