@@ -169,34 +169,13 @@ class QPSolver(TensionSolverBase):
         self.last_osqp_status = int(status)
         if status not in self._ok_status:
             return self._qp_failed(J, w, tau_prev, box_step, None)
-        # own checks, in plain floats (n is small): bounds (violations <= 1e-9 relative are clipped), residual
-        bt = self._bound_tol
+        # own checks (_accept): bounds (violations <= 1e-9 relative are clipped), residual
         xl = x.tolist()
         if box_step:
             lol, hil = lo.tolist(), hi.tolist()
         else:
             lol, hil = self._tmin_list, self._tmax_list
-        for i in range(self.n_cables):
-            xi, a, b = xl[i], lol[i], hil[i]
-            if xi < a:
-                if not xi >= a - bt:  # also catches NaN
-                    return self._qp_failed(J, w, tau_prev, box_step, x)
-                xl[i] = a
-            elif xi > b:
-                if not xi <= b + bt:
-                    return self._qp_failed(J, w, tau_prev, box_step, x)
-                xl[i] = b
-        tau = self._tmp
-        tau[:] = xl
-        e = self._tmp_w
-        np.matmul(J, tau, out=e)
-        e -= w
-        r = math.sqrt(float(e @ e))
-        if not r <= self._res_limit(math.sqrt(float(w @ w))):
-            return self._qp_failed(J, w, tau_prev, box_step, x)
-        self.result.residual = r
-        self.result.tau[:] = xl
-        return self._finish_ok()
+        return self._accept(xl, lol, hil, J, w, tau_prev, box_step, x)
 
     # -- kernel: r = 2, the same QP in null-space coordinates (reference: solve_reference) ---------------------
     def _setup_reduced(self, eps: float, polish: bool, max_iter: int, rho: float) -> None:
@@ -287,28 +266,7 @@ class QPSolver(TensionSolverBase):
             return self._qp_failed(J, w, tau_prev, box_step, None)
         l0, l1, _ = R.solution.x.tolist()
         xl = [pi + a * l0 + b * l1 for pi, (a, b) in zip(p, Nl)]
-        bt = self._bound_tol
-        for i in range(n):
-            xi, a, b = xl[i], lol[i], hil[i]
-            if xi < a:
-                if not xi >= a - bt:  # also catches NaN
-                    return self._qp_failed(J, w, tau_prev, box_step, np.array(xl))
-                xl[i] = a
-            elif xi > b:
-                if not xi <= b + bt:
-                    return self._qp_failed(J, w, tau_prev, box_step, np.array(xl))
-                xl[i] = b
-        tau = self._tmp
-        tau[:] = xl
-        e = self._tmp_w
-        np.matmul(J, tau, out=e)
-        e -= w
-        r = math.sqrt(float(e @ e))
-        if not r <= self._res_limit(math.sqrt(float(w @ w))):
-            return self._qp_failed(J, w, tau_prev, box_step, tau)
-        self.result.residual = r
-        self.result.tau[:] = xl
-        return self._finish_ok()
+        return self._accept(xl, lol, hil, J, w, tau_prev, box_step, None)
 
     # -- internals ---------------------------------------------------------------------------------------------
     def _set_box(self, tau_prev) -> bool:
@@ -359,6 +317,34 @@ class QPSolver(TensionSolverBase):
             self._S.warm_start(x0, self._y0)
         else:
             self._prob.warm_start(x=x0, y=self._y0)
+
+    def _accept(self, xl, lol, hil, J, w, tau_prev, box_step, raw):
+        """The QP's tensions ``xl`` (a list) checked in plain floats (n is small): each within [lol, hil] (a
+        violation of at most the bound tolerance is clipped; NaN fails), and the wrench residual within its
+        limit; then the result. A failure hands ``raw`` (the solver's own answer; None: ``xl`` as it stands)
+        to :meth:`_qp_failed`."""
+        bt = self._bound_tol
+        for i in range(len(xl)):
+            xi, a, b = xl[i], lol[i], hil[i]
+            if xi < a:
+                if not xi >= a - bt:  # also catches NaN
+                    return self._qp_failed(J, w, tau_prev, box_step, np.array(xl) if raw is None else raw)
+                xl[i] = a
+            elif xi > b:
+                if not xi <= b + bt:
+                    return self._qp_failed(J, w, tau_prev, box_step, np.array(xl) if raw is None else raw)
+                xl[i] = b
+        tau = self._tmp
+        tau[:] = xl
+        e = self._tmp_w
+        np.matmul(J, tau, out=e)
+        e -= w
+        r = math.sqrt(float(e @ e))
+        if not r <= self._res_limit(math.sqrt(float(w @ w))):
+            return self._qp_failed(J, w, tau_prev, box_step, tau if raw is None else raw)
+        self.result.residual = r
+        self.result.tau[:] = xl
+        return self._finish_ok()
 
     def _qp_failed(self, J, w, tau_prev, box_step, x):
         res = self.result
