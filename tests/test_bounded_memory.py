@@ -118,7 +118,7 @@ class _MemoryProbe:
     covers only the probed window (from START to the last probe): the loop's allocations there are what is
     measured, and the cycles outside it run at full speed."""
 
-    AT = (1500, 2000, 2500)  # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
+    AT = (1500, 2000, 2500, 3000, 3500)  # running from cycle ~1000 (1 s arming ramp); 500 cycles apart
     START = 1400
 
     def __init__(self):
@@ -194,17 +194,18 @@ def test_a_long_lockstep_run_keeps_its_record_within_capacity_and_its_summary(de
 
 @pytest.mark.slow
 def test_the_controller_allocates_nothing_per_cycle_in_a_lockstep_run(default_run):
-    """tracemalloc over the running loop: the memory held N and 2N cycles after a first probe is that at the
-    first probe within 4 bytes a cycle: no growth per cycle (a record kept in growing lists adds ~90 bytes a
-    cycle, 45 kB per 500 cycles)."""
+    """tracemalloc over the running loop, probed every N = 500 cycles over 2000 cycles: the memory held grows
+    by less than 4 bytes a cycle, both in the median of the four intervals and over the whole window (a record
+    kept in growing lists adds ~90 bytes a cycle, 45 kB per 500 cycles; one 3-float array kept every 10th
+    cycle, 7.5 kB). Growth per cycle shows in every interval; what the loop holds at the moment of a probe (a
+    frame in flight, a cache filled once) moves one interval by a few kB and is not growth."""
     rt, res, probe = default_run
     assert res["faults"] == [] and res["state"] == "stopped"
     mem = probe.mem
     assert probe.started == _MemoryProbe.START and sorted(mem) == list(_MemoryProbe.AT), (probe.started, mem)
-    a, b, c = (mem[k] for k in _MemoryProbe.AT)
+    held = [mem[k] for k in _MemoryProbe.AT]
     n = _MemoryProbe.AT[1] - _MemoryProbe.AT[0]
-    # N and 2N cycles after the first probe: neither grew by more than 4 bytes a cycle over N
-    # (one 3-float array kept every 10th cycle adds 7.5 kB per 500 cycles)
-    assert abs(b - a) < 4 * n, (a, b, c)
-    assert abs(c - a) < 4 * n, (a, b, c)
+    steps = np.diff(held)
+    assert abs(float(np.median(steps))) < 4 * n, held
+    assert abs(held[-1] - held[0]) < 4 * (len(held) - 1) * n, held
     assert res["record"]["samples"] == 300
