@@ -586,6 +586,7 @@ def test_main_job_on_a_machine_too_slow_for_real_time_runs_in_lockstep_and_says_
     assert last["faults"] == [] and last["deadline_miss_ratio"] == 0.0 and last["cycles"] > 1000
     assert set(last) == {
         "rms_e_10_30",
+        "rms_pos_10_30",
         "tau_min",
         "tau_max",
         "cycles",
