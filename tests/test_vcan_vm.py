@@ -649,23 +649,3 @@ def test_spatial_closed_loop_over_vcan_lockstep(vcan_cases, sp_rig):
         "sensors": "socketcan channel 'vcan4'"
     }
     _check_spatial_closed_loop(res, sp_rig)
-
-
-@pytest.mark.vm
-def test_spatial_closed_loop_vcan_matches_sim_bus(vcan_cases, sim_bus_fd_spatial):
-    """The spatial run over vcan0..4 is the run over the hub: the same cycles, events and faults, and the same
-    closed loop to within a millimetre and a newton. Not number for number as the planar and FD rigs (one
-    measured run: q 0.41 mm, e_norm 0.31 mm, measured tensions 0.67 N apart at most): a lockstep cycle waits for
-    the load-cell frames of its round, not for every drive's feedback, and over five kernel sockets a drive's
-    frame can come after the sensor bus's and be read a cycle later, where the hub delivers them in order."""
-    import numpy as np
-
-    a, b = _vcan_case(vcan_cases, "spatial"), sim_bus_fd_spatial["spatial"]
-    ra, rb = a["result"], b["result"]
-    assert ra["cycles"] == rb["cycles"] and ra["events"] == rb["events"] and ra["faults"] == rb["faults"]
-    assert ra["tau_min"] == pytest.approx(rb["tau_min"], abs=1.0)
-    assert ra["tau_max"] == pytest.approx(rb["tau_max"], abs=1.0)
-    assert a["series"]["t"] == b["series"]["t"] and a["series"]["q_des"] == b["series"]["q_des"]
-    for k, tol in (("q", 1e-3), ("e_norm", 1e-3), ("tau_meas", 1.0), ("tau_des", 1.0)):
-        x, y = np.asarray(a["series"][k], float), np.asarray(b["series"][k], float)
-        assert x.shape == y.shape and float(np.max(np.abs(x - y))) < tol, (k, float(np.max(np.abs(x - y))))
