@@ -266,7 +266,7 @@ class Cycle:
         )
         self.enc_velocity = rt.velocity_source == "encoders"
         self.geom = rig.geometry
-        self.lc_per_round = max(1, len(next(iter(self.lc.rx_ids().values()), ())))
+        self.lc_per_round = self.stamped.per_sync  # frames of one load-cell sample: one per message
         self.safe = SafeAction.from_safety(rig.n, rt.safety, rt.brakes)
         self.stall = StallCheck.from_safety(rt.safety, self.rp)  # a robot that does not move (supervise)
         self.record_ = rt.record

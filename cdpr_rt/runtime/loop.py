@@ -306,7 +306,7 @@ class Runtime:
             max_angle=max_angle,
         )
         self.drives.max_omega = self.safety.max_winch_speed
-        self._lc = _Stamped(self.loadcells, per_sync=sum(len(ids) for ids in self.loadcells.rx_ids().values()))
+        self._lc = _Stamped(self.loadcells, per_sync=max(1, sum(len(ids) for ids in self.loadcells.rx_ids().values())))
         can_cfg = {"buses": {}}
         for name, cfg in raw["can"]["buses"].items():
             c = dict(cfg)
