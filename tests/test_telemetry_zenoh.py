@@ -526,3 +526,37 @@ def test_monitor_with_nothing_listening_fails_cleanly(procs):
     p = procs.start("monitor", "--connect", f"tcp/127.0.0.1:{free_port()}", "--json", "--count", "1", "--timeout", "2")
     out, err = p.communicate(timeout=60)
     assert p.returncode in (1, 2) and "Traceback" not in err and ("no rig" in err or "cannot open" in err)
+
+
+def test_receiver_keeps_the_order_of_messages_across_keys(sessions):
+    """Messages published on different keys reach ``Receiver.poll`` in the order they were published (one
+    link delivers them in order; zenoh-python's default would run each subscriber's callback on its own thread
+    and could queue an ``events`` message before a ``stats`` one published ahead of it)."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    pub_s = open_session(listen=[ep])
+    try:
+        block = zenoh.CongestionControl.BLOCK
+        pubs = {
+            leaf: pub_s.declare_publisher(f"cdpr/{RIG}/{leaf}", congestion_control=block)
+            for leaf in ("stats", "events")
+        }
+        with Receiver([ep], rig=RIG) as rx:
+            rx.subscribe()
+            end = time.monotonic() + 30
+            while not all(p.matching_status.matching for p in pubs.values()):
+                assert time.monotonic() < end, "the receiver did not subscribe"
+                time.sleep(0.01)
+            n = 3000
+            for i in range(n):
+                leaf = ("stats", "events")[i % 2]
+                pubs[leaf].put(json.dumps({"i": i}))
+            got = []
+            while len(got) < n:
+                item = rx.poll(30)
+                assert item is not None, f"{len(got)} of {n} messages arrived"
+                got.append((item[0], item[1]["i"]))
+        assert [i for _, i in got] == list(range(n))
+        assert all(leaf == ("stats", "events")[i % 2] for leaf, i in got)
+    finally:
+        pub_s.close()

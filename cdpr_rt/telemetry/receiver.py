@@ -2,12 +2,19 @@
 
 Zenoh callbacks only copy the payload into a queue (cheap, never raise); the caller's thread decodes with
 :meth:`Receiver.poll`, so a malformed message is counted and dropped without touching Zenoh's threads.
+
+The callbacks run on Zenoh's own receiving thread (``indirect=False``): zenoh-python's default gives every
+subscriber its own thread, and then an ``events`` message (``telemetry_end``) can be queued before the last
+``state`` batch published ahead of it. On one thread the queue holds the messages in the order the link
+delivered them.
 """
 
 from __future__ import annotations
 
 import queue
 import time
+
+import zenoh
 
 from cdpr_rt.errors import DecodeError, TelemetryError
 
@@ -64,7 +71,10 @@ class Receiver:
     def subscribe(self):
         for leaf in ("schema", "state", "stats", "events"):
             self._subs.append(
-                self.session.declare_subscriber(key(self.rig, leaf), lambda s, leaf=leaf: self._enqueue(leaf, s))
+                self.session.declare_subscriber(
+                    key(self.rig, leaf),
+                    zenoh.handlers.Callback(lambda s, leaf=leaf: self._enqueue(leaf, s), indirect=False),
+                )
             )
         self.query_schema()
 
