@@ -1,7 +1,8 @@
 """Time one full controller step (trajectory + outer loop + tension distribution + inner loop; estimation
 excluded) for the planar 4-cable and spatial 8-cable rigs, each with the closed form (eq. 25) and the QP, and
 each with the reference laws instead of the kernels (closed form): keys planar4_cf, planar4_qp, spatial8_cf,
-spatial8_qp, planar4_ref, spatial8_ref.
+spatial8_qp, planar4_ref, spatial8_ref. The six cases take turns in chunks of 200 steps (after a warm-up of
+each), so a drift of the machine's speed during the run reaches all of them alike.
 
     python bench/step.py [--steps N] [--json]
 
@@ -45,44 +46,72 @@ def _use_reference_laws(ctrl):
     geo.structure_matrix = structure
 
 
-def bench_case(rig_file: str, solver: str, steps: int, reference: bool = False) -> dict:
-    rig = load_rig(ROOT / "config" / rig_file)
-    ctrl = Controller(rig, solver=solver)
-    if reference:
-        _use_reference_laws(ctrl)
-    T = rig.control["period"]
-    rng = np.random.default_rng(0)
-    # realistic inputs: poses near the trajectory, tensions near a feasible distribution
-    q = np.zeros(rig.dof)
-    qdot = np.zeros(rig.dof)
-    qddot = np.zeros(rig.dof)
-    tau = np.full(rig.n, 40.0)
-    omega = np.zeros(rig.n)
-    noise_q = rng.normal(0, 2e-3, (1024, rig.dof))
-    noise_t = rng.normal(0, 1.0, (1024, rig.n))
-    times = np.empty(steps)
-    clock = time.perf_counter_ns
+class Case:
+    """One timed case: a controller on its rig, fed poses near the trajectory and tensions near a feasible
+    distribution; :meth:`run` times ``k`` more steps."""
+
+    def __init__(self, rig_file: str, solver: str, reference: bool = False):
+        rig = load_rig(ROOT / "config" / rig_file)
+        self.ctrl = Controller(rig, solver=solver)
+        if reference:
+            _use_reference_laws(self.ctrl)
+        self.T = rig.control["period"]
+        rng = np.random.default_rng(0)
+        self.q = np.zeros(rig.dof)
+        self.qdot = np.zeros(rig.dof)
+        self.qddot = np.zeros(rig.dof)
+        self.tau = np.full(rig.n, 40.0)
+        self.omega = np.zeros(rig.n)
+        self.noise_q = rng.normal(0, 2e-3, (1024, rig.dof))
+        self.noise_t = rng.normal(0, 1.0, (1024, rig.n))
+        self.k = 0
+        self.times: list[float] = []
+
+    def run(self, steps: int, record: bool = True) -> None:
+        ctrl, q, T = self.ctrl, self.q, self.T
+        clock = time.perf_counter_ns
+        times = self.times
+        for k in range(self.k, self.k + steps):
+            t = k * T
+            ctrl.trajectory.sample(t, q, self.qdot, self.qddot)
+            q += self.noise_q[k & 1023]
+            tau_m = self.tau + self.noise_t[k & 1023]
+            t0 = clock()
+            ctrl.step(t, q, self.qdot, tau_m, self.omega, T)
+            t1 = clock()
+            if record:
+                times.append((t1 - t0) * 1e-3)
+        self.k += steps
+
+    def figures(self) -> dict:
+        a = np.array(self.times)
+        return {
+            "median_us": round(float(np.median(a)), 2),
+            "p99_us": round(float(np.percentile(a, 99)), 2),
+            "max_us": round(float(a.max()), 1),
+            "feasible": bool(self.ctrl.tension.feasible),
+        }
+
+
+def bench_cases(cases: dict, steps: int, chunk: int = 200) -> dict:
+    """Time every case side by side: after a warm-up of each, the cases take turns in chunks of ``chunk``
+    steps until each has ``steps``, so a drift of the machine's speed within the run reaches all of them alike
+    and the ratios between cases stay fair. Returns name -> figures."""
+    built = {name: Case(*spec) for name, spec in cases.items()}
+    for c in built.values():
+        c.run(2000, record=False)  # warm-up excluded
     gc.collect()
     gc.disable()
     try:
-        for k in range(steps + 2000):
-            t = k * T
-            ctrl.trajectory.sample(t, q, qdot, qddot)
-            q += noise_q[k & 1023]
-            tau_m = tau + noise_t[k & 1023]
-            t0 = clock()
-            ctrl.step(t, q, qdot, tau_m, omega, T)
-            t1 = clock()
-            if k >= 2000:  # warm-up excluded
-                times[k - 2000] = (t1 - t0) * 1e-3
+        done = 0
+        while done < steps:
+            k = min(chunk, steps - done)
+            for c in built.values():
+                c.run(k)
+            done += k
     finally:
         gc.enable()
-    return {
-        "median_us": round(float(np.median(times)), 2),
-        "p99_us": round(float(np.percentile(times, 99)), 2),
-        "max_us": round(float(times.max()), 1),
-        "feasible": bool(ctrl.tension.feasible),
-    }
+    return {name: c.figures() for name, c in built.items()}
 
 
 def spatial_ratios(out: dict) -> dict:
@@ -110,26 +139,24 @@ def main(argv=None) -> int:
         "planar4_qp": ("paper_planar4.toml", "qp"),
         "spatial8_cf": ("spatial8.toml", "closed_form"),
         "spatial8_qp": ("spatial8.toml", "qp"),
+        "planar4_ref": ("paper_planar4.toml", "closed_form", True),
+        "spatial8_ref": ("spatial8.toml", "closed_form", True),
     }
+    figs = bench_cases(cases, args.steps)
     out = {}
-    for name, (rig, solver) in cases.items():
-        r = bench_case(rig, solver, args.steps)
+    for name, r in figs.items():
         out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
-        print(
+        line = (
             f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
-            f"   ({args.steps} steps)",
-            flush=True,
+            f"   ({args.steps} steps)"
         )
-    for name, rig in (("planar4_ref", "paper_planar4.toml"), ("spatial8_ref", "spatial8.toml")):
-        r = bench_case(rig, "closed_form", args.steps, reference=True)
-        out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
-        kern = out[name.replace("_ref", "_cf")]
-        print(
-            f"{name:12s} median {r['median_us']:7.1f} us   p99 {r['p99_us']:7.1f} us   max {r['max_us']:8.1f} us"
-            f"   (reference laws; the kernels are {r['median_us'] / kern['median_us']:.2f}x faster at the median,"
-            f" {r['p99_us'] / kern['p99_us']:.2f}x at p99)",
-            flush=True,
-        )
+        if name.endswith("_ref"):
+            kern = figs[name.replace("_ref", "_cf")]
+            line += (
+                f"   reference laws; the kernels are {r['median_us'] / kern['median_us']:.2f}x faster at the median,"
+                f" {r['p99_us'] / kern['p99_us']:.2f}x at p99"
+            )
+        print(line, flush=True)
     print("targets (planar4): closed form p99 <= 50 us, QP p99 <= 150 us")
     ratios = spatial_ratios(out)
     for name, (value, op, limit, met) in ratios.items():
