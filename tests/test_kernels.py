@@ -335,6 +335,29 @@ def test_velocity_from_length_rates_kernel_equals_reference(rig_name):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * max(1.0, float(np.abs(b).max())))
 
 
+def test_spatial_velocity_from_length_rates_kernel_equals_reference():
+    """The spatial kernel (Cholesky of J J^T by LAPACK) against numpy's LU solve of the same normal equations,
+    over the spatial workspace, with encoder noise; and a rank-deficient J is refused as the reference is."""
+    rig = _rig("spatial8.toml")
+    geo = rig.geometry
+    rng = np.random.default_rng(17)
+    for q in _poses(rig, rng, 500, spread=0.2):
+        J = geo.structure_matrix(q)
+        qdot = rng.normal(size=6)
+        ldot = -J.T @ qdot + rng.normal(0.0, 1e-3, rig.n)
+        a = geo.velocity_from_length_rates(q, ldot.tolist(), J=J)
+        b = geo.velocity_from_length_rates_reference(ldot, J)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * max(1.0, float(np.abs(b).max())))
+        resid = -J.T @ a - ldot  # the least-squares residual is orthogonal to the columns of -J^T
+        assert np.abs(J @ resid).max() < 1e-10 * max(1.0, float(np.abs(ldot).max()))
+    J = geo.structure_matrix(np.zeros(6))
+    J[5] = 0.0  # no moment about z: J J^T singular
+    with pytest.raises(np.linalg.LinAlgError):
+        geo.velocity_from_length_rates(np.zeros(6), np.zeros(rig.n), J=J)
+    with pytest.raises(np.linalg.LinAlgError):
+        geo.velocity_from_length_rates_reference(np.zeros(rig.n), J)
+
+
 # ---- spatial regressor (eq. 9): spatial_regressor vs M qdd + C qd + G ----------------------------------------
 def test_spatial_regressor_kernel_equals_inverse_dynamics():
     """Y(q, qd, qdd) theta = M qdd + C qd + G for random theta and states over the spatial workspace.

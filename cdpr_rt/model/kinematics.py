@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dposv
 
 
 def rotation(phi: float, theta: float, psi: float) -> np.ndarray:
@@ -235,7 +236,7 @@ class Geometry:
         if J is None:
             J = self.structure_matrix(q)
         if not self.planar:
-            sol = self.velocity_from_length_rates_reference(ldot, J)
+            sol = self._velocity_spatial(ldot, J)
         else:
             # the kernel, in Python floats: cheaper than np.linalg.solve on 3 x 3, and the same bit for bit on
             # every CPU (numpy's matmul sums in an order that depends on its SIMD path, so a TCG guest and the
@@ -268,6 +269,18 @@ class Geometry:
             return sol
         out[:] = sol
         return out
+
+    @staticmethod
+    def _velocity_spatial(ldot, J: np.ndarray) -> np.ndarray:
+        """The kernel of :meth:`velocity_from_length_rates` for the spatial robot: the same normal equations,
+        J J^T symmetric positive definite, solved by one LAPACK Cholesky call (dposv) instead of
+        np.linalg.solve's LU with its gufunc machinery, which costs several times the arithmetic of a 6 x 6.
+        tests/test_kernels.py ties it to :meth:`velocity_from_length_rates_reference`."""
+        rhs = J @ np.asarray(ldot, dtype=float)
+        _, x, info = dposv(J @ J.T, rhs, overwrite_a=1, overwrite_b=1)
+        if info != 0:
+            raise np.linalg.LinAlgError("singular J J^T: the pose has no wrench closure")
+        return np.negative(x, out=x)
 
     @staticmethod
     def velocity_from_length_rates_reference(ldot, J: np.ndarray) -> np.ndarray:
