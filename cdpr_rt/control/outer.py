@@ -76,10 +76,9 @@ class OuterLoop:
         self.delta_hat0 = float(gains["delta_hat0"])
         self.n_params = self.theta_hat0.size
         # work arrays
-        self.e = np.zeros(dof)
-        self.r = np.zeros(dof)
-        self.tau0 = np.zeros(dof)
-        self.u = np.zeros(dof)
+        # e, r, u and tau0 are the rows of one array: the spatial kernel writes all four in one call
+        self._eru = np.zeros((4, dof))
+        self.e, self.r, self.u, self.tau0 = self._eru
         self._Y = np.zeros((dof, self.n_params))
         self._kp_l = self.kp.tolist()
         self._kd_l = self.kd.tolist()
@@ -215,11 +214,8 @@ class OuterLoop:
             y53 * i0 + y54 * i1 + y55 * i2,
         )
         w = [a - kp * t - kd * tanh(ri) + ui for a, kp, t, kd, ri, ui in zip(yt, self._kp_l, te, self._kd_l, r, u)]
-        self.e[:] = e
-        self.r[:] = r
-        self.u[:] = u
+        self._eru[:] = (e, r, u, w)  # w: tau0 of eq. (26)
         tau0 = self.tau0
-        tau0[:] = w  # (26)
         if self.adapt:  # (27)
             s1 = self.sigma1
             th = (m_hat, i0, i1, i2)

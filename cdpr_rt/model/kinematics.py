@@ -193,12 +193,7 @@ class Geometry:
             j5[i] = -mz
         if out is None:
             out = np.empty((6, self.n))
-        out[0] = j0
-        out[1] = j1
-        out[2] = j2
-        out[3] = j3
-        out[4] = j4
-        out[5] = j5
+        out[:] = self._rows  # one conversion of the six lists
         return out
 
     def _structure_planar(self, q, out):

@@ -161,11 +161,10 @@ class ClosedFormSolver(TensionSolverBase):
         set `project2`. A singular or badly conditioned A hands the solve to the reference, which also judges
         the rank of J (counted in ``kernel_handoffs``). tests/test_kernels.py ties the two."""
         r = self.redundancy
-        chk = float(J.sum()) + float(w.sum())
-        if chk - chk != 0.0:  # NaN/inf somewhere
-            return self._finish_infeasible(J, w, False, False, tau_prev)
         Xl = self._null.solve(J, w)
         if Xl is None:
+            if not self._null.finite:  # NaN/inf somewhere
+                return self._finish_infeasible(J, w, False, False, tau_prev)
             self.kernel_handoffs += 1
             return self.solve_reference(J, w, tau_prev)
         sqrt = math.sqrt

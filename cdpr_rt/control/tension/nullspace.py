@@ -27,12 +27,18 @@ class LuNullSpace:
         self._buf = np.zeros((dof, n + 1), order="F")
         self._a = self._buf[:, :dof]
         self._b = self._buf[:, dof:]
+        self.finite = True  # False: the last solve's J or w was not finite
 
     def solve(self, J: np.ndarray, w: np.ndarray):
-        """X = A^-1 [B | w] as dof rows of r + 1 floats, or None if A is singular. J, w must be finite."""
+        """X = A^-1 [B | w] as dof rows of r + 1 floats, or None if A is singular or J, w hold a NaN or an
+        infinity (then ``finite`` is False)."""
         buf = self._buf
         buf[:, : self.n] = J
         buf[:, -1] = w
+        s = float(buf.sum())  # one reduction checks J and w: the sum of finite values is finite
+        self.finite = s - s == 0.0
+        if not self.finite:
+            return None
         _, _, X, info = dgesv(self._a, self._b, overwrite_a=1, overwrite_b=1)
         if info != 0:
             return None

@@ -225,10 +225,9 @@ class QPSolver(TensionSolverBase):
         checks of the bounds and the residual follow. A singular or badly conditioned A hands the solve to the
         reference (counted in ``kernel_handoffs``). tests/test_kernels.py ties the two."""
         J, w = self._inputs(J, w)
-        jsum = float(J.sum()) + float(w.sum())
-        if jsum - jsum != 0.0:
-            return self._finish_infeasible(J, w, False, False, tau_prev)
         Xl = self._null.solve(J, w)
+        if Xl is None and not self._null.finite:
+            return self._finish_infeasible(J, w, False, False, tau_prev)
         got = None if Xl is None else orthonormal2(Xl)
         if got is None:
             self.kernel_handoffs += 1
