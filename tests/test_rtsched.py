@@ -36,6 +36,31 @@ def test_realtime_capable_compares_the_measured_slowdown_with_the_limit(monkeypa
     assert not ok and "us here (median)" in msg
 
 
+def test_the_limit_scales_with_the_frames_the_stand_ins_handle(monkeypatch):
+    """The reference frame rate is config/sim_planar4.toml's bus plan; the spatial rig's twice as many frames
+    halve the limit, a lighter rig keeps it."""
+    from cdpr_rt.config import load_rig
+    from drivers.budget import compute_budget
+
+    def frames(name):
+        budgets = compute_budget(load_rig(os.path.join(ROOT, "config", name)).raw)
+        return sum(f[3] for b in budgets.values() for f in b.frames)
+
+    assert frames("sim_planar4.toml") == rtsched.REFERENCE_RIG_FRAMES_PER_S
+    spatial = frames("sim_spatial8.toml")
+    assert spatial == 24280.0
+    monkeypatch.delenv("CDPR_REALTIME_LIMIT", raising=False)
+    monkeypatch.setattr(rtsched, "machine_speed", lambda d: {"fixed_work_median_us": 90.0, "slowdown": 1.5})
+    ok, msg = rtsched.realtime_capable(0.05, frames_per_s=rtsched.REFERENCE_RIG_FRAMES_PER_S)
+    assert ok and "limit 2x)" in msg
+    ok, msg = rtsched.realtime_capable(0.05, frames_per_s=spatial)
+    assert not ok and "limit 1.04x, scaled for the 24280 CAN frames/s" in msg
+    ok, _ = rtsched.realtime_capable(0.05, frames_per_s=frames("sim_planar4_odrive.toml"))  # 10040 frames/s
+    assert ok
+    monkeypatch.setattr(rtsched, "machine_speed", lambda d: {"fixed_work_median_us": 60.0, "slowdown": 1.0})
+    assert rtsched.realtime_capable(0.05, frames_per_s=spatial)[0]
+
+
 def test_run_refuses_a_bad_limit_with_a_message_naming_it():
     env = dict(os.environ, CDPR_REALTIME_LIMIT="fast")
     r = subprocess.run(

@@ -112,7 +112,8 @@ def run_main(
         fallback = None
         if sim and not lockstep:
             try:
-                ok, msg = realtime_capable(0.2)
+                frames = sum(f[3] for b in pre.budgets.values() for f in b.frames)  # (name, id, dlc, rate, ...)
+                ok, msg = realtime_capable(0.2, frames_per_s=frames or None)
             except ValueError as exc:  # a bad $CDPR_REALTIME_LIMIT
                 print(f"cdpr-rt run: {exc}", file=sys.stderr)
                 return 2

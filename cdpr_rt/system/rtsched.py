@@ -99,6 +99,11 @@ FIXED_WORK_REFERENCE_US = 60.0
 #: then need more than their core, and a real-time run ends in a sensor timeout, a slack cable or a tracking
 #: fault within seconds (docs/realtime.md, "A slow machine").
 REALTIME_SLOWDOWN_LIMIT = 2.0
+#: the CAN frames per second on the buses of config/sim_planar4.toml (drivers.budget.compute_budget), the rig the
+#: limit above was found on. The stand-ins (hub and simulated robot, Python, one core) handle every frame, so a rig
+#: with more frames gets a proportionally lower limit: config/sim_spatial8.toml (24280 frames/s) 1.04x. It faulted
+#: within 9 s in real time at 1.88x, its stand-in core at 90-100 % (docs/realtime.md).
+REFERENCE_RIG_FRAMES_PER_S = 12640.0
 
 
 def fixed_work(iters: int = 100, _a=None) -> float:
@@ -140,13 +145,22 @@ def slowdown_limit() -> float:
     return v
 
 
-def realtime_capable(duration: float = 0.3) -> tuple[bool, str]:
-    """(ok, message): can this machine run the real-time simulated rig (hub + simulated robot + controller)?"""
+def realtime_capable(duration: float = 0.3, frames_per_s: float | None = None) -> tuple[bool, str]:
+    """(ok, message): can this machine run the real-time simulated rig (hub + simulated robot + controller)?
+    ``frames_per_s``: the rig's CAN frames per second; above REFERENCE_RIG_FRAMES_PER_S the limit is scaled down
+    by their ratio (never up: a lighter rig keeps the limit it was not measured below)."""
     limit = slowdown_limit()
+    scaled = ""
+    if frames_per_s is not None and frames_per_s > REFERENCE_RIG_FRAMES_PER_S:
+        limit *= REFERENCE_RIG_FRAMES_PER_S / frames_per_s
+        scaled = (
+            f", scaled for the {frames_per_s:.0f} CAN frames/s the stand-ins handle for this rig against "
+            f"{REFERENCE_RIG_FRAMES_PER_S:.0f}"
+        )
     m = machine_speed(duration)
     msg = (
         f"a fixed workload takes {m['fixed_work_median_us']:.0f} us here (median), {m['slowdown']:.1f}x the "
         f"{FIXED_WORK_REFERENCE_US:.0f} us of the machines the real-time simulated rig was tuned on (limit "
-        f"{limit:g}x)"
+        f"{limit:.3g}x{scaled})"
     )
     return m["slowdown"] <= limit, msg
