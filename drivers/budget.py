@@ -163,6 +163,11 @@ def compute_budget(rig_cfg: Mapping) -> dict[str, BusBudget]:
     return out
 
 
+def frames_per_s(budgets: Mapping[str, BusBudget]) -> float:
+    """CAN frames per second over every bus of ``budgets``: what a stand-in that handles each frame sees."""
+    return sum(rate for b in budgets.values() for _, _, _, rate, _, _ in b.frames)
+
+
 def id_conflicts(rig_cfg: Mapping) -> list[str]:
     """Frames sharing an identifier on one bus, and frames inside an ODrive node's 32-id command space."""
     problems = []

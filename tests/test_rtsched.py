@@ -40,11 +40,10 @@ def test_the_limit_scales_with_the_frames_the_stand_ins_handle(monkeypatch):
     """The reference frame rate is config/sim_planar4.toml's bus plan; the spatial rig's twice as many frames
     halve the limit, a lighter rig keeps it."""
     from cdpr_rt.config import load_rig
-    from drivers.budget import compute_budget
+    from drivers.budget import compute_budget, frames_per_s
 
     def frames(name):
-        budgets = compute_budget(load_rig(os.path.join(ROOT, "config", name)).raw)
-        return sum(f[3] for b in budgets.values() for f in b.frames)
+        return frames_per_s(compute_budget(load_rig(os.path.join(ROOT, "config", name)).raw))
 
     assert frames("sim_planar4.toml") == rtsched.REFERENCE_RIG_FRAMES_PER_S
     spatial = frames("sim_spatial8.toml")

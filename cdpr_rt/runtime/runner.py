@@ -29,6 +29,7 @@ from cdpr_rt.safety.supervisor import State
 from cdpr_rt.system.rtsched import realtime_capable
 from cdpr_rt.telemetry.process import TelemetryProcess
 from cdpr_rt.telemetry.publisher import TelemetryThread, settings_from_rig
+from drivers.budget import frames_per_s
 
 
 class Standin(Protocol):
@@ -112,8 +113,7 @@ def run_main(
         fallback = None
         if sim and not lockstep:
             try:
-                frames = sum(f[3] for b in pre.budgets.values() for f in b.frames)  # (name, id, dlc, rate, ...)
-                ok, msg = realtime_capable(0.2, frames_per_s=frames or None)
+                ok, msg = realtime_capable(0.2, frames_per_s=frames_per_s(pre.budgets) or None)
             except ValueError as exc:  # a bad $CDPR_REALTIME_LIMIT
                 print(f"cdpr-rt run: {exc}", file=sys.stderr)
                 return 2
