@@ -210,6 +210,34 @@ def test_closed_form_null_kernel_equals_svd_reference(n_cables):
     assert {"ok", "fallback_last", "clamped"} <= statuses, statuses
 
 
+def test_closed_form_spatial_warm_start_along_a_path():
+    """The spatial closed form along a smooth path (the trajectory's circle, 1 ms apart, with the gravity wrench
+    of a 10 kg platform and a slow sway): the active set is warm-started from the last solve, and the tensions
+    still equal the SVD reference at every step (1e-9 t_max). Most steps keep their active bounds (no
+    iteration); a change of active set, which the circle brings, iterates from scratch."""
+    rig = _rig("spatial8.toml")
+    ts = rig.tension
+    geo = rig.geometry
+    kern = ClosedFormSolver(6, rig.n, ts["t_min"], ts["t_max"])
+    ref = ClosedFormSolver(6, rig.n, ts["t_min"], ts["t_max"])
+    c = np.asarray(rig.trajectory["center"], float)
+    warm = cold = 0
+    for k in range(3000):
+        t = 2 * np.pi * k / 3000
+        q = c + np.array([0.3 * np.cos(t), 0.3 * np.sin(t), 0.05 * np.sin(2 * t), 0.05 * np.sin(t), 0.0, 0.0])
+        J = geo.structure_matrix(q)
+        w = np.array([5.0 * np.sin(3 * t), 0.0, 98.1, 0.0, 1.0 * np.cos(t), 0.0])
+        a = kern.solve(J, w).copy()
+        b = ref.solve_reference(J, w).copy()
+        assert a.status == b.status == "ok"
+        np.testing.assert_allclose(a.tau, b.tau, rtol=0, atol=1e-9 * ts["t_max"])
+        np.testing.assert_array_equal(a.active_lower, b.active_lower)
+        if k:
+            warm += kern.last_iterations == 0
+            cold += kern.last_iterations > 0
+    assert warm > 0.9 * 2999 and cold >= 1, (warm, cold)
+
+
 # ---- the active set for r = 2: project2 (lists, unrolled) vs project ------------------------------------------
 def test_project2_kernel_equals_project():
     """Random orthonormal 8 x 2 bases, particular solutions and reference points, boxes from wide to empty: the
@@ -223,18 +251,58 @@ def test_project2_kernel_equals_project():
         lam0 = None if rng.random() < 0.5 else rng.normal(size=2) * 50.0
         t_min = float(rng.uniform(0.0, 40.0))
         t_max = t_min + float(rng.choice([1.0, 30.0, 300.0]))
-        a, ia = project2(N.tolist(), p.tolist(), None if lam0 is None else lam0.tolist(), t_min, t_max, 1e-7, 36)
+        a, ia, keys = project2(N.tolist(), p.tolist(), None if lam0 is None else lam0.tolist(), t_min, t_max, 1e-7, 36)
         b, ib = project(N, p, lam0, t_min, t_max, 1e-7, 36)
         assert ia == ib
         assert (a is None) == (b is None)
         if a is None:
             outcomes["infeasible"] += 1
+            assert keys == ()
             continue
         outcomes["solved"] += 1
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
         on_bound = np.sum((np.isclose(a, t_min, atol=1e-9)) | (np.isclose(a, t_max, atol=1e-9)))
         outcomes["active2"] += int(on_bound >= 2)
+        # the reported active bounds are the ones the tensions sit on
+        for key in keys:
+            assert a[key] == pytest.approx(t_min, abs=1e-7) if key >= 0 else a[~key] == pytest.approx(t_max, abs=1e-7)
     assert min(outcomes.values()) > 100, outcomes
+
+
+def test_project2_warm_start_equals_the_cold_solve():
+    """A warm start is taken only where it is the optimum. The same problem warm-started from its own active
+    bounds: no iteration, the same tensions. A nearby problem (p moved by ~3 N, as between two control cycles)
+    and an unrelated random one, each warm-started from those bounds: the same tensions and infeasibility
+    verdicts as the cold solve of `project`, whether the start was taken or not. Tolerance 1e-9 N: the vertex
+    solved directly against the iterates."""
+    rng = np.random.default_rng(21)
+    count = {"same": 0, "near_taken": 0, "near_rejected": 0, "other_taken": 0, "other_rejected": 0}
+    for _ in range(3000):
+        N = np.linalg.qr(rng.normal(size=(8, 2)))[0]
+        p = rng.uniform(-50.0, 150.0, 8)
+        lam0 = None if rng.random() < 0.5 else rng.normal(size=2) * 50.0
+        t_min = float(rng.uniform(0.0, 40.0))
+        t_max = t_min + float(rng.choice([1.0, 30.0, 300.0]))
+        lam0_l = None if lam0 is None else lam0.tolist()
+        _, _, keys = project2(N.tolist(), p.tolist(), lam0_l, t_min, t_max, 1e-7, 36)
+        if not keys:
+            continue
+        b, _ = project(N, p, lam0, t_min, t_max, 1e-7, 36)
+        again, it, keys2 = project2(N.tolist(), p.tolist(), lam0_l, t_min, t_max, 1e-7, 36, warm=keys)
+        assert it == 0 and keys2 == keys
+        np.testing.assert_allclose(again, b, rtol=0, atol=1e-9)
+        count["same"] += 1
+        p_near = p + rng.normal(0.0, 3.0, 8)
+        p_other = rng.uniform(-50.0, 150.0, 8)
+        for name, pp in (("near", p_near), ("other", p_other)):
+            b, _ = project(N, pp, lam0, t_min, t_max, 1e-7, 36)
+            a, it, _ = project2(N.tolist(), pp.tolist(), lam0_l, t_min, t_max, 1e-7, 36, warm=keys)
+            assert (a is None) == (b is None)
+            if a is not None:
+                np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+            count[name + ("_taken" if it == 0 and a is not None else "_rejected")] += 1
+    assert min(count.values()) >= 10, count
+    assert count["near_taken"] > count["near_rejected"], count
 
 
 # ---- QP (OSQP): the extension object called directly vs the public update/solve API --------------------------

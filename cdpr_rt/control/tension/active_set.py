@@ -156,18 +156,29 @@ def _solve_small(G, rhs):
     return x
 
 
-def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int):
+def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int, warm=()):
     """`project` for r = 2 with Python lists, unrolled: ``Nl`` the n rows (N_i0, N_i1) of the null-space basis,
     ``pl`` the n entries of p, ``lam0`` a 2-sequence or None. The same iterations, tolerances and result as
     `project` (tests/test_kernels.py ties the two). In two dimensions at most two linearly independent bounds
-    are active; if rounding ever asks for a third, the general `project` solves the problem instead."""
+    are active; if rounding ever asks for a third, the general `project` solves the problem instead.
+
+    ``warm``: the active bounds of an earlier solve (the third item of its result). If they are the optimal
+    active set of this problem, which `_warm2` proves by the optimality conditions, the result comes without
+    iterating (0 iterations); otherwise the iterations start from scratch. The problem is strictly convex, so
+    both routes give the same tensions. Returns (tau as a list or None, iterations, the active bounds: i for
+    t_min of cable i, ~i for its t_max)."""
     tmin, tmax = t_min, t_max
+    if warm:
+        tl = _warm2(Nl, pl, lam0, tmin, tmax, tol, warm)
+        if tl is not None:
+            return tl, 0, warm
     if lam0 is None:
         l0 = l1 = 0.0
     else:
         l0, l1 = lam0
-    # active constraints: normals (x, y), and their multipliers
+    # active constraints: normals (x, y), their keys and their multipliers
     act: list[tuple[float, float]] = []
+    keys: list[int] = []
     mult: list[float] = []
     it = 0
     while True:
@@ -196,7 +207,7 @@ def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int
         while True:
             it += 1
             if it > max_iter:
-                return None, it
+                return None, it, ()
             k = len(act)
             r0 = r1 = 0.0
             if k == 0:
@@ -205,7 +216,7 @@ def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int
                 (px, py) = act[0]
                 g00 = px * px + py * py
                 if g00 == 0.0:
-                    return None, it
+                    return None, it, ()
                 r0 = (px * ax + py * ay) / g00
                 zx, zy = ax - r0 * px, ay - r0 * py
             else:
@@ -215,7 +226,7 @@ def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int
                 g11 = qx * qx + qy * qy
                 det = g00 * g11 - g01 * g01
                 if det == 0.0:
-                    return None, it
+                    return None, it, ()
                 b0 = px * ax + py * ay
                 b1 = qx * ax + qy * ay
                 r0 = (b0 * g11 - g01 * b1) / det
@@ -237,7 +248,7 @@ def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int
                 if tj < t1:
                     t1, jdrop = tj, 1
             if t1 == _INF and t2 == _INF:
-                return None, it  # dual unbounded: primal infeasible
+                return None, it, ()  # dual unbounded: primal infeasible
             t = t1 if t1 < t2 else t2
             if t2 != _INF:
                 l0 += t * zx
@@ -249,12 +260,61 @@ def project2(Nl, pl, lam0, t_min: float, t_max: float, tol: float, max_iter: int
             uq += t
             if t2 <= t1:
                 act.append((ax, ay))
+                keys.append(q_key)
                 mult.append(uq)
                 break
-            del act[jdrop], mult[jdrop]
-    return [tmin if ti < tmin else (tmax if ti > tmax else ti) for ti in tl], it
+            del act[jdrop], keys[jdrop], mult[jdrop]
+    return [tmin if ti < tmin else (tmax if ti > tmax else ti) for ti in tl], it, tuple(keys)
+
+
+def _warm2(Nl, pl, lam0, tmin, tmax, tol, keys):
+    """The tensions of `project2` if the bounds ``keys`` (one or two) are its optimal active set, else None.
+
+    With the bounds a_j lam >= b_j of ``keys`` held as equalities, lam is the projection of lam0 onto their
+    line (one bound) or their intersection (two). It is the optimum iff the multipliers mu of
+    lam - lam0 = sum_j mu_j a_j are >= 0 and every other bound holds within ``tol`` (the conditions of
+    optimality of min |lam - lam0|^2, exact for this convex problem)."""
+    l0, l1 = (0.0, 0.0) if lam0 is None else lam0
+    rows = []
+    for key in keys:
+        if key >= 0:
+            ax, ay = Nl[key]
+            rows.append((ax, ay, tmin - pl[key]))
+        else:
+            ax, ay = Nl[~key]
+            rows.append((-ax, -ay, pl[~key] - tmax))
+    if len(rows) == 1:
+        ax, ay, b = rows[0]
+        aa = ax * ax + ay * ay
+        if not aa > 0.0:
+            return None
+        mu = (b - (ax * l0 + ay * l1)) / aa
+        if not mu >= 0.0:
+            return None
+        l0 += mu * ax
+        l1 += mu * ay
+    elif len(rows) == 2:
+        (px, py, bp), (qx, qy, bq) = rows
+        det = px * qy - py * qx
+        if not det * det > 1e-20 * (px * px + py * py) * (qx * qx + qy * qy):  # parallel bounds (or NaN)
+            return None
+        m0 = (bp * qy - py * bq) / det  # the vertex: [p; q] m = [bp; bq]
+        m1 = (px * bq - qx * bp) / det
+        d0, d1 = m0 - l0, m1 - l1
+        if not ((d0 * qy - qx * d1) / det >= 0.0 and (px * d1 - py * d0) / det >= 0.0):  # [p q] mu = d
+            return None
+        l0, l1 = m0, m1
+    else:
+        return None
+    lo, hi = tmin - tol, tmax + tol
+    tl = [pi + a0 * l0 + a1 * l1 for pi, (a0, a1) in zip(pl, Nl)]
+    for ti in tl:
+        if not lo <= ti <= hi:
+            return None
+    return [tmin if ti < tmin else (tmax if ti > tmax else ti) for ti in tl]
 
 
 def _project_general(Nl, pl, lam0, t_min, t_max, tol, max_iter):
     lam = None if lam0 is None else np.asarray(lam0, dtype=float)
-    return project(np.asarray(Nl, dtype=float), np.asarray(pl, dtype=float), lam, t_min, t_max, tol, max_iter)
+    tl, it = project(np.asarray(Nl, dtype=float), np.asarray(pl, dtype=float), lam, t_min, t_max, tol, max_iter)
+    return tl, it, ()

@@ -73,10 +73,15 @@ class ClosedFormSolver(TensionSolverBase):
         self._null = LuNullSpace(self.dof, n)
         self._nbar = np.zeros(n)
         self._ones_tmin = np.full(n, self.t_min)
-        self.last_iterations = 0  # active-set iterations of the last r > 1 solve (diagnostic)
+        self.last_iterations = 0  # active-set iterations of the last r > 1 solve (diagnostic; 0: warm start held)
+        self._active2 = ()  # r = 2: the active bounds of the last solve, the warm start of the next
         self.kernel_handoffs = 0  # solves the kernel _solve_null handed to the reference (singular A; diagnostic)
 
     # -- public -----------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        super().reset()
+        self._active2 = ()
+
     def solve(self, J, w, tau_prev=None) -> TensionResult:
         """Distribute w over the cables. Returns ``self.result`` (overwritten by the next call). A 3 x 4 J runs
         the kernel :meth:`_solve_3x4`, other shapes with a 1- or 2-D null space (the spatial 6 x 8) the kernel
@@ -158,8 +163,10 @@ class ClosedFormSolver(TensionSolverBase):
         """:meth:`solve_reference` for a null space of dimension r = 1 or 2 (the spatial 6 x 8 robot: r = 2)
         without the SVD: the null space and p = pinv(J) w from one LU solve and Gram-Schmidt (`nullspace`),
         then the steps of the reference in Python floats: r = 1 kappa with min(tau) = t_min, r = 2 the active
-        set `project2`. A singular or badly conditioned A hands the solve to the reference, which also judges
-        the rank of J (counted in ``kernel_handoffs``). tests/test_kernels.py ties the two."""
+        set `project2`, warm-started from the active bounds of the last solve (between two control cycles they
+        rarely change; the start is taken only where it is provably optimal). A singular or badly conditioned
+        A hands the solve to the reference, which also judges the rank of J (counted in ``kernel_handoffs``).
+        tests/test_kernels.py ties the two."""
         r = self.redundancy
         Xl = self._null.solve(J, w)
         if Xl is None:
@@ -218,7 +225,9 @@ class ClosedFormSolver(TensionSolverBase):
                 l0 += a * t
                 l1 += b * t
             lam0 = (l0, l1)
-        xl, self.last_iterations = project2(Nl, p, lam0, self.t_min, self.t_max, self._bound_tol, self.max_iter)
+        xl, self.last_iterations, self._active2 = project2(
+            Nl, p, lam0, self.t_min, self.t_max, self._bound_tol, self.max_iter, self._active2
+        )
         if xl is None:
             if lam0 is None:
                 tau[:] = p
