@@ -1,10 +1,11 @@
 """Time one full controller step (trajectory + outer loop + tension distribution + inner loop; estimation
 excluded) for the planar 4-cable and spatial 8-cable rigs, each with the closed form (eq. 25) and the QP, and
 each with the reference laws instead of the kernels (closed form): keys planar4_cf, planar4_qp, spatial8_cf,
-spatial8_qp, planar4_ref, spatial8_ref. The six cases take turns in chunks of 200 steps (after a warm-up of
-each), so a drift of the machine's speed during the run reaches all of them alike.
+spatial8_qp, planar4_ref, spatial8_ref. The six cases take turns in chunks of 200 timed steps (after a warm-up
+of each; every turn starts with 3 untimed steps that bring the case's data back into the caches), so a drift of
+the machine's speed during the run reaches all of them alike.
 
-    python bench/step.py [--steps N] [--json]
+    python bench/step.py [--steps N] [--lead K] [--json]
 
 Prints median and p99 in microseconds, then the spatial targets from the p99 of this run, each with whether it is
 met: spatial8_ref / spatial8_cf >= 3 (the kernels), spatial8_cf / planar4_cf <= 4 (6 DOF and 8 cables against
@@ -93,10 +94,12 @@ class Case:
         }
 
 
-def bench_cases(cases: dict, steps: int, chunk: int = 200) -> dict:
+def bench_cases(cases: dict, steps: int, chunk: int = 200, lead: int = 3) -> dict:
     """Time every case side by side: after a warm-up of each, the cases take turns in chunks of ``chunk``
     steps until each has ``steps``, so a drift of the machine's speed within the run reaches all of them alike
-    and the ratios between cases stay fair. Returns name -> figures."""
+    and the ratios between cases stay fair. Each turn starts with ``lead`` untimed steps: the first steps after
+    a switch find the other cases' data in the caches (the first takes about twice the median), a cost of the
+    interleaving that a case running alone does not pay. Returns name -> figures."""
     built = {name: Case(*spec) for name, spec in cases.items()}
     for c in built.values():
         c.run(2000, record=False)  # warm-up excluded
@@ -107,6 +110,7 @@ def bench_cases(cases: dict, steps: int, chunk: int = 200) -> dict:
         while done < steps:
             k = min(chunk, steps - done)
             for c in built.values():
+                c.run(lead, record=False)
                 c.run(k)
             done += k
     finally:
@@ -130,8 +134,11 @@ def spatial_ratios(out: dict) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--lead", type=int, default=3, help="untimed steps at the start of every turn (default 3)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.lead < 0:
+        ap.error("--lead must be >= 0")
     if args.steps < 1000:
         ap.error("--steps must be at least 1000")
     cases = {
@@ -142,7 +149,7 @@ def main(argv=None) -> int:
         "planar4_ref": ("paper_planar4.toml", "closed_form", True),
         "spatial8_ref": ("spatial8.toml", "closed_form", True),
     }
-    figs = bench_cases(cases, args.steps)
+    figs = bench_cases(cases, args.steps, lead=args.lead)
     out = {}
     for name, r in figs.items():
         out[name] = {"median_us": r["median_us"], "p99_us": r["p99_us"]}
