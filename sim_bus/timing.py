@@ -20,6 +20,7 @@ from __future__ import annotations
 
 __all__ = [
     "frame_bits",
+    "frame_bits_reference",
     "fd_frame_bits",
     "frame_duration",
     "worst_case_bits",
@@ -156,8 +157,23 @@ def _header(arbitration_id: int, is_extended: bool, rtr: int) -> tuple[int, int]
     return ((arbitration_id & 0x7FF) << 1 | rtr) << 2, 1 + 11 + 1 + 2
 
 
-_cache: dict = {}
-_CACHE_MAX = 8192
+def _make_stuff_table7() -> list[list[tuple[int, int]]]:
+    """As `_STUFF_TABLE` for 7-bit inputs (the low 7 bits of the CRC-15)."""
+    table = []
+    for s in range(12):
+        row = []
+        for b in range(128):
+            n, st = 0, s
+            for i in range(6, -1, -1):
+                k, st = _stuff_step(st, (b >> i) & 1)
+                n += k
+            row.append((n, st))
+        table.append(row)
+    return table
+
+
+_STUFF_TABLE7 = _make_stuff_table7()
+_heads: dict = {}  # (id, extended, dlc, remote) -> (CRC register, stuff bits, stuff state) after the DLC field
 
 
 def frame_bits(
@@ -168,17 +184,56 @@ def frame_bits(
     is_remote: bool = False,
     stuffing: str = "exact",
 ) -> int:
-    """Length in bits (intermission included) of a classic CAN data or remote frame."""
+    """Length in bits (intermission included) of a classic CAN data or remote frame.
+
+    Exact stuffing runs the CRC-15 and the stuffing state machine over the bit stream: the part up to the DLC
+    field is the same for every frame of an identifier and DLC (kept in ``_heads``), then a table step per data
+    byte and two for the CRC. `frame_bits_reference` builds the whole stream as one integer instead;
+    tests/test_sim_bus.py ties both to a bit-by-bit construction."""
     n = 0 if is_remote else len(data)
     if stuffing == "worst":
         return worst_case_bits(n, is_extended) if not is_remote else worst_case_bits(0, is_extended)
     base = (54 if is_extended else 34) + 8 * n + 13
     if stuffing == "none":
         return base
-    key = (arbitration_id, is_extended, dlc, is_remote, data)
-    bits = _cache.get(key)
-    if bits is not None:
-        return bits
+    key = (arbitration_id, is_extended, dlc, is_remote)
+    head = _heads.get(key)
+    if head is None:
+        v, nb = _header(arbitration_id, is_extended, 1 if is_remote else 0)
+        v = (v << 4) | (dlc & 0xF)
+        nb += 4
+        head = (_crc15_bitwise(v, nb), *stuff_count(v, nb))
+        if len(_heads) >= 4096:
+            _heads.clear()
+        _heads[key] = head
+    crc, k, state = head
+    stuffed = k
+    table = _STUFF_TABLE
+    if n:
+        ctab = _CRC_TABLE
+        for b in data:
+            crc = ((crc << 8) & 0x7FFF) ^ ctab[((crc >> 7) ^ b) & 0xFF]
+            k, state = table[state][b]
+            stuffed += k
+    k, state = table[state][crc >> 7]
+    stuffed += k
+    return base + stuffed + _STUFF_TABLE7[state][crc & 0x7F][0]
+
+
+def frame_bits_reference(
+    arbitration_id: int,
+    is_extended: bool,
+    dlc: int,
+    data: bytes = b"",
+    is_remote: bool = False,
+    stuffing: str = "exact",
+) -> int:
+    """`frame_bits` with the whole stuffable stream built as one integer: header, DLC, data, then its CRC-15,
+    and `stuff_count` over all of it."""
+    n = 0 if is_remote else len(data)
+    if stuffing != "exact":
+        return frame_bits(arbitration_id, is_extended, dlc, data, is_remote, stuffing)
+    base = (54 if is_extended else 34) + 8 * n + 13
     v, nb = _header(arbitration_id, is_extended, 1 if is_remote else 0)
     v = (v << 4) | (dlc & 0xF)
     nb += 4
@@ -187,11 +242,7 @@ def frame_bits(
         nb += 8 * n
     v = (v << 15) | crc15(v, nb)
     nb += 15
-    bits = base + stuff_count(v, nb)[0]
-    if len(_cache) >= _CACHE_MAX:
-        _cache.clear()
-    _cache[key] = bits
-    return bits
+    return base + stuff_count(v, nb)[0]
 
 
 def fd_frame_bits(

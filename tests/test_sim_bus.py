@@ -182,6 +182,8 @@ def test_frame_bits_match_reference_and_formula():
         data = b"" if rtr else bytes(rng.choice((0, 0xFF, rng.getrandbits(8))) for _ in range(dlc))
         got = timing.frame_bits(aid, ext, dlc, data, rtr)
         assert got == ref_bits(aid, ext, dlc, data, rtr), (hex(aid), ext, dlc, data.hex(), rtr)
+        assert timing.frame_bits_reference(aid, ext, dlc, data, rtr) == got
+        assert timing.frame_bits(aid, ext, dlc, data, rtr) == got  # the identifier's cached head
         n = 0 if rtr else dlc
         assert (67 if ext else 47) + 8 * n <= got <= timing.worst_case_bits(n, ext)
 
