@@ -16,9 +16,10 @@ circle (after "pretension reached ... running") the event:
 
 Figures, from the simulated robot's log (sim_bus.sim_robot.failsafe_figures): stop_ms from the event to the last
 drive leaving OPERATION ENABLED / CLOSED_LOOP_CONTROL (null: some drive never did), excursion_mm how far the
-end-effector moved in the 2 s after the event, min_tension the lowest true cable tension in those 2 s,
-drives_after the drives' last states. Progress on stderr; with --json the last line is
-{"cases": {NAME: {"stop_ms", "excursion_mm", "min_tension", "drives_after"}}}.
+end-effector moved in the 2 s after the event, min_tension the lowest true cable tension in those 2 s, slack_ms
+how long some cable was at 0 N in them, end_min_tension the lowest tension over their last 0.5 s, drives_after the
+drives' last states. Progress on stderr; with --json the last line is
+{"cases": {NAME: {"stop_ms", "excursion_mm", "min_tension", "slack_ms", "end_min_tension", "drives_after"}}}.
 """
 
 from __future__ import annotations
@@ -188,9 +189,11 @@ def main(argv=None) -> int:
             continue
         _log(
             f"{c}: stop {fig['stop_ms']} ms, excursion {fig['excursion_mm']} mm, min tension "
-            f"{fig['min_tension']} N, drives {fig['drives_after']} ({fig['dir']})"
+            f"{fig['min_tension']} N (slack {fig['slack_ms']} ms, {fig['end_min_tension']} N at the end), drives "
+            f"{fig['drives_after']} ({fig['dir']})"
         )
-        out[c] = {k: fig[k] for k in ("stop_ms", "excursion_mm", "min_tension", "drives_after")}
+        keys = ("stop_ms", "excursion_mm", "min_tension", "slack_ms", "end_min_tension", "drives_after")
+        out[c] = {k: fig[k] for k in keys}
         if fig["enabled_at_event"] < len(fig["drives_after"]):
             # the controller had stopped (a sensor timeout on a loaded machine) before the event: no figure
             out[c]["invalid"] = f"only {fig['enabled_at_event']} drives enabled at the event"

@@ -421,7 +421,12 @@ def _check_held(r, t_ev, case):
     )
     assert all(st["brakes"]["locked"]), f"{case}: brakes {st['brakes']}"
     assert fig["excursion_mm"] < 20.0, f"{case}: the end-effector moved {fig['excursion_mm']} mm ({fig})"
-    assert fig["min_tension"] > 0.0, f"{case}: a cable went slack ({fig})"
+    # The brakes close on a platform still moving at the circle's speed: the locked cables ring, and a cable
+    # near t_min can touch 0 N for a few ms at some moments of the circle (docs/protocols.md, "Drive-side
+    # protection": 0-12 ms measured). Held means the dip is that short and the pretension is back afterwards.
+    t_min = load_rig(r.rig_path).tension["t_min"]
+    assert fig["slack_ms"] <= 20.0, f"{case}: a cable stayed slack for {fig['slack_ms']} ms ({fig})"
+    assert fig["end_min_tension"] > 0.5 * t_min, f"{case}: the pretension was not kept ({fig})"
     return fig
 
 

@@ -26,9 +26,11 @@ def read_trace(path):
 
 def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
     """stop_ms (event -> last drive leaving its enabled state, None if one never did or none was enabled at the
-    event), excursion_mm and min_tension over [t_ev, t_ev + window], the drives' last states, and
-    ``enabled_at_event`` (how many drives were enabled at the event: fewer than n means the controller had
-    stopped or faulted before it, and the case says nothing about the event)."""
+    event), excursion_mm and min_tension over [t_ev, t_ev + window], slack_ms (how long some cable was slack,
+    at 0 N, in that window: samples at 0 N times the samples' spacing), end_min_tension (the lowest tension over
+    the window's last 0.5 s), the drives' last states, and ``enabled_at_event`` (how many drives were enabled at
+    the event: fewer than n means the controller had stopped or faulted before it, and the case says nothing
+    about the event)."""
     enabled = ENABLED_STATES
     state = [None] * n
     left = [None] * n
@@ -51,6 +53,8 @@ def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
             "stop_ms": None,
             "excursion_mm": None,
             "min_tension": None,
+            "slack_ms": None,
+            "end_min_tension": None,
             "drives_after": state,
             "samples": 0,
             "enabled_at_event": at_event,
@@ -62,10 +66,15 @@ def failsafe_figures(events, samples, t_ev, window=2.0, n=4):
         if any(s in enabled or s is None for s in state) or any(x is None for x in left)
         else round((max(left) - t_ev) * 1000.0, 1)
     )
+    lowest = np.array([min(s["tension"]) for s in win])
+    ts = np.array([s["t"] for s in win])
+    spacing = float(np.median(np.diff(ts))) if len(ts) > 1 else 0.0
     return {
         "stop_ms": stop,
         "excursion_mm": round(exc * 1000.0, 3),
-        "min_tension": round(min(min(s["tension"]) for s in win), 3),
+        "min_tension": round(float(lowest.min()), 3),
+        "slack_ms": round(float(np.count_nonzero(lowest <= 0.0)) * spacing * 1000.0, 1),
+        "end_min_tension": round(float(lowest[ts >= ts[-1] - 0.5].min()), 3),
         "drives_after": state,
         "samples": len(win),
         "t_end": win[-1]["t"],
