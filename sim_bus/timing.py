@@ -101,13 +101,13 @@ def _stuff_step(state: int, bit: int) -> tuple[int, int]:
     return 0, last * 6 + run
 
 
-def _make_stuff_table() -> list[list[tuple[int, int]]]:
+def _make_stuff_table(bits: int = 8) -> list[list[tuple[int, int]]]:
     table = []
     for s in range(12):
         row = []
-        for b in range(256):
+        for b in range(1 << bits):
             n, st = 0, s
-            for i in range(7, -1, -1):
+            for i in range(bits - 1, -1, -1):
                 k, st = _stuff_step(st, (b >> i) & 1)
                 n += k
             row.append((n, st))
@@ -157,22 +157,7 @@ def _header(arbitration_id: int, is_extended: bool, rtr: int) -> tuple[int, int]
     return ((arbitration_id & 0x7FF) << 1 | rtr) << 2, 1 + 11 + 1 + 2
 
 
-def _make_stuff_table7() -> list[list[tuple[int, int]]]:
-    """As `_STUFF_TABLE` for 7-bit inputs (the low 7 bits of the CRC-15)."""
-    table = []
-    for s in range(12):
-        row = []
-        for b in range(128):
-            n, st = 0, s
-            for i in range(6, -1, -1):
-                k, st = _stuff_step(st, (b >> i) & 1)
-                n += k
-            row.append((n, st))
-        table.append(row)
-    return table
-
-
-_STUFF_TABLE7 = _make_stuff_table7()
+_STUFF_TABLE7 = _make_stuff_table(7)  # 7-bit inputs: the low 7 bits of the CRC-15
 _heads: dict = {}  # (id, extended, dlc, remote) -> (CRC register, stuff bits, stuff state) after the DLC field
 
 
@@ -199,9 +184,7 @@ def frame_bits(
     key = (arbitration_id, is_extended, dlc, is_remote)
     head = _heads.get(key)
     if head is None:
-        v, nb = _header(arbitration_id, is_extended, 1 if is_remote else 0)
-        v = (v << 4) | (dlc & 0xF)
-        nb += 4
+        v, nb = _head_bits(arbitration_id, is_extended, dlc, is_remote)
         head = (_crc15_bitwise(v, nb), *stuff_count(v, nb))
         if len(_heads) >= 4096:
             _heads.clear()
@@ -220,29 +203,23 @@ def frame_bits(
     return base + stuffed + _STUFF_TABLE7[state][crc & 0x7F][0]
 
 
-def frame_bits_reference(
-    arbitration_id: int,
-    is_extended: bool,
-    dlc: int,
-    data: bytes = b"",
-    is_remote: bool = False,
-    stuffing: str = "exact",
-) -> int:
-    """`frame_bits` with the whole stuffable stream built as one integer: header, DLC, data, then its CRC-15,
-    and `stuff_count` over all of it."""
+def frame_bits_reference(arbitration_id: int, is_extended: bool, dlc: int, data: bytes = b"", is_remote=False) -> int:
+    """`frame_bits` with exact stuffing, the whole stuffable stream built as one integer: header, DLC, data,
+    then its CRC-15, and `stuff_count` over all of it."""
     n = 0 if is_remote else len(data)
-    if stuffing != "exact":
-        return frame_bits(arbitration_id, is_extended, dlc, data, is_remote, stuffing)
-    base = (54 if is_extended else 34) + 8 * n + 13
-    v, nb = _header(arbitration_id, is_extended, 1 if is_remote else 0)
-    v = (v << 4) | (dlc & 0xF)
-    nb += 4
+    v, nb = _head_bits(arbitration_id, is_extended, dlc, is_remote)
     if n:
         v = (v << (8 * n)) | int.from_bytes(data, "big")
         nb += 8 * n
     v = (v << 15) | crc15(v, nb)
     nb += 15
-    return base + stuff_count(v, nb)[0]
+    return (54 if is_extended else 34) + 8 * n + 13 + stuff_count(v, nb)[0]
+
+
+def _head_bits(arbitration_id: int, is_extended: bool, dlc: int, is_remote: bool) -> tuple[int, int]:
+    """SOF to the end of the DLC field of a classic frame as (value, nbits)."""
+    v, nb = _header(arbitration_id, is_extended, 1 if is_remote else 0)
+    return (v << 4) | (dlc & 0xF), nb + 4
 
 
 def fd_frame_bits(

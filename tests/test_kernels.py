@@ -239,6 +239,16 @@ def test_closed_form_spatial_warm_start_along_a_path():
 
 
 # ---- the active set for r = 2: project2 (lists, unrolled) vs project ------------------------------------------
+def _box_problem(rng):
+    """A random r = 2 projection problem: an orthonormal 8 x 2 basis N, a particular solution p, a reference
+    point lam0 (or None) and a box [t_min, t_max] from wide to empty."""
+    N = np.linalg.qr(rng.normal(size=(8, 2)))[0]
+    p = rng.uniform(-50.0, 150.0, 8)
+    lam0 = None if rng.random() < 0.5 else rng.normal(size=2) * 50.0
+    t_min = float(rng.uniform(0.0, 40.0))
+    return N, p, lam0, t_min, t_min + float(rng.choice([1.0, 30.0, 300.0]))
+
+
 def test_project2_kernel_equals_project():
     """Random orthonormal 8 x 2 bases, particular solutions and reference points, boxes from wide to empty: the
     same Goldfarb-Idnani iterations. Tolerance 1e-9 N on tau and equal iteration counts: the same arithmetic,
@@ -246,11 +256,7 @@ def test_project2_kernel_equals_project():
     rng = np.random.default_rng(20)
     outcomes = {"solved": 0, "infeasible": 0, "active2": 0}
     for _ in range(3000):
-        N = np.linalg.qr(rng.normal(size=(8, 2)))[0]
-        p = rng.uniform(-50.0, 150.0, 8)
-        lam0 = None if rng.random() < 0.5 else rng.normal(size=2) * 50.0
-        t_min = float(rng.uniform(0.0, 40.0))
-        t_max = t_min + float(rng.choice([1.0, 30.0, 300.0]))
+        N, p, lam0, t_min, t_max = _box_problem(rng)
         a, ia, keys = project2(N.tolist(), p.tolist(), None if lam0 is None else lam0.tolist(), t_min, t_max, 1e-7, 36)
         b, ib = project(N, p, lam0, t_min, t_max, 1e-7, 36)
         assert ia == ib
@@ -278,11 +284,7 @@ def test_project2_warm_start_equals_the_cold_solve():
     rng = np.random.default_rng(21)
     count = {"same": 0, "near_taken": 0, "near_rejected": 0, "other_taken": 0, "other_rejected": 0}
     for _ in range(3000):
-        N = np.linalg.qr(rng.normal(size=(8, 2)))[0]
-        p = rng.uniform(-50.0, 150.0, 8)
-        lam0 = None if rng.random() < 0.5 else rng.normal(size=2) * 50.0
-        t_min = float(rng.uniform(0.0, 40.0))
-        t_max = t_min + float(rng.choice([1.0, 30.0, 300.0]))
+        N, p, lam0, t_min, t_max = _box_problem(rng)
         lam0_l = None if lam0 is None else lam0.tolist()
         _, _, keys = project2(N.tolist(), p.tolist(), lam0_l, t_min, t_max, 1e-7, 36)
         if not keys:
