@@ -89,7 +89,7 @@ def crc15(value: int, nbits: int) -> int:
 
 
 # Stuffing as a finite state machine over the input bits. State s = last_bit * 6 + run (run 0..5, 0 = start of
-# the stuffed region). One table per state and input byte: (stuff bits inserted, next state).
+# the stuffed region). One table per state and input byte (or 7-bit chunk): (stuff bits inserted, next state).
 def _stuff_step(state: int, bit: int) -> tuple[int, int]:
     last, run = divmod(state, 6)
     if run and bit == last:
@@ -116,6 +116,7 @@ def _make_stuff_table(bits: int = 8) -> list[list[tuple[int, int]]]:
 
 
 _STUFF_TABLE = _make_stuff_table()
+_STUFF_TABLE7 = _make_stuff_table(7)  # 7-bit inputs: the low 7 bits of the CRC-15
 _START = 0  # run 0: nothing seen yet
 
 
@@ -157,7 +158,6 @@ def _header(arbitration_id: int, is_extended: bool, rtr: int) -> tuple[int, int]
     return ((arbitration_id & 0x7FF) << 1 | rtr) << 2, 1 + 11 + 1 + 2
 
 
-_STUFF_TABLE7 = _make_stuff_table(7)  # 7-bit inputs: the low 7 bits of the CRC-15
 _heads: dict = {}  # (id, extended, dlc, remote) -> (CRC register, stuff bits, stuff state) after the DLC field
 
 

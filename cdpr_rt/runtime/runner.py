@@ -113,7 +113,7 @@ def run_main(
         fallback = None
         if sim and not lockstep:
             try:
-                ok, msg = realtime_capable(0.2, frames_per_s=frames_per_s(pre.budgets) or None)
+                ok, msg = realtime_capable(0.2, frames_per_s=frames_per_s(pre.budgets))
             except ValueError as exc:  # a bad $CDPR_REALTIME_LIMIT
                 print(f"cdpr-rt run: {exc}", file=sys.stderr)
                 return 2
